@@ -1,0 +1,34 @@
+# `make run` and `make test` bootstrap .venv themselves (Python 3.11, pinned dependencies).
+PYTHON ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+export CALDEC_DATABASE_URL ?= sqlite:///./caldec.db
+
+.PHONY: run test lint bench venv clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/caldec migrate
+	$(BIN)/caldec seed
+	$(BIN)/caldec serve
+
+lint: $(STAMP)
+	$(BIN)/ruff check models service tests bench migrations
+	$(BIN)/mypy
+
+test: $(STAMP) lint
+	$(BIN)/python -m pytest
+
+bench: $(STAMP)
+	$(BIN)/python bench/choose_arm.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache caldec.db caldec.db-wal caldec.db-shm

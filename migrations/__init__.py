@@ -1,0 +1,1 @@
+"""Alembic migrations of caldec's database (run them with ``caldec migrate``)."""

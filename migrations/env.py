@@ -1,0 +1,50 @@
+"""Alembic environment: the URL comes from the Alembic config when a caller set one
+(``caldec migrate``, the tests), else from ``Settings`` (``CALDEC_DATABASE_URL``)."""
+
+from __future__ import annotations
+
+from alembic import context
+from sqlalchemy import pool
+
+import service.bandits.tables  # noqa: F401  (registers the tables on the metadata)
+from service.db import Base, make_engine
+from service.settings import Settings
+
+config = context.config
+target_metadata = Base.metadata
+
+
+def _url() -> str:
+    return config.get_main_option("sqlalchemy.url") or Settings().database_url
+
+
+def run_migrations_offline() -> None:
+    context.configure(
+        url=_url(), target_metadata=target_metadata, literal_binds=True,
+        render_as_batch=True, compare_type=True,
+    )
+    with context.begin_transaction():
+        context.run_migrations()
+
+
+def run_migrations_online() -> None:
+    url = _url()
+    engine = make_engine(url) if url.startswith("sqlite") else None
+    if engine is None:
+        from sqlalchemy import create_engine
+
+        engine = create_engine(url, poolclass=pool.NullPool)
+    with engine.connect() as connection:
+        context.configure(
+            connection=connection, target_metadata=target_metadata,
+            render_as_batch=True, compare_type=True,
+        )
+        with context.begin_transaction():
+            context.run_migrations()
+    engine.dispose()
+
+
+if context.is_offline_mode():
+    run_migrations_offline()
+else:
+    run_migrations_online()

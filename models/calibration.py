@@ -1,0 +1,115 @@
+"""Calibration diagnostics of probabilistic forecasts (paper section 4, eq. 2).
+
+A forecaster that outputs CDFs ``F_t`` is calibrated when the probability integral transform
+(PIT) values ``p_t = F_t(y_t)`` are uniform on [0, 1]. Every metric here takes PIT values, or
+the Gaussian forecast ``(y_pred, y_std, y_true)`` in that argument order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import norm
+
+from models.errors import ModelInputError
+from models.validation import as_finite_array, check_probabilities
+
+FloatArray = NDArray[np.float64]
+
+DEFAULT_THRESHOLDS = 20
+
+
+def gaussian_pit(y_pred: ArrayLike, y_std: ArrayLike, y_true: ArrayLike) -> FloatArray:
+    """PIT values ``Phi((y_true - y_pred) / y_std)`` of Gaussian forecasts.
+
+    A zero ``y_std`` is a point forecast: its PIT is 0, 0.5 or 1.
+
+    >>> gaussian_pit([0.0], [1.0], [0.0]).tolist()
+    [0.5]
+    """
+    mu = as_finite_array(y_pred, "y_pred", ndim=1)
+    sd = as_finite_array(y_std, "y_std", ndim=1)
+    y = as_finite_array(y_true, "y_true", ndim=1)
+    if not mu.shape == sd.shape == y.shape:
+        raise ModelInputError("y_pred, y_std and y_true must have the same shape")
+    if np.any(sd < 0):
+        raise ModelInputError("y_std must be non-negative")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (y - mu) / sd
+    z = np.where(sd > 0, z, np.sign(y - mu) * np.inf)
+    return np.asarray(norm.cdf(z), dtype=np.float64)
+
+
+def _pit(pit: ArrayLike) -> FloatArray:
+    p = as_finite_array(pit, "pit", ndim=1)
+    if p.size == 0:
+        raise ModelInputError("pit must not be empty")
+    return check_probabilities(p, "pit")
+
+
+def empirical_cdf(pit: ArrayLike) -> FloatArray:
+    """``P_hat(p_t) = |{s : p_s <= p_t}| / T`` for every PIT value (Kuleshov et al., 2018).
+
+    >>> empirical_cdf([0.2, 0.8, 0.5]).tolist()
+    [0.3333333333333333, 1.0, 0.6666666666666666]
+    """
+    p = _pit(pit)
+    ordered = np.sort(p)
+    return np.searchsorted(ordered, p, side="right") / p.size
+
+
+def thresholds(n_thresholds: int = DEFAULT_THRESHOLDS) -> FloatArray:
+    """The ``m`` evenly spaced thresholds ``p_j = j / (m + 1)``, ``j = 1..m``."""
+    if n_thresholds < 1:
+        raise ModelInputError("n_thresholds must be at least 1")
+    return np.arange(1, n_thresholds + 1) / (n_thresholds + 1)
+
+
+def reliability_curve(
+    pit: ArrayLike, n_thresholds: int = DEFAULT_THRESHOLDS
+) -> tuple[FloatArray, FloatArray]:
+    """Points ``(p_j, p_hat_j)`` with ``p_hat_j = |{t : p_t <= p_j}| / N`` (paper section 4)."""
+    p = _pit(pit)
+    levels = thresholds(n_thresholds)
+    observed = np.searchsorted(np.sort(p), levels, side="right") / p.size
+    return levels, observed
+
+
+def calibration_error(pit: ArrayLike, n_thresholds: int = DEFAULT_THRESHOLDS) -> float:
+    """``cal = sum_j (p_hat_j - p_j)^2`` over ``m`` thresholds (paper eq. 2).
+
+    >>> round(calibration_error(np.linspace(0.0, 1.0, 1001)), 6)
+    0.0
+    """
+    levels, observed = reliability_curve(pit, n_thresholds)
+    return float(np.sum((observed - levels) ** 2))
+
+
+def gaussian_calibration_error(
+    y_pred: ArrayLike,
+    y_std: ArrayLike,
+    y_true: ArrayLike,
+    n_thresholds: int = DEFAULT_THRESHOLDS,
+) -> float:
+    """``calibration_error`` of the PIT values of Gaussian forecasts."""
+    return calibration_error(gaussian_pit(y_pred, y_std, y_true), n_thresholds)
+
+
+def pit_histogram(pit: ArrayLike, n_bins: int = 10) -> tuple[FloatArray, FloatArray]:
+    """Density histogram of PIT values on [0, 1]: flat at 1 when calibrated.
+
+    Returns ``(bin_edges, density)``.
+    """
+    p = _pit(pit)
+    if n_bins < 1:
+        raise ModelInputError("n_bins must be at least 1")
+    density, edges = np.histogram(p, bins=n_bins, range=(0.0, 1.0), density=True)
+    return edges.astype(np.float64), density.astype(np.float64)
+
+
+def sharpness(y_std: ArrayLike) -> float:
+    """Mean predictive variance ``mean(y_std^2)``: lower is sharper."""
+    sd = as_finite_array(y_std, "y_std", ndim=1)
+    if sd.size == 0:
+        raise ModelInputError("y_std must not be empty")
+    return float(np.mean(sd**2))

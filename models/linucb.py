@@ -1,0 +1,266 @@
+"""Disjoint LinUCB (Li et al., 2010) with Sherman-Morrison updates.
+
+Per arm ``a`` the policy keeps
+
+    A_a = lambda * I + sum_t x_t x_t^T,    b_a = sum_t r_t x_t,    theta_a = A_a^-1 b_a
+
+and scores a context ``x`` by the Gaussian ``N(mu_a, s_a^2)`` with ``mu_a = x . theta_a`` and
+``s_a = sigma_hat * sqrt(x^T A_a^-1 x)``. LinUCB picks the arm with the largest
+``mu_a + alpha * s_a``, which is the ``Phi(alpha)``-quantile of that Gaussian
+(NOTES section 3). ``A_a^-1`` is kept up to date with rank-1 Sherman-Morrison updates and
+recomputed from ``A_a`` by a Cholesky factorisation every ``refactor_every`` updates of that
+arm, so rounding errors never accumulate and no matrix is inverted per request.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import cho_factor, cho_solve
+
+from models.errors import ModelInputError
+from models.validation import as_finite_array
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class LinUCBConfig:
+    """Parameters of a disjoint LinUCB policy.
+
+    Parameters
+    ----------
+    n_arms, n_features
+        Number of arms ``K`` and context dimension ``d``.
+    alpha
+        Exploration width: the score is ``mu + alpha * std``.
+    ridge
+        ``lambda`` of the ridge prior ``A = lambda * I``.
+    estimate_noise
+        Scale ``std`` by the per-arm residual standard deviation ``sigma_hat`` [ours: with fewer
+        than ``d + 2`` rewards on an arm, ``sigma_hat = 1``].
+    refactor_every
+        Recompute ``A^-1`` from ``A`` by Cholesky after this many rank-1 updates of an arm.
+    """
+
+    n_arms: int
+    n_features: int
+    alpha: float = 1.0
+    ridge: float = 1.0
+    estimate_noise: bool = False
+    refactor_every: int = 256
+
+    def __post_init__(self) -> None:
+        if self.n_arms < 1:
+            raise ModelInputError("n_arms must be at least 1")
+        if self.n_features < 1:
+            raise ModelInputError("n_features must be at least 1")
+        if not np.isfinite(self.alpha) or self.alpha < 0:
+            raise ModelInputError("alpha must be finite and non-negative")
+        if not np.isfinite(self.ridge) or self.ridge <= 0:
+            raise ModelInputError("ridge must be finite and positive")
+        if self.refactor_every < 1:
+            raise ModelInputError("refactor_every must be at least 1")
+
+
+@dataclass(frozen=True)
+class ArmScores:
+    """Per-arm Gaussian (``mean``, ``std``) and the score ``ucb`` that ``select`` maximises."""
+
+    mean: FloatArray
+    std: FloatArray
+    ucb: FloatArray
+
+
+class LinUCB:
+    """Disjoint LinUCB: one ridge regression per arm, upper-confidence-bound selection.
+
+    >>> policy = LinUCB(LinUCBConfig(n_arms=2, n_features=2, alpha=0.0))
+    >>> _ = policy.update(1, [1.0, 0.0], 1.0)
+    >>> int(policy.select([1.0, 0.0])[0])
+    1
+    """
+
+    def __init__(self, config: LinUCBConfig) -> None:
+        self.config = config
+        k, d = config.n_arms, config.n_features
+        eye = np.eye(d)
+        self.A_: FloatArray = np.broadcast_to(config.ridge * eye, (k, d, d)).copy()
+        self.A_inv_: FloatArray = np.broadcast_to(eye / config.ridge, (k, d, d)).copy()
+        self.b_: FloatArray = np.zeros((k, d))
+        self.theta_: FloatArray = np.zeros((k, d))
+        self.n_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
+        self.sum_r2_: FloatArray = np.zeros(k)
+        self.since_refactor_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
+
+    # ----------------------------------------------------------------- inputs
+    def _contexts(self, contexts: ArrayLike) -> FloatArray:
+        """Return a ``(K, d)`` array: one shared ``(d,)`` context is broadcast to every arm."""
+        k, d = self.config.n_arms, self.config.n_features
+        x = as_finite_array(contexts, "context")
+        if x.shape == (d,):
+            return np.broadcast_to(x, (k, d))
+        if x.shape == (k, d):
+            return x
+        raise ModelInputError(f"context must have shape ({d},) or ({k}, {d}), got {x.shape}")
+
+    def _arm(self, arm: int) -> int:
+        if not 0 <= int(arm) < self.config.n_arms:
+            raise ModelInputError(f"arm must be in [0, {self.config.n_arms}), got {arm}")
+        return int(arm)
+
+    # ---------------------------------------------------------------- scoring
+    def noise_std(self) -> FloatArray:
+        """Per-arm residual standard deviation ``sigma_hat`` (ones unless ``estimate_noise``).
+
+        ``RSS_a = sum r^2 - 2 theta_a . b_a + theta_a^T (A_a - lambda I) theta_a``, divided by
+        ``n_a - d`` degrees of freedom.
+        """
+        k, d = self.config.n_arms, self.config.n_features
+        if not self.config.estimate_noise:
+            return np.ones(k)
+        gram_minus_prior = self.A_ - self.config.ridge * np.eye(d)
+        quad = np.einsum("kd,kde,ke->k", self.theta_, gram_minus_prior, self.theta_)
+        rss = self.sum_r2_ - 2.0 * np.einsum("kd,kd->k", self.theta_, self.b_) + quad
+        dof = self.n_ - d
+        sigma = np.ones(k)
+        enough = dof >= 2
+        sigma[enough] = np.sqrt(np.maximum(rss[enough], 1e-12) / dof[enough])
+        return sigma
+
+    def predict(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Return the per-arm Gaussian ``(mean, std)`` of the expected reward."""
+        x = self._contexts(contexts)
+        mean = np.einsum("kd,kd->k", x, self.theta_)
+        var = np.einsum("kd,kde,ke->k", x, self.A_inv_, x)
+        std = self.noise_std() * np.sqrt(np.maximum(var, 0.0))
+        return mean, std
+
+    def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Gaussian ``(mean, std)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
+        arm_idx = np.asarray(arms, dtype=np.int64)
+        x = as_finite_array(contexts, "contexts", ndim=2)
+        if arm_idx.ndim != 1 or arm_idx.shape[0] != x.shape[0]:
+            raise ModelInputError("arms and contexts must have the same length")
+        if x.shape[1] != self.config.n_features:
+            raise ModelInputError(f"contexts must have {self.config.n_features} columns")
+        if np.any((arm_idx < 0) | (arm_idx >= self.config.n_arms)):
+            raise ModelInputError("arm index out of range")
+        mean = np.empty(x.shape[0])
+        std = np.empty(x.shape[0])
+        sigma = self.noise_std()
+        for arm in np.unique(arm_idx):
+            rows = arm_idx == arm
+            xa = x[rows]
+            mean[rows] = xa @ self.theta_[arm]
+            var = np.einsum("nd,de,ne->n", xa, self.A_inv_[arm], xa)
+            std[rows] = sigma[arm] * np.sqrt(np.maximum(var, 0.0))
+        return mean, std
+
+    def exploration_z(self, mean: FloatArray, std: FloatArray) -> FloatArray:
+        """Standard-normal quantile each arm's score sits at: ``alpha`` for plain LinUCB."""
+        return np.full(self.config.n_arms, self.config.alpha)
+
+    def score(self, contexts: ArrayLike) -> ArmScores:
+        """Score every arm: ``ucb = mean + z * std`` with ``z`` from ``exploration_z``."""
+        mean, std = self.predict(contexts)
+        ucb = mean + self.exploration_z(mean, std) * std
+        return ArmScores(mean=mean, std=std, ucb=ucb)
+
+    def select(
+        self, contexts: ArrayLike, rng: np.random.Generator | None = None
+    ) -> tuple[int, ArmScores]:
+        """Return the arm with the largest score and all scores.
+
+        Ties are broken uniformly at random with ``rng``, or by the lowest index without one.
+        """
+        scores = self.score(contexts)
+        best = np.flatnonzero(scores.ucb >= scores.ucb.max() - 1e-12 * (1 + abs(scores.ucb.max())))
+        arm = int(best[0]) if rng is None or best.size == 1 else int(rng.choice(best))
+        return arm, scores
+
+    # --------------------------------------------------------------- learning
+    def update(self, arm: int, context: ArrayLike, reward: float) -> LinUCB:
+        """Add one observed ``reward`` for ``arm`` at ``context``; returns ``self``.
+
+        ``A^-1 <- A^-1 - (A^-1 x)(A^-1 x)^T / (1 + x^T A^-1 x)`` (Sherman-Morrison).
+        """
+        a = self._arm(arm)
+        d = self.config.n_features
+        x = as_finite_array(context, "context")
+        if x.shape == (self.config.n_arms, d):
+            x = x[a]
+        if x.shape != (d,):
+            raise ModelInputError(f"context must have shape ({d},), got {x.shape}")
+        r = float(reward)
+        if not np.isfinite(r):
+            raise ModelInputError("reward must be finite")
+        a_inv_x = self.A_inv_[a] @ x
+        self.A_inv_[a] -= np.outer(a_inv_x, a_inv_x) / (1.0 + x @ a_inv_x)
+        self.A_[a] += np.outer(x, x)
+        self.b_[a] += r * x
+        self.n_[a] += 1
+        self.sum_r2_[a] += r * r
+        self.since_refactor_[a] += 1
+        if self.since_refactor_[a] >= self.config.refactor_every:
+            self.refactor(a)
+        self.theta_[a] = self.A_inv_[a] @ self.b_[a]
+        return self
+
+    def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> LinUCB:
+        """Apply ``update`` to each row in order; returns ``self``."""
+        arm_array = np.asarray(arms)
+        x = as_finite_array(contexts, "contexts", ndim=2)
+        r = as_finite_array(rewards, "rewards", ndim=1)
+        if not arm_array.shape[0] == x.shape[0] == r.shape[0]:
+            raise ModelInputError("arms, contexts and rewards must have the same length")
+        for arm, row, reward in zip(arm_array, x, r, strict=True):
+            self.update(int(arm), row, float(reward))
+        return self
+
+    def refactor(self, arm: int) -> None:
+        """Recompute ``A_a^-1`` exactly from ``A_a`` by Cholesky factorisation."""
+        a = self._arm(arm)
+        factor = cho_factor(self.A_[a], lower=True)
+        self.A_inv_[a] = cho_solve(factor, np.eye(self.config.n_features))
+        self.since_refactor_[a] = 0
+
+    # ------------------------------------------------------------ persistence
+    def to_state(self) -> dict[str, Any]:
+        """Return the learned state as a dict of arrays and scalars."""
+        return self.regression_state()
+
+    def regression_state(self) -> dict[str, Any]:
+        """The per-arm ridge regressions' state (all of LinUCB's state)."""
+        return {
+            "A": self.A_.copy(),
+            "A_inv": self.A_inv_.copy(),
+            "b": self.b_.copy(),
+            "theta": self.theta_.copy(),
+            "n": self.n_.copy(),
+            "sum_r2": self.sum_r2_.copy(),
+            "since_refactor": self.since_refactor_.copy(),
+        }
+
+    def load_state(self, state: dict[str, Any]) -> LinUCB:
+        """Restore what ``to_state`` returned; returns ``self``."""
+        k, d = self.config.n_arms, self.config.n_features
+        a = np.asarray(state["A"], dtype=np.float64)
+        if a.shape != (k, d, d):
+            raise ModelInputError(f"state is for shape {a.shape}, policy has ({k}, {d}, {d})")
+        self.A_ = a.copy()
+        self.A_inv_ = np.asarray(state["A_inv"], dtype=np.float64).copy()
+        self.b_ = np.asarray(state["b"], dtype=np.float64).copy()
+        self.n_ = np.asarray(state["n"], dtype=np.int64).copy()
+        self.sum_r2_ = np.asarray(state["sum_r2"], dtype=np.float64).copy()
+        self.since_refactor_ = np.asarray(state["since_refactor"], dtype=np.int64).copy()
+        self.theta_ = np.asarray(state["theta"], dtype=np.float64).copy()
+        return self
+
+    @classmethod
+    def from_state(cls, config: LinUCBConfig, state: dict[str, Any]) -> LinUCB:
+        """Build a policy from ``config`` and a ``to_state`` dict."""
+        return cls(config).load_state(state)

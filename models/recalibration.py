@@ -1,0 +1,248 @@
+"""Recalibrators: monotone maps ``R: [0, 1] -> [0, 1]`` that make ``R o F_t`` calibrated.
+
+``IsotonicRecalibrator`` is the paper's method (Kuleshov, Fenner and Ermon, 2018; the paper's
+Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does; ``PlattScaler`` is
+Platt scaling for discrete (binary) outcomes (paper section 2.3). See NOTES section 1.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.special import expit, logit
+from sklearn.isotonic import IsotonicRegression
+from sklearn.linear_model import LogisticRegression
+
+from models.calibration import empirical_cdf
+from models.errors import ModelInputError, NotFittedError
+from models.validation import as_finite_array, check_probabilities
+
+FloatArray = NDArray[np.float64]
+RecalibratorKind = Literal["isotonic", "sigmoid"]
+
+
+def _probabilities(p: ArrayLike, name: str) -> FloatArray:
+    return check_probabilities(as_finite_array(p, name, ndim=1), name)
+
+
+class Recalibrator(Protocol):
+    """What CalLinUCB and the refit job need of a recalibrator."""
+
+    n_points_: int
+
+    def fit(self, pit: ArrayLike) -> Recalibrator: ...
+
+    def transform(self, p: ArrayLike) -> FloatArray: ...
+
+    def inverse(self, q: ArrayLike) -> FloatArray: ...
+
+    def to_state(self) -> dict[str, Any]: ...
+
+
+class IsotonicRecalibrator:
+    """Isotonic regression of ``P_hat(p_t)`` on ``p_t`` (Kuleshov et al., 2018, Algorithm 1).
+
+    The fitted map is piecewise linear through the isotonic knots, anchored at ``R(0) = 0`` and
+    ``R(1) = 1`` [ours: so that ``R`` maps [0, 1] onto [0, 1] and has an inverse everywhere].
+    ``inverse`` is the generalised inverse ``R^-1(q) = inf {p : R(p) >= q}``.
+
+    >>> r = IsotonicRecalibrator().fit(np.linspace(0.0, 0.5, 101))  # too narrow forecasts
+    >>> round(float(r.transform([0.25])[0]), 2), round(float(r.inverse([0.5])[0]), 2)
+    (0.5, 0.25)
+    """
+
+    def __init__(self) -> None:
+        self.n_points_ = 0
+
+    def fit(self, pit: ArrayLike) -> IsotonicRecalibrator:
+        """Fit on held-out PIT values; returns ``self``."""
+        p = _probabilities(pit, "pit")
+        if p.size < 2:
+            raise ModelInputError("isotonic recalibration needs at least 2 PIT values")
+        target = empirical_cdf(p)
+        iso = IsotonicRegression(y_min=0.0, y_max=1.0, increasing=True, out_of_bounds="clip")
+        iso.fit(p, target)
+        x = np.asarray(iso.X_thresholds_, dtype=np.float64)
+        y = np.asarray(iso.y_thresholds_, dtype=np.float64)
+        if x[0] > 0.0:
+            x, y = np.concatenate([[0.0], x]), np.concatenate([[0.0], y])
+        if x[-1] < 1.0:
+            x, y = np.concatenate([x, [1.0]]), np.concatenate([y, [1.0]])
+        self.knots_x_ = x
+        self.knots_y_ = np.maximum.accumulate(np.clip(y, 0.0, 1.0))
+        self.n_points_ = int(p.size)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "knots_x_"):
+            raise NotFittedError("IsotonicRecalibrator is not fitted")
+
+    def transform(self, p: ArrayLike) -> FloatArray:
+        """``R(p)``."""
+        self._check_fitted()
+        return np.interp(_probabilities(p, "p"), self.knots_x_, self.knots_y_)
+
+    def inverse(self, q: ArrayLike) -> FloatArray:
+        """``R^-1(q) = inf {p : R(p) >= q}``."""
+        self._check_fitted()
+        levels = _probabilities(q, "q")
+        x, y = self.knots_x_, self.knots_y_
+        right = np.clip(np.searchsorted(y, levels, side="left"), 1, y.size - 1)
+        left = right - 1
+        rise = y[right] - y[left]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(rise > 0, (levels - y[left]) / rise, 0.0)
+        out = x[left] + np.clip(frac, 0.0, 1.0) * (x[right] - x[left])
+        return np.where(levels <= y[0], x[0], out)
+
+    def to_state(self) -> dict[str, Any]:
+        self._check_fitted()
+        return {
+            "kind": "isotonic",
+            "knots_x": self.knots_x_.copy(),
+            "knots_y": self.knots_y_.copy(),
+            "n_points": self.n_points_,
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> IsotonicRecalibrator:
+        r = cls()
+        r.knots_x_ = np.asarray(state["knots_x"], dtype=np.float64)
+        r.knots_y_ = np.asarray(state["knots_y"], dtype=np.float64)
+        r.n_points_ = int(state["n_points"])
+        return r
+
+
+class SigmoidRecalibrator:
+    """``R(p) = sigmoid(A * p + B)``, fit by cross-entropy to ``P_hat(p_t)`` (the authors' code).
+
+    Adam with learning rate 5e-2, 200 epochs, batch 32, applied to the raw ``p`` (not
+    ``logit(p)``), as in the released code. It cannot represent the identity: even a calibrated
+    forecaster gets ``R(0) ~ 0.07`` and ``R(1) ~ 0.93`` (NOTES section 1).
+    """
+
+    def __init__(
+        self,
+        *,
+        learning_rate: float = 5e-2,
+        epochs: int = 200,
+        batch_size: int = 32,
+        seed: int = 0,
+    ) -> None:
+        self.learning_rate = learning_rate
+        self.epochs = epochs
+        self.batch_size = batch_size
+        self.seed = seed
+        self.n_points_ = 0
+
+    def fit(self, pit: ArrayLike) -> SigmoidRecalibrator:
+        """Fit ``A`` and ``B`` with Adam on the binary cross-entropy; returns ``self``."""
+        p = _probabilities(pit, "pit")
+        if p.size < 2:
+            raise ModelInputError("sigmoid recalibration needs at least 2 PIT values")
+        target = empirical_cdf(p)
+        rng = np.random.default_rng(self.seed)
+        params = np.array([1.0, 0.0])  # A, B [ours: the code's initial values are not given]
+        m = np.zeros(2)
+        v = np.zeros(2)
+        beta1, beta2, eps = 0.9, 0.999, 1e-8
+        step = 0
+        for _ in range(self.epochs):
+            order = rng.permutation(p.size)
+            for start in range(0, p.size, self.batch_size):
+                idx = order[start : start + self.batch_size]
+                x, t = p[idx], target[idx]
+                err = expit(params[0] * x + params[1]) - t  # d BCE / d logit
+                grad = np.array([np.mean(err * x), np.mean(err)])
+                step += 1
+                m = beta1 * m + (1 - beta1) * grad
+                v = beta2 * v + (1 - beta2) * grad**2
+                m_hat = m / (1 - beta1**step)
+                v_hat = v / (1 - beta2**step)
+                params = params - self.learning_rate * m_hat / (np.sqrt(v_hat) + eps)
+        self.a_, self.b_ = float(params[0]), float(params[1])
+        self.n_points_ = int(p.size)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "a_"):
+            raise NotFittedError("SigmoidRecalibrator is not fitted")
+
+    def transform(self, p: ArrayLike) -> FloatArray:
+        """``R(p) = sigmoid(A p + B)``."""
+        self._check_fitted()
+        return np.asarray(expit(self.a_ * _probabilities(p, "p") + self.b_), dtype=np.float64)
+
+    def inverse(self, q: ArrayLike) -> FloatArray:
+        """``R^-1(q) = (logit(q) - B) / A``, clipped to [0, 1]."""
+        self._check_fitted()
+        levels = np.clip(_probabilities(q, "q"), 1e-12, 1 - 1e-12)
+        slope = self.a_ if abs(self.a_) > 1e-12 else 1e-12
+        return np.clip((logit(levels) - self.b_) / slope, 0.0, 1.0)
+
+    def to_state(self) -> dict[str, Any]:
+        self._check_fitted()
+        return {"kind": "sigmoid", "a": self.a_, "b": self.b_, "n_points": self.n_points_}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> SigmoidRecalibrator:
+        r = cls()
+        r.a_, r.b_ = float(state["a"]), float(state["b"])
+        r.n_points_ = int(state["n_points"])
+        return r
+
+
+def make_recalibrator(kind: RecalibratorKind, seed: int = 0) -> Recalibrator:
+    """A new, unfitted recalibrator of ``kind``."""
+    if kind == "isotonic":
+        return IsotonicRecalibrator()
+    if kind == "sigmoid":
+        return SigmoidRecalibrator(seed=seed)
+    raise ModelInputError(f"unknown recalibrator kind {kind!r}")
+
+
+def recalibrator_from_state(state: dict[str, Any]) -> Recalibrator:
+    """Rebuild a fitted recalibrator from its ``to_state`` dict."""
+    kind = str(state["kind"])
+    if kind == "isotonic":
+        return IsotonicRecalibrator.from_state(state)
+    if kind == "sigmoid":
+        return SigmoidRecalibrator.from_state(state)
+    raise ModelInputError(f"unknown recalibrator kind {kind!r}")
+
+
+class PlattScaler:
+    """Platt scaling for binary outcomes: ``P(y = 1) = sigmoid(w * logit(p) + c)``.
+
+    >>> scaler = PlattScaler().fit([0.9, 0.8, 0.7, 0.2, 0.3, 0.1], [1, 1, 0, 0, 1, 0])
+    >>> bool(0.0 < scaler.transform([0.5])[0] < 1.0)
+    True
+    """
+
+    def __init__(self, *, regularization: float = 1e4) -> None:
+        self.regularization = regularization
+
+    def fit(self, prob: ArrayLike, y_true: ArrayLike) -> PlattScaler:
+        """Fit on predicted probabilities and observed 0/1 outcomes; returns ``self``."""
+        p = _probabilities(prob, "prob")
+        y = as_finite_array(y_true, "y_true", ndim=1)
+        if p.shape != y.shape:
+            raise ModelInputError("prob and y_true must have the same shape")
+        if not np.all((y == 0) | (y == 1)):
+            raise ModelInputError("y_true must be 0 or 1")
+        if np.unique(y).size < 2:
+            raise ModelInputError("Platt scaling needs both outcomes in y_true")
+        features = logit(np.clip(p, 1e-6, 1 - 1e-6)).reshape(-1, 1)
+        model = LogisticRegression(C=self.regularization).fit(features, y.astype(int))
+        self.coef_ = float(model.coef_[0, 0])
+        self.intercept_ = float(model.intercept_[0])
+        return self
+
+    def transform(self, prob: ArrayLike) -> FloatArray:
+        """Recalibrated probabilities of the positive outcome."""
+        if not hasattr(self, "coef_"):
+            raise NotFittedError("PlattScaler is not fitted")
+        features = logit(np.clip(_probabilities(prob, "prob"), 1e-6, 1 - 1e-6))
+        return np.asarray(expit(self.coef_ * features + self.intercept_), dtype=np.float64)

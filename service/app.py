@@ -1,0 +1,66 @@
+"""``create_app(settings)``: the FastAPI application with its database and background worker."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from models import __version__
+from service import health
+from service.bandits.router import router as bandit_router
+from service.bandits.runtime import Registry
+from service.bandits.scheduler import Scheduler
+from service.body_limit import BodySizeLimit
+from service.db import make_engine, make_session_factory, session_scope
+from service.errors import install_error_handlers
+from service.json_body import JSONBodies
+from service.settings import Settings
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app. The database must already be migrated (``caldec migrate``)."""
+    settings = settings or Settings()
+    logging.basicConfig(level=settings.log_level.upper())
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+        factory = make_session_factory(engine)
+        registry = Registry()
+        with session_scope(factory) as session:
+            registry.load_all(session)
+        app.state.engine = engine
+        app.state.session_factory = factory
+        app.state.registry = registry
+        scheduler = None
+        if settings.scheduler_interval_seconds > 0:
+            scheduler = Scheduler(
+                factory, registry,
+                interval=settings.scheduler_interval_seconds,
+                sync_interval=settings.sync_interval_seconds,
+                snapshot_every=settings.snapshot_every,
+            )
+            scheduler.start()
+        try:
+            yield
+        finally:
+            if scheduler is not None:
+                scheduler.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="caldec",
+        version=__version__,
+        description="Contextual bandits with calibrated confidence bounds (CalLinUCB).",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    install_error_handlers(app)
+    app.add_middleware(JSONBodies)
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.include_router(health.router)
+    app.include_router(bandit_router)
+    return app

@@ -1,0 +1,121 @@
+"""Database access of the bandit domain: every query the service makes lives here."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+
+
+def policy_by_name(session: Session, name: str) -> PolicyRow | None:
+    return session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
+
+
+def all_policies(session: Session) -> Sequence[PolicyRow]:
+    return session.scalars(select(PolicyRow).order_by(PolicyRow.id)).all()
+
+
+def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id)
+        .order_by(ModelVersionRow.version.desc())
+        .limit(1)
+    ).first()
+
+
+def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.reason == "refit")
+        .order_by(ModelVersionRow.version.desc())
+        .limit(1)
+    ).first()
+
+
+def versions(session: Session, policy_id: int) -> Sequence[ModelVersionRow]:
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id)
+        .order_by(ModelVersionRow.version)
+    ).all()
+
+
+def newest_version_numbers(session: Session) -> dict[int, int]:
+    rows = session.execute(
+        select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version)).group_by(
+            ModelVersionRow.policy_id
+        )
+    ).all()
+    return {int(pid): int(v) for pid, v in rows}
+
+
+def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[Any]:
+    """Rewards of a policy logged after ``position``, in log order, with their decisions."""
+    return session.execute(
+        select(
+            RewardRow.id,
+            RewardRow.reward,
+            DecisionRow.arm_index,
+            DecisionRow.context,
+            DecisionRow.is_calibration,
+        )
+        .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
+        .where(RewardRow.policy_id == policy_id, RewardRow.id > position)
+        .order_by(RewardRow.id)
+    ).all()
+
+
+def calibration_rows(
+    session: Session, policy_id: int, up_to: int, *, every_reward: bool, window: int
+) -> Sequence[Any]:
+    """The newest ``window`` calibration rewards at or before log position ``up_to``."""
+    query = (
+        select(
+            RewardRow.id,
+            RewardRow.reward,
+            DecisionRow.event_id,
+            DecisionRow.arm_index,
+            DecisionRow.context,
+            DecisionRow.scores,
+        )
+        .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
+        .where(RewardRow.policy_id == policy_id, RewardRow.id <= up_to)
+    )
+    if not every_reward:
+        query = query.where(DecisionRow.is_calibration.is_(True))
+    rows = session.execute(query.order_by(RewardRow.id.desc()).limit(window)).all()
+    return rows[::-1]
+
+
+def decisions_by_event(session: Session, event_ids: Sequence[str]) -> dict[str, DecisionRow]:
+    rows = session.scalars(select(DecisionRow).where(DecisionRow.event_id.in_(event_ids))).all()
+    return {row.event_id: row for row in rows}
+
+
+def rewards_by_decision(session: Session, decision_ids: Sequence[int]) -> dict[int, RewardRow]:
+    rows = session.scalars(select(RewardRow).where(RewardRow.decision_id.in_(decision_ids))).all()
+    return {row.decision_id: row for row in rows}
+
+
+def counts(session: Session, policy_id: int) -> dict[str, int]:
+    decisions = session.scalar(
+        select(func.count()).select_from(DecisionRow).where(DecisionRow.policy_id == policy_id)
+    )
+    by_split = session.execute(
+        select(DecisionRow.is_calibration, func.count())
+        .select_from(RewardRow)
+        .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
+        .where(RewardRow.policy_id == policy_id)
+        .group_by(DecisionRow.is_calibration)
+    ).all()
+    split = {bool(k): int(v) for k, v in by_split}
+    return {
+        "decisions": int(decisions or 0),
+        "held_out": split.get(True, 0),
+        "in_sample": split.get(False, 0),
+    }

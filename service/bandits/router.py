@@ -1,0 +1,95 @@
+"""HTTP endpoints of the bandit domain."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.bandits import refit, service
+from service.bandits.runtime import Registry
+from service.bandits.schemas import (
+    ChooseArmRequest,
+    ChooseArmResponse,
+    ModelVersionOut,
+    PolicyCreate,
+    PolicyOut,
+    RefitOut,
+    RewardRequest,
+    RewardResponse,
+)
+from service.settings import Settings
+
+router = APIRouter()
+
+
+def _factory(request: Request) -> sessionmaker[Session]:
+    factory: sessionmaker[Session] = request.app.state.session_factory
+    return factory
+
+
+def _registry(request: Request) -> Registry:
+    registry: Registry = request.app.state.registry
+    return registry
+
+
+def _settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+SessionFactoryDep = Annotated[sessionmaker[Session], Depends(_factory)]
+RegistryDep = Annotated[Registry, Depends(_registry)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+
+
+@router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
+def create_policy(body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep) -> PolicyOut:
+    """Create a LinUCB or CalLinUCB policy."""
+    return service.create_policy(factory, registry, body)
+
+
+@router.get("/policies", response_model=list[PolicyOut], tags=["policies"])
+def list_policies(factory: SessionFactoryDep, registry: RegistryDep) -> list[PolicyOut]:
+    """All policies with their model version, counts and latest calibration metrics."""
+    return service.list_policies(factory, registry)
+
+
+@router.get("/policies/{name}", response_model=PolicyOut, tags=["policies"])
+def get_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> PolicyOut:
+    """One policy's configuration, model version, counts and latest calibration metrics."""
+    return service.policy_out(factory, registry, name)
+
+
+@router.get("/policies/{name}/versions", response_model=list[ModelVersionOut], tags=["policies"])
+def get_versions(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> list[ModelVersionOut]:
+    """Every stored model version of a policy, with its refit metrics."""
+    return service.list_versions(factory, registry, name)
+
+
+@router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])
+def refit_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> RefitOut:
+    """Refit the recalibrator now on the held-out log (409 if it cannot be refit yet)."""
+    runtime = service.get_runtime(registry, name)
+    result = refit.refit(factory, runtime)
+    return RefitOut(
+        policy=name, accepted=result.accepted, model_version=result.model_version,
+        metrics=result.metrics,
+    )
+
+
+@router.post("/choose-arm", response_model=ChooseArmResponse, tags=["decisions"])
+def choose_arm(
+    body: ChooseArmRequest, factory: SessionFactoryDep, registry: RegistryDep
+) -> ChooseArmResponse:
+    """Score every arm, choose one, and log the decision before answering."""
+    return service.choose_arm(factory, registry, body)
+
+
+@router.post("/webhooks/reward", response_model=RewardResponse, tags=["decisions"])
+def reward_webhook(
+    body: RewardRequest, factory: SessionFactoryDep, registry: RegistryDep, settings: SettingsDep
+) -> RewardResponse:
+    """Record one reward or a batch (all or nothing); idempotent per event."""
+    return service.record_rewards(factory, registry, body.items(), settings.max_batch_events)

@@ -1,0 +1,171 @@
+"""The in-memory serving state of each policy, and how it is rebuilt from the database.
+
+A policy's serving model is always ``latest stored version + the rewards logged after that
+version's log position``, replayed in log order. That is how the server starts, how it picks up
+a version made by another process (``caldec refit``), and what the durability test checks.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from models.callinucb import CalLinUCB
+from models.linucb import LinUCB
+from models.persistence import decode_state, encode_state
+from service.bandits import repository
+from service.bandits.specs import new_model
+from service.bandits.tables import ModelVersionRow, PolicyRow
+
+
+@dataclass
+class PolicyRuntime:
+    """A served policy. ``lock`` guards the model and every counter below it."""
+
+    policy_id: int
+    name: str
+    algorithm: str
+    arms: list[str]
+    n_features: int
+    params: dict[str, Any]
+    model: LinUCB
+    version: int = 1
+    log_position: int = 0  # id of the newest reward applied
+    n_calibration: int = 0  # calibration rewards seen in all
+    refit_mark: int = 0  # n_calibration when the serving recalibrator was fit
+    updates_since_version: int = 0
+    last_refit_at: float = field(default_factory=time.monotonic)
+    lock: threading.RLock = field(default_factory=threading.RLock)
+
+    @property
+    def arm_index(self) -> dict[str, int]:
+        return {arm: i for i, arm in enumerate(self.arms)}
+
+    @property
+    def recalibrates(self) -> bool:
+        return isinstance(self.model, CalLinUCB)
+
+    @property
+    def prequential(self) -> bool:
+        return bool(self.params["calibration"] == "prequential")
+
+    @property
+    def pending_calibration(self) -> int:
+        return self.n_calibration - self.refit_mark
+
+    def trains_on(self, is_calibration: bool) -> bool:
+        """Held-out rewards never reach A and b; prequential policies train on every reward."""
+        return self.prequential or not is_calibration
+
+    def calibrates_on(self, is_calibration: bool) -> bool:
+        return self.recalibrates and (self.prequential or is_calibration)
+
+    def context_matrix(self, context: Any) -> np.ndarray[Any, np.dtype[np.float64]]:
+        """A stored decision context as the ``(d,)`` or ``(K, d)`` array the model scores."""
+        if isinstance(context, dict):
+            return np.array([context[arm] for arm in self.arms], dtype=np.float64)
+        return np.asarray(context, dtype=np.float64)
+
+    def apply_reward(
+        self, reward_id: int, arm_index: int, context: Any, reward: float, is_calibration: bool
+    ) -> None:
+        """Apply one logged reward (in log order). Call with ``lock`` held."""
+        if self.trains_on(is_calibration):
+            x = self.context_matrix(context)
+            self.model.update(arm_index, x[arm_index] if x.ndim == 2 else x, reward)
+            self.updates_since_version += 1
+        if self.calibrates_on(is_calibration):
+            self.n_calibration += 1
+        self.log_position = max(self.log_position, reward_id)
+
+
+def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
+    """The regression state and (for CalLinUCB) the recalibrators, as npz blobs."""
+    recal = encode_state(model.recalibrator_state()) if isinstance(model, CalLinUCB) else None
+    return encode_state(model.regression_state()), recal
+
+
+def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
+    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    model.load_state(decode_state(version.state))
+    if isinstance(model, CalLinUCB) and version.recalibrator is not None:
+        model.load_recalibrator_state(decode_state(version.recalibrator))
+    return model
+
+
+def initial_version(policy: PolicyRow) -> ModelVersionRow:
+    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    state, recal = model_blobs(model)
+    return ModelVersionRow(
+        policy_id=policy.id, version=1, reason="initial", state=state, recalibrator=recal,
+        log_position=0, n_calibration=0, refit_mark=0, metrics={},
+    )
+
+
+def load_runtime(session: Session, policy: PolicyRow) -> PolicyRuntime:
+    """Rebuild a policy from its latest version plus the rewards logged after it."""
+    version = repository.latest_version(session, policy.id)
+    if version is None:
+        raise LookupError(f"policy {policy.name!r} has no stored model version")
+    runtime = PolicyRuntime(
+        policy_id=policy.id,
+        name=policy.name,
+        algorithm=policy.algorithm,
+        arms=list(policy.arms),
+        n_features=policy.n_features,
+        params=dict(policy.params),
+        model=model_from_version(policy, version),
+        version=version.version,
+        log_position=version.log_position,
+        n_calibration=version.n_calibration,
+        refit_mark=version.refit_mark,
+    )
+    for row in repository.rewards_after(session, policy.id, version.log_position):
+        runtime.apply_reward(row.id, row.arm_index, row.context, row.reward, row.is_calibration)
+    return runtime
+
+
+def reload_into(session: Session, runtime: PolicyRuntime) -> None:
+    """Rebuild ``runtime`` in place from the database, holding its lock throughout.
+
+    Rewards are written under the same lock, so none can slip between the read and the swap.
+    """
+    with runtime.lock:
+        policy = session.get(PolicyRow, runtime.policy_id)
+        if policy is None:
+            return
+        fresh = load_runtime(session, policy)
+        runtime.model = fresh.model
+        runtime.version = fresh.version
+        runtime.log_position = fresh.log_position
+        runtime.n_calibration = fresh.n_calibration
+        runtime.refit_mark = fresh.refit_mark
+        runtime.updates_since_version = fresh.updates_since_version
+
+
+class Registry:
+    """The policies this process serves, by name."""
+
+    def __init__(self) -> None:
+        self._by_name: dict[str, PolicyRuntime] = {}
+        self._lock = threading.Lock()
+
+    def get(self, name: str) -> PolicyRuntime | None:
+        return self._by_name.get(name)
+
+    def put(self, runtime: PolicyRuntime) -> None:
+        with self._lock:
+            self._by_name[runtime.name] = runtime
+
+    def all(self) -> list[PolicyRuntime]:
+        with self._lock:
+            return list(self._by_name.values())
+
+    def load_all(self, session: Session) -> None:
+        for policy in repository.all_policies(session):
+            self.put(load_runtime(session, policy))

@@ -1,0 +1,86 @@
+"""Tables of the bandit domain: policies, decisions, rewards and model versions."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    LargeBinary,
+    String,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.db import Base, BigIntKey
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class PolicyRow(Base):
+    __tablename__ = "policies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    algorithm: Mapped[str] = mapped_column(String(20))
+    arms: Mapped[list[str]] = mapped_column(JSON)
+    n_features: Mapped[int] = mapped_column(Integer)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class DecisionRow(Base):
+    """One ``/choose-arm`` answer, written before the answer is sent."""
+
+    __tablename__ = "decisions"
+
+    id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
+    event_id: Mapped[str] = mapped_column(String(128), unique=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    context: Mapped[Any] = mapped_column(JSON)  # list (shared) or {arm: list}
+    arm: Mapped[str] = mapped_column(String(100))
+    arm_index: Mapped[int] = mapped_column(Integer)
+    scores: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
+    model_version: Mapped[int] = mapped_column(Integer)
+    is_calibration: Mapped[bool] = mapped_column(Boolean)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class RewardRow(Base):
+    """One reward; its ``id`` is the log position that model versions refer to."""
+
+    __tablename__ = "rewards"
+
+    id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
+    decision_id: Mapped[int] = mapped_column(ForeignKey("decisions.id"), unique=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    reward: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ModelVersionRow(Base):
+    """A stored model: regression state and recalibrator as npz blobs, and where in the log
+    (``log_position``, a ``rewards.id``) the state was taken."""
+
+    __tablename__ = "model_versions"
+    __table_args__ = (UniqueConstraint("policy_id", "version"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    version: Mapped[int] = mapped_column(Integer)
+    reason: Mapped[str] = mapped_column(String(20))  # initial | refit | snapshot
+    state: Mapped[bytes] = mapped_column(LargeBinary)
+    recalibrator: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    log_position: Mapped[int] = mapped_column(BigIntKey, default=0)
+    n_calibration: Mapped[int] = mapped_column(Integer, default=0)
+    refit_mark: Mapped[int] = mapped_column(Integer, default=0)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

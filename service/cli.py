@@ -1,0 +1,88 @@
+"""The ``caldec`` command line."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+import uvicorn
+
+from service.settings import Settings
+
+app = typer.Typer(help="caldec: decisions with calibrated uncertainty.", no_args_is_help=True)
+
+
+@app.command()
+def migrate() -> None:
+    """Migrate the database at CALDEC_DATABASE_URL to the newest schema."""
+    from service.migrate import upgrade
+
+    settings = Settings()
+    upgrade(settings.database_url)
+    typer.echo(f"migrated {settings.database_url}")
+
+
+@app.command()
+def seed() -> None:
+    """Create the demo policies (demo-linucb, demo-callinucb) if they are missing."""
+    from service.db import make_engine, make_session_factory
+    from service.seed import seed_demo
+
+    settings = Settings()
+    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+    created = seed_demo(make_session_factory(engine))
+    engine.dispose()
+    typer.echo(f"demo policies created: {', '.join(created) or 'none (already there)'}")
+
+
+@app.command()
+def serve(
+    host: str | None = typer.Option(None, help="default CALDEC_HOST"),
+    port: int | None = typer.Option(None, help="default CALDEC_PORT"),
+) -> None:
+    """Serve the HTTP API (one process; see the README on running several)."""
+    from service.app import create_app
+
+    settings = Settings()
+    uvicorn.run(
+        create_app(settings),
+        host=host or settings.host,
+        port=port or settings.port,
+        log_level=settings.log_level,
+    )
+
+
+@app.command()
+def refit(policy: str = typer.Option(..., "--policy", help="policy name")) -> None:
+    """Refit a CalLinUCB policy's recalibrator on its held-out log and store a new version.
+
+    A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.
+    """
+    from service.bandits import refit as refit_job
+    from service.bandits import repository
+    from service.bandits.runtime import load_runtime
+    from service.db import make_engine, make_session_factory
+    from service.errors import ServiceError
+
+    settings = Settings()
+    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+    factory = make_session_factory(engine)
+    try:
+        with factory() as session:
+            row = repository.policy_by_name(session, policy)
+            if row is None:
+                typer.echo(f"unknown policy {policy!r}", err=True)
+                raise typer.Exit(2)
+            runtime = load_runtime(session, row)
+        result = refit_job.refit(factory, runtime)
+    except ServiceError as exc:
+        typer.echo(f"refit not possible: {exc.message}", err=True)
+        raise typer.Exit(1) from exc
+    finally:
+        engine.dispose()
+    summary = {"policy": policy, "accepted": result.accepted, "model_version": result.model_version}
+    typer.echo(json.dumps({**summary, "metrics": result.metrics}, indent=2))
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,32 @@
+"""The one ``Settings`` object of the service, read from ``CALDEC_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Service configuration; every field can be set as ``CALDEC_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="CALDEC_", extra="ignore")
+
+    database_url: str = "sqlite:///./caldec.db"
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=1, le=65535)
+    data_dir: Path = Path("./data")
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+
+    max_body_bytes: int = Field(default=1_048_576, ge=1024)
+    max_batch_events: int = Field(default=1000, ge=1)
+
+    # Background work of the server (refits, snapshots, picking up versions made elsewhere).
+    scheduler_interval_seconds: float = Field(default=1.0, ge=0.0)  # 0 turns the scheduler off
+    sync_interval_seconds: float = Field(default=5.0, gt=0.0)
+    snapshot_every: int = Field(default=10_000, ge=1)
+
+    # SQLite only: FULL fsyncs every commit (durable across power loss, not just kill -9).
+    sqlite_synchronous: Literal["OFF", "NORMAL", "FULL"] = "FULL"

@@ -3,7 +3,6 @@ PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-export CALDEC_DATABASE_URL ?= sqlite:///./caldec.db
 
 .PHONY: run test lint bench venv clean
 

@@ -36,7 +36,8 @@ def gaussian_pit(y_pred: ArrayLike, y_std: ArrayLike, y_true: ArrayLike) -> Floa
         raise ModelInputError("y_std must be non-negative")
     with np.errstate(divide="ignore", invalid="ignore"):
         z = (y - mu) / sd
-    z = np.where(sd > 0, z, np.sign(y - mu) * np.inf)
+    point = np.where(y > mu, np.inf, np.where(y < mu, -np.inf, 0.0))
+    z = np.where(sd > 0, z, point)
     return np.asarray(norm.cdf(z), dtype=np.float64)
 
 

@@ -217,6 +217,10 @@ class LinUCB:
         r = as_finite_array(rewards, "rewards", ndim=1)
         if not arm_array.shape[0] == x.shape[0] == r.shape[0]:
             raise ModelInputError("arms, contexts and rewards must have the same length")
+        if np.any((arm_array < 0) | (arm_array >= self.config.n_arms)):
+            raise ModelInputError(f"arms must be in [0, {self.config.n_arms})")
+        if x.shape[1] != self.config.n_features:
+            raise ModelInputError(f"contexts must have {self.config.n_features} columns")
         for arm, row, reward in zip(arm_array, x, r, strict=True):
             self.update(int(arm), row, float(reward))
         return self

@@ -12,6 +12,7 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit, logit
+from scipy.stats import norm
 from sklearn.isotonic import IsotonicRegression
 from sklearn.linear_model import LogisticRegression
 
@@ -246,3 +247,40 @@ class PlattScaler:
             raise NotFittedError("PlattScaler is not fitted")
         features = logit(np.clip(_probabilities(prob, "prob"), 1e-6, 1 - 1e-6))
         return np.asarray(expit(self.coef_ * features + self.intercept_), dtype=np.float64)
+
+
+def recalibrated_gaussian_quantile(
+    y_pred: ArrayLike, y_std: ArrayLike, recalibrator: Recalibrator, level: float, clip: float = 1e-10
+) -> FloatArray:
+    """Quantile ``F^-1(R^-1(q))`` of recalibrated Gaussian forecasts (NOTES section 1).
+
+    >>> r = IsotonicRecalibrator().fit(np.linspace(0.0, 1.0, 101))  # already calibrated
+    >>> round(float(recalibrated_gaussian_quantile([0.0], [1.0], r, 0.5)[0]), 6)
+    0.0
+    """
+    mu = as_finite_array(y_pred, "y_pred", ndim=1)
+    sd = as_finite_array(y_std, "y_std", ndim=1)
+    if mu.shape != sd.shape:
+        raise ModelInputError("y_pred and y_std must have the same shape")
+    if not 0.0 <= level <= 1.0:
+        raise ModelInputError("level must lie in [0, 1]")
+    inv = float(np.clip(recalibrator.inverse([level])[0], clip, 1.0 - clip))
+    return np.asarray(mu + sd * norm.ppf(inv), dtype=np.float64)
+
+
+def sample_recalibrated_gaussian(
+    y_pred: ArrayLike,
+    y_std: ArrayLike,
+    recalibrator: Recalibrator,
+    n_samples: int,
+    rng: np.random.Generator,
+    clip: float = 1e-10,
+) -> FloatArray:
+    """Samples ``F^-1(R^-1(u))``, ``u ~ U(0, 1)``: shape ``(n_samples, len(y_pred))``."""
+    mu = as_finite_array(y_pred, "y_pred", ndim=1)
+    sd = as_finite_array(y_std, "y_std", ndim=1)
+    if mu.shape != sd.shape:
+        raise ModelInputError("y_pred and y_std must have the same shape")
+    u = rng.uniform(size=(n_samples, mu.size))
+    inv = np.clip(recalibrator.inverse(u.ravel()).reshape(u.shape), clip, 1.0 - clip)
+    return np.asarray(mu + sd * norm.ppf(inv), dtype=np.float64)

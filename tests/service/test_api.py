@@ -1,0 +1,296 @@
+"""The HTTP API against real SQLite files and real PostgreSQL databases."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, func, select
+
+from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+
+D = 4
+ARMS = ["a", "b", "c"]
+
+
+def create(client: TestClient, name: str = "p", algorithm: str = "callinucb", **params: Any) -> dict[str, Any]:
+    body = {"name": name, "algorithm": algorithm, "arms": ARMS, "n_features": D, **params}
+    response = client.post("/policies", json=body)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def choose(client: TestClient, policy: str = "p", context: list[float] | None = None, **extra: Any) -> dict[str, Any]:
+    body: dict[str, Any] = {"policy": policy, **extra}
+    if "contexts" not in extra:
+        body["context"] = context or [0.1, 0.2, 0.3, 0.4]
+    response = client.post("/choose-arm", json=body)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def row_counts(url: str) -> dict[str, int]:
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        counts = {
+            table.__tablename__: int(conn.scalar(select(func.count()).select_from(table)) or 0)
+            for table in (PolicyRow, DecisionRow, RewardRow, ModelVersionRow)
+        }
+    engine.dispose()
+    return counts
+
+
+def assert_error(response: Any, status: int, type_: str | None = None) -> None:
+    assert response.status_code == status, response.text
+    body = response.json()
+    assert set(body) == {"type", "detail"} and body["detail"]
+    if type_ is not None:
+        assert body["type"] == type_
+
+
+def test_create_list_and_get_policies(client: TestClient) -> None:
+    created = create(client, "banner", n_features=D)
+    assert created["model_version"] == 1 and created["params"]["calibration_fraction"] == 0.2
+    create(client, "plain", algorithm="linucb", alpha=0.5)
+    names = [p["name"] for p in client.get("/policies").json()]
+    assert names == ["banner", "plain"]
+    plain = client.get("/policies/plain").json()
+    assert plain["params"]["alpha"] == 0.5 and plain["params"]["calibration_fraction"] == 0.0
+    assert plain["counts"] == {"decisions": 0, "rewards": 0, "calibration_rewards": 0,
+                               "training_rewards": 0}
+    assert_error(client.get("/policies/nope"), 404, "not_found")
+
+
+def test_choose_arm_logs_the_decision_with_its_scores(client: TestClient, migrated_url: str) -> None:
+    create(client)
+    out = choose(client, event_id="evt-1")
+    assert out["event_id"] == "evt-1" and out["arm"] in ARMS and out["model_version"] == 1
+    assert [s["arm"] for s in out["scores"]] == ARMS
+    for s in out["scores"]:
+        assert s["ucb"] == pytest.approx(s["mean"] + 1.0 * s["std"])
+    per_arm = choose(client, contexts={a: [float(i), 0, 0, 1] for i, a in enumerate(ARMS)})
+    assert per_arm["event_id"] != "evt-1"
+    engine = create_engine(migrated_url)
+    with engine.connect() as conn:
+        rows = conn.execute(select(DecisionRow.event_id, DecisionRow.arm, DecisionRow.scores)).all()
+    engine.dispose()
+    assert {r.event_id for r in rows} == {"evt-1", per_arm["event_id"]}
+    logged = next(r for r in rows if r.event_id == "evt-1")
+    assert logged.arm == out["arm"] and logged.scores == out["scores"]
+
+
+def test_rewards_train_the_policy_and_are_idempotent(client: TestClient) -> None:
+    create(client, "lin", algorithm="linucb", alpha=0.0)
+    x = [1.0, 0.0, 0.0, 0.0]
+    first = choose(client, "lin", x)
+    assert all(s["mean"] == 0.0 for s in first["scores"])
+    ok = client.post("/webhooks/reward", json={"event_id": first["event_id"], "reward": 2.0})
+    assert ok.status_code == 200 and ok.json()["accepted"] == 1
+    again = client.post("/webhooks/reward", json={"event_id": first["event_id"], "reward": 2.0})
+    assert again.status_code == 200 and again.json()["duplicates"] == 1
+    after = choose(client, "lin", x)
+    chosen = next(s for s in after["scores"] if s["arm"] == first["arm"])
+    assert chosen["mean"] == pytest.approx(2.0 / (1.0 + 1.0))  # ridge 1: theta = 2 / (1 + 1)
+    assert after["arm"] == first["arm"]
+    counts = client.get("/policies/lin").json()["counts"]
+    assert counts["rewards"] == 1 and counts["training_rewards"] == 1 and counts["decisions"] == 2
+
+
+def test_held_out_events_never_train_the_regression(client: TestClient) -> None:
+    create(client, "cal", calibration_fraction=0.5)
+    outcomes = [choose(client, "cal", [1.0, 0.0, 0.0, 0.0], event_id=f"e{i}") for i in range(60)]
+    from service.bandits.split import in_calibration_set
+
+    held = [o for o in outcomes if in_calibration_set("cal", o["event_id"], 0.5)]
+    train = [o for o in outcomes if not in_calibration_set("cal", o["event_id"], 0.5)]
+    assert 15 < len(held) < 45
+    before = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
+    results = client.post("/webhooks/reward", json={
+        "events": [{"event_id": o["event_id"], "reward": 5.0} for o in held]}).json()["results"]
+    assert {r["used_for"] for r in results} == {"calibration"}
+    unchanged = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
+    assert [s["mean"] for s in unchanged] == [s["mean"] for s in before]
+    client.post("/webhooks/reward", json={"event_id": train[0]["event_id"], "reward": 5.0})
+    changed = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
+    assert [s["mean"] for s in changed] != [s["mean"] for s in before]
+    counts = client.get("/policies/cal").json()["counts"]
+    assert counts["calibration_rewards"] == len(held) and counts["training_rewards"] == 1
+
+
+BAD_CHOOSE = [
+    ({"policy": "p", "context": [0.1, 0.2]}, 422),
+    ({"policy": "p", "context": [0.1, 0.2, 0.3, float("nan")]}, 422),
+    ({"policy": "p", "context": [0.1, 0.2, 0.3, float("inf")]}, 422),
+    ({"policy": "nope", "context": [0.1, 0.2, 0.3, 0.4]}, 404),
+    ({"policy": "p", "contexts": {"a": [0.0] * D, "b": [0.0] * D, "zz": [0.0] * D}}, 422),
+    ({"policy": "p", "contexts": {"a": [0.0] * D, "b": [0.0] * D}}, 422),
+    ({"policy": "p", "contexts": {"a": [0.0] * D, "b": [0.0] * D, "c": [0.0] * 3}}, 422),
+    ({"policy": "p"}, 422),
+    ({"policy": "p", "context": [0.0] * D, "contexts": {"a": [0.0] * D}}, 422),
+    ({"policy": "p", "context": ["x", 0, 0, 0]}, 422),
+    ({"policy": "p", "context": [0.0] * D, "event_id": "has space"}, 422),
+    ({"policy": "p", "context": [0.0] * D, "unknown_field": 1}, 422),
+]
+
+
+@pytest.mark.parametrize(("body", "status"), BAD_CHOOSE)
+def test_bad_choose_arm_input_is_a_4xx_and_writes_nothing(
+    client: TestClient, migrated_url: str, body: dict[str, Any], status: int
+) -> None:
+    create(client)
+    before = row_counts(migrated_url)
+    import json
+
+    response = client.post("/choose-arm", content=json.dumps(body, allow_nan=True),
+                           headers={"content-type": "application/json"})
+    assert_error(response, status)
+    assert row_counts(migrated_url) == before
+
+
+def test_bad_reward_input_is_a_4xx_and_changes_nothing(client: TestClient, migrated_url: str) -> None:
+    create(client, "lin", algorithm="linucb")
+    done = choose(client, "lin")
+    client.post("/webhooks/reward", json={"event_id": done["event_id"], "reward": 1.0})
+    fresh = choose(client, "lin")
+    probe = [0.1, 0.2, 0.3, 0.4]
+    state_before = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()["scores"]
+    before = row_counts(migrated_url)
+    cases = [
+        ('{"event_id": "%s", "reward": NaN}' % fresh["event_id"], 422),
+        ('{"event_id": "%s", "reward": Infinity}' % fresh["event_id"], 422),
+        ('{"event_id": "%s"}' % fresh["event_id"], 422),
+        ('{"event_id": "nope", "reward": 1.0}', 404),
+        ('{"event_id": "%s", "reward": 3.0}' % done["event_id"], 409),
+        # batches are all or nothing: one bad event rejects the good one too
+        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "nope", "reward": 1}]}'
+         % fresh["event_id"], 404),
+        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "%s", "reward": 9}]}'
+         % (fresh["event_id"], done["event_id"]), 409),
+        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "%s", "reward": 2}]}'
+         % (fresh["event_id"], fresh["event_id"]), 409),
+        ('{"events": []}', 422),
+        ("not json", 422),
+    ]
+    for body, status in cases:
+        response = client.post("/webhooks/reward", content=body,
+                               headers={"content-type": "application/json"})
+        assert_error(response, status)
+    after = row_counts(migrated_url)
+    after["decisions"] -= 1  # the probe below logs one decision
+    state_after = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()["scores"]
+    assert state_after == state_before
+    assert row_counts(migrated_url)["rewards"] == before["rewards"]
+
+
+BAD_POLICIES = [
+    {"name": "x", "algorithm": "linucb", "arms": [], "n_features": 2},
+    {"name": "x", "algorithm": "linucb", "arms": ["a", "a"], "n_features": 2},
+    {"name": "x", "algorithm": "thompson", "arms": ["a"], "n_features": 2},
+    {"name": "x", "algorithm": "linucb", "arms": ["a"], "n_features": 0},
+    {"name": "x y", "algorithm": "linucb", "arms": ["a"], "n_features": 2},
+    {"name": "x", "algorithm": "linucb", "arms": ["a"], "n_features": 2, "alpha": -1},
+    {"name": "x", "algorithm": "linucb", "arms": ["a"] , "n_features": 2, "ridge": 0},
+    {"name": "x", "algorithm": "linucb", "arms": [str(i) for i in range(1000)], "n_features": 100},
+]
+
+
+@pytest.mark.parametrize("body", BAD_POLICIES)
+def test_bad_policies_are_rejected(client: TestClient, migrated_url: str, body: dict[str, Any]) -> None:
+    before = row_counts(migrated_url)
+    assert_error(client.post("/policies", json=body), 422, "validation_error")
+    assert row_counts(migrated_url) == before
+
+
+def test_duplicate_policy_and_event_ids_are_conflicts(client: TestClient, migrated_url: str) -> None:
+    create(client)
+    assert_error(client.post("/policies", json={"name": "p", "algorithm": "linucb", "arms": ["a"],
+                                                 "n_features": 1}), 409, "conflict")
+    choose(client, event_id="same")
+    before = row_counts(migrated_url)
+    assert_error(client.post("/choose-arm", json={"policy": "p", "context": [0.0] * D,
+                                                   "event_id": "same"}), 409, "conflict")
+    assert row_counts(migrated_url) == before
+
+
+def test_oversized_bodies_are_413(client: TestClient, migrated_url: str) -> None:
+    create(client)
+    before = row_counts(migrated_url)
+    huge = '{"policy": "p", "context": [' + ",".join(["0.5"] * 400_000) + "]}"
+    assert_error(client.post("/choose-arm", content=huge,
+                             headers={"content-type": "application/json"}), 413, "payload_too_large")
+
+    def chunks():  # no Content-Length: the limit applies while streaming
+        yield b'{"events": ['
+        for i in range(60_000):
+            yield b'{"event_id": "e%d", "reward": 1.0},' % i
+        yield b'{"event_id": "x", "reward": 1.0}]}'
+
+    assert_error(client.post("/webhooks/reward", content=chunks(),
+                             headers={"content-type": "application/json"}), 413)
+    assert row_counts(migrated_url) == before
+
+
+def test_plain_curl_bodies_without_json_content_type_are_accepted(client: TestClient) -> None:
+    create(client)
+    response = client.post("/choose-arm", content='{"policy": "p", "context": [0, 0, 0, 1]}',
+                           headers={"content-type": "application/x-www-form-urlencoded"})
+    assert response.status_code == 200
+
+
+def test_health_and_unknown_routes(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/livez").status_code == 200
+    assert_error(client.get("/no-such-route"), 404)
+    assert_error(client.get("/choose-arm"), 405)
+
+
+def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0) -> None:
+    """Rewards whose noise the regression's std does not know about (std is 1 / sqrt(n))."""
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=(len(ARMS), D))
+    events = []
+    for i in range(n):
+        x = rng.normal(size=D)
+        out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{i}")
+        arm = ARMS.index(out["arm"])
+        events.append({"event_id": out["event_id"],
+                       "reward": float(x @ theta[arm] + 0.5 * rng.normal())})
+    for start in range(0, n, 200):
+        response = client.post("/webhooks/reward", json={"events": events[start:start + 200]})
+        assert response.status_code == 200, response.text
+
+
+def test_refit_on_held_out_log_lowers_calibration_error_and_swaps_a_new_version(
+    client: TestClient,
+) -> None:
+    create(client, "cal", calibration_fraction=0.3, estimate_noise=False, refit_every_n=10**6)
+    create(client, "lin", algorithm="linucb")
+    assert_error(client.post("/policies/lin/refit"), 409, "refit_unavailable")
+    assert_error(client.post("/policies/cal/refit"), 409, "refit_unavailable")  # no data yet
+    _miscalibrated_stream(client, "cal", 800)
+    result = client.post("/policies/cal/refit")
+    assert result.status_code == 200, result.text
+    refit = result.json()
+    metrics = refit["metrics"]
+    assert refit["accepted"] and refit["model_version"] == 2
+    assert metrics["n_fit"] + metrics["n_eval"] > 150 and metrics["n_eval"] > 20
+    assert metrics["calibration_error_after"] < metrics["calibration_error_before"] / 3
+    assert choose(client, "cal")["model_version"] == 2
+    described = client.get("/policies/cal").json()
+    assert described["recalibrated"] and described["calibration"]["model_version"] == 2
+    versions = client.get("/policies/cal/versions").json()
+    assert [v["reason"] for v in versions] == ["initial", "refit"]
+    assert versions[1]["metrics"]["calibration_error_raw"] == metrics["calibration_error_raw"]
+
+
+def test_prequential_policies_train_on_every_reward_and_refit_from_logged_scores(
+    client: TestClient,
+) -> None:
+    create(client, "pre", calibration="prequential", estimate_noise=True, refit_every_n=10**6)
+    _miscalibrated_stream(client, "pre", 300, seed=1)
+    counts = client.get("/policies/pre").json()["counts"]
+    assert counts["training_rewards"] == 300 and counts["calibration_rewards"] == 300
+    refit = client.post("/policies/pre/refit").json()
+    assert refit["metrics"]["n_fit"] + refit["metrics"]["n_eval"] == 300

@@ -73,7 +73,8 @@ class CalLinUCB(LinUCB):
     """LinUCB scored with recalibrated quantiles.
 
     >>> policy = CalLinUCB(CalLinUCBConfig(n_arms=2, n_features=1, alpha=1.0))
-    >>> _ = policy.fit_recalibration([0] * 50, np.linspace(0.0, 0.5, 50))
+    >>> overconfident = np.r_[np.linspace(0.0, 0.05, 25), np.linspace(0.95, 1.0, 25)]
+    >>> _ = policy.fit_recalibration([0] * 50, overconfident)
     >>> bool(policy.exploration_z(np.zeros(2), np.ones(2))[0] > 1.0)  # widened bound
     True
     """
@@ -83,6 +84,7 @@ class CalLinUCB(LinUCB):
     def __init__(self, config: CalLinUCBConfig) -> None:
         super().__init__(config)
         self.recalibrators_: dict[str, Recalibrator] = {}
+        self._z_cache: FloatArray | None = None
 
     @property
     def target_level(self) -> float:
@@ -101,7 +103,12 @@ class CalLinUCB(LinUCB):
         return any(self._recalibrator_for(a) is not None for a in range(self.config.n_arms))
 
     def exploration_z(self, mean: FloatArray, std: FloatArray) -> FloatArray:
-        """``Phi^-1(R^-1(q))`` per arm, or ``alpha`` where no recalibrator is ready."""
+        """``Phi^-1(R^-1(q))`` per arm, or ``alpha`` where no recalibrator is ready.
+
+        It depends only on the recalibrators, so it is computed once per swap and cached.
+        """
+        if self._z_cache is not None:
+            return self._z_cache.copy()
         z = np.full(self.config.n_arms, self.config.alpha)
         clip = self.config.quantile_clip
         level = np.array([self.target_level])
@@ -110,7 +117,8 @@ class CalLinUCB(LinUCB):
             if recal is not None:
                 inv = float(np.clip(recal.inverse(level)[0], clip, 1.0 - clip))
                 z[arm] = float(norm.ppf(inv))
-        return z
+        self._z_cache = z
+        return z.copy()
 
     def pit(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> FloatArray:
         """PIT values ``F_a(r)`` of observed rewards under the current regression."""
@@ -140,6 +148,7 @@ class CalLinUCB(LinUCB):
             recal = make_recalibrator(self.config.recalibrator, self.config.seed)
             fitted[GLOBAL] = recal.fit(p)
         self.recalibrators_ = fitted
+        self._z_cache = None
         return self
 
     def recalibrated_pit(self, arms: ArrayLike, pit: ArrayLike) -> FloatArray:
@@ -157,6 +166,7 @@ class CalLinUCB(LinUCB):
     def set_recalibrators(self, recalibrators: dict[str, Recalibrator]) -> CalLinUCB:
         """Swap in already fitted recalibrators; returns ``self``."""
         self.recalibrators_ = dict(recalibrators)
+        self._z_cache = None
         return self
 
     def recalibrator_state(self) -> dict[str, Any]:
@@ -166,6 +176,7 @@ class CalLinUCB(LinUCB):
     def load_recalibrator_state(self, state: dict[str, Any]) -> CalLinUCB:
         """Restore what ``recalibrator_state`` returned; returns ``self``."""
         self.recalibrators_ = {key: recalibrator_from_state(s) for key, s in state.items()}
+        self._z_cache = None
         return self
 
     def to_state(self) -> dict[str, Any]:
@@ -177,4 +188,3 @@ class CalLinUCB(LinUCB):
         super().load_state(state)
         self.load_recalibrator_state(dict(state.get("recalibrators", {})))
         return self
-

@@ -134,8 +134,8 @@ class LinUCB:
     def predict(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Return the per-arm Gaussian ``(mean, std)`` of the expected reward."""
         x = self._contexts(contexts)
-        mean = np.einsum("kd,kd->k", x, self.theta_)
-        var = np.einsum("kd,kde,ke->k", x, self.A_inv_, x)
+        mean = np.sum(x * self.theta_, axis=1)
+        var = np.sum((self.A_inv_ @ x[:, :, None])[:, :, 0] * x, axis=1)  # x_a^T A_a^-1 x_a
         std = self.noise_std() * np.sqrt(np.maximum(var, 0.0))
         return mean, std
 
@@ -199,8 +199,8 @@ class LinUCB:
         if not np.isfinite(r):
             raise ModelInputError("reward must be finite")
         a_inv_x = self.A_inv_[a] @ x
-        self.A_inv_[a] -= np.outer(a_inv_x, a_inv_x) / (1.0 + x @ a_inv_x)
-        self.A_[a] += np.outer(x, x)
+        self.A_inv_[a] -= np.multiply.outer(a_inv_x / (1.0 + x @ a_inv_x), a_inv_x)
+        self.A_[a] += np.multiply.outer(x, x)
         self.b_[a] += r * x
         self.n_[a] += 1
         self.sum_r2_[a] += r * r

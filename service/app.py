@@ -38,7 +38,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         scheduler = None
         if settings.scheduler_interval_seconds > 0:
             scheduler = Scheduler(
-                factory, registry,
+                factory,
+                registry,
                 interval=settings.scheduler_interval_seconds,
                 sync_interval=settings.sync_interval_seconds,
                 snapshot_every=settings.snapshot_every,

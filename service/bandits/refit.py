@@ -87,8 +87,11 @@ def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult
     params = runtime.params
     with session_scope(factory) as session:
         rows = repository.calibration_rows(
-            session, runtime.policy_id, position,
-            every_reward=runtime.prequential, window=int(params["calibration_window"]),
+            session,
+            runtime.policy_id,
+            position,
+            every_reward=runtime.prequential,
+            window=int(params["calibration_window"]),
         )
     if len(rows) < 4:
         raise RefitUnavailable(f"only {len(rows)} calibration rewards logged; need at least 4")
@@ -127,8 +130,9 @@ def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult
             runtime.refit_mark = n_calibration
             runtime.last_refit_at = time.monotonic()
         return RefitResult(False, runtime.version, metrics)
-    return _store_and_swap(factory, runtime, snapshot, candidate.recalibrators_, metrics,
-                           position, n_calibration)
+    return _store_and_swap(
+        factory, runtime, snapshot, candidate.recalibrators_, metrics, position, n_calibration
+    )
 
 
 def _store_and_swap(
@@ -147,9 +151,15 @@ def _store_and_swap(
         number = (newest.version if newest else 0) + 1
         session.add(
             ModelVersionRow(
-                policy_id=runtime.policy_id, version=number, reason="refit", state=state,
-                recalibrator=recal_blob, log_position=position, n_calibration=n_calibration,
-                refit_mark=n_calibration, metrics=metrics,
+                policy_id=runtime.policy_id,
+                version=number,
+                reason="refit",
+                state=state,
+                recalibrator=recal_blob,
+                log_position=position,
+                n_calibration=n_calibration,
+                refit_mark=n_calibration,
+                metrics=metrics,
             )
         )
         session.commit()
@@ -171,9 +181,15 @@ def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
         number = (newest.version if newest else 0) + 1
         session.add(
             ModelVersionRow(
-                policy_id=runtime.policy_id, version=number, reason="snapshot", state=state,
-                recalibrator=recal, log_position=runtime.log_position,
-                n_calibration=runtime.n_calibration, refit_mark=runtime.refit_mark, metrics={},
+                policy_id=runtime.policy_id,
+                version=number,
+                reason="snapshot",
+                state=state,
+                recalibrator=recal,
+                log_position=runtime.log_position,
+                n_calibration=runtime.n_calibration,
+                refit_mark=runtime.refit_mark,
+                metrics={},
             )
         )
         session.commit()

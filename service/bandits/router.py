@@ -45,7 +45,9 @@ SettingsDep = Annotated[Settings, Depends(_settings)]
 
 
 @router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
-def create_policy(body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep) -> PolicyOut:
+def create_policy(
+    body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep
+) -> PolicyOut:
     """Create a LinUCB or CalLinUCB policy."""
     return service.create_policy(factory, registry, body)
 
@@ -63,7 +65,9 @@ def get_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> 
 
 
 @router.get("/policies/{name}/versions", response_model=list[ModelVersionOut], tags=["policies"])
-def get_versions(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> list[ModelVersionOut]:
+def get_versions(
+    name: str, factory: SessionFactoryDep, registry: RegistryDep
+) -> list[ModelVersionOut]:
     """Every stored model version of a policy, with its refit metrics."""
     return service.list_versions(factory, registry, name)
 
@@ -74,7 +78,9 @@ def refit_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -
     runtime = service.get_runtime(registry, name)
     result = refit.refit(factory, runtime)
     return RefitOut(
-        policy=name, accepted=result.accepted, model_version=result.model_version,
+        policy=name,
+        accepted=result.accepted,
+        model_version=result.model_version,
         metrics=result.metrics,
     )
 

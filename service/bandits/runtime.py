@@ -102,8 +102,15 @@ def initial_version(policy: PolicyRow) -> ModelVersionRow:
     model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
     state, recal = model_blobs(model)
     return ModelVersionRow(
-        policy_id=policy.id, version=1, reason="initial", state=state, recalibrator=recal,
-        log_position=0, n_calibration=0, refit_mark=0, metrics={},
+        policy_id=policy.id,
+        version=1,
+        reason="initial",
+        state=state,
+        recalibrator=recal,
+        log_position=0,
+        n_calibration=0,
+        refit_mark=0,
+        metrics={},
     )
 
 

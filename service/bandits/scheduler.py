@@ -29,9 +29,7 @@ def refit_due(runtime: PolicyRuntime, now: float) -> bool:
     return now - runtime.last_refit_at >= float(runtime.params["refit_every_seconds"])
 
 
-def run_due_work(
-    factory: sessionmaker[Session], registry: Registry, snapshot_every: int
-) -> None:
+def run_due_work(factory: sessionmaker[Session], registry: Registry, snapshot_every: int) -> None:
     """One pass: refit what is due, snapshot long replays. Failures are logged, not raised."""
     for runtime in registry.all():
         now = time.monotonic()

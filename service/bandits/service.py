@@ -13,6 +13,7 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
+from sqlalchemy import insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -31,7 +32,7 @@ from service.bandits.schemas import (
     RewardResult,
 )
 from service.bandits.split import in_calibration_set, tie_break_seed
-from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from service.bandits.tables import DecisionRow, PolicyRow, RewardRow, utcnow
 from service.db import session_scope
 from service.errors import Conflict, InvalidInput, NotFound
 
@@ -117,8 +118,12 @@ def list_versions(
     with session_scope(factory) as session:
         return [
             ModelVersionOut(
-                version=v.version, reason=v.reason, log_position=v.log_position,
-                n_calibration=v.n_calibration, metrics=v.metrics, created_at=v.created_at,
+                version=v.version,
+                reason=v.reason,
+                log_position=v.log_position,
+                n_calibration=v.n_calibration,
+                metrics=v.metrics,
+                created_at=v.created_at,
             )
             for v in repository.versions(session, runtime.policy_id)
         ]
@@ -160,21 +165,23 @@ def choose_arm(
         ArmScore(arm=name, mean=float(m), std=float(s), ucb=float(u))
         for name, m, s, u in zip(runtime.arms, scores.mean, scores.std, scores.ucb, strict=True)
     ]
-    decision = DecisionRow(
-        event_id=event_id,
-        policy_id=runtime.policy_id,
-        context=stored,
-        arm=runtime.arms[arm],
-        arm_index=arm,
-        scores=[s.model_dump() for s in score_rows],
-        model_version=version,
-        is_calibration=in_calibration_set(
+    decision = {
+        "event_id": event_id,
+        "policy_id": runtime.policy_id,
+        "context": stored,
+        "arm": runtime.arms[arm],
+        "arm_index": arm,
+        "scores": [s.model_dump() for s in score_rows],
+        "model_version": version,
+        "is_calibration": in_calibration_set(
             runtime.name, event_id, float(runtime.params["calibration_fraction"])
         ),
-    )
+        "created_at": utcnow(),
+    }
+    # A Core insert: the hot path skips the ORM's unit of work (about half the cost).
     with session_scope(factory) as session:
-        session.add(decision)
         try:
+            session.execute(insert(DecisionRow.__table__), [decision])
             session.commit()
         except IntegrityError as exc:
             session.rollback()
@@ -245,8 +252,7 @@ def _record_locked(
         if prior is not None:
             if prior.reward != values[event_id]:
                 raise Conflict(
-                    f"event {event_id!r} already has reward {prior.reward}, "
-                    f"not {values[event_id]}"
+                    f"event {event_id!r} already has reward {prior.reward}, not {values[event_id]}"
                 )
             results.append(RewardResult(event_id=event_id, status="duplicate", used_for=used))
             continue

@@ -8,8 +8,14 @@ from models.callinucb import CalLinUCB, CalLinUCBConfig
 from models.linucb import LinUCB, LinUCBConfig
 
 LINUCB_FIELDS = ("alpha", "ridge", "estimate_noise", "refactor_every")
-CALLINUCB_FIELDS = (*LINUCB_FIELDS, "recalibrator", "per_arm", "min_calibration_points",
-                    "quantile_clip", "seed")
+CALLINUCB_FIELDS = (
+    *LINUCB_FIELDS,
+    "recalibrator",
+    "per_arm",
+    "min_calibration_points",
+    "quantile_clip",
+    "seed",
+)
 
 
 def new_model(algorithm: str, n_arms: int, n_features: int, params: dict[str, Any]) -> LinUCB:

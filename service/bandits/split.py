@@ -34,4 +34,6 @@ def in_evaluation_part(policy: str, event_id: str, eval_fraction: float) -> bool
 
 def tie_break_seed(policy: str, event_id: str, seed: int) -> int:
     """Seed of the generator that breaks ties between equal scores for one event."""
-    return int.from_bytes(hashlib.sha256(f"{seed}:{policy}:{event_id}".encode()).digest()[:8], "big")
+    return int.from_bytes(
+        hashlib.sha256(f"{seed}:{policy}:{event_id}".encode()).digest()[:8], "big"
+    )

@@ -63,8 +63,9 @@ def test_sharpness_is_mean_variance() -> None:
 
 
 def test_zero_std_is_a_point_forecast() -> None:
-    np.testing.assert_allclose(gaussian_pit([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 1.0]),
-                               [0.0, 0.5, 1.0])
+    np.testing.assert_allclose(
+        gaussian_pit([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 1.0]), [0.0, 0.5, 1.0]
+    )
 
 
 @pytest.mark.parametrize("bad", [[np.nan], [1.5], [-0.1], []])
@@ -106,8 +107,10 @@ def test_isotonic_recalibration_is_no_worse_on_held_out_data(
 
 
 @settings(max_examples=40, deadline=None)
-@given(pit=st.lists(st.floats(0.0, 1.0).map(lambda v: round(v, 6)), min_size=2, max_size=200),
-       q=st.lists(st.floats(0.0, 1.0).map(lambda v: round(v, 6)), min_size=1, max_size=20))
+@given(
+    pit=st.lists(st.floats(0.0, 1.0).map(lambda v: round(v, 6)), min_size=2, max_size=200),
+    q=st.lists(st.floats(0.0, 1.0).map(lambda v: round(v, 6)), min_size=1, max_size=20),
+)
 def test_isotonic_inverse_is_the_generalised_inverse(pit: list[float], q: list[float]) -> None:
     r = IsotonicRecalibrator().fit(pit)
     levels = np.array(q)

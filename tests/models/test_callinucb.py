@@ -59,11 +59,13 @@ def test_per_arm_recalibrators_give_each_arm_its_own_bound() -> None:
     rng = np.random.default_rng(3)
     policy = CalLinUCB(CalLinUCBConfig(n_arms=3, n_features=2, per_arm=True))
     arms = np.repeat([0, 1, 2], 400)
-    pit = np.concatenate([
-        norm.cdf(3.0 * rng.normal(size=400)),
-        norm.cdf(1.0 * rng.normal(size=400)),
-        norm.cdf(0.5 * rng.normal(size=400)),
-    ])
+    pit = np.concatenate(
+        [
+            norm.cdf(3.0 * rng.normal(size=400)),
+            norm.cdf(1.0 * rng.normal(size=400)),
+            norm.cdf(0.5 * rng.normal(size=400)),
+        ]
+    )
     policy.fit_recalibration(arms, pit)
     z = policy.exploration_z(np.zeros(3), np.ones(3))
     assert z[0] > 2.5 and 0.8 < z[1] < 1.2 and z[2] < 0.7

@@ -26,8 +26,15 @@ def _linucb() -> LinUCB:
 
 def _callinucb(per_arm: bool = False, kind: str = "isotonic") -> Callable[[], LinUCB]:
     def make() -> LinUCB:
-        policy = CalLinUCB(CalLinUCBConfig(n_arms=3, n_features=4, per_arm=per_arm,
-                                           recalibrator=kind, min_calibration_points=10))  # type: ignore[arg-type]
+        policy = CalLinUCB(
+            CalLinUCBConfig(
+                n_arms=3,
+                n_features=4,
+                per_arm=per_arm,
+                recalibrator=kind,
+                min_calibration_points=10,
+            )
+        )  # type: ignore[arg-type]
         arms, x, r = _data(seed=9)
         return policy.fit_recalibration(arms, np.clip(np.abs(np.sin(r)), 0, 1))
 
@@ -64,7 +71,9 @@ def test_same_inputs_give_the_same_output(make_policy: Callable[[], LinUCB]) -> 
     arms, x, r = _data()
     a, b = make_policy().update_many(arms, x, r), make_policy().update_many(arms, x, r)
     for row in x[:10]:
-        assert a.select(row, np.random.default_rng(1))[0] == b.select(row, np.random.default_rng(1))[0]
+        assert (
+            a.select(row, np.random.default_rng(1))[0] == b.select(row, np.random.default_rng(1))[0]
+        )
         np.testing.assert_array_equal(a.score(row).ucb, b.score(row).ucb)
 
 

@@ -31,13 +31,16 @@ def test_incremental_updates_equal_batch_ridge_regression(
     seed: int, n: int, k: int, d: int, ridge: float, refactor_every: int
 ) -> None:
     arms, x, rewards = _stream(seed, n, k, d)
-    policy = LinUCB(LinUCBConfig(n_arms=k, n_features=d, ridge=ridge, refactor_every=refactor_every))
+    policy = LinUCB(
+        LinUCBConfig(n_arms=k, n_features=d, ridge=ridge, refactor_every=refactor_every)
+    )
     policy.update_many(arms, x, rewards)
     for a in range(k):
         xa, ra = x[arms == a], rewards[arms == a]
         gram = ridge * np.eye(d) + xa.T @ xa
-        np.testing.assert_allclose(policy.theta_[a], np.linalg.solve(gram, xa.T @ ra),
-                                   rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(
+            policy.theta_[a], np.linalg.solve(gram, xa.T @ ra), rtol=1e-7, atol=1e-9
+        )
         np.testing.assert_allclose(policy.A_inv_[a], np.linalg.inv(gram), rtol=1e-7, atol=1e-10)
         assert policy.n_[a] == len(ra)
 
@@ -47,7 +50,9 @@ def test_chunked_updates_equal_one_update() -> None:
     whole = LinUCB(LinUCBConfig(n_arms=3, n_features=5)).update_many(arms, x, rewards)
     chunked = LinUCB(LinUCBConfig(n_arms=3, n_features=5))
     for start in range(0, 300, 37):
-        chunked.update_many(arms[start:start + 37], x[start:start + 37], rewards[start:start + 37])
+        chunked.update_many(
+            arms[start : start + 37], x[start : start + 37], rewards[start : start + 37]
+        )
     for key, value in whole.to_state().items():
         np.testing.assert_array_equal(value, chunked.to_state()[key])
 
@@ -92,7 +97,9 @@ def test_noise_estimate_recovers_the_reward_noise() -> None:
     policy = LinUCB(LinUCBConfig(n_arms=1, n_features=4, estimate_noise=True))
     policy.update_many(np.zeros(4000, dtype=int), x, rewards)
     assert policy.noise_std()[0] == pytest.approx(0.5, rel=0.05)
-    plain = LinUCB(LinUCBConfig(n_arms=1, n_features=4)).update_many(np.zeros(4000, dtype=int), x, rewards)
+    plain = LinUCB(LinUCBConfig(n_arms=1, n_features=4)).update_many(
+        np.zeros(4000, dtype=int), x, rewards
+    )
     assert policy.score(x[0]).std[0] == pytest.approx(0.5 * plain.score(x[0]).std[0], rel=0.05)
 
 

@@ -15,14 +15,18 @@ D = 4
 ARMS = ["a", "b", "c"]
 
 
-def create(client: TestClient, name: str = "p", algorithm: str = "callinucb", **params: Any) -> dict[str, Any]:
+def create(
+    client: TestClient, name: str = "p", algorithm: str = "callinucb", **params: Any
+) -> dict[str, Any]:
     body = {"name": name, "algorithm": algorithm, "arms": ARMS, "n_features": D, **params}
     response = client.post("/policies", json=body)
     assert response.status_code == 201, response.text
     return response.json()
 
 
-def choose(client: TestClient, policy: str = "p", context: list[float] | None = None, **extra: Any) -> dict[str, Any]:
+def choose(
+    client: TestClient, policy: str = "p", context: list[float] | None = None, **extra: Any
+) -> dict[str, Any]:
     body: dict[str, Any] = {"policy": policy, **extra}
     if "contexts" not in extra:
         body["context"] = context or [0.1, 0.2, 0.3, 0.4]
@@ -58,12 +62,18 @@ def test_create_list_and_get_policies(client: TestClient) -> None:
     assert names == ["banner", "plain"]
     plain = client.get("/policies/plain").json()
     assert plain["params"]["alpha"] == 0.5 and plain["params"]["calibration_fraction"] == 0.0
-    assert plain["counts"] == {"decisions": 0, "rewards": 0, "calibration_rewards": 0,
-                               "training_rewards": 0}
+    assert plain["counts"] == {
+        "decisions": 0,
+        "rewards": 0,
+        "calibration_rewards": 0,
+        "training_rewards": 0,
+    }
     assert_error(client.get("/policies/nope"), 404, "not_found")
 
 
-def test_choose_arm_logs_the_decision_with_its_scores(client: TestClient, migrated_url: str) -> None:
+def test_choose_arm_logs_the_decision_with_its_scores(
+    client: TestClient, migrated_url: str
+) -> None:
     create(client)
     out = choose(client, event_id="evt-1")
     assert out["event_id"] == "evt-1" and out["arm"] in ARMS and out["model_version"] == 1
@@ -107,8 +117,10 @@ def test_held_out_events_never_train_the_regression(client: TestClient) -> None:
     train = [o for o in outcomes if not in_calibration_set("cal", o["event_id"], 0.5)]
     assert 15 < len(held) < 45
     before = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
-    results = client.post("/webhooks/reward", json={
-        "events": [{"event_id": o["event_id"], "reward": 5.0} for o in held]}).json()["results"]
+    results = client.post(
+        "/webhooks/reward",
+        json={"events": [{"event_id": o["event_id"], "reward": 5.0} for o in held]},
+    ).json()["results"]
     assert {r["used_for"] for r in results} == {"calibration"}
     unchanged = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
     assert [s["mean"] for s in unchanged] == [s["mean"] for s in before]
@@ -143,43 +155,58 @@ def test_bad_choose_arm_input_is_a_4xx_and_writes_nothing(
     before = row_counts(migrated_url)
     import json
 
-    response = client.post("/choose-arm", content=json.dumps(body, allow_nan=True),
-                           headers={"content-type": "application/json"})
+    response = client.post(
+        "/choose-arm",
+        content=json.dumps(body, allow_nan=True),
+        headers={"content-type": "application/json"},
+    )
     assert_error(response, status)
     assert row_counts(migrated_url) == before
 
 
-def test_bad_reward_input_is_a_4xx_and_changes_nothing(client: TestClient, migrated_url: str) -> None:
+def test_bad_reward_input_is_a_4xx_and_changes_nothing(
+    client: TestClient, migrated_url: str
+) -> None:
     create(client, "lin", algorithm="linucb")
     done = choose(client, "lin")
     client.post("/webhooks/reward", json={"event_id": done["event_id"], "reward": 1.0})
     fresh = choose(client, "lin")
     probe = [0.1, 0.2, 0.3, 0.4]
-    state_before = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()["scores"]
+    state_before = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()[
+        "scores"
+    ]
     before = row_counts(migrated_url)
-    cases = [
-        ('{"event_id": "%s", "reward": NaN}' % fresh["event_id"], 422),
-        ('{"event_id": "%s", "reward": Infinity}' % fresh["event_id"], 422),
-        ('{"event_id": "%s"}' % fresh["event_id"], 422),
+    cases = [  # FRESH: a decision without reward; DONE: one rewarded 1.0
+        ('{"event_id": "FRESH", "reward": NaN}', 422),
+        ('{"event_id": "FRESH", "reward": Infinity}', 422),
+        ('{"event_id": "FRESH"}', 422),
         ('{"event_id": "nope", "reward": 1.0}', 404),
-        ('{"event_id": "%s", "reward": 3.0}' % done["event_id"], 409),
+        ('{"event_id": "DONE", "reward": 3.0}', 409),
         # batches are all or nothing: one bad event rejects the good one too
-        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "nope", "reward": 1}]}'
-         % fresh["event_id"], 404),
-        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "%s", "reward": 9}]}'
-         % (fresh["event_id"], done["event_id"]), 409),
-        ('{"events": [{"event_id": "%s", "reward": 1.0}, {"event_id": "%s", "reward": 2}]}'
-         % (fresh["event_id"], fresh["event_id"]), 409),
+        (
+            '{"events": [{"event_id": "FRESH", "reward": 1}, {"event_id": "nope", "reward": 1}]}',
+            404,
+        ),
+        (
+            '{"events": [{"event_id": "FRESH", "reward": 1}, {"event_id": "DONE", "reward": 9}]}',
+            409,
+        ),
+        (
+            '{"events": [{"event_id": "FRESH", "reward": 1}, {"event_id": "FRESH", "reward": 2}]}',
+            409,
+        ),
         ('{"events": []}', 422),
         ("not json", 422),
     ]
     for body, status in cases:
-        response = client.post("/webhooks/reward", content=body,
-                               headers={"content-type": "application/json"})
+        body = body.replace("FRESH", fresh["event_id"]).replace("DONE", done["event_id"])
+        response = client.post(
+            "/webhooks/reward", content=body, headers={"content-type": "application/json"}
+        )
         assert_error(response, status)
-    after = row_counts(migrated_url)
-    after["decisions"] -= 1  # the probe below logs one decision
-    state_after = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()["scores"]
+    state_after = client.post("/choose-arm", json={"policy": "lin", "context": probe}).json()[
+        "scores"
+    ]
     assert state_after == state_before
     assert row_counts(migrated_url)["rewards"] == before["rewards"]
 
@@ -191,26 +218,38 @@ BAD_POLICIES = [
     {"name": "x", "algorithm": "linucb", "arms": ["a"], "n_features": 0},
     {"name": "x y", "algorithm": "linucb", "arms": ["a"], "n_features": 2},
     {"name": "x", "algorithm": "linucb", "arms": ["a"], "n_features": 2, "alpha": -1},
-    {"name": "x", "algorithm": "linucb", "arms": ["a"] , "n_features": 2, "ridge": 0},
+    {"name": "x", "algorithm": "linucb", "arms": ["a"], "n_features": 2, "ridge": 0},
     {"name": "x", "algorithm": "linucb", "arms": [str(i) for i in range(1000)], "n_features": 100},
 ]
 
 
 @pytest.mark.parametrize("body", BAD_POLICIES)
-def test_bad_policies_are_rejected(client: TestClient, migrated_url: str, body: dict[str, Any]) -> None:
+def test_bad_policies_are_rejected(
+    client: TestClient, migrated_url: str, body: dict[str, Any]
+) -> None:
     before = row_counts(migrated_url)
     assert_error(client.post("/policies", json=body), 422, "validation_error")
     assert row_counts(migrated_url) == before
 
 
-def test_duplicate_policy_and_event_ids_are_conflicts(client: TestClient, migrated_url: str) -> None:
+def test_duplicate_policy_and_event_ids_are_conflicts(
+    client: TestClient, migrated_url: str
+) -> None:
     create(client)
-    assert_error(client.post("/policies", json={"name": "p", "algorithm": "linucb", "arms": ["a"],
-                                                 "n_features": 1}), 409, "conflict")
+    assert_error(
+        client.post(
+            "/policies", json={"name": "p", "algorithm": "linucb", "arms": ["a"], "n_features": 1}
+        ),
+        409,
+        "conflict",
+    )
     choose(client, event_id="same")
     before = row_counts(migrated_url)
-    assert_error(client.post("/choose-arm", json={"policy": "p", "context": [0.0] * D,
-                                                   "event_id": "same"}), 409, "conflict")
+    assert_error(
+        client.post("/choose-arm", json={"policy": "p", "context": [0.0] * D, "event_id": "same"}),
+        409,
+        "conflict",
+    )
     assert row_counts(migrated_url) == before
 
 
@@ -218,8 +257,11 @@ def test_oversized_bodies_are_413(client: TestClient, migrated_url: str) -> None
     create(client)
     before = row_counts(migrated_url)
     huge = '{"policy": "p", "context": [' + ",".join(["0.5"] * 400_000) + "]}"
-    assert_error(client.post("/choose-arm", content=huge,
-                             headers={"content-type": "application/json"}), 413, "payload_too_large")
+    assert_error(
+        client.post("/choose-arm", content=huge, headers={"content-type": "application/json"}),
+        413,
+        "payload_too_large",
+    )
 
     def chunks():  # no Content-Length: the limit applies while streaming
         yield b'{"events": ['
@@ -227,15 +269,22 @@ def test_oversized_bodies_are_413(client: TestClient, migrated_url: str) -> None
             yield b'{"event_id": "e%d", "reward": 1.0},' % i
         yield b'{"event_id": "x", "reward": 1.0}]}'
 
-    assert_error(client.post("/webhooks/reward", content=chunks(),
-                             headers={"content-type": "application/json"}), 413)
+    assert_error(
+        client.post(
+            "/webhooks/reward", content=chunks(), headers={"content-type": "application/json"}
+        ),
+        413,
+    )
     assert row_counts(migrated_url) == before
 
 
 def test_plain_curl_bodies_without_json_content_type_are_accepted(client: TestClient) -> None:
     create(client)
-    response = client.post("/choose-arm", content='{"policy": "p", "context": [0, 0, 0, 1]}',
-                           headers={"content-type": "application/x-www-form-urlencoded"})
+    response = client.post(
+        "/choose-arm",
+        content='{"policy": "p", "context": [0, 0, 0, 1]}',
+        headers={"content-type": "application/x-www-form-urlencoded"},
+    )
     assert response.status_code == 200
 
 
@@ -255,10 +304,11 @@ def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0
         x = rng.normal(size=D)
         out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{i}")
         arm = ARMS.index(out["arm"])
-        events.append({"event_id": out["event_id"],
-                       "reward": float(x @ theta[arm] + 0.5 * rng.normal())})
+        events.append(
+            {"event_id": out["event_id"], "reward": float(x @ theta[arm] + 0.5 * rng.normal())}
+        )
     for start in range(0, n, 200):
-        response = client.post("/webhooks/reward", json={"events": events[start:start + 200]})
+        response = client.post("/webhooks/reward", json={"events": events[start : start + 200]})
         assert response.status_code == 200, response.text
 
 

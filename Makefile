@@ -1,5 +1,5 @@
 # `make run` and `make test` bootstrap .venv themselves (Python 3.11, pinned dependencies).
-PYTHON ?= python3.11
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed

@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
@@ -81,9 +82,7 @@ def test_the_scheduler_snapshots_long_replays(migrated_url: str) -> None:
         assert _probe(client, "lin") == before
 
 
-def test_cli_refit_makes_a_version_the_server_picks_up(
-    migrated_url: str, monkeypatch: object
-) -> None:
+def test_cli_refit_makes_a_version_the_server_picks_up(migrated_url: str) -> None:
     settings = make_settings(migrated_url)
     with TestClient(create_app(settings)) as client:
         create(client, "cal", refit_every_n=10**6)
@@ -103,3 +102,28 @@ def test_cli_refit_makes_a_version_the_server_picks_up(
             cli, ["refit", "--policy", "nope"], env={"CALDEC_DATABASE_URL": migrated_url}
         )
         assert missing.exit_code == 2
+
+
+def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
+    migrated_url: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    from models.callinucb import CalLinUCB
+    from service.bandits.scheduler import run_due_work
+
+    with TestClient(create_app(make_settings(migrated_url))) as client:
+        create(client, "cal", refit_every_n=5, calibration_fraction=0.5)
+        _feed(client, "cal", 100)
+        before = _probe(client, "cal")
+
+        def broken(self: CalLinUCB, arms: object, pit: object) -> CalLinUCB:
+            raise RuntimeError("injected fault in the recalibrator fit")
+
+        monkeypatch.setattr(CalLinUCB, "fit_recalibration", broken)
+        state = client.app.state  # type: ignore[attr-defined]
+        with caplog.at_level("ERROR", logger="caldec.scheduler"):
+            run_due_work(state.session_factory, state.registry, snapshot_every=10**9)
+        assert "serving model unchanged" in caplog.text
+        assert "injected fault" in caplog.text
+        assert _probe(client, "cal") == before
+        assert client.get("/policies/cal").json()["model_version"] == 1
+        assert [v["reason"] for v in client.get("/policies/cal/versions").json()] == ["initial"]

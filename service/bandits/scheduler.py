@@ -19,7 +19,7 @@ log = logging.getLogger("caldec.scheduler")
 
 def refit_due(runtime: PolicyRuntime, now: float) -> bool:
     """After ``refit_every_n`` new calibration rewards, or ``refit_every_seconds`` with any."""
-    if not runtime.recalibrates:
+    if not runtime.recalibrates or runtime.params.get("refit_mode") == "inline":
         return False
     pending = runtime.pending_calibration
     if pending <= 0:

@@ -34,6 +34,10 @@ class PolicyParams(Strict):
     quantile_clip: FiniteFloat = Field(default=1e-4, gt=0.0, lt=0.5)
     refit_every_n: int = Field(default=50, ge=1, le=10_000_000)
     refit_every_seconds: FiniteFloat = Field(default=300.0, gt=0.0)
+    # background: the server's worker refits (after N rewards or T seconds). inline: the reward
+    # request that brings the N-th new calibration reward refits before it answers, so a
+    # sequential replay is deterministic (no T trigger).
+    refit_mode: Literal["background", "inline"] = "background"
     calibration_eval_fraction: FiniteFloat = Field(default=0.25, gt=0.0, lt=1.0)
     calibration_window: int = Field(default=10_000, ge=10, le=1_000_000)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)

@@ -8,6 +8,7 @@ committed log.
 
 from __future__ import annotations
 
+import logging
 import uuid
 from collections import defaultdict
 from typing import Any
@@ -17,7 +18,8 @@ from sqlalchemy import insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import repository
+from models.split import in_calibration_set, tie_break_seed
+from service.bandits import refit, repository
 from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
 from service.bandits.schemas import (
     ArmScore,
@@ -31,10 +33,11 @@ from service.bandits.schemas import (
     RewardResponse,
     RewardResult,
 )
-from service.bandits.split import in_calibration_set, tie_break_seed
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow, utcnow
 from service.db import session_scope
-from service.errors import Conflict, InvalidInput, NotFound
+from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+
+log = logging.getLogger("caldec.rewards")
 
 
 def create_policy(
@@ -74,7 +77,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
     runtime = get_runtime(registry, policy.name)
     counts = repository.counts(session, policy.id)
     held_out, in_sample = counts["held_out"], counts["in_sample"]
-    refit = repository.latest_refit(session, policy.id)
+    latest = repository.latest_refit(session, policy.id)
     return PolicyOut(
         name=policy.name,
         algorithm=policy.algorithm,
@@ -89,7 +92,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
             calibration_rewards=runtime.n_calibration,
             training_rewards=in_sample + (held_out if runtime.prequential else 0),
         ),
-        calibration=None if refit is None else {"model_version": refit.version, **refit.metrics},
+        calibration=None if latest is None else {"model_version": latest.version, **latest.metrics},
         created_at=policy.created_at,
     )
 
@@ -228,10 +231,28 @@ def record_rewards(
         for runtime in ordered:
             runtime.lock.acquire()
         try:
-            return _record_locked(session, runtimes, decisions, values, ids)
+            response = _record_locked(session, runtimes, decisions, values, ids)
+            for runtime in ordered:
+                _inline_refit(factory, runtime)
+            return response
         finally:
             for runtime in reversed(ordered):
                 runtime.lock.release()
+
+
+def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> None:
+    """Refit now for ``refit_mode="inline"`` policies that reached ``refit_every_n``."""
+    if (
+        runtime.recalibrates
+        and runtime.params.get("refit_mode") == "inline"
+        and runtime.pending_calibration >= int(runtime.params["refit_every_n"])
+    ):
+        try:
+            refit.refit(factory, runtime)
+        except RefitUnavailable as exc:
+            log.info("inline refit of %s skipped: %s", runtime.name, exc.message)
+        except Exception:  # the rewards are recorded; a failed refit must not fail the request
+            log.exception("inline refit of %s failed; serving model unchanged", runtime.name)
 
 
 def _record_locked(

@@ -111,7 +111,7 @@ def test_rewards_train_the_policy_and_are_idempotent(client: TestClient) -> None
 def test_held_out_events_never_train_the_regression(client: TestClient) -> None:
     create(client, "cal", calibration_fraction=0.5)
     outcomes = [choose(client, "cal", [1.0, 0.0, 0.0, 0.0], event_id=f"e{i}") for i in range(60)]
-    from service.bandits.split import in_calibration_set
+    from models.split import in_calibration_set
 
     held = [o for o in outcomes if in_calibration_set("cal", o["event_id"], 0.5)]
     train = [o for o in outcomes if not in_calibration_set("cal", o["event_id"], 0.5)]

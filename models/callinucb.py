@@ -13,7 +13,7 @@ Until ``R`` has seen ``min_calibration_points`` PIT values the policy is exactly
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -102,23 +102,40 @@ class CalLinUCB(LinUCB):
         """Whether any arm is scored with a recalibrated quantile."""
         return any(self._recalibrator_for(a) is not None for a in range(self.config.n_arms))
 
-    def exploration_z(self, mean: FloatArray, std: FloatArray) -> FloatArray:
+    def _z(self) -> FloatArray:
         """``Phi^-1(R^-1(q))`` per arm, or ``alpha`` where no recalibrator is ready.
 
         It depends only on the recalibrators, so it is computed once per swap and cached.
         """
-        if self._z_cache is not None:
-            return self._z_cache.copy()
-        z = np.full(self.config.n_arms, self.config.alpha)
+        if self._z_cache is None:
+            z = np.full(self.config.n_arms, self.config.alpha)
+            clip = self.config.quantile_clip
+            level = np.array([self.target_level])
+            for arm in range(self.config.n_arms):
+                recal = self._recalibrator_for(arm)
+                if recal is not None:
+                    inv = float(np.clip(recal.inverse(level)[0], clip, 1.0 - clip))
+                    z[arm] = float(norm.ppf(inv))
+            self._z_cache = z
+        return self._z_cache
+
+    def exploration_z(self, mean: FloatArray, std: FloatArray) -> FloatArray:
+        """``Phi^-1(R^-1(q))`` per arm, or ``alpha`` where no recalibrator is ready."""
+        return self._z().copy()
+
+    def interval_z(self, level: float) -> FloatArray:
+        """Per-arm ``Phi^-1(R^-1(level))``: the recalibrated ``level``-quantile of each arm is
+        ``mean + z * std`` (the Gaussian's ``Phi^-1(level)`` where no recalibrator is ready)."""
+        if not 0.0 < level < 1.0:
+            raise ModelInputError("level must lie in (0, 1)")
         clip = self.config.quantile_clip
-        level = np.array([self.target_level])
+        z = np.full(self.config.n_arms, float(norm.ppf(level)))
         for arm in range(self.config.n_arms):
             recal = self._recalibrator_for(arm)
             if recal is not None:
-                inv = float(np.clip(recal.inverse(level)[0], clip, 1.0 - clip))
+                inv = float(np.clip(recal.inverse(np.array([level]))[0], clip, 1.0 - clip))
                 z[arm] = float(norm.ppf(inv))
-        self._z_cache = z
-        return z.copy()
+        return z
 
     def pit(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> FloatArray:
         """PIT values ``F_a(r)`` of observed rewards under the current regression."""
@@ -184,7 +201,7 @@ class CalLinUCB(LinUCB):
         state["recalibrators"] = self.recalibrator_state()
         return state
 
-    def load_state(self, state: dict[str, Any]) -> CalLinUCB:
+    def load_state(self, state: dict[str, Any]) -> Self:
         super().load_state(state)
         self.load_recalibrator_state(dict(state.get("recalibrators", {})))
         return self

@@ -14,12 +14,14 @@ arm, so rounding errors never accumulate and no matrix is inverted per request.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.blas import dger
 
 from models.errors import ModelInputError
 from models.validation import as_finite_array
@@ -95,17 +97,18 @@ class LinUCB:
         self.n_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
         self.sum_r2_: FloatArray = np.zeros(k)
         self.since_refactor_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
+        self._alpha_z: FloatArray | None = None
 
     # ----------------------------------------------------------------- inputs
     def _contexts(self, contexts: ArrayLike) -> FloatArray:
-        """Return a ``(K, d)`` array: one shared ``(d,)`` context is broadcast to every arm."""
+        """A checked ``(d,)`` context shared by every arm, or ``(K, d)`` contexts, one per arm."""
         k, d = self.config.n_arms, self.config.n_features
-        x = as_finite_array(contexts, "context")
-        if x.shape == (d,):
-            return np.broadcast_to(x, (k, d))
-        if x.shape == (k, d):
-            return x
-        raise ModelInputError(f"context must have shape ({d},) or ({k}, {d}), got {x.shape}")
+        x = np.asarray(contexts, dtype=np.float64)
+        if x.shape != (d,) and x.shape != (k, d):
+            raise ModelInputError(f"context must have shape ({d},) or ({k}, {d}), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ModelInputError("context must contain only finite values")
+        return x
 
     def _arm(self, arm: int) -> int:
         if not 0 <= int(arm) < self.config.n_arms:
@@ -134,9 +137,16 @@ class LinUCB:
     def predict(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Return the per-arm Gaussian ``(mean, std)`` of the expected reward."""
         x = self._contexts(contexts)
-        mean = np.sum(x * self.theta_, axis=1)
-        var = np.sum((self.A_inv_ @ x[:, :, None])[:, :, 0] * x, axis=1)  # x_a^T A_a^-1 x_a
-        std = self.noise_std() * np.sqrt(np.maximum(var, 0.0))
+        k, d = self.config.n_arms, self.config.n_features
+        if x.ndim == 1:  # one matrix-vector product for all arms: (K d, d) @ (d,)
+            mean = self.theta_ @ x
+            var = (self.A_inv_.reshape(k * d, d) @ x).reshape(k, d) @ x
+        else:
+            mean = np.sum(x * self.theta_, axis=1)
+            var = np.sum((self.A_inv_ @ x[:, :, None])[:, :, 0] * x, axis=1)
+        std = np.sqrt(np.maximum(var, 0.0))
+        if self.config.estimate_noise:
+            std *= self.noise_std()
         return mean, std
 
     def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
@@ -164,43 +174,57 @@ class LinUCB:
         """Standard-normal quantile each arm's score sits at: ``alpha`` for plain LinUCB."""
         return np.full(self.config.n_arms, self.config.alpha)
 
+    def _z(self) -> FloatArray:
+        """``exploration_z`` as used on the hot path (subclasses cache it)."""
+        if self._alpha_z is None:
+            self._alpha_z = np.full(self.config.n_arms, self.config.alpha)
+        return self._alpha_z
+
     def score(self, contexts: ArrayLike) -> ArmScores:
         """Score every arm: ``ucb = mean + z * std`` with ``z`` from ``exploration_z``."""
         mean, std = self.predict(contexts)
-        ucb = mean + self.exploration_z(mean, std) * std
+        ucb = mean + self._z() * std
         return ArmScores(mean=mean, std=std, ucb=ucb)
 
     def select(
-        self, contexts: ArrayLike, rng: np.random.Generator | None = None
+        self,
+        contexts: ArrayLike,
+        rng: np.random.Generator | Callable[[], np.random.Generator] | None = None,
     ) -> tuple[int, ArmScores]:
         """Return the arm with the largest score and all scores.
 
-        Ties are broken uniformly at random with ``rng``, or by the lowest index without one.
+        Ties are broken uniformly at random with ``rng`` (a generator, or a function that makes
+        one, called only when there is a tie), or by the lowest index without one.
         """
         scores = self.score(contexts)
-        best = np.flatnonzero(scores.ucb >= scores.ucb.max() - 1e-12 * (1 + abs(scores.ucb.max())))
-        arm = int(best[0]) if rng is None or best.size == 1 else int(rng.choice(best))
-        return arm, scores
+        top = scores.ucb.max()
+        best = np.flatnonzero(scores.ucb >= top - 1e-12 * (1.0 + abs(top)))
+        if rng is None or best.size == 1:
+            return int(best[0]), scores
+        generator = rng if isinstance(rng, np.random.Generator) else rng()
+        return int(generator.choice(best)), scores
 
     # --------------------------------------------------------------- learning
-    def update(self, arm: int, context: ArrayLike, reward: float) -> LinUCB:
+    def update(self, arm: int, context: ArrayLike, reward: float) -> Self:
         """Add one observed ``reward`` for ``arm`` at ``context``; returns ``self``.
 
         ``A^-1 <- A^-1 - (A^-1 x)(A^-1 x)^T / (1 + x^T A^-1 x)`` (Sherman-Morrison).
         """
         a = self._arm(arm)
         d = self.config.n_features
-        x = as_finite_array(context, "context")
+        x = np.asarray(context, dtype=np.float64)
         if x.shape == (self.config.n_arms, d):
             x = x[a]
         if x.shape != (d,):
             raise ModelInputError(f"context must have shape ({d},), got {x.shape}")
         r = float(reward)
-        if not np.isfinite(r):
-            raise ModelInputError("reward must be finite")
-        a_inv_x = self.A_inv_[a] @ x
-        self.A_inv_[a] -= np.multiply.outer(a_inv_x / (1.0 + x @ a_inv_x), a_inv_x)
-        self.A_[a] += np.multiply.outer(x, x)
+        if not (np.isfinite(r) and np.isfinite(x).all()):
+            raise ModelInputError("context and reward must be finite")
+        a_inv = self.A_inv_[a]
+        a_inv_x = a_inv @ x
+        # In-place rank-1 BLAS updates (dger) on the transposed, Fortran-ordered views.
+        dger(-1.0 / (1.0 + x @ a_inv_x), a_inv_x, a_inv_x, a=a_inv.T, overwrite_a=1)
+        dger(1.0, x, x, a=self.A_[a].T, overwrite_a=1)
         self.b_[a] += r * x
         self.n_[a] += 1
         self.sum_r2_[a] += r * r
@@ -210,7 +234,7 @@ class LinUCB:
         self.theta_[a] = self.A_inv_[a] @ self.b_[a]
         return self
 
-    def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> LinUCB:
+    def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> Self:
         """Apply ``update`` to each row in order; returns ``self``."""
         arm_array = np.asarray(arms)
         x = as_finite_array(contexts, "contexts", ndim=2)
@@ -249,7 +273,7 @@ class LinUCB:
             "since_refactor": self.since_refactor_.copy(),
         }
 
-    def load_state(self, state: dict[str, Any]) -> LinUCB:
+    def load_state(self, state: dict[str, Any]) -> Self:
         """Restore what ``to_state`` returned; returns ``self``."""
         k, d = self.config.n_arms, self.config.n_features
         a = np.asarray(state["A"], dtype=np.float64)
@@ -265,6 +289,6 @@ class LinUCB:
         return self
 
     @classmethod
-    def from_state(cls, config: LinUCBConfig, state: dict[str, Any]) -> LinUCB:
+    def from_state(cls, config: LinUCBConfig, state: dict[str, Any]) -> Self:
         """Build a policy from ``config`` and a ``to_state`` dict."""
         return cls(config).load_state(state)

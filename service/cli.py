@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 import uvicorn
@@ -10,6 +11,19 @@ import uvicorn
 from service.settings import Settings
 
 app = typer.Typer(help="caldec: decisions with calibrated uncertainty.", no_args_is_help=True)
+bench_app = typer.Typer(help="Benchmarks run in process.", no_args_is_help=True)
+replay_app = typer.Typer(help="Replays through the HTTP API.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+app.add_typer(replay_app, name="replay")
+
+
+def _search_dirs(extra: list[Path] | None) -> list[Path]:
+    """``--data-dir`` folders, then ``CALDEC_DATA_DIR``."""
+    return [*(extra or []), Settings().data_dir]
+
+
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
 
 
 @app.command()
@@ -82,6 +96,70 @@ def refit(policy: str = typer.Option(..., "--policy", help="policy name")) -> No
         engine.dispose()
     summary = {"policy": policy, "accepted": result.accepted, "model_version": result.model_version}
     typer.echo(json.dumps({**summary, "metrics": result.metrics}, indent=2))
+
+
+@bench_app.command("bandit")
+def bench_bandit(
+    datasets: str = typer.Option(
+        "mushroom,shuttle,letter,satimage,adult,digits,wine,synthetic",
+        help="comma-separated names or CSV/parquet paths (a 'label' column)",
+    ),
+    policies: str = typer.Option("all", help="comma-separated policy names, or 'all'"),
+    seeds: int = typer.Option(5, min=1),
+    horizon: int = typer.Option(4000, min=10, help="rounds per run (fewer if the set is smaller)"),
+    out: Path = typer.Option(Path("results/bandit"), help="output folder"),
+    data_dir: list[Path] | None = typer.Option(None, help="extra folders to look in (repeatable)"),
+    label: str | None = typer.Option(None, help="label column of CSV files without 'label'"),
+    plots: bool = typer.Option(True, help="write PNG plots"),
+) -> None:
+    """Table 1 in process: datasets x policies x seeds -> results.json, results.md, plots."""
+    from experiments.bandit.bench import BenchConfig, run_bench
+    from experiments.bandit.policies import DEFAULT_POLICIES
+
+    names = list(DEFAULT_POLICIES) if policies == "all" else _csv(policies)
+    config = BenchConfig(datasets=_csv(datasets), policies=names, seeds=seeds, horizon=horizon,
+                         out=out, search_dirs=_search_dirs(data_dir), label=label, plots=plots)
+    run_bench(config)
+
+
+@replay_app.command("bandit")
+def replay_bandit(
+    dataset: str = typer.Option(..., help="dataset name or CSV/parquet path"),
+    policy: str = typer.Option("callinucb-iso", help="a caldec policy of the bench"),
+    url: str = typer.Option("http://127.0.0.1:8000"),
+    out: Path = typer.Option(Path("results/replay.json")),
+    seed: int = typer.Option(0),
+    horizon: int = typer.Option(20000, min=10),
+    concurrency: int = typer.Option(1, min=1, help="requests in flight (1 keeps the order)"),
+    name: str | None = typer.Option(None, help="policy name on the server"),
+    data_dir: list[Path] | None = typer.Option(None, help="extra folders to look in (repeatable)"),
+    label: str | None = typer.Option(None),
+) -> None:
+    """Replay a bandit stream through the live API and compare with the in-process run."""
+    from experiments.bandit.bench import make_task, run_name
+    from experiments.bandit.policies import resolve
+    from experiments.bandit.replay import ReplayError, replay
+    from models.bandit_data import SYNTHETIC
+    from models.tabular import load_table
+
+    spec = resolve([policy])[0]
+    table = None if dataset == SYNTHETIC else load_table(dataset, _search_dirs(data_dir), label)
+    task = make_task(dataset, table, seed, horizon)
+    try:
+        result = replay(url, task, spec, seed, name or run_name(task.name, spec.name, seed),
+                        concurrency)
+    except ReplayError as exc:
+        typer.echo(f"replay failed: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    m, local = result["metrics"], result["in_process"]
+    typer.echo(
+        f"{task.name} {spec.name} seed {seed}: {m['rounds']} rounds at "
+        f"{m['rounds_per_second']:.0f}/s; cumulative reward {m['cumulative_reward']:.1f} "
+        f"(in process {local['cumulative_reward']:.1f}), regret {m['regret']:.1f}; "
+        f"same decisions as in process: {result['matches_in_process']}; wrote {out}"
+    )
 
 
 if __name__ == "__main__":

@@ -160,9 +160,11 @@ def choose_arm(
     runtime = get_runtime(registry, request.policy)
     stored, x = _context(runtime, request)
     event_id = request.event_id or uuid.uuid4().hex
-    rng = np.random.default_rng(tie_break_seed(runtime.name, event_id, runtime.params["seed"]))
+    def tie_breaker() -> np.random.Generator:
+        return np.random.default_rng(tie_break_seed(runtime.name, event_id, runtime.params["seed"]))
+
     with runtime.lock:
-        arm, scores = runtime.model.select(x, rng)
+        arm, scores = runtime.model.select(x, tie_breaker)
         version = runtime.version
     score_rows = [
         ArmScore(arm=name, mean=float(m), std=float(s), ucb=float(u))

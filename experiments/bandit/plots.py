@@ -1,0 +1,133 @@
+"""Plots of the bandit benchmark (PNG, matplotlib's Agg backend)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from scipy.stats import norm  # noqa: E402
+
+from experiments.bandit.policies import BEST_LINUCB, REFERENCE_LINUCB  # noqa: E402
+from models.calibration import reliability_curve  # noqa: E402
+
+CURVE_POLICIES = (REFERENCE_LINUCB, BEST_LINUCB, "callinucb-iso", "callinucb-sig",
+                  "callinucb-iso-preq", "mabwiser-linucb", "vw-squarecb", "random")
+CALIBRATED = "callinucb-iso"
+
+
+def _grid(n: int) -> tuple[Any, list[Any]]:
+    cols = min(4, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.axis("off")
+    return fig, flat[:n]
+
+
+def regret_curves(results: list[dict[str, Any]], out: Path) -> str:
+    datasets = list(dict.fromkeys(r["dataset"] for r in results))
+    fig, axes = _grid(len(datasets))
+    for ax, dataset in zip(axes, datasets, strict=True):
+        for policy in CURVE_POLICIES:
+            curves = [r["regret_curve"] for r in results
+                      if r["dataset"] == dataset and r["policy"] == policy]
+            if not curves:
+                continue
+            n = min(len(c) for c in curves)
+            mean = np.mean([c[:n] for c in curves], axis=0)
+            horizon = next(r["metrics"]["rounds"] for r in results if r["dataset"] == dataset)
+            ax.plot(np.linspace(0, horizon, n), mean, label=policy,
+                    linestyle="--" if policy == BEST_LINUCB else "-")
+        ax.set_title(dataset)
+        ax.set_xlabel("round")
+        ax.set_ylabel("cumulative regret")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "regret_curves.png", dpi=110)
+    plt.close(fig)
+    return "regret_curves.png"
+
+
+def reliability(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | None:
+    datasets = [d for d, runs in figure_traces.items() if CALIBRATED in runs]
+    if not datasets:
+        return None
+    fig, axes = _grid(len(datasets))
+    for ax, dataset in zip(axes, datasets, strict=True):
+        task, trace = figure_traces[dataset][CALIBRATED]
+        half = slice(task.n_rounds // 2, None)
+        ax.plot([0, 1], [0, 1], color="grey", linewidth=0.8)
+        for pit, label in ((trace.pit_raw, "raw"), (trace.pit_recal, "recalibrated")):
+            levels, observed = reliability_curve(pit[half])
+            ax.plot(levels, observed, marker="o", markersize=3, label=label)
+        if REFERENCE_LINUCB in figure_traces[dataset]:
+            lin = figure_traces[dataset][REFERENCE_LINUCB][1]
+            levels, observed = reliability_curve(lin.pit_raw[half])
+            ax.plot(levels, observed, marker=".", linestyle=":", label="linucb-a1")
+        ax.set_title(f"{dataset}: {CALIBRATED}, seed 0")
+        ax.set_xlabel("expected quantile p")
+        ax.set_ylabel("observed frequency")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "reliability.png", dpi=110)
+    plt.close(fig)
+    return "reliability.png"
+
+
+def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25) -> str | None:
+    """Appendix Figure 4: at rounds where CalLinUCB picked the optimal arm and LinUCB did not,
+    each algorithm's predicted reward with 90% interval for the optimal arm and for the arm
+    LinUCB chose, beside the rewards those arms paid."""
+    for dataset, runs in figure_traces.items():
+        if CALIBRATED not in runs or REFERENCE_LINUCB not in runs or dataset == "synthetic":
+            continue
+        task, cal = runs[CALIBRATED]
+        _, lin = runs[REFERENCE_LINUCB]
+        optimal = task.optimal_arms
+        start = task.n_rounds // 2
+        rounds = [t for t in range(start, task.n_rounds)
+                  if cal.chosen[t] == optimal[t] and lin.chosen[t] != optimal[t]][:cases]
+        if len(rounds) < 3:
+            continue
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+        z = float(norm.ppf(0.95))
+        for ax, (title, trace) in zip(axes, (("LinUCB (alpha 1)", lin),
+                                             (CALIBRATED, cal)), strict=True):
+            for offset, (arms, color, label) in enumerate((
+                (optimal[rounds], "tab:green", "optimal arm"),
+                (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
+            )):
+                mean = trace.scores_mean[rounds, arms]
+                std = trace.scores_std[rounds, arms]
+                low = mean + std * (trace.z_low[rounds, arms] if trace.z_low is not None else -z)
+                high = mean + std * (trace.z_high[rounds, arms] if trace.z_high is not None else z)
+                x = np.arange(len(rounds)) + 0.2 * offset
+                ax.errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o", color=color,
+                            capsize=2, label=f"{label}: predicted, 90% interval")
+                ax.scatter(x, task.rewards[rounds, arms], marker="x", color=color,
+                           label=f"{label}: observed reward")
+            ax.set_title(f"{dataset}: {title}")
+            ax.set_xlabel("case (round where only CalLinUCB chose the optimal arm)")
+        axes[0].set_ylabel("reward")
+        axes[0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "figure4.png", dpi=110)
+        plt.close(fig)
+        return "figure4.png"
+    return None
+
+
+def write_all(results: list[dict[str, Any]], figure_traces: dict[str, dict[str, Any]],
+              out: Path) -> list[str]:
+    written = [regret_curves(results, out)]
+    for made in (reliability(figure_traces, out), figure4(figure_traces, out)):
+        if made is not None:
+            written.append(made)
+    return written

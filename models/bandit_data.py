@@ -55,8 +55,13 @@ class BanditTask:
     def head(self, horizon: int | None) -> BanditTask:
         if horizon is None or horizon >= self.n_rounds:
             return self
-        return BanditTask(self.name, self.contexts[:horizon], self.rewards[:horizon],
-                          self.expected[:horizon], self.arms)
+        return BanditTask(
+            self.name,
+            self.contexts[:horizon],
+            self.rewards[:horizon],
+            self.expected[:horizon],
+            self.arms,
+        )
 
 
 def classification_task(table: LabelledTable, rng: np.random.Generator) -> BanditTask:
@@ -80,8 +85,13 @@ def mushroom_task(table: LabelledTable, rng: np.random.Generator) -> BanditTask:
     eat = np.where(poisonous, np.where(lucky, 5.0, -35.0), 5.0)
     eat_mean = np.where(poisonous, -15.0, 5.0)
     zeros = np.zeros(order.size)
-    return BanditTask(table.name, table.x[order], np.column_stack([eat, zeros]),
-                      np.column_stack([eat_mean, zeros]), ["eat", "skip"])
+    return BanditTask(
+        table.name,
+        table.x[order],
+        np.column_stack([eat, zeros]),
+        np.column_stack([eat_mean, zeros]),
+        ["eat", "skip"],
+    )
 
 
 def synthetic_linear_task(

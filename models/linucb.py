@@ -14,6 +14,7 @@ arm, so rounding errors never accumulate and no matrix is inverted per request.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Self
@@ -27,6 +28,12 @@ from models.errors import ModelInputError
 from models.validation import as_finite_array
 
 FloatArray = NDArray[np.float64]
+
+
+def _all_finite(x: FloatArray) -> bool:
+    """Whether every entry is finite: one sum, since NaN and inf propagate through it (a sum
+    that overflows is refused too: such contexts would overflow the scores anyway)."""
+    return math.isfinite(float(x.sum()))
 
 
 @dataclass(frozen=True)
@@ -106,7 +113,7 @@ class LinUCB:
         x = np.asarray(contexts, dtype=np.float64)
         if x.shape != (d,) and x.shape != (k, d):
             raise ModelInputError(f"context must have shape ({d},) or ({k}, {d}), got {x.shape}")
-        if not np.isfinite(x).all():
+        if not _all_finite(x):
             raise ModelInputError("context must contain only finite values")
         return x
 
@@ -197,12 +204,15 @@ class LinUCB:
         one, called only when there is a tie), or by the lowest index without one.
         """
         scores = self.score(contexts)
-        top = scores.ucb.max()
-        best = np.flatnonzero(scores.ucb >= top - 1e-12 * (1.0 + abs(top)))
-        if rng is None or best.size == 1:
-            return int(best[0]), scores
+        arm = int(np.argmax(scores.ucb))
+        if rng is None:
+            return arm, scores
+        top = scores.ucb[arm]
+        tied = scores.ucb >= top - 1e-12 * (1.0 + abs(top))
+        if np.count_nonzero(tied) == 1:
+            return arm, scores
         generator = rng if isinstance(rng, np.random.Generator) else rng()
-        return int(generator.choice(best)), scores
+        return int(generator.choice(np.flatnonzero(tied))), scores
 
     # --------------------------------------------------------------- learning
     def update(self, arm: int, context: ArrayLike, reward: float) -> Self:
@@ -210,28 +220,31 @@ class LinUCB:
 
         ``A^-1 <- A^-1 - (A^-1 x)(A^-1 x)^T / (1 + x^T A^-1 x)`` (Sherman-Morrison).
         """
-        a = self._arm(arm)
-        d = self.config.n_features
+        a = int(arm)
+        k, d = self.config.n_arms, self.config.n_features
+        if not 0 <= a < k:
+            raise ModelInputError(f"arm must be in [0, {k}), got {arm}")
         x = np.asarray(context, dtype=np.float64)
-        if x.shape == (self.config.n_arms, d):
+        if x.shape == (k, d):
             x = x[a]
         if x.shape != (d,):
             raise ModelInputError(f"context must have shape ({d},), got {x.shape}")
         r = float(reward)
-        if not (np.isfinite(r) and np.isfinite(x).all()):
+        if not (math.isfinite(r) and _all_finite(x)):
             raise ModelInputError("context and reward must be finite")
         a_inv = self.A_inv_[a]
         a_inv_x = a_inv @ x
         # In-place rank-1 BLAS updates (dger) on the transposed, Fortran-ordered views.
         dger(-1.0 / (1.0 + x @ a_inv_x), a_inv_x, a_inv_x, a=a_inv.T, overwrite_a=1)
         dger(1.0, x, x, a=self.A_[a].T, overwrite_a=1)
-        self.b_[a] += r * x
+        b = self.b_[a]
+        b += r * x
         self.n_[a] += 1
         self.sum_r2_[a] += r * r
         self.since_refactor_[a] += 1
         if self.since_refactor_[a] >= self.config.refactor_every:
             self.refactor(a)
-        self.theta_[a] = self.A_inv_[a] @ self.b_[a]
+        self.theta_[a] = a_inv @ b
         return self
 
     def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> Self:

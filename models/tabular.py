@@ -59,8 +59,10 @@ def _sklearn(name: str) -> pd.DataFrame:
 
     bunch = getattr(datasets, f"load_{name}")()
     frame = pd.DataFrame(bunch.data, columns=[str(c) for c in bunch.feature_names])
-    frame["label"] = [str(bunch.target_names[t]) if hasattr(bunch, "target_names") else str(t)
-                      for t in bunch.target]
+    frame["label"] = [
+        str(bunch.target_names[t]) if hasattr(bunch, "target_names") else str(t)
+        for t in bunch.target
+    ]
     return frame
 
 
@@ -94,8 +96,11 @@ def load_frame(name_or_path: str, search_dirs: Sequence[Path] = ()) -> tuple[str
     if found is not None:
         return name_or_path, read_frame(found)
     where = ", ".join(str(d) for d in search_dirs) or "no directory"
-    hint = (f"; `fetch_public('{name_or_path}', DIR)` downloads it when online"
-            if name_or_path in PUBLIC_SOURCES else "")
+    hint = (
+        f"; `fetch_public('{name_or_path}', DIR)` downloads it when online"
+        if name_or_path in PUBLIC_SOURCES
+        else ""
+    )
     raise DatasetUnavailable(f"dataset {name_or_path!r} not found in {where}{hint}")
 
 

@@ -117,8 +117,16 @@ def bench_bandit(
     from experiments.bandit.policies import DEFAULT_POLICIES
 
     names = list(DEFAULT_POLICIES) if policies == "all" else _csv(policies)
-    config = BenchConfig(datasets=_csv(datasets), policies=names, seeds=seeds, horizon=horizon,
-                         out=out, search_dirs=_search_dirs(data_dir), label=label, plots=plots)
+    config = BenchConfig(
+        datasets=_csv(datasets),
+        policies=names,
+        seeds=seeds,
+        horizon=horizon,
+        out=out,
+        search_dirs=_search_dirs(data_dir),
+        label=label,
+        plots=plots,
+    )
     run_bench(config)
 
 
@@ -146,8 +154,9 @@ def replay_bandit(
     table = None if dataset == SYNTHETIC else load_table(dataset, _search_dirs(data_dir), label)
     task = make_task(dataset, table, seed, horizon)
     try:
-        result = replay(url, task, spec, seed, name or run_name(task.name, spec.name, seed),
-                        concurrency)
+        result = replay(
+            url, task, spec, seed, name or run_name(task.name, spec.name, seed), concurrency
+        )
     except ReplayError as exc:
         typer.echo(f"replay failed: {exc}", err=True)
         raise typer.Exit(1) from exc

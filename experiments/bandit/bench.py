@@ -31,8 +31,16 @@ from models import __version__
 from models.bandit_data import SYNTHETIC, BanditTask, synthetic_linear_task, task_from_table
 from models.tabular import LabelledTable, load_table
 
-DEFAULT_DATASETS = ("mushroom", "shuttle", "letter", "satimage", "adult", "digits", "wine",
-                    SYNTHETIC)
+DEFAULT_DATASETS = (
+    "mushroom",
+    "shuttle",
+    "letter",
+    "satimage",
+    "adult",
+    "digits",
+    "wine",
+    SYNTHETIC,
+)
 DEFAULT_HORIZON = 4000
 
 
@@ -62,8 +70,9 @@ def make_task(dataset: str, table: LabelledTable | None, seed: int, horizon: int
     return task_from_table(table, seed, horizon)
 
 
-def run_one(task: BanditTask, spec: PolicySpec, seed: int, name: str,
-            record_scores: bool = False) -> Trace:
+def run_one(
+    task: BanditTask, spec: PolicySpec, seed: int, name: str, record_scores: bool = False
+) -> Trace:
     if spec.is_caldec:
         return run_caldec(task, spec, seed, name, record_scores=record_scores)
     return run_peer(task, spec, seed)
@@ -74,13 +83,18 @@ def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[
     specs = resolve(list(config.policies))
     tables: dict[str, LabelledTable | None] = {}
     for dataset in config.datasets:
-        tables[dataset] = (None if dataset == SYNTHETIC
-                           else load_table(dataset, config.search_dirs, config.label))
+        tables[dataset] = (
+            None if dataset == SYNTHETIC else load_table(dataset, config.search_dirs, config.label)
+        )
     results: list[dict[str, Any]] = []
     figure_traces: dict[str, dict[str, Any]] = {}
     total = len(config.datasets) * config.seeds * len(specs)
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TimeElapsedColumn())
+    columns = (
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+    )
     with Progress(*columns, console=console) as progress:
         bar = progress.add_task("bandit bench", total=total)
         for dataset, table in tables.items():
@@ -92,17 +106,23 @@ def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[
                     started = time.perf_counter()
                     record = seed == 0 and spec.is_caldec
                     trace = run_one(task, spec, seed, run_name(name, spec.name, seed), record)
-                    results.append({
-                        "dataset": name,
-                        "policy": spec.name,
-                        "seed": seed,
-                        "metrics": metrics(task, trace),
-                        "regret_curve": regret_curve(task, trace),
-                        "parameters": {"horizon": task.n_rounds, "arms": len(task.arms),
-                                       "features": task.n_features, **spec.params},
-                        "wall_seconds": time.perf_counter() - started,
-                        "version": __version__,
-                    })
+                    results.append(
+                        {
+                            "dataset": name,
+                            "policy": spec.name,
+                            "seed": seed,
+                            "metrics": metrics(task, trace),
+                            "regret_curve": regret_curve(task, trace),
+                            "parameters": {
+                                "horizon": task.n_rounds,
+                                "arms": len(task.arms),
+                                "features": task.n_features,
+                                **spec.params,
+                            },
+                            "wall_seconds": time.perf_counter() - started,
+                            "version": __version__,
+                        }
+                    )
                     if record:
                         figure_traces.setdefault(name, {})[spec.name] = (task, trace)
                     progress.advance(bar)
@@ -118,21 +138,34 @@ def best_alpha_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for dataset in sorted({r["dataset"] for r in results}):
         grid = {}
         for alpha in ALPHAS:
-            runs = [r for r in results if r["dataset"] == dataset
-                    and r["policy"] == f"linucb-a{alpha:g}"]
+            runs = [
+                r
+                for r in results
+                if r["dataset"] == dataset and r["policy"] == f"linucb-a{alpha:g}"
+            ]
             if runs:
                 grid[alpha] = (np.mean([r["metrics"]["cumulative_reward"] for r in runs]), runs)
         if not grid:
             continue
         alpha = max(grid, key=lambda a: grid[a][0])
         for run in grid[alpha][1]:
-            rows.append({**run, "policy": BEST_LINUCB, "best_alpha": alpha,
-                         "derived_from": f"linucb-a{alpha:g}"})
+            rows.append(
+                {
+                    **run,
+                    "policy": BEST_LINUCB,
+                    "best_alpha": alpha,
+                    "derived_from": f"linucb-a{alpha:g}",
+                }
+            )
     return rows
 
 
-def write_outputs(config: BenchConfig, results: list[dict[str, Any]],
-                  figure_traces: dict[str, dict[str, Any]], console: Console) -> None:
+def write_outputs(
+    config: BenchConfig,
+    results: list[dict[str, Any]],
+    figure_traces: dict[str, dict[str, Any]],
+    console: Console,
+) -> None:
     config.out.mkdir(parents=True, exist_ok=True)
     (config.out / "results.json").write_text(json.dumps(results, indent=1))
     (config.out / "results.md").write_text(report.markdown(results, config))

@@ -49,15 +49,23 @@ def run_caldec(
     chosen_mean, chosen_std = np.empty(n), np.empty(n)
     swaps: list[tuple[int, dict[str, Any]]] = []  # (first round, recalibrators in force)
     scores = (np.empty((n, k)), np.empty((n, k)), np.empty((n, k)), np.empty((n, k)))
-    log: dict[str, list[Any]] = {"event": [], "arm": [], "x": [], "reward": [], "mean": [],
-                                 "std": []}
+    log: dict[str, list[Any]] = {
+        "event": [],
+        "arm": [],
+        "x": [],
+        "reward": [],
+        "mean": [],
+        "std": [],
+    }
     n_calibration = mark = refits = 0
     z_low, z_high = np.full(k, -Z90), np.full(k, Z90)
     start = time.perf_counter()
     for t in range(n):
         x = task.contexts[t]
         event = event_id(name, t)
-        arm, s = model.select(x, lambda e=event: np.random.default_rng(tie_break_seed(name, e, seed)))
+        arm, s = model.select(
+            x, lambda e=event: np.random.default_rng(tie_break_seed(name, e, seed))
+        )
         reward = float(task.rewards[t, arm])
         chosen[t] = arm
         chosen_mean[t], chosen_std[t] = s.mean[arm], s.std[arm]
@@ -67,15 +75,22 @@ def run_caldec(
         if prequential or not held_out:
             model.update(arm, x, reward)
         if calibrated and (prequential or held_out):
-            for key, value in (("event", event), ("arm", arm), ("x", x), ("reward", reward),
-                               ("mean", s.mean[arm]), ("std", s.std[arm])):
+            for key, value in (
+                ("event", event),
+                ("arm", arm),
+                ("x", x),
+                ("reward", reward),
+                ("mean", s.mean[arm]),
+                ("std", s.std[arm]),
+            ):
                 log[key].append(value)
             n_calibration += 1
             if n_calibration - mark >= every_n:
                 mark = n_calibration
                 try:
-                    outcome = refit_recalibrator(model, name, _calibration_log(model, log, window,
-                                                                              prequential), config)
+                    outcome = refit_recalibrator(
+                        model, name, _calibration_log(model, log, window, prequential), config
+                    )
                 except RefitNotPossible:
                     continue
                 if outcome.accepted:
@@ -96,7 +111,9 @@ def run_caldec(
 
 
 def _recalibrated(
-    model: CalLinUCB, pit: np.ndarray[Any, Any], arms: np.ndarray[Any, Any],
+    model: CalLinUCB,
+    pit: np.ndarray[Any, Any],
+    arms: np.ndarray[Any, Any],
     swaps: list[tuple[int, dict[str, Any]]],
 ) -> np.ndarray[Any, Any]:
     """``R_t(p_t)`` with the recalibrators in force at each round (identity before the first)."""

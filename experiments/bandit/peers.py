@@ -39,8 +39,11 @@ def _mabwiser(task: BanditTask, spec: PolicySpec, seed: int) -> Trace:
     from mabwiser.mab import MAB, LearningPolicy
 
     alpha = float(spec.params.get("alpha", 1.0))
-    policy = (LearningPolicy.LinUCB(alpha=alpha, l2_lambda=1.0)
-              if spec.family == "mabwiser-linucb" else LearningPolicy.LinTS(alpha=alpha))
+    policy = (
+        LearningPolicy.LinUCB(alpha=alpha, l2_lambda=1.0)
+        if spec.family == "mabwiser-linucb"
+        else LearningPolicy.LinTS(alpha=alpha)
+    )
     arms = list(range(len(task.arms)))
     mab = MAB(arms=arms, learning_policy=policy, seed=seed)
     chosen = np.empty(task.n_rounds, dtype=np.int64)
@@ -56,7 +59,9 @@ def _mabwiser(task: BanditTask, spec: PolicySpec, seed: int) -> Trace:
     return Trace(chosen=chosen, seconds=time.perf_counter() - start)
 
 
-def vw_example(x: np.ndarray, n_arms: int, label: tuple[int, float, float] | None = None) -> list[str]:
+def vw_example(
+    x: np.ndarray, n_arms: int, label: tuple[int, float, float] | None = None
+) -> list[str]:
     """A ``--cb_explore_adf`` multi-line example: shared context, one line per action."""
     shared = "shared |U " + " ".join(f"f{j}:{v:.6g}" for j, v in enumerate(x) if v != 0.0)
     lines = [shared]

@@ -16,8 +16,16 @@ from scipy.stats import norm  # noqa: E402
 from experiments.bandit.policies import BEST_LINUCB, REFERENCE_LINUCB  # noqa: E402
 from models.calibration import reliability_curve  # noqa: E402
 
-CURVE_POLICIES = (REFERENCE_LINUCB, BEST_LINUCB, "callinucb-iso", "callinucb-sig",
-                  "callinucb-iso-preq", "mabwiser-linucb", "vw-squarecb", "random")
+CURVE_POLICIES = (
+    REFERENCE_LINUCB,
+    BEST_LINUCB,
+    "callinucb-iso",
+    "callinucb-sig",
+    "callinucb-iso-preq",
+    "mabwiser-linucb",
+    "vw-squarecb",
+    "random",
+)
 CALIBRATED = "callinucb-iso"
 
 
@@ -36,15 +44,22 @@ def regret_curves(results: list[dict[str, Any]], out: Path) -> str:
     fig, axes = _grid(len(datasets))
     for ax, dataset in zip(axes, datasets, strict=True):
         for policy in CURVE_POLICIES:
-            curves = [r["regret_curve"] for r in results
-                      if r["dataset"] == dataset and r["policy"] == policy]
+            curves = [
+                r["regret_curve"]
+                for r in results
+                if r["dataset"] == dataset and r["policy"] == policy
+            ]
             if not curves:
                 continue
             n = min(len(c) for c in curves)
             mean = np.mean([c[:n] for c in curves], axis=0)
             horizon = next(r["metrics"]["rounds"] for r in results if r["dataset"] == dataset)
-            ax.plot(np.linspace(0, horizon, n), mean, label=policy,
-                    linestyle="--" if policy == BEST_LINUCB else "-")
+            ax.plot(
+                np.linspace(0, horizon, n),
+                mean,
+                label=policy,
+                linestyle="--" if policy == BEST_LINUCB else "-",
+            )
         ax.set_title(dataset)
         ax.set_xlabel("round")
         ax.set_ylabel("cumulative regret")
@@ -92,27 +107,45 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
         _, lin = runs[REFERENCE_LINUCB]
         optimal = task.optimal_arms
         start = task.n_rounds // 2
-        rounds = [t for t in range(start, task.n_rounds)
-                  if cal.chosen[t] == optimal[t] and lin.chosen[t] != optimal[t]][:cases]
+        rounds = [
+            t
+            for t in range(start, task.n_rounds)
+            if cal.chosen[t] == optimal[t] and lin.chosen[t] != optimal[t]
+        ][:cases]
         if len(rounds) < 3:
             continue
         fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
         z = float(norm.ppf(0.95))
-        for ax, (title, trace) in zip(axes, (("LinUCB (alpha 1)", lin),
-                                             (CALIBRATED, cal)), strict=True):
-            for offset, (arms, color, label) in enumerate((
-                (optimal[rounds], "tab:green", "optimal arm"),
-                (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
-            )):
+        for ax, (title, trace) in zip(
+            axes, (("LinUCB (alpha 1)", lin), (CALIBRATED, cal)), strict=True
+        ):
+            for offset, (arms, color, label) in enumerate(
+                (
+                    (optimal[rounds], "tab:green", "optimal arm"),
+                    (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
+                )
+            ):
                 mean = trace.scores_mean[rounds, arms]
                 std = trace.scores_std[rounds, arms]
                 low = mean + std * (trace.z_low[rounds, arms] if trace.z_low is not None else -z)
                 high = mean + std * (trace.z_high[rounds, arms] if trace.z_high is not None else z)
                 x = np.arange(len(rounds)) + 0.2 * offset
-                ax.errorbar(x, mean, yerr=[mean - low, high - mean], fmt="o", color=color,
-                            capsize=2, label=f"{label}: predicted, 90% interval")
-                ax.scatter(x, task.rewards[rounds, arms], marker="x", color=color,
-                           label=f"{label}: observed reward")
+                ax.errorbar(
+                    x,
+                    mean,
+                    yerr=[mean - low, high - mean],
+                    fmt="o",
+                    color=color,
+                    capsize=2,
+                    label=f"{label}: predicted, 90% interval",
+                )
+                ax.scatter(
+                    x,
+                    task.rewards[rounds, arms],
+                    marker="x",
+                    color=color,
+                    label=f"{label}: observed reward",
+                )
             ax.set_title(f"{dataset}: {title}")
             ax.set_xlabel("case (round where only CalLinUCB chose the optimal arm)")
         axes[0].set_ylabel("reward")
@@ -124,8 +157,9 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
     return None
 
 
-def write_all(results: list[dict[str, Any]], figure_traces: dict[str, dict[str, Any]],
-              out: Path) -> list[str]:
+def write_all(
+    results: list[dict[str, Any]], figure_traces: dict[str, dict[str, Any]], out: Path
+) -> list[str]:
     written = [regret_curves(results, out)]
     for made in (reliability(figure_traces, out), figure4(figure_traces, out)):
         if made is not None:

@@ -42,16 +42,26 @@ POLICIES: dict[str, PolicySpec] = {
         f"callinucb-{short}{suffix}": PolicySpec(
             f"callinucb-{short}{suffix}",
             "caldec",
-            {"algorithm": "callinucb", "alpha": CALLINUCB_ALPHA, "recalibrator": kind,
-             "per_arm": per_arm, "refit_mode": "inline"},
+            {
+                "algorithm": "callinucb",
+                "alpha": CALLINUCB_ALPHA,
+                "recalibrator": kind,
+                "per_arm": per_arm,
+                "refit_mode": "inline",
+            },
         )
         for short, kind in (("iso", "isotonic"), ("sig", "sigmoid"))
         for suffix, per_arm in (("", False), ("-arm", True))
     },
     "callinucb-iso-preq": PolicySpec(
-        "callinucb-iso-preq", "caldec",
-        {"algorithm": "callinucb", "alpha": CALLINUCB_ALPHA, "calibration": "prequential",
-         "refit_mode": "inline"},
+        "callinucb-iso-preq",
+        "caldec",
+        {
+            "algorithm": "callinucb",
+            "alpha": CALLINUCB_ALPHA,
+            "calibration": "prequential",
+            "refit_mode": "inline",
+        },
     ),
     "mabwiser-linucb": PolicySpec("mabwiser-linucb", "mabwiser-linucb", {"alpha": 1.0}),
     "mabwiser-lints": PolicySpec("mabwiser-lints", "mabwiser-lints", {"alpha": 1.0}),
@@ -71,7 +81,8 @@ def resolve(names: list[str]) -> list[PolicySpec]:
     return [POLICIES[n] for n in names if n in POLICIES]
 
 
-def caldec_policy_body(spec: PolicySpec, name: str, arms: list[str], n_features: int,
-                       seed: int) -> dict[str, Any]:
+def caldec_policy_body(
+    spec: PolicySpec, name: str, arms: list[str], n_features: int, seed: int
+) -> dict[str, Any]:
     """The ``POST /policies`` body of a caldec policy spec."""
     return {"name": name, "arms": arms, "n_features": n_features, "seed": seed, **spec.params}

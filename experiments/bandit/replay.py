@@ -53,8 +53,9 @@ def replay(
     chosen = np.full(task.n_rounds, -1, dtype=np.int64)
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     with httpx.Client(base_url=url, timeout=60, limits=limits) as client:
-        response = client.post("/policies",
-                               json=caldec_policy_body(spec, name, task.arms, task.n_features, seed))
+        response = client.post(
+            "/policies", json=caldec_policy_body(spec, name, task.arms, task.n_features, seed)
+        )
         if response.status_code == 409:
             raise ReplayError(f"policy {name!r} already exists on {url}; pass another --name")
         _check(response, "create policy")
@@ -62,16 +63,29 @@ def replay(
 
         def play(t: int) -> None:
             event = event_id(name, t)
-            decision = _check(client.post("/choose-arm", json={
-                "policy": name, "context": task.contexts[t].tolist(), "event_id": event}),
-                f"choose-arm round {t}")
+            decision = _check(
+                client.post(
+                    "/choose-arm",
+                    json={"policy": name, "context": task.contexts[t].tolist(), "event_id": event},
+                ),
+                f"choose-arm round {t}",
+            )
             arm = index[decision["arm"]]
             chosen[t] = arm
-            _check(client.post("/webhooks/reward", json={
-                "event_id": event, "reward": float(task.rewards[t, arm])}), f"reward round {t}")
+            _check(
+                client.post(
+                    "/webhooks/reward",
+                    json={"event_id": event, "reward": float(task.rewards[t, arm])},
+                ),
+                f"reward round {t}",
+            )
 
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn())
+        columns = (
+            TextColumn("{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+        )
         start = time.perf_counter()
         with Progress(*columns, console=console) as progress:
             bar = progress.add_task(f"replay {task.name} via {url}", total=task.n_rounds)

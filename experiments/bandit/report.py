@@ -9,9 +9,24 @@ import numpy as np
 
 from experiments.bandit.policies import BEST_LINUCB, REFERENCE_LINUCB
 
-ORDER = ("oracle", "random", "linucb-a0.1", "linucb-a0.3", "linucb-a1", "linucb-a3", BEST_LINUCB,
-         "callinucb-iso", "callinucb-sig", "callinucb-iso-arm", "callinucb-sig-arm",
-         "callinucb-iso-preq", "mabwiser-linucb", "mabwiser-lints", "vw-squarecb", "vw-epsilon")
+ORDER = (
+    "oracle",
+    "random",
+    "linucb-a0.1",
+    "linucb-a0.3",
+    "linucb-a1",
+    "linucb-a3",
+    BEST_LINUCB,
+    "callinucb-iso",
+    "callinucb-sig",
+    "callinucb-iso-arm",
+    "callinucb-sig-arm",
+    "callinucb-iso-preq",
+    "mabwiser-linucb",
+    "mabwiser-lints",
+    "vw-squarecb",
+    "vw-epsilon",
+)
 
 
 def _policies(results: list[dict[str, Any]]) -> list[str]:
@@ -28,8 +43,11 @@ def _datasets(results: list[dict[str, Any]]) -> list[str]:
 
 
 def _values(results: list[dict[str, Any]], dataset: str, policy: str, key: str) -> list[float]:
-    return [float(r["metrics"][key]) for r in sorted(results, key=lambda r: r["seed"])
-            if r["dataset"] == dataset and r["policy"] == policy and key in r["metrics"]]
+    return [
+        float(r["metrics"][key])
+        for r in sorted(results, key=lambda r: r["seed"])
+        if r["dataset"] == dataset and r["policy"] == policy and key in r["metrics"]
+    ]
 
 
 def _cell(values: list[float], digits: int = 1) -> str:
@@ -40,11 +58,15 @@ def _cell(values: list[float], digits: int = 1) -> str:
     return f"{np.mean(values):.{digits}f} ± {np.std(values, ddof=1):.{digits}f}"
 
 
-def _table(results: list[dict[str, Any]], key: str, policies: list[str], digits: int = 1,
-           note: str = "") -> list[str]:
+def _table(
+    results: list[dict[str, Any]], key: str, policies: list[str], digits: int = 1, note: str = ""
+) -> list[str]:
     header = "| dataset | " + " | ".join(policies) + " |"
-    lines = [note, "", header, "|---|" + "---:|" * len(policies)] if note else [
-        header, "|---|" + "---:|" * len(policies)]
+    lines = (
+        [note, "", header, "|---|" + "---:|" * len(policies)]
+        if note
+        else [header, "|---|" + "---:|" * len(policies)]
+    )
     for dataset in _datasets(results):
         cells = [_cell(_values(results, dataset, p, key), digits) for p in policies]
         lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
@@ -69,14 +91,14 @@ def verdicts(results: list[dict[str, Any]], variant: str, baseline: str) -> list
         diff = np.array(a) - np.array(b)
         se = float(np.std(diff, ddof=1) / math.sqrt(diff.size)) if diff.size > 1 else float("nan")
         mean = float(diff.mean())
-        if diff.size > 1 and abs(mean) > 2 * se and se > 0:
-            verdict = "better" if mean > 0 else "worse"
-        elif diff.size > 1 and se == 0 and mean != 0:
+        separated = (se > 0 and abs(mean) > 2 * se) or (se == 0 and mean != 0)
+        if diff.size > 1 and separated:
             verdict = "better" if mean > 0 else "worse"
         else:
             verdict = "no clear difference"
-        out.append({"dataset": dataset, "mean_difference": mean, "standard_error": se,
-                    "verdict": verdict})
+        out.append(
+            {"dataset": dataset, "mean_difference": mean, "standard_error": se, "verdict": verdict}
+        )
     return out
 
 
@@ -110,8 +132,9 @@ def markdown(results: list[dict[str, Any]], config: Any) -> str:
         "",
         *_table(results, "cumulative_reward", [p for p in policies if p.startswith("linucb-a")]),
         "",
-        "Best alpha in hindsight: " + ", ".join(
-            f"{d} {_best_alpha(results, d)}" for d in _datasets(results)) + ".",
+        "Best alpha in hindsight: "
+        + ", ".join(f"{d} {_best_alpha(results, d)}" for d in _datasets(results))
+        + ".",
         "",
         "## Calibration error (eq. 2, 20 thresholds) of the reward forecast, second half of rounds",
         "",
@@ -146,8 +169,10 @@ def markdown(results: list[dict[str, Any]], config: Any) -> str:
     for variant in cal_policies:
         for baseline in (REFERENCE_LINUCB, BEST_LINUCB):
             for v in verdicts(results, variant, baseline):
-                lines.append(f"| {v['dataset']} | {variant} | {baseline} | "
-                             f"{v['mean_difference']:.1f} | {v['standard_error']:.1f} | "
-                             f"{v['verdict']} |")
+                lines.append(
+                    f"| {v['dataset']} | {variant} | {baseline} | "
+                    f"{v['mean_difference']:.1f} | {v['standard_error']:.1f} | "
+                    f"{v['verdict']} |"
+                )
     lines += ["", "Plots: `regret_curves.png`, `reliability.png`, `figure4.png`.", ""]
     return "\n".join(lines)

@@ -160,6 +160,7 @@ def choose_arm(
     runtime = get_runtime(registry, request.policy)
     stored, x = _context(runtime, request)
     event_id = request.event_id or uuid.uuid4().hex
+
     def tie_breaker() -> np.random.Generator:
         return np.random.default_rng(tie_break_seed(runtime.name, event_id, runtime.params["seed"]))
 

@@ -100,61 +100,65 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
     """Appendix Figure 4: at rounds where CalLinUCB picked the optimal arm and LinUCB did not,
     each algorithm's predicted reward with 90% interval for the optimal arm and for the arm
     LinUCB chose, beside the rewards those arms paid."""
+    candidates = []
     for dataset, runs in figure_traces.items():
         if CALIBRATED not in runs or REFERENCE_LINUCB not in runs or dataset == "synthetic":
             continue
         task, cal = runs[CALIBRATED]
-        _, lin = runs[REFERENCE_LINUCB]
+        lin = runs[REFERENCE_LINUCB][1]
         optimal = task.optimal_arms
-        start = task.n_rounds // 2
         rounds = [
             t
-            for t in range(start, task.n_rounds)
+            for t in range(task.n_rounds // 2, task.n_rounds)
             if cal.chosen[t] == optimal[t] and lin.chosen[t] != optimal[t]
-        ][:cases]
-        if len(rounds) < 3:
-            continue
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
-        z = float(norm.ppf(0.95))
-        for ax, (title, trace) in zip(
-            axes, (("LinUCB (alpha 1)", lin), (CALIBRATED, cal)), strict=True
+        ]
+        candidates.append((len(rounds), dataset, rounds[:cases]))
+    if not candidates or max(candidates)[0] < 3:
+        return None
+    _, dataset, rounds = max(candidates)  # the dataset with the most such rounds
+    task, cal = figure_traces[dataset][CALIBRATED]
+    lin = figure_traces[dataset][REFERENCE_LINUCB][1]
+    optimal = task.optimal_arms
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
+    z = float(norm.ppf(0.95))
+    for ax, (title, trace) in zip(
+        axes, (("LinUCB (alpha 1)", lin), (CALIBRATED, cal)), strict=True
+    ):
+        for offset, (arms, color, label) in enumerate(
+            (
+                (optimal[rounds], "tab:green", "optimal arm"),
+                (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
+            )
         ):
-            for offset, (arms, color, label) in enumerate(
-                (
-                    (optimal[rounds], "tab:green", "optimal arm"),
-                    (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
-                )
-            ):
-                mean = trace.scores_mean[rounds, arms]
-                std = trace.scores_std[rounds, arms]
-                low = mean + std * (trace.z_low[rounds, arms] if trace.z_low is not None else -z)
-                high = mean + std * (trace.z_high[rounds, arms] if trace.z_high is not None else z)
-                x = np.arange(len(rounds)) + 0.2 * offset
-                ax.errorbar(
-                    x,
-                    mean,
-                    yerr=[mean - low, high - mean],
-                    fmt="o",
-                    color=color,
-                    capsize=2,
-                    label=f"{label}: predicted, 90% interval",
-                )
-                ax.scatter(
-                    x,
-                    task.rewards[rounds, arms],
-                    marker="x",
-                    color=color,
-                    label=f"{label}: observed reward",
-                )
-            ax.set_title(f"{dataset}: {title}")
-            ax.set_xlabel("case (round where only CalLinUCB chose the optimal arm)")
-        axes[0].set_ylabel("reward")
-        axes[0].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / "figure4.png", dpi=110)
-        plt.close(fig)
-        return "figure4.png"
-    return None
+            mean = trace.scores_mean[rounds, arms]
+            std = trace.scores_std[rounds, arms]
+            low = mean + std * (trace.z_low[rounds, arms] if trace.z_low is not None else -z)
+            high = mean + std * (trace.z_high[rounds, arms] if trace.z_high is not None else z)
+            x = np.arange(len(rounds)) + 0.2 * offset
+            ax.errorbar(
+                x,
+                mean,
+                yerr=[mean - low, high - mean],
+                fmt="o",
+                color=color,
+                capsize=2,
+                label=f"{label}: predicted, 90% interval",
+            )
+            ax.scatter(
+                x,
+                task.rewards[rounds, arms],
+                marker="x",
+                color=color,
+                label=f"{label}: observed reward",
+            )
+        ax.set_title(f"{dataset}: {title}")
+        ax.set_xlabel("case (round where only CalLinUCB chose the optimal arm)")
+    axes[0].set_ylabel("reward")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "figure4.png", dpi=110)
+    plt.close(fig)
+    return "figure4.png"
 
 
 def write_all(

@@ -117,22 +117,17 @@ def _store_and_swap(
     state, _ = model_blobs(snapshot)
     recal_blob = encode_state({k: r.to_state() for k, r in recalibrators.items()})
     with runtime.lock, session_scope(factory) as session:
-        newest = repository.latest_version(session, runtime.policy_id)
-        number = (newest.version if newest else 0) + 1
-        session.add(
-            ModelVersionRow(
-                policy_id=runtime.policy_id,
-                version=number,
-                reason="refit",
-                state=state,
-                recalibrator=recal_blob,
-                log_position=position,
-                n_calibration=n_calibration,
-                refit_mark=n_calibration,
-                metrics=metrics,
-            )
+        number = _add_version(
+            session,
+            runtime,
+            "refit",
+            state,
+            recal_blob,
+            position,
+            n_calibration,
+            n_calibration,
+            metrics,
         )
-        session.commit()
         model = runtime.model
         if isinstance(model, CalLinUCB):
             model.set_recalibrators(recalibrators)
@@ -143,26 +138,52 @@ def _store_and_swap(
     return RefitResult(True, number, metrics)
 
 
+def _add_version(
+    session: Session,
+    runtime: PolicyRuntime,
+    reason: str,
+    state: bytes,
+    recalibrator: bytes | None,
+    position: int,
+    n_calibration: int,
+    refit_mark: int,
+    metrics: dict[str, Any],
+) -> int:
+    """Commit the policy's next model version; returns its number. Call with the lock held."""
+    newest = repository.latest_version(session, runtime.policy_id)
+    number = (newest.version if newest else 0) + 1
+    session.add(
+        ModelVersionRow(
+            policy_id=runtime.policy_id,
+            version=number,
+            reason=reason,
+            state=state,
+            recalibrator=recalibrator,
+            log_position=position,
+            n_calibration=n_calibration,
+            refit_mark=refit_mark,
+            metrics=metrics,
+        )
+    )
+    session.commit()
+    return number
+
+
 def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
     """Store the serving model as a new version so start-up replays fewer rewards."""
     with runtime.lock, session_scope(factory) as session:
         state, recal = model_blobs(runtime.model)
-        newest = repository.latest_version(session, runtime.policy_id)
-        number = (newest.version if newest else 0) + 1
-        session.add(
-            ModelVersionRow(
-                policy_id=runtime.policy_id,
-                version=number,
-                reason="snapshot",
-                state=state,
-                recalibrator=recal,
-                log_position=runtime.log_position,
-                n_calibration=runtime.n_calibration,
-                refit_mark=runtime.refit_mark,
-                metrics={},
-            )
+        number = _add_version(
+            session,
+            runtime,
+            "snapshot",
+            state,
+            recal,
+            runtime.log_position,
+            runtime.n_calibration,
+            runtime.refit_mark,
+            {},
         )
-        session.commit()
         runtime.version = number
         runtime.updates_since_version = 0
         return number

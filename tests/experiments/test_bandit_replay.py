@@ -19,27 +19,25 @@ def test_sequential_replay_matches_the_in_process_run(
     migrated_url: str, tmp_path: Path, policy: str
 ) -> None:
     port = _free_port()
+    out = tmp_path / "replay.json"
+    args = [
+        "replay",
+        "bandit",
+        "--dataset",
+        "synthetic",
+        "--policy",
+        policy,
+        "--url",
+        f"http://127.0.0.1:{port}",
+        "--horizon",
+        "1500",
+        "--seed",
+        "2",
+        "--out",
+        str(out),
+    ]
     with server(migrated_url, port, tmp_path / "server.log"):
-        out = tmp_path / "replay.json"
-        result = CliRunner().invoke(
-            cli,
-            [
-                "replay",
-                "bandit",
-                "--dataset",
-                "synthetic",
-                "--policy",
-                policy,
-                "--url",
-                f"http://127.0.0.1:{port}",
-                "--horizon",
-                "1500",
-                "--seed",
-                "2",
-                "--out",
-                str(out),
-            ],
-        )
+        result = CliRunner().invoke(cli, args)
         assert result.exit_code == 0, result.output
         replay = json.loads(out.read_text())
         assert replay["matches_in_process"] is True
@@ -48,23 +46,5 @@ def test_sequential_replay_matches_the_in_process_run(
         if policy.startswith("callinucb"):
             assert replay["server"]["model_version"] > 1  # refits happened on the server
             assert replay["in_process"]["n_refits"] == replay["server"]["model_version"] - 1
-        again = CliRunner().invoke(
-            cli,
-            [
-                "replay",
-                "bandit",
-                "--dataset",
-                "synthetic",
-                "--policy",
-                policy,
-                "--url",
-                f"http://127.0.0.1:{port}",
-                "--horizon",
-                "1500",
-                "--seed",
-                "2",
-                "--out",
-                str(out),
-            ],
-        )
+        again = CliRunner().invoke(cli, args)  # the policy name is taken now
         assert again.exit_code == 1 and "already exists" in again.output

@@ -20,7 +20,7 @@ run: $(STAMP)
 	$(BIN)/caldec serve
 
 lint: $(STAMP)
-	$(BIN)/ruff check models service tests bench migrations
+	$(BIN)/ruff check models service tests bench migrations experiments
 	$(BIN)/mypy
 
 test: $(STAMP) lint

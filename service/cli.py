@@ -15,6 +15,10 @@ bench_app = typer.Typer(help="Benchmarks run in process.", no_args_is_help=True)
 replay_app = typer.Typer(help="Replays through the HTTP API.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(replay_app, name="replay")
+inventory_app = typer.Typer(
+    help="Perishable inventory (Table 2) data and models.", no_args_is_help=True
+)
+app.add_typer(inventory_app, name="inventory")
 
 
 def _search_dirs(extra: list[Path] | None) -> list[Path]:
@@ -169,6 +173,23 @@ def replay_bandit(
         f"(in process {local['cumulative_reward']:.1f}), regret {m['regret']:.1f}; "
         f"same decisions as in process: {result['matches_in_process']}; wrote {out}"
     )
+
+
+@inventory_app.command("synth")
+def inventory_synth(
+    out: Path = typer.Option(..., help="folder for train.csv, items.csv, holidays_events.csv"),
+    items: int = typer.Option(100, min=1),
+    stores: int = typer.Option(5, min=1),
+    start: str = typer.Option("2013-01-01"),
+    end: str = typer.Option("2017-08-15"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Write seeded, Favorita-shaped sales files (the same loader reads them and Kaggle's)."""
+    from models.favorita_synth import SynthConfig, write
+
+    config = SynthConfig(n_items=items, n_stores=stores, start=start, end=end, seed=seed)
+    for path in write(config, out):
+        typer.echo(f"wrote {path}")
 
 
 if __name__ == "__main__":

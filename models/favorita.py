@@ -1,0 +1,107 @@
+"""Load Corporacion Favorita sales (Kaggle's ``train.csv`` and ``items.csv``) as a daily panel.
+
+The paper uses the 100 top-selling items, trains on 2014-01-01..2016-05-31 and tests on
+2016-06-01..2016-08-31, with sales standing in for demand (NOTES section 4). The Kaggle
+``train.csv`` (125 million rows) lists only item-store-days with a sale, so it is read in chunks
+and the missing days are filled with zero sales.
+
+[ours] Demand is summed over all stores unless ``store`` is given. Negative ``unit_sales`` are
+returns: they are not demand, so a day's demand is the sum of its positive rows, and the returns
+are kept beside it. Items are ranked by their positive sales inside the date range.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from numpy.typing import NDArray
+
+from models.errors import ModelInputError
+from models.tabular import DatasetUnavailable
+
+TRAIN_START, TRAIN_END = "2014-01-01", "2016-05-31"
+TEST_START, TEST_END = "2016-06-01", "2016-08-31"
+CHUNK_ROWS = 2_000_000
+
+
+@dataclass(frozen=True)
+class SalesPanel:
+    """Daily demand of ``items`` (columns) on ``dates`` (rows), and the units returned."""
+
+    dates: pd.DatetimeIndex
+    items: list[int]
+    demand: NDArray[np.float64]
+    returns: NDArray[np.float64]
+    perishable: NDArray[np.bool_]
+
+    def between(self, start: str, end: str) -> SalesPanel:
+        mask = (self.dates >= pd.Timestamp(start)) & (self.dates <= pd.Timestamp(end))
+        return SalesPanel(
+            self.dates[mask], self.items, self.demand[mask], self.returns[mask], self.perishable
+        )
+
+
+def _chunks(path: Path, store: int | None, start: str, end: str) -> Iterator[pd.DataFrame]:
+    columns = ["date", "store_nbr", "item_nbr", "unit_sales"]
+    for chunk in pd.read_csv(
+        path,
+        usecols=columns,
+        chunksize=CHUNK_ROWS,
+        dtype={"store_nbr": "int32", "item_nbr": "int64", "unit_sales": "float64"},
+    ):
+        chunk = chunk[(chunk["date"] >= start) & (chunk["date"] <= end)]
+        if store is not None:
+            chunk = chunk[chunk["store_nbr"] == store]
+        if not chunk.empty:
+            yield chunk
+
+
+def load_favorita(
+    data_dir: Path,
+    n_items: int = 100,
+    start: str = TRAIN_START,
+    end: str = TEST_END,
+    store: int | None = None,
+    rank_end: str = TRAIN_END,
+) -> SalesPanel:
+    """The ``n_items`` top sellers (ranked on ``start..rank_end``) as a daily panel."""
+    train, items_file = data_dir / "train.csv", data_dir / "items.csv"
+    if not train.is_file():
+        gz = data_dir / "train.csv.gz"
+        if not gz.is_file():
+            raise DatasetUnavailable(
+                f"no train.csv in {data_dir}: download the Kaggle 'favorita-grocery-sales-"
+                "forecasting' files there, or write synthetic ones with `caldec inventory synth`"
+            )
+        train = gz
+    if n_items < 1:
+        raise ModelInputError("n_items must be at least 1")
+    totals: pd.Series = pd.Series(dtype="float64")
+    for chunk in _chunks(train, store, start, rank_end):
+        positive = chunk[chunk["unit_sales"] > 0]
+        totals = totals.add(positive.groupby("item_nbr")["unit_sales"].sum(), fill_value=0.0)
+    if totals.empty:
+        raise ModelInputError(f"no sales between {start} and {rank_end}")
+    top = [int(i) for i in totals.sort_values(ascending=False, kind="stable").index[:n_items]]
+    dates = pd.date_range(start, end, freq="D")
+    position = {item: j for j, item in enumerate(top)}
+    demand = np.zeros((dates.size, len(top)))
+    returns = np.zeros((dates.size, len(top)))
+    for chunk in _chunks(train, store, start, end):
+        chunk = chunk[chunk["item_nbr"].isin(position)]
+        if chunk.empty:
+            continue
+        rows = dates.get_indexer(pd.to_datetime(chunk["date"]))
+        cols = chunk["item_nbr"].map(position).to_numpy()
+        sales = chunk["unit_sales"].to_numpy()
+        np.add.at(demand, (rows, cols), np.where(sales > 0, sales, 0.0))
+        np.add.at(returns, (rows, cols), np.where(sales < 0, -sales, 0.0))
+    perishable = np.zeros(len(top), dtype=bool)
+    if items_file.is_file():
+        info = pd.read_csv(items_file).set_index("item_nbr")
+        perishable = np.array([bool(info["perishable"].get(i, 0)) for i in top])
+    return SalesPanel(dates, top, demand, returns, perishable)

@@ -1,0 +1,135 @@
+"""A seeded generator of Favorita-shaped files (``train.csv``, ``items.csv``, ``holidays_events.csv``).
+
+No package ships Favorita data, so the inventory experiments run on these files through the same
+loader (``models.favorita.load_favorita``) as the real ones. Daily unit sales of item ``i`` in
+store ``s`` follow a negative binomial (heavy right tail; slow items have many zero days) around
+
+    level_i * size_s * trend * weekly_i(dow) * yearly_i(doy) * payday * holiday * promo
+
+with weekly seasonality (weekends higher), a yearly cycle, paydays on the 15th and the last day of
+the month (public-sector wages in Ecuador), national holidays (Christmas Eve up, New Year's Day
+down, stores shut on Christmas Day and New Year's Day) and promotions that lift sales. As in
+Kaggle's file, only rows with non-zero sales are written, ``onpromotion`` is empty before
+2014-04-01, and a few rows are returns (negative sales).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+FAMILIES = ("GROCERY I", "BEVERAGES", "PRODUCE", "DAIRY", "BREAD/BAKERY", "POULTRY", "MEATS")
+PERISHABLE_FAMILIES = {"PRODUCE", "DAIRY", "BREAD/BAKERY", "POULTRY", "MEATS"}
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    n_items: int = 100
+    n_stores: int = 5
+    start: str = "2013-01-01"
+    end: str = "2017-08-15"
+    promo_rate: float = 0.08
+    dispersion: float = 3.0  # negative binomial shape: smaller is heavier-tailed
+    return_rate: float = 0.002
+    seed: int = 0
+
+
+def _holiday_factor(dates: pd.DatetimeIndex) -> tuple[np.ndarray, np.ndarray]:
+    """Multiplicative holiday effect per day, and whether stores are shut."""
+    factor = np.ones(dates.size)
+    md = dates.strftime("%m-%d")
+    factor[md == "12-24"] = 1.8
+    factor[(md >= "12-18") & (md <= "12-23")] = 1.3
+    factor[md == "12-31"] = 1.4
+    factor[md == "01-02"] = 0.8
+    factor[np.isin(md, ["05-01", "08-10", "10-09", "11-02", "11-03"])] = 1.2
+    closed = np.isin(md, ["12-25", "01-01"])
+    return factor, closed
+
+
+def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Return ``(train, items, holidays)`` frames in Kaggle's column layout."""
+    rng = np.random.default_rng(config.seed)
+    dates = pd.date_range(config.start, config.end, freq="D")
+    n_days, n_items, n_stores = dates.size, config.n_items, config.n_stores
+    item_nbr = np.sort(rng.choice(np.arange(100_000, 2_200_000), n_items, replace=False))
+    families = rng.choice(FAMILIES, n_items)
+    level = rng.lognormal(mean=1.0, sigma=1.2, size=n_items)  # some items sell < 1 a day
+    store_size = rng.lognormal(mean=0.0, sigma=0.4, size=n_stores)
+    t = np.arange(n_days) / 365.25
+    trend = 1.0 + 0.05 * t
+    dow = dates.day_of_week.to_numpy()
+    weekly_shape = np.array([0.9, 0.85, 0.85, 0.9, 1.05, 1.3, 1.25])
+    weekly_amp = rng.uniform(0.5, 1.5, n_items)
+    weekly = 1.0 + weekly_amp[None, :] * (weekly_shape[dow][:, None] - 1.0)
+    phase = rng.uniform(0, 2 * np.pi, n_items)
+    yearly = 1.0 + rng.uniform(0.05, 0.3, n_items)[None, :] * np.sin(
+        2 * np.pi * dates.day_of_year.to_numpy()[:, None] / 365.25 + phase[None, :]
+    )
+    payday_days = (dates.day == 15) | dates.is_month_end
+    after_payday = (dates.day == 16) | (dates.day == 1)
+    payday = np.where(payday_days, 1.2, np.where(after_payday, 1.1, 1.0))
+    holiday, closed = _holiday_factor(dates)
+    base = level[None, :] * trend[:, None] * weekly * yearly * (payday * holiday)[:, None]
+    rows = []
+    promo_known = dates >= pd.Timestamp("2014-04-01")
+    for s in range(n_stores):
+        promo = rng.uniform(size=(n_days, n_items)) < config.promo_rate
+        lift = np.where(promo, rng.uniform(1.3, 2.0, size=(n_days, n_items)), 1.0)
+        mean = base * store_size[s] * lift
+        p = config.dispersion / (config.dispersion + mean)
+        sales = rng.negative_binomial(config.dispersion, p).astype(np.float64)
+        sales[closed, :] = 0.0
+        returns = rng.uniform(size=sales.shape) < config.return_rate
+        sales[returns] = -rng.integers(1, 4, size=int(returns.sum())).astype(np.float64)
+        day_idx, item_idx = np.nonzero(sales)
+        frame = pd.DataFrame(
+            {
+                "date": dates[day_idx].strftime("%Y-%m-%d"),
+                "store_nbr": s + 1,
+                "item_nbr": item_nbr[item_idx],
+                "unit_sales": sales[day_idx, item_idx],
+                "onpromotion": np.where(promo_known[day_idx], promo[day_idx, item_idx], None),
+            }
+        )
+        rows.append(frame)
+    train = pd.concat(rows, ignore_index=True).sort_values(
+        ["date", "store_nbr", "item_nbr"], kind="stable"
+    )
+    train.insert(0, "id", np.arange(len(train)))
+    items = pd.DataFrame(
+        {
+            "item_nbr": item_nbr,
+            "family": families,
+            "class": rng.integers(1000, 3000, n_items),
+            "perishable": [int(f in PERISHABLE_FAMILIES) for f in families],
+        }
+    )
+    md = dates.strftime("%m-%d")
+    holidays = pd.DataFrame(
+        {
+            "date": dates[holiday != 1.0].strftime("%Y-%m-%d").tolist()
+            + dates[closed].strftime("%Y-%m-%d").tolist(),
+            "type": "Holiday",
+            "locale": "National",
+            "locale_name": "Ecuador",
+            "description": [f"holiday {m}" for m in md[holiday != 1.0]]
+            + [f"closed {m}" for m in md[closed]],
+            "transferred": False,
+        }
+    )
+    return train, items, holidays
+
+
+def write(config: SynthConfig, out: Path) -> list[Path]:
+    """Write the three files into ``out``; returns their paths."""
+    train, items, holidays = generate(config)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / "train.csv", out / "items.csv", out / "holidays_events.csv"]
+    train.to_csv(paths[0], index=False)
+    items.to_csv(paths[1], index=False)
+    holidays.to_csv(paths[2], index=False)
+    return paths

@@ -1,4 +1,4 @@
-"""A seeded generator of Favorita-shaped files (``train.csv``, ``items.csv``, ``holidays_events.csv``).
+"""A seeded generator of Favorita-shaped files: ``train.csv``, ``items.csv``, holidays.
 
 No package ships Favorita data, so the inventory experiments run on these files through the same
 loader (``models.favorita.load_favorita``) as the real ones. Daily unit sales of item ``i`` in
@@ -92,7 +92,9 @@ def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFr
                 "store_nbr": s + 1,
                 "item_nbr": item_nbr[item_idx],
                 "unit_sales": sales[day_idx, item_idx],
-                "onpromotion": np.where(promo_known[day_idx], promo[day_idx, item_idx], None),
+                "onpromotion": pd.Series(promo[day_idx, item_idx], dtype=object).where(
+                promo_known[day_idx], None
+            ),
             }
         )
         rows.append(frame)

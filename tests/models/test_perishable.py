@@ -43,7 +43,7 @@ def test_sold_units_are_drawn_at_random_across_ages_not_fifo() -> None:
     # Random issuing sells half of the oldest units on average (FIFO would sell all 50 of them),
     # so about 25 of the 50 expiring units are wasted.
     assert day.waste.mean() == pytest.approx(25.0, abs=0.2)
-    assert 0 < day.waste.min() and day.waste.max() < 50
+    assert day.waste.min() > 0 and day.waste.max() < 50
 
 
 def test_proportional_issuing_is_the_expectation_of_random_issuing() -> None:

@@ -93,8 +93,8 @@ def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFr
                 "item_nbr": item_nbr[item_idx],
                 "unit_sales": sales[day_idx, item_idx],
                 "onpromotion": pd.Series(promo[day_idx, item_idx], dtype=object).where(
-                promo_known[day_idx], None
-            ),
+                    promo_known[day_idx], None
+                ),
             }
         )
         rows.append(frame)

@@ -93,9 +93,9 @@ def step(
         sold = _sold_by_age_random(qi, np.broadcast_to(sales, shape).astype(np.int64), rng)
         left = (qi - sold).astype(np.float64)
     elif issuing == "proportional":
-        with np.errstate(invalid="ignore", divide="ignore"):
-            share = np.where(total[..., None] > 0, q / total[..., None], 0.0)
-        left = q - sales[..., None] * share
+        with np.errstate(invalid="ignore", divide="ignore"):  # the share of each age kept
+            kept = np.where(total > 0, np.maximum(total - d, 0.0) / total, 0.0)
+        left = q * kept[..., None]
     else:
         raise ModelInputError(f"unknown issuing {issuing!r}")
     waste = left[..., 0]

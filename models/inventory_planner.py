@@ -1,0 +1,141 @@
+"""MPC for perishable inventory (paper section 6.2.1): random shooting over order sequences,
+each scored by its expected reward under Monte Carlo demand samples, and the 1.5 x E[D] heuristic.
+
+Defaults are the paper's: 5,000 random sequences over a 5-day horizon, 300 demand samples. The
+same demand samples score every candidate (common random numbers), and the rollout uses the
+simulator's expected (proportional) issuing in float32 so that one decision takes tens of
+milliseconds. The first day's outcome is the same for every candidate (an order arrives only
+before the next day), so it is computed once. [ours] Orders are drawn from
+``0..ceil(max_order_factor * max forecast mean)``; demand samples are rounded and clipped at 0.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.stats import norm
+
+from models.errors import ModelInputError
+from models.perishable import step
+from models.planning import Objective, random_shooting
+from models.recalibration import Recalibrator
+from models.validation import as_finite_array
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    n_candidates: int = 5000
+    horizon: int = 5
+    n_samples: int = 300
+    max_order_factor: float = 3.0
+    heuristic_factor: float = 1.5
+
+
+@dataclass(frozen=True)
+class OrderPlan:
+    order: int
+    sequence: FloatArray
+    expected_reward: float
+
+
+def rollout_value(inventory: ArrayLike, orders: ArrayLike, demands: ArrayLike) -> FloatArray:
+    """Mean over demand samples of the total reward ``-(waste + stockouts)`` of each sequence.
+
+    ``inventory`` is ``(L,)``, ``orders`` ``(n, H)``, ``demands`` ``(S, H)``; returns ``(n,)``.
+    """
+    q0 = as_finite_array(inventory, "inventory", ndim=1).astype(np.float32)
+    a = as_finite_array(orders, "orders", ndim=2).astype(np.float32)
+    d = as_finite_array(demands, "demands", ndim=2).astype(np.float32)
+    if a.shape[1] != d.shape[1]:
+        raise ModelInputError("orders and demands must cover the same horizon")
+    n_samples = d.shape[0]
+    ages: list[NDArray[np.float32]] = [np.full(n_samples, v, dtype=np.float32) for v in q0]
+    value: NDArray[np.float32] = np.zeros(n_samples, dtype=np.float32)
+    for day in range(d.shape[1]):
+        demand = d[:, day]
+        total = ages[0].copy()
+        for units in ages[1:]:
+            total = total + units
+        with np.errstate(divide="ignore", invalid="ignore"):
+            kept = np.where(total > 0, np.maximum(total - demand, 0) / total, 0).astype(np.float32)
+        value = value - (ages[0] * kept + np.maximum(demand - total, 0))
+        ages = [units * kept for units in ages[1:]] + [a[:, day : day + 1]]
+    return np.asarray(
+        value.mean(axis=-1) if value.ndim == 2 else np.full(a.shape[0], value.mean()),
+        dtype=np.float64,
+    )
+
+
+def demand_samples(
+    mean: ArrayLike,
+    std: ArrayLike,
+    n_samples: int,
+    rng: np.random.Generator,
+    recalibrators: Sequence[Recalibrator | None] | None = None,
+    clip: float = 1e-6,
+) -> FloatArray:
+    """``(S, H)`` demand paths: ``F_h^-1(R_h^-1(u))`` per day ahead (or ``F_h^-1(u)``), rounded."""
+    mu = as_finite_array(mean, "mean", ndim=1)
+    sd = as_finite_array(std, "std", ndim=1)
+    if mu.shape != sd.shape or np.any(sd < 0):
+        raise ModelInputError("mean and std must match and std must be non-negative")
+    u = rng.uniform(size=(n_samples, mu.size))
+    if recalibrators is not None:
+        if len(recalibrators) != mu.size:
+            raise ModelInputError("one recalibrator (or None) per day ahead")
+        for h, recal in enumerate(recalibrators):
+            if recal is not None:
+                u[:, h] = recal.inverse(u[:, h])
+    z = norm.ppf(np.clip(u, clip, 1 - clip))
+    return np.maximum(np.round(mu + sd * z), 0.0)
+
+
+def inventory_objective(inventory: ArrayLike, demands: ArrayLike) -> Objective:
+    def objective(candidates: FloatArray) -> FloatArray:
+        return rollout_value(inventory, candidates, demands)
+
+    return objective
+
+
+def plan_order(
+    inventory: ArrayLike,
+    mean: ArrayLike,
+    std: ArrayLike,
+    rng: np.random.Generator,
+    config: PlannerConfig = PlannerConfig(),
+    recalibrators: Sequence[Recalibrator | None] | None = None,
+) -> OrderPlan:
+    """The first order of the best of ``n_candidates`` random order sequences."""
+    mu = as_finite_array(mean, "mean", ndim=1)
+    if mu.size != config.horizon:
+        raise ModelInputError(f"forecast must cover the {config.horizon}-day horizon")
+    demands = demand_samples(mu, std, config.n_samples, rng, recalibrators)
+    high = max(1, math.ceil(config.max_order_factor * float(mu.max())))
+    result = random_shooting(
+        inventory_objective(inventory, demands), 0, high, config.horizon, config.n_candidates, rng
+    )
+    return OrderPlan(int(result.best[0]), result.best, result.value)
+
+
+def heuristic_order(
+    inventory: ArrayLike, mean_today: float, mean_tomorrow: float, factor: float = 1.5
+) -> int:
+    """Order up to ``factor * E[D]`` of tomorrow (the paper's baseline).
+
+    [ours] What is left for tomorrow is today's stock after today's expected demand and spoilage
+    (proportional issuing); the order tops it up to ``factor * E[D_tomorrow]``.
+
+    >>> heuristic_order([0, 0, 0], 10.0, 10.0)
+    15
+    """
+    after = step(
+        np.asarray(inventory, dtype=np.float64), 0.0, mean_today, issuing="proportional"
+    ).inventory
+    left = float(np.asarray(after)[..., :-1].sum())
+    return max(0, int(round(factor * mean_tomorrow - left)))

@@ -1,0 +1,66 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from models.errors import ModelInputError
+from models.inventory_planner import (
+    PlannerConfig,
+    demand_samples,
+    heuristic_order,
+    plan_order,
+    rollout_value,
+)
+from models.perishable import simulate
+from models.recalibration import IsotonicRecalibrator
+
+
+def test_rollout_value_is_the_mean_reward_of_the_simulator_with_expected_issuing() -> None:
+    rng = np.random.default_rng(0)
+    inventory = np.array([2.0, 0.0, 5.0])
+    orders = rng.integers(0, 10, size=(7, 4)).astype(float)
+    demands = rng.poisson(5, size=(11, 4)).astype(float)
+    values = rollout_value(inventory, orders, demands)
+    for i in range(7):
+        _, _, waste, stockouts = simulate(
+            np.tile(inventory, (11, 1)),
+            np.tile(orders[i], (11, 1)),
+            demands,
+            issuing="proportional",
+        )
+        assert values[i] == pytest.approx(-(waste + stockouts).sum(axis=1).mean(), rel=1e-5)
+
+
+def test_mpc_orders_what_steady_demand_needs_and_nothing_when_stock_would_spoil() -> None:
+    config = PlannerConfig(n_candidates=3000, n_samples=100)
+    steady = plan_order([0, 0, 0], [10.0] * 5, [0.5] * 5, np.random.default_rng(1), config)
+    assert 9 <= steady.order <= 12
+    glut = plan_order([0, 0, 40], [1.0] * 5, [0.1] * 5, np.random.default_rng(2), config)
+    assert glut.order <= 1
+
+
+def test_a_seed_reproduces_the_plan() -> None:
+    args = ([1, 2, 3, 4, 5], [8.0, 9, 10, 9, 8], [2.0] * 5)
+    a = plan_order(*args, np.random.default_rng(5), PlannerConfig(n_candidates=500, n_samples=50))
+    b = plan_order(*args, np.random.default_rng(5), PlannerConfig(n_candidates=500, n_samples=50))
+    assert a.order == b.order and a.expected_reward == b.expected_reward
+    np.testing.assert_array_equal(a.sequence, b.sequence)
+
+
+def test_recalibrated_demand_samples_follow_the_recalibrator() -> None:
+    rng = np.random.default_rng(3)
+    # A forecaster twice too confident: PIT values of the truth spread like N(0, 2) in z.
+    from scipy.stats import norm
+
+    recal = IsotonicRecalibrator().fit(norm.cdf(2.0 * rng.normal(size=4000)))
+    raw = demand_samples([100.0], [5.0], 20_000, np.random.default_rng(4))
+    wide = demand_samples([100.0], [5.0], 20_000, np.random.default_rng(4), [recal])
+    assert np.std(wide) == pytest.approx(2.0 * np.std(raw), rel=0.1)
+    assert np.all(demand_samples([0.5], [3.0], 100, rng) >= 0)
+
+
+def test_heuristic_tops_up_to_one_and_a_half_times_expected_demand() -> None:
+    assert heuristic_order([0, 0, 0], 10.0, 10.0) == 15
+    assert heuristic_order([0, 0, 30], 10.0, 10.0) == 0  # 20 left after today covers 15
+    with pytest.raises(ModelInputError):
+        plan_order([0, 0], [1.0] * 3, [1.0] * 3, np.random.default_rng(0))

@@ -66,10 +66,10 @@ def rollout_value(inventory: ArrayLike, orders: ArrayLike, demands: ArrayLike) -
             kept = np.where(total > 0, np.maximum(total - demand, 0) / total, 0).astype(np.float32)
         value = value - (ages[0] * kept + np.maximum(demand - total, 0))
         ages = [units * kept for units in ages[1:]] + [a[:, day : day + 1]]
-    return np.asarray(
-        value.mean(axis=-1) if value.ndim == 2 else np.full(a.shape[0], value.mean()),
-        dtype=np.float64,
-    )
+    if value.ndim == 1:  # a one-day horizon: no order matters, every candidate ties
+        return np.full(a.shape[0], float(value.mean()))
+    means: FloatArray = value.mean(axis=-1).astype(np.float64)
+    return means
 
 
 def demand_samples(

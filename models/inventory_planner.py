@@ -93,7 +93,7 @@ def demand_samples(
             if recal is not None:
                 u[:, h] = recal.inverse(u[:, h])
     z = norm.ppf(np.clip(u, clip, 1 - clip))
-    return np.maximum(np.round(mu + sd * z), 0.0)
+    return np.asarray(np.maximum(np.round(mu + sd * z), 0.0), dtype=np.float64)
 
 
 def inventory_objective(inventory: ArrayLike, demands: ArrayLike) -> Objective:

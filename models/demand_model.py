@@ -1,0 +1,151 @@
+"""The demand model: a Bayesian DenseNet with MC (variational) dropout, recalibrated per day ahead.
+
+Paper section 6.2.1: five dense layers of 128 units, dropout 0.5, PReLU; it predicts sales on
+each of the next 5 days; the mean and variance of the dropout samples give a Gaussian per day
+ahead, which is recalibrated (isotonic, per day ahead) on held-out calibration days.
+[ours] "Dense" connections as in DenseNet: each layer sees the input and every earlier layer's
+output. Trained on squared error with Adam; 50 dropout samples per forecast by default.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from models.calibration import calibration_error, gaussian_pit
+from models.errors import ModelInputError, NotFittedError
+from models.recalibration import IsotonicRecalibrator, recalibrator_from_state
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DemandModelConfig:
+    n_features: int
+    horizon: int = 5
+    width: int = 128
+    depth: int = 5
+    dropout: float = 0.5
+    epochs: int = 20
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    mc_samples: int = 50
+    seed: int = 0
+
+
+class DenseNet(nn.Module):  # type: ignore[misc]
+    """Dense layers with PReLU and dropout; every layer takes all earlier activations."""
+
+    def __init__(self, config: DemandModelConfig) -> None:
+        super().__init__()
+        width, inputs = config.width, config.n_features
+        self.blocks = nn.ModuleList()
+        for k in range(config.depth):
+            self.blocks.append(nn.Sequential(nn.Linear(inputs + k * width, width), nn.PReLU(),
+                                             nn.Dropout(config.dropout)))
+        self.head = nn.Linear(inputs + config.depth * width, config.horizon)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        features = [x]
+        for block in self.blocks:
+            features.append(block(torch.cat(features, dim=-1)))
+        out: torch.Tensor = self.head(torch.cat(features, dim=-1))
+        return out
+
+
+class DemandModel:
+    """Fit on ``(n, F)`` features and ``(n, H)`` targets; forecast Gaussians by MC dropout."""
+
+    def __init__(self, config: DemandModelConfig) -> None:
+        self.config = config
+        self.recalibrators_: list[IsotonicRecalibrator | None] = [None] * config.horizon
+
+    def fit(self, x: FloatArray, y: FloatArray,
+            progress: Callable[[int, float], None] | None = None) -> DemandModel:
+        """Train the network; ``progress(epoch, loss)`` is called after each epoch."""
+        if x.ndim != 2 or x.shape[1] != self.config.n_features:
+            raise ModelInputError(f"x must be (n, {self.config.n_features})")
+        if y.shape != (x.shape[0], self.config.horizon) or not np.all(np.isfinite(y)):
+            raise ModelInputError(f"y must be finite and (n, {self.config.horizon})")
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.config.seed)
+            net = DenseNet(self.config)
+            optimiser = torch.optim.Adam(net.parameters(), lr=self.config.learning_rate)
+            xt = torch.as_tensor(x, dtype=torch.float32)
+            yt = torch.as_tensor(y, dtype=torch.float32)
+            net.train()
+            for epoch in range(self.config.epochs):
+                order = torch.randperm(xt.shape[0])
+                total = 0.0
+                for start in range(0, xt.shape[0], self.config.batch_size):
+                    idx = order[start : start + self.config.batch_size]
+                    optimiser.zero_grad()
+                    loss = torch.mean((net(xt[idx]) - yt[idx]) ** 2)
+                    loss.backward()
+                    optimiser.step()
+                    total += float(loss.detach()) * idx.numel()
+                if progress is not None:
+                    progress(epoch, total / xt.shape[0])
+        self.net_ = net
+        return self
+
+    def _net(self) -> DenseNet:
+        if not hasattr(self, "net_"):
+            raise NotFittedError("DemandModel is not fitted")
+        return self.net_
+
+    def predict(self, x: FloatArray, seed: int = 0) -> tuple[FloatArray, FloatArray]:
+        """MC-dropout Gaussian per day ahead: ``(mean, std)``, each ``(n, H)``."""
+        net = self._net()
+        net.train()  # dropout stays on: each pass is a sample of the approximate posterior
+        with torch.random.fork_rng(devices=[]), torch.no_grad():
+            torch.manual_seed(seed)
+            xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=torch.float32)
+            draws = torch.stack([net(xt) for _ in range(self.config.mc_samples)])
+        mean = draws.mean(dim=0).double().numpy()
+        std = draws.std(dim=0).double().numpy()
+        return mean, np.maximum(std, 1e-6)
+
+    def fit_recalibration(self, mean: FloatArray, std: FloatArray, y: FloatArray) -> DemandModel:
+        """One isotonic recalibrator per day ahead, on held-out calibration forecasts."""
+        self.recalibrators_ = [
+            IsotonicRecalibrator().fit(gaussian_pit(mean[:, h], std[:, h], y[:, h]))
+            for h in range(self.config.horizon)
+        ]
+        return self
+
+    def calibration_errors(self, mean: FloatArray, std: FloatArray,
+                           y: FloatArray) -> dict[str, list[float]]:
+        """Eq. 2 per day ahead, raw and after the fitted recalibrators."""
+        raw, recal = [], []
+        for h in range(self.config.horizon):
+            pit = gaussian_pit(mean[:, h], std[:, h], y[:, h])
+            raw.append(calibration_error(pit))
+            r = self.recalibrators_[h]
+            recal.append(calibration_error(r.transform(pit)) if r is not None else raw[-1])
+        return {"raw": raw, "recalibrated": recal}
+
+    def to_state(self) -> dict[str, Any]:
+        weights = {k.replace(".", "__"): v.detach().numpy().copy()
+                   for k, v in self._net().state_dict().items()}
+        recal = {str(h): r.to_state() for h, r in enumerate(self.recalibrators_) if r is not None}
+        return {"weights": weights, "recalibrators": recal}
+
+    @classmethod
+    def from_state(cls, config: DemandModelConfig, state: dict[str, Any]) -> DemandModel:
+        model = cls(config)
+        net = DenseNet(config)
+        net.load_state_dict({k.replace("__", "."): torch.as_tensor(np.asarray(v))
+                             for k, v in state["weights"].items()})
+        model.net_ = net
+        for key, value in dict(state.get("recalibrators", {})).items():
+            recal = recalibrator_from_state(value)
+            if isinstance(recal, IsotonicRecalibrator):
+                model.recalibrators_[int(key)] = recal
+        return model

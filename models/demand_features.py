@@ -49,7 +49,7 @@ def sales_features(scaled: FloatArray) -> FloatArray:
 
 def item_scale(demand: FloatArray) -> FloatArray:
     """Each item's mean daily sales (floored so that never-sold items do not divide by zero)."""
-    return np.maximum(demand.mean(axis=0), 1e-3)
+    return np.asarray(np.maximum(demand.mean(axis=0), 1e-3), dtype=np.float64)
 
 
 def design(
@@ -61,8 +61,10 @@ def design(
     scaled = demand / scale[None, :]
     calendar = calendar_features(dates)
     features = np.concatenate(
-        [sales_features(scaled), np.broadcast_to(calendar[:, None, :],
-                                                 (dates.size, scale.size, calendar.shape[1]))],
+        [
+            sales_features(scaled),
+            np.broadcast_to(calendar[:, None, :], (dates.size, scale.size, calendar.shape[1])),
+        ],
         axis=2,
     )
     t_days = dates.size

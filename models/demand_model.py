@@ -39,7 +39,7 @@ class DemandModelConfig:
     seed: int = 0
 
 
-class DenseNet(nn.Module):  # type: ignore[misc]
+class DenseNet(nn.Module):
     """Dense layers with PReLU and dropout; every layer takes all earlier activations."""
 
     def __init__(self, config: DemandModelConfig) -> None:
@@ -47,8 +47,11 @@ class DenseNet(nn.Module):  # type: ignore[misc]
         width, inputs = config.width, config.n_features
         self.blocks = nn.ModuleList()
         for k in range(config.depth):
-            self.blocks.append(nn.Sequential(nn.Linear(inputs + k * width, width), nn.PReLU(),
-                                             nn.Dropout(config.dropout)))
+            self.blocks.append(
+                nn.Sequential(
+                    nn.Linear(inputs + k * width, width), nn.PReLU(), nn.Dropout(config.dropout)
+                )
+            )
         self.head = nn.Linear(inputs + config.depth * width, config.horizon)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -66,8 +69,9 @@ class DemandModel:
         self.config = config
         self.recalibrators_: list[IsotonicRecalibrator | None] = [None] * config.horizon
 
-    def fit(self, x: FloatArray, y: FloatArray,
-            progress: Callable[[int, float], None] | None = None) -> DemandModel:
+    def fit(
+        self, x: FloatArray, y: FloatArray, progress: Callable[[int, float], None] | None = None
+    ) -> DemandModel:
         """Train the network; ``progress(epoch, loss)`` is called after each epoch."""
         if x.ndim != 2 or x.shape[1] != self.config.n_features:
             raise ModelInputError(f"x must be (n, {self.config.n_features})")
@@ -87,7 +91,7 @@ class DemandModel:
                     idx = order[start : start + self.config.batch_size]
                     optimiser.zero_grad()
                     loss = torch.mean((net(xt[idx]) - yt[idx]) ** 2)
-                    loss.backward()
+                    loss.backward()  # type: ignore[no-untyped-call]
                     optimiser.step()
                     total += float(loss.detach()) * idx.numel()
                 if progress is not None:
@@ -120,8 +124,9 @@ class DemandModel:
         ]
         return self
 
-    def calibration_errors(self, mean: FloatArray, std: FloatArray,
-                           y: FloatArray) -> dict[str, list[float]]:
+    def calibration_errors(
+        self, mean: FloatArray, std: FloatArray, y: FloatArray
+    ) -> dict[str, list[float]]:
         """Eq. 2 per day ahead, raw and after the fitted recalibrators."""
         raw, recal = [], []
         for h in range(self.config.horizon):
@@ -132,8 +137,10 @@ class DemandModel:
         return {"raw": raw, "recalibrated": recal}
 
     def to_state(self) -> dict[str, Any]:
-        weights = {k.replace(".", "__"): v.detach().numpy().copy()
-                   for k, v in self._net().state_dict().items()}
+        weights = {
+            k.replace(".", "__"): v.detach().numpy().copy()
+            for k, v in self._net().state_dict().items()
+        }
         recal = {str(h): r.to_state() for h, r in enumerate(self.recalibrators_) if r is not None}
         return {"weights": weights, "recalibrators": recal}
 
@@ -141,8 +148,12 @@ class DemandModel:
     def from_state(cls, config: DemandModelConfig, state: dict[str, Any]) -> DemandModel:
         model = cls(config)
         net = DenseNet(config)
-        net.load_state_dict({k.replace("__", "."): torch.as_tensor(np.asarray(v))
-                             for k, v in state["weights"].items()})
+        net.load_state_dict(
+            {
+                k.replace("__", "."): torch.as_tensor(np.asarray(v))
+                for k, v in state["weights"].items()
+            }
+        )
         model.net_ = net
         for key, value in dict(state.get("recalibrators", {})).items():
             recal = recalibrator_from_state(value)

@@ -192,5 +192,34 @@ def inventory_synth(
         typer.echo(f"wrote {path}")
 
 
+@inventory_app.command("train")
+def inventory_train(
+    data: Path = typer.Option(..., help="folder with Favorita train.csv and items.csv"),
+    out: Path = typer.Option(Path("artifacts"), help="folder for demand-vN.npz/.json"),
+    items: int = typer.Option(100, min=1, help="top-selling items"),
+    epochs: int = typer.Option(20, min=1),
+    seed: int = typer.Option(0),
+) -> None:
+    """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact."""
+    from rich.progress import Progress
+
+    from models.demand_features import n_features
+    from models.demand_model import DemandModelConfig
+    from models.demand_training import save, train_forecaster
+    from models.favorita import load_favorita
+
+    panel = load_favorita(data, n_items=items)
+    config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
+    with Progress() as progress:
+        bar = progress.add_task("training demand model", total=epochs)
+
+        def advance(epoch: int, loss: float) -> None:
+            progress.update(bar, advance=1, description=f"epoch {epoch + 1} loss {loss:.4f}")
+
+        forecaster = train_forecaster(panel, config, progress=advance)
+    path = save(forecaster, out)
+    typer.echo(json.dumps({"artifact": str(path), **forecaster.metrics}, indent=2))
+
+
 if __name__ == "__main__":
     app()

@@ -31,10 +31,12 @@ def test_design_aligns_targets_with_the_next_days() -> None:
 
 @pytest.fixture(scope="module")
 def panel() -> tuple[np.ndarray, pd.DatetimeIndex]:
-    train, _, _ = generate(SynthConfig(n_items=8, n_stores=1, start="2015-01-01",
-                                       end="2016-06-30", seed=1))
-    daily = train[train["unit_sales"] > 0].pivot_table(index="date", columns="item_nbr",
-                                                         values="unit_sales", aggfunc="sum")
+    train, _, _ = generate(
+        SynthConfig(n_items=8, n_stores=1, start="2015-01-01", end="2016-06-30", seed=1)
+    )
+    daily = train[train["unit_sales"] > 0].pivot_table(
+        index="date", columns="item_nbr", values="unit_sales", aggfunc="sum"
+    )
     dates = pd.date_range("2015-01-01", "2016-06-30", freq="D")
     daily = daily.reindex(dates.strftime("%Y-%m-%d")).fillna(0.0)
     return daily.to_numpy(), dates
@@ -44,9 +46,11 @@ def test_mc_dropout_forecasts_are_recalibrated_per_day_ahead_on_held_out_days(pa
     demand, dates = panel
     scale = item_scale(demand[:400])
     x, y, valid = design(demand, dates, scale)
-    split = {"train": valid & (np.arange(dates.size) < 380),
-             "cal": valid & (np.arange(dates.size) >= 380) & (np.arange(dates.size) < 470),
-             "test": valid & (np.arange(dates.size) >= 470)}
+    split = {
+        "train": valid & (np.arange(dates.size) < 380),
+        "cal": valid & (np.arange(dates.size) >= 380) & (np.arange(dates.size) < 470),
+        "test": valid & (np.arange(dates.size) >= 470),
+    }
     data = {k: (x[m].reshape(-1, x.shape[2]), y[m].reshape(-1, 5)) for k, m in split.items()}
     model = DemandModel(DemandModelConfig(n_features=n_features(), epochs=6, mc_samples=30))
     losses: list[float] = []

@@ -1,0 +1,1 @@
+"""Table 2: perishable inventory with a calibrated demand model."""

@@ -1,0 +1,137 @@
+"""Train, recalibrate and persist the demand forecaster on a ``SalesPanel``.
+
+[ours] Split of the paper's training range: its last 20% of days are the calibration days (a
+held-out, time-ordered set the network never trains on); the recalibrators are fit there, and
+the calibration error is measured on the test range before and after recalibration.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from models import __version__
+from models.demand_features import design, item_scale, n_features
+from models.demand_model import DemandModel, DemandModelConfig, FloatArray
+from models.favorita import TEST_END, TEST_START, TRAIN_END, TRAIN_START, SalesPanel
+from models.persistence import decode_state, encode_state
+
+
+@dataclass
+class DemandForecaster:
+    """A trained model with the items it knows and their scales."""
+
+    model: DemandModel
+    items: list[int]
+    scale: FloatArray
+    metrics: dict[str, Any]
+
+    def forecast(
+        self,
+        x: FloatArray,
+        item_index: np.ndarray[Any, Any],
+        seed: int = 0,
+        calibrated: bool = True,
+    ) -> tuple[FloatArray, FloatArray, list[Any]]:
+        """Unscaled ``(mean, std)`` per day ahead for feature rows ``x`` of the given items,
+        and the recalibrators to sample with (``None`` entries when uncalibrated)."""
+        mean, std = self.model.predict(x, seed=seed)
+        s = self.scale[item_index][:, None]
+        recal = (
+            list(self.model.recalibrators_) if calibrated else [None] * self.model.config.horizon
+        )
+        return mean * s, std * s, recal
+
+
+def _rows(
+    x: FloatArray, y: FloatArray, mask: np.ndarray[Any, Any]
+) -> tuple[FloatArray, FloatArray]:
+    return x[mask].reshape(-1, x.shape[2]), y[mask].reshape(-1, y.shape[2])
+
+
+def train_forecaster(
+    panel: SalesPanel,
+    config: DemandModelConfig | None = None,
+    progress: Callable[[int, float], None] | None = None,
+    calibration_share: float = 0.2,
+) -> DemandForecaster:
+    config = config or DemandModelConfig(n_features=n_features())
+    dates = panel.dates
+    train_days = (dates >= pd.Timestamp(TRAIN_START)) & (dates <= pd.Timestamp(TRAIN_END))
+    scale = item_scale(panel.demand[train_days])
+    x, y, valid = design(panel.demand, dates, scale, config.horizon)
+    train_dates = dates[train_days]
+    cut = train_dates[int(len(train_dates) * (1 - calibration_share))]
+    # targets reach `horizon` days ahead: stop training rows that far before the cut
+    fit_mask = valid & train_days & (dates < cut - pd.Timedelta(days=config.horizon))
+    cal_mask = (
+        valid
+        & (dates >= cut)
+        & (dates <= pd.Timestamp(TRAIN_END) - pd.Timedelta(days=config.horizon))
+    )
+    test_mask = valid & (dates >= pd.Timestamp(TEST_START)) & (dates <= pd.Timestamp(TEST_END))
+    model = DemandModel(config).fit(*_rows(x, y, fit_mask), progress=progress)
+    cal_x, cal_y = _rows(x, y, cal_mask)
+    mean, std = model.predict(cal_x, seed=config.seed)
+    model.fit_recalibration(mean, std, cal_y)
+    metrics: dict[str, Any] = {
+        "n_train": int(fit_mask.sum() * len(panel.items)),
+        "n_calibration": int(cal_y.shape[0]),
+        "calibration_start": str(cut.date()),
+    }
+    if test_mask.any():
+        test_x, test_y = _rows(x, y, test_mask)
+        test_mean, test_std = model.predict(test_x, seed=config.seed + 1)
+        errors = model.calibration_errors(test_mean, test_std, test_y)
+        metrics.update(
+            {
+                "test_calibration_error_raw": errors["raw"],
+                "test_calibration_error_recalibrated": errors["recalibrated"],
+                "test_rmse_scaled": float(np.sqrt(np.mean((test_mean - test_y) ** 2))),
+                "test_rmse_scaled_rolling7": float(
+                    np.sqrt(np.mean((test_x[:, 4:5] - test_y) ** 2))
+                ),
+            }
+        )
+    return DemandForecaster(model, list(panel.items), scale, metrics)
+
+
+def save(forecaster: DemandForecaster, folder: Path) -> Path:
+    """Write ``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
+    folder.mkdir(parents=True, exist_ok=True)
+    taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
+    version = max(taken, default=0) + 1
+    state = {
+        "model": forecaster.model.to_state(),
+        "items": np.array(forecaster.items),
+        "scale": forecaster.scale,
+    }
+    path = folder / f"demand-v{version}.npz"
+    path.write_bytes(encode_state(state))
+    meta = {
+        "version": version,
+        "config": asdict(forecaster.model.config),
+        "metrics": forecaster.metrics,
+        "caldec": __version__,
+    }
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+    return path
+
+
+def load(path: Path) -> DemandForecaster:
+    meta = json.loads(path.with_suffix(".json").read_text())
+    state = decode_state(path.read_bytes())
+    config = DemandModelConfig(**meta["config"])
+    model = DemandModel.from_state(config, state["model"])
+    return DemandForecaster(
+        model,
+        [int(i) for i in np.asarray(state["items"])],
+        np.asarray(state["scale"], dtype=np.float64),
+        meta["metrics"],
+    )

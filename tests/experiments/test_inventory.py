@@ -1,0 +1,55 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.inventory.table2 import run_planner
+from models.demand_features import n_features
+from models.demand_model import DemandModelConfig
+from models.demand_training import load, save, train_forecaster
+from models.favorita import load_favorita
+from models.favorita_synth import SynthConfig, write
+from models.inventory_planner import PlannerConfig
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory):
+    data = tmp_path_factory.mktemp("favorita")
+    write(SynthConfig(n_items=6, n_stores=1, start="2013-06-01", end="2016-08-31", seed=2), data)
+    panel = load_favorita(data, n_items=6)
+    config = DemandModelConfig(n_features=n_features(), epochs=3, mc_samples=20)
+    return panel, train_forecaster(panel, config)
+
+
+def test_training_recalibrates_on_held_out_days_and_lowers_test_calibration_error(trained) -> None:
+    _, forecaster = trained
+    m = forecaster.metrics
+    assert m["n_train"] > 0 and m["n_calibration"] > 0
+    raw, recal = m["test_calibration_error_raw"], m["test_calibration_error_recalibrated"]
+    assert len(raw) == 5 and all(r < 0.5 * w for r, w in zip(recal, raw, strict=True))
+
+
+def test_artifacts_are_versioned_and_load_back(trained, tmp_path: Path) -> None:
+    panel, forecaster = trained
+    first, second = save(forecaster, tmp_path), save(forecaster, tmp_path)
+    assert (first.name, second.name) == ("demand-v1.npz", "demand-v2.npz")
+    restored = load(second)
+    x = np.random.default_rng(0).normal(size=(4, n_features()))
+    np.testing.assert_allclose(
+        restored.forecast(x, np.arange(4))[0], forecaster.forecast(x, np.arange(4))[0], rtol=1e-6
+    )
+    assert restored.items == forecaster.items
+
+
+def test_the_three_planners_walk_the_test_period(trained) -> None:
+    panel, forecaster = trained
+    quick = PlannerConfig(n_candidates=200, n_samples=30)
+    results = {
+        p: run_planner(panel, forecaster, p, seed=0, items=2, config=quick)
+        for p in ("calibrated", "uncalibrated", "heuristic")
+    }
+    for r in results.values():
+        assert r["days"] == 92 and r["shipped"] > 0
+        assert r["reward"] == -(r["wasted"] + r["stockouts"])

@@ -7,6 +7,7 @@ from alembic import context
 from sqlalchemy import pool
 
 import service.bandits.tables  # noqa: F401  (registers the tables on the metadata)
+import service.inventory.tables  # noqa: F401
 from service.db import Base, make_engine
 from service.settings import Settings
 

@@ -74,3 +74,15 @@ def design(
     valid = np.zeros(t_days, dtype=bool)
     valid[WARMUP : t_days - horizon] = True
     return features, targets, valid
+
+
+def features_before(history: FloatArray, day: pd.Timestamp, scale: float) -> FloatArray:
+    """The feature row an order for ``day`` is planned from: the item's daily sales ``history``
+    (oldest first, ending the day before ``day``) and the calendar of that day before."""
+    sales = np.asarray(history, dtype=np.float64)
+    if sales.ndim != 1 or sales.size < max(WINDOWS):
+        raise ModelInputError(f"history needs at least {max(WINDOWS)} days of sales")
+    scaled = sales[-max(WINDOWS) :, None] / scale
+    last = sales_features(scaled)[-1, 0]
+    calendar = calendar_features(pd.DatetimeIndex([day - pd.Timedelta(days=1)]))[0]
+    return np.concatenate([last, calendar])

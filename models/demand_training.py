@@ -102,18 +102,37 @@ def train_forecaster(
     return DemandForecaster(model, list(panel.items), scale, metrics)
 
 
+def to_bytes(forecaster: DemandForecaster) -> bytes:
+    """The forecaster's weights, items, scales and recalibrators as npz bytes."""
+    return encode_state(
+        {
+            "model": forecaster.model.to_state(),
+            "items": np.array(forecaster.items),
+            "scale": forecaster.scale,
+        }
+    )
+
+
+def from_bytes(
+    blob: bytes, config: DemandModelConfig, metrics: dict[str, Any] | None = None
+) -> DemandForecaster:
+    state = decode_state(blob)
+    model = DemandModel.from_state(config, state["model"])
+    return DemandForecaster(
+        model,
+        [int(i) for i in np.asarray(state["items"])],
+        np.asarray(state["scale"], dtype=np.float64),
+        metrics or {},
+    )
+
+
 def save(forecaster: DemandForecaster, folder: Path) -> Path:
     """Write ``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
     folder.mkdir(parents=True, exist_ok=True)
     taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
     version = max(taken, default=0) + 1
-    state = {
-        "model": forecaster.model.to_state(),
-        "items": np.array(forecaster.items),
-        "scale": forecaster.scale,
-    }
     path = folder / f"demand-v{version}.npz"
-    path.write_bytes(encode_state(state))
+    path.write_bytes(to_bytes(forecaster))
     meta = {
         "version": version,
         "config": asdict(forecaster.model.config),
@@ -126,12 +145,4 @@ def save(forecaster: DemandForecaster, folder: Path) -> Path:
 
 def load(path: Path) -> DemandForecaster:
     meta = json.loads(path.with_suffix(".json").read_text())
-    state = decode_state(path.read_bytes())
-    config = DemandModelConfig(**meta["config"])
-    model = DemandModel.from_state(config, state["model"])
-    return DemandForecaster(
-        model,
-        [int(i) for i in np.asarray(state["items"])],
-        np.asarray(state["scale"], dtype=np.float64),
-        meta["metrics"],
-    )
+    return from_bytes(path.read_bytes(), DemandModelConfig(**meta["config"]), meta["metrics"])

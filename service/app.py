@@ -16,6 +16,9 @@ from service.bandits.scheduler import Scheduler
 from service.body_limit import BodySizeLimit
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
+from service.inventory.router import router as inventory_router
+from service.inventory.service import InventoryRuntime
+from service.inventory.service import load_runtime as load_inventory
 from service.json_body import JSONBodies
 from service.settings import Settings
 
@@ -35,6 +38,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.engine = engine
         app.state.session_factory = factory
         app.state.registry = registry
+        inventory = InventoryRuntime(settings)
+        load_inventory(factory, inventory)
+        app.state.inventory = inventory
         scheduler = None
         if settings.scheduler_interval_seconds > 0:
             scheduler = Scheduler(
@@ -64,4 +70,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.include_router(health.router)
     app.include_router(bandit_router)
+    app.include_router(inventory_router)
     return app

@@ -5,10 +5,21 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import create_engine, inspect
 
+import service.bandits.tables  # noqa: F401  (registers the tables)
+import service.inventory.tables  # noqa: F401
 from service.db import Base
 from service.migrate import alembic_config, upgrade
 
-TABLES = {"policies", "decisions", "rewards", "model_versions", "alembic_version"}
+TABLES = {
+    "policies",
+    "decisions",
+    "rewards",
+    "model_versions",
+    "demand_models",
+    "orders",
+    "sales_outcomes",
+    "alembic_version",
+}
 
 
 def test_upgrade_head_on_an_empty_database_creates_every_table(database_url: str) -> None:

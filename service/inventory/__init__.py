@@ -1,0 +1,1 @@
+"""Perishable-inventory ordering: ``POST /order``, ``POST /webhooks/sales``, KPIs."""

@@ -1,0 +1,51 @@
+"""HTTP endpoints of the inventory domain."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request
+
+from service.bandits.router import SessionFactoryDep
+from service.inventory import service
+from service.inventory.schemas import (
+    KpiRow,
+    OrderRequest,
+    OrderResponse,
+    SalesRequest,
+    SalesResponse,
+)
+
+router = APIRouter(tags=["inventory"])
+
+
+def _runtime(request: Request) -> service.InventoryRuntime:
+    runtime: service.InventoryRuntime = request.app.state.inventory
+    return runtime
+
+
+InventoryDep = Annotated[service.InventoryRuntime, Depends(_runtime)]
+
+
+@router.post("/order", response_model=OrderResponse)
+def order(body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> OrderResponse:
+    """Plan today's order for one item; the decision is logged before the answer."""
+    return service.order(factory, runtime, body)
+
+
+@router.post("/webhooks/sales", response_model=SalesResponse)
+def sales(body: SalesRequest, factory: SessionFactoryDep) -> SalesResponse:
+    """Record the outcome of an order's day (idempotent per event)."""
+    return service.record_sales(factory, body)
+
+
+@router.get("/inventory/kpis", response_model=list[KpiRow])
+def kpis(factory: SessionFactoryDep, by_item: bool = False) -> list[KpiRow]:
+    """Shipped, waste, stock-outs, their percentages and reward per planner (and item)."""
+    return service.kpis(factory, by_item)
+
+
+@router.post("/inventory/refit")
+def refit(factory: SessionFactoryDep, runtime: InventoryDep) -> dict[str, Any]:
+    """Refit the demand model's recalibrators on held-out logged outcomes."""
+    return service.refit_demand(factory, runtime)

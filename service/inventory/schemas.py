@@ -1,0 +1,71 @@
+"""HTTP schemas of the inventory domain."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from service.bandits.schemas import EventId
+
+Units = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Planner = Literal["calibrated", "uncalibrated", "heuristic"]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class OrderRequest(Strict):
+    item: Annotated[str, Field(min_length=1, max_length=100)]
+    store: Annotated[str, Field(min_length=1, max_length=100)] | None = None
+    date: dt.date
+    inventory: list[Units] = Field(min_length=1, max_length=60)
+    history: list[Units] | None = Field(default=None, max_length=400)
+    planner: Planner = "calibrated"
+    event_id: EventId | None = None
+
+
+class OrderResponse(BaseModel):
+    event_id: str
+    order_quantity: int
+    planner: str
+    model_version: int | None
+    expected: dict[str, Any]
+
+
+class SalesRequest(Strict):
+    event_id: EventId
+    demand: Units | None = None
+    sales: Units | None = None
+    waste: Units | None = None
+    stockouts: Units | None = None
+
+    @model_validator(mode="after")
+    def _demand_or_sales(self) -> SalesRequest:
+        if self.demand is None and self.sales is None:
+            raise ValueError("give 'demand' (or 'sales' when demand is not observed)")
+        return self
+
+
+class SalesResponse(BaseModel):
+    event_id: str
+    status: Literal["recorded", "duplicate"]
+    demand: float
+    sales: float
+    waste: float
+    stockouts: float
+
+
+class KpiRow(BaseModel):
+    item: str | None
+    planner: str
+    days: int
+    shipped: float
+    wasted: float
+    stockouts: float
+    demand: float
+    waste_percent: float
+    stockout_percent: float
+    reward: float

@@ -1,0 +1,173 @@
+"""POST /order, POST /webhooks/sales, KPIs and the demand-recalibrator refit, on real databases."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, func, select
+
+from models.demand_features import n_features
+from models.demand_model import DemandModelConfig
+from models.demand_training import save, train_forecaster
+from models.favorita import SalesPanel, load_favorita
+from models.favorita_synth import SynthConfig, write
+from service.app import create_app
+from service.inventory.tables import OrderRow, SalesRow
+from tests.service.conftest import make_settings
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SalesPanel]:
+    data = tmp_path_factory.mktemp("favorita")
+    write(SynthConfig(n_items=4, n_stores=1, start="2013-06-01", end="2016-08-31", seed=5), data)
+    panel = load_favorita(data, n_items=4)
+    forecaster = train_forecaster(
+        panel, DemandModelConfig(n_features=n_features(), epochs=2, mc_samples=20)
+    )
+    return save(forecaster, tmp_path_factory.mktemp("artifacts")), panel
+
+
+@pytest.fixture
+def shop(migrated_url: str, artifact: tuple[Path, SalesPanel]) -> Iterator[TestClient]:
+    settings = make_settings(
+        migrated_url,
+        inventory_model=artifact[0],
+        inventory_candidates=300,
+        inventory_samples=40,
+        inventory_calibration_fraction=0.5,
+    )
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+def _body(panel: SalesPanel, item: int, day: int, **extra: Any) -> dict[str, Any]:
+    return {
+        "item": str(panel.items[item]),
+        "date": str(panel.dates[day].date()),
+        "inventory": [1, 0, 2, 0, 3],
+        "history": panel.demand[day - 40 : day, item].tolist(),
+        **extra,
+    }
+
+
+def _count(url: str, table: Any) -> int:
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        n = int(conn.scalar(select(func.count()).select_from(table)) or 0)
+    engine.dispose()
+    return n
+
+
+def test_order_without_a_demand_model_is_a_clear_409(migrated_url: str) -> None:
+    with TestClient(create_app(make_settings(migrated_url))) as client:
+        response = client.post(
+            "/order",
+            json={"item": "1", "date": "2016-06-01", "inventory": [0] * 5, "history": [1.0] * 30},
+        )
+    assert response.status_code == 409 and response.json()["type"] == "no_demand_model"
+
+
+def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
+    shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str
+) -> None:
+    panel = artifact[1]
+    day = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    for planner in ("calibrated", "uncalibrated", "heuristic"):
+        out = shop.post(
+            "/order", json=_body(panel, 0, day, planner=planner, event_id=f"o-{planner}")
+        )
+        assert out.status_code == 200, out.text
+        body = out.json()
+        assert body["order_quantity"] >= 0 and body["model_version"] == 1
+        assert len(body["expected"]["demand_mean"]) == 5
+    assert _count(migrated_url, OrderRow) == 3
+    first = shop.post("/webhooks/sales", json={"event_id": "o-calibrated", "demand": 4})
+    assert first.status_code == 200 and first.json()["status"] == "recorded"
+    # 6 units in stock, 4 sold at random across ages: 1/3 of the unit expiring today is left
+    assert first.json()["sales"] == 4 and first.json()["waste"] == pytest.approx(1 / 3)
+    again = shop.post("/webhooks/sales", json={"event_id": "o-calibrated", "demand": 4})
+    assert again.json()["status"] == "duplicate"
+    assert (
+        shop.post("/webhooks/sales", json={"event_id": "o-calibrated", "demand": 5}).status_code
+        == 409
+    )
+    assert shop.post("/webhooks/sales", json={"event_id": "nope", "demand": 5}).status_code == 404
+    assert shop.post("/webhooks/sales", json={"event_id": "o-heuristic"}).status_code == 422
+    assert _count(migrated_url, SalesRow) == 1
+    kpis = shop.get("/inventory/kpis").json()
+    assert len(kpis) == 1 and kpis[0]["planner"] == "calibrated" and kpis[0]["days"] == 1
+    assert kpis[0]["shipped"] == _order_quantity(migrated_url, "o-calibrated")
+    assert kpis[0]["wasted"] == pytest.approx(1 / 3) and kpis[0]["stockouts"] == 0.0
+    assert kpis[0]["reward"] == pytest.approx(-1 / 3)
+    assert shop.get("/inventory/kpis", params={"by_item": True}).json()[0]["item"] == str(
+        panel.items[0]
+    )
+
+
+def _order_quantity(url: str, event_id: str) -> int:
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        q = int(conn.scalar(select(OrderRow.order_quantity).where(OrderRow.event_id == event_id)))
+    engine.dispose()
+    return q
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"inventory": [1, 2]},
+        {"inventory": [1, 2, 3, 4, -1]},
+        {"history": [1.0] * 10},
+        {"item": "no-such-item"},
+        {"planner": "psychic"},
+        {"date": "2016-13-01"},
+        {"inventory": [1, 2, 3, 4, float("nan")]},
+    ],
+)
+def test_bad_orders_are_4xx_and_write_nothing(
+    shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str, change: dict[str, Any]
+) -> None:
+    import json
+
+    panel = artifact[1]
+    body = {**_body(panel, 1, 900), **change}
+    response = shop.post(
+        "/order",
+        content=json.dumps(body, allow_nan=True),
+        headers={"content-type": "application/json"},
+    )
+    assert 400 <= response.status_code < 500 and set(response.json()) == {"type", "detail"}
+    assert _count(migrated_url, OrderRow) == 0
+
+
+def test_refit_on_held_out_outcomes_lowers_their_calibration_error(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    start = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    for day in range(start, start + 60):
+        for item in range(4):
+            out = shop.post(
+                "/order",
+                json=_body(panel, item, day, planner="heuristic", event_id=f"d{day}-i{item}"),
+            ).json()
+            shop.post(
+                "/webhooks/sales",
+                json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
+            )
+    result = shop.post("/inventory/refit")
+    assert result.status_code == 200, result.text
+    metrics = result.json()
+    days = metrics["per_day_ahead"]
+    assert len(days) == 5 and all(d["n_fit"] >= 20 for d in days)
+    raw = np.mean([d["raw"] for d in days])
+    assert np.mean([d["candidate"] for d in days]) < raw / 2  # recalibration on logged outcomes
+    if metrics["accepted"]:
+        assert metrics["model_version"] == 2
+        assert shop.post("/order", json=_body(panel, 0, start + 61)).json()["model_version"] == 2

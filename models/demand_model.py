@@ -111,7 +111,10 @@ class DemandModel:
         with torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.manual_seed(seed)
             xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=torch.float32)
-            draws = torch.stack([net(xt) for _ in range(self.config.mc_samples)])
+            # one forward pass over every (sample, row): each copy draws its own dropout masks
+            draws = net(xt.repeat(self.config.mc_samples, 1)).reshape(
+                self.config.mc_samples, xt.shape[0], -1
+            )
         mean = draws.mean(dim=0).double().numpy()
         std = draws.std(dim=0).double().numpy()
         return mean, np.maximum(std, 1e-6)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -21,7 +22,7 @@ from scipy.stats import norm
 
 from models.errors import ModelInputError
 from models.perishable import step
-from models.planning import Objective, random_shooting
+from models.planning import Objective, cem, random_shooting
 from models.recalibration import Recalibrator
 from models.validation import as_finite_array
 
@@ -30,11 +31,18 @@ FloatArray = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class PlannerConfig:
+    """The paper's random shooting by default; ``optimizer="cem"`` refines a Gaussian over
+    order sequences instead (``models.planning.cem``), scoring ``cem_population`` per round."""
+
     n_candidates: int = 5000
     horizon: int = 5
     n_samples: int = 300
     max_order_factor: float = 3.0
     heuristic_factor: float = 1.5
+    optimizer: Literal["random_shooting", "cem"] = "random_shooting"
+    cem_population: int = 500
+    cem_elites: int = 50
+    cem_iterations: int = 5
 
 
 @dataclass(frozen=True)
@@ -117,9 +125,20 @@ def plan_order(
         raise ModelInputError(f"forecast must cover the {config.horizon}-day horizon")
     demands = demand_samples(mu, std, config.n_samples, rng, recalibrators)
     high = max(1, math.ceil(config.max_order_factor * float(mu.max())))
-    result = random_shooting(
-        inventory_objective(inventory, demands), 0, high, config.horizon, config.n_candidates, rng
-    )
+    objective = inventory_objective(inventory, demands)
+    if config.optimizer == "cem":
+        result = cem(
+            objective,
+            0,
+            high,
+            config.horizon,
+            rng,
+            population=config.cem_population,
+            elites=config.cem_elites,
+            iterations=config.cem_iterations,
+        )
+    else:
+        result = random_shooting(objective, 0, high, config.horizon, config.n_candidates, rng)
     return OrderPlan(int(result.best[0]), result.best, result.value)
 
 

@@ -10,7 +10,10 @@ State: ``q`` of shape ``(..., L)``, ``q[..., l]`` the units that expire in ``l +
 The reward is ``-(waste + stockouts)`` in units (Table 2). ``issuing="random"`` draws the ages of
 the sold units exactly (sequential hypergeometric draws); ``issuing="proportional"`` takes their
 expectation, ``sales * q_l / t``, in real numbers: the cheap model a planner can roll out in bulk.
-[ours] ``L`` is a per-item parameter; ``DEFAULT_SHELF_LIFE`` is 5 days.
+[ours] ``L`` is a per-item parameter; ``DEFAULT_SHELF_LIFE`` is 3 days. It must be shorter than
+the planner's 5-day horizon for the planner to see any waste from its own orders: an order
+arrives the next day and expires ``L`` days later (see docs/table2, where L = 5 shows the
+resulting end effect).
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from models.errors import ModelInputError
 FloatArray = NDArray[np.float64]
 Issuing = Literal["random", "proportional"]
 
-DEFAULT_SHELF_LIFE = 5
+DEFAULT_SHELF_LIFE = 3
 
 
 @dataclass(frozen=True)

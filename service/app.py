@@ -19,6 +19,7 @@ from service.errors import install_error_handlers
 from service.inventory.router import router as inventory_router
 from service.inventory.service import InventoryRuntime
 from service.inventory.service import load_runtime as load_inventory
+from service.inventory.service import refit_if_due as refit_inventory_if_due
 from service.json_body import JSONBodies
 from service.settings import Settings
 
@@ -49,6 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 interval=settings.scheduler_interval_seconds,
                 sync_interval=settings.sync_interval_seconds,
                 snapshot_every=settings.snapshot_every,
+                extra_work=lambda: refit_inventory_if_due(factory, inventory),
             )
             scheduler.start()
         try:

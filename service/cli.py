@@ -221,5 +221,47 @@ def inventory_train(
     typer.echo(json.dumps({"artifact": str(path), **forecaster.metrics}, indent=2))
 
 
+@replay_app.command("inventory")
+def replay_inventory(
+    data: Path = typer.Option(..., help="folder with Favorita train.csv and items.csv"),
+    url: str = typer.Option("http://127.0.0.1:8000"),
+    planner: str = typer.Option("calibrated,uncalibrated,heuristic", help="comma-separated"),
+    out: Path = typer.Option(Path("results/inventory")),
+    items: int = typer.Option(100, min=1, help="top-selling items (the model must know them)"),
+    seeds: int = typer.Option(3, min=1),
+    shelf_life: int = typer.Option(3, min=1, help="must match CALDEC_INVENTORY_SHELF_LIFE"),
+    concurrency: int = typer.Option(2, min=1, help="items of one day asked at once"),
+    run: str = typer.Option("replay", help="event id prefix (unique per server database)"),
+    model: Path | None = typer.Option(None, help="the served artifact, for reliability.png"),
+) -> None:
+    """Walk the test period day by day for every item through the API; Table 2 and plots."""
+    from rich.console import Console
+
+    from experiments.inventory.replay import ReplayError, progress_bar, replay_planner, write
+    from models.favorita import load_favorita
+
+    console = Console()
+    panel = load_favorita(data, n_items=items)
+    rows = []
+    try:
+        with progress_bar(console) as progress:
+            for seed in range(seeds):
+                for name in _csv(planner):
+                    rows.append(
+                        replay_planner(
+                            url, panel, name, seed, shelf_life, run, concurrency, progress
+                        )
+                    )
+    except ReplayError as exc:
+        typer.echo(f"replay failed: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    recalibrator = None
+    if model is not None:
+        from models.demand_training import load
+
+        recalibrator = load(model).model.recalibrators_[0]
+    write(rows, panel, out, console, recalibrator)
+
+
 if __name__ == "__main__":
     app()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -79,7 +80,9 @@ class Scheduler:
         interval: float,
         sync_interval: float,
         snapshot_every: int,
+        extra_work: Callable[[], None] | None = None,
     ) -> None:
+        self.extra_work = extra_work
         self.factory = factory
         self.registry = registry
         self.interval = interval
@@ -100,6 +103,8 @@ class Scheduler:
         while not self._stop.wait(self.interval):
             try:
                 run_due_work(self.factory, self.registry, self.snapshot_every)
+                if self.extra_work is not None:
+                    self.extra_work()
                 if time.monotonic() - last_sync >= self.sync_interval:
                     sync_from_database(self.factory, self.registry)
                     last_sync = time.monotonic()

@@ -34,9 +34,9 @@ def order(body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep)
 
 
 @router.post("/webhooks/sales", response_model=SalesResponse)
-def sales(body: SalesRequest, factory: SessionFactoryDep) -> SalesResponse:
+def sales(body: SalesRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> SalesResponse:
     """Record the outcome of an order's day (idempotent per event)."""
-    return service.record_sales(factory, body)
+    return service.record_sales(factory, body, runtime)
 
 
 @router.get("/inventory/kpis", response_model=list[KpiRow])

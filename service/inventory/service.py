@@ -8,6 +8,7 @@ trained by ``caldec inventory train``.
 from __future__ import annotations
 
 import hashlib
+import logging
 import threading
 import uuid
 from collections import defaultdict
@@ -40,6 +41,7 @@ from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 from service.settings import Settings
 
 SPLIT_NAME = "inventory"
+log = logging.getLogger("caldec.inventory")
 
 
 class NoDemandModel(ServiceError):
@@ -54,6 +56,7 @@ class InventoryRuntime:
     settings: Settings
     forecaster: DemandForecaster | None = None
     version: int | None = None
+    outcomes_since_refit: int = 0  # [ours] counted in memory: a restart starts the count afresh
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -61,6 +64,7 @@ class InventoryRuntime:
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,
+            optimizer=self.settings.inventory_optimizer,
         )
 
 
@@ -189,7 +193,9 @@ def order(
     )
 
 
-def record_sales(factory: sessionmaker[Session], request: SalesRequest) -> SalesResponse:
+def record_sales(
+    factory: sessionmaker[Session], request: SalesRequest, runtime: InventoryRuntime | None = None
+) -> SalesResponse:
     """Log a day's outcome once. [ours] Unreported waste and stock-outs are derived from the
     logged inventory with expected (proportional) issuing; sales alone stand in for demand."""
     with session_scope(factory) as session:
@@ -220,6 +226,9 @@ def record_sales(factory: sessionmaker[Session], request: SalesRequest) -> Sales
         except IntegrityError as exc:
             session.rollback()
             raise Conflict("this outcome was recorded concurrently") from exc
+    if runtime is not None:
+        with runtime.lock:
+            runtime.outcomes_since_refit += 1
     return SalesResponse(event_id=request.event_id, status="recorded", **outcome)
 
 
@@ -283,6 +292,7 @@ def refit_demand(
 
     with runtime.lock:
         forecaster, version = runtime.forecaster, runtime.version
+        runtime.outcomes_since_refit = 0
     if forecaster is None or version is None:
         raise NoDemandModel("no demand model is loaded")
     with session_scope(factory) as session:
@@ -365,3 +375,16 @@ def refit_demand(
         session.commit()
         runtime.forecaster, runtime.version = fresh, number
     return {"model_version": number, **metrics}
+
+
+def refit_if_due(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
+    """The server worker's periodic demand refit: after ``inventory_refit_every_n`` outcomes.
+    A failed refit is logged and leaves the serving model as it was."""
+    every = runtime.settings.inventory_refit_every_n
+    if every <= 0 or runtime.forecaster is None or runtime.outcomes_since_refit < every:
+        return
+    try:
+        result = refit_demand(factory, runtime)
+        log.info("demand refit: %s", {k: v for k, v in result.items() if k != "per_day_ahead"})
+    except Exception:
+        log.exception("demand refit failed; the serving model is unchanged")

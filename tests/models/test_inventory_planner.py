@@ -39,6 +39,16 @@ def test_mpc_orders_what_steady_demand_needs_and_nothing_when_stock_would_spoil(
     assert glut.order <= 1
 
 
+def test_cem_plans_as_well_as_random_shooting_with_fewer_evaluations() -> None:
+    args = ([0, 0, 0], [10.0] * 5, [0.5] * 5)
+    cem_plan = plan_order(
+        *args,
+        np.random.default_rng(1),
+        PlannerConfig(optimizer="cem", n_samples=100, cem_population=200),
+    )
+    assert 9 <= cem_plan.order <= 12
+
+
 def test_a_seed_reproduces_the_plan() -> None:
     args = ([1, 2, 3, 4, 5], [8.0, 9, 10, 9, 8], [2.0] * 5)
     a = plan_order(*args, np.random.default_rng(5), PlannerConfig(n_candidates=500, n_samples=50))

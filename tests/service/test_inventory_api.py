@@ -38,6 +38,7 @@ def shop(migrated_url: str, artifact: tuple[Path, SalesPanel]) -> Iterator[TestC
     settings = make_settings(
         migrated_url,
         inventory_model=artifact[0],
+        inventory_shelf_life=5,
         inventory_candidates=300,
         inventory_samples=40,
         inventory_calibration_fraction=0.5,
@@ -68,7 +69,7 @@ def test_order_without_a_demand_model_is_a_clear_409(migrated_url: str) -> None:
     with TestClient(create_app(make_settings(migrated_url))) as client:
         response = client.post(
             "/order",
-            json={"item": "1", "date": "2016-06-01", "inventory": [0] * 5, "history": [1.0] * 30},
+            json={"item": "1", "date": "2016-06-01", "inventory": [0] * 3, "history": [1.0] * 30},
         )
     assert response.status_code == 409 and response.json()["type"] == "no_demand_model"
 
@@ -171,3 +172,36 @@ def test_refit_on_held_out_outcomes_lowers_their_calibration_error(
     if metrics["accepted"]:
         assert metrics["model_version"] == 2
         assert shop.post("/order", json=_body(panel, 0, start + 61)).json()["model_version"] == 2
+
+
+def test_the_server_worker_refits_the_demand_model_after_n_outcomes(
+    migrated_url: str, artifact: tuple[Path, SalesPanel]
+) -> None:
+    import time
+
+    panel = artifact[1]
+    settings = make_settings(
+        migrated_url,
+        inventory_model=artifact[0],
+        inventory_shelf_life=5,
+        inventory_calibration_fraction=0.5,
+        inventory_refit_every_n=150,
+        scheduler_interval_seconds=0.05,
+    )
+    start = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    with TestClient(create_app(settings)) as shop:
+        for day in range(start, start + 40):
+            for item in range(4):
+                out = shop.post(
+                    "/order",
+                    json=_body(panel, item, day, planner="heuristic", event_id=f"w{day}-{item}"),
+                ).json()
+                shop.post(
+                    "/webhooks/sales",
+                    json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
+                )
+        runtime = shop.app.state.inventory  # type: ignore[attr-defined]
+        deadline = time.monotonic() + 20
+        while runtime.outcomes_since_refit >= 150 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert runtime.outcomes_since_refit < 150  # the worker ran a refit and reset the count

@@ -68,25 +68,32 @@ class InventoryRuntime:
         )
 
 
+def _add_version(
+    session: Session, reason: str, forecaster: DemandForecaster, metrics: dict[str, Any]
+) -> int:
+    """Commit ``forecaster`` as the next demand-model version; returns its number."""
+    newest = session.scalar(
+        select(DemandModelRow.version).order_by(DemandModelRow.version.desc()).limit(1)
+    )
+    number = (newest or 0) + 1
+    session.add(
+        DemandModelRow(
+            version=number,
+            reason=reason,
+            artifact=to_bytes(forecaster),
+            config=asdict(forecaster.model.config),
+            metrics=metrics,
+        )
+    )
+    session.commit()
+    return number
+
+
 def register_artifact(factory: sessionmaker[Session], path: Path) -> int:
     """Store a trained artifact as the next demand-model version; returns its number."""
     forecaster = load(path)
     with session_scope(factory) as session:
-        newest = session.scalar(
-            select(DemandModelRow.version).order_by(DemandModelRow.version.desc()).limit(1)
-        )
-        number = (newest or 0) + 1
-        session.add(
-            DemandModelRow(
-                version=number,
-                reason="trained",
-                artifact=to_bytes(forecaster),
-                config=asdict(forecaster.model.config),
-                metrics=forecaster.metrics,
-            )
-        )
-        session.commit()
-    return number
+        return _add_version(session, "trained", forecaster, forecaster.metrics)
 
 
 def load_runtime(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
@@ -359,20 +366,7 @@ def refit_demand(
     fresh = from_bytes(to_bytes(forecaster), forecaster.model.config, forecaster.metrics)
     fresh.model.recalibrators_ = candidate
     with runtime.lock, session_scope(factory) as session:
-        newest = session.scalar(
-            select(DemandModelRow.version).order_by(DemandModelRow.version.desc()).limit(1)
-        )
-        number = (newest or 0) + 1
-        session.add(
-            DemandModelRow(
-                version=number,
-                reason="refit",
-                artifact=to_bytes(fresh),
-                config=asdict(fresh.model.config),
-                metrics=metrics,
-            )
-        )
-        session.commit()
+        number = _add_version(session, "refit", fresh, metrics)
         runtime.forecaster, runtime.version = fresh, number
     return {"model_version": number, **metrics}
 

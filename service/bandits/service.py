@@ -14,7 +14,6 @@ from collections import defaultdict
 from typing import Any
 
 import numpy as np
-from sqlalchemy import insert
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -34,7 +33,7 @@ from service.bandits.schemas import (
     RewardResult,
 )
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow, utcnow
-from service.db import session_scope
+from service.db import insert_event_row, session_scope
 from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
 
 log = logging.getLogger("caldec.rewards")
@@ -184,14 +183,7 @@ def choose_arm(
         ),
         "created_at": utcnow(),
     }
-    # A Core insert: the hot path skips the ORM's unit of work (about half the cost).
-    with session_scope(factory) as session:
-        try:
-            session.execute(insert(DecisionRow.__table__), [decision])
-            session.commit()
-        except IntegrityError as exc:
-            session.rollback()
-            raise Conflict(f"event_id {event_id!r} was already used") from exc
+    insert_event_row(factory, DecisionRow.__table__, decision, event_id)
     return ChooseArmResponse(
         event_id=event_id, arm=runtime.arms[arm], model_version=version, scores=score_rows
     )

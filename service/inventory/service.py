@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import insert, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -28,7 +28,7 @@ from models.demand_training import DemandForecaster, from_bytes, load, to_bytes
 from models.inventory_planner import PlannerConfig, heuristic_order, plan_order
 from models.perishable import step
 from models.split import hash_fraction, in_calibration_set
-from service.db import session_scope
+from service.db import insert_event_row, session_scope
 from service.errors import Conflict, InvalidInput, NotFound, ServiceError
 from service.inventory.schemas import (
     KpiRow,
@@ -184,13 +184,7 @@ def order(
             SPLIT_NAME, event_id, runtime.settings.inventory_calibration_fraction
         ),
     }
-    with session_scope(factory) as session:
-        try:
-            session.execute(insert(OrderRow.__table__), [row])
-            session.commit()
-        except IntegrityError as exc:
-            session.rollback()
-            raise Conflict(f"event_id {event_id!r} was already used") from exc
+    insert_event_row(factory, OrderRow.__table__, row, event_id)
     return OrderResponse(
         event_id=event_id,
         order_quantity=quantity,

@@ -57,6 +57,20 @@ def _body(panel: SalesPanel, item: int, day: int, **extra: Any) -> dict[str, Any
     }
 
 
+def _feed(shop: TestClient, panel: SalesPanel, days: range, prefix: str) -> None:
+    """Heuristic orders for 4 items on each day, each followed by that day's demand."""
+    for day in days:
+        for item in range(4):
+            out = shop.post(
+                "/order",
+                json=_body(panel, item, day, planner="heuristic", event_id=f"{prefix}{day}-{item}"),
+            ).json()
+            shop.post(
+                "/webhooks/sales",
+                json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
+            )
+
+
 def _count(url: str, table: Any) -> int:
     engine = create_engine(url)
     with engine.connect() as conn:
@@ -152,16 +166,7 @@ def test_refit_on_held_out_outcomes_lowers_their_calibration_error(
 ) -> None:
     panel = artifact[1]
     start = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
-    for day in range(start, start + 60):
-        for item in range(4):
-            out = shop.post(
-                "/order",
-                json=_body(panel, item, day, planner="heuristic", event_id=f"d{day}-i{item}"),
-            ).json()
-            shop.post(
-                "/webhooks/sales",
-                json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
-            )
+    _feed(shop, panel, range(start, start + 60), "d")
     result = shop.post("/inventory/refit")
     assert result.status_code == 200, result.text
     metrics = result.json()
@@ -190,16 +195,7 @@ def test_the_server_worker_refits_the_demand_model_after_n_outcomes(
     )
     start = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
     with TestClient(create_app(settings)) as shop:
-        for day in range(start, start + 40):
-            for item in range(4):
-                out = shop.post(
-                    "/order",
-                    json=_body(panel, item, day, planner="heuristic", event_id=f"w{day}-{item}"),
-                ).json()
-                shop.post(
-                    "/webhooks/sales",
-                    json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
-                )
+        _feed(shop, panel, range(start, start + 40), "w")
         runtime = shop.app.state.inventory  # type: ignore[attr-defined]
         deadline = time.monotonic() + 20
         while runtime.outcomes_since_refit >= 150 and time.monotonic() < deadline:

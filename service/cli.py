@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 import uvicorn
 
+from service.cli_mbrl import mbrl_app
 from service.settings import Settings
 
 app = typer.Typer(help="caldec: decisions with calibrated uncertainty.", no_args_is_help=True)
@@ -19,6 +20,7 @@ inventory_app = typer.Typer(
     help="Perishable inventory (Table 2) data and models.", no_args_is_help=True
 )
 app.add_typer(inventory_app, name="inventory")
+app.add_typer(mbrl_app, name="mbrl")
 
 
 def _search_dirs(extra: list[Path] | None) -> list[Path]:

@@ -1,0 +1,87 @@
+"""One PETS run's parameters; defaults come from the task's settings (models.mbrl.tasks)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from models.errors import ModelInputError
+from models.mbrl.tasks import get_task
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    env: str
+    calibrate: bool
+    seed: int
+    trials: int
+    steps_per_trial: int
+    horizon: int
+    population: int
+    elites: int
+    iterations: int
+    particles: int
+    hidden: int
+    layers: int
+    epochs: int
+    ensemble_size: int = 5
+    propagation: str = "ds"
+    recalibrator: str = "isotonic"
+    cal_fraction: float = 0.2  # Algorithm 1's held-out share, re-split every trial [code]
+    batch_size: int = 32
+    learning_rate: float = 1e-3
+    device: str = "cpu"
+    threads: int = 0  # torch threads; 0 leaves torch's default
+
+    @property
+    def run_id(self) -> str:
+        variant = "calibrated" if self.calibrate else "uncalibrated"
+        return f"{self.env}-{variant}-s{self.seed}"
+
+    @property
+    def variant(self) -> str:
+        return "calibrated" if self.calibrate else "uncalibrated"
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def same_run(self, other: dict[str, Any]) -> bool:
+        """Whether a checkpoint's config describes this run (``trials`` and ``device`` aside)."""
+        mine = self.to_dict()
+        skip = {"trials", "device", "threads"}
+        return all(other.get(k) == v for k, v in mine.items() if k not in skip)
+
+
+def make_config(env: str, calibrate: bool, seed: int, **overrides: Any) -> RunConfig:
+    """A ``RunConfig`` with the task's settings, overridden by the non-``None`` ``overrides``."""
+    task = get_task(env)
+    s = task.settings
+    base = RunConfig(
+        env=env,
+        calibrate=calibrate,
+        seed=seed,
+        trials=s.trials,
+        steps_per_trial=s.steps_per_trial,
+        horizon=s.horizon,
+        population=s.population,
+        elites=s.elites,
+        iterations=s.iterations,
+        particles=s.particles,
+        hidden=s.hidden,
+        layers=s.layers,
+        epochs=s.epochs,
+    )
+    names = {f.name for f in fields(RunConfig)}
+    unknown = set(overrides) - names
+    if unknown:
+        raise ModelInputError(f"unknown run parameters: {', '.join(sorted(unknown))}")
+    config = replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    if config.trials < 1 or config.steps_per_trial < 1:
+        raise ModelInputError("need trials >= 1 and steps_per_trial >= 1")
+    if config.propagation not in ("ds", "ts"):
+        raise ModelInputError("propagation must be 'ds' or 'ts'")
+    if config.recalibrator not in ("isotonic", "sigmoid"):
+        raise ModelInputError("recalibrator must be 'isotonic' or 'sigmoid'")
+    if not 0.0 < config.cal_fraction < 1.0:
+        raise ModelInputError("cal_fraction must lie in (0, 1)")
+    return config

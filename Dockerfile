@@ -6,6 +6,7 @@ COPY pyproject.toml README.md alembic.ini ./
 COPY models ./models
 COPY service ./service
 COPY migrations ./migrations
+COPY experiments ./experiments
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
  && /opt/venv/bin/pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu .

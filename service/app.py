@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -21,13 +20,16 @@ from service.inventory.service import InventoryRuntime
 from service.inventory.service import load_runtime as load_inventory
 from service.inventory.service import refit_if_due as refit_inventory_if_due
 from service.json_body import JSONBodies
+from service.logs import configure_logging
+from service.metrics import RequestTimer
+from service.metrics import router as metrics_router
 from service.settings import Settings
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. The database must already be migrated (``caldec migrate``)."""
     settings = settings or Settings()
-    logging.basicConfig(level=settings.log_level.upper())
+    configure_logging(settings.log_level, settings.log_format)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -68,9 +70,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     install_error_handlers(app)
+    app.add_middleware(RequestTimer)  # innermost, to see the matched route
     app.add_middleware(JSONBodies)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.include_router(health.router)
+    app.include_router(metrics_router)
     app.include_router(bandit_router)
     app.include_router(inventory_router)
     return app

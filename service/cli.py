@@ -69,6 +69,7 @@ def serve(
         host=host or settings.host,
         port=port or settings.port,
         log_level=settings.log_level,
+        log_config=None,  # uvicorn logs through caldec's handler (service/logs.py)
     )
 
 

@@ -87,6 +87,26 @@ def markdown(results: list[dict[str, Any]]) -> str:
                 f"| {_fmt(*mean)} | {_fmt(*best)} | {_fmt(*raw, 3)} -> {_fmt(*rec, 3)} "
                 f"| {_fmt(*nll, 2)} |"
             )
+    lines += [
+        "",
+        "Paired by seed, calibrated minus uncalibrated (mean ± standard error of the per-seed",
+        "differences; 'clear' when the mean is more than 2 standard errors from 0):",
+        "",
+    ]
+    for task, variants in sorted(_by_task(results).items()):
+        cal = {r["seed"]: r["metrics"] for r in variants.get("calibrated", [])}
+        unc = {r["seed"]: r["metrics"] for r in variants.get("uncalibrated", [])}
+        seeds = sorted(set(cal) & set(unc))
+        if not seeds:
+            continue
+        for key, label in (
+            ("mean_return_after_random", "mean return"),
+            ("final_return", "final return"),
+        ):
+            diff = [cal[s][key] - unc[s][key] for s in seeds if cal[s][key] is not None]
+            m, se = _mean_se(diff)
+            verdict = "clear" if len(diff) > 1 and abs(m) > 2 * se else "not clear"
+            lines.append(f"- {task}, {label}: {_fmt(m, se)} over {len(diff)} seeds ({verdict})")
     lines += ["", "Return per trial (mean over seeds):", ""]
     for task, variants in sorted(_by_task(results).items()):
         for variant in VARIANTS:
@@ -128,7 +148,8 @@ def plot_calibration(results: list[dict[str, Any]], path: Path) -> None:
             _, rec, _ = _curve(runs, "newest_cal_error_recal")
             ax.plot(x[1:], raw[1:], marker="o", label=f"{variant}: raw")
             ax.plot(x[1:], rec[1:], marker="s", linestyle="--", label=f"{variant}: recalibrated")
-        ax.set(title=f"{task}: calibration error, newest episode", xlabel="trial", ylabel="eq. 2")
+        ax.set_title(f"{task}\ncalibration error on the newest episode", fontsize=9)
+        ax.set(xlabel="trial", ylabel="eq. 2")
         ax.legend(fontsize=7)
         ax = axes[1][col]
         levels = thresholds()
@@ -142,7 +163,8 @@ def plot_calibration(results: list[dict[str, Any]], path: Path) -> None:
             rec = np.mean([t["newest_reliability_recal"] for t in last], axis=0)
             ax.plot(levels, raw, marker="o", label=f"{variant}: raw")
             ax.plot(levels, rec, marker="s", linestyle="--", label=f"{variant}: recalibrated")
-        ax.set(title=f"{task}: reliability, last trial", xlabel="expected", ylabel="observed")
+        ax.set_title(f"{task}\nreliability on the last trial's episode", fontsize=9)
+        ax.set(xlabel="expected", ylabel="observed")
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -12,10 +12,12 @@ The planner scores imagined transitions with these plain functions of ``(obs, ac
   observation's body positions. Exact.
 - ``Reacher-v5``: ``-|fingertip - target| - |a|^2``; the observation holds the x-y part of the
   difference (the z part is constant). Exact up to that.
+- ``caldec/CartpoleSwingup-v0`` (our model file, ``experiments/mbrl/cartpole.py``): the PETS
+  code's ``exp(-|tip - (0, 0.6)|^2 / 0.6^2) - 0.01 |a|^2``. Exact.
 
-Settings per task (``TaskSettings``): HalfCheetah and Pusher are NOTES section 5's [code]
-values, Reacher is the PETS code's, InvertedPendulum (not in the paper) is ours and small enough
-for CI.
+Settings per task (``TaskSettings``): Cartpole, HalfCheetah and Pusher are NOTES section 5's
+[code] values (Cartpole's trial count, 15, is ours), Reacher is the PETS code's, and
+InvertedPendulum (not in the paper) is ours and small.
 """
 
 from __future__ import annotations
@@ -71,6 +73,14 @@ def pendulum_reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor
     return alive.to(next_obs.dtype)
 
 
+def cartpole_reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
+    length = 0.6
+    tip_x = next_obs[:, 0] - length * torch.sin(next_obs[:, 1])
+    tip_z = -length * torch.cos(next_obs[:, 1])
+    dist2 = tip_x**2 + (tip_z - length) ** 2
+    return torch.exp(-dist2 / length**2) - _control_cost(act, 0.01)
+
+
 def cheetah_reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor) -> torch.Tensor:
     return next_obs[:, 8] - _control_cost(act, 0.1)
 
@@ -88,6 +98,22 @@ def reacher_reward(obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor)
 
 
 TASKS: dict[str, Task] = {
+    "caldec/CartpoleSwingup-v0": Task(
+        "caldec/CartpoleSwingup-v0",
+        cartpole_reward,
+        _never,
+        TaskSettings(
+            trials=15,
+            steps_per_trial=200,
+            horizon=25,
+            population=400,
+            elites=40,
+            iterations=5,
+            hidden=500,
+            layers=3,
+            source="code",
+        ),
+    ),
     "InvertedPendulum-v5": Task(
         "InvertedPendulum-v5",
         pendulum_reward,

@@ -29,6 +29,7 @@ from service.bandits.runtime import PolicyRuntime, model_blobs
 from service.bandits.tables import ModelVersionRow
 from service.db import session_scope
 from service.errors import RefitUnavailable
+from service.metrics import REFIT_SECONDS, REFITS
 
 log = logging.getLogger("caldec.refit")
 
@@ -62,7 +63,26 @@ def refit_config(params: dict[str, Any]) -> RefitConfig:
 
 
 def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
-    """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot."""
+    """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot.
+
+    Every run is counted in ``caldec_refit_runs`` by result and timed in
+    ``caldec_refit_duration_seconds``.
+    """
+    started = time.perf_counter()
+    result = "failed"
+    try:
+        outcome = _refit(factory, runtime)
+        result = "accepted" if outcome.accepted else "rejected"
+        return outcome
+    except RefitUnavailable:
+        result = "unavailable"
+        raise
+    finally:
+        REFITS.labels(runtime.name, result).inc()
+        REFIT_SECONDS.labels(runtime.name).observe(time.perf_counter() - started)
+
+
+def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
     if not runtime.recalibrates:
         raise RefitUnavailable(f"policy {runtime.name!r} ({runtime.algorithm}) has no recalibrator")
     started = time.perf_counter()

@@ -35,6 +35,7 @@ from service.bandits.schemas import (
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow, utcnow
 from service.db import insert_event_row, session_scope
 from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+from service.metrics import DECISIONS, REWARDS
 
 log = logging.getLogger("caldec.rewards")
 
@@ -184,6 +185,7 @@ def choose_arm(
         "created_at": utcnow(),
     }
     insert_event_row(factory, DecisionRow.__table__, decision, event_id)
+    DECISIONS.labels(runtime.name).inc()
     return ChooseArmResponse(
         event_id=event_id, arm=runtime.arms[arm], model_version=version, scores=score_rows
     )
@@ -227,6 +229,9 @@ def record_rewards(
             runtime.lock.acquire()
         try:
             response = _record_locked(session, runtimes, decisions, values, ids)
+            for item in response.results:
+                policy = runtimes[decisions[item.event_id].policy_id].name
+                REWARDS.labels(policy, item.status).inc()
             for runtime in ordered:
                 _inline_refit(factory, runtime)
             return response

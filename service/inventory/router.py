@@ -15,6 +15,7 @@ from service.inventory.schemas import (
     SalesRequest,
     SalesResponse,
 )
+from service.metrics import ORDERS, SALES
 
 router = APIRouter(tags=["inventory"])
 
@@ -30,13 +31,17 @@ InventoryDep = Annotated[service.InventoryRuntime, Depends(_runtime)]
 @router.post("/order", response_model=OrderResponse)
 def order(body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> OrderResponse:
     """Plan today's order for one item; the decision is logged before the answer."""
-    return service.order(factory, runtime, body)
+    response = service.order(factory, runtime, body)
+    ORDERS.labels(response.planner).inc()
+    return response
 
 
 @router.post("/webhooks/sales", response_model=SalesResponse)
 def sales(body: SalesRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> SalesResponse:
     """Record the outcome of an order's day (idempotent per event)."""
-    return service.record_sales(factory, body, runtime)
+    response = service.record_sales(factory, body, runtime)
+    SALES.labels(response.status).inc()
+    return response
 
 
 @router.get("/inventory/kpis", response_model=list[KpiRow])

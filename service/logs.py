@@ -1,0 +1,48 @@
+"""Logging set-up: one JSON object per line (``CALDEC_LOG_FORMAT=json``, the default) or text.
+
+A JSON line holds ``ts`` (UTC, ISO 8601), ``level``, ``logger``, ``message`` and any
+``extra={...}`` fields the caller passed, plus ``exc`` with the traceback when there is one.
+uvicorn's own loggers (``uvicorn``, ``uvicorn.error``, ``uvicorn.access``) go through the same
+handler when ``caldec serve`` starts uvicorn with ``log_config=None``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from datetime import UTC, datetime
+from typing import Any
+
+_STANDARD = set(vars(logging.makeLogRecord({}))) | {"message", "asctime", "taskName"}
+
+
+class JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "ts": datetime.fromtimestamp(record.created, UTC).isoformat(timespec="milliseconds"),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        for key, value in vars(record).items():
+            if key not in _STANDARD and not key.startswith("_"):
+                out[key] = value
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def configure_logging(level: str, fmt: str = "json") -> None:
+    """Route the root logger (and uvicorn's) to one stderr handler in ``fmt``."""
+    handler = logging.StreamHandler()
+    if fmt == "json":
+        handler.setFormatter(JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.handlers = [handler]
+    root.setLevel(level.upper())
+    for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
+        logger = logging.getLogger(name)
+        logger.handlers = []
+        logger.propagate = True

@@ -7,11 +7,14 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from models.errors import ModelInputError
 
 log = logging.getLogger("caldec")
+RETRY_AFTER_SECONDS = 1
 
 
 class ServiceError(Exception):
@@ -83,6 +86,19 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = "not_found" if exc.status_code == 404 else "http_error"
         return JSONResponse(error_body(kind, str(exc.detail)), status_code=exc.status_code)
+
+    async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
+        # the database went away (or is locked, or the pool is exhausted): nothing was
+        # committed, so the caller may retry; pool_pre_ping reconnects once it is back
+        log.warning("database unavailable: %s", str(exc).splitlines()[0] if str(exc) else exc)
+        return JSONResponse(
+            error_body("database_unavailable", "the database is not answering; retry shortly"),
+            status_code=503,
+            headers={"Retry-After": str(RETRY_AFTER_SECONDS)},
+        )
+
+    for kind in (OperationalError, InterfaceError, PoolTimeout):
+        app.add_exception_handler(kind, _database_unavailable)
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:

@@ -6,7 +6,8 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy import pool
 
-import service.bandits.tables  # noqa: F401  (registers the tables on the metadata)
+import service.auth.tables  # noqa: F401  (registers the tables on the metadata)
+import service.bandits.tables  # noqa: F401
 import service.inventory.tables  # noqa: F401
 from service.db import Base, make_engine
 from service.settings import Settings

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -9,6 +10,7 @@ from fastapi import FastAPI
 
 from models import __version__
 from service import health
+from service.auth.keys import KeyChecker
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
 from service.bandits.scheduler import Scheduler
@@ -24,6 +26,8 @@ from service.logs import configure_logging
 from service.metrics import RequestTimer
 from service.metrics import router as metrics_router
 from service.settings import Settings
+
+log = logging.getLogger("caldec")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -41,6 +45,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.engine = engine
         app.state.session_factory = factory
         app.state.registry = registry
+        app.state.key_checker = KeyChecker(factory, settings.key_cache_seconds)
+        if settings.auth == "open":
+            log.warning(
+                "auth is OPEN: every endpoint answers without an API key (local development); "
+                "set CALDEC_AUTH=keys and create keys with `caldec keys create` in production"
+            )
+        else:
+            log.info("auth: API keys required (%s)", "webhooks signed"
+                     if settings.webhook_secret else "webhooks unsigned")
         inventory = InventoryRuntime(settings)
         load_inventory(factory, inventory)
         app.state.inventory = inventory

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 import uvicorn
 
+from service.cli_keys import keys_app
 from service.cli_mbrl import mbrl_app
 from service.settings import Settings
 
@@ -21,6 +22,7 @@ inventory_app = typer.Typer(
 )
 app.add_typer(inventory_app, name="inventory")
 app.add_typer(mbrl_app, name="mbrl")
+app.add_typer(keys_app, name="keys")
 
 
 def _search_dirs(extra: list[Path] | None) -> list[Path]:

@@ -50,6 +50,16 @@ class PayloadTooLarge(ServiceError):
     type = "payload_too_large"
 
 
+class Unauthorized(ServiceError):
+    status_code = 401
+    type = "unauthorized"
+
+
+class Forbidden(ServiceError):
+    status_code = 403
+    type = "forbidden"
+
+
 class RefitUnavailable(ServiceError):
     status_code = 409
     type = "refit_unavailable"

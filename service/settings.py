@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -20,6 +20,12 @@ class Settings(BaseSettings):
     data_dir: Path = Path("./data")
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     log_format: Literal["json", "text"] = "json"
+
+    # open: no keys needed (local development, the default of `make run`); keys: API keys
+    auth: Literal["open", "keys"] = "open"
+    key_cache_seconds: float = Field(default=5.0, ge=0.0)
+    webhook_secret: SecretStr | None = None  # set: webhooks must carry a valid signature
+    webhook_tolerance_seconds: float = Field(default=300.0, gt=0.0)
 
     max_body_bytes: int = Field(default=1_048_576, ge=1024)
     max_batch_events: int = Field(default=1000, ge=1)

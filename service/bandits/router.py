@@ -7,6 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 
+from service.auth.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, Signed, check_policy
 from service.bandits import refit, service
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
@@ -46,35 +47,46 @@ SettingsDep = Annotated[Settings, Depends(_settings)]
 
 @router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
 def create_policy(
-    body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep
+    body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
 ) -> PolicyOut:
     """Create a LinUCB or CalLinUCB policy."""
+    check_policy(key, body.name)
     return service.create_policy(factory, registry, body)
 
 
 @router.get("/policies", response_model=list[PolicyOut], tags=["policies"])
-def list_policies(factory: SessionFactoryDep, registry: RegistryDep) -> list[PolicyOut]:
-    """All policies with their model version, counts and latest calibration metrics."""
-    return service.list_policies(factory, registry)
+def list_policies(
+    factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+) -> list[PolicyOut]:
+    """All policies (that the key may use) with their version, counts and calibration."""
+    policies = service.list_policies(factory, registry)
+    return [p for p in policies if key is None or key.may_use(p.name)]
 
 
 @router.get("/policies/{name}", response_model=PolicyOut, tags=["policies"])
-def get_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> PolicyOut:
+def get_policy(
+    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+) -> PolicyOut:
     """One policy's configuration, model version, counts and latest calibration metrics."""
+    check_policy(key, name)
     return service.policy_out(factory, registry, name)
 
 
 @router.get("/policies/{name}/versions", response_model=list[ModelVersionOut], tags=["policies"])
 def get_versions(
-    name: str, factory: SessionFactoryDep, registry: RegistryDep
+    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
 ) -> list[ModelVersionOut]:
     """Every stored model version of a policy, with its refit metrics."""
+    check_policy(key, name)
     return service.list_versions(factory, registry, name)
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])
-def refit_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -> RefitOut:
+def refit_policy(
+    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+) -> RefitOut:
     """Refit the recalibrator now on the held-out log (409 if it cannot be refit yet)."""
+    check_policy(key, name)
     runtime = service.get_runtime(registry, name)
     result = refit.refit(factory, runtime)
     return RefitOut(
@@ -87,15 +99,24 @@ def refit_policy(name: str, factory: SessionFactoryDep, registry: RegistryDep) -
 
 @router.post("/choose-arm", response_model=ChooseArmResponse, tags=["decisions"])
 def choose_arm(
-    body: ChooseArmRequest, factory: SessionFactoryDep, registry: RegistryDep
+    body: ChooseArmRequest, factory: SessionFactoryDep, registry: RegistryDep, key: DecideKey
 ) -> ChooseArmResponse:
     """Score every arm, choose one, and log the decision before answering."""
+    check_policy(key, body.policy)
     return service.choose_arm(factory, registry, body)
 
 
 @router.post("/webhooks/reward", response_model=RewardResponse, tags=["decisions"])
 def reward_webhook(
-    body: RewardRequest, factory: SessionFactoryDep, registry: RegistryDep, settings: SettingsDep
+    body: RewardRequest,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    settings: SettingsDep,
+    key: FeedbackKey,
+    _signed: Signed,
 ) -> RewardResponse:
     """Record one reward or a batch (all or nothing); idempotent per event."""
-    return service.record_rewards(factory, registry, body.items(), settings.max_batch_events)
+    allowed = None if key is None else key.policies
+    return service.record_rewards(
+        factory, registry, body.items(), settings.max_batch_events, allowed
+    )

@@ -34,7 +34,7 @@ from service.bandits.schemas import (
 )
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow, utcnow
 from service.db import insert_event_row, session_scope
-from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+from service.errors import Conflict, Forbidden, InvalidInput, NotFound, RefitUnavailable
 from service.metrics import DECISIONS, REWARDS
 
 log = logging.getLogger("caldec.rewards")
@@ -202,8 +202,13 @@ def record_rewards(
     registry: Registry,
     events: list[RewardEvent],
     max_events: int,
+    allowed_policies: frozenset[str] | None = None,
 ) -> RewardResponse:
-    """Log rewards (all or none of a batch), then let each policy learn from them."""
+    """Log rewards (all or none of a batch), then let each policy learn from them.
+
+    With ``allowed_policies`` (a restricted API key), events of other policies give 403 and
+    nothing is written.
+    """
     if len(events) > max_events:
         raise InvalidInput(f"at most {max_events} events per request")
     values: dict[str, float] = {}
@@ -224,6 +229,10 @@ def record_rewards(
         missing = [pid for pid in by_policy if pid not in runtimes]
         if missing:
             raise NotFound("the policy of some events is not served by this process")
+        if allowed_policies is not None:
+            denied = sorted(r.name for r in runtimes.values() if r.name not in allowed_policies)
+            if denied:
+                raise Forbidden(f"this key may not use policy {denied[0]!r}")
         ordered = sorted(runtimes.values(), key=lambda r: r.policy_id)
         for runtime in ordered:
             runtime.lock.acquire()

@@ -6,6 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request
 
+from service.auth.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, Signed
 from service.bandits.router import SessionFactoryDep
 from service.inventory import service
 from service.inventory.schemas import (
@@ -29,7 +30,9 @@ InventoryDep = Annotated[service.InventoryRuntime, Depends(_runtime)]
 
 
 @router.post("/order", response_model=OrderResponse)
-def order(body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> OrderResponse:
+def order(
+    body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+) -> OrderResponse:
     """Plan today's order for one item; the decision is logged before the answer."""
     response = service.order(factory, runtime, body)
     ORDERS.labels(response.planner).inc()
@@ -37,7 +40,13 @@ def order(body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep)
 
 
 @router.post("/webhooks/sales", response_model=SalesResponse)
-def sales(body: SalesRequest, factory: SessionFactoryDep, runtime: InventoryDep) -> SalesResponse:
+def sales(
+    body: SalesRequest,
+    factory: SessionFactoryDep,
+    runtime: InventoryDep,
+    _key: FeedbackKey,
+    _signed: Signed,
+) -> SalesResponse:
     """Record the outcome of an order's day (idempotent per event)."""
     response = service.record_sales(factory, body, runtime)
     SALES.labels(response.status).inc()
@@ -45,12 +54,12 @@ def sales(body: SalesRequest, factory: SessionFactoryDep, runtime: InventoryDep)
 
 
 @router.get("/inventory/kpis", response_model=list[KpiRow])
-def kpis(factory: SessionFactoryDep, by_item: bool = False) -> list[KpiRow]:
+def kpis(factory: SessionFactoryDep, _key: ReadKey, by_item: bool = False) -> list[KpiRow]:
     """Shipped, waste, stock-outs, their percentages and reward per planner (and item)."""
     return service.kpis(factory, by_item)
 
 
 @router.post("/inventory/refit")
-def refit(factory: SessionFactoryDep, runtime: InventoryDep) -> dict[str, Any]:
+def refit(factory: SessionFactoryDep, runtime: InventoryDep, _key: AdminKey) -> dict[str, Any]:
     """Refit the demand model's recalibrators on held-out logged outcomes."""
     return service.refit_demand(factory, runtime)

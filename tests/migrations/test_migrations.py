@@ -18,6 +18,7 @@ TABLES = {
     "demand_models",
     "orders",
     "sales_outcomes",
+    "api_keys",
     "alembic_version",
 }
 

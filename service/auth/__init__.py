@@ -1,0 +1,1 @@
+"""API keys with scopes and policy restrictions, and signed webhooks."""

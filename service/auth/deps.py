@@ -1,0 +1,74 @@
+"""FastAPI dependencies: who is calling (API key), with which scope, and signed webhooks."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from service.auth.keys import Principal
+from service.auth.signatures import HEADER, verify
+from service.errors import Forbidden, Unauthorized
+from service.settings import Settings
+
+
+def _presented_key(request: Request) -> str | None:
+    auth = request.headers.get("authorization", "")
+    if auth.lower().startswith("bearer "):
+        return auth[7:].strip() or None
+    return request.headers.get("x-api-key") or None
+
+
+def current_principal(request: Request) -> Principal | None:
+    """The caller's key, or ``None`` in open mode; 401 without a valid key in keys mode."""
+    settings: Settings = request.app.state.settings
+    if settings.auth == "open":
+        return None
+    presented = _presented_key(request)
+    if presented is None:
+        raise Unauthorized("an API key is required: 'Authorization: Bearer <key>'")
+    principal: Principal | None = request.app.state.key_checker.check(presented)
+    if principal is None:
+        raise Unauthorized("invalid or revoked API key")
+    return principal
+
+
+def require(scope: str | None):  # type: ignore[no-untyped-def]
+    """A dependency that admits keys holding ``scope`` (any valid key when ``None``)."""
+
+    def dependency(request: Request) -> Principal | None:
+        principal = current_principal(request)
+        if principal is not None and scope is not None and scope not in principal.scopes:
+            raise Forbidden(f"this key lacks the {scope!r} scope")
+        return principal
+
+    return dependency
+
+
+def check_policy(principal: Principal | None, policy: str) -> None:
+    """403 when the key is restricted to other policies."""
+    if principal is not None and not principal.may_use(policy):
+        raise Forbidden(f"this key may not use policy {policy!r}")
+
+
+async def signed_webhook(request: Request) -> None:
+    """With ``CALDEC_WEBHOOK_SECRET`` set, the raw body must carry a valid, fresh signature."""
+    settings: Settings = request.app.state.settings
+    if settings.webhook_secret is None:
+        return
+    body = await request.body()
+    reason = verify(
+        settings.webhook_secret.get_secret_value(),
+        body,
+        request.headers.get(HEADER),
+        settings.webhook_tolerance_seconds,
+    )
+    if reason is not None:
+        raise Unauthorized(reason)
+
+
+ReadKey = Annotated[Principal | None, Depends(require(None))]
+AdminKey = Annotated[Principal | None, Depends(require("admin"))]
+DecideKey = Annotated[Principal | None, Depends(require("decide"))]
+FeedbackKey = Annotated[Principal | None, Depends(require("feedback"))]
+Signed = Annotated[None, Depends(signed_webhook)]

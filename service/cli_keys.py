@@ -1,0 +1,56 @@
+"""``caldec keys create|list|revoke``: API keys in the database at CALDEC_DATABASE_URL."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+
+keys_app = typer.Typer(help="API keys (stored hashed) with scopes.", no_args_is_help=True)
+
+
+def _factory():  # type: ignore[no-untyped-def]
+    from service.db import make_engine, make_session_factory
+    from service.settings import Settings
+
+    return make_session_factory(make_engine(Settings().database_url))
+
+
+@keys_app.command("create")
+def keys_create(
+    name: str = typer.Option(..., help="who or what uses the key"),
+    scope: list[str] = typer.Option(..., help="admin, decide or feedback (repeatable)"),
+    policy: list[str] | None = typer.Option(None, help="restrict to these policies (repeatable)"),
+) -> None:
+    """Create a key and print it once; only its hash is stored."""
+    from service.auth.keys import create_key
+    from service.errors import ServiceError
+
+    try:
+        key, info = create_key(_factory(), name, scope, policy or None)
+    except ServiceError as exc:
+        typer.echo(exc.message, err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(json.dumps({"key": key, **info}, indent=2))
+
+
+@keys_app.command("list")
+def keys_list() -> None:
+    """Every key's id, name, scopes, policies and dates (never the key)."""
+    from service.auth.keys import list_keys
+
+    typer.echo(json.dumps(list_keys(_factory()), indent=2))
+
+
+@keys_app.command("revoke")
+def keys_revoke(key_id: str = typer.Argument(..., help="the key id (cdk_<id>_...)")) -> None:
+    """Revoke a key; servers stop accepting it within CALDEC_KEY_CACHE_SECONDS."""
+    from service.auth.keys import revoke_key
+    from service.errors import ServiceError
+
+    try:
+        info = revoke_key(_factory(), key_id)
+    except ServiceError as exc:
+        typer.echo(exc.message, err=True)
+        raise typer.Exit(2) from exc
+    typer.echo(json.dumps(info, indent=2))

@@ -39,8 +39,12 @@ def configure_logging(level: str, fmt: str = "json") -> None:
         handler.setFormatter(JsonFormatter())
     else:
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.caldec = True  # type: ignore[attr-defined]  # ours, to replace on a later call
     root = logging.getLogger()
-    root.handlers = [handler]
+    for existing in list(root.handlers):  # keep handlers others installed (pytest's caplog)
+        if getattr(existing, "caldec", False):
+            root.removeHandler(existing)
+    root.addHandler(handler)
     root.setLevel(level.upper())
     for name in ("uvicorn", "uvicorn.error", "uvicorn.access"):
         logger = logging.getLogger(name)

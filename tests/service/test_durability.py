@@ -158,6 +158,9 @@ def _replay(url: str, name: str) -> LinUCB:
     return model
 
 
+CYCLES = 5  # kill -9 under load this many times, restarting in between
+
+
 def test_kill_9_loses_nothing_acknowledged_and_state_equals_a_log_replay(
     migrated_url: str, tmp_path: Path
 ) -> None:
@@ -166,33 +169,39 @@ def test_kill_9_loses_nothing_acknowledged_and_state_equals_a_log_replay(
     log = tmp_path / "server.log"
     decisions: dict[str, str] = {}
     rewards: dict[str, float] = {}
-    with server(migrated_url, port, log) as proc:
-        for name, algorithm in (("cal", "callinucb"), ("lin", "linucb")):
-            body = {
-                "name": name,
-                "algorithm": algorithm,
-                "arms": ARMS,
-                "n_features": D,
-                "refit_every_n": 15,
-                "calibration_fraction": 0.3 if name == "cal" else 0.0,
-            }
-            assert httpx.post(f"{base}/policies", json=body).status_code == 201
-        stop = threading.Event()
-        threads = [
-            threading.Thread(target=_stream, args=(base, name, seed, stop, decisions, rewards))
-            for seed, name in enumerate(["cal", "cal", "lin", "cal"])
-        ]
-        for t in threads:
-            t.start()
-        deadline = time.monotonic() + 30
-        while len(rewards) < 400 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGKILL)  # mid-stream: requests are in flight
-        proc.wait(timeout=10)
-        stop.set()
-        for t in threads:
-            t.join(timeout=10)
-    assert len(rewards) >= 100, log.read_text()[-2000:]
+    for cycle in range(CYCLES):
+        with server(migrated_url, port, log) as proc:
+            if cycle == 0:
+                for name, algorithm in (("cal", "callinucb"), ("lin", "linucb")):
+                    body = {
+                        "name": name,
+                        "algorithm": algorithm,
+                        "arms": ARMS,
+                        "n_features": D,
+                        "refit_every_n": 15,
+                        "calibration_fraction": 0.3 if name == "cal" else 0.0,
+                    }
+                    assert httpx.post(f"{base}/policies", json=body).status_code == 201
+            stop = threading.Event()
+            threads = [
+                threading.Thread(
+                    target=_stream,
+                    args=(base, name, 10 * cycle + k, stop, decisions, rewards),
+                )
+                for k, name in enumerate(["cal", "cal", "lin", "cal"])
+            ]
+            for t in threads:
+                t.start()
+            target = len(rewards) + (400 if cycle == 0 else 150)
+            deadline = time.monotonic() + 30
+            while len(rewards) < target and time.monotonic() < deadline:
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGKILL)  # mid-stream: requests are in flight
+            proc.wait(timeout=10)
+            stop.set()
+            for t in threads:
+                t.join(timeout=10)
+    assert len(rewards) >= 100 * CYCLES, log.read_text()[-2000:]
 
     engine = create_engine(migrated_url)
     with engine.connect() as conn:

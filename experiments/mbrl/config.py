@@ -54,23 +54,9 @@ class RunConfig:
 
 def make_config(env: str, calibrate: bool, seed: int, **overrides: Any) -> RunConfig:
     """A ``RunConfig`` with the task's settings, overridden by the non-``None`` ``overrides``."""
-    task = get_task(env)
-    s = task.settings
-    base = RunConfig(
-        env=env,
-        calibrate=calibrate,
-        seed=seed,
-        trials=s.trials,
-        steps_per_trial=s.steps_per_trial,
-        horizon=s.horizon,
-        population=s.population,
-        elites=s.elites,
-        iterations=s.iterations,
-        particles=s.particles,
-        hidden=s.hidden,
-        layers=s.layers,
-        epochs=s.epochs,
-    )
+    defaults = asdict(get_task(env).settings)
+    defaults.pop("source")
+    base = RunConfig(env=env, calibrate=calibrate, seed=seed, **defaults)
     names = {f.name for f in fields(RunConfig)}
     unknown = set(overrides) - names
     if unknown:

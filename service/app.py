@@ -11,16 +11,22 @@ from fastapi import FastAPI
 from models import __version__
 from service import health
 from service.auth.keys import KeyChecker
+from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
-from service.bandits.scheduler import Scheduler
+from service.bandits.scheduler import ElectedRole, Scheduler, single_pass
+from service.bandits.service import decision_conflict
+from service.bandits.tables import DecisionRow
 from service.body_limit import BodySizeLimit
+from service.coordination import Coordination
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
+from service.group_commit import GroupCommitter
 from service.inventory.router import router as inventory_router
 from service.inventory.service import InventoryRuntime
 from service.inventory.service import load_runtime as load_inventory
 from service.inventory.service import refit_if_due as refit_inventory_if_due
+from service.inventory.service import sync_version as sync_inventory
 from service.json_body import JSONBodies
 from service.logs import configure_logging
 from service.metrics import RequestTimer
@@ -39,12 +45,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
         factory = make_session_factory(engine)
-        registry = Registry()
+        coordination = Coordination(engine, settings.coordination)
+        registry = Registry(factory, replay=not coordination.elected)
         with session_scope(factory) as session:
             registry.load_all(session)
         app.state.engine = engine
         app.state.session_factory = factory
         app.state.registry = registry
+        app.state.coordination = coordination
+        committer = None
+        if settings.group_commit:
+            committer = GroupCommitter(
+                factory, DecisionRow.__table__, on_conflict=decision_conflict,
+                name="caldec-decision-log",
+            )  # fmt: skip
+            committer.start()
+        app.state.decision_log = committer
         app.state.key_checker = KeyChecker(factory, settings.key_cache_seconds)
         if settings.auth == "open":
             log.warning(
@@ -52,27 +68,49 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "set CALDEC_AUTH=keys and create keys with `caldec keys create` in production"
             )
         else:
-            log.info("auth: API keys required (%s)", "webhooks signed"
-                     if settings.webhook_secret else "webhooks unsigned")
+            log.info(
+                "auth: API keys required (%s)",
+                "webhooks signed" if settings.webhook_secret else "webhooks unsigned",
+            )
         inventory = InventoryRuntime(settings)
         load_inventory(factory, inventory)
         app.state.inventory = inventory
-        scheduler = None
-        if settings.scheduler_interval_seconds > 0:
-            scheduler = Scheduler(
+        role = None
+        if coordination.elected:
+            role = ElectedRole(
                 factory,
                 registry,
-                interval=settings.scheduler_interval_seconds,
-                sync_interval=settings.sync_interval_seconds,
+                coordination,
                 snapshot_every=settings.snapshot_every,
+                publish_keep=settings.publish_keep,
+                on_learner=lambda: refit_inventory_if_due(factory, inventory, count_logged=True),
+                on_follower=lambda: sync_inventory(factory, inventory),
+            )
+            work = role.tick
+            role.tick()  # take the learner lock now if it is free
+        else:
+            work = single_pass(
+                factory,
+                registry,
+                coordination,
+                snapshot_every=settings.snapshot_every,
+                sync_interval=settings.sync_interval_seconds,
                 extra_work=lambda: refit_inventory_if_due(factory, inventory),
             )
+        app.state.role = role
+        scheduler = None
+        if settings.scheduler_interval_seconds > 0:
+            scheduler = Scheduler(work, interval=settings.scheduler_interval_seconds)
             scheduler.start()
         try:
             yield
         finally:
             if scheduler is not None:
                 scheduler.stop()
+            if committer is not None:
+                committer.stop()
+            if role is not None:
+                role.stop()
             engine.dispose()
 
     app = FastAPI(
@@ -90,4 +128,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(metrics_router)
     app.include_router(bandit_router)
     app.include_router(inventory_router)
+    if settings.bench_endpoints:
+        app.include_router(bench_router)
     return app

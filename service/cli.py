@@ -61,18 +61,45 @@ def seed() -> None:
 def serve(
     host: str | None = typer.Option(None, help="default CALDEC_HOST"),
     port: int | None = typer.Option(None, help="default CALDEC_PORT"),
+    workers: int = typer.Option(
+        1, min=1, max=64, help="worker processes; more than 1 elects one learner among them"
+    ),
 ) -> None:
-    """Serve the HTTP API (one process; see the README on running several)."""
+    """Serve the HTTP API.
+
+    With --workers N > 1 every process decides and logs, one (the holder of the learner lock)
+    learns and publishes versions, the others load them (README, "Many workers").
+    """
+    import os
+    import shutil
+    import tempfile
+
     from service.app import create_app
+    from service.coordination import sqlite_file
 
     settings = Settings()
-    uvicorn.run(
-        create_app(settings),
-        host=host or settings.host,
-        port=port or settings.port,
-        log_level=settings.log_level,
-        log_config=None,  # uvicorn logs through caldec's handler (service/logs.py)
-    )
+    options = {
+        "host": host or settings.host,
+        "port": port or settings.port,
+        "log_level": settings.log_level,
+        "log_config": None,  # uvicorn logs through caldec's handler (service/logs.py)
+    }
+    if workers == 1:
+        uvicorn.run(create_app(settings), **options)  # type: ignore[arg-type]
+        return
+    if settings.database_url.startswith("sqlite") and sqlite_file(settings.database_url) is None:
+        typer.echo("--workers needs a database file or PostgreSQL, not in-memory SQLite", err=True)
+        raise typer.Exit(2)
+    os.environ["CALDEC_COORDINATION"] = "elected"
+    made = None
+    if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # /metrics adds up every worker's counts
+        made = tempfile.mkdtemp(prefix="caldec-metrics-")
+        os.environ["PROMETHEUS_MULTIPROC_DIR"] = made
+    try:
+        uvicorn.run("service.app:create_app", factory=True, workers=workers, **options)  # type: ignore[arg-type]
+    finally:
+        if made is not None:
+            shutil.rmtree(made, ignore_errors=True)
 
 
 @app.command()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
@@ -12,9 +14,13 @@ router = APIRouter(tags=["health"])
 
 @router.get("/healthz")
 def healthz(request: Request) -> JSONResponse:
-    """200 when the database answers, 503 otherwise."""
+    """200 when the database answers, 503 otherwise. Says which process answered and its
+    role: single, or learner / follower under ``caldec serve --workers N``."""
     if database_answers(request.app.state.engine):
-        return JSONResponse({"status": "ok"})
+        role = getattr(request.app.state, "role", None)
+        return JSONResponse(
+            {"status": "ok", "pid": os.getpid(), "role": "single" if role is None else role.name}
+        )
     return JSONResponse({"type": "unavailable", "detail": "database does not answer"}, 503)
 
 

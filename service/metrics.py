@@ -10,12 +10,13 @@ refit.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from typing import Any
 
 from fastapi import APIRouter, Request, Response
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest, multiprocess
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
 from sqlalchemy import func, select
@@ -125,9 +126,15 @@ router = APIRouter()
 
 @router.get("/metrics", include_in_schema=False)
 def metrics(request: Request) -> Response:
-    """Prometheus text exposition of this process's metrics."""
+    """Prometheus text exposition: this process's metrics, or with ``PROMETHEUS_MULTIPROC_DIR``
+    set (``caldec serve --workers N``) the sum over every worker."""
     CALIBRATION.factory = request.app.state.session_factory
-    return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE)
+    registry = REGISTRY
+    if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
+        registry = CollectorRegistry()
+        multiprocess.MultiProcessCollector(registry)
+        registry.register(CALIBRATION)
+    return Response(generate_latest(registry), media_type=CONTENT_TYPE)
 
 
 class RequestTimer:

@@ -35,6 +35,16 @@ class Settings(BaseSettings):
     sync_interval_seconds: float = Field(default=5.0, gt=0.0)
     snapshot_every: int = Field(default=10_000, ge=1)
 
+    # Several processes on one database (service/coordination.py): single (one process learns
+    # inline) or elected (one learner under a lock, the others load its published versions;
+    # `caldec serve --workers N` sets it). publish_keep: published versions that keep blobs.
+    coordination: Literal["single", "elected"] = "single"
+    publish_keep: int = Field(default=20, ge=1)
+    # Decisions are logged through a group committer (one commit for concurrent requests).
+    group_commit: bool = True
+    # POST /bench/parse: the load benchmark's ceiling (same body and model as /choose-arm)
+    bench_endpoints: bool = False
+
     # Inventory ordering: the demand model artifact registered at start-up when the database has
     # none (from `caldec inventory train`), the shelf life L, and the planner's settings.
     inventory_model: Path | None = None

@@ -5,8 +5,9 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Depends, Request
+from starlette.concurrency import run_in_threadpool
 
-from service.auth.keys import Principal
+from service.auth.keys import KeyChecker, Principal
 from service.auth.signatures import HEADER, verify
 from service.errors import Forbidden, Unauthorized
 from service.settings import Settings
@@ -19,15 +20,21 @@ def _presented_key(request: Request) -> str | None:
     return request.headers.get("x-api-key") or None
 
 
-def current_principal(request: Request) -> Principal | None:
-    """The caller's key, or ``None`` in open mode; 401 without a valid key in keys mode."""
+async def current_principal(request: Request) -> Principal | None:
+    """The caller's key, or ``None`` in open mode; 401 without a valid key in keys mode.
+
+    A cached key is answered on the event loop; a lookup runs in the thread pool.
+    """
     settings: Settings = request.app.state.settings
     if settings.auth == "open":
         return None
     presented = _presented_key(request)
     if presented is None:
         raise Unauthorized("an API key is required: 'Authorization: Bearer <key>'")
-    principal: Principal | None = request.app.state.key_checker.check(presented)
+    checker: KeyChecker = request.app.state.key_checker
+    hit, principal = checker.cached(presented)
+    if not hit:
+        principal = await run_in_threadpool(checker.check, presented)
     if principal is None:
         raise Unauthorized("invalid or revoked API key")
     return principal
@@ -36,8 +43,8 @@ def current_principal(request: Request) -> Principal | None:
 def require(scope: str | None):  # type: ignore[no-untyped-def]
     """A dependency that admits keys holding ``scope`` (any valid key when ``None``)."""
 
-    def dependency(request: Request) -> Principal | None:
-        principal = current_principal(request)
+    async def dependency(request: Request) -> Principal | None:
+        principal = await current_principal(request)
         if principal is not None and scope is not None and scope not in principal.scopes:
             raise Forbidden(f"this key lacks the {scope!r} scope")
         return principal

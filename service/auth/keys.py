@@ -106,6 +106,14 @@ class KeyChecker:
         self._cache: dict[str, tuple[float, Principal | None]] = {}
         self._lock = threading.Lock()
 
+    def cached(self, presented: str) -> tuple[bool, Principal | None]:
+        """(True, answer) when a fresh answer for ``presented`` is cached."""
+        with self._lock:
+            hit = self._cache.get(presented)
+        if hit is not None and time.monotonic() - hit[0] < self.ttl:
+            return True, hit[1]
+        return False, None
+
     def check(self, presented: str) -> Principal | None:
         now = time.monotonic()
         with self._lock:

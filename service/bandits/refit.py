@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from sqlalchemy import update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.callinucb import CalLinUCB
@@ -27,8 +29,9 @@ from models.refit import CalibrationLog, RefitConfig, RefitNotPossible, refit_re
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, model_blobs
 from service.bandits.tables import ModelVersionRow
+from service.coordination import lock_policy
 from service.db import session_scope
-from service.errors import RefitUnavailable
+from service.errors import Conflict, RefitUnavailable
 from service.metrics import REFIT_SECONDS, REFITS
 
 log = logging.getLogger("caldec.refit")
@@ -170,6 +173,7 @@ def _add_version(
     metrics: dict[str, Any],
 ) -> int:
     """Commit the policy's next model version; returns its number. Call with the lock held."""
+    lock_policy(session, runtime.policy_id)
     newest = repository.latest_version(session, runtime.policy_id)
     number = (newest.version if newest else 0) + 1
     session.add(
@@ -185,18 +189,57 @@ def _add_version(
             metrics=metrics,
         )
     )
-    session.commit()
+    try:
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        raise Conflict("another process stored a version of this policy at the same time") from exc
     return number
 
 
 def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
     """Store the serving model as a new version so start-up replays fewer rewards."""
+    number = _store_serving(factory, runtime, "snapshot", only_if_newest=False)
+    assert number is not None
+    return number
+
+
+def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:
+    """The elected learner's new version for the other workers to load; ``None`` when another
+    process stored a newer version first (the learner then reloads from it). The blobs of all
+    but the newest ``keep`` published versions are dropped: their rows (number, log position)
+    stay, and the log replays them from an older full version."""
+    number = _store_serving(factory, runtime, "publish", only_if_newest=True)
+    if number is not None and keep > 0:
+        with session_scope(factory) as session:
+            session.execute(
+                update(ModelVersionRow)
+                .where(
+                    ModelVersionRow.policy_id == runtime.policy_id,
+                    ModelVersionRow.reason == "publish",
+                    ModelVersionRow.version <= number - keep,
+                    ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
+                )
+                .values(state=b"", recalibrator=None)
+            )
+            session.commit()
+    return number
+
+
+def _store_serving(
+    factory: sessionmaker[Session], runtime: PolicyRuntime, reason: str, *, only_if_newest: bool
+) -> int | None:
     with runtime.lock, session_scope(factory) as session:
+        if only_if_newest:
+            lock_policy(session, runtime.policy_id)
+            newest = repository.latest_version(session, runtime.policy_id)
+            if newest is not None and newest.version != runtime.version:
+                return None
         state, recal = model_blobs(runtime.model)
         number = _add_version(
             session,
             runtime,
-            "snapshot",
+            reason,
             state,
             recal,
             runtime.log_position,

@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, text, update
 from sqlalchemy.orm import Session
 
-from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+from service.bandits.tables import (
+    UNSETTLED,
+    DecisionRow,
+    ModelVersionRow,
+    PolicyRow,
+    RewardMessageRow,
+    RewardRow,
+)
 
 
 def policy_by_name(session: Session, name: str) -> PolicyRow | None:
@@ -63,6 +71,7 @@ def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[A
             DecisionRow.arm_index,
             DecisionRow.context,
             DecisionRow.is_calibration,
+            RewardRow.source,
         )
         .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
         .where(RewardRow.policy_id == policy_id, RewardRow.id > position)
@@ -84,7 +93,11 @@ def calibration_rows(
             DecisionRow.scores,
         )
         .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
-        .where(RewardRow.policy_id == policy_id, RewardRow.id <= up_to)
+        .where(
+            RewardRow.policy_id == policy_id,
+            RewardRow.id <= up_to,
+            RewardRow.source != "default",  # assumed rewards never calibrate
+        )
     )
     if not every_reward:
         query = query.where(DecisionRow.is_calibration.is_(True))
@@ -100,6 +113,44 @@ def decisions_by_event(session: Session, event_ids: Sequence[str]) -> dict[str, 
 def rewards_by_decision(session: Session, decision_ids: Sequence[int]) -> dict[int, RewardRow]:
     rows = session.scalars(select(RewardRow).where(RewardRow.decision_id.in_(decision_ids))).all()
     return {row.decision_id: row for row in rows}
+
+
+def messages_by_decision(
+    session: Session, decision_ids: Sequence[int]
+) -> dict[tuple[int, str], RewardMessageRow]:
+    rows = session.scalars(
+        select(RewardMessageRow).where(RewardMessageRow.decision_id.in_(decision_ids))
+    ).all()
+    return {(row.decision_id, row.reward_key): row for row in rows}
+
+
+def due_to_settle(
+    session: Session, policy_id: int, cutoff: datetime, limit: int
+) -> Sequence[DecisionRow]:
+    """Unsettled decisions of a policy made at or before ``cutoff`` (their window closed)."""
+    unsettled = text(UNSETTLED.get(session.get_bind().dialect.name, "settled = false"))
+    return session.scalars(
+        select(DecisionRow)
+        .where(DecisionRow.policy_id == policy_id, unsettled, DecisionRow.created_at <= cutoff)
+        .order_by(DecisionRow.id)
+        .limit(limit)
+    ).all()
+
+
+def part_sums(session: Session, decision_ids: Sequence[int]) -> dict[int, float]:
+    """The sum of each event's ``part`` rewards (sum mode)."""
+    rows = session.execute(
+        select(RewardMessageRow.decision_id, func.sum(RewardMessageRow.reward))
+        .where(RewardMessageRow.decision_id.in_(decision_ids), RewardMessageRow.kind == "part")
+        .group_by(RewardMessageRow.decision_id)
+    ).all()
+    return {int(d): float(v) for d, v in rows}
+
+
+def mark_settled(session: Session, decision_ids: Sequence[int]) -> None:
+    session.execute(
+        update(DecisionRow).where(DecisionRow.id.in_(decision_ids)).values(settled=True)
+    )
 
 
 def counts(session: Session, policy_id: int) -> dict[str, int]:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
+from starlette.concurrency import run_in_threadpool
 
 from service.auth.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, Signed, check_policy
-from service.bandits import refit, service
+from service.bandits import refit, rewards, service
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
     ChooseArmRequest,
@@ -20,29 +22,40 @@ from service.bandits.schemas import (
     RewardRequest,
     RewardResponse,
 )
+from service.coordination import Coordination
+from service.group_commit import GroupCommitter
+from service.metrics import DECISIONS
 from service.settings import Settings
 
 router = APIRouter()
+bench_router = APIRouter(tags=["bench"])
 
 
-def _factory(request: Request) -> sessionmaker[Session]:
+# async: FastAPI would run plain functions in its thread pool, one hop per dependency
+async def _factory(request: Request) -> sessionmaker[Session]:
     factory: sessionmaker[Session] = request.app.state.session_factory
     return factory
 
 
-def _registry(request: Request) -> Registry:
+async def _registry(request: Request) -> Registry:
     registry: Registry = request.app.state.registry
     return registry
 
 
-def _settings(request: Request) -> Settings:
+async def _settings(request: Request) -> Settings:
     settings: Settings = request.app.state.settings
     return settings
+
+
+async def _coordination(request: Request) -> Coordination:
+    coordination: Coordination = request.app.state.coordination
+    return coordination
 
 
 SessionFactoryDep = Annotated[sessionmaker[Session], Depends(_factory)]
 RegistryDep = Annotated[Registry, Depends(_registry)]
 SettingsDep = Annotated[Settings, Depends(_settings)]
+CoordinationDep = Annotated[Coordination, Depends(_coordination)]
 
 
 @router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
@@ -98,12 +111,30 @@ def refit_policy(
 
 
 @router.post("/choose-arm", response_model=ChooseArmResponse, tags=["decisions"])
-def choose_arm(
-    body: ChooseArmRequest, factory: SessionFactoryDep, registry: RegistryDep, key: DecideKey
+async def choose_arm(
+    body: ChooseArmRequest,
+    request: Request,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: DecideKey,
 ) -> ChooseArmResponse:
     """Score every arm, choose one, and log the decision before answering."""
     check_policy(key, body.policy)
-    return service.choose_arm(factory, registry, body)
+    committer: GroupCommitter | None = request.app.state.decision_log
+    if committer is None:
+        return await run_in_threadpool(service.choose_arm, factory, registry, body)
+    runtime = registry.get(body.policy)
+    if runtime is None or not runtime.lock.acquire(blocking=False):
+        # a policy to load, or a model being swapped: wait off the event loop
+        row, response = await run_in_threadpool(service.decide, registry, body)
+    else:
+        try:  # uncontended: scoring takes tens of microseconds, do it here
+            row, response = service.decide(registry, body)
+        finally:
+            runtime.lock.release()
+    await asyncio.wrap_future(committer.submit(row))
+    DECISIONS.labels(body.policy).inc()
+    return response
 
 
 @router.post("/webhooks/reward", response_model=RewardResponse, tags=["decisions"])
@@ -111,12 +142,25 @@ def reward_webhook(
     body: RewardRequest,
     factory: SessionFactoryDep,
     registry: RegistryDep,
+    coordination: CoordinationDep,
     settings: SettingsDep,
     key: FeedbackKey,
     _signed: Signed,
 ) -> RewardResponse:
-    """Record one reward or a batch (all or nothing); idempotent per event."""
+    """Record one reward or a batch (all or nothing); idempotent per event and ``reward_id``.
+
+    What is learned depends on the policy's reward window (README, "Reward windows"): each
+    result says recorded, pending (summed when the window closes), late (logged, not learned)
+    or duplicate.
+    """
     allowed = None if key is None else key.policies
-    return service.record_rewards(
-        factory, registry, body.items(), settings.max_batch_events, allowed
+    return rewards.record_rewards(
+        factory, registry, coordination, body.items(), settings.max_batch_events, allowed
     )
+
+
+@bench_router.post("/bench/parse", response_model=ChooseArmResponse)
+async def parse_only(body: ChooseArmRequest) -> ChooseArmResponse:
+    """The load benchmark's ceiling: the /choose-arm body parsed by the same model, no work.
+    Served only with ``CALDEC_BENCH_ENDPOINTS=true``."""
+    return ChooseArmResponse(event_id=body.event_id or "bench", arm="", model_version=0, scores=[])

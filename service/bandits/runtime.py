@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from models.callinucb import CalLinUCB
 from models.linucb import LinUCB
@@ -62,8 +62,14 @@ class PolicyRuntime:
         """Held-out rewards never reach A and b; prequential policies train on every reward."""
         return self.prequential or not is_calibration
 
-    def calibrates_on(self, is_calibration: bool) -> bool:
-        return self.recalibrates and (self.prequential or is_calibration)
+    def calibrates_on(self, is_calibration: bool, source: str = "webhook") -> bool:
+        """[ours] A default reward is an assumption, not an observation: it trains (as in
+        Personalizer) but never reaches a recalibrator."""
+        return self.recalibrates and (self.prequential or is_calibration) and source != "default"
+
+    @property
+    def rules(self) -> RewardRules:
+        return RewardRules.of(self.params)
 
     def context_matrix(self, context: Any) -> np.ndarray[Any, np.dtype[np.float64]]:
         """A stored decision context as the ``(d,)`` or ``(K, d)`` array the model scores."""
@@ -72,16 +78,58 @@ class PolicyRuntime:
         return np.asarray(context, dtype=np.float64)
 
     def apply_reward(
-        self, reward_id: int, arm_index: int, context: Any, reward: float, is_calibration: bool
+        self,
+        reward_id: int,
+        arm_index: int,
+        context: Any,
+        reward: float,
+        is_calibration: bool,
+        source: str = "webhook",
     ) -> None:
         """Apply one logged reward (in log order). Call with ``lock`` held."""
         if self.trains_on(is_calibration):
             x = self.context_matrix(context)
             self.model.update(arm_index, x[arm_index] if x.ndim == 2 else x, reward)
-            self.updates_since_version += 1
-        if self.calibrates_on(is_calibration):
+        self.updates_since_version += 1
+        if self.calibrates_on(is_calibration, source):
             self.n_calibration += 1
         self.log_position = max(self.log_position, reward_id)
+
+    def apply_logged(self, session: Session) -> int:
+        """Apply the rewards logged after ``log_position``, in log order; how many. Call with
+        ``lock`` held (the elected learner's tail, and settling in single mode)."""
+        rows = repository.rewards_after(session, self.policy_id, self.log_position)
+        for row in rows:
+            self.apply_reward(
+                row.id, row.arm_index, row.context, row.reward, row.is_calibration, row.source
+            )
+        return len(rows)
+
+
+@dataclass(frozen=True)
+class RewardRules:
+    """A policy's reward semantics (see the README, "Reward windows").
+
+    ``window``: seconds after a decision within which its reward is learned (``None``: no
+    window, every reward is learned whenever it arrives). ``default``: the reward learned for an
+    event that got none within the window (``None``: nothing is learned). ``combine``:
+    ``earliest`` (the first reward counts; a different later value is refused) or ``sum`` (the
+    rewards that arrive within the window are added up when it closes).
+    """
+
+    window: float | None = None
+    default: float | None = None
+    combine: str = "earliest"
+
+    @classmethod
+    def of(cls, params: dict[str, Any]) -> RewardRules:
+        window = params.get("reward_window_seconds")
+        default = params.get("default_reward")
+        return cls(
+            window=None if window is None else float(window),
+            default=None if default is None else float(default),
+            combine=str(params.get("multiple_rewards", "earliest")),
+        )
 
 
 def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
@@ -114,8 +162,8 @@ def initial_version(policy: PolicyRow) -> ModelVersionRow:
     )
 
 
-def load_runtime(session: Session, policy: PolicyRow) -> PolicyRuntime:
-    """Rebuild a policy from its latest version plus the rewards logged after it."""
+def load_runtime(session: Session, policy: PolicyRow, *, replay: bool = True) -> PolicyRuntime:
+    """Rebuild a policy from its latest version plus (``replay``) the rewards logged after it."""
     version = repository.latest_version(session, policy.id)
     if version is None:
         raise LookupError(f"policy {policy.name!r} has no stored model version")
@@ -132,21 +180,22 @@ def load_runtime(session: Session, policy: PolicyRow) -> PolicyRuntime:
         n_calibration=version.n_calibration,
         refit_mark=version.refit_mark,
     )
-    for row in repository.rewards_after(session, policy.id, version.log_position):
-        runtime.apply_reward(row.id, row.arm_index, row.context, row.reward, row.is_calibration)
+    if replay:
+        runtime.apply_logged(session)
     return runtime
 
 
-def reload_into(session: Session, runtime: PolicyRuntime) -> None:
+def reload_into(session: Session, runtime: PolicyRuntime, *, replay: bool = True) -> None:
     """Rebuild ``runtime`` in place from the database, holding its lock throughout.
 
     Rewards are written under the same lock, so none can slip between the read and the swap.
+    ``replay=False`` (an elected follower) serves the stored version exactly.
     """
     with runtime.lock:
         policy = session.get(PolicyRow, runtime.policy_id)
         if policy is None:
             return
-        fresh = load_runtime(session, policy)
+        fresh = load_runtime(session, policy, replay=replay)
         runtime.model = fresh.model
         runtime.version = fresh.version
         runtime.log_position = fresh.log_position
@@ -156,14 +205,49 @@ def reload_into(session: Session, runtime: PolicyRuntime) -> None:
 
 
 class Registry:
-    """The policies this process serves, by name."""
+    """The policies this process serves, by name.
 
-    def __init__(self) -> None:
+    With a session ``factory``, a policy created by another process is loaded on first use;
+    ``replay`` says whether loading replays the rewards logged after the stored version (the
+    learner) or serves that version exactly (an elected follower).
+    """
+
+    def __init__(
+        self, factory: sessionmaker[Session] | None = None, *, replay: bool = True
+    ) -> None:
         self._by_name: dict[str, PolicyRuntime] = {}
         self._lock = threading.Lock()
+        self.factory = factory
+        self.replay = replay
 
     def get(self, name: str) -> PolicyRuntime | None:
         return self._by_name.get(name)
+
+    def load_named(self, name: str) -> PolicyRuntime | None:
+        """Load a policy this process does not serve yet (``None`` if there is none)."""
+        if self.factory is None:
+            return None
+        with self.factory() as session:
+            policy = repository.policy_by_name(session, name)
+            if policy is None:
+                return None
+            return self._adopt(session, policy)
+
+    def by_id(self, session: Session, policy_id: int) -> PolicyRuntime | None:
+        for runtime in self.all():
+            if runtime.policy_id == policy_id:
+                return runtime
+        policy = session.get(PolicyRow, policy_id)
+        return None if policy is None or self.factory is None else self._adopt(session, policy)
+
+    def _adopt(self, session: Session, policy: PolicyRow) -> PolicyRuntime:
+        with self._lock:
+            known = self._by_name.get(policy.name)
+            if known is not None:
+                return known
+            runtime = load_runtime(session, policy, replay=self.replay)
+            self._by_name[runtime.name] = runtime
+            return runtime
 
     def put(self, runtime: PolicyRuntime) -> None:
         with self._lock:
@@ -175,4 +259,4 @@ class Registry:
 
     def load_all(self, session: Session) -> None:
         for policy in repository.all_policies(session):
-            self.put(load_runtime(session, policy))
+            self.put(load_runtime(session, policy, replay=self.replay))

@@ -41,6 +41,22 @@ class PolicyParams(Strict):
     calibration_eval_fraction: FiniteFloat = Field(default=0.25, gt=0.0, lt=1.0)
     calibration_window: int = Field(default=10_000, ge=10, le=1_000_000)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    # Reward semantics (README, "Reward windows"). No window: every reward is learned whenever
+    # it arrives. With a window, an event's reward counts only if it arrives within this many
+    # seconds of the decision; later ones are logged, not learned.
+    reward_window_seconds: FiniteFloat | None = Field(default=None, gt=0.0, le=30 * 86400.0)
+    # learned for an event with no reward when its window closes (None: nothing is learned)
+    default_reward: FiniteFloat | None = None
+    # several rewards for one event: the earliest counts, or (with a window) their sum
+    multiple_rewards: Literal["earliest", "sum"] = "earliest"
+
+    @model_validator(mode="after")
+    def _reward_rules(self) -> PolicyParams:
+        if self.reward_window_seconds is None and self.default_reward is not None:
+            raise ValueError("default_reward needs reward_window_seconds (when would it apply?)")
+        if self.reward_window_seconds is None and self.multiple_rewards == "sum":
+            raise ValueError("multiple_rewards='sum' needs reward_window_seconds (when to add up)")
+        return self
 
 
 class PolicyCreate(PolicyParams):
@@ -103,16 +119,19 @@ class ChooseArmResponse(BaseModel):
 class RewardEvent(Strict):
     event_id: EventId
     reward: FiniteFloat
+    # tells several rewards of one event apart (sum policies); a retry repeats it
+    reward_id: EventId | None = None
 
 
 class RewardRequest(Strict):
     event_id: EventId | None = None
     reward: FiniteFloat | None = None
+    reward_id: EventId | None = None
     events: list[RewardEvent] | None = Field(default=None, min_length=1)
 
     @model_validator(mode="after")
     def _one_of(self) -> RewardRequest:
-        single = self.event_id is not None or self.reward is not None
+        single = self.event_id is not None or self.reward is not None or self.reward_id is not None
         if single == (self.events is not None):
             raise ValueError("give either 'event_id' and 'reward', or 'events'")
         if single and (self.event_id is None or self.reward is None):
@@ -124,18 +143,22 @@ class RewardRequest(Strict):
             return self.events
         if self.event_id is None or self.reward is None:  # pragma: no cover - see _one_of
             raise ValueError("'event_id' and 'reward' are both required")
-        return [RewardEvent(event_id=self.event_id, reward=self.reward)]
+        return [RewardEvent(event_id=self.event_id, reward=self.reward, reward_id=self.reward_id)]
 
 
 class RewardResult(BaseModel):
     event_id: str
-    status: Literal["recorded", "duplicate"]
+    # recorded: what the learner learns for this event. pending: kept to be added up when the
+    # window closes (sum). late: after the window closed, logged but not learned.
+    # duplicate: this reward was already logged (a retry).
+    status: Literal["recorded", "pending", "late", "duplicate"]
     used_for: Literal["training", "calibration", "both"]
 
 
 class RewardResponse(BaseModel):
-    accepted: int
+    accepted: int  # newly logged (recorded, pending or late)
     duplicates: int
+    late: int = 0
     results: list[RewardResult]
 
 

@@ -11,14 +11,20 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     LargeBinary,
     String,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.db import Base, BigIntKey
+
+# The partial index's condition, as each dialect spells it; queries use the same text so that
+# the planner can prove the index applies.
+UNSETTLED = {"postgresql": "settled = false", "sqlite": "settled = 0"}
 
 
 def utcnow() -> datetime:
@@ -52,10 +58,25 @@ class DecisionRow(Base):
     model_version: Mapped[int] = mapped_column(Integer)
     is_calibration: Mapped[bool] = mapped_column(Boolean)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # NULL: the policy has no reward window. False: the window is open or not yet settled.
+    # True: settled (the default or summed reward, if any, is in ``rewards``).
+    settled: Mapped[bool | None] = mapped_column(Boolean, nullable=True, default=None)
+
+    __table_args__ = (
+        Index(
+            "ix_decisions_unsettled",
+            "policy_id",
+            "created_at",
+            postgresql_where=text(UNSETTLED["postgresql"]),
+            sqlite_where=text(UNSETTLED["sqlite"]),
+        ),
+    )
 
 
 class RewardRow(Base):
-    """One reward; its ``id`` is the log position that model versions refer to."""
+    """What the learner learned for one event; its ``id`` is the log position that model
+    versions refer to. ``source``: webhook (the earliest reward), default (none arrived within
+    the window), sum (the rewards that arrived within the window, added up)."""
 
     __tablename__ = "rewards"
 
@@ -63,6 +84,24 @@ class RewardRow(Base):
     decision_id: Mapped[int] = mapped_column(ForeignKey("decisions.id"), unique=True)
     policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
     reward: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    source: Mapped[str] = mapped_column(String(10), default="webhook", server_default="webhook")
+
+
+class RewardMessageRow(Base):
+    """A reward that arrived but is not (yet) what the learner learned: ``part`` (sum mode,
+    waiting for the window to close) or ``late`` (after the window closed: logged, not
+    learned). Unique per event and ``reward_key`` (the webhook's ``reward_id``, or empty)."""
+
+    __tablename__ = "reward_messages"
+    __table_args__ = (UniqueConstraint("decision_id", "reward_key"),)
+
+    id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
+    decision_id: Mapped[int] = mapped_column(ForeignKey("decisions.id"), index=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    reward_key: Mapped[str] = mapped_column(String(128))
+    reward: Mapped[float] = mapped_column(Float)
+    kind: Mapped[str] = mapped_column(String(10))  # part | late
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
@@ -76,7 +115,7 @@ class ModelVersionRow(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
     version: Mapped[int] = mapped_column(Integer)
-    reason: Mapped[str] = mapped_column(String(20))  # initial | refit | snapshot
+    reason: Mapped[str] = mapped_column(String(20))  # initial | refit | snapshot | publish
     state: Mapped[bytes] = mapped_column(LargeBinary)
     recalibrator: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
     log_position: Mapped[int] = mapped_column(BigIntKey, default=0)

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -57,6 +57,7 @@ class InventoryRuntime:
     forecaster: DemandForecaster | None = None
     version: int | None = None
     outcomes_since_refit: int = 0  # [ours] counted in memory: a restart starts the count afresh
+    logged_at_last_refit: int = 0  # elected learner: the logged count when it last tried
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -365,11 +366,50 @@ def refit_demand(
     return {"model_version": number, **metrics}
 
 
-def refit_if_due(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
-    """The server worker's periodic demand refit: after ``inventory_refit_every_n`` outcomes.
+def sync_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
+    """Serve a newer demand-model version stored by another process (elected followers)."""
+    with session_scope(factory) as session:
+        newest = session.scalar(
+            select(DemandModelRow.version).order_by(DemandModelRow.version.desc()).limit(1)
+        )
+    if newest is not None and (runtime.version is None or newest > runtime.version):
+        load_runtime(factory, runtime)
+
+
+def outcomes_since_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> int:
+    """Outcomes logged (by any process) since the serving demand model was stored."""
+    with session_scope(factory) as session:
+        made = session.scalar(
+            select(DemandModelRow.created_at).where(DemandModelRow.version == runtime.version)
+        )
+        if made is None:
+            return 0
+        return int(
+            session.scalar(
+                select(func.count()).select_from(SalesRow).where(SalesRow.created_at > made)
+            )
+            or 0
+        )
+
+
+def refit_if_due(
+    factory: sessionmaker[Session], runtime: InventoryRuntime, *, count_logged: bool = False
+) -> None:
+    """The server worker's periodic demand refit: after ``inventory_refit_every_n`` outcomes
+    (counted by this process, or with ``count_logged`` in the log, for an elected learner).
     A failed refit is logged and leaves the serving model as it was."""
     every = runtime.settings.inventory_refit_every_n
-    if every <= 0 or runtime.forecaster is None or runtime.outcomes_since_refit < every:
+    if every <= 0 or runtime.forecaster is None:
+        return
+    if count_logged:
+        sync_version(factory, runtime)
+        logged = outcomes_since_version(factory, runtime)
+        if logged < runtime.logged_at_last_refit:  # a new version: count from it
+            runtime.logged_at_last_refit = 0
+        runtime.outcomes_since_refit = logged - runtime.logged_at_last_refit
+        if runtime.outcomes_since_refit >= every:
+            runtime.logged_at_last_refit = logged
+    if runtime.outcomes_since_refit < every:
         return
     try:
         result = refit_demand(factory, runtime)

@@ -19,6 +19,7 @@ TABLES = {
     "orders",
     "sales_outcomes",
     "api_keys",
+    "reward_messages",
     "alembic_version",
 }
 

@@ -289,7 +289,8 @@ def test_plain_curl_bodies_without_json_content_type_are_accepted(client: TestCl
 
 
 def test_health_and_unknown_routes(client: TestClient) -> None:
-    assert client.get("/healthz").json() == {"status": "ok"}
+    health = client.get("/healthz").json()
+    assert health["status"] == "ok" and health["role"] == "single" and health["pid"] > 0
     assert client.get("/livez").status_code == 200
     assert_error(client.get("/no-such-route"), 404)
     assert_error(client.get("/choose-arm"), 405)

@@ -1,0 +1,290 @@
+"""Rewards: the webhook's write path and the settling of reward windows.
+
+What the learner learns for an event is one row in ``rewards`` (its id is the log position):
+
+- no window (the default): the first reward that arrives, whenever it arrives;
+- ``reward_window_seconds``: a reward counts only if it arrives within the window after the
+  decision; a later one is stored in ``reward_messages`` as ``late`` (logged, not learned);
+- ``multiple_rewards="earliest"`` (default): the first reward counts; the same value again is a
+  duplicate, a different value is 409; ``"sum"``: rewards (told apart by ``reward_id``) are kept
+  as ``part`` messages and their sum is learned when the window closes;
+- ``default_reward``: learned for an event that got no reward by the time its window closed.
+
+Ordering: a policy's rewards are written under its runtime lock (one process) and the
+coordination's ordering lock (several), so ids commit in order and a replay of ``rewards`` by id
+is exactly what the learner saw. ``now`` is read under those locks, so a reward and the settling
+of its window cannot both win.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
+from datetime import UTC, datetime, timedelta
+
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.bandits import refit, repository
+from service.bandits.runtime import PolicyRuntime, Registry
+from service.bandits.schemas import RewardEvent, RewardResponse, RewardResult
+from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow, utcnow
+from service.coordination import Coordination
+from service.db import session_scope
+from service.errors import Conflict, Forbidden, InvalidInput, NotFound, RefitUnavailable
+from service.metrics import REWARDS
+
+log = logging.getLogger("caldec.rewards")
+SETTLE_BATCH = 2000
+
+
+def _aware(moment: datetime) -> datetime:
+    """SQLite hands datetimes back without their (UTC) zone."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> str:
+    if runtime.prequential and runtime.recalibrates:
+        return "both"
+    return "calibration" if is_calibration else "training"
+
+
+@contextmanager
+def _locked(
+    runtimes: list[PolicyRuntime], coordination: Coordination, session: Session
+) -> Iterator[None]:
+    """The runtime locks (in policy order) and the database ordering lock, until the commit."""
+    with ExitStack() as stack:
+        for runtime in sorted(runtimes, key=lambda r: r.policy_id):
+            stack.enter_context(runtime.lock)
+        stack.enter_context(coordination.ordering(session, [r.policy_id for r in runtimes]))
+        yield
+
+
+def record_rewards(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    coordination: Coordination,
+    events: list[RewardEvent],
+    max_events: int,
+    allowed_policies: frozenset[str] | None = None,
+) -> RewardResponse:
+    """Log rewards (all or none of a batch); in single mode the model learns them at once.
+
+    With ``allowed_policies`` (a restricted API key), events of other policies give 403 and
+    nothing is written.
+    """
+    if len(events) > max_events:
+        raise InvalidInput(f"at most {max_events} events per request")
+    values: dict[tuple[str, str], float] = {}
+    for item in events:
+        key = (item.event_id, item.reward_id or "")
+        if key in values and values[key] != item.reward:
+            raise Conflict(f"event {item.event_id!r} appears twice with different rewards")
+        values[key] = item.reward
+    ids = list(dict.fromkeys(event_id for event_id, _ in values))
+    with session_scope(factory) as session:
+        decisions = repository.decisions_by_event(session, ids)
+        unknown = [e for e in ids if e not in decisions]
+        if unknown:
+            raise NotFound(f"unknown event(s): {', '.join(unknown[:10])}")
+        runtimes: dict[int, PolicyRuntime] = {}
+        for decision in decisions.values():
+            if decision.policy_id not in runtimes:
+                runtime = registry.by_id(session, decision.policy_id)
+                if runtime is None:
+                    raise NotFound("the policy of some events is not served by this process")
+                runtimes[decision.policy_id] = runtime
+        if allowed_policies is not None:
+            denied = sorted(r.name for r in runtimes.values() if r.name not in allowed_policies)
+            if denied:
+                raise Forbidden(f"this key may not use policy {denied[0]!r}")
+        with _locked(list(runtimes.values()), coordination, session):
+            response, learned = _record_locked(session, runtimes, decisions, values)
+            if learned or response.accepted:
+                try:
+                    session.commit()
+                except IntegrityError as exc:
+                    session.rollback()
+                    raise Conflict(
+                        "a reward for one of these events was logged concurrently"
+                    ) from exc
+            if coordination.learns_inline:
+                for row, decision in sorted(learned, key=lambda pair: pair[0].id):
+                    runtimes[decision.policy_id].apply_reward(
+                        row.id, decision.arm_index, decision.context, row.reward,
+                        decision.is_calibration,
+                    )  # fmt: skip
+                for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
+                    _inline_refit(factory, runtime)
+        for item in response.results:
+            REWARDS.labels(runtimes[decisions[item.event_id].policy_id].name, item.status).inc()
+        return response
+
+
+def _record_locked(
+    session: Session,
+    runtimes: dict[int, PolicyRuntime],
+    decisions: dict[str, DecisionRow],
+    values: dict[tuple[str, str], float],
+) -> tuple[RewardResponse, list[tuple[RewardRow, DecisionRow]]]:
+    decision_ids = [d.id for d in decisions.values()]
+    learned_rows = repository.rewards_by_decision(session, decision_ids)
+    windowed = any(r.rules.window is not None for r in runtimes.values())
+    messages = repository.messages_by_decision(session, decision_ids) if windowed else {}
+    now = utcnow()
+    results: list[RewardResult] = []
+    learned: list[tuple[RewardRow, DecisionRow]] = []
+    for (event_id, key), value in values.items():
+        decision = decisions[event_id]
+        runtime = runtimes[decision.policy_id]
+        rules = runtime.rules
+        used = _used_for(runtime, decision.is_calibration)
+        status = _classify(decision, rules.window, learned_rows, messages, key, value, now)
+        if status == "duplicate":
+            pass
+        elif status == "recorded" and rules.combine == "sum":
+            status = "pending"
+            _add_message(session, messages, decision, key, value, "part")
+        elif status == "recorded":
+            row = RewardRow(decision_id=decision.id, policy_id=decision.policy_id, reward=value)
+            session.add(row)
+            learned_rows[decision.id] = row
+            learned.append((row, decision))
+        else:
+            _add_message(session, messages, decision, key, value, "late")
+        results.append(RewardResult(event_id=event_id, status=status, used_for=used))
+    if learned:
+        session.flush()  # assigns the ids (log positions) in this order
+    new = sum(1 for r in results if r.status != "duplicate")
+    late = sum(1 for r in results if r.status == "late")
+    return (
+        RewardResponse(accepted=new, duplicates=len(results) - new, late=late, results=results),
+        learned,
+    )
+
+
+def _classify(
+    decision: DecisionRow,
+    window: float | None,
+    learned_rows: dict[int, RewardRow],
+    messages: dict[tuple[int, str], RewardMessageRow],
+    key: str,
+    value: float,
+    now: datetime,
+) -> str:
+    """duplicate, recorded (learnable now) or late; raises Conflict for a changed value."""
+    event_id = decision.event_id
+    message = messages.get((decision.id, key))
+    if message is not None:
+        if message.reward != value:
+            raise Conflict(f"event {event_id!r} already has reward {message.reward}, not {value}")
+        return "duplicate"
+    prior = learned_rows.get(decision.id)
+    if prior is not None and prior.source == "webhook":
+        if prior.reward != value:
+            raise Conflict(f"event {event_id!r} already has reward {prior.reward}, not {value}")
+        return "duplicate"
+    if window is not None and (
+        prior is not None or now > _aware(decision.created_at) + timedelta(seconds=window)
+    ):
+        return "late"
+    return "recorded"
+
+
+def _add_message(
+    session: Session,
+    messages: dict[tuple[int, str], RewardMessageRow],
+    decision: DecisionRow,
+    key: str,
+    value: float,
+    kind: str,
+) -> None:
+    row = RewardMessageRow(
+        decision_id=decision.id,
+        policy_id=decision.policy_id,
+        reward_key=key,
+        reward=value,
+        kind=kind,
+        created_at=utcnow(),
+    )
+    session.add(row)
+    messages[(decision.id, key)] = row
+
+
+def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> None:
+    """Refit now for ``refit_mode="inline"`` policies that reached ``refit_every_n``."""
+    if (
+        runtime.recalibrates
+        and runtime.params.get("refit_mode") == "inline"
+        and runtime.pending_calibration >= int(runtime.params["refit_every_n"])
+    ):
+        try:
+            refit.refit(factory, runtime)
+        except RefitUnavailable as exc:
+            log.info("inline refit of %s skipped: %s", runtime.name, exc.message)
+        except Exception:  # the rewards are recorded; a failed refit must not fail the request
+            log.exception("inline refit of %s failed; serving model unchanged", runtime.name)
+
+
+def settle_due(
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    coordination: Coordination,
+    *,
+    apply: bool,
+    now: datetime | None = None,
+) -> int:
+    """Settle the events whose reward window has closed; how many were settled.
+
+    Each gets the sum of its ``part`` rewards (sum mode) or the policy's default reward (when
+    it has one and the event got no reward), then is marked settled. With ``apply`` (the
+    learner) the new rows are applied to the model in log order.
+    """
+    rules = runtime.rules
+    if rules.window is None:
+        return 0
+    settled = 0
+    while True:
+        with session_scope(factory) as session, _locked([runtime], coordination, session):
+            moment = now or utcnow()
+            due = repository.due_to_settle(
+                session, runtime.policy_id, moment - timedelta(seconds=rules.window), SETTLE_BATCH
+            )
+            if not due:
+                return settled
+            ids = [d.id for d in due]
+            learned = repository.rewards_by_decision(session, ids)
+            sums = repository.part_sums(session, ids) if rules.combine == "sum" else {}
+            sources: dict[str, int] = defaultdict(int)
+            for decision in due:
+                if decision.id in learned:
+                    continue
+                if decision.id in sums:
+                    value, source = sums[decision.id], "sum"
+                elif rules.default is not None:
+                    value, source = rules.default, "default"
+                else:
+                    continue
+                session.add(
+                    RewardRow(
+                        decision_id=decision.id,
+                        policy_id=runtime.policy_id,
+                        reward=value,
+                        source=source,
+                        created_at=moment,
+                    )
+                )
+                sources[source] += 1
+            session.flush()
+            repository.mark_settled(session, ids)
+            session.commit()
+            if apply:
+                runtime.apply_logged(session)
+        for source, n in sources.items():
+            REWARDS.labels(runtime.name, source).inc(n)
+        settled += len(due)
+        if len(due) < SETTLE_BATCH:
+            return settled

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -54,10 +55,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.registry = registry
         app.state.coordination = coordination
         committer = None
-        if settings.group_commit:
+        mode = settings.decision_log
+        if mode == "auto":  # docs/load: the writer thread's GIL contention costs more
+            mode = "inline"
+        if mode != "off":
             committer = GroupCommitter(
-                factory, DecisionRow.__table__, on_conflict=decision_conflict,
-                name="caldec-decision-log",
+                engine, DecisionRow.__table__, mode=mode, on_conflict=decision_conflict,
+                wait_seconds=settings.decision_log_wait_ms / 1000.0,
+                serialize=coordination.sqlite_writes, name="caldec-decision-log",
             )  # fmt: skip
             committer.start()
         app.state.decision_log = committer
@@ -98,6 +103,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 extra_work=lambda: refit_inventory_if_due(factory, inventory),
             )
         app.state.role = role
+
+        # Everything loaded so far (libraries, models) lives as long as the process: keep it out
+        # of the garbage collector's full passes, which otherwise stall the event loop for
+        # ~150 ms about once a second under load (the p99 of docs/load).
+        gc.collect()
+        gc.freeze()
         scheduler = None
         if settings.scheduler_interval_seconds > 0:
             scheduler = Scheduler(work, interval=settings.scheduler_interval_seconds)

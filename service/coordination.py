@@ -157,7 +157,17 @@ class Coordination:
                 lock_policy(session, policy_id)
             yield
             return
-        if self._writes_path is None or not ids:
+        if not ids:
+            yield
+            return
+        with self.sqlite_writes():
+            yield
+
+    @contextmanager
+    def sqlite_writes(self) -> Iterator[None]:
+        """SQLite under several processes: one writer at a time, queued on a ``flock`` that
+        wakes the next at once (SQLite's own busy handler polls, sleeping up to 100 ms)."""
+        if self._writes_path is None:
             yield
             return
         with open(self._writes_path, "ab") as handle:

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import itertools
+import json
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+import orjson
 from sqlalchemy import BigInteger, Integer, MetaData, create_engine, event, insert, text
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
@@ -27,10 +31,33 @@ class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
 
 
+def dumps(value: Any) -> str:
+    """JSON columns through orjson (a 50-float context: ~3 us instead of ~25 us); anything
+    orjson refuses goes through the standard library as before."""
+    try:
+        return orjson.dumps(value, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+    except TypeError:
+        return json.dumps(value)
+
+
+_ID_PREFIX = int.from_bytes(os.urandom(8), "big")
+_ID_COUNTER = itertools.count(int.from_bytes(os.urandom(4), "big"))
+
+
+def new_event_id() -> str:
+    """A 32-hex-digit event id: 64 random bits drawn once per process, then a counter.
+    (``uuid4`` asks the kernel for randomness per call: ~25 us here, a tenth of a decision.)"""
+    return f"{_ID_PREFIX:016x}{next(_ID_COUNTER) & 0xFFFFFFFFFFFFFFFF:016x}"
+
+
 def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
     """Create the engine; SQLite files get WAL, foreign keys and a busy timeout."""
     if url.startswith("sqlite"):
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(
+            url,
+            connect_args={"check_same_thread": False, "timeout": 30},
+            json_serializer=dumps,
+        )
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn: Any, _: Any) -> None:
@@ -42,7 +69,9 @@ def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
             cursor.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    return create_engine(
+        url, pool_pre_ping=True, pool_size=10, max_overflow=20, json_serializer=dumps
+    )
 
 
 def make_session_factory(engine: Engine) -> sessionmaker[Session]:

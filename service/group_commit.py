@@ -1,9 +1,25 @@
 """Group commit: many requests' rows inserted and committed in one transaction.
 
-A request hands its row to ``GroupCommitter.submit`` and awaits the returned future; one writer
-thread takes every row waiting at that moment, inserts them with one ``executemany`` and commits
-once, then resolves the futures. So each answer still goes out only after its row is durable,
-but concurrent requests share a commit (one fsync) instead of queueing for one each.
+A request awaits ``GroupCommitter.write(row)``. The rows that are waiting at one moment are
+inserted with one ``executemany`` and committed once, then their requests are woken together.
+So each answer still goes out only after its row is durable, but concurrent requests share a
+commit (one fsync) instead of queueing for one each.
+
+Two ways to run the writes (``CALDEC_DECISION_LOG``):
+
+- ``inline``: on the event loop itself, ``wait_seconds`` after the first row of a batch arrived
+  (``CALDEC_DECISION_LOG_WAIT_MS``, 2 ms: a commit costs ~0.2 ms of fsync plus ~0.1 ms of
+  Python whatever the batch, so fuller batches are cheaper per decision).
+  No thread hand-offs and no GIL contention: the cheapest per decision, but the loop waits for
+  the commit. The default for SQLite, where a commit is a local fsync.
+- ``thread``: one writer thread takes every row waiting (after the same wait), writes and
+  commits while the loop goes on, then wakes the batch with a single ``call_soon_threadsafe``.
+  The default for PostgreSQL, where a commit waits on the network and a stalled server must
+  not stall the loop.
+
+On SQLite the rows go straight to the driver's ``executemany`` through each column's own
+SQLAlchemy bind processor (the stored text is what the ORM writes and reads), which skips
+SQLAlchemy's per-statement work: a third of a small batch's cost.
 
 A unique-key clash in a batch is retried row by row, so only the clashing request fails (409);
 a database error fails every request of that batch (503, see ``service.errors``).
@@ -11,66 +27,111 @@ a database error fails every request of that batch (503, see ``service.errors``)
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import queue
 import threading
+import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
 from sqlalchemy import insert
-from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, sessionmaker
-
-from service.db import session_scope
+from sqlalchemy.engine import Connection, Engine
+from sqlalchemy.exc import DBAPIError, IntegrityError
 
 log = logging.getLogger("caldec.group_commit")
 
-Item = tuple[dict[str, Any], Future[None]]
+Item = tuple[dict[str, Any], "asyncio.Future[None]"]
+
+
+def _settle(batch: list[Item], errors: dict[int, BaseException]) -> None:
+    """Runs on the event loop: wake every request of a written batch."""
+    for i, (_, future) in enumerate(batch):
+        if future.done():  # the request was cancelled (its client went away)
+            continue
+        error = errors.get(i)
+        if error is None:
+            future.set_result(None)
+        else:
+            future.set_exception(error)
 
 
 class GroupCommitter:
-    """One writer thread per table; ``submit`` is safe from any thread."""
+    """Batches inserts into ``table``; ``write`` is awaited on the server's event loop."""
 
     def __init__(
         self,
-        factory: sessionmaker[Session],
+        engine: Engine,
         table: Any,
         *,
-        max_batch: int = 512,
+        mode: str = "inline",
+        wait_seconds: float = 0.002,
+        max_batch: int = 1024,
         on_conflict: Callable[[dict[str, Any]], Exception],
+        serialize: Callable[[], AbstractContextManager[None]] = nullcontext,
         name: str = "caldec-group-commit",
     ) -> None:
-        self.factory = factory
+        if mode not in ("inline", "thread"):
+            raise ValueError(f"unknown group-commit mode {mode!r}")
+        self.engine = engine
         self.table = table
+        self.statement = insert(table)
+        self.mode = mode
+        self.wait_seconds = wait_seconds
         self.max_batch = max_batch
         self.on_conflict = on_conflict
-        self._queue: queue.SimpleQueue[Item | None] = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
-        self._started = False
+        self.serialize = serialize  # held around each SQLite batch (several processes)
         self.batches = 0
         self.rows = 0
+        self._conn: Connection | None = None
+        self._raw: Any = None  # SQLite: a DBAPI connection of the engine's pool
+        self._columns = [c for c in table.columns if not (c.primary_key and c.autoincrement)]
+        self._processors = [c.type._cached_bind_processor(engine.dialect) for c in self._columns]
+        names = ", ".join(c.name for c in self._columns)
+        marks = ", ".join("?" for _ in self._columns)
+        self._raw_sql = f"INSERT INTO {table.name} ({names}) VALUES ({marks})"
+        self._pending: list[Item] = []
+        self._queue: queue.SimpleQueue[Item | None] = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
 
     def start(self) -> None:
-        self._thread.start()
-        self._started = True
+        if self.mode == "thread":
+            self._thread.start()
 
     def stop(self) -> None:
-        if self._started:
+        if self.mode == "thread" and self._thread.is_alive():
             self._queue.put(None)
             self._thread.join(timeout=30)
-            self._started = False
+        self._close()
 
-    def submit(self, row: dict[str, Any]) -> Future[None]:
-        future: Future[None] = Future()
-        self._queue.put((row, future))
-        return future
+    async def write(self, row: dict[str, Any]) -> None:
+        """Return once ``row`` is committed; raises what its insert raised."""
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[None] = loop.create_future()
+        if self.mode == "thread":
+            self._queue.put((row, future))
+        else:
+            self._pending.append((row, future))
+            if len(self._pending) == 1:
+                loop.call_later(self.wait_seconds, self._flush_inline)
+        await future
 
+    # ------------------------------------------------------------------ inline
+    def _flush_inline(self) -> None:
+        while self._pending:
+            batch = self._pending[: self.max_batch]
+            del self._pending[: self.max_batch]
+            _settle(batch, self._write(batch))
+
+    # ------------------------------------------------------------------ thread
     def _loop(self) -> None:
         while True:
             first = self._queue.get()
             if first is None:
                 return
+            if self.wait_seconds > 0:
+                time.sleep(self.wait_seconds)  # let the batch fill (the loop runs meanwhile)
             batch = [first]
             stopping = False
             while len(batch) < self.max_batch:
@@ -82,40 +143,112 @@ class GroupCommitter:
                     stopping = True
                     break
                 batch.append(item)
-            self._write(batch)
+            errors = self._write(batch)
+            by_loop: dict[asyncio.AbstractEventLoop, list[int]] = {}
+            for i, (_, future) in enumerate(batch):
+                by_loop.setdefault(future.get_loop(), []).append(i)
+            for loop, indices in by_loop.items():
+                part = [batch[i] for i in indices]
+                mine = {k: errors[i] for k, i in enumerate(indices) if i in errors}
+                try:
+                    loop.call_soon_threadsafe(_settle, part, mine)
+                except RuntimeError:  # that loop has closed: nobody waits any more
+                    log.debug("event loop closed before a batch was settled")
             if stopping:
                 return
 
-    def _write(self, batch: list[Item]) -> None:
-        try:
-            with session_scope(self.factory) as session:
-                try:
-                    session.execute(insert(self.table), [row for row, _ in batch])
-                    session.commit()
-                except IntegrityError:
-                    session.rollback()
-                    self._one_by_one(session, batch)
-                    return
-        except Exception as exc:  # the database is away: every request of the batch fails
-            for _, future in batch:
-                future.set_exception(exc)
-            return
-        self.batches += 1
-        self.rows += len(batch)
-        for _, future in batch:
-            future.set_result(None)
+    # ------------------------------------------------------------------ writes
+    def _connection(self) -> Connection:
+        """One connection kept for the writes (no session or pool checkout per batch)."""
+        if self._conn is None or self._conn.closed or self._conn.invalidated:
+            self._close()
+            self._conn = self.engine.connect()
+        return self._conn
 
-    def _one_by_one(self, session: Session, batch: list[Item]) -> None:
-        for row, future in batch:
+    def _close(self) -> None:
+        if self._raw is not None:
             try:
-                session.execute(insert(self.table), [row])
-                session.commit()
+                self._raw.close()
+            except Exception:
+                log.debug("closing the group-commit connection failed", exc_info=True)
+            self._raw = None
+        if self._conn is not None:
+            try:
+                self._conn.close()
+            except Exception:  # already broken: nothing to release
+                log.debug("closing the group-commit connection failed", exc_info=True)
+            self._conn = None
+
+    def _write(self, batch: list[Item]) -> dict[int, BaseException]:
+        """Insert and commit ``batch``; the errors by position (empty when all went in)."""
+        if self.engine.dialect.name == "sqlite":
+            return self._write_sqlite(batch)
+        try:
+            conn = self._connection()
+            try:
+                conn.execute(self.statement, [row for row, _ in batch])
+                conn.commit()
             except IntegrityError:
-                session.rollback()
-                future.set_exception(self.on_conflict(row))
-                continue
-            except Exception as exc:
-                session.rollback()
-                future.set_exception(exc)
-                continue
-            future.set_result(None)
+                conn.rollback()
+                errors = self._one_by_one(conn, batch)
+            else:
+                errors = {}
+        except Exception as exc:  # the database is away: every request of the batch fails
+            if isinstance(exc, DBAPIError) and exc.connection_invalidated:
+                self._conn = None
+            else:
+                self._close()
+            return dict.fromkeys(range(len(batch)), exc)
+        self.batches += 1
+        self.rows += len(batch) - len(errors)
+        return errors
+
+    def _params(self, row: dict[str, Any]) -> tuple[Any, ...]:
+        return tuple(
+            value if proc is None or value is None else proc(value)
+            for value, proc in (
+                (row.get(c.name), p) for c, p in zip(self._columns, self._processors, strict=True)
+            )
+        )
+
+    def _write_sqlite(self, batch: list[Item]) -> dict[int, BaseException]:
+        import sqlite3
+
+        errors: dict[int, BaseException] = {}
+        try:
+            if self._raw is None:
+                self._raw = self.engine.raw_connection()
+            raw = self._raw
+            params = [self._params(row) for row, _ in batch]
+            try:
+                with self.serialize():
+                    raw.cursor().executemany(self._raw_sql, params)
+                    raw.commit()
+            except sqlite3.IntegrityError:
+                raw.rollback()
+                for i, (row, _) in enumerate(batch):
+                    try:
+                        with self.serialize():
+                            raw.cursor().execute(self._raw_sql, self._params(row))
+                            raw.commit()
+                    except sqlite3.IntegrityError:
+                        raw.rollback()
+                        errors[i] = self.on_conflict(row)
+        except sqlite3.Error as exc:  # locked or broken: every request of the batch fails
+            self._close()
+            wrapped = DBAPIError.instance(self._raw_sql, None, exc, sqlite3.Error)
+            return dict.fromkeys(range(len(batch)), wrapped)
+        self.batches += 1
+        self.rows += len(batch) - len(errors)
+        return errors
+
+    def _one_by_one(self, conn: Connection, batch: list[Item]) -> dict[int, BaseException]:
+        errors: dict[int, BaseException] = {}
+        for i, (row, _) in enumerate(batch):
+            try:
+                conn.execute(self.statement, [row])
+                conn.commit()
+            except IntegrityError:
+                conn.rollback()
+                errors[i] = self.on_conflict(row)
+        return errors

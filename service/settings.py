@@ -40,8 +40,11 @@ class Settings(BaseSettings):
     # `caldec serve --workers N` sets it). publish_keep: published versions that keep blobs.
     coordination: Literal["single", "elected"] = "single"
     publish_keep: int = Field(default=20, ge=1)
-    # Decisions are logged through a group committer (one commit for concurrent requests).
-    group_commit: bool = True
+    # How /choose-arm logs its decisions (service/group_commit.py): group commit on the event
+    # loop (inline, what auto picks) or in a writer thread; off: one transaction per decision in
+    # the thread pool.
+    decision_log: Literal["auto", "inline", "thread", "off"] = "auto"
+    decision_log_wait_ms: float = Field(default=2.0, ge=0.0, le=100.0)  # lets batches fill
     # POST /bench/parse: the load benchmark's ceiling (same body and model as /choose-arm)
     bench_endpoints: bool = False
 

@@ -74,8 +74,10 @@ async def signed_webhook(request: Request) -> None:
         raise Unauthorized(reason)
 
 
+decide_key = require("decide")  # awaited inline by /choose-arm
+
 ReadKey = Annotated[Principal | None, Depends(require(None))]
 AdminKey = Annotated[Principal | None, Depends(require("admin"))]
-DecideKey = Annotated[Principal | None, Depends(require("decide"))]
+DecideKey = Annotated[Principal | None, Depends(decide_key)]
 FeedbackKey = Annotated[Principal | None, Depends(require("feedback"))]
 Signed = Annotated[None, Depends(signed_webhook)]

@@ -2,14 +2,21 @@
 
 from __future__ import annotations
 
-import asyncio
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request
+import orjson
+from fastapi import APIRouter, Depends, Request, Response
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.auth.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, Signed, check_policy
+from service.auth.deps import (
+    AdminKey,
+    FeedbackKey,
+    ReadKey,
+    Signed,
+    check_policy,
+    decide_key,
+)
 from service.bandits import refit, rewards, service
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
@@ -111,30 +118,32 @@ def refit_policy(
 
 
 @router.post("/choose-arm", response_model=ChooseArmResponse, tags=["decisions"])
-async def choose_arm(
-    body: ChooseArmRequest,
-    request: Request,
-    factory: SessionFactoryDep,
-    registry: RegistryDep,
-    key: DecideKey,
-) -> ChooseArmResponse:
-    """Score every arm, choose one, and log the decision before answering."""
-    check_policy(key, body.policy)
-    committer: GroupCommitter | None = request.app.state.decision_log
+async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmResponse | Response:
+    """Score every arm, choose one, and log the decision before answering.
+
+    (The hot path: its key check and state are read inline, not through FastAPI dependencies,
+    which cost more than the decision itself; see docs/load.)
+    """
+    check_policy(await decide_key(request), body.policy)
+    state = request.app.state
+    factory: sessionmaker[Session] = state.session_factory
+    registry: Registry = state.registry
+    committer: GroupCommitter | None = state.decision_log
     if committer is None:
         return await run_in_threadpool(service.choose_arm, factory, registry, body)
     runtime = registry.get(body.policy)
     if runtime is None or not runtime.lock.acquire(blocking=False):
         # a policy to load, or a model being swapped: wait off the event loop
-        row, response = await run_in_threadpool(service.decide, registry, body)
+        row, answer = await run_in_threadpool(service.decide, registry, body)
     else:
         try:  # uncontended: scoring takes tens of microseconds, do it here
-            row, response = service.decide(registry, body)
+            row, answer = service.decide(registry, body)
         finally:
             runtime.lock.release()
-    await asyncio.wrap_future(committer.submit(row))
+    await committer.write(row)
     DECISIONS.labels(body.policy).inc()
-    return response
+    # the answer is built from model outputs of known types: sent as is, not re-validated
+    return Response(orjson.dumps(answer), media_type="application/json")
 
 
 @router.post("/webhooks/reward", response_model=RewardResponse, tags=["decisions"])

@@ -8,7 +8,6 @@ so the in-memory state is always a replay of the committed log.
 
 from __future__ import annotations
 
-import uuid
 from typing import Any
 
 import numpy as np
@@ -19,7 +18,6 @@ from models.split import in_calibration_set, tie_break_seed
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
 from service.bandits.schemas import (
-    ArmScore,
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -28,7 +26,7 @@ from service.bandits.schemas import (
     PolicyOut,
 )
 from service.bandits.tables import DecisionRow, PolicyRow, utcnow
-from service.db import insert_event_row, session_scope
+from service.db import insert_event_row, new_event_id, session_scope
 from service.errors import Conflict, InvalidInput, NotFound
 from service.metrics import DECISIONS
 
@@ -143,13 +141,12 @@ def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np
     return stored, np.array([stored[arm] for arm in runtime.arms], dtype=np.float64)
 
 
-def decide(
-    registry: Registry, request: ChooseArmRequest
-) -> tuple[dict[str, Any], ChooseArmResponse]:
-    """Score every arm and pick one: the decision row to log and the answer to send after."""
+def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Score every arm and pick one: the decision row to log, and the answer (a
+    ``ChooseArmResponse`` as a plain dict) to send once the row is durable."""
     runtime = get_runtime(registry, request.policy)
     stored, x = _context(runtime, request)
-    event_id = request.event_id or uuid.uuid4().hex
+    event_id = request.event_id or new_event_id()
 
     def tie_breaker() -> np.random.Generator:
         return np.random.default_rng(tie_break_seed(runtime.name, event_id, runtime.params["seed"]))
@@ -158,8 +155,14 @@ def decide(
         arm, scores = runtime.model.select(x, tie_breaker)
         version = runtime.version
     score_rows = [
-        ArmScore(arm=name, mean=float(m), std=float(s), ucb=float(u))
-        for name, m, s, u in zip(runtime.arms, scores.mean, scores.std, scores.ucb, strict=True)
+        {"arm": name, "mean": m, "std": s, "ucb": u}
+        for name, m, s, u in zip(
+            runtime.arms,
+            scores.mean.tolist(),
+            scores.std.tolist(),
+            scores.ucb.tolist(),
+            strict=True,
+        )
     ]
     decision = {
         "event_id": event_id,
@@ -167,7 +170,7 @@ def decide(
         "context": stored,
         "arm": runtime.arms[arm],
         "arm_index": arm,
-        "scores": [s.model_dump() for s in score_rows],
+        "scores": score_rows,
         "model_version": version,
         "is_calibration": in_calibration_set(
             runtime.name, event_id, float(runtime.params["calibration_fraction"])
@@ -175,10 +178,13 @@ def decide(
         "created_at": utcnow(),
         "settled": None if runtime.rules.window is None else False,
     }
-    response = ChooseArmResponse(
-        event_id=event_id, arm=runtime.arms[arm], model_version=version, scores=score_rows
-    )
-    return decision, response
+    answer = {
+        "event_id": event_id,
+        "arm": runtime.arms[arm],
+        "model_version": version,
+        "scores": score_rows,
+    }
+    return decision, answer
 
 
 def decision_conflict(row: dict[str, Any]) -> Exception:
@@ -189,7 +195,7 @@ def choose_arm(
     factory: sessionmaker[Session], registry: Registry, request: ChooseArmRequest
 ) -> ChooseArmResponse:
     """Decide and log the decision in its own transaction, then answer (no group commit)."""
-    decision, response = decide(registry, request)
-    insert_event_row(factory, DecisionRow.__table__, decision, response.event_id)
+    decision, answer = decide(registry, request)
+    insert_event_row(factory, DecisionRow.__table__, decision, answer["event_id"])
     DECISIONS.labels(request.policy).inc()
-    return response
+    return ChooseArmResponse.model_validate(answer)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import threading
-import uuid
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from models.demand_training import DemandForecaster, from_bytes, load, to_bytes
 from models.inventory_planner import PlannerConfig, heuristic_order, plan_order
 from models.perishable import step
 from models.split import hash_fraction, in_calibration_set
-from service.db import insert_event_row, session_scope
+from service.db import insert_event_row, new_event_id, session_scope
 from service.errors import Conflict, InvalidInput, NotFound, ServiceError
 from service.inventory.schemas import (
     KpiRow,
@@ -153,7 +152,7 @@ def order(
             f"inventory must list units expiring in 1..L days, "
             f"L = {runtime.settings.inventory_shelf_life}"
         )
-    event_id = request.event_id or uuid.uuid4().hex
+    event_id = request.event_id or new_event_id()
     mean, std, recal, version = _forecast(runtime, request, event_id)
     inventory = np.asarray(request.inventory, dtype=np.float64)
     expected: dict[str, Any] = {"demand_mean": mean.tolist(), "demand_std": std.tolist()}

@@ -1,0 +1,104 @@
+"""The decision log's group commit against real SQLite files and PostgreSQL databases."""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import pytest
+from sqlalchemy import create_engine, func, select
+
+from service.bandits.tables import DecisionRow, PolicyRow, utcnow
+from service.db import make_engine
+from service.errors import Conflict
+from service.group_commit import GroupCommitter
+
+
+def _row(event_id: str, policy_id: int) -> dict[str, Any]:
+    return {
+        "event_id": event_id,
+        "policy_id": policy_id,
+        "context": [0.5, -1.25, 3.0],
+        "arm": "a",
+        "arm_index": 0,
+        "scores": [{"arm": "a", "mean": 0.1, "std": 0.2, "ucb": 0.3}],
+        "model_version": 1,
+        "is_calibration": True,
+        "created_at": utcnow(),
+        "settled": None,
+    }
+
+
+def _policy(url: str) -> int:
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.execute(
+            PolicyRow.__table__.insert(),
+            [{"name": "p", "algorithm": "linucb", "arms": ["a"], "n_features": 3, "params": {},
+              "created_at": utcnow()}],
+        )  # fmt: skip
+        policy_id = int(conn.scalar(select(PolicyRow.id)))
+    engine.dispose()
+    return policy_id
+
+
+@pytest.mark.parametrize("mode", ["inline", "thread"])
+def test_concurrent_writes_share_commits_and_only_the_clash_fails(
+    migrated_url: str, mode: str
+) -> None:
+    policy_id = _policy(migrated_url)
+    engine = make_engine(migrated_url)
+    committer = GroupCommitter(
+        engine,
+        DecisionRow.__table__,
+        mode=mode,
+        on_conflict=lambda row: Conflict(f"taken: {row['event_id']}"),
+    )
+    committer.start()
+    ids = [f"e{i}" for i in range(60)] + ["e7", "e42"]  # two clashes
+
+    async def run() -> list[BaseException | None]:
+        results = await asyncio.gather(
+            *(committer.write(_row(e, policy_id)) for e in ids), return_exceptions=True
+        )
+        return list(results)
+
+    try:
+        results = asyncio.run(run())
+    finally:
+        committer.stop()
+    failed = [ids[i] for i, r in enumerate(results) if isinstance(r, BaseException)]
+    assert failed == ["e7", "e42"] or sorted(failed) == ["e42", "e7"]
+    assert all(isinstance(r, Conflict) for r in results if r is not None)
+    assert committer.rows == 60 and committer.batches < 60  # batches were shared
+    with engine.connect() as conn:
+        stored = conn.execute(select(DecisionRow.event_id, DecisionRow.context)).all()
+        assert conn.scalar(select(func.count()).select_from(DecisionRow)) == 60
+    assert {e for e, _ in stored} == set(ids)
+    assert all(context == [0.5, -1.25, 3.0] for _, context in stored)  # read back by the ORM
+    engine.dispose()
+
+
+def test_a_refused_row_fails_alone_and_the_committer_goes_on(
+    migrated_url: str,
+) -> None:
+    policy_id = _policy(migrated_url)
+    engine = make_engine(migrated_url)
+    committer = GroupCommitter(
+        engine, DecisionRow.__table__, mode="inline", on_conflict=lambda row: Conflict("taken")
+    )
+
+    async def write(event_id: str, pid: int) -> BaseException | None:
+        try:
+            await committer.write(_row(event_id, pid))
+        except BaseException as exc:  # noqa: BLE001 - the test inspects it
+            return exc
+        return None
+
+    # a policy that does not exist: the foreign key refuses the row
+    assert asyncio.run(write("bad", policy_id + 1000)) is not None
+    assert asyncio.run(write("good", policy_id)) is None
+    committer.stop()
+    with engine.connect() as conn:
+        assert "good" in set(conn.scalars(select(DecisionRow.event_id)))
+    engine.dispose()

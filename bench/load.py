@@ -6,12 +6,12 @@ fresh database with one CalLinUCB policy of 10 arms and 50 features:
 1. ceiling: ``POST /bench/parse`` (the same JSON body, parsed by the same pydantic model, no
    work) at the maximum rate (closed loop, ``--connections`` keep-alive connections);
 2. ``POST /choose-arm`` at the maximum rate, every decision durably logged before its answer;
-3. ``POST /choose-arm`` at a fixed rate of half that maximum (open loop: latency counted from
-   each request's scheduled start).
+3. ``POST /bench/parse`` and ``POST /choose-arm`` at a fixed rate of half choose-arm's maximum
+   (open loop: latency counted from each request's scheduled start).
 
 The two maximum-rate phases alternate for ``--rounds`` rounds of ``--duration`` seconds (this
 machine's speed drifts over minutes, so a ratio of back-to-back means is fairer), then the fixed
-rate runs ``rounds x duration`` seconds; the load comes from ``bench/loadgen.py``, a separate
+rate phases run ``--duration`` seconds each; the load comes from ``bench/loadgen.py``, a separate
 process. Reported: decisions/s, the ratio to the ceiling, p50/p99 latency, the error
 rate, and the server's memory (RSS of all its processes) sampled every second.
 Targets (issue 6): choose-arm >= 70% of the ceiling's throughput; p99 < 25 ms at half the max.
@@ -209,13 +209,15 @@ def run_config(
         # ceiling and maximum alternate (this machine's speed drifts), then the fixed rate
         phases = [("ceiling", "/bench/parse", "max"), ("choose-arm", "/choose-arm", "max")]
         plan = [(*phase, k) for k in range(args.rounds) for phase in phases]
-        plan.append(("choose-arm", "/choose-arm", "rate", 0))
+        # the same fixed rate on the ceiling too: this machine's own stalls (steal time) show
+        # up there, so the two p99s can be told apart
+        plan += [("ceiling", "/bench/parse", "rate", 0), ("choose-arm", "/choose-arm", "rate", 0)]
         for phase, path, mode, round_ in plan:
             label = f"{database} x{workers}: {phase} {mode} ({round_ + 1})"
             task = progress.add_task(label, total=None)
             mem_from = len(server.memory)
             rate = 0.5 * _mean_max(runs, "choose-arm") if mode == "rate" else 1.0
-            duration = args.duration * (args.rounds if mode == "rate" else 1)
+            duration = args.duration
             result = _loadgen(server.port, path, bodies, mode, args, rate, duration)
             progress.remove_task(task)
             memory = server.memory[mem_from:]
@@ -292,6 +294,7 @@ def _verdicts(runs: list[dict[str, Any]]) -> list[str]:
         mine = [r for r in runs if r["database"] == database and r["workers"] == workers]
         peak = next(r for r in mine if r["phase"] == "choose-arm" and r["mode"] == "max")
         half = next(r for r in mine if r["phase"] == "choose-arm" and r["mode"] == "rate")
+        floor = next(r for r in mine if r["phase"] == "ceiling" and r["mode"] == "rate")
         ratio = _mean_max(mine, "choose-arm") / _mean_max(mine, "ceiling")
         ok_ratio = "meets" if ratio >= TARGET_RATIO else "MISSES"
         ok_p99 = "meets" if half["p99_ms"] < TARGET_P99_MS else "MISSES"
@@ -299,7 +302,8 @@ def _verdicts(runs: list[dict[str, Any]]) -> list[str]:
             f"- {database}, {workers} worker(s): {_mean_max(mine, 'choose-arm'):.0f} decisions/s, "
             f"{ratio:.0%} of the ceiling's {_mean_max(mine, 'ceiling'):.0f}/s "
             f"({ok_ratio} the 70% target); p99 at half the maximum {half['p99_ms']:.1f} ms "
-            f"({ok_p99} the 25 ms target); decisions answered 200 {peak['decisions_answered']}, "
+            f"({ok_p99} the 25 ms target; the ceiling at that rate: {floor['p99_ms']:.1f} ms); "
+            f"decisions answered 200 {peak['decisions_answered']}, "
             f"found in the database {peak['decisions_logged']}."
         )
     return out
@@ -382,9 +386,9 @@ def main() -> None:
     lines = [
         f"# Load: POST /choose-arm, {ARMS} arms x {FEATURES} features, durable logging",
         "",
-        f"{args.duration:.0f} s per maximum-rate phase ({args.rounds} rounds of ceiling then "
-        f"choose-arm), {args.duration * args.rounds:.0f} s at the fixed rate, each after "
-        f"{args.warmup:.0f} s warm-up; {args.connections} connections; caldec {__version__}.",
+        f"{args.duration:.0f} s per phase ({args.rounds} rounds of ceiling then choose-arm at the "
+        f"maximum, then both at half choose-arm's maximum), each after {args.warmup:.0f} s "
+        f"warm-up; {args.connections} connections; caldec {__version__}.",
         "",
         *_table(runs),
         "",

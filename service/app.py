@@ -116,6 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             yield
         finally:
+            gc.unfreeze()
             if scheduler is not None:
                 scheduler.stop()
             if committer is not None:

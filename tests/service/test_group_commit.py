@@ -102,3 +102,28 @@ def test_a_refused_row_fails_alone_and_the_committer_goes_on(
     with engine.connect() as conn:
         assert "good" in set(conn.scalars(select(DecisionRow.event_id)))
     engine.dispose()
+
+
+@pytest.mark.parametrize("mode", ["inline", "thread", "off"])
+def test_every_decision_log_mode_serves_and_logs(migrated_url: str, mode: str) -> None:
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from tests.service.conftest import make_settings
+    from tests.service.test_api import choose, create
+
+    with TestClient(create_app(make_settings(migrated_url, decision_log=mode))) as client:
+        create(client, algorithm="linucb")
+        events = [choose(client, event_id=f"ev-{i}")["event_id"] for i in range(5)]
+        assert (
+            client.post(
+                "/choose-arm", json={"policy": "p", "context": [0.0] * 4, "event_id": "ev-0"}
+            ).status_code
+            == 409
+        )
+        reward = client.post("/webhooks/reward", json={"event_id": events[0], "reward": 1.0})
+        assert reward.status_code == 200
+    engine = create_engine(migrated_url)
+    with engine.connect() as conn:
+        assert sorted(conn.scalars(select(DecisionRow.event_id))) == sorted(events)
+    engine.dispose()

@@ -315,22 +315,31 @@ def _plots(runs: list[dict[str, Any]], out: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    for run in runs:
-        label = f"{run['database']} x{run['workers']} {run['phase']} {run['mode']} {run['round']}"
-        seconds = [s["second"] for s in run["series"]]
-        axes[0].plot(seconds, [s["ok"] for s in run["series"]], label=label, lw=1)
-        axes[1].plot(seconds, [s["p99_ms"] for s in run["series"]], label=label, lw=1)
-    axes[0].set(xlabel="second of the phase", ylabel="answers per second", title="throughput")
-    axes[1].set(xlabel="second of the phase", ylabel="p99 ms (per second)", title="p99 latency",
-                yscale="log")  # fmt: skip
-    axes[0].legend(fontsize=6)
+    configs = sorted({(r["database"], r["workers"]) for r in runs})
+    fig, axes = plt.subplots(2, len(configs), figsize=(4 * len(configs), 7), squeeze=False)
+    for col, (database, workers) in enumerate(configs):
+        top, bottom = axes[0][col], axes[1][col]
+        for run in runs:
+            if (run["database"], run["workers"]) != (database, workers):
+                continue
+            mode = f"max {run['round'] + 1}" if run["mode"] == "max" else "half rate"
+            label = f"{run['phase']} {mode}"
+            style = "-" if run["phase"] == "choose-arm" else ":"
+            seconds = [s["second"] for s in run["series"]]
+            top.plot(seconds, [s["ok"] for s in run["series"]], style, label=label, lw=1)
+            bottom.plot(seconds, [s["p99_ms"] for s in run["series"]], style, label=label, lw=1)
+        top.set(title=f"{database}, {workers} worker(s)", ylabel="answers per second")
+        bottom.set(xlabel="second of the phase", ylabel="p99 ms (per second)", yscale="log")
+        bottom.axhline(TARGET_P99_MS, color="grey", lw=0.8, ls="--")
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(
+        "choose-arm (solid) beside the ceiling (dotted); dashed: the 25 ms p99 target at half rate"
+    )
     fig.tight_layout()
-    fig.savefig(out / "throughput.png", dpi=120)
+    fig.savefig(out / "throughput.png", dpi=110)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4))
-    configs = sorted({(r["database"], r["workers"]) for r in runs})
     for database, workers in configs:
         series = [
             m for r in runs if r["database"] == database and r["workers"] == workers
@@ -339,7 +348,7 @@ def _plots(runs: list[dict[str, Any]], out: Path) -> None:
         ax.plot([m["t"] for m in series], [m["rss_mb"] for m in series],
                 label=f"{database} x{workers}")  # fmt: skip
     ax.set(xlabel="seconds since the server started", ylabel="RSS of all server processes (MB)",
-           title="server memory over the three phases")  # fmt: skip
+           title="server memory over all phases")  # fmt: skip
     ax.legend()
     fig.tight_layout()
     fig.savefig(out / "memory.png", dpi=120)
@@ -358,7 +367,13 @@ def main() -> None:
     parser.add_argument("--postgres", default=os.environ.get("CALDEC_TEST_POSTGRES_URL"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out" / "load")
+    parser.add_argument(
+        "--plot-only", action="store_true", help="redraw the plots from OUT/results.json"
+    )
     args = parser.parse_args()
+    if args.plot_only:
+        _plots(json.loads((args.out / "results.json").read_text()), args.out)
+        return
     databases = [d.strip() for d in args.databases.split(",") if d.strip()]
     workers = [int(w) for w in args.workers.split(",") if w.strip()]
     if "postgres" in databases and not args.postgres:

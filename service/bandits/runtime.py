@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -67,8 +68,9 @@ class PolicyRuntime:
         Personalizer) but never reaches a recalibrator."""
         return self.recalibrates and (self.prequential or is_calibration) and source != "default"
 
-    @property
+    @cached_property
     def rules(self) -> RewardRules:
+        """Parsed once: ``params`` never change after a policy is created (hot path)."""
         return RewardRules.of(self.params)
 
     def context_matrix(self, context: Any) -> np.ndarray[Any, np.dtype[np.float64]]:

@@ -52,11 +52,10 @@ def run_due_work(
     factory: sessionmaker[Session],
     registry: Registry,
     snapshot_every: int,
-    coordination: Coordination | None = None,
+    coordination: Coordination,
 ) -> None:
     """One learner pass: settle windows, refit what is due, snapshot long replays. Failures
     are logged, not raised."""
-    coordination = coordination or Coordination(factory.kw["bind"])
     for runtime in registry.all():
         try:
             settle_due(factory, runtime, coordination, apply=True)

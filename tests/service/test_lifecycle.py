@@ -121,7 +121,7 @@ def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
         monkeypatch.setattr(CalLinUCB, "fit_recalibration", broken)
         state = client.app.state  # type: ignore[attr-defined]
         with caplog.at_level("ERROR", logger="caldec.scheduler"):
-            run_due_work(state.session_factory, state.registry, snapshot_every=10**9)
+            run_due_work(state.session_factory, state.registry, 10**9, state.coordination)
         assert "serving model unchanged" in caplog.text
         assert "injected fault" in caplog.text
         assert _probe(client, "cal") == before

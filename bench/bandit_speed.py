@@ -111,12 +111,23 @@ def main() -> None:
     args = parser.parse_args()
     x, r = stream(args.events, seed=0)
     rng = np.random.default_rng(1)
-    cal = CalLinUCB(CalLinUCBConfig(n_arms=K, n_features=D))
+    # The shipped CalLinUCB (the service's defaults: noise estimate, Gaussian predictive
+    # forecast, quantile score) with a fitted recalibrator that widens the bound; and the
+    # Bernoulli forecast with a Platt calibrator (its scores call the calibrator per request).
+    cal = CalLinUCB(CalLinUCBConfig(n_arms=K, n_features=D, estimate_noise=True))
     cal.fit_recalibration(rng.integers(0, K, 500), rng.beta(0.5, 0.5, 500))
+    binary = CalLinUCB(
+        CalLinUCBConfig(n_arms=K, n_features=D, estimate_noise=True, reward_type="binary")
+    )
+    prob = rng.uniform(size=500)
+    binary.fit_binary_calibration(
+        rng.integers(0, K, 500), prob, (rng.uniform(size=500) < prob**2).astype(float)
+    )
     cases: dict[str, tuple[Callable[[np.ndarray, np.ndarray], None], int]] = {
         "floor (bare numpy Sherman-Morrison)": (floor_loop(), args.events),
         "caldec LinUCB": (caldec_loop(LinUCB(LinUCBConfig(n_arms=K, n_features=D))), args.events),
         "caldec CalLinUCB": (caldec_loop(cal), args.events),
+        "caldec CalLinUCB (binary, Platt)": (caldec_loop(binary), args.events),
         "Vowpal Wabbit squarecb": (vw_loop(), min(args.events, 2000)),
         "MABWiser LinUCB": (mabwiser_loop(x[0], float(r[0, 0])), min(args.events, 600)),
     }
@@ -133,11 +144,11 @@ def main() -> None:
     console.print(table)
     floor = us["floor (bare numpy Sherman-Morrison)"]
     ratios = {}
-    for ours in ("caldec LinUCB", "caldec CalLinUCB"):
+    for ours in ("caldec LinUCB", "caldec CalLinUCB", "caldec CalLinUCB (binary, Platt)"):
         ratios[ours] = {
             "vs Vowpal Wabbit (x faster, target >= 5)": us["Vowpal Wabbit squarecb"] / us[ours],
             "vs MABWiser (x faster, target >= 30)": us["MABWiser LinUCB"] / us[ours],
-            "vs floor (x slower, target <= 3)": us[ours] / floor,
+            "vs floor (x slower, target <= 1.5)": us[ours] / floor,
         }
         for label, value in ratios[ours].items():
             console.print(f"{ours} {label}: {value:.1f}")

@@ -2,8 +2,10 @@
 
 Protocol (NOTES section 3, following Riquelme et al., 2018) [ours]: one arm per class, reward 1
 when the arm is the true class and 0 otherwise; contexts standardised; rows in a seeded random
-order, the first ``horizon`` of them played. Mushroom has two arms, eat and skip: skipping gives
-0, eating an edible mushroom +5, eating a poisonous one -35 or +5 with probability 1/2 each.
+order, the first ``horizon`` of them played; a constant 1 is prepended to every context as an
+intercept column (the regressions have no separate bias term). Mushroom has two arms, eat and
+skip: skipping gives 0, eating an edible mushroom +5, eating a poisonous one -35 or +5 with
+probability 1/2 each.
 Every task carries the realised reward of every arm and its expectation, so the oracle (argmax of
 the expectation) and the regret against it are exact.
 """
@@ -64,6 +66,15 @@ class BanditTask:
         )
 
 
+def with_intercept(x: FloatArray) -> FloatArray:
+    """``[1, x]`` for every row.
+
+    >>> with_intercept(np.zeros((1, 2))).tolist()
+    [[1.0, 0.0, 0.0]]
+    """
+    return np.column_stack([np.ones(x.shape[0]), x])
+
+
 def classification_task(table: LabelledTable, rng: np.random.Generator) -> BanditTask:
     """One arm per class (sorted class names), reward 1 for the true class; rows shuffled."""
     classes = sorted(set(table.labels.tolist()))
@@ -74,7 +85,7 @@ def classification_task(table: LabelledTable, rng: np.random.Generator) -> Bandi
     label_idx = np.array([index[c] for c in table.labels[order]], dtype=np.int64)
     rewards = np.zeros((order.size, len(classes)))
     rewards[np.arange(order.size), label_idx] = 1.0
-    return BanditTask(table.name, table.x[order], rewards, rewards.copy(), classes)
+    return BanditTask(table.name, with_intercept(table.x[order]), rewards, rewards.copy(), classes)
 
 
 def mushroom_task(table: LabelledTable, rng: np.random.Generator) -> BanditTask:
@@ -87,7 +98,7 @@ def mushroom_task(table: LabelledTable, rng: np.random.Generator) -> BanditTask:
     zeros = np.zeros(order.size)
     return BanditTask(
         table.name,
-        table.x[order],
+        with_intercept(table.x[order]),
         np.column_stack([eat, zeros]),
         np.column_stack([eat_mean, zeros]),
         ["eat", "skip"],

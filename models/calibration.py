@@ -114,3 +114,40 @@ def sharpness(y_std: ArrayLike) -> float:
     if sd.size == 0:
         raise ModelInputError("y_std must not be empty")
     return float(np.mean(sd**2))
+
+
+def brier_reliability(y_prob: ArrayLike, y_true: ArrayLike, n_bins: int = 10) -> float:
+    """The reliability (calibration) term of the Brier score's decomposition (Murphy, 1973):
+    ``sum_b (n_b / N) (mean p_b - mean y_b)^2`` over ``n_bins`` equal-width bins of the forecast
+    probability ``p``. Zero for a calibrated forecaster of 0/1 outcomes.
+
+    >>> round(brier_reliability([0.2] * 10, [0] * 8 + [1] * 2), 12)
+    0.0
+    """
+    p = check_probabilities(as_finite_array(y_prob, "y_prob", ndim=1), "y_prob")
+    y = as_finite_array(y_true, "y_true", ndim=1)
+    if p.shape != y.shape or p.size == 0:
+        raise ModelInputError("y_prob and y_true must be non-empty and of the same shape")
+    if n_bins < 1:
+        raise ModelInputError("n_bins must be at least 1")
+    bins = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+    gap = np.bincount(bins, weights=p - y, minlength=n_bins)
+    used = count > 0
+    return float(np.sum(gap[used] ** 2 / count[used]) / p.size)
+
+
+def bernoulli_pit(y_prob: ArrayLike, y_true: ArrayLike, u: ArrayLike) -> FloatArray:
+    """Randomised PIT values of Bernoulli forecasts: ``u (1 - p)`` for ``y = 0`` and
+    ``1 - p + u p`` for ``y = 1``, with ``u ~ U(0, 1)`` given. They are uniform exactly when the
+    forecasts are calibrated, so eq. 2 applies to 0/1 outcomes too (Czado et al., 2009).
+
+    >>> bernoulli_pit([0.5, 0.5], [0.0, 1.0], [0.5, 0.5]).tolist()
+    [0.25, 0.75]
+    """
+    p = check_probabilities(as_finite_array(y_prob, "y_prob", ndim=1), "y_prob")
+    y = as_finite_array(y_true, "y_true", ndim=1)
+    draw = check_probabilities(as_finite_array(u, "u", ndim=1), "u")
+    if not p.shape == y.shape == draw.shape:
+        raise ModelInputError("y_prob, y_true and u must have the same shape")
+    return np.where(y > 0.5, 1.0 - p + draw * p, draw * (1.0 - p))

@@ -49,8 +49,9 @@ class LinUCBConfig:
     ridge
         ``lambda`` of the ridge prior ``A = lambda * I``.
     estimate_noise
-        Scale ``std`` by the per-arm residual standard deviation ``sigma_hat`` [ours: with fewer
-        than ``d + 2`` rewards on an arm, ``sigma_hat = 1``].
+        Scale ``std`` by the per-arm residual standard deviation ``sigma_hat`` (``noise_var``).
+    noise_prior_weight
+        ``nu_0``: pseudo-observations of the prior noise variance 1 in ``sigma_hat^2``.
     refactor_every
         Recompute ``A^-1`` from ``A`` by Cholesky after this many rank-1 updates of an arm.
     """
@@ -61,6 +62,7 @@ class LinUCBConfig:
     ridge: float = 1.0
     estimate_noise: bool = False
     refactor_every: int = 256
+    noise_prior_weight: float = 2.0
 
     def __post_init__(self) -> None:
         if self.n_arms < 1:
@@ -73,15 +75,21 @@ class LinUCBConfig:
             raise ModelInputError("ridge must be finite and positive")
         if self.refactor_every < 1:
             raise ModelInputError("refactor_every must be at least 1")
+        if not math.isfinite(self.noise_prior_weight) or self.noise_prior_weight <= 0:
+            raise ModelInputError("noise_prior_weight must be finite and positive")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: a frozen init costs a microsecond on the hot path
 class ArmScores:
-    """Per-arm Gaussian (``mean``, ``std``) and the score ``ucb`` that ``select`` maximises."""
+    """Per-arm Gaussian (``mean``, ``std``) of the expected reward and the score ``ucb`` that
+    ``select`` maximises. CalLinUCB adds ``expected`` (the recalibrated expected reward) and
+    ``forecast_std`` (the standard deviation of its predictive forecast of one reward)."""
 
     mean: FloatArray
     std: FloatArray
     ucb: FloatArray
+    expected: FloatArray | None = None
+    forecast_std: FloatArray | None = None
 
 
 class LinUCB:
@@ -123,26 +131,30 @@ class LinUCB:
         return int(arm)
 
     # ---------------------------------------------------------------- scoring
-    def noise_std(self) -> FloatArray:
-        """Per-arm residual standard deviation ``sigma_hat`` (ones unless ``estimate_noise``).
+    def noise_var(self) -> FloatArray:
+        """Per-arm residual variance ``sigma_a^2 = (nu_0 + RSS_a) / (nu_0 + max(n_a - d, 0))``.
 
-        ``RSS_a = sum r^2 - 2 theta_a . b_a + theta_a^T (A_a - lambda I) theta_a``, divided by
-        ``n_a - d`` degrees of freedom.
+        ``RSS_a = sum r^2 - theta_a . b_a - lambda |theta_a|^2`` (since ``A_a theta_a = b_a``),
+        shrunk to the prior variance 1 with ``nu_0 = noise_prior_weight`` pseudo-observations
+        [ours: an arm without data has ``sigma = 1``, LinUCB's implicit noise scale].
         """
-        k, d = self.config.n_arms, self.config.n_features
-        if not self.config.estimate_noise:
-            return np.ones(k)
-        gram_minus_prior = self.A_ - self.config.ridge * np.eye(d)
-        quad = np.einsum("kd,kde,ke->k", self.theta_, gram_minus_prior, self.theta_)
-        rss = self.sum_r2_ - 2.0 * np.einsum("kd,kd->k", self.theta_, self.b_) + quad
-        dof = self.n_ - d
-        sigma = np.ones(k)
-        enough = dof >= 2
-        sigma[enough] = np.sqrt(np.maximum(rss[enough], 1e-12) / dof[enough])
-        return sigma
+        rss = (
+            self.sum_r2_
+            - np.einsum("kd,kd->k", self.theta_, self.b_)
+            - self.config.ridge * np.einsum("kd,kd->k", self.theta_, self.theta_)
+        )
+        nu0 = self.config.noise_prior_weight
+        dof = np.maximum(self.n_ - self.config.n_features, 0)
+        return np.asarray((nu0 + np.maximum(rss, 0.0)) / (nu0 + dof), dtype=np.float64)
 
-    def predict(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Return the per-arm Gaussian ``(mean, std)`` of the expected reward."""
+    def noise_std(self) -> FloatArray:
+        """Per-arm residual standard deviation ``sigma_hat`` (ones unless ``estimate_noise``)."""
+        if not self.config.estimate_noise:
+            return np.ones(self.config.n_arms)
+        return np.sqrt(self.noise_var())
+
+    def mean_and_leverage(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Per arm ``mu_a = x . theta_a`` and the leverage ``v_a = x^T A_a^-1 x``."""
         x = self._contexts(contexts)
         k, d = self.config.n_arms, self.config.n_features
         if x.ndim == 1:  # one matrix-vector product for all arms: (K d, d) @ (d,)
@@ -151,7 +163,12 @@ class LinUCB:
         else:
             mean = np.sum(x * self.theta_, axis=1)
             var = np.sum((self.A_inv_ @ x[:, :, None])[:, :, 0] * x, axis=1)
-        std = np.sqrt(np.maximum(var, 0.0))
+        return mean, np.maximum(var, 0.0)
+
+    def predict(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Return the per-arm Gaussian ``(mean, std)`` of the expected reward."""
+        mean, var = self.mean_and_leverage(contexts)
+        std = np.sqrt(var)
         if self.config.estimate_noise:
             std *= self.noise_std()
         return mean, std
@@ -207,7 +224,7 @@ class LinUCB:
         arm = int(np.argmax(scores.ucb))
         if rng is None:
             return arm, scores
-        top = scores.ucb[arm]
+        top = float(scores.ucb[arm])
         tied = scores.ucb >= top - 1e-12 * (1.0 + abs(top))
         if np.count_nonzero(tied) == 1:
             return arm, scores
@@ -230,8 +247,8 @@ class LinUCB:
         if x.shape != (d,):
             raise ModelInputError(f"context must have shape ({d},), got {x.shape}")
         r = float(reward)
-        if not (math.isfinite(r) and _all_finite(x)):
-            raise ModelInputError("context and reward must be finite")
+        if not (math.isfinite(r * r) and _all_finite(x)):
+            raise ModelInputError("context and reward must be finite (and |reward| < 1e154)")
         a_inv = self.A_inv_[a]
         a_inv_x = a_inv @ x
         # In-place rank-1 BLAS updates (dger) on the transposed, Fortran-ordered views.

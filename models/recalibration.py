@@ -1,8 +1,9 @@
 """Recalibrators: monotone maps ``R: [0, 1] -> [0, 1]`` that make ``R o F_t`` calibrated.
 
 ``IsotonicRecalibrator`` is the paper's method (Kuleshov, Fenner and Ermon, 2018; the paper's
-Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does; ``PlattScaler`` is
-Platt scaling for discrete (binary) outcomes (paper section 2.3). See NOTES section 1.
+Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does. Platt scaling for
+discrete (binary) outcomes (paper section 2.3) is ``models.probability_calibration``. See NOTES
+section 1.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import expit, logit
 from scipy.stats import norm
 from sklearn.isotonic import IsotonicRegression
-from sklearn.linear_model import LogisticRegression
 
 from models.calibration import empirical_cdf
 from models.errors import ModelInputError, NotFittedError
@@ -212,41 +212,6 @@ def recalibrator_from_state(state: dict[str, Any]) -> Recalibrator:
     if kind == "sigmoid":
         return SigmoidRecalibrator.from_state(state)
     raise ModelInputError(f"unknown recalibrator kind {kind!r}")
-
-
-class PlattScaler:
-    """Platt scaling for binary outcomes: ``P(y = 1) = sigmoid(w * logit(p) + c)``.
-
-    >>> scaler = PlattScaler().fit([0.9, 0.8, 0.7, 0.2, 0.3, 0.1], [1, 1, 0, 0, 1, 0])
-    >>> bool(0.0 < scaler.transform([0.5])[0] < 1.0)
-    True
-    """
-
-    def __init__(self, *, regularization: float = 1e4) -> None:
-        self.regularization = regularization
-
-    def fit(self, prob: ArrayLike, y_true: ArrayLike) -> PlattScaler:
-        """Fit on predicted probabilities and observed 0/1 outcomes; returns ``self``."""
-        p = _probabilities(prob, "prob")
-        y = as_finite_array(y_true, "y_true", ndim=1)
-        if p.shape != y.shape:
-            raise ModelInputError("prob and y_true must have the same shape")
-        if not np.all((y == 0) | (y == 1)):
-            raise ModelInputError("y_true must be 0 or 1")
-        if np.unique(y).size < 2:
-            raise ModelInputError("Platt scaling needs both outcomes in y_true")
-        features = logit(np.clip(p, 1e-6, 1 - 1e-6)).reshape(-1, 1)
-        model = LogisticRegression(C=self.regularization).fit(features, y.astype(int))
-        self.coef_ = float(model.coef_[0, 0])
-        self.intercept_ = float(model.intercept_[0])
-        return self
-
-    def transform(self, prob: ArrayLike) -> FloatArray:
-        """Recalibrated probabilities of the positive outcome."""
-        if not hasattr(self, "coef_"):
-            raise NotFittedError("PlattScaler is not fitted")
-        features = logit(np.clip(_probabilities(prob, "prob"), 1e-6, 1 - 1e-6))
-        return np.asarray(expit(self.coef_ * features + self.intercept_), dtype=np.float64)
 
 
 def recalibrated_gaussian_quantile(

@@ -1,49 +1,68 @@
-"""One refit of a CalLinUCB recalibrator on held-out data (Algorithm 1, step 4), as a pure
-function shared by the server's refit job and the in-process benchmark.
+"""One refit of a CalLinUCB recalibrator (Algorithm 1, steps 2-4), as pure functions shared by
+the server's refit job and the in-process benchmark.
+
+Calibration points are forecasts of rewards the model had not learned when it made them:
+
+* ``prequential`` (the default): the forecast logged with each decision, made before the
+  policy learned that decision's reward; every reward trains the policy *and* calibrates it.
+* ``holdout`` (Algorithm 1): each refit draws a fresh random part ``D_cal`` of the logged
+  window (``hash("cal", salt, event) < fraction`` with a new salt per refit), takes it back out
+  of a copy of the regression (``CalLinUCB.without``), and forecasts it with that copy. The
+  serving regression keeps learning from every reward, so no event is withheld for ever [ours:
+  Algorithm 1 acts with the model trained on ``D_train``; we act with the one trained on all of
+  it, which is at least as good, and calibrate it with the cross-fitted forecasts].
 
 The calibration points are split by hash into a fit part and an evaluation part
 (``models.split.in_evaluation_part``). The candidate is fit on the first; the calibration error
-(eq. 2) of the raw forecasts, of the serving recalibrator and of the candidate are measured on
-the second. [ours] The candidate is accepted unless it is worse on the evaluation part than the
-serving recalibrator by more than ``accept_tolerance``.
+of the raw forecasts, of the serving recalibrator and of the candidate are measured on the
+second: eq. 2 of the PIT values for continuous rewards, the reliability term of the Brier score
+for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the evaluation part than
+the serving recalibrator by more than the tolerance.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from models.calibration import calibration_error, gaussian_pit, reliability_curve, sharpness
+from models.calibration import brier_reliability, calibration_error, gaussian_pit, sharpness
 from models.callinucb import CalLinUCB
-from models.errors import ModelError
+from models.errors import ModelError, ModelInputError
 from models.linucb import FloatArray
+from models.probability_calibration import ProbabilityCalibrator
 from models.recalibration import Recalibrator
-from models.split import in_evaluation_part
+from models.split import hash_fraction, in_evaluation_part
 
 
 class RefitNotPossible(ModelError):
-    """Too few calibration points, or none on one side of the fit/evaluation split."""
+    """Too few calibration points, none on one side of the fit/evaluation split, or a reward
+    type that ``auto`` has not decided yet."""
 
 
 @dataclass(frozen=True)
 class RefitConfig:
     eval_fraction: float = 0.25
-    accept_tolerance: float = 0.005  # in units of eq. 2 with 20 thresholds
+    accept_tolerance: float = 0.005  # eq. 2 with 20 thresholds (continuous rewards)
+    accept_tolerance_binary: float = 0.001  # Brier reliability (0/1 rewards)
     n_thresholds: int = 20
+    n_bins: int = 10
     min_points: int = 4
 
 
 @dataclass(frozen=True)
 class CalibrationLog:
-    """Calibration points: each event's arm, its Gaussian forecast and the observed reward."""
+    """Calibration points: each event's arm, the predictive forecast ``N(mean, forecast_std^2)``
+    of its reward made before the reward was learned (``clip(mean)`` for 0/1 rewards), and the
+    observed reward."""
 
     event_ids: list[str]
     arms: NDArray[np.int64]
     mean: FloatArray
-    std: FloatArray
+    forecast_std: FloatArray
     rewards: FloatArray
 
 
@@ -51,49 +70,143 @@ class CalibrationLog:
 class RefitOutcome:
     accepted: bool
     recalibrators: dict[str, Recalibrator]
+    calibrators: dict[str, ProbabilityCalibrator]
     metrics: dict[str, Any]
 
 
-def _error(model: CalLinUCB, arms: NDArray[np.int64], pit: FloatArray, m: int) -> float:
-    return calibration_error(model.recalibrated_pit(arms, pit), m)
+def holdout_log(
+    model: CalLinUCB,
+    event_ids: Sequence[str],
+    arms: NDArray[np.int64],
+    contexts: FloatArray,
+    rewards: FloatArray,
+    fraction: float,
+    salt: str,
+) -> CalibrationLog:
+    """Algorithm 1's ``D_cal`` for one refit: a fresh ``fraction`` of the logged (and learned)
+    rows, forecast by the regression refit without them."""
+    chosen = np.array([hash_fraction("cal", salt, e) < fraction for e in event_ids], dtype=bool)
+    if not chosen.any():
+        raise RefitNotPossible("the holdout part of the calibration window is empty")
+    cal_arms, cal_x, cal_r = arms[chosen], contexts[chosen], rewards[chosen]
+    try:
+        mean, fstd = model.without(cal_arms, cal_x, cal_r).forecast_rows(cal_arms, cal_x)
+    except (ModelInputError, np.linalg.LinAlgError) as exc:
+        raise RefitNotPossible(f"D_cal cannot be taken out of the regression: {exc}") from exc
+    ids = [e for e, keep in zip(event_ids, chosen, strict=True) if keep]
+    return CalibrationLog(ids, cal_arms, mean, fstd, cal_r)
 
 
 def refit_recalibrator(
-    model: CalLinUCB, policy: str, log: CalibrationLog, config: RefitConfig
+    model: CalLinUCB, split_key: str, log: CalibrationLog, config: RefitConfig
 ) -> RefitOutcome:
     """Fit a candidate recalibrator for ``model`` on ``log``; ``model`` itself is not changed.
 
     Raises ``RefitNotPossible`` when the log is too small to fit and evaluate.
     """
+    kind = model.reward_type()
+    if kind is None:
+        raise RefitNotPossible(
+            f"reward type not decided yet: 'auto' waits for {model.config.auto_binary_after} "
+            "rewards"
+        )
     n = len(log.event_ids)
     if n < config.min_points:
         raise RefitNotPossible(f"only {n} calibration rewards logged; need {config.min_points}")
-    pit = gaussian_pit(log.mean, log.std, log.rewards)
     is_eval = np.array(
-        [in_evaluation_part(policy, e, config.eval_fraction) for e in log.event_ids], dtype=bool
+        [in_evaluation_part(split_key, e, config.eval_fraction) for e in log.event_ids],
+        dtype=bool,
     )
     if is_eval.all() or not is_eval.any():
         raise RefitNotPossible("the calibration rewards do not yet cover both fit and eval parts")
-    candidate = CalLinUCB.from_state(model.config, model.regression_state())
-    candidate.fit_recalibration(log.arms[~is_eval], pit[~is_eval])
-    eval_arms, eval_pit = log.arms[is_eval], pit[is_eval]
-    m = config.n_thresholds
-    raw = calibration_error(eval_pit, m)
-    serving = _error(model, eval_arms, eval_pit, m)
-    after = _error(candidate, eval_arms, eval_pit, m)
-    accepted = after <= serving + config.accept_tolerance
-    _, curve = reliability_curve(candidate.recalibrated_pit(eval_arms, eval_pit), m)
-    metrics: dict[str, Any] = {
-        "n_fit": int((~is_eval).sum()),
-        "n_eval": int(is_eval.sum()),
-        "calibration_error_raw": raw,
-        "calibration_error_serving": serving,
-        "calibration_error_candidate": after,
-        "calibration_error_before": serving,
-        "calibration_error_after": after if accepted else serving,
-        "reliability_after": [float(v) for v in curve],
-        "sharpness": sharpness(log.std[is_eval]),
+    candidate = CalLinUCB(model.config)
+    candidate.n_nonbinary_ = model.n_nonbinary_
+    fit, ev = ~is_eval, is_eval
+    try:
+        if kind == "binary":
+            metrics = _binary(model, candidate, log, fit, ev, config)
+            tolerance = config.accept_tolerance_binary
+        else:
+            metrics = _continuous(model, candidate, log, fit, ev, config)
+            tolerance = config.accept_tolerance
+    except (ModelInputError, np.linalg.LinAlgError) as exc:  # e.g. a non-0/1 reward in binary
+        raise RefitNotPossible(f"the calibration points cannot be fit: {exc}") from exc
+    accepted = metrics["calibration_error_candidate"] <= (
+        metrics["calibration_error_serving"] + tolerance
+    )
+    metrics.update(
+        {
+            "reward_type": kind,
+            "n_fit": int(fit.sum()),
+            "n_eval": int(ev.sum()),
+            "calibration_error_before": metrics["calibration_error_serving"],
+            "calibration_error_after": metrics[
+                "calibration_error_candidate" if accepted else "calibration_error_serving"
+            ],
+            "sharpness": _sharpness(kind, log, ev),
+            "accepted": bool(accepted),
+        }
+    )
+    return RefitOutcome(bool(accepted), candidate.recalibrators_, candidate.calibrators_, metrics)
+
+
+def _sharpness(kind: str, log: CalibrationLog, ev: NDArray[np.bool_]) -> float:
+    """Mean predictive variance of the evaluation points' forecasts (Bernoulli for 0/1)."""
+    if kind == "binary":
+        p = np.clip(log.mean[ev], 0.0, 1.0)
+        return float(np.mean(p * (1.0 - p)))
+    return sharpness(log.forecast_std[ev])
+
+
+def _continuous(
+    model: CalLinUCB,
+    candidate: CalLinUCB,
+    log: CalibrationLog,
+    fit: NDArray[np.bool_],
+    ev: NDArray[np.bool_],
+    config: RefitConfig,
+) -> dict[str, Any]:
+    pit = gaussian_pit(log.mean, log.forecast_std, log.rewards)
+    candidate.fit_recalibration(log.arms[fit], pit[fit])
+    arms, p, m = log.arms[ev], pit[ev], config.n_thresholds
+    return {
+        "calibration_metric": "eq2",
+        "calibration_error_raw": calibration_error(p, m),
+        "calibration_error_serving": calibration_error(model.recalibrated_pit(arms, p), m),
+        "calibration_error_candidate": calibration_error(candidate.recalibrated_pit(arms, p), m),
         "exploration_z": [float(z) for z in candidate.exploration_z(np.zeros(1), np.zeros(1))],
-        "accepted": bool(accepted),
     }
-    return RefitOutcome(bool(accepted), candidate.recalibrators_, metrics)
+
+
+def _binary(
+    model: CalLinUCB,
+    candidate: CalLinUCB,
+    log: CalibrationLog,
+    fit: NDArray[np.bool_],
+    ev: NDArray[np.bool_],
+    config: RefitConfig,
+) -> dict[str, Any]:
+    prob = np.clip(log.mean, 0.0, 1.0)
+    candidate.fit_binary_calibration(log.arms[fit], prob[fit], log.rewards[fit])
+    if not candidate.calibrators_:
+        raise RefitNotPossible("the calibration rewards have only one outcome so far")
+    arms, p, y, b = log.arms[ev], prob[ev], log.rewards[ev], config.n_bins
+    step = 0.02
+    up = candidate.calibrated_probability(arms, np.clip(p + step, 0.0, 1.0))
+    down = candidate.calibrated_probability(arms, np.clip(p - step, 0.0, 1.0))
+    width = np.clip(p + step, 0.0, 1.0) - np.clip(p - step, 0.0, 1.0)
+    slope = (up - down) / np.maximum(width, 1e-12)
+    alpha = model.config.alpha
+    z = [
+        float(alpha * np.median(slope[arms == a])) if np.any(arms == a) else alpha
+        for a in range(model.config.n_arms)
+    ]
+    return {
+        "calibration_metric": "brier_reliability",
+        "calibration_error_raw": brier_reliability(p, y, b),
+        "calibration_error_serving": brier_reliability(model.calibrated_probability(arms, p), y, b),
+        "calibration_error_candidate": brier_reliability(
+            candidate.calibrated_probability(arms, p), y, b
+        ),
+        "exploration_z": z,
+    }

@@ -32,8 +32,10 @@ def in_evaluation_part(policy: str, event_id: str, eval_fraction: float) -> bool
     return hash_fraction("eval", policy, event_id) < eval_fraction
 
 
-def tie_break_seed(policy: str, event_id: str, seed: int) -> int:
-    """Seed of the generator that breaks ties between equal scores for one event."""
-    return int.from_bytes(
-        hashlib.sha256(f"{seed}:{policy}:{event_id}".encode()).digest()[:8], "big"
-    )
+def tie_break_seed(event_id: str, seed: int) -> int:
+    """Seed of the generator that breaks ties between equal scores for one event.
+
+    [ours] It depends on the event and the policy's ``seed`` only, not on the policy's name,
+    so two policies shown the same event ids break their ties alike (paired comparisons).
+    """
+    return int.from_bytes(hashlib.sha256(f"{seed}:{event_id}".encode()).digest()[:8], "big")

@@ -104,7 +104,7 @@ def serve(
 
 @app.command()
 def refit(policy: str = typer.Option(..., "--policy", help="policy name")) -> None:
-    """Refit a CalLinUCB policy's recalibrator on its held-out log and store a new version.
+    """Refit a CalLinUCB policy's recalibrator on its logged rewards and store a new version.
 
     A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.
     """
@@ -147,6 +147,8 @@ def bench_bandit(
     data_dir: list[Path] | None = typer.Option(None, help="extra folders to look in (repeatable)"),
     label: str | None = typer.Option(None, help="label column of CSV files without 'label'"),
     plots: bool = typer.Option(True, help="write PNG plots"),
+    jobs: int = typer.Option(1, min=1, help="worker processes (runs are independent)"),
+    resume: bool = typer.Option(False, help="keep the runs already in OUT/runs.jsonl"),
 ) -> None:
     """Table 1 in process: datasets x policies x seeds -> results.json, results.md, plots."""
     from experiments.bandit.bench import BenchConfig, run_bench
@@ -162,6 +164,8 @@ def bench_bandit(
         search_dirs=_search_dirs(data_dir),
         label=label,
         plots=plots,
+        jobs=jobs,
+        resume=resume,
     )
     run_bench(config)
 
@@ -169,13 +173,16 @@ def bench_bandit(
 @replay_app.command("bandit")
 def replay_bandit(
     dataset: str = typer.Option(..., help="dataset name or CSV/parquet path"),
-    policy: str = typer.Option("callinucb-iso", help="a caldec policy of the bench"),
+    policy: str = typer.Option("callinucb-a1", help="a caldec policy of the bench"),
     url: str = typer.Option("http://127.0.0.1:8000"),
     out: Path = typer.Option(Path("results/replay.json")),
     seed: int = typer.Option(0),
     horizon: int = typer.Option(20000, min=10),
     concurrency: int = typer.Option(1, min=1, help="requests in flight (1 keeps the order)"),
     name: str | None = typer.Option(None, help="policy name on the server"),
+    event_prefix: str | None = typer.Option(
+        None, help="event ids are PREFIX:round (default: the policy name)"
+    ),
     data_dir: list[Path] | None = typer.Option(None, help="extra folders to look in (repeatable)"),
     label: str | None = typer.Option(None),
 ) -> None:
@@ -191,7 +198,13 @@ def replay_bandit(
     task = make_task(dataset, table, seed, horizon)
     try:
         result = replay(
-            url, task, spec, seed, name or run_name(task.name, spec.name, seed), concurrency
+            url,
+            task,
+            spec,
+            seed,
+            name or run_name(task.name, spec.name, seed),
+            concurrency,
+            event_prefix=event_prefix,
         )
     except ReplayError as exc:
         typer.echo(f"replay failed: {exc}", err=True)

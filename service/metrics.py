@@ -64,8 +64,9 @@ class CalibrationCollector(Collector):
     def collect(self) -> Iterator[GaugeMetricFamily]:
         gauge = GaugeMetricFamily(
             "caldec_calibration_error",
-            "Held-out calibration error (eq. 2) of a policy's model version, by recalibrator "
-            "(raw: before recalibration).",
+            "Held-out calibration error of a policy's model version (eq. 2 of the PIT values; "
+            "the Brier reliability for 0/1 rewards), by recalibrator (raw: before "
+            "recalibration).",
             labels=["policy", "version", "kind"],
         )
         latest = GaugeMetricFamily(

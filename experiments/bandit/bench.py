@@ -1,14 +1,19 @@
 """``caldec bench bandit``: datasets x policies x seeds in process; JSON, Markdown and plots.
 
 [ours] Each run plays the first ``horizon`` rows (default 4000) of the dataset in its seed's
-random order, or all rows of a smaller set; the synthetic task has ``horizon`` rounds.
+random order, or all rows of a smaller set; the synthetic task has ``horizon`` rounds. Every
+policy of a (dataset, seed) sees the same rows, event ids, hash splits and tie-break draws, so
+differences are paired per decision. Finished runs are appended to ``OUT/runs.jsonl`` as they
+come; ``resume`` skips the runs found there (the seed-0 runs that feed the plots are played
+again, since their per-round traces are not kept on disk).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -22,6 +27,7 @@ from experiments.bandit.caldec_runner import run_caldec
 from experiments.bandit.peers import run_peer
 from experiments.bandit.policies import (
     ALPHAS,
+    BEST_CALLINUCB,
     BEST_LINUCB,
     PolicySpec,
     resolve,
@@ -42,6 +48,7 @@ DEFAULT_DATASETS = (
     SYNTHETIC,
 )
 DEFAULT_HORIZON = 4000
+RUNS_FILE = "runs.jsonl"
 
 
 @dataclass(frozen=True)
@@ -54,12 +61,22 @@ class BenchConfig:
     search_dirs: Sequence[Path]
     label: str | None = None
     plots: bool = True
+    jobs: int = 1
+    resume: bool = False
 
 
 def run_name(dataset: str, policy: str, seed: int) -> str:
-    """The policy name a run uses (its split and tie-break hashes depend on it)."""
-    safe = "".join(c if c.isalnum() or c in "_.-" else "-" for c in dataset)
-    return f"{safe}-{policy}-s{seed}"
+    """The policy name a run uses on a server (unique per dataset, policy and seed)."""
+    return f"{safe_name(dataset)}-{policy}-s{seed}"
+
+
+def event_prefix(dataset: str, seed: int) -> str:
+    """The event-id prefix every policy of a (dataset, seed) shares: paired decisions."""
+    return f"{safe_name(dataset)}-s{seed}"
+
+
+def safe_name(dataset: str) -> str:
+    return "".join(c if c.isalnum() or c in "_.-" else "-" for c in dataset)
 
 
 def make_task(dataset: str, table: LabelledTable | None, seed: int, horizon: int) -> BanditTask:
@@ -71,69 +88,148 @@ def make_task(dataset: str, table: LabelledTable | None, seed: int, horizon: int
 
 
 def run_one(
-    task: BanditTask, spec: PolicySpec, seed: int, name: str, record_scores: bool = False
+    task: BanditTask,
+    spec: PolicySpec,
+    seed: int,
+    name: str,
+    record_scores: bool = False,
+    prefix: str | None = None,
 ) -> Trace:
     if spec.is_caldec:
-        return run_caldec(task, spec, seed, name, record_scores=record_scores)
+        return run_caldec(task, spec, seed, name, record_scores=record_scores, event_prefix=prefix)
     return run_peer(task, spec, seed)
+
+
+@dataclass(frozen=True)
+class _Job:
+    dataset: str
+    seed: int
+    spec: PolicySpec
+    record: bool
+
+
+_TABLES: dict[str, LabelledTable | None] = {}  # per worker process
+
+
+def _play(job: _Job, config: BenchConfig) -> tuple[dict[str, Any], Any]:
+    if job.dataset not in _TABLES:
+        _TABLES[job.dataset] = (
+            None
+            if job.dataset == SYNTHETIC
+            else load_table(job.dataset, config.search_dirs, config.label)
+        )
+    table = _TABLES[job.dataset]
+    task = make_task(job.dataset, table, job.seed, config.horizon)
+    name = table.name if table is not None else SYNTHETIC
+    started = time.perf_counter()
+    trace = run_one(
+        task,
+        job.spec,
+        job.seed,
+        run_name(name, job.spec.name, job.seed),
+        job.record,
+        prefix=event_prefix(name, job.seed),
+    )
+    row = {
+        "dataset": name,
+        "policy": job.spec.name,
+        "seed": job.seed,
+        "metrics": metrics(task, trace),
+        "regret_curve": regret_curve(task, trace),
+        "parameters": {
+            "horizon": task.n_rounds,
+            "arms": len(task.arms),
+            "features": task.n_features,
+            **job.spec.params,
+        },
+        "wall_seconds": time.perf_counter() - started,
+        "version": __version__,
+    }
+    return row, ((task, trace) if job.record else None)
+
+
+def _play_packed(args: tuple[_Job, BenchConfig]) -> tuple[dict[str, Any], Any]:
+    return _play(*args)
+
+
+def _key(row: dict[str, Any]) -> tuple[str, str, int]:
+    return (str(row["dataset"]), str(row["policy"]), int(row["seed"]))
+
+
+def _done(config: BenchConfig) -> dict[tuple[str, str, int], dict[str, Any]]:
+    path = config.out / RUNS_FILE
+    if not config.resume or not path.exists():
+        return {}
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {_key(r): r for r in rows}
 
 
 def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[str, Any]]:
     console = console or Console()
     specs = resolve(list(config.policies))
-    tables: dict[str, LabelledTable | None] = {}
-    for dataset in config.datasets:
-        tables[dataset] = (
-            None if dataset == SYNTHETIC else load_table(dataset, config.search_dirs, config.label)
-        )
-    results: list[dict[str, Any]] = []
+    config.out.mkdir(parents=True, exist_ok=True)
+    done = _done(config)
+    if not config.resume:
+        (config.out / RUNS_FILE).write_text("")
+    names = {d: _dataset_name(d, config) for d in config.datasets}
+    jobs = [
+        _Job(d, seed, spec, record=seed == 0 and spec.is_caldec)
+        for d in config.datasets
+        for seed in range(config.seeds)
+        for spec in specs
+        if (names[d], spec.name, seed) not in done or (seed == 0 and spec.is_caldec)
+    ]
+    results = dict(done)
     figure_traces: dict[str, dict[str, Any]] = {}
-    total = len(config.datasets) * config.seeds * len(specs)
     columns = (
         TextColumn("{task.description}"),
         BarColumn(),
         MofNCompleteColumn(),
         TimeElapsedColumn(),
     )
-    with Progress(*columns, console=console) as progress:
-        bar = progress.add_task("bandit bench", total=total)
-        for dataset, table in tables.items():
-            name = table.name if table is not None else SYNTHETIC
-            for seed in range(config.seeds):
-                task = make_task(dataset, table, seed, config.horizon)
-                for spec in specs:
-                    progress.update(bar, description=f"{name} seed {seed} {spec.name}")
-                    started = time.perf_counter()
-                    record = seed == 0 and spec.is_caldec
-                    trace = run_one(task, spec, seed, run_name(name, spec.name, seed), record)
-                    results.append(
-                        {
-                            "dataset": name,
-                            "policy": spec.name,
-                            "seed": seed,
-                            "metrics": metrics(task, trace),
-                            "regret_curve": regret_curve(task, trace),
-                            "parameters": {
-                                "horizon": task.n_rounds,
-                                "arms": len(task.arms),
-                                "features": task.n_features,
-                                **spec.params,
-                            },
-                            "wall_seconds": time.perf_counter() - started,
-                            "version": __version__,
-                        }
-                    )
-                    if record:
-                        figure_traces.setdefault(name, {})[spec.name] = (task, trace)
-                    progress.advance(bar)
-    results += best_alpha_rows(results)
-    write_outputs(config, results, figure_traces, console)
-    return results
+    with (
+        Progress(*columns, console=console) as progress,
+        (config.out / RUNS_FILE).open("a") as runs,
+    ):
+        bar = progress.add_task(f"bandit bench ({len(done)} runs kept)", total=len(jobs))
+        for row, recorded in _results(jobs, config):
+            key = _key(row)
+            if key not in done:  # a kept run played again for its plot keeps its row
+                runs.write(json.dumps(row) + "\n")
+                runs.flush()
+                results[key] = row
+            if recorded is not None:
+                figure_traces.setdefault(row["dataset"], {})[row["policy"]] = recorded
+            progress.update(bar, description=f"{row['dataset']} seed {row['seed']} {row['policy']}")
+            progress.advance(bar)
+    order = [(names[d], s.name, seed) for d in config.datasets for seed in range(config.seeds)
+             for s in specs]  # fmt: skip
+    rows = [results[k] for k in order if k in results]
+    rows += best_alpha_rows(rows, "linucb", BEST_LINUCB)
+    rows += best_alpha_rows(rows, "callinucb", BEST_CALLINUCB)
+    write_outputs(config, rows, figure_traces, console)
+    return rows
 
 
-def best_alpha_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """LinUCB with the alpha of the grid that has the best mean cumulative reward per dataset
-    (chosen in hindsight, on the same runs: an upper bound on tuned LinUCB)."""
+def _dataset_name(dataset: str, config: BenchConfig) -> str:
+    if dataset == SYNTHETIC:
+        return SYNTHETIC
+    return load_table(dataset, config.search_dirs, config.label).name
+
+
+def _results(jobs: list[_Job], config: BenchConfig) -> Iterator[tuple[dict[str, Any], Any]]:
+    """Each job's row (in any order with several worker processes)."""
+    if config.jobs <= 1:
+        for job in jobs:
+            yield _play(job, config)
+        return
+    with ProcessPoolExecutor(max_workers=config.jobs) as pool:
+        yield from pool.map(_play_packed, [(job, config) for job in jobs], chunksize=1)
+
+
+def best_alpha_rows(results: list[dict[str, Any]], family: str, label: str) -> list[dict[str, Any]]:
+    """``family`` with the alpha of the grid that has the best mean cumulative reward per
+    dataset (chosen in hindsight, on the same runs: an upper bound on a tuned alpha)."""
     rows = []
     for dataset in sorted({r["dataset"] for r in results}):
         grid = {}
@@ -141,7 +237,7 @@ def best_alpha_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
             runs = [
                 r
                 for r in results
-                if r["dataset"] == dataset and r["policy"] == f"linucb-a{alpha:g}"
+                if r["dataset"] == dataset and r["policy"] == f"{family}-a{alpha:g}"
             ]
             if runs:
                 grid[alpha] = (np.mean([r["metrics"]["cumulative_reward"] for r in runs]), runs)
@@ -152,9 +248,9 @@ def best_alpha_rows(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
             rows.append(
                 {
                     **run,
-                    "policy": BEST_LINUCB,
+                    "policy": label,
                     "best_alpha": alpha,
-                    "derived_from": f"linucb-a{alpha:g}",
+                    "derived_from": f"{family}-a{alpha:g}",
                 }
             )
     return rows
@@ -168,8 +264,9 @@ def write_outputs(
 ) -> None:
     config.out.mkdir(parents=True, exist_ok=True)
     (config.out / "results.json").write_text(json.dumps(results, indent=1))
-    (config.out / "results.md").write_text(report.markdown(results, config))
-    written = ["results.json", "results.md"]
+    written = ["results.json"]
     if config.plots:
         written += plots.write_all(results, figure_traces, config.out)
+    (config.out / "results.md").write_text(report.markdown(results, config, written))
+    written.insert(1, "results.md")
     console.print(f"wrote {', '.join(str(config.out / w) for w in written)}")

@@ -1,9 +1,15 @@
 """caldec's own policies in process, exactly as the server runs them.
 
-The loop mirrors the service: the same parameter defaults (``PolicyCreate``), the same hashed
-held-out split and tie-breaking seeds, rewards of held-out events kept from the regression, and
-an inline refit (``models.refit.refit_recalibrator``) every ``refit_every_n`` calibration
-rewards. A sequential HTTP replay of the same stream therefore makes the same decisions.
+The loop follows the service's rules: the same parameter defaults (``PolicyCreate``), tie-break
+seeds keyed on the event id and the policy's seed, every reward trains the regression, the
+forecast logged with each decision is that decision's prequential calibration point (holdout
+policies instead take a fresh ``D_cal`` out of the window at each refit), and an inline refit
+(``models.refit.refit_recalibrator``) every ``refit_every_n`` calibration rewards. A sequential
+HTTP replay of the same stream with the same event ids therefore makes the same decisions.
+
+Event ids are ``{prefix}:{round}``. The benchmark's prefix is the dataset and seed, not the
+policy, so every policy of a seed sees the same event ids, splits and tie-breaks: differences
+between policies are paired per decision.
 """
 
 from __future__ import annotations
@@ -12,20 +18,23 @@ import time
 from typing import Any
 
 import numpy as np
-from scipy.stats import norm
 
 from experiments.bandit.policies import PolicySpec, caldec_policy_body
 from experiments.bandit.trace import Trace, event_id
 from models.bandit_data import BanditTask
-from models.calibration import gaussian_pit
+from models.calibration import bernoulli_pit, gaussian_pit
 from models.callinucb import CalLinUCB
-from models.refit import CalibrationLog, RefitNotPossible, refit_recalibrator
-from models.split import in_calibration_set, tie_break_seed
-from service.bandits.refit import refit_config
+from models.refit import (
+    CalibrationLog,
+    RefitNotPossible,
+    RefitOutcome,
+    holdout_log,
+    refit_recalibrator,
+)
+from models.split import tie_break_seed
+from service.bandits.refit import holdout_salt, refit_config
 from service.bandits.schemas import PolicyCreate
 from service.bandits.specs import new_model
-
-Z90 = float(norm.ppf(0.95))
 
 
 def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) -> dict[str, Any]:
@@ -33,110 +42,152 @@ def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) ->
     return PolicyCreate(**body).resolved_params()
 
 
+class _CalibrationWindow:
+    """The calibration points logged so far (what the server keeps in its decision log)."""
+
+    def __init__(self) -> None:
+        self.event: list[str] = []
+        self.arm: list[int] = []
+        self.x: list[Any] = []
+        self.reward: list[float] = []
+        self.mean: list[float] = []
+        self.fstd: list[float] = []
+
+    def add(self, event: str, arm: int, x: Any, reward: float, mean: float, fstd: float) -> None:
+        self.event.append(event)
+        self.arm.append(arm)
+        self.x.append(x)
+        self.reward.append(reward)
+        self.mean.append(mean)
+        self.fstd.append(fstd)
+
+    def log(self, model: CalLinUCB, params: dict[str, Any], salt: str) -> CalibrationLog:
+        """The newest ``calibration_window`` points, as the server's refit reads them."""
+        sl = slice(max(0, len(self.event) - int(params["calibration_window"])), None)
+        events = self.event[sl]
+        arms = np.array(self.arm[sl], dtype=np.int64)
+        rewards = np.array(self.reward[sl], dtype=np.float64)
+        if params["calibration"] == "prequential":
+            mean = np.array(self.mean[sl], dtype=np.float64)
+            fstd = np.array(self.fstd[sl], dtype=np.float64)
+            return CalibrationLog(list(events), arms, mean, fstd, rewards)
+        contexts = np.array(self.x[sl], dtype=np.float64)
+        fraction = float(params["calibration_fraction"])
+        return holdout_log(model, events, arms, contexts, rewards, fraction, salt)
+
+
 def run_caldec(
-    task: BanditTask, spec: PolicySpec, seed: int, name: str, record_scores: bool = False
+    task: BanditTask,
+    spec: PolicySpec,
+    seed: int,
+    name: str,
+    record_scores: bool = False,
+    event_prefix: str | None = None,
 ) -> Trace:
+    """Play ``task`` with ``spec``; event ids are ``{event_prefix or name}:{t}``."""
     algorithm = str(spec.params["algorithm"])
     params = resolved_params(spec, task, name, seed)
     model = new_model(algorithm, len(task.arms), task.n_features, params)
     calibrated = isinstance(model, CalLinUCB)
-    prequential = params["calibration"] == "prequential"
-    fraction = float(params["calibration_fraction"])
-    every_n, window = int(params["refit_every_n"]), int(params["calibration_window"])
+    every_n = int(params["refit_every_n"])
     config = refit_config(params)
+    prefix = event_prefix or name
     n, k = task.n_rounds, len(task.arms)
     chosen = np.empty(n, dtype=np.int64)
-    chosen_mean, chosen_std = np.empty(n), np.empty(n)
-    swaps: list[tuple[int, dict[str, Any]]] = []  # (first round, recalibrators in force)
-    scores = (np.empty((n, k)), np.empty((n, k)), np.empty((n, k)), np.empty((n, k)))
-    log: dict[str, list[Any]] = {
-        "event": [],
-        "arm": [],
-        "x": [],
-        "reward": [],
-        "mean": [],
-        "std": [],
-    }
+    chosen_mean, chosen_fstd = np.empty(n), np.empty(n)
+    swaps: list[tuple[int, RefitOutcome]] = []
+    recorded = {key: np.empty((n, k)) for key in ("mean", "expected", "std", "z")}
+    window = _CalibrationWindow()
+    z_trace: list[tuple[int, list[float]]] = []
     n_calibration = mark = refits = 0
-    z_low, z_high = np.full(k, -Z90), np.full(k, Z90)
     start = time.perf_counter()
     for t in range(n):
         x = task.contexts[t]
-        event = event_id(name, t)
+        event = event_id(prefix, t)
         arm, s = model.select(
-            x, lambda e=event: np.random.default_rng(tie_break_seed(name, e, seed))
+            x, lambda e=event: np.random.default_rng(tie_break_seed(e, int(params["seed"])))
         )
         reward = float(task.rewards[t, arm])
         chosen[t] = arm
-        chosen_mean[t], chosen_std[t] = s.mean[arm], s.std[arm]
+        chosen_mean[t] = s.mean[arm]
+        chosen_fstd[t] = s.forecast_std[arm] if s.forecast_std is not None else 1.0
         if record_scores:
-            scores[0][t], scores[1][t], scores[2][t], scores[3][t] = s.mean, s.std, z_low, z_high
-        held_out = in_calibration_set(name, event, fraction)
-        if prequential or not held_out:
-            model.update(arm, x, reward)
-        if calibrated and (prequential or held_out):
-            for key, value in (
-                ("event", event),
-                ("arm", arm),
-                ("x", x),
-                ("reward", reward),
-                ("mean", s.mean[arm]),
-                ("std", s.std[arm]),
-            ):
-                log[key].append(value)
-            n_calibration += 1
-            if n_calibration - mark >= every_n:
-                mark = n_calibration
-                try:
-                    outcome = refit_recalibrator(
-                        model, name, _calibration_log(model, log, window, prequential), config
-                    )
-                except RefitNotPossible:
-                    continue
-                if outcome.accepted:
-                    model.set_recalibrators(outcome.recalibrators)
-                    swaps.append((t + 1, outcome.recalibrators))
-                    refits += 1
-                    if record_scores:
-                        z_low, z_high = model.interval_z(0.05), model.interval_z(0.95)
+            _record(recorded, t, s, model.config.alpha)
+        model.update(arm, x, reward)
+        if not isinstance(model, CalLinUCB):
+            continue
+        window.add(event, arm, x, reward, s.mean[arm], chosen_fstd[t])
+        n_calibration += 1
+        if n_calibration - mark < every_n:
+            continue
+        mark = n_calibration
+        try:
+            log = window.log(model, params, salt=holdout_salt(params, n_calibration))
+            outcome = refit_recalibrator(model, str(params["seed"]), log, config)
+        except RefitNotPossible:
+            continue
+        if outcome.accepted:
+            model.set_recalibrators(outcome.recalibrators, outcome.calibrators)
+            swaps.append((t + 1, outcome))
+            refits += 1
+            z_trace.append((t + 1, [float(z) for z in outcome.metrics["exploration_z"]]))
     seconds = time.perf_counter() - start
     rewards = task.rewards[np.arange(n), chosen]
-    pit_raw = gaussian_pit(chosen_mean, chosen_std, rewards)
-    trace = Trace(chosen=chosen, seconds=seconds, pit_raw=pit_raw, n_refits=refits)
-    if isinstance(model, CalLinUCB):
-        trace.pit_recal = _recalibrated(model, pit_raw, chosen, swaps)
+    trace = Trace(chosen=chosen, seconds=seconds, n_refits=refits)
+    if calibrated and isinstance(model, CalLinUCB):
+        kind = model.reward_type()
+        trace.reward_type = kind
+        trace.pit_raw, trace.pit_recal = _pits(
+            model, kind, chosen, chosen_mean, chosen_fstd, rewards, swaps, seed
+        )
+        trace.z_trace = z_trace
     if record_scores:
-        trace.scores_mean, trace.scores_std, trace.z_low, trace.z_high = scores
+        trace.scores_mean = recorded["mean"]
+        trace.scores_expected = recorded["expected"]
+        trace.scores_std = recorded["std"]
+        trace.scores_z = recorded["z"]
     return trace
 
 
-def _recalibrated(
+def _record(recorded: dict[str, Any], t: int, s: Any, alpha: float) -> None:
+    expected = s.expected if s.expected is not None else s.mean
+    recorded["mean"][t] = s.mean
+    recorded["expected"][t] = expected
+    recorded["std"][t] = s.std
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (s.ucb - expected) / s.std
+    recorded["z"][t] = np.where(s.std > 0, z, alpha)
+
+
+def _pits(
     model: CalLinUCB,
-    pit: np.ndarray[Any, Any],
+    kind: str | None,
     arms: np.ndarray[Any, Any],
-    swaps: list[tuple[int, dict[str, Any]]],
-) -> np.ndarray[Any, Any]:
-    """``R_t(p_t)`` with the recalibrators in force at each round (identity before the first)."""
-    out = pit.copy()
+    mean: np.ndarray[Any, Any],
+    fstd: np.ndarray[Any, Any],
+    rewards: np.ndarray[Any, Any],
+    swaps: list[tuple[int, RefitOutcome]],
+    seed: int,
+) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any]]:
+    """Prequential PIT values of every reward under the forecast that chose its arm, raw and
+    through the recalibrator in force at that round (the identity before the first). 0/1
+    rewards get randomised PIT values of the Bernoulli forecast (one seeded draw per round,
+    the same for raw and recalibrated)."""
     helper = CalLinUCB(model.config)
-    for i, (first, recalibrators) in enumerate(swaps):
-        last = swaps[i + 1][0] if i + 1 < len(swaps) else pit.size
-        if first < last:
-            helper.set_recalibrators(recalibrators)
-            out[first:last] = helper.recalibrated_pit(arms[first:last], pit[first:last])
-    return out
-
-
-def _calibration_log(
-    model: CalLinUCB, log: dict[str, list[Any]], window: int, prequential: bool
-) -> CalibrationLog:
-    """The newest ``window`` calibration points, with forecasts as the server computes them."""
-    sl = slice(max(0, len(log["event"]) - window), None)
-    arms = np.array(log["arm"][sl], dtype=np.int64)
-    rewards = np.array(log["reward"][sl], dtype=np.float64)
-    if prequential:
-        mean = np.array(log["mean"][sl], dtype=np.float64)
-        std = np.array(log["std"][sl], dtype=np.float64)
-    else:
-        mean, std = model.predict_rows(arms, np.array(log["x"][sl], dtype=np.float64))
-    return CalibrationLog(list(log["event"][sl]), arms, mean, std, rewards)
+    helper.n_nonbinary_ = model.n_nonbinary_
+    if kind == "binary":
+        u = np.random.default_rng([seed, 77]).uniform(size=arms.size)
+        prob = np.clip(mean, 0.0, 1.0)
+        recal = prob.copy()
+        for i, (first, outcome) in enumerate(swaps):
+            last = swaps[i + 1][0] if i + 1 < len(swaps) else arms.size
+            helper.set_recalibrators(outcome.recalibrators, outcome.calibrators)
+            recal[first:last] = helper.calibrated_probability(arms[first:last], prob[first:last])
+        return bernoulli_pit(prob, rewards, u), bernoulli_pit(recal, rewards, u)
+    raw = gaussian_pit(mean, fstd, rewards)
+    out = raw.copy()
+    for i, (first, outcome) in enumerate(swaps):
+        last = swaps[i + 1][0] if i + 1 < len(swaps) else arms.size
+        helper.set_recalibrators(outcome.recalibrators, outcome.calibrators)
+        out[first:last] = helper.recalibrated_pit(arms[first:last], raw[first:last])
+    return raw, out

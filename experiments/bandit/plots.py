@@ -13,20 +13,26 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.stats import norm  # noqa: E402
 
-from experiments.bandit.policies import BEST_LINUCB, REFERENCE_LINUCB  # noqa: E402
+from experiments.bandit.policies import (  # noqa: E402
+    BEST_LINUCB,
+    REFERENCE_CALLINUCB,
+    REFERENCE_LINUCB,
+)
 from models.calibration import reliability_curve  # noqa: E402
 
 CURVE_POLICIES = (
     REFERENCE_LINUCB,
     BEST_LINUCB,
-    "callinucb-iso",
-    "callinucb-sig",
-    "callinucb-iso-preq",
+    "linucb-noise-a1",
+    REFERENCE_CALLINUCB,
+    "callinucb-holdout",
+    "callinucb-auto-platt",
     "mabwiser-linucb",
     "vw-squarecb",
     "random",
 )
-CALIBRATED = "callinucb-iso"
+CALIBRATED = REFERENCE_CALLINUCB
+Z90 = float(norm.ppf(0.95))
 
 
 def _grid(n: int) -> tuple[Any, list[Any]]:
@@ -58,7 +64,7 @@ def regret_curves(results: list[dict[str, Any]], out: Path) -> str:
                 np.linspace(0, horizon, n),
                 mean,
                 label=policy,
-                linestyle="--" if policy == BEST_LINUCB else "-",
+                linestyle="--" if policy in (BEST_LINUCB, "linucb-noise-a1") else "-",
             )
         ax.set_title(dataset)
         ax.set_xlabel("round")
@@ -82,11 +88,8 @@ def reliability(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | No
         for pit, label in ((trace.pit_raw, "raw"), (trace.pit_recal, "recalibrated")):
             levels, observed = reliability_curve(pit[half])
             ax.plot(levels, observed, marker="o", markersize=3, label=label)
-        if REFERENCE_LINUCB in figure_traces[dataset]:
-            lin = figure_traces[dataset][REFERENCE_LINUCB][1]
-            levels, observed = reliability_curve(lin.pit_raw[half])
-            ax.plot(levels, observed, marker=".", linestyle=":", label="linucb-a1")
-        ax.set_title(f"{dataset}: {CALIBRATED}, seed 0")
+        kind = "randomised PIT, Bernoulli" if trace.reward_type == "binary" else "Gaussian"
+        ax.set_title(f"{dataset}: {CALIBRATED}, seed 0 ({kind})", fontsize=9)
         ax.set_xlabel("expected quantile p")
         ax.set_ylabel("observed frequency")
     axes[0].legend(fontsize=7)
@@ -96,10 +99,45 @@ def reliability(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | No
     return "reliability.png"
 
 
+def effective_z(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | None:
+    """Each refit's effective z per arm (seed 0): the shared recalibrator of ``callinucb-a1``
+    (one line) and the per-arm ones of ``callinucb-arm`` (one line per arm)."""
+    datasets = [d for d, runs in figure_traces.items() if CALIBRATED in runs]
+    if not datasets:
+        return None
+    fig, axes = _grid(len(datasets))
+    for ax, dataset in zip(axes, datasets, strict=True):
+        runs = figure_traces[dataset]
+        for policy, style in ((CALIBRATED, "-"), ("callinucb-arm", ":")):
+            if policy not in runs or not runs[policy][1].z_trace:
+                continue
+            trace = runs[policy][1]
+            rounds = [t for t, _ in trace.z_trace]
+            z = np.array([zs for _, zs in trace.z_trace])
+            if policy == CALIBRATED:
+                ax.plot(rounds, z[:, 0], style, color="black", label=f"{policy} (all arms)")
+            else:
+                for arm in range(z.shape[1]):
+                    ax.plot(rounds, z[:, arm], style, linewidth=0.8)
+                ax.plot([], [], style, color="grey", label=f"{policy} (one line per arm)")
+        ax.axhline(1.0, color="grey", linewidth=0.6)
+        ax.set_title(dataset)
+        ax.set_xlabel("round of the refit")
+        ax.set_ylabel("effective z (alpha = 1)")
+        ax.set_yscale("log")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "effective_z.png", dpi=110)
+    plt.close(fig)
+    return "effective_z.png"
+
+
 def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25) -> str | None:
     """Appendix Figure 4: at rounds where CalLinUCB picked the optimal arm and LinUCB did not,
-    each algorithm's predicted reward with 90% interval for the optimal arm and for the arm
-    LinUCB chose, beside the rewards those arms paid."""
+    each algorithm's estimate of the expected reward with its 90% interval, for the optimal arm
+    and for the arm LinUCB chose, beside the rewards those arms paid. LinUCB's estimate is the
+    regression's mean with ``mean +- 1.645 s``; CalLinUCB's is the recalibrated expected reward
+    with the recalibrated width, ``expected +- 1.645 (z_eff / alpha) s``."""
     candidates = []
     for dataset, runs in figure_traces.items():
         if CALIBRATED not in runs or REFERENCE_LINUCB not in runs or dataset == "synthetic":
@@ -119,10 +157,10 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
     task, cal = figure_traces[dataset][CALIBRATED]
     lin = figure_traces[dataset][REFERENCE_LINUCB][1]
     optimal = task.optimal_arms
+    alpha = 1.0
     fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
-    z = float(norm.ppf(0.95))
     for ax, (title, trace) in zip(
-        axes, (("LinUCB (alpha 1)", lin), (CALIBRATED, cal)), strict=True
+        axes, (("LinUCB (alpha 1)", lin), (f"{CALIBRATED} (recalibrated)", cal)), strict=True
     ):
         for offset, (arms, color, label) in enumerate(
             (
@@ -130,20 +168,13 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
                 (lin.chosen[rounds], "tab:red", "arm LinUCB chose"),
             )
         ):
-            mean = trace.scores_mean[rounds, arms]
-            std = trace.scores_std[rounds, arms]
-            low = mean + std * (trace.z_low[rounds, arms] if trace.z_low is not None else -z)
-            high = mean + std * (trace.z_high[rounds, arms] if trace.z_high is not None else z)
+            centre = trace.scores_expected[rounds, arms]
+            width = Z90 * trace.scores_std[rounds, arms] * trace.scores_z[rounds, arms] / alpha
             x = np.arange(len(rounds)) + 0.2 * offset
             ax.errorbar(
-                x,
-                mean,
-                yerr=[mean - low, high - mean],
-                fmt="o",
-                color=color,
-                capsize=2,
-                label=f"{label}: predicted, 90% interval",
-            )
+                x, centre, yerr=width, fmt="o", color=color, capsize=2,
+                label=f"{label}: expected reward, 90% interval",
+            )  # fmt: skip
             ax.scatter(
                 x,
                 task.rewards[rounds, arms],
@@ -165,7 +196,12 @@ def write_all(
     results: list[dict[str, Any]], figure_traces: dict[str, dict[str, Any]], out: Path
 ) -> list[str]:
     written = [regret_curves(results, out)]
-    for made in (reliability(figure_traces, out), figure4(figure_traces, out)):
+    made_plots = (
+        reliability(figure_traces, out),
+        effective_z(figure_traces, out),
+        figure4(figure_traces, out),
+    )
+    for made in made_plots:
         if made is not None:
             written.append(made)
     return written

@@ -45,8 +45,15 @@ def replay(
     name: str,
     concurrency: int = 1,
     console: Console | None = None,
+    event_prefix: str | None = None,
 ) -> dict[str, Any]:
-    """Replay ``task`` through the API at ``url``; returns the HTTP and in-process metrics."""
+    """Replay ``task`` through the API at ``url``; returns the HTTP and in-process metrics.
+
+    Event ids are ``{event_prefix or name}:{round}``; the in-process run it is compared with
+    uses the same ones (``caldec bench bandit`` uses ``{dataset}-s{seed}``: pass that prefix to
+    a server that has not seen it to reproduce the benchmark's run exactly).
+    """
+    prefix = event_prefix or name
     if not spec.is_caldec:
         raise ReplayError(f"{spec.name} is a peer library policy; only caldec policies are served")
     console = console or Console()
@@ -62,14 +69,16 @@ def replay(
         index = {arm: i for i, arm in enumerate(task.arms)}
 
         def play(t: int) -> None:
-            event = event_id(name, t)
-            decision = _check(
-                client.post(
-                    "/choose-arm",
-                    json={"policy": name, "context": task.contexts[t].tolist(), "event_id": event},
-                ),
-                f"choose-arm round {t}",
+            event = event_id(prefix, t)
+            answer = client.post(
+                "/choose-arm",
+                json={"policy": name, "context": task.contexts[t].tolist(), "event_id": event},
             )
+            if answer.status_code == 409:
+                raise ReplayError(
+                    f"event id {event!r} was already used on {url}; pass another --event-prefix"
+                )
+            decision = _check(answer, f"choose-arm round {t}")
             arm = index[decision["arm"]]
             chosen[t] = arm
             _check(
@@ -106,7 +115,7 @@ def replay(
         seconds = time.perf_counter() - start
         server = _check(client.get(f"/policies/{name}"), "read policy")
     http = metrics(task, Trace(chosen=chosen, seconds=seconds))
-    local_trace = run_caldec(task, spec, seed, name)
+    local_trace = run_caldec(task, spec, seed, name, event_prefix=prefix)
     local = metrics(task, local_trace)
     same = bool(np.array_equal(local_trace.chosen, chosen))
     return {
@@ -116,6 +125,7 @@ def replay(
         "name": name,
         "url": url,
         "concurrency": concurrency,
+        "event_prefix": prefix,
         "metrics": {**http, "rounds_per_second": task.n_rounds / seconds},
         "in_process": local,
         "matches_in_process": same,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -16,23 +16,28 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class Trace:
-    """Per-round choices of one run. ``pit_*`` only for LinUCB-family policies; ``scores_*``
-    (every arm's mean, std and 90% interval z-values) only when recorded."""
+    """Per-round choices of one run. ``pit_*`` (prequential PIT of each reward under the
+    predictive forecast that chose its arm, raw and recalibrated) only for CalLinUCB;
+    ``scores_*`` (every arm's mean, recalibrated expected reward, posterior std of the mean and
+    effective z) only when recorded; ``z_trace`` the refit rounds and each arm's effective z
+    after it."""
 
     chosen: NDArray[np.int64]
     seconds: float
     pit_raw: FloatArray | None = None
     pit_recal: FloatArray | None = None
     scores_mean: FloatArray | None = None
+    scores_expected: FloatArray | None = None
     scores_std: FloatArray | None = None
-    z_low: FloatArray | None = None
-    z_high: FloatArray | None = None
+    scores_z: FloatArray | None = None
     n_refits: int = 0
+    reward_type: str | None = None
+    z_trace: list[tuple[int, list[float]]] = field(default_factory=list)
 
 
-def event_id(policy_name: str, t: int) -> str:
+def event_id(prefix: str, t: int) -> str:
     """The event id of round ``t``, shared by the in-process run and the HTTP replay."""
-    return f"{policy_name}:{t}"
+    return f"{prefix}:{t}"
 
 
 def metrics(task: BanditTask, trace: Trace) -> dict[str, Any]:
@@ -56,6 +61,12 @@ def metrics(task: BanditTask, trace: Trace) -> dict[str, Any]:
         "seconds": trace.seconds,
         "n_refits": trace.n_refits,
     }
+    if trace.reward_type is not None:
+        out["reward_type"] = trace.reward_type
+    if trace.z_trace:
+        z_final = trace.z_trace[-1][1]
+        out["effective_z_final"] = z_final
+        out["effective_z_mean"] = float(np.mean(z_final))
     half = slice(n // 2, n)
     if trace.pit_raw is not None and n >= 4:
         out["calibration_error_raw"] = calibration_error(trace.pit_raw[half])

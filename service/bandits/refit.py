@@ -1,9 +1,9 @@
-"""Refit a CalLinUCB policy's recalibrator on held-out logged rewards (Algorithm 1, step 4).
+"""Refit a CalLinUCB policy's recalibrator on logged rewards (Algorithm 1, steps 2-4).
 
 1. Under the policy's lock, copy the serving model and note the log position.
-2. Read the newest ``calibration_window`` calibration rewards up to that position and take their
-   Gaussian forecasts: under the *current* regression for held-out events (it never trained on
-   them), or as logged with the decision for prequential policies.
+2. Read the newest ``calibration_window`` observed rewards up to that position and take their
+   predictive forecasts: as logged with the decision (prequential: made before the reward was
+   learned), or for a fresh random D_cal under the regression refit without it (holdout).
 3. ``models.refit.refit_recalibrator`` fits a candidate and measures it on held-out events.
 4. An accepted candidate is stored as a new model version (the copied regression state at that
    log position plus the recalibrator) and swapped into the serving model atomically.
@@ -23,9 +23,15 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.callinucb import CalLinUCB
-from models.persistence import encode_state
+from models.probability_calibration import ProbabilityCalibrator
 from models.recalibration import Recalibrator
-from models.refit import CalibrationLog, RefitConfig, RefitNotPossible, refit_recalibrator
+from models.refit import (
+    CalibrationLog,
+    RefitConfig,
+    RefitNotPossible,
+    holdout_log,
+    refit_recalibrator,
+)
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, model_blobs
 from service.bandits.tables import ModelVersionRow
@@ -44,21 +50,40 @@ class RefitResult:
     metrics: dict[str, Any]
 
 
-def calibration_log(runtime: PolicyRuntime, snapshot: CalLinUCB, rows: Any) -> CalibrationLog:
-    """The calibration rewards with the Gaussian forecast each is judged against."""
+def calibration_log(
+    runtime: PolicyRuntime, snapshot: CalLinUCB, rows: Any, n_calibration: int
+) -> CalibrationLog:
+    """The calibration points of this refit (``models.refit``): prequential, the forecast each
+    decision logged (decisions logged before caldec 0.2 have none and are skipped); holdout, a
+    fresh D_cal of the window, forecast by the regression refit without it."""
+    if runtime.prequential:
+        rows = [row for row in rows if "forecast_std" in row.scores[row.arm_index]]
     arms = np.array([row.arm_index for row in rows], dtype=np.int64)
     rewards = np.array([row.reward for row in rows], dtype=np.float64)
+    events = [row.event_id for row in rows]
     if runtime.prequential:
         chosen = [row.scores[row.arm_index] for row in rows]
         mean = np.array([s["mean"] for s in chosen], dtype=np.float64)
-        std = np.array([s["std"] for s in chosen], dtype=np.float64)
-    else:
-        contexts = np.empty((len(rows), runtime.n_features))
-        for i, row in enumerate(rows):
-            x = runtime.context_matrix(row.context)
-            contexts[i] = x[row.arm_index] if x.ndim == 2 else x
-        mean, std = snapshot.predict_rows(arms, contexts)
-    return CalibrationLog([row.event_id for row in rows], arms, mean, std, rewards)
+        fstd = np.array([s["forecast_std"] for s in chosen], dtype=np.float64)
+        return CalibrationLog(events, arms, mean, fstd, rewards)
+    contexts = np.empty((len(rows), runtime.n_features))
+    for i, row in enumerate(rows):
+        x = runtime.context_matrix(row.context)
+        contexts[i] = x[row.arm_index] if x.ndim == 2 else x
+    return holdout_log(
+        snapshot,
+        events,
+        arms,
+        contexts,
+        rewards,
+        float(runtime.params["calibration_fraction"]),
+        salt=holdout_salt(runtime.params, n_calibration),
+    )
+
+
+def holdout_salt(params: dict[str, Any], n_calibration: int) -> str:
+    """A new random partition for every refit, the same on every replay of the log."""
+    return f"{params['seed']}:{n_calibration}"
 
 
 def refit_config(params: dict[str, Any]) -> RefitConfig:
@@ -97,17 +122,13 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
         position, n_calibration = runtime.log_position, runtime.n_calibration
     with session_scope(factory) as session:
         rows = repository.calibration_rows(
-            session,
-            runtime.policy_id,
-            position,
-            every_reward=runtime.prequential,
-            window=int(runtime.params["calibration_window"]),
+            session, runtime.policy_id, position, window=int(runtime.params["calibration_window"])
         )
     try:
         outcome = refit_recalibrator(
             snapshot,
-            runtime.name,
-            calibration_log(runtime, snapshot, rows),
+            str(runtime.params["seed"]),
+            calibration_log(runtime, snapshot, rows, n_calibration),
             refit_config(runtime.params),
         )
     except RefitNotPossible as exc:
@@ -124,7 +145,13 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
             runtime.last_refit_at = time.monotonic()
         return RefitResult(False, runtime.version, metrics)
     return _store_and_swap(
-        factory, runtime, snapshot, outcome.recalibrators, metrics, position, n_calibration
+        factory,
+        runtime,
+        snapshot,
+        (outcome.recalibrators, outcome.calibrators),
+        metrics,
+        position,
+        n_calibration,
     )
 
 
@@ -132,13 +159,13 @@ def _store_and_swap(
     factory: sessionmaker[Session],
     runtime: PolicyRuntime,
     snapshot: CalLinUCB,
-    recalibrators: dict[str, Recalibrator],
+    fitted: tuple[dict[str, Recalibrator], dict[str, ProbabilityCalibrator]],
     metrics: dict[str, Any],
     position: int,
     n_calibration: int,
 ) -> RefitResult:
-    state, _ = model_blobs(snapshot)
-    recal_blob = encode_state({k: r.to_state() for k, r in recalibrators.items()})
+    snapshot.set_recalibrators(*fitted)
+    state, recal_blob = model_blobs(snapshot)
     with runtime.lock, session_scope(factory) as session:
         number = _add_version(
             session,
@@ -153,7 +180,7 @@ def _store_and_swap(
         )
         model = runtime.model
         if isinstance(model, CalLinUCB):
-            model.set_recalibrators(recalibrators)
+            model.set_recalibrators(*fitted)
         runtime.version = number
         runtime.refit_mark = n_calibration
         runtime.last_refit_at = time.monotonic()

@@ -79,10 +79,9 @@ def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[A
     ).all()
 
 
-def calibration_rows(
-    session: Session, policy_id: int, up_to: int, *, every_reward: bool, window: int
-) -> Sequence[Any]:
-    """The newest ``window`` calibration rewards at or before log position ``up_to``."""
+def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: int) -> Sequence[Any]:
+    """The newest ``window`` calibration rewards at or before log position ``up_to``: every
+    observed reward the regression learned (not defaults, not events withheld before 0.2)."""
     query = (
         select(
             RewardRow.id,
@@ -99,8 +98,7 @@ def calibration_rows(
             RewardRow.source != "default",  # assumed rewards never calibrate
         )
     )
-    if not every_reward:
-        query = query.where(DecisionRow.is_calibration.is_(True))
+    query = query.where(DecisionRow.is_calibration.is_(False))
     rows = session.execute(query.order_by(RewardRow.id.desc()).limit(window)).all()
     return rows[::-1]
 

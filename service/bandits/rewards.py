@@ -46,9 +46,9 @@ def _aware(moment: datetime) -> datetime:
 
 
 def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> str:
-    if runtime.prequential and runtime.recalibrates:
-        return "both"
-    return "calibration" if is_calibration else "training"
+    if not runtime.trains_on(is_calibration):
+        return "calibration"  # a legacy withheld event (before caldec 0.2)
+    return "both" if runtime.recalibrates else "training"
 
 
 @contextmanager
@@ -101,6 +101,13 @@ def record_rewards(
             denied = sorted(r.name for r in runtimes.values() if r.name not in allowed_policies)
             if denied:
                 raise Forbidden(f"this key may not use policy {denied[0]!r}")
+        for (event_id, _), value in values.items():
+            runtime = runtimes[decisions[event_id].policy_id]
+            if runtime.params.get("reward_type") == "binary" and value not in (0.0, 1.0):
+                raise InvalidInput(
+                    f"policy {runtime.name!r} takes 0/1 rewards (reward_type 'binary'); "
+                    f"event {event_id!r} got {value!r}"
+                )
         with _locked(list(runtimes.values()), coordination, session):
             response, learned = _record_locked(session, runtimes, decisions, values)
             if learned or response.accepted:

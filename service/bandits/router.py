@@ -105,7 +105,7 @@ def get_versions(
 def refit_policy(
     name: str, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
 ) -> RefitOut:
-    """Refit the recalibrator now on the held-out log (409 if it cannot be refit yet)."""
+    """Refit the recalibrator now on the logged rewards (409 if it cannot be refit yet)."""
     check_policy(key, name)
     runtime = service.get_runtime(registry, name)
     result = refit.refit(factory, runtime)

@@ -60,13 +60,18 @@ class PolicyRuntime:
         return self.n_calibration - self.refit_mark
 
     def trains_on(self, is_calibration: bool) -> bool:
-        """Held-out rewards never reach A and b; prequential policies train on every reward."""
+        """Every reward trains the regression. ``is_calibration`` is only ever true for events
+        logged before caldec 0.2 by a holdout policy, which withheld them for ever: they stay
+        withheld, so replaying an old log rebuilds the model it built."""
         return self.prequential or not is_calibration
 
     def calibrates_on(self, is_calibration: bool, source: str = "webhook") -> bool:
-        """[ours] A default reward is an assumption, not an observation: it trains (as in
-        Personalizer) but never reaches a recalibrator."""
-        return self.recalibrates and (self.prequential or is_calibration) and source != "default"
+        """Every observed reward of a CalLinUCB policy is a calibration point (prequential: its
+        logged forecast; holdout: a candidate for each refit's fresh D_cal). [ours] A default
+        reward is an assumption, not an observation: it trains (as in Personalizer) but never
+        reaches a recalibrator; nor does a legacy withheld event (it never trained, so a
+        holdout refit cannot take it back out)."""
+        return self.recalibrates and source != "default" and self.trains_on(is_calibration)
 
     @cached_property
     def rules(self) -> RewardRules:

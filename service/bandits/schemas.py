@@ -8,6 +8,10 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# [ours] a reward's square must stay finite (the noise estimate sums r^2): +-1e12 is far beyond
+# any reward in practice and keeps every sum exact enough
+MAX_REWARD = 1e12
+Reward = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$")]
 ArmName = Annotated[str, Field(min_length=1, max_length=100)]
 EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")]
@@ -24,11 +28,23 @@ class PolicyParams(Strict):
 
     alpha: FiniteFloat = Field(default=1.0, ge=0.0, le=100.0)
     ridge: FiniteFloat = Field(default=1.0, gt=0.0, le=1e6)
-    estimate_noise: bool = False
+    # scale the bound by each arm's residual noise estimate (default: CalLinUCB yes, LinUCB no)
+    estimate_noise: bool | None = None
     refactor_every: int = Field(default=256, ge=1, le=100_000)
-    calibration: Literal["holdout", "prequential"] = "holdout"
+    # prequential: every reward trains the policy and is a calibration point, judged by the
+    # forecast logged with its decision. holdout (Algorithm 1): each refit takes a fresh random
+    # calibration_fraction of the window back out of a copy of the regression and calibrates on
+    # its forecasts; the serving regression still learns from every reward.
+    calibration: Literal["holdout", "prequential"] = "prequential"
     calibration_fraction: FiniteFloat | None = Field(default=None, ge=0.0, le=0.9)
     recalibrator: Literal["isotonic", "sigmoid"] = "isotonic"
+    # continuous: Gaussian predictive forecast, quantile recalibration. binary: Bernoulli
+    # forecast, Platt or isotonic calibration. auto: binary after the first 50 rewards if all
+    # were 0 or 1 (LinUCB until then), continuous from the first other value on.
+    reward_type: Literal["auto", "continuous", "binary"] = "continuous"
+    binary_recalibrator: Literal["platt", "isotonic"] = "platt"
+    # how CalLinUCB's score is made from the recalibrated forecast (models/callinucb.py)
+    score: Literal["scaled", "quantile", "mean"] = "quantile"
     per_arm: bool = False
     min_calibration_points: int = Field(default=30, ge=2, le=1_000_000)
     quantile_clip: FiniteFloat = Field(default=1e-4, gt=0.0, lt=0.5)
@@ -39,14 +55,16 @@ class PolicyParams(Strict):
     # sequential replay is deterministic (no T trigger).
     refit_mode: Literal["background", "inline"] = "background"
     calibration_eval_fraction: FiniteFloat = Field(default=0.25, gt=0.0, lt=1.0)
-    calibration_window: int = Field(default=10_000, ge=10, le=1_000_000)
+    # [ours] the newest rewards a refit calibrates on: recent enough that their forecasts come
+    # from a model like the serving one (older prequential forecasts are stale)
+    calibration_window: int = Field(default=1_000, ge=10, le=1_000_000)
     seed: int = Field(default=0, ge=0, le=2**31 - 1)
     # Reward semantics (README, "Reward windows"). No window: every reward is learned whenever
     # it arrives. With a window, an event's reward counts only if it arrives within this many
     # seconds of the decision; later ones are logged, not learned.
     reward_window_seconds: FiniteFloat | None = Field(default=None, gt=0.0, le=30 * 86400.0)
     # learned for an event with no reward when its window closes (None: nothing is learned)
-    default_reward: FiniteFloat | None = None
+    default_reward: Reward | None = None
     # several rewards for one event: the earliest counts, or (with a window) their sum
     multiple_rewards: Literal["earliest", "sum"] = "earliest"
 
@@ -54,6 +72,10 @@ class PolicyParams(Strict):
     def _reward_rules(self) -> PolicyParams:
         if self.reward_window_seconds is None and self.default_reward is not None:
             raise ValueError("default_reward needs reward_window_seconds (when would it apply?)")
+        if self.reward_type == "binary" and self.default_reward not in (None, 0.0, 1.0):
+            raise ValueError("a binary policy's default_reward must be 0 or 1")
+        if self.reward_type == "binary" and self.multiple_rewards == "sum":
+            raise ValueError("a binary policy cannot add rewards up (a sum of 0/1 is not 0/1)")
         if self.reward_window_seconds is None and self.multiple_rewards == "sum":
             raise ValueError("multiple_rewards='sum' needs reward_window_seconds (when to add up)")
         return self
@@ -78,22 +100,28 @@ class PolicyCreate(PolicyParams):
     def resolved_params(self) -> dict[str, Any]:
         """All parameters with defaults filled in: what is stored and served.
 
-        [ours] LinUCB trains on every reward unless asked otherwise (fraction 0); CalLinUCB holds
-        out 20% of events for its recalibrator, as Algorithm 1's D_cal.
+        [ours] ``calibration_fraction`` is the share of the window a holdout refit draws as
+        D_cal: 0.2 for CalLinUCB, 0 for LinUCB (which never refits). No reward is withheld
+        from the regression.
         """
         params = self.model_dump(exclude={"name", "algorithm", "arms", "n_features"})
+        calibrated = self.algorithm == "callinucb"
         if params["calibration_fraction"] is None:
-            params["calibration_fraction"] = 0.2 if self.algorithm == "callinucb" else 0.0
-        if params["calibration"] == "prequential":
-            params["calibration_fraction"] = 0.0
+            params["calibration_fraction"] = 0.2 if calibrated else 0.0
+        if params["estimate_noise"] is None:
+            params["estimate_noise"] = calibrated
         return params
 
 
 class ArmScore(BaseModel):
     arm: str
-    mean: float
-    std: float
-    ucb: float
+    mean: float  # the regression's mean reward
+    std: float  # posterior standard deviation of the mean
+    ucb: float  # the score the policy maximises
+    # CalLinUCB only: the recalibrated expected reward, and the standard deviation of the
+    # predictive forecast of one reward (logged as the prequential calibration point)
+    expected: float | None = None
+    forecast_std: float | None = None
 
 
 class ChooseArmRequest(Strict):
@@ -118,14 +146,14 @@ class ChooseArmResponse(BaseModel):
 
 class RewardEvent(Strict):
     event_id: EventId
-    reward: FiniteFloat
+    reward: Reward
     # tells several rewards of one event apart (sum policies); a retry repeats it
     reward_id: EventId | None = None
 
 
 class RewardRequest(Strict):
     event_id: EventId | None = None
-    reward: FiniteFloat | None = None
+    reward: Reward | None = None
     reward_id: EventId | None = None
     events: list[RewardEvent] | None = Field(default=None, min_length=1)
 

@@ -14,7 +14,7 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.split import in_calibration_set, tie_break_seed
+from models.split import tie_break_seed
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
 from service.bandits.schemas import (
@@ -82,7 +82,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
             decisions=counts["decisions"],
             rewards=held_out + in_sample,
             calibration_rewards=runtime.n_calibration,
-            training_rewards=in_sample + (held_out if runtime.prequential else 0),
+            training_rewards=in_sample + (held_out if runtime.prequential else 0),  # legacy
         ),
         calibration=None if latest is None else {"model_version": latest.version, **latest.metrics},
         created_at=policy.created_at,
@@ -149,7 +149,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     event_id = request.event_id or new_event_id()
 
     def tie_breaker() -> np.random.Generator:
-        return np.random.default_rng(tie_break_seed(runtime.name, event_id, runtime.params["seed"]))
+        return np.random.default_rng(tie_break_seed(event_id, runtime.params["seed"]))
 
     with runtime.lock:
         arm, scores = runtime.model.select(x, tie_breaker)
@@ -164,6 +164,13 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
             strict=True,
         )
     ]
+    if scores.expected is not None and scores.forecast_std is not None:
+        # CalLinUCB: the forecast logged here is the reward's prequential calibration point
+        for row, e, f in zip(
+            score_rows, scores.expected.tolist(), scores.forecast_std.tolist(), strict=True
+        ):
+            row["expected"] = e
+            row["forecast_std"] = f
     decision = {
         "event_id": event_id,
         "policy_id": runtime.policy_id,
@@ -172,9 +179,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         "arm_index": arm,
         "scores": score_rows,
         "model_version": version,
-        "is_calibration": in_calibration_set(
-            runtime.name, event_id, float(runtime.params["calibration_fraction"])
-        ),
+        "is_calibration": False,  # nothing is withheld from the regression (caldec 0.2)
         "created_at": utcnow(),
         "settled": None if runtime.rules.window is None else False,
     }

@@ -14,9 +14,17 @@ from tests.service.test_durability import _free_port, server
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("policy", ["linucb-a1", "callinucb-iso", "callinucb-iso-preq"])
+@pytest.mark.parametrize(
+    ("dataset", "policy", "rounds"),
+    [
+        ("synthetic", "linucb-a1", 1500),
+        ("synthetic", "callinucb-a1", 1500),
+        ("synthetic", "callinucb-holdout", 1500),
+        ("wine", "callinucb-auto-platt", 178),  # 0/1 rewards: the Bernoulli forecast
+    ],
+)
 def test_sequential_replay_matches_the_in_process_run(
-    migrated_url: str, tmp_path: Path, policy: str
+    migrated_url: str, tmp_path: Path, dataset: str, policy: str, rounds: int
 ) -> None:
     port = _free_port()
     out = tmp_path / "replay.json"
@@ -24,7 +32,7 @@ def test_sequential_replay_matches_the_in_process_run(
         "replay",
         "bandit",
         "--dataset",
-        "synthetic",
+        dataset,
         "--policy",
         policy,
         "--url",
@@ -42,7 +50,7 @@ def test_sequential_replay_matches_the_in_process_run(
         replay = json.loads(out.read_text())
         assert replay["matches_in_process"] is True
         assert replay["metrics"]["cumulative_reward"] == replay["in_process"]["cumulative_reward"]
-        assert replay["server"]["counts"]["rewards"] == 1500
+        assert replay["server"]["counts"]["rewards"] == rounds
         if policy.startswith("callinucb"):
             assert replay["server"]["model_version"] > 1  # refits happened on the server
             assert replay["in_process"]["n_refits"] == replay["server"]["model_version"] - 1

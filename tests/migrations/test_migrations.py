@@ -55,3 +55,49 @@ def test_downgrade_to_base_and_back(database_url: str) -> None:
 def test_upgrade_is_idempotent(database_url: str) -> None:
     upgrade(database_url)
     upgrade(database_url)
+
+
+def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_recalibrators(
+    database_url: str,
+) -> None:
+    """A CalLinUCB policy stored by caldec 0.1 (old parameters, a recalibrator fit to the
+    posterior of the mean) loads after the upgrade, as LinUCB until its next refit."""
+    from sqlalchemy.orm import Session
+
+    from models.persistence import encode_state
+    from service.bandits.runtime import initial_version, load_runtime
+    from service.bandits.tables import ModelVersionRow, PolicyRow
+
+    config = alembic_config(database_url)
+    command.upgrade(config, "0004")
+    old_params = {
+        "alpha": 1.0, "ridge": 1.0, "estimate_noise": False, "refactor_every": 256,
+        "calibration": "holdout", "calibration_fraction": 0.2, "recalibrator": "isotonic",
+        "per_arm": False, "min_calibration_points": 30, "quantile_clip": 1e-4, "seed": 0,
+    }  # fmt: skip
+    old_recalibrator = {"global": {"kind": "isotonic", "knots_x": [0.0, 0.1, 1.0],
+                                   "knots_y": [0.0, 0.9, 1.0], "n_points": 500}}  # fmt: skip
+    engine = create_engine(database_url)
+    with Session(engine) as session:
+        policy = PolicyRow(
+            name="old", algorithm="callinucb", arms=["a", "b"], n_features=2, params=old_params
+        )
+        session.add(policy)
+        session.flush()
+        version = initial_version(policy)
+        version.recalibrator = encode_state(old_recalibrator)
+        session.add(version)
+        session.commit()
+    command.upgrade(config, "head")
+    with Session(engine) as session:
+        policy = session.query(PolicyRow).one()
+        assert policy.params["reward_type"] == "continuous"
+        assert policy.params["score"] == "quantile"
+        assert policy.params["calibration"] == "holdout"  # what it had stays
+        runtime = load_runtime(session, policy)
+        assert not runtime.model.is_recalibrated()  # the old recalibrator is not used
+    command.downgrade(config, "0004")
+    with Session(engine) as session:
+        assert "reward_type" not in session.query(PolicyRow).one().params
+        assert session.query(ModelVersionRow).one().recalibrator is None
+    engine.dispose()

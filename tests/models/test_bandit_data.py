@@ -48,7 +48,8 @@ def test_classification_task_has_one_arm_per_class_and_reward_one_for_the_truth(
     truth = np.array([task.arms[i] for i in task.optimal_arms])
     order = np.random.default_rng(3).permutation(60)
     np.testing.assert_array_equal(truth, table.labels[order])
-    np.testing.assert_array_equal(task.contexts, table.x[order])
+    np.testing.assert_array_equal(task.contexts[:, 0], 1.0)  # the intercept column
+    np.testing.assert_array_equal(task.contexts[:, 1:], table.x[order])
 
 
 def test_the_same_seed_gives_the_same_stream_and_another_seed_another() -> None:

@@ -16,9 +16,13 @@ from models.calibration import (
     sharpness,
 )
 from models.errors import ModelInputError, NotFittedError
+from models.probability_calibration import (
+    IsotonicProbabilityCalibrator,
+    PlattCalibrator,
+    probability_calibrator_from_state,
+)
 from models.recalibration import (
     IsotonicRecalibrator,
-    PlattScaler,
     SigmoidRecalibrator,
     recalibrated_gaussian_quantile,
     recalibrator_from_state,
@@ -171,7 +175,9 @@ def test_unfitted_recalibrators_raise() -> None:
     with pytest.raises(NotFittedError):
         SigmoidRecalibrator().inverse([0.5])
     with pytest.raises(NotFittedError):
-        PlattScaler().transform([0.5])
+        PlattCalibrator().transform([0.5])
+    with pytest.raises(NotFittedError):
+        IsotonicProbabilityCalibrator().transform([0.5])
 
 
 def test_platt_scaling_fixes_overconfident_probabilities() -> None:
@@ -179,9 +185,22 @@ def test_platt_scaling_fixes_overconfident_probabilities() -> None:
     true_p = rng.uniform(0.05, 0.95, size=8000)
     y = (rng.uniform(size=8000) < true_p).astype(float)
     overconfident = 1 / (1 + np.exp(-3.0 * np.log(true_p / (1 - true_p))))
-    scaler = PlattScaler().fit(overconfident[:4000], y[:4000])
+    scaler = PlattCalibrator().fit(overconfident[:4000], y[:4000])
     fixed = scaler.transform(overconfident[4000:])
     brier_raw = np.mean((overconfident[4000:] - y[4000:]) ** 2)
     brier_fixed = np.mean((fixed - y[4000:]) ** 2)
     assert brier_fixed < brier_raw - 0.01
     np.testing.assert_allclose(fixed, true_p[4000:], atol=0.05)
+
+
+@pytest.mark.parametrize("make", [PlattCalibrator, IsotonicProbabilityCalibrator])
+def test_probability_calibrators_round_trip_and_leave_calibrated_forecasts_alone(make) -> None:
+    rng = np.random.default_rng(8)
+    p = rng.uniform(size=20000)
+    y = (rng.uniform(size=20000) < p).astype(float)
+    g = make().fit(p, y)
+    again = probability_calibrator_from_state(g.to_state())
+    grid = np.linspace(0.05, 0.95, 19)
+    np.testing.assert_array_equal(g.transform(grid), again.transform(grid))
+    np.testing.assert_allclose(g.transform(grid), grid, atol=0.08)
+    assert g.noise_ == pytest.approx(np.sqrt(np.mean(p * (1 - p))), rel=0.05)

@@ -41,8 +41,22 @@ def _callinucb(per_arm: bool = False, kind: str = "isotonic") -> Callable[[], Li
     return make
 
 
+def _binary_callinucb() -> LinUCB:
+    policy = CalLinUCB(
+        CalLinUCBConfig(
+            n_arms=3, n_features=4, reward_type="binary", estimate_noise=True,
+            min_calibration_points=10,
+        )
+    )  # fmt: skip
+    rng = np.random.default_rng(9)
+    prob = rng.uniform(size=200)
+    y = (rng.uniform(size=200) < prob).astype(float)
+    return policy.fit_binary_calibration(rng.integers(0, 3, 200), prob, y)
+
+
 POLICIES = {
     "linucb": _linucb,
+    "callinucb-binary": _binary_callinucb,
     "callinucb-global": _callinucb(),
     "callinucb-per-arm": _callinucb(per_arm=True),
     "callinucb-sigmoid": _callinucb(kind="sigmoid"),

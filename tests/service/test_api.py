@@ -108,27 +108,69 @@ def test_rewards_train_the_policy_and_are_idempotent(client: TestClient) -> None
     assert counts["rewards"] == 1 and counts["training_rewards"] == 1 and counts["decisions"] == 2
 
 
-def test_held_out_events_never_train_the_regression(client: TestClient) -> None:
-    create(client, "cal", calibration_fraction=0.5)
-    outcomes = [choose(client, "cal", [1.0, 0.0, 0.0, 0.0], event_id=f"e{i}") for i in range(60)]
-    from models.split import in_calibration_set
-
-    held = [o for o in outcomes if in_calibration_set("cal", o["event_id"], 0.5)]
-    train = [o for o in outcomes if not in_calibration_set("cal", o["event_id"], 0.5)]
-    assert 15 < len(held) < 45
+@pytest.mark.parametrize("calibration", ["prequential", "holdout"])
+def test_every_reward_trains_the_regression_and_is_a_calibration_point(
+    client: TestClient, calibration: str
+) -> None:
+    create(client, "cal", calibration=calibration, calibration_fraction=0.5)
+    outcomes = [choose(client, "cal", [1.0, 0.0, 0.0, 0.0], event_id=f"e{i}") for i in range(20)]
+    assert all(o["scores"][0]["forecast_std"] > 0 for o in outcomes)
     before = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
     results = client.post(
         "/webhooks/reward",
-        json={"events": [{"event_id": o["event_id"], "reward": 5.0} for o in held]},
+        json={"events": [{"event_id": o["event_id"], "reward": 5.0} for o in outcomes]},
     ).json()["results"]
-    assert {r["used_for"] for r in results} == {"calibration"}
-    unchanged = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
-    assert [s["mean"] for s in unchanged] == [s["mean"] for s in before]
-    client.post("/webhooks/reward", json={"event_id": train[0]["event_id"], "reward": 5.0})
-    changed = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
-    assert [s["mean"] for s in changed] != [s["mean"] for s in before]
+    assert {r["used_for"] for r in results} == {"both"}
+    after = choose(client, "cal", [1.0, 0.0, 0.0, 0.0])["scores"]
+    assert [s["mean"] for s in after] != [s["mean"] for s in before]
     counts = client.get("/policies/cal").json()["counts"]
-    assert counts["calibration_rewards"] == len(held) and counts["training_rewards"] == 1
+    assert counts["calibration_rewards"] == 20 and counts["training_rewards"] == 20
+
+
+def test_events_a_legacy_holdout_policy_withheld_stay_withheld(
+    client: TestClient, migrated_url: str
+) -> None:
+    """Before caldec 0.2 a holdout policy kept some events out of the regression for ever
+    (``decisions.is_calibration``); their rewards still never train it, so replaying an old
+    log rebuilds the model it built."""
+    create(client, "old", calibration="holdout")
+    held = choose(client, "old", [1.0, 0.0, 0.0, 0.0], event_id="legacy-1")
+    engine = create_engine(migrated_url)
+    with engine.begin() as conn:
+        conn.execute(
+            DecisionRow.__table__.update()
+            .where(DecisionRow.event_id == "legacy-1")
+            .values(is_calibration=True)
+        )
+    engine.dispose()
+    before = choose(client, "old", [1.0, 0.0, 0.0, 0.0])["scores"]
+    result = client.post("/webhooks/reward", json={"event_id": held["event_id"], "reward": 5.0})
+    assert result.json()["results"][0]["used_for"] == "calibration"
+    unchanged = choose(client, "old", [1.0, 0.0, 0.0, 0.0])["scores"]
+    assert [s["mean"] for s in unchanged] == [s["mean"] for s in before]
+    counts = client.get("/policies/old").json()["counts"]
+    assert counts["training_rewards"] == 0 and counts["calibration_rewards"] == 0
+
+
+def test_a_binary_policy_refuses_rewards_other_than_0_and_1(
+    client: TestClient, migrated_url: str
+) -> None:
+    create(client, "bin", reward_type="binary")
+    out = choose(client, "bin")
+    before = row_counts(migrated_url)
+    bad = client.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": 0.5})
+    assert_error(bad, 422, "invalid_input")
+    assert row_counts(migrated_url) == before
+    ok = client.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": 1.0})
+    assert ok.status_code == 200
+    assert_error(
+        client.post(
+            "/policies",
+            json={"name": "bin2", "algorithm": "callinucb", "arms": ARMS, "n_features": D,
+                  "reward_type": "binary", "reward_window_seconds": 5, "default_reward": 0.5},
+        ),
+        422,
+    )  # fmt: skip
 
 
 BAD_CHOOSE = [
@@ -297,7 +339,7 @@ def test_health_and_unknown_routes(client: TestClient) -> None:
 
 
 def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0) -> None:
-    """Rewards whose noise the regression's std does not know about (std is 1 / sqrt(n))."""
+    """Rewards with noise 0.5: a policy without ``estimate_noise`` forecasts unit noise."""
     rng = np.random.default_rng(seed)
     theta = rng.normal(size=(len(ARMS), D))
     events = []
@@ -316,7 +358,14 @@ def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0
 def test_refit_on_held_out_log_lowers_calibration_error_and_swaps_a_new_version(
     client: TestClient,
 ) -> None:
-    create(client, "cal", calibration_fraction=0.3, estimate_noise=False, refit_every_n=10**6)
+    create(
+        client,
+        "cal",
+        calibration="holdout",
+        calibration_fraction=0.3,
+        estimate_noise=False,
+        refit_every_n=10**6,
+    )
     create(client, "lin", algorithm="linucb")
     assert_error(client.post("/policies/lin/refit"), 409, "refit_unavailable")
     assert_error(client.post("/policies/cal/refit"), 409, "refit_unavailable")  # no data yet

@@ -53,7 +53,8 @@ def test_a_restarted_app_serves_the_same_state(migrated_url: str) -> None:
 def test_the_background_scheduler_refits_after_n_calibration_rewards(migrated_url: str) -> None:
     settings = make_settings(migrated_url, scheduler_interval_seconds=0.05)
     with TestClient(create_app(settings)) as client:
-        create(client, "cal", refit_every_n=40, calibration_fraction=0.5)
+        # unit noise assumed, 0.5 observed: every candidate recalibrator is accepted
+        create(client, "cal", refit_every_n=40, estimate_noise=False)
         _feed(client, "cal", 200)
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:

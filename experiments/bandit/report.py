@@ -246,10 +246,10 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
         lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "## Effective z of the shipped CalLinUCB after its last refit (alpha 1)",
+        "## Effective z of CalLinUCB after its last refit, at each alpha",
         "",
         "The recalibrated optimism in posterior standard deviations of the mean (mean over "
-        "arms); 1 means the forecast was already calibrated.",
+        "arms); it equals alpha when the forecast was already calibrated.",
         "",
         *_table(
             results,

@@ -1,14 +1,14 @@
 """calibrated reward forecast: CalLinUCB's new parameters written into stored policies
 
-caldec 0.2 calibrates the predictive forecast of a reward, not the posterior of the mean, and
+CalLinUCB now calibrates the predictive forecast of a reward, not the posterior of the mean, and
 adds the parameters reward_type, binary_recalibrator and score: stored CalLinUCB policies get
 those parameters' defaults written into their stored parameters (their other parameters stay
 as they were, though new policies get other defaults for estimate_noise, calibration and
 calibration_window). Their stored recalibrators calibrated the other distribution: the model
 loader ignores them, and the policy is LinUCB until its next refit. Events they withheld from
 the regression stay withheld (decisions.is_calibration), so replaying their log rebuilds the
-same regression. Downgrading drops the recalibrators of CalLinUCB versions (0.1 cannot read
-the new layout): those policies are LinUCB until their next 0.1 refit.
+same regression. Downgrading drops the recalibrators of CalLinUCB versions (the older code
+cannot read the new layout): those policies are LinUCB until their next refit there.
 
 Revision ID: 0005
 Revises: 0004

@@ -54,7 +54,7 @@ def calibration_log(
     runtime: PolicyRuntime, snapshot: CalLinUCB, rows: Any, n_calibration: int
 ) -> CalibrationLog:
     """The calibration points of this refit (``models.refit``): prequential, the forecast each
-    decision logged (decisions logged before caldec 0.2 have none and are skipped); holdout, a
+    decision logged (decisions logged before migration 0005 have none and are skipped); holdout, a
     fresh D_cal of the window, forecast by the regression refit without it."""
     if runtime.prequential:
         rows = [row for row in rows if "forecast_std" in row.scores[row.arm_index]]

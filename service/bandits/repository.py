@@ -81,7 +81,8 @@ def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[A
 
 def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: int) -> Sequence[Any]:
     """The newest ``window`` calibration rewards at or before log position ``up_to``: every
-    observed reward the regression learned (not defaults, not events withheld before 0.2)."""
+    observed reward the regression learned (not defaults, nor events withheld before migration
+    0005)."""
     query = (
         select(
             RewardRow.id,

@@ -47,7 +47,7 @@ def _aware(moment: datetime) -> datetime:
 
 def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> str:
     if not runtime.trains_on(is_calibration):
-        return "calibration"  # a legacy withheld event (before caldec 0.2)
+        return "calibration"  # a legacy withheld event (before migration 0005)
     return "both" if runtime.recalibrates else "training"
 
 

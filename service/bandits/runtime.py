@@ -61,7 +61,7 @@ class PolicyRuntime:
 
     def trains_on(self, is_calibration: bool) -> bool:
         """Every reward trains the regression. ``is_calibration`` is only ever true for events
-        logged before caldec 0.2 by a holdout policy, which withheld them for ever: they stay
+        logged before migration 0005 by a holdout policy, which withheld them for ever: they stay
         withheld, so replaying an old log rebuilds the model it built."""
         return self.prequential or not is_calibration
 

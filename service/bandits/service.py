@@ -179,7 +179,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         "arm_index": arm,
         "scores": score_rows,
         "model_version": version,
-        "is_calibration": False,  # nothing is withheld from the regression (caldec 0.2)
+        "is_calibration": False,  # nothing is withheld from the regression (since migration 0005)
         "created_at": utcnow(),
         "settled": None if runtime.rules.window is None else False,
     }

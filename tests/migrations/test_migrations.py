@@ -60,7 +60,7 @@ def test_upgrade_is_idempotent(database_url: str) -> None:
 def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_recalibrators(
     database_url: str,
 ) -> None:
-    """A CalLinUCB policy stored by caldec 0.1 (old parameters, a recalibrator fit to the
+    """A CalLinUCB policy stored before migration 0005 (old parameters, a recalibrator fit to the
     posterior of the mean) loads after the upgrade, as LinUCB until its next refit."""
     from sqlalchemy.orm import Session
 

@@ -83,9 +83,7 @@ def test_an_identity_recalibrator_gives_linucb_with_the_same_noise_model(
     arms, x, r = _stream(1, 400)
     lin = LinUCB(LinUCBConfig(n_arms=3, n_features=4, alpha=alpha, estimate_noise=True))
     lin.update_many(arms, x, r)
-    config = CalLinUCBConfig(
-        n_arms=3, n_features=4, alpha=alpha, estimate_noise=True, score=score
-    )
+    config = CalLinUCBConfig(n_arms=3, n_features=4, alpha=alpha, estimate_noise=True, score=score)
     cal = CalLinUCB(config).update_many(arms, x, r)
     identity = {"forecast": "predictive", "binary": {},
                 "continuous": {"global": {"kind": "isotonic", "knots_x": [0.0, 1.0],

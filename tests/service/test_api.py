@@ -130,7 +130,7 @@ def test_every_reward_trains_the_regression_and_is_a_calibration_point(
 def test_events_a_legacy_holdout_policy_withheld_stay_withheld(
     client: TestClient, migrated_url: str
 ) -> None:
-    """Before caldec 0.2 a holdout policy kept some events out of the regression for ever
+    """Before migration 0005 a holdout policy kept some events out of the regression for ever
     (``decisions.is_calibration``); their rewards still never train it, so replaying an old
     log rebuilds the model it built."""
     create(client, "old", calibration="holdout")

@@ -168,7 +168,7 @@ class CalLinUCB(LinUCB):
         self.noise_var_: FloatArray = np.ones(config.n_arms)
         self._sigma: FloatArray = np.ones(config.n_arms)  # sqrt(noise_var_), for the hot path
         self._width: _Width | None = None
-        self._binary_ready: list[tuple[ProbabilityCalibrator, Any]] | None = None
+        self._binary_groups_cache: list[tuple[ProbabilityCalibrator, Any]] | None = None
 
     # --------------------------------------------------------------- forecast
     def reward_type(self) -> Literal["continuous", "binary"] | None:
@@ -182,34 +182,19 @@ class CalLinUCB(LinUCB):
         return None
 
     def _noise_var(self, arm: int) -> float:
-        """``sigma_a^2`` of one arm (``LinUCB.noise_var``), or 1 without ``estimate_noise``."""
-        config = self.config
-        if not config.estimate_noise:
-            return 1.0
-        theta = self.theta_[arm]
-        # theta . b + ridge |theta|^2 = theta . (b + ridge theta): one dot product
-        rss = float(self.sum_r2_[arm]) - float(theta @ (self.b_[arm] + config.ridge * theta))
-        nu0 = config.noise_prior_weight
-        dof = max(int(self.n_[arm]) - config.n_features, 0)
-        return (nu0 + max(rss, 0.0)) / (nu0 + dof)
+        """``sigma_a^2`` of one arm (``LinUCB.arm_noise_var``), or 1 without ``estimate_noise``."""
+        return self.arm_noise_var(arm) if self.config.estimate_noise else 1.0
 
     def noise_std(self) -> FloatArray:
         """``sigma_a`` per arm (cached; ones without ``estimate_noise``)."""
         return self._sigma.copy()
 
-    def forecast(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Per arm, the predictive forecast of one reward: ``(mu_a, f_a)`` with
-        ``f_a = sigma_a sqrt(1 + x^T A_a^-1 x)`` (the Bernoulli forecast is ``clip(mu_a)``)."""
-        mean, lev = self.mean_and_leverage(contexts)
-        return mean, np.sqrt(self.noise_var_ * (1.0 + lev))
-
     def forecast_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """``(mu, f)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
+        """The predictive forecast ``(mu, f)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``:
+        ``f = sigma sqrt(1 + x^T A^-1 x) = hypot(sigma, s)``, as ``score`` computes it."""
         arm_idx = np.asarray(arms, dtype=np.int64)
-        mean, _ = self.predict_rows(arm_idx, contexts)
-        x = np.asarray(contexts, dtype=np.float64)
-        lev = np.einsum("nd,nde,ne->n", x, self.A_inv_[arm_idx], x)
-        return mean, np.sqrt(self.noise_var_[arm_idx] * (1.0 + np.maximum(lev, 0.0)))
+        mean, std = self.predict_rows(arm_idx, contexts)
+        return mean, np.hypot(self._sigma[arm_idx], std)
 
     def pit(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> FloatArray:
         """PIT values ``F_a(r)`` of observed rewards under the predictive Gaussian forecast."""
@@ -314,7 +299,7 @@ class CalLinUCB(LinUCB):
 
     def _invalidate(self) -> None:
         self._width = None
-        self._binary_ready = None
+        self._binary_groups_cache = None
 
     # ----------------------------------------------------------------- scoring
     def score(self, contexts: ArrayLike) -> ArmScores:
@@ -363,14 +348,14 @@ class CalLinUCB(LinUCB):
 
     def _binary_groups(self) -> list[tuple[ProbabilityCalibrator, Any]]:
         """The ready binary calibrators with the arms each scores (cached per swap)."""
-        if self._binary_ready is None:
+        if self._binary_groups_cache is None:
             groups: dict[int, tuple[ProbabilityCalibrator, list[int]]] = {}
             for arm in range(self.config.n_arms):
                 g = self._ready(self.calibrators_, arm)
                 if g is not None:
                     groups.setdefault(id(g), (g, []))[1].append(arm)
-            self._binary_ready = [(g, np.array(arms)) for g, arms in groups.values()]
-        return self._binary_ready
+            self._binary_groups_cache = [(g, np.array(arms)) for g, arms in groups.values()]
+        return self._binary_groups_cache
 
     def effective_z(self, contexts: ArrayLike) -> FloatArray:
         """``(ucb_a - expected_a) / s_a`` per arm: the optimism in posterior standard
@@ -432,26 +417,21 @@ class CalLinUCB(LinUCB):
     def recalibrated_pit(self, arms: ArrayLike, pit: ArrayLike) -> FloatArray:
         """``R(p)`` for each continuous PIT value, with the recalibrator each arm is scored
         with (the identity where none is ready)."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        p = as_finite_array(pit, "pit", ndim=1)
-        out = p.copy()
-        for arm in np.unique(arm_idx):
-            recal = self._ready(self.recalibrators_, int(arm))
-            if recal is not None:
-                rows = arm_idx == arm
-                out[rows] = recal.transform(p[rows])
-        return out
+        return self._per_arm(self.recalibrators_, arms, as_finite_array(pit, "pit", ndim=1))
 
     def calibrated_probability(self, arms: ArrayLike, prob: ArrayLike) -> FloatArray:
         """``g(p)`` for each forecast probability (the identity where none is ready)."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
         p = np.clip(as_finite_array(prob, "prob", ndim=1), 0.0, 1.0)
-        out = p.copy()
+        return self._per_arm(self.calibrators_, arms, p)
+
+    def _per_arm(self, fitted: dict[str, Any], arms: ArrayLike, values: FloatArray) -> FloatArray:
+        arm_idx = np.asarray(arms, dtype=np.int64)
+        out = values.copy()
         for arm in np.unique(arm_idx):
-            g = self._ready(self.calibrators_, int(arm))
-            if g is not None:
+            fitted_map = self._ready(fitted, int(arm))
+            if fitted_map is not None:
                 rows = arm_idx == arm
-                out[rows] = g.transform(p[rows])
+                out[rows] = fitted_map.transform(values[rows])
         return out
 
     # -------------------------------------------------------------- persistence

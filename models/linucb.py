@@ -147,6 +147,16 @@ class LinUCB:
         dof = np.maximum(self.n_ - self.config.n_features, 0)
         return np.asarray((nu0 + np.maximum(rss, 0.0)) / (nu0 + dof), dtype=np.float64)
 
+    def arm_noise_var(self, arm: int) -> float:
+        """``noise_var`` of one arm in O(d): ``theta . b + lambda |theta|^2`` is one dot
+        product, ``theta . (b + lambda theta)`` (the per-reward update of CalLinUCB)."""
+        config = self.config
+        theta = self.theta_[arm]
+        rss = float(self.sum_r2_[arm]) - float(theta @ (self.b_[arm] + config.ridge * theta))
+        nu0 = config.noise_prior_weight
+        dof = max(int(self.n_[arm]) - config.n_features, 0)
+        return (nu0 + max(rss, 0.0)) / (nu0 + dof)
+
     def noise_std(self) -> FloatArray:
         """Per-arm residual standard deviation ``sigma_hat`` (ones unless ``estimate_noise``)."""
         if not self.config.estimate_noise:

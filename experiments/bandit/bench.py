@@ -171,13 +171,15 @@ def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[
     done = _done(config)
     if not config.resume:
         (config.out / RUNS_FILE).write_text("")
-    names = {d: _dataset_name(d, config) for d in config.datasets}
+    # A dataset's name is known before playing only when resuming (to skip the runs on disk);
+    # otherwise the worker that loads the table reports it, so no table is read twice.
+    names = {d: _dataset_name(d, config) for d in config.datasets} if done else {}
     jobs = [
         _Job(d, seed, spec, record=seed == 0 and spec.is_caldec)
         for d in config.datasets
         for seed in range(config.seeds)
         for spec in specs
-        if (names[d], spec.name, seed) not in done or (seed == 0 and spec.is_caldec)
+        if not done or (names[d], spec.name, seed) not in done or (seed == 0 and spec.is_caldec)
     ]
     results = dict(done)
     figure_traces: dict[str, dict[str, Any]] = {}
@@ -192,7 +194,8 @@ def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[
         (config.out / RUNS_FILE).open("a") as runs,
     ):
         bar = progress.add_task(f"bandit bench ({len(done)} runs kept)", total=len(jobs))
-        for row, recorded in _results(jobs, config):
+        for job, (row, recorded) in zip(jobs, _results(jobs, config), strict=True):
+            names[job.dataset] = row["dataset"]
             key = _key(row)
             if key not in done:  # a kept run played again for its plot keeps its row
                 runs.write(json.dumps(row) + "\n")
@@ -218,7 +221,7 @@ def _dataset_name(dataset: str, config: BenchConfig) -> str:
 
 
 def _results(jobs: list[_Job], config: BenchConfig) -> Iterator[tuple[dict[str, Any], Any]]:
-    """Each job's row (in any order with several worker processes)."""
+    """Each job's row, in job order (``ProcessPoolExecutor.map`` keeps it)."""
     if config.jobs <= 1:
         for job in jobs:
             yield _play(job, config)

@@ -175,19 +175,15 @@ def _pits(
     the same for raw and recalibrated)."""
     helper = CalLinUCB(model.config)
     helper.n_nonbinary_ = model.n_nonbinary_
-    if kind == "binary":
-        u = np.random.default_rng([seed, 77]).uniform(size=arms.size)
-        prob = np.clip(mean, 0.0, 1.0)
-        recal = prob.copy()
-        for i, (first, outcome) in enumerate(swaps):
-            last = swaps[i + 1][0] if i + 1 < len(swaps) else arms.size
-            helper.set_recalibrators(outcome.recalibrators, outcome.calibrators)
-            recal[first:last] = helper.calibrated_probability(arms[first:last], prob[first:last])
-        return bernoulli_pit(prob, rewards, u), bernoulli_pit(recal, rewards, u)
-    raw = gaussian_pit(mean, fstd, rewards)
-    out = raw.copy()
+    binary = kind == "binary"
+    raw = np.clip(mean, 0.0, 1.0) if binary else gaussian_pit(mean, fstd, rewards)
+    apply = helper.calibrated_probability if binary else helper.recalibrated_pit
+    recal = raw.copy()
     for i, (first, outcome) in enumerate(swaps):
         last = swaps[i + 1][0] if i + 1 < len(swaps) else arms.size
         helper.set_recalibrators(outcome.recalibrators, outcome.calibrators)
-        out[first:last] = helper.recalibrated_pit(arms[first:last], raw[first:last])
-    return raw, out
+        recal[first:last] = apply(arms[first:last], raw[first:last])
+    if not binary:
+        return raw, recal
+    u = np.random.default_rng([seed, 77]).uniform(size=arms.size)
+    return bernoulli_pit(raw, rewards, u), bernoulli_pit(recal, rewards, u)

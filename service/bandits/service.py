@@ -154,23 +154,16 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     with runtime.lock:
         arm, scores = runtime.model.select(x, tie_breaker)
         version = runtime.version
-    score_rows = [
-        {"arm": name, "mean": m, "std": s, "ucb": u}
-        for name, m, s, u in zip(
-            runtime.arms,
-            scores.mean.tolist(),
-            scores.std.tolist(),
-            scores.ucb.tolist(),
-            strict=True,
-        )
-    ]
+    columns = [scores.mean.tolist(), scores.std.tolist(), scores.ucb.tolist()]
+    keys = ["mean", "std", "ucb"]
     if scores.expected is not None and scores.forecast_std is not None:
         # CalLinUCB: the forecast logged here is the reward's prequential calibration point
-        for row, e, f in zip(
-            score_rows, scores.expected.tolist(), scores.forecast_std.tolist(), strict=True
-        ):
-            row["expected"] = e
-            row["forecast_std"] = f
+        columns += [scores.expected.tolist(), scores.forecast_std.tolist()]
+        keys += ["expected", "forecast_std"]
+    score_rows = [
+        {"arm": name, **dict(zip(keys, values, strict=True))}
+        for name, *values in zip(runtime.arms, *columns, strict=True)
+    ]
     decision = {
         "event_id": event_id,
         "policy_id": runtime.policy_id,

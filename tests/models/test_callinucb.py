@@ -262,3 +262,15 @@ def test_bad_config_and_inputs_are_rejected() -> None:
         policy.fit_recalibration([0, 1], [0.5])
     with pytest.raises(ModelInputError):
         policy.fit_binary_calibration([0, 1], [0.5, 0.5], [0.0, 2.0])
+
+
+def test_a_reward_whose_square_overflows_is_refused_before_anything_changes() -> None:
+    policy = CalLinUCB(CalLinUCBConfig(n_arms=2, n_features=2, estimate_noise=True))
+    policy.update(0, [1.0, 0.0], 1.0)
+    state = policy.to_state()
+    with pytest.raises(ModelInputError):
+        policy.update(0, [1.0, 0.0], 1e200)
+    for key, value in policy.to_state().items():
+        if isinstance(value, np.ndarray):
+            np.testing.assert_array_equal(value, state[key])
+    assert np.all(np.isfinite(policy.noise_var_))

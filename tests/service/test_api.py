@@ -394,3 +394,19 @@ def test_prequential_policies_train_on_every_reward_and_refit_from_logged_scores
     assert counts["training_rewards"] == 300 and counts["calibration_rewards"] == 300
     refit = client.post("/policies/pre/refit").json()
     assert refit["metrics"]["n_fit"] + refit["metrics"]["n_eval"] == 300
+
+
+def test_rewards_too_large_to_square_are_refused_and_change_nothing(
+    client: TestClient, migrated_url: str
+) -> None:
+    """The noise estimate sums r^2: a reward near 1e200 would make it NaN for good."""
+    create(client, "big")
+    out = choose(client, "big")
+    before = row_counts(migrated_url)
+    scores = choose(client, "big")["scores"]
+    for reward in (1e13, -1e13, 1e200, 1e308):
+        bad = client.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": reward})
+        assert_error(bad, 422, "validation_error")
+    after = row_counts(migrated_url)
+    assert after["rewards"] == before["rewards"] == 0
+    assert [s["ucb"] for s in choose(client, "big")["scores"]] == [s["ucb"] for s in scores]

@@ -223,6 +223,23 @@ class CalLinUCB(LinUCB):
         super().refactor(arm)
         self._set_noise(arm)
 
+    def checkpoint(self, arms: ArrayLike) -> dict[str, Any]:
+        saved = super().checkpoint(arms)
+        idx = saved["arms"]
+        saved.update(
+            noise_var=self.noise_var_[idx].copy(),
+            sigma=self._sigma[idx].copy(),
+            n_nonbinary=self.n_nonbinary_,
+        )
+        return saved
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        super().restore(saved)
+        idx = saved["arms"]
+        self.noise_var_[idx] = saved["noise_var"]
+        self._sigma[idx] = saved["sigma"]
+        self.n_nonbinary_ = int(saved["n_nonbinary"])
+
     def without(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> CalLinUCB:
         """A copy of the regression with these (already learned) rows taken out again, and no
         recalibrator: the model Algorithm 1 trains on ``D_train`` when ``D_cal`` is these rows.

@@ -14,6 +14,7 @@ arm, so rounding errors never accumulate and no matrix is inverted per request.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -28,6 +29,12 @@ from models.errors import ModelInputError
 from models.validation import as_finite_array
 
 FloatArray = NDArray[np.float64]
+
+# [ours] While an arm's mass sum |x|^2 and sum r^2 stay below this (and ridge >= 1e-50), every
+# quantity derived from them (|b| <= sqrt(sum r^2 * mass), |theta| <= |b| / ridge, the residual
+# noise) is provably finite, so ``update`` skips its checks; beyond it every update is checked.
+SAFE_MASS = 1e100
+_ARM_ARRAYS = ("A_", "A_inv_", "b_", "theta_", "n_", "sum_r2_", "mass_", "since_refactor_")
 
 
 def _all_finite(x: FloatArray) -> bool:
@@ -112,6 +119,8 @@ class LinUCB:
         self.n_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
         self.sum_r2_: FloatArray = np.zeros(k)
         self.since_refactor_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
+        self.mass_: FloatArray = np.zeros(k)  # sum of |x|^2 per arm (derived: trace A - d lambda)
+        self._fast_ok = config.ridge >= 1e-50
         self._alpha_z: FloatArray | None = None
 
     # ----------------------------------------------------------------- inputs
@@ -232,9 +241,14 @@ class LinUCB:
         """
         scores = self.score(contexts)
         arm = int(np.argmax(scores.ucb))
+        top = float(scores.ucb[arm])
+        if not _all_finite(scores.ucb):  # NaN is its own argmax; inf would empty the tie set
+            raise ModelInputError(
+                "the scores overflow at this context (values too large for the policy's "
+                "state): nothing was chosen"
+            )
         if rng is None:
             return arm, scores
-        top = float(scores.ucb[arm])
         tied = scores.ucb >= top - 1e-12 * (1.0 + abs(top))
         if np.count_nonzero(tied) == 1:
             return arm, scores
@@ -257,22 +271,97 @@ class LinUCB:
         if x.shape != (d,):
             raise ModelInputError(f"context must have shape ({d},), got {x.shape}")
         r = float(reward)
-        if not (math.isfinite(r * r) and _all_finite(x)):
+        s, r2 = float(x @ x), r * r  # NaN and inf propagate: finite iff x and r^2 are finite
+        if not (math.isfinite(s) and math.isfinite(r2)):
             raise ModelInputError("context and reward must be finite (and |reward| < 1e154)")
+        a_inv_x = self.A_inv_[a] @ x
+        denom = 1.0 + float(x @ a_inv_x)
+        safe = (
+            self._fast_ok
+            and self.mass_[a] + s < SAFE_MASS
+            and self.sum_r2_[a] + r2 < SAFE_MASS
+            and 1.0 - 1e-9 <= denom < SAFE_MASS
+        )
+        if safe:
+            self._learn(a, x, r, a_inv_x, denom)
+        else:
+            self._learn_checked(a, x, r, a_inv_x, denom)
+        return self
+
+    def _learn(self, a: int, x: FloatArray, r: float, a_inv_x: FloatArray, denom: float) -> None:
+        """The update proper: in-place rank-1 BLAS updates (dger) on the transposed,
+        Fortran-ordered views, then a Cholesky refactor every ``refactor_every`` updates."""
         a_inv = self.A_inv_[a]
-        a_inv_x = a_inv @ x
-        # In-place rank-1 BLAS updates (dger) on the transposed, Fortran-ordered views.
-        dger(-1.0 / (1.0 + x @ a_inv_x), a_inv_x, a_inv_x, a=a_inv.T, overwrite_a=1)
+        dger(-1.0 / denom, a_inv_x, a_inv_x, a=a_inv.T, overwrite_a=1)
         dger(1.0, x, x, a=self.A_[a].T, overwrite_a=1)
         b = self.b_[a]
         b += r * x
         self.n_[a] += 1
         self.sum_r2_[a] += r * r
+        self.mass_[a] += float(x @ x)
         self.since_refactor_[a] += 1
         if self.since_refactor_[a] >= self.config.refactor_every:
-            self.refactor(a)
+            self._try_refactor(a)
         self.theta_[a] = a_inv @ b
-        return self
+
+    def _learn_checked(
+        self, a: int, x: FloatArray, r: float, a_inv_x: FloatArray, denom: float
+    ) -> None:
+        """``_learn`` for magnitudes near the float range: applied to the arm, checked, and
+        taken back (``ModelInputError``, state unchanged) if any quantity the model keeps or
+        derives would stop being finite. Data of ordinary scale never comes here."""
+        saved = self.checkpoint([a])
+        try:
+            if math.isfinite(denom) and denom > 0.0:
+                self._learn(a, x, r, a_inv_x, denom)
+            else:  # the running inverse is no use: rebuild it from A after the update
+                dger(1.0, x, x, a=self.A_[a].T, overwrite_a=1)
+                self.b_[a] += r * x
+                self.n_[a] += 1
+                self.sum_r2_[a] += r * r
+                self.mass_[a] += float(x @ x)
+                self.refactor(a)
+                self.theta_[a] = self.A_inv_[a] @ self.b_[a]
+            ok = self._arm_finite(a)
+        except (np.linalg.LinAlgError, FloatingPointError, ValueError):
+            ok = False
+        if not ok:
+            self.restore(saved)
+            raise ModelInputError(
+                "learning this reward would overflow the model (context or reward too large "
+                "for the policy's accumulated state); nothing was learned"
+            )
+
+    def _arm_finite(self, a: int) -> bool:
+        """Whether every quantity of arm ``a`` is finite (``A``, ``A^-1``, ``b``, ``theta``,
+        the mass and the residual noise)."""
+        return (
+            bool(np.isfinite(self.A_[a]).all() and np.isfinite(self.A_inv_[a]).all())
+            and _all_finite(self.b_[a])
+            and _all_finite(self.theta_[a])
+            and math.isfinite(float(self.sum_r2_[a]) + float(self.mass_[a]))
+            and math.isfinite(self.arm_noise_var(a))
+        )
+
+    def _try_refactor(self, a: int) -> None:
+        """``refactor``, keeping the running inverse when ``A`` is numerically singular (the
+        next update tries again)."""
+        with contextlib.suppress(np.linalg.LinAlgError):
+            self.refactor(a)
+
+    def checkpoint(self, arms: ArrayLike) -> dict[str, Any]:
+        """A copy of the state of ``arms``, for ``restore`` (a batch learned all or nothing)."""
+        idx = np.unique(np.asarray(arms, dtype=np.int64))
+        return {
+            "arms": idx,
+            **{name: getattr(self, name)[idx].copy() for name in _ARM_ARRAYS},
+        }
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        """Put back the arms' state that ``checkpoint`` copied."""
+        idx = saved["arms"]
+        for name in _ARM_ARRAYS:
+            getattr(self, name)[idx] = saved[name]
 
     def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> Self:
         """Apply ``update`` to each row in order; returns ``self``."""
@@ -326,6 +415,7 @@ class LinUCB:
         self.sum_r2_ = np.asarray(state["sum_r2"], dtype=np.float64).copy()
         self.since_refactor_ = np.asarray(state["since_refactor"], dtype=np.int64).copy()
         self.theta_ = np.asarray(state["theta"], dtype=np.float64).copy()
+        self.mass_ = np.trace(self.A_, axis1=1, axis2=2) - d * self.config.ridge
         return self
 
     @classmethod

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from models import __version__
 from service import health
 from service.auth.keys import KeyChecker
+from service.auth.middleware import Authenticate
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
@@ -37,6 +38,16 @@ from service.settings import Settings
 log = logging.getLogger("caldec")
 
 
+def decision_log_mode(setting: str, dialect: str) -> str:
+    """``auto``: on SQLite ``inline`` (group commit on the event loop, which never waits for a
+    lock: a locked database puts the batch back, see ``service/group_commit.py``); on
+    PostgreSQL ``thread`` (a commit waits on the network, and a stalled server must not stall
+    the loop). docs/load and issue 12's stall measurements chose these."""
+    if setting != "auto":
+        return setting
+    return "inline" if dialect == "sqlite" else "thread"
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. The database must already be migrated (``caldec migrate``)."""
     settings = settings or Settings()
@@ -44,10 +55,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+        engine = make_engine(
+            settings.database_url,
+            sqlite_synchronous=settings.sqlite_synchronous,
+            timeout=settings.db_timeout_seconds,
+        )
         factory = make_session_factory(engine)
         coordination = Coordination(engine, settings.coordination)
-        registry = Registry(factory, replay=not coordination.elected)
+        registry = Registry(
+            factory, replay=not coordination.elected, keep_versions=settings.keep_versions
+        )
         with session_scope(factory) as session:
             registry.load_all(session)
         app.state.engine = engine
@@ -55,14 +72,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.registry = registry
         app.state.coordination = coordination
         committer = None
-        mode = settings.decision_log
-        if mode == "auto":  # docs/load: the writer thread's GIL contention costs more
-            mode = "inline"
+        mode = decision_log_mode(settings.decision_log, engine.dialect.name)
         if mode != "off":
             committer = GroupCommitter(
                 engine, DecisionRow.__table__, mode=mode, on_conflict=decision_conflict,
                 wait_seconds=settings.decision_log_wait_ms / 1000.0,
                 serialize=coordination.sqlite_writes, name="caldec-decision-log",
+                timeout=settings.db_timeout_seconds,
             )  # fmt: skip
             committer.start()
         app.state.decision_log = committer
@@ -135,7 +151,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.add_middleware(RequestTimer)  # innermost, to see the matched route
     app.add_middleware(JSONBodies)
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodySizeLimit,
+        max_bytes=settings.max_body_bytes,
+        timeout=settings.body_timeout_seconds,
+    )
+    app.add_middleware(Authenticate)  # outermost: no key, no body read
     app.include_router(health.router)
     app.include_router(metrics_router)
     app.include_router(bandit_router)

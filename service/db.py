@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -50,13 +51,24 @@ def new_event_id() -> str:
     return f"{_ID_PREFIX:016x}{next(_ID_COUNTER) & 0xFFFFFFFFFFFFFFFF:016x}"
 
 
-def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
-    """Create the engine; SQLite files get WAL, foreign keys and a busy timeout."""
+def make_engine(
+    url: str, *, sqlite_synchronous: str = "FULL", timeout: float | None = None
+) -> Engine:
+    """Create the engine; SQLite files get WAL, foreign keys and a busy timeout.
+
+    ``timeout`` (seconds; the server's ``CALDEC_DB_TIMEOUT_SECONDS``) bounds every wait on the
+    database, so a stalled one becomes an error the handlers turn into 503: SQLite's busy
+    timeout; PostgreSQL's ``statement_timeout``, ``lock_timeout`` and connect timeout; the
+    pool's checkout wait. ``None`` (the CLI, migrations): SQLite waits 30 s, PostgreSQL for
+    ever. SQL parameters never reach logs or error messages (``hide_parameters``).
+    """
     if url.startswith("sqlite"):
+        busy_ms = 30_000 if timeout is None else max(1, int(timeout * 1000))
         engine = create_engine(
             url,
-            connect_args={"check_same_thread": False, "timeout": 30},
+            connect_args={"check_same_thread": False, "timeout": busy_ms / 1000},
             json_serializer=dumps,
+            hide_parameters=True,
         )
 
         @event.listens_for(engine, "connect")
@@ -65,12 +77,26 @@ def make_engine(url: str, *, sqlite_synchronous: str = "FULL") -> Engine:
             cursor.execute("PRAGMA journal_mode=WAL")
             cursor.execute(f"PRAGMA synchronous={sqlite_synchronous}")
             cursor.execute("PRAGMA foreign_keys=ON")
-            cursor.execute("PRAGMA busy_timeout=30000")
+            cursor.execute(f"PRAGMA busy_timeout={busy_ms}")
             cursor.close()
 
         return engine
+    options: dict[str, Any] = {}
+    if timeout is not None:
+        ms = max(1, int(timeout * 1000))
+        options["connect_args"] = {
+            "options": f"-c statement_timeout={ms} -c lock_timeout={ms}",
+            "connect_timeout": max(1, math.ceil(timeout)),
+        }
+        options["pool_timeout"] = timeout
     return create_engine(
-        url, pool_pre_ping=True, pool_size=10, max_overflow=20, json_serializer=dumps
+        url,
+        pool_pre_ping=True,
+        pool_size=10,
+        max_overflow=20,
+        json_serializer=dumps,
+        hide_parameters=True,
+        **options,
     )
 
 

@@ -7,11 +7,12 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import DataError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from models.errors import ModelInputError
+from service.metrics import DB_TIMEOUTS
 
 log = logging.getLogger("caldec")
 RETRY_AFTER_SECONDS = 1
@@ -45,6 +46,11 @@ class InvalidInput(ServiceError):
     type = "invalid_input"
 
 
+class QuotaExceeded(ServiceError):
+    status_code = 409
+    type = "quota_exceeded"
+
+
 class PayloadTooLarge(ServiceError):
     status_code = 413
     type = "payload_too_large"
@@ -58,6 +64,20 @@ class Unauthorized(ServiceError):
 class Forbidden(ServiceError):
     status_code = 403
     type = "forbidden"
+
+
+class PolicyUnavailable(ServiceError):
+    """A policy whose stored state could not be loaded (the others serve)."""
+
+    status_code = 503
+    type = "policy_unavailable"
+
+
+class DatabaseUnavailable(ServiceError):
+    """The database did not answer within ``CALDEC_DB_TIMEOUT_SECONDS``."""
+
+    status_code = 503
+    type = "database_unavailable"
 
 
 class RefitUnavailable(ServiceError):
@@ -82,7 +102,10 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
-        return JSONResponse(error_body(exc.type, exc.message), status_code=exc.status_code)
+        headers = {"Retry-After": str(RETRY_AFTER_SECONDS)} if exc.status_code == 503 else None
+        return JSONResponse(
+            error_body(exc.type, exc.message), status_code=exc.status_code, headers=headers
+        )
 
     @app.exception_handler(ModelInputError)
     async def _model_input(_: Request, exc: ModelInputError) -> JSONResponse:
@@ -100,6 +123,7 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
         # the database went away (or is locked, or the pool is exhausted): nothing was
         # committed, so the caller may retry; pool_pre_ping reconnects once it is back
+        DB_TIMEOUTS.inc()
         log.warning("database unavailable: %s", str(exc).splitlines()[0] if str(exc) else exc)
         return JSONResponse(
             error_body("database_unavailable", "the database is not answering; retry shortly"),
@@ -109,6 +133,14 @@ def install_error_handlers(app: FastAPI) -> None:
 
     for kind in (OperationalError, InterfaceError, PoolTimeout):
         app.add_exception_handler(kind, _database_unavailable)
+
+    @app.exception_handler(DataError)
+    async def _data_error(_: Request, exc: DataError) -> JSONResponse:
+        # a value the database cannot store (the schemas should have refused it first)
+        log.warning("the database refused a value: %s", type(exc.orig).__name__)
+        return JSONResponse(
+            error_body("invalid_input", "the database refused a value of this request"), 422
+        )
 
     @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception) -> JSONResponse:

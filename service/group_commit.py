@@ -38,9 +38,13 @@ from typing import Any
 
 from sqlalchemy import insert
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import DBAPIError, IntegrityError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, ProgrammingError
+
+from service.errors import DatabaseUnavailable, InvalidInput
 
 log = logging.getLogger("caldec.group_commit")
+_BUSY = object()  # SQLite was locked and nothing was written (inline mode retries)
+_BUSY_RETRY_SECONDS = 0.005
 
 Item = tuple[dict[str, Any], "asyncio.Future[None]"]
 
@@ -71,6 +75,7 @@ class GroupCommitter:
         on_conflict: Callable[[dict[str, Any]], Exception],
         serialize: Callable[[], AbstractContextManager[None]] = nullcontext,
         name: str = "caldec-group-commit",
+        timeout: float = 2.0,
     ) -> None:
         if mode not in ("inline", "thread"):
             raise ValueError(f"unknown group-commit mode {mode!r}")
@@ -82,6 +87,8 @@ class GroupCommitter:
         self.max_batch = max_batch
         self.on_conflict = on_conflict
         self.serialize = serialize  # held around each SQLite batch (several processes)
+        self.timeout = timeout  # the longest a request waits for its row (then 503)
+        self.retries = 0  # inline SQLite batches put back because the database was locked
         self.batches = 0
         self.rows = 0
         self._conn: Connection | None = None
@@ -92,6 +99,8 @@ class GroupCommitter:
         marks = ", ".join("?" for _ in self._columns)
         self._raw_sql = f"INSERT INTO {table.name} ({names}) VALUES ({marks})"
         self._pending: list[Item] = []
+        self._deadline = 0.0  # inline: when the oldest pending row has waited ``timeout``
+        self._busy_wait = True  # SQLite: whether the writer's connection waits for locks
         self._queue: queue.SimpleQueue[Item | None] = queue.SimpleQueue()
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
 
@@ -106,23 +115,54 @@ class GroupCommitter:
         self._close()
 
     async def write(self, row: dict[str, Any]) -> None:
-        """Return once ``row`` is committed; raises what its insert raised."""
+        """Return once ``row`` is committed; raises what its insert raised, or
+        ``DatabaseUnavailable`` when the database has not taken it within ``timeout``."""
         loop = asyncio.get_running_loop()
         future: asyncio.Future[None] = loop.create_future()
         if self.mode == "thread":
             self._queue.put((row, future))
         else:
-            self._pending.append((row, future))
-            if len(self._pending) == 1:
+            if not self._pending:
+                self._deadline = loop.time() + self.timeout
                 loop.call_later(self.wait_seconds, self._flush_inline)
-        await future
+            self._pending.append((row, future))
+        # the database's own timeouts end a stalled write first; this bounds the rest (one
+        # timer, cheaper than asyncio.wait_for on the hot path)
+        expiry = loop.call_later(self.timeout + 1.0, self._expire, future)
+        try:
+            await future
+        finally:
+            expiry.cancel()
+
+    def _expire(self, future: asyncio.Future[None]) -> None:
+        if not future.done():
+            future.set_exception(
+                DatabaseUnavailable(
+                    f"the decision log did not commit within {self.timeout:g} s; retry shortly"
+                )
+            )
 
     # ------------------------------------------------------------------ inline
     def _flush_inline(self) -> None:
+        """Write what is pending. On SQLite the writes never wait for a lock (busy timeout 0):
+        a locked database puts the batch back and tries again a little later, so the event
+        loop keeps serving, until the oldest row has waited ``timeout`` (then 503)."""
+        loop = asyncio.get_running_loop()
         while self._pending:
             batch = self._pending[: self.max_batch]
             del self._pending[: self.max_batch]
-            _settle(batch, self._write(batch))
+            errors = self._write(batch, wait=False)
+            if errors is _BUSY:
+                if loop.time() < self._deadline:
+                    self.retries += 1
+                    self._pending[:0] = batch
+                    loop.call_later(_BUSY_RETRY_SECONDS, self._flush_inline)
+                    return
+                busy = DatabaseUnavailable("the database stayed locked; retry shortly")
+                errors = dict.fromkeys(range(len(batch)), busy)
+            assert isinstance(errors, dict)
+            _settle(batch, errors)
+        self._deadline = loop.time() + self.timeout
 
     # ------------------------------------------------------------------ thread
     def _loop(self) -> None:
@@ -179,16 +219,18 @@ class GroupCommitter:
                 log.debug("closing the group-commit connection failed", exc_info=True)
             self._conn = None
 
-    def _write(self, batch: list[Item]) -> dict[int, BaseException]:
-        """Insert and commit ``batch``; the errors by position (empty when all went in)."""
+    def _write(self, batch: list[Item], *, wait: bool = True) -> Any:
+        """Insert and commit ``batch``; the errors by position (empty when all went in), or
+        ``_BUSY`` (SQLite, ``wait=False``: locked, nothing written)."""
         if self.engine.dialect.name == "sqlite":
-            return self._write_sqlite(batch)
+            return self._write_sqlite(batch, wait=wait)
         try:
             conn = self._connection()
             try:
                 conn.execute(self.statement, [row for row, _ in batch])
                 conn.commit()
-            except IntegrityError:
+            except (IntegrityError, DataError, ProgrammingError):
+                # a clash or one row the database refuses: only those requests fail
                 conn.rollback()
                 errors = self._one_by_one(conn, batch)
             else:
@@ -211,14 +253,19 @@ class GroupCommitter:
             )
         )
 
-    def _write_sqlite(self, batch: list[Item]) -> dict[int, BaseException]:
+    def _write_sqlite(self, batch: list[Item], *, wait: bool = True) -> Any:
         import sqlite3
 
         errors: dict[int, BaseException] = {}
         try:
             if self._raw is None:
                 self._raw = self.engine.raw_connection()
+                self._busy_wait = True
             raw = self._raw
+            if self._busy_wait != wait:  # inline: never wait for a lock on the event loop
+                timeout_ms = int(self.timeout * 1000) if wait else 0
+                raw.cursor().execute(f"PRAGMA busy_timeout={timeout_ms}")
+                self._busy_wait = wait
             params = [self._params(row) for row, _ in batch]
             try:
                 with self.serialize():
@@ -234,6 +281,11 @@ class GroupCommitter:
                     except sqlite3.IntegrityError:
                         raw.rollback()
                         errors[i] = self.on_conflict(row)
+            except sqlite3.OperationalError as exc:
+                if wait or not _is_busy(exc):
+                    raise
+                raw.rollback()
+                return _BUSY
         except sqlite3.Error as exc:  # locked or broken: every request of the batch fails
             self._close()
             wrapped = DBAPIError.instance(self._raw_sql, None, exc, sqlite3.Error)
@@ -251,4 +303,18 @@ class GroupCommitter:
             except IntegrityError:
                 conn.rollback()
                 errors[i] = self.on_conflict(row)
+            except (DataError, ProgrammingError) as exc:
+                conn.rollback()
+                errors[i] = InvalidInput(
+                    f"the database refused this decision: {_first_line(exc.orig)}"
+                )
         return errors
+
+
+def _first_line(error: object) -> str:
+    return str(error).splitlines()[0][:200] if str(error) else type(error).__name__
+
+
+def _is_busy(exc: Exception) -> bool:
+    text = str(exc).lower()
+    return "locked" in text or "busy" in text

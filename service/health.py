@@ -25,6 +25,7 @@ def healthz(request: Request) -> JSONResponse:
 
 
 @router.get("/livez")
-def livez() -> dict[str, str]:
-    """200 while the process serves requests (no database work: the benchmark's ceiling)."""
+async def livez() -> dict[str, str]:
+    """200 while the process serves requests: answered on the event loop with no database
+    work, so a stalled database or a full thread pool does not hold it up."""
     return {"status": "ok"}

@@ -11,6 +11,7 @@ refit.
 from __future__ import annotations
 
 import os
+import re
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -39,6 +40,17 @@ DECISIONS = Counter(
 )
 REWARDS = Counter(
     "caldec_rewards", "Reward events received.", ["policy", "status"], registry=REGISTRY
+)
+QUARANTINED = Counter(
+    "caldec_quarantined_rewards",
+    "Logged rewards the model could not learn (flagged and skipped, see GET /policies/{name}).",
+    ["policy"],
+    registry=REGISTRY,
+)
+DB_TIMEOUTS = Counter(
+    "caldec_database_unavailable",
+    "Requests answered 503 because the database did not answer in time.",
+    registry=REGISTRY,
 )
 ORDERS = Counter("caldec_orders", "Orders served and logged.", ["planner"], registry=REGISTRY)
 SALES = Counter("caldec_sales", "Sales outcomes received.", ["status"], registry=REGISTRY)
@@ -135,7 +147,31 @@ def metrics(request: Request) -> Response:
         registry = CollectorRegistry()
         multiprocess.MultiProcessCollector(registry)
         registry.register(CALIBRATION)
-    return Response(generate_latest(registry), media_type=CONTENT_TYPE)
+    text = generate_latest(registry)
+    allowed = _allowed_policies(request)
+    if allowed is not None:
+        text = visible_lines(text, allowed)
+    return Response(text, media_type=CONTENT_TYPE)
+
+
+_POLICY_LABEL = re.compile(rb'policy="((?:[^"\\]|\\.)*)"')
+
+
+def _allowed_policies(request: Request) -> frozenset[str] | None:
+    from service.auth.middleware import principal_of
+
+    principal = principal_of(request.scope)
+    return None if principal is None else principal.policies
+
+
+def visible_lines(text: bytes, allowed: frozenset[str]) -> bytes:
+    """The exposition without the samples of policies a restricted key may not see."""
+    keep = []
+    for line in text.splitlines(keepends=True):
+        found = _POLICY_LABEL.search(line)
+        if found is None or found.group(1).decode() in allowed:
+            keep.append(line)
+    return b"".join(keep)
 
 
 class RequestTimer:

@@ -30,6 +30,27 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=1_048_576, ge=1024)
     max_batch_events: int = Field(default=1000, ge=1)
 
+    # A stalled database becomes a 503 database_unavailable (with Retry-After) within this many
+    # seconds: PostgreSQL's statement_timeout and lock_timeout, SQLite's busy timeout, and the
+    # longest a decision waits for its group commit. Background work and the CLI wait longer.
+    db_timeout_seconds: float = Field(default=2.0, gt=0.0, le=600.0)
+
+    # Quotas: policies per database, the estimated memory of all policies' models together
+    # (K * d^2 * 16 bytes each, the A and A^-1 stacks), and the model versions per policy that
+    # keep their state blobs (older ones keep their row and metrics; start-up needs only the
+    # newest). Pages of GET /policies and /versions hold at most page_limit items.
+    max_policies: int = Field(default=1000, ge=1)
+    max_model_bytes: int = Field(default=4 * 1024**3, ge=1024**2)
+    keep_versions: int = Field(default=20, ge=1)
+    page_limit: int = Field(default=100, ge=1, le=10_000)
+
+    # Connections (service/connections.py): at most max_connections open per process (the
+    # oldest idle one is closed to make room for a new one); a request's headers must arrive
+    # within header_timeout_seconds and its body within body_timeout_seconds (408 otherwise).
+    max_connections: int = Field(default=1000, ge=8)
+    header_timeout_seconds: float = Field(default=10.0, gt=0.0)
+    body_timeout_seconds: float = Field(default=30.0, gt=0.0)
+
     # Background work of the server (refits, snapshots, picking up versions made elsewhere).
     scheduler_interval_seconds: float = Field(default=1.0, ge=0.0)  # 0 turns the scheduler off
     sync_interval_seconds: float = Field(default=5.0, gt=0.0)

@@ -8,6 +8,7 @@ from fastapi import Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.auth.keys import KeyChecker, Principal
+from service.auth.middleware import principal_of
 from service.auth.signatures import HEADER, verify
 from service.errors import Forbidden, Unauthorized
 from service.settings import Settings
@@ -28,6 +29,9 @@ async def current_principal(request: Request) -> Principal | None:
     settings: Settings = request.app.state.settings
     if settings.auth == "open":
         return None
+    known = principal_of(request.scope)  # found by the Authenticate middleware
+    if known is not None:
+        return known
     presented = _presented_key(request)
     if presented is None:
         raise Unauthorized("an API key is required: 'Authorization: Bearer <key>'")

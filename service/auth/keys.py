@@ -4,7 +4,8 @@ A key reads ``cdk_<key id>_<secret>``: the key id (8 hex digits) finds the row, 
 (32 random bytes, URL-safe base64) is compared by its SHA-256 in constant time. A plain hash is
 enough because the secret is random and long, not a password. Scopes: ``admin`` (create and
 change policies, refit), ``decide`` (``/choose-arm``, ``/order``), ``feedback`` (the
-webhooks); ``read`` (GET endpoints) is implied by every scope.
+webhooks), ``metrics`` (``/metrics`` and the API docs, which ``admin`` may read too); ``read``
+(GET endpoints) is implied by every scope.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from service.bandits.tables import utcnow
 from service.db import session_scope
 from service.errors import InvalidInput, NotFound
 
-SCOPES = ("admin", "decide", "feedback")
+SCOPES = ("admin", "decide", "feedback", "metrics")
 PREFIX = "cdk"
 
 

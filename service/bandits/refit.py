@@ -93,9 +93,21 @@ def refit_config(params: dict[str, Any]) -> RefitConfig:
 def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
     """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot.
 
-    Every run is counted in ``caldec_refit_runs`` by result and timed in
-    ``caldec_refit_duration_seconds``.
+    Refits of one policy are coalesced: a request that arrives while one runs waits for it and
+    gets its result instead of fitting the same data again. Every run is counted in
+    ``caldec_refit_runs`` by result and timed in ``caldec_refit_duration_seconds``.
     """
+    generation = runtime.refit_generation
+    with runtime.refit_lock:  # one refit of a policy at a time
+        if runtime.refit_generation != generation and runtime.last_refit is not None:
+            return runtime.last_refit  # one finished while this request waited: join it
+        outcome = _counted_refit(factory, runtime)
+        runtime.last_refit = outcome
+        runtime.refit_generation += 1
+        return outcome
+
+
+def _counted_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
     started = time.perf_counter()
     result = "failed"
     try:
@@ -221,7 +233,23 @@ def _add_version(
     except IntegrityError as exc:
         session.rollback()
         raise Conflict("another process stored a version of this policy at the same time") from exc
+    prune_blobs(session, runtime.policy_id, number, runtime.keep_versions)
     return number
+
+
+def prune_blobs(session: Session, policy_id: int, newest: int, keep: int) -> None:
+    """Drop the state blobs of every version but the newest ``keep`` (their rows, numbers and
+    metrics stay): start-up only ever loads the newest version and replays the log after it."""
+    session.execute(
+        update(ModelVersionRow)
+        .where(
+            ModelVersionRow.policy_id == policy_id,
+            ModelVersionRow.version <= newest - keep,
+            ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
+        )
+        .values(state=b"", recalibrator=None)
+    )
+    session.commit()
 
 
 def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:

@@ -7,7 +7,7 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import func, select, text, update
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, defer
 
 from service.bandits.tables import (
     UNSETTLED,
@@ -27,6 +27,25 @@ def all_policies(session: Session) -> Sequence[PolicyRow]:
     return session.scalars(select(PolicyRow).order_by(PolicyRow.id)).all()
 
 
+def policy_page(session: Session, after: int, limit: int) -> Sequence[PolicyRow]:
+    """Up to ``limit`` policies with ids above ``after``, by id (cursor paging)."""
+    return session.scalars(
+        select(PolicyRow).where(PolicyRow.id > after).order_by(PolicyRow.id).limit(limit)
+    ).all()
+
+
+def all_sizes(session: Session) -> Sequence[Any]:
+    """Every policy's arms and feature count (for the memory quota)."""
+    return session.execute(select(PolicyRow.arms, PolicyRow.n_features)).all()
+
+
+def policy_count(session: Session) -> int:
+    return int(session.scalar(select(func.count()).select_from(PolicyRow)) or 0)
+
+
+_NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
+
+
 def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
     return session.scalars(
         select(ModelVersionRow)
@@ -40,17 +59,23 @@ def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
     return session.scalars(
         select(ModelVersionRow)
         .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.reason == "refit")
+        .options(*_NO_BLOBS)
         .order_by(ModelVersionRow.version.desc())
         .limit(1)
     ).first()
 
 
-def versions(session: Session, policy_id: int) -> Sequence[ModelVersionRow]:
-    return session.scalars(
+def versions(
+    session: Session, policy_id: int, after: int = 0, limit: int | None = None
+) -> Sequence[ModelVersionRow]:
+    """A policy's versions above ``after`` in order, without their blobs (cursor paging)."""
+    query = (
         select(ModelVersionRow)
-        .where(ModelVersionRow.policy_id == policy_id)
+        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.version > after)
+        .options(*_NO_BLOBS)
         .order_by(ModelVersionRow.version)
-    ).all()
+    )
+    return session.scalars(query if limit is None else query.limit(limit)).all()
 
 
 def newest_version_numbers(session: Session) -> dict[int, int]:
@@ -74,9 +99,31 @@ def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[A
             RewardRow.source,
         )
         .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
-        .where(RewardRow.policy_id == policy_id, RewardRow.id > position)
+        .where(
+            RewardRow.policy_id == policy_id,
+            RewardRow.id > position,
+            RewardRow.quarantined.is_(None),
+        )
         .order_by(RewardRow.id)
     ).all()
+
+
+def quarantine_reward(session: Session, reward_id: int, reason: str) -> None:
+    """Flag a logged reward the model cannot learn, so no replay tries it again."""
+    session.execute(
+        update(RewardRow).where(RewardRow.id == reward_id).values(quarantined=reason[:300])
+    )
+
+
+def quarantined_count(session: Session, policy_id: int) -> int:
+    return int(
+        session.scalar(
+            select(func.count())
+            .select_from(RewardRow)
+            .where(RewardRow.policy_id == policy_id, RewardRow.quarantined.is_not(None))
+        )
+        or 0
+    )
 
 
 def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: int) -> Sequence[Any]:
@@ -97,6 +144,7 @@ def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: in
             RewardRow.policy_id == policy_id,
             RewardRow.id <= up_to,
             RewardRow.source != "default",  # assumed rewards never calibrate
+            RewardRow.quarantined.is_(None),
         )
     )
     query = query.where(DecisionRow.is_calibration.is_(False))
@@ -160,7 +208,7 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
         select(DecisionRow.is_calibration, func.count())
         .select_from(RewardRow)
         .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
-        .where(RewardRow.policy_id == policy_id)
+        .where(RewardRow.policy_id == policy_id, RewardRow.quarantined.is_(None))
         .group_by(DecisionRow.is_calibration)
     ).all()
     split = {bool(k): int(v) for k, v in by_split}
@@ -168,4 +216,5 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
         "decisions": int(decisions or 0),
         "held_out": split.get(True, 0),
         "in_sample": split.get(False, 0),
+        "quarantined": quarantined_count(session, policy_id),
     }

@@ -27,13 +27,14 @@ from datetime import UTC, datetime, timedelta
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from models.errors import ModelInputError
 from service.bandits import refit, repository
 from service.bandits.runtime import PolicyRuntime, Registry
 from service.bandits.schemas import RewardEvent, RewardResponse, RewardResult
 from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow, utcnow
 from service.coordination import Coordination
 from service.db import session_scope
-from service.errors import Conflict, Forbidden, InvalidInput, NotFound, RefitUnavailable
+from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
 from service.metrics import REWARDS
 
 log = logging.getLogger("caldec.rewards")
@@ -87,9 +88,6 @@ def record_rewards(
     ids = list(dict.fromkeys(event_id for event_id, _ in values))
     with session_scope(factory) as session:
         decisions = repository.decisions_by_event(session, ids)
-        unknown = [e for e in ids if e not in decisions]
-        if unknown:
-            raise NotFound(f"unknown event(s): {', '.join(unknown[:10])}")
         runtimes: dict[int, PolicyRuntime] = {}
         for decision in decisions.values():
             if decision.policy_id not in runtimes:
@@ -97,38 +95,71 @@ def record_rewards(
                 if runtime is None:
                     raise NotFound("the policy of some events is not served by this process")
                 runtimes[decision.policy_id] = runtime
-        if allowed_policies is not None:
-            denied = sorted(r.name for r in runtimes.values() if r.name not in allowed_policies)
-            if denied:
-                raise Forbidden(f"this key may not use policy {denied[0]!r}")
+
+        def visible(event_id: str) -> bool:
+            decision = decisions.get(event_id)
+            return decision is not None and (
+                allowed_policies is None or runtimes[decision.policy_id].name in allowed_policies
+            )
+
+        # an event of a policy the key may not use is as unknown as one that does not exist
+        # (a 403 would tell a restricted key which event ids exist elsewhere)
+        unknown = [e for e in ids if not visible(e)]
+        if unknown:
+            raise NotFound(f"unknown event(s): {', '.join(unknown[:10])}")
         for (event_id, _), value in values.items():
             runtime = runtimes[decisions[event_id].policy_id]
-            if runtime.params.get("reward_type") == "binary" and value not in (0.0, 1.0):
-                raise InvalidInput(
-                    f"policy {runtime.name!r} takes 0/1 rewards (reward_type 'binary'); "
-                    f"event {event_id!r} got {value!r}"
-                )
+            reason = runtime.rules.reward_error(value)
+            if reason is not None:
+                raise InvalidInput(f"policy {runtime.name!r} {reason} (event {event_id!r})")
         with _locked(list(runtimes.values()), coordination, session):
             response, learned = _record_locked(session, runtimes, decisions, values)
-            if learned or response.accepted:
-                try:
+            learned.sort(key=lambda pair: pair[0].id)  # log order (ids from the flush)
+            saved = _learn_or_refuse(runtimes, learned)
+            try:
+                if learned or response.accepted:
                     session.commit()
-                except IntegrityError as exc:
-                    session.rollback()
+            except BaseException as exc:
+                for runtime, checkpoint in saved:
+                    runtime.restore(checkpoint)
+                session.rollback()
+                if isinstance(exc, IntegrityError):
                     raise Conflict(
                         "a reward for one of these events was logged concurrently"
                     ) from exc
+                raise
             if coordination.learns_inline:
-                for row, decision in sorted(learned, key=lambda pair: pair[0].id):
-                    runtimes[decision.policy_id].apply_reward(
-                        row.id, decision.arm_index, decision.context, row.reward,
-                        decision.is_calibration,
-                    )  # fmt: skip
                 for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
                     _inline_refit(factory, runtime)
+            else:  # the learner applies them from the log; this was only the check
+                for runtime, checkpoint in saved:
+                    runtime.restore(checkpoint)
         for item in response.results:
             REWARDS.labels(runtimes[decisions[item.event_id].policy_id].name, item.status).inc()
         return response
+
+
+def _learn_or_refuse(
+    runtimes: dict[int, PolicyRuntime], learned: list[tuple[RewardRow, DecisionRow]]
+) -> list[tuple[PolicyRuntime, tuple[object, ...]]]:
+    """Learn the new rows before they are committed, all or nothing: if the model cannot learn
+    one (its state would stop being finite), every runtime is put back and the request is a
+    422 with nothing written. Returns the checkpoints, to undo the learning if the commit
+    fails (and, on an elected follower, always: its learner learns from the log)."""
+    arms: dict[int, set[int]] = defaultdict(set)
+    for _, decision in learned:
+        arms[decision.policy_id].add(decision.arm_index)
+    saved = [(runtimes[pid], runtimes[pid].checkpoint(sorted(a))) for pid, a in arms.items()]
+    for row, decision in learned:
+        try:
+            runtimes[decision.policy_id].apply_reward(
+                row.id, decision.arm_index, decision.context, row.reward, decision.is_calibration
+            )
+        except ModelInputError as exc:
+            for runtime, checkpoint in saved:
+                runtime.restore(checkpoint)
+            raise InvalidInput(f"event {decision.event_id!r}: {exc}") from exc
+    return saved
 
 
 def _record_locked(

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import re
 from typing import Annotated
 
 import orjson
-from fastapi import APIRouter, Depends, Request, Response
+from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
@@ -20,6 +21,7 @@ from service.auth.deps import (
 from service.bandits import refit, rewards, service
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
+    NAME_PATTERN,
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -30,6 +32,7 @@ from service.bandits.schemas import (
     RewardResponse,
 )
 from service.coordination import Coordination
+from service.errors import NotFound
 from service.group_commit import GroupCommitter
 from service.metrics import DECISIONS
 from service.settings import Settings
@@ -65,48 +68,104 @@ SettingsDep = Annotated[Settings, Depends(_settings)]
 CoordinationDep = Annotated[Coordination, Depends(_coordination)]
 
 
+# a policy name in a path: the same pattern as at creation (so NUL, control characters and
+# slashes never reach the database), else 404 like any unknown policy
+PolicyName = Annotated[str, Path(min_length=1, max_length=200)]
+_NAME = re.compile(NAME_PATTERN)
+
+
+def _known_name(name: str) -> str:
+    if len(name) > 100 or not _NAME.match(name):
+        raise NotFound("unknown policy (names are 1-100 of A-Z a-z 0-9 _ . : -)")
+    return name
+
+
+def _next_link(request: Request, response: Response, cursor: int | None, limit: int) -> None:
+    """Cursor paging: the next page's ``after`` in ``X-Next-Cursor`` and a ``Link`` header."""
+    if cursor is not None:
+        response.headers["X-Next-Cursor"] = str(cursor)
+        url = request.url.include_query_params(after=cursor, limit=limit)
+        response.headers["Link"] = f'<{url}>; rel="next"'
+
+
 @router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
 def create_policy(
-    body: PolicyCreate, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+    body: PolicyCreate,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    settings: SettingsDep,
+    key: AdminKey,
 ) -> PolicyOut:
-    """Create a LinUCB or CalLinUCB policy."""
+    """Create a LinUCB or CalLinUCB policy (409 ``quota_exceeded`` past the quotas)."""
     check_policy(key, body.name)
-    return service.create_policy(factory, registry, body)
+    return service.create_policy(
+        factory,
+        registry,
+        body,
+        max_policies=settings.max_policies,
+        max_model_bytes=settings.max_model_bytes,
+    )
 
 
 @router.get("/policies", response_model=list[PolicyOut], tags=["policies"])
 def list_policies(
-    factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+    request: Request,
+    response: Response,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    settings: SettingsDep,
+    key: ReadKey,
+    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
 ) -> list[PolicyOut]:
-    """All policies (that the key may use) with their version, counts and calibration."""
-    policies = service.list_policies(factory, registry)
-    return [p for p in policies if key is None or key.may_use(p.name)]
+    """A page of the policies (that the key may use), by creation; the next page's cursor is
+    in ``X-Next-Cursor`` (and ``Link``) while there are more."""
+    size = min(limit or settings.page_limit, settings.page_limit)
+    allowed = None if key is None else key.policies
+    page, cursor = service.list_policies(
+        factory, registry, after=after, limit=size, allowed=allowed
+    )
+    _next_link(request, response, cursor, size)
+    return page
 
 
 @router.get("/policies/{name}", response_model=PolicyOut, tags=["policies"])
 def get_policy(
-    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
 ) -> PolicyOut:
     """One policy's configuration, model version, counts and latest calibration metrics."""
-    check_policy(key, name)
+    check_policy(key, _known_name(name))
     return service.policy_out(factory, registry, name)
 
 
 @router.get("/policies/{name}/versions", response_model=list[ModelVersionOut], tags=["policies"])
 def get_versions(
-    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+    name: PolicyName,
+    request: Request,
+    response: Response,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    settings: SettingsDep,
+    key: ReadKey,
+    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
 ) -> list[ModelVersionOut]:
-    """Every stored model version of a policy, with its refit metrics."""
-    check_policy(key, name)
-    return service.list_versions(factory, registry, name)
+    """A page of a policy's stored model versions with their refit metrics (cursor paging as
+    for ``GET /policies``)."""
+    check_policy(key, _known_name(name))
+    size = min(limit or settings.page_limit, settings.page_limit)
+    page, cursor = service.list_versions(factory, registry, name, after=after, limit=size)
+    _next_link(request, response, cursor, size)
+    return page
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])
 def refit_policy(
-    name: str, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
 ) -> RefitOut:
-    """Refit the recalibrator now on the logged rewards (409 if it cannot be refit yet)."""
-    check_policy(key, name)
+    """Refit the recalibrator now on the logged rewards (409 if it cannot be refit yet); a
+    request while a refit of the policy runs joins it."""
+    check_policy(key, _known_name(name))
     runtime = service.get_runtime(registry, name)
     result = refit.refit(factory, runtime)
     return RefitOut(

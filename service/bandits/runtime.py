@@ -7,6 +7,7 @@ a version made by another process (``caldec refit``), and what the durability te
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from dataclasses import dataclass, field
@@ -17,11 +18,17 @@ import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.callinucb import CalLinUCB
+from models.errors import ModelInputError
 from models.linucb import LinUCB
 from models.persistence import decode_state, encode_state
 from service.bandits import repository
+from service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
 from service.bandits.specs import new_model
 from service.bandits.tables import ModelVersionRow, PolicyRow
+from service.errors import PolicyUnavailable
+from service.metrics import QUARANTINED
+
+log = logging.getLogger("caldec.runtime")
 
 
 @dataclass
@@ -42,6 +49,11 @@ class PolicyRuntime:
     updates_since_version: int = 0
     last_refit_at: float = field(default_factory=time.monotonic)
     lock: threading.RLock = field(default_factory=threading.RLock)
+    keep_versions: int = 20  # versions whose blobs are kept (CALDEC_KEEP_VERSIONS)
+    # refits of this policy, one at a time (a request arriving meanwhile joins the running one)
+    refit_lock: threading.Lock = field(default_factory=threading.Lock)
+    refit_generation: int = 0
+    last_refit: Any = None
 
     @property
     def arm_index(self) -> dict[str, int]:
@@ -104,13 +116,44 @@ class PolicyRuntime:
 
     def apply_logged(self, session: Session) -> int:
         """Apply the rewards logged after ``log_position``, in log order; how many. Call with
-        ``lock`` held (the elected learner's tail, and settling in single mode)."""
+        ``lock`` held (start-up, the elected learner's tail, and settling in single mode).
+
+        A row the model cannot learn (``ModelInputError``: it would make the state non-finite)
+        is quarantined, not fatal: flagged in the database, counted, logged, and skipped, and
+        the policy goes on serving (the model is unchanged by the failed update).
+        """
         rows = repository.rewards_after(session, self.policy_id, self.log_position)
+        bad = 0
         for row in rows:
-            self.apply_reward(
-                row.id, row.arm_index, row.context, row.reward, row.is_calibration, row.source
-            )
-        return len(rows)
+            try:
+                self.apply_reward(
+                    row.id, row.arm_index, row.context, row.reward, row.is_calibration, row.source
+                )
+            except ModelInputError as exc:
+                bad += 1
+                self.log_position = max(self.log_position, row.id)
+                repository.quarantine_reward(session, row.id, str(exc))
+                QUARANTINED.labels(self.name).inc()
+                log.error(
+                    "policy %s: logged reward %d quarantined (not learned): %s",
+                    self.name, row.id, exc,
+                )  # fmt: skip
+        if bad:
+            session.commit()
+        return len(rows) - bad
+
+    def checkpoint(self, arms: list[int]) -> tuple[Any, ...]:
+        """The state that learning rewards of ``arms`` changes, for ``restore``."""
+        return (
+            self.model.checkpoint(arms),
+            self.log_position,
+            self.n_calibration,
+            self.updates_since_version,
+        )
+
+    def restore(self, saved: tuple[Any, ...]) -> None:
+        model, self.log_position, self.n_calibration, self.updates_since_version = saved
+        self.model.restore(model)
 
 
 @dataclass(frozen=True)
@@ -127,16 +170,34 @@ class RewardRules:
     window: float | None = None
     default: float | None = None
     combine: str = "earliest"
+    # the input bounds (policies stored before they existed get the defaults)
+    low: float = -MAX_REWARD
+    high: float = MAX_REWARD
+    binary: bool = False
+    feature_bound: float = DEFAULT_FEATURE_BOUND
 
     @classmethod
     def of(cls, params: dict[str, Any]) -> RewardRules:
         window = params.get("reward_window_seconds")
         default = params.get("default_reward")
+        low, high = params.get("reward_range") or (-MAX_REWARD, MAX_REWARD)
         return cls(
             window=None if window is None else float(window),
             default=None if default is None else float(default),
             combine=str(params.get("multiple_rewards", "earliest")),
+            low=float(low),
+            high=float(high),
+            binary=params.get("reward_type") == "binary",
+            feature_bound=float(params.get("feature_bound", DEFAULT_FEATURE_BOUND)),
         )
+
+    def reward_error(self, value: float) -> str | None:
+        """Why ``value`` may not be this policy's reward, or ``None``."""
+        if self.binary and value not in (0.0, 1.0):
+            return f"takes 0/1 rewards (reward_type 'binary'), got {value!r}"
+        if not self.low <= value <= self.high:
+            return f"takes rewards in reward_range [{self.low}, {self.high}], got {value!r}"
+        return None
 
 
 def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
@@ -220,12 +281,18 @@ class Registry:
     """
 
     def __init__(
-        self, factory: sessionmaker[Session] | None = None, *, replay: bool = True
+        self,
+        factory: sessionmaker[Session] | None = None,
+        *,
+        replay: bool = True,
+        keep_versions: int = 20,
     ) -> None:
         self._by_name: dict[str, PolicyRuntime] = {}
+        self.unavailable: dict[str, str] = {}  # policies that failed to load, with why
         self._lock = threading.Lock()
         self.factory = factory
         self.replay = replay
+        self.keep_versions = keep_versions
 
     def get(self, name: str) -> PolicyRuntime | None:
         return self._by_name.get(name)
@@ -252,18 +319,35 @@ class Registry:
             known = self._by_name.get(policy.name)
             if known is not None:
                 return known
-            runtime = load_runtime(session, policy, replay=self.replay)
+            if policy.name in self.unavailable:
+                raise PolicyUnavailable(f"policy {policy.name!r} could not be loaded")
+            try:
+                runtime = load_runtime(session, policy, replay=self.replay)
+            except Exception as exc:
+                self.unavailable[policy.name] = f"{type(exc).__name__}: {exc}"[:300]
+                log.exception("policy %s could not be loaded", policy.name)
+                raise PolicyUnavailable(f"policy {policy.name!r} could not be loaded") from exc
+            runtime.keep_versions = self.keep_versions
             self._by_name[runtime.name] = runtime
             return runtime
 
     def put(self, runtime: PolicyRuntime) -> None:
+        runtime.keep_versions = self.keep_versions
         with self._lock:
             self._by_name[runtime.name] = runtime
+            self.unavailable.pop(runtime.name, None)
 
     def all(self) -> list[PolicyRuntime]:
         with self._lock:
             return list(self._by_name.values())
 
     def load_all(self, session: Session) -> None:
+        """Load every policy; one that cannot be loaded (a stored state it cannot read) is
+        logged and left out (``unavailable``: its requests get 503), and the rest serve."""
         for policy in repository.all_policies(session):
-            self.put(load_runtime(session, policy, replay=self.replay))
+            try:
+                self.put(load_runtime(session, policy, replay=self.replay))
+            except Exception as exc:  # one broken policy must not stop the others
+                session.rollback()
+                self.unavailable[policy.name] = f"{type(exc).__name__}: {exc}"[:300]
+                log.exception("policy %s could not be loaded; the others serve", policy.name)

@@ -7,14 +7,22 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+# Numbers are JSON numbers: strict, so "2", true and "1.5" are refused rather than coerced.
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+StrictInt = Annotated[int, Field(strict=True)]
+StrictBool = Annotated[bool, Field(strict=True)]
 # [ours] a reward's square must stay finite (the noise estimate sums r^2): +-1e12 is far beyond
 # any reward in practice and keeps every sum exact enough
 MAX_REWARD = 1e12
-Reward = Annotated[float, Field(allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
-Name = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.:-]+$")]
-ArmName = Annotated[str, Field(min_length=1, max_length=100)]
-EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9_.:-]+$")]
+Reward = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
+# [ours] the largest |context value| a policy may set as its feature_bound: with |x| <= 1e30 and
+# d <= 2000 one update adds at most 2e63 to an arm's mass, far below models.linucb.SAFE_MASS
+MAX_FEATURE_BOUND = 1e30
+DEFAULT_FEATURE_BOUND = 1e9
+NAME_PATTERN = r"^[A-Za-z0-9_.:-]+$"  # no NUL, control characters, spaces or slashes
+Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
+ArmName = Name  # arms are names too (they reach the database and the logs)
+EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
 
 MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
 
@@ -27,10 +35,14 @@ class PolicyParams(Strict):
     """Parameters of a policy; omitted ones take the documented defaults."""
 
     alpha: FiniteFloat = Field(default=1.0, ge=0.0, le=100.0)
-    ridge: FiniteFloat = Field(default=1.0, gt=0.0, le=1e6)
+    ridge: FiniteFloat = Field(default=1.0, ge=1e-6, le=1e6)
     # scale the bound by each arm's residual noise estimate (default: CalLinUCB yes, LinUCB no)
-    estimate_noise: bool | None = None
-    refactor_every: int = Field(default=256, ge=1, le=100_000)
+    estimate_noise: StrictBool | None = None
+    refactor_every: StrictInt = Field(default=256, ge=1, le=100_000)
+    # Input bounds, checked before anything is written: every context value must satisfy
+    # |x| <= feature_bound, every reward must lie in reward_range (422 otherwise).
+    feature_bound: FiniteFloat = Field(default=DEFAULT_FEATURE_BOUND, gt=0.0, le=MAX_FEATURE_BOUND)
+    reward_range: tuple[Reward, Reward] = (-MAX_REWARD, MAX_REWARD)
     # prequential: every reward trains the policy and is a calibration point, judged by the
     # forecast logged with its decision. holdout (Algorithm 1): each refit takes a fresh random
     # calibration_fraction of the window back out of a copy of the regression and calibrates on
@@ -45,10 +57,10 @@ class PolicyParams(Strict):
     binary_recalibrator: Literal["platt", "isotonic"] = "platt"
     # how CalLinUCB's score is made from the recalibrated forecast (models/callinucb.py)
     score: Literal["scaled", "quantile", "mean"] = "quantile"
-    per_arm: bool = False
-    min_calibration_points: int = Field(default=30, ge=2, le=1_000_000)
+    per_arm: StrictBool = False
+    min_calibration_points: StrictInt = Field(default=30, ge=2, le=1_000_000)
     quantile_clip: FiniteFloat = Field(default=1e-4, gt=0.0, lt=0.5)
-    refit_every_n: int = Field(default=50, ge=1, le=10_000_000)
+    refit_every_n: StrictInt = Field(default=50, ge=1, le=10_000_000)
     refit_every_seconds: FiniteFloat = Field(default=300.0, gt=0.0)
     # background: the server's worker refits (after N rewards or T seconds). inline: the reward
     # request that brings the N-th new calibration reward refits before it answers, so a
@@ -57,8 +69,8 @@ class PolicyParams(Strict):
     calibration_eval_fraction: FiniteFloat = Field(default=0.25, gt=0.0, lt=1.0)
     # [ours] the newest rewards a refit calibrates on: recent enough that their forecasts come
     # from a model like the serving one (older prequential forecasts are stale)
-    calibration_window: int = Field(default=1_000, ge=10, le=1_000_000)
-    seed: int = Field(default=0, ge=0, le=2**31 - 1)
+    calibration_window: StrictInt = Field(default=1_000, ge=10, le=1_000_000)
+    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
     # Reward semantics (README, "Reward windows"). No window: every reward is learned whenever
     # it arrives. With a window, an event's reward counts only if it arrives within this many
     # seconds of the decision; later ones are logged, not learned.
@@ -76,6 +88,13 @@ class PolicyParams(Strict):
             raise ValueError("a binary policy's default_reward must be 0 or 1")
         if self.reward_type == "binary" and self.multiple_rewards == "sum":
             raise ValueError("a binary policy cannot add rewards up (a sum of 0/1 is not 0/1)")
+        low, high = self.reward_range
+        if not low < high:
+            raise ValueError("reward_range must be [low, high] with low < high")
+        if self.default_reward is not None and not low <= self.default_reward <= high:
+            raise ValueError("default_reward must lie in reward_range")
+        if self.reward_type == "binary" and not (low <= 0.0 and high >= 1.0):
+            raise ValueError("a binary policy's reward_range must contain 0 and 1")
         if self.reward_window_seconds is None and self.multiple_rewards == "sum":
             raise ValueError("multiple_rewards='sum' needs reward_window_seconds (when to add up)")
         return self
@@ -85,7 +104,7 @@ class PolicyCreate(PolicyParams):
     name: Name
     algorithm: Literal["linucb", "callinucb"]
     arms: list[ArmName] = Field(min_length=1, max_length=1000)
-    n_features: int = Field(ge=1, le=2000)
+    n_features: StrictInt = Field(ge=1, le=2000)
 
     @model_validator(mode="after")
     def _check(self) -> PolicyCreate:
@@ -195,6 +214,7 @@ class PolicyCounts(BaseModel):
     rewards: int
     calibration_rewards: int
     training_rewards: int
+    quarantined_rewards: int = 0  # logged but not learnable (flagged, skipped by every replay)
 
 
 class PolicyOut(BaseModel):
@@ -205,6 +225,9 @@ class PolicyOut(BaseModel):
     params: dict[str, Any]
     model_version: int
     recalibrated: bool
+    # unavailable: its stored state could not be loaded (requests get 503; the others serve)
+    status: Literal["serving", "unavailable"] = "serving"
+    unavailable_reason: str | None = None
     counts: PolicyCounts
     calibration: dict[str, Any] | None
     created_at: datetime

@@ -1,9 +1,10 @@
 """What the bandit endpoints do: create policies and choose arms (rewards: ``rewards.py``).
 
 Durability rule: a decision is committed before its response is sent (through the group
-committer on the HTTP path), and a reward is committed before the model learns from it and
-before the 200 goes out. The model is updated only after the commit, under the policy's lock,
-so the in-memory state is always a replay of the committed log.
+committer on the HTTP path), and a reward is committed before the 200 goes out. The model learns
+a reward under the policy's lock just before the commit (so a reward it cannot learn is refused
+with nothing written) and is put back if the commit fails: once the lock is released the
+in-memory state is always a replay of the committed log.
 """
 
 from __future__ import annotations
@@ -27,17 +28,49 @@ from service.bandits.schemas import (
 )
 from service.bandits.tables import DecisionRow, PolicyRow, utcnow
 from service.db import insert_event_row, new_event_id, session_scope
-from service.errors import Conflict, InvalidInput, NotFound
+from service.errors import (
+    Conflict,
+    InvalidInput,
+    NotFound,
+    PolicyUnavailable,
+    QuotaExceeded,
+)
 from service.metrics import DECISIONS
 
 
+def model_bytes(n_arms: int, n_features: int) -> int:
+    """Estimated memory of a policy's model: the ``A`` and ``A^-1`` stacks of float64."""
+    return 16 * n_arms * n_features * n_features
+
+
 def create_policy(
-    factory: sessionmaker[Session], registry: Registry, request: PolicyCreate
+    factory: sessionmaker[Session],
+    registry: Registry,
+    request: PolicyCreate,
+    *,
+    max_policies: int | None = None,
+    max_model_bytes: int | None = None,
 ) -> PolicyOut:
-    """Store a new policy with its initial model version and start serving it."""
+    """Store a new policy with its initial model version and start serving it (409
+    ``quota_exceeded`` past ``max_policies`` or the memory budget ``max_model_bytes``)."""
     with session_scope(factory) as session:
         if repository.policy_by_name(session, request.name) is not None:
             raise Conflict(f"policy {request.name!r} already exists")
+        if max_policies is not None and repository.policy_count(session) >= max_policies:
+            raise QuotaExceeded(
+                f"this database holds {max_policies} policies, the most CALDEC_MAX_POLICIES allows"
+            )
+        if max_model_bytes is not None:
+            used = sum(
+                model_bytes(len(p.arms), p.n_features) for p in repository.all_sizes(session)
+            )
+            new = model_bytes(len(request.arms), request.n_features)
+            if used + new > max_model_bytes:
+                raise QuotaExceeded(
+                    f"this policy's model needs about {new / 2**20:.1f} MiB and the policies "
+                    f"already hold {used / 2**20:.1f} MiB of the {max_model_bytes / 2**20:.0f} "
+                    "MiB that CALDEC_MAX_MODEL_BYTES allows"
+                )
         policy = PolicyRow(
             name=request.name,
             algorithm=request.algorithm,
@@ -59,30 +92,59 @@ def create_policy(
 
 def get_runtime(registry: Registry, name: str) -> PolicyRuntime:
     """The served policy; one created by another process is loaded on first use."""
-    runtime = registry.get(name) or registry.load_named(name)
+    runtime = registry.get(name)
+    if runtime is not None:
+        return runtime
+    if name in registry.unavailable:
+        raise PolicyUnavailable(
+            f"policy {name!r} could not be loaded ({registry.unavailable[name]}); "
+            "the other policies serve"
+        )
+    runtime = registry.load_named(name)
     if runtime is None:
         raise NotFound(f"unknown policy {name!r}")
     return runtime
 
 
 def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> PolicyOut:
-    runtime = get_runtime(registry, policy.name)
     counts = repository.counts(session, policy.id)
     held_out, in_sample = counts["held_out"], counts["in_sample"]
     latest = repository.latest_refit(session, policy.id)
+    try:
+        runtime: PolicyRuntime | None = get_runtime(registry, policy.name)
+    except PolicyUnavailable:
+        runtime = None
+    if runtime is None:
+        stored = repository.latest_version(session, policy.id)
+        version, recalibrated, n_calibration, prequential = (
+            0 if stored is None else stored.version,
+            False,
+            0,
+            True,
+        )
+    else:
+        version, n_calibration, prequential = (
+            runtime.version,
+            runtime.n_calibration,
+            runtime.prequential,
+        )
+        recalibrated = bool(getattr(runtime.model, "is_recalibrated", lambda: False)())
     return PolicyOut(
         name=policy.name,
         algorithm=policy.algorithm,
         arms=list(policy.arms),
         n_features=policy.n_features,
         params=dict(policy.params),
-        model_version=runtime.version,
-        recalibrated=bool(getattr(runtime.model, "is_recalibrated", lambda: False)()),
+        model_version=version,
+        recalibrated=recalibrated,
+        status="serving" if runtime is not None else "unavailable",
+        unavailable_reason=registry.unavailable.get(policy.name) if runtime is None else None,
         counts=PolicyCounts(
             decisions=counts["decisions"],
             rewards=held_out + in_sample,
-            calibration_rewards=runtime.n_calibration,
-            training_rewards=in_sample + (held_out if runtime.prequential else 0),  # legacy
+            calibration_rewards=n_calibration,
+            training_rewards=in_sample + (held_out if prequential else 0),  # legacy
+            quarantined_rewards=counts["quarantined"],
         ),
         calibration=None if latest is None else {"model_version": latest.version, **latest.metrics},
         created_at=policy.created_at,
@@ -97,17 +159,42 @@ def policy_out(factory: sessionmaker[Session], registry: Registry, name: str) ->
         return describe_policy(session, registry, policy)
 
 
-def list_policies(factory: sessionmaker[Session], registry: Registry) -> list[PolicyOut]:
+def list_policies(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    *,
+    after: int = 0,
+    limit: int = 100,
+    allowed: frozenset[str] | None = None,
+) -> tuple[list[PolicyOut], int | None]:
+    """A page of policies (ids above ``after``) that the key may see, and the cursor of the
+    next page (``None`` on the last)."""
     with session_scope(factory) as session:
-        return [describe_policy(session, registry, p) for p in repository.all_policies(session)]
+        rows = repository.policy_page(session, after, limit + 1)
+        more = len(rows) > limit
+        rows = rows[:limit]
+        page = [
+            describe_policy(session, registry, p)
+            for p in rows
+            if allowed is None or p.name in allowed
+        ]
+        return page, (rows[-1].id if more and rows else None)
 
 
 def list_versions(
-    factory: sessionmaker[Session], registry: Registry, name: str
-) -> list[ModelVersionOut]:
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    *,
+    after: int = 0,
+    limit: int = 100,
+) -> tuple[list[ModelVersionOut], int | None]:
     runtime = get_runtime(registry, name)
     with session_scope(factory) as session:
-        return [
+        rows = repository.versions(session, runtime.policy_id, after, limit + 1)
+        more = len(rows) > limit
+        rows = rows[:limit]
+        out = [
             ModelVersionOut(
                 version=v.version,
                 reason=v.reason,
@@ -116,8 +203,9 @@ def list_versions(
                 metrics=v.metrics,
                 created_at=v.created_at,
             )
-            for v in repository.versions(session, runtime.policy_id)
+            for v in rows
         ]
+        return out, (rows[-1].version if more and rows else None)
 
 
 def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np.ndarray[Any, Any]]:
@@ -126,7 +214,7 @@ def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np
     if request.context is not None:
         if len(request.context) != d:
             raise InvalidInput(f"context has {len(request.context)} values, policy expects {d}")
-        return list(request.context), np.asarray(request.context, dtype=np.float64)
+        return list(request.context), _bounded(runtime, np.asarray(request.context, dtype=float))
     contexts = request.contexts or {}
     unknown = sorted(set(contexts) - set(runtime.arms))
     if unknown:
@@ -138,7 +226,18 @@ def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np
     if bad:
         raise InvalidInput(f"contexts for {', '.join(bad)} must have {d} values")
     stored = {arm: list(contexts[arm]) for arm in runtime.arms}
-    return stored, np.array([stored[arm] for arm in runtime.arms], dtype=np.float64)
+    matrix = np.array([stored[arm] for arm in runtime.arms], dtype=np.float64)
+    return stored, _bounded(runtime, matrix)
+
+
+def _bounded(runtime: PolicyRuntime, x: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
+    """``x`` when every value is within the policy's ``feature_bound``, else 422."""
+    bound = runtime.rules.feature_bound
+    if x.size and (float(x.max()) > bound or float(x.min()) < -bound):
+        raise InvalidInput(
+            f"context values must lie in [-{bound:g}, {bound:g}] (the policy's feature_bound)"
+        )
+    return x
 
 
 def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any], dict[str, Any]]:

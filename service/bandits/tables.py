@@ -75,8 +75,9 @@ class DecisionRow(Base):
 
 class RewardRow(Base):
     """What the learner learned for one event; its ``id`` is the log position that model
-    versions refer to. ``source``: webhook (the earliest reward), default (none arrived within
-    the window), sum (the rewards that arrived within the window, added up)."""
+    versions refer to (``quarantined``: logged, but the model could not learn it). ``source``:
+    webhook (the earliest reward), default (none arrived within the window), sum (the rewards
+    that arrived within the window, added up)."""
 
     __tablename__ = "rewards"
 
@@ -86,6 +87,8 @@ class RewardRow(Base):
     reward: Mapped[float] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     source: Mapped[str] = mapped_column(String(10), default="webhook", server_default="webhook")
+    # why the model could not learn this logged reward (replay and the learner skip it), or NULL
+    quarantined: Mapped[str | None] = mapped_column(String(300), nullable=True, default=None)
 
 
 class RewardMessageRow(Base):

@@ -7,9 +7,13 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from service.bandits.schemas import EventId
+from service.bandits.schemas import EventId, Name
 
-Units = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+# [ours] a billion units of one item in one store-day is beyond any shop; the bound keeps every
+# sum the KPIs take finite (a sales webhook of 1e308 made them null)
+MAX_UNITS = 1e9
+Units = Annotated[float, Field(strict=True, ge=0.0, le=MAX_UNITS, allow_inf_nan=False)]
+EARLIEST, LATEST = dt.date(1900, 1, 1), dt.date(2199, 12, 31)
 Planner = Literal["calibrated", "uncalibrated", "heuristic"]
 
 
@@ -18,9 +22,9 @@ class Strict(BaseModel):
 
 
 class OrderRequest(Strict):
-    item: Annotated[str, Field(min_length=1, max_length=100)]
-    store: Annotated[str, Field(min_length=1, max_length=100)] | None = None
-    date: dt.date
+    item: Name
+    store: Name | None = None
+    date: Annotated[dt.date, Field(ge=EARLIEST, le=LATEST)]
     inventory: list[Units] = Field(min_length=1, max_length=60)
     history: list[Units] | None = Field(default=None, max_length=400)
     planner: Planner = "calibrated"

@@ -67,7 +67,9 @@ def test_create_list_and_get_policies(client: TestClient) -> None:
         "rewards": 0,
         "calibration_rewards": 0,
         "training_rewards": 0,
+        "quarantined_rewards": 0,
     }
+    assert plain["status"] == "serving"
     assert_error(client.get("/policies/nope"), 404, "not_found")
 
 

@@ -18,7 +18,7 @@ from service.auth.tables import ApiKeyRow
 from service.cli import app as cli
 from service.db import make_engine, make_session_factory
 from tests.service.conftest import make_settings
-from tests.service.test_api import ARMS, D, row_counts
+from tests.service.test_api import ARMS, D, assert_error, row_counts
 
 SECRET = "whsec-test"
 
@@ -31,6 +31,7 @@ def locked(migrated_url: str) -> Iterator[tuple[TestClient, dict[str, str], str]
         "decide": create_key(factory, "web", ["decide"], None)[0],
         "feedback": create_key(factory, "events", ["feedback"], None)[0],
         "only_a": create_key(factory, "team-a", ["decide", "feedback"], ["a"])[0],
+        "metrics_a": create_key(factory, "team-a-dash", ["metrics"], ["a"])[0],
     }
     settings = make_settings(
         migrated_url, auth="keys", webhook_secret=SECRET, key_cache_seconds=0.0
@@ -76,10 +77,15 @@ def test_keys_and_scopes(locked) -> None:
     # feedback needs the feedback scope and a signature; restricted keys only for their policy
     reward = {"event_id": ok.json()["event_id"], "reward": 1.0}
     assert _signed_post(client, "/webhooks/reward", reward, keys["decide"]).status_code == 403
-    assert _signed_post(client, "/webhooks/reward", reward, keys["only_a"]).status_code == 403
+    assert _signed_post(client, "/webhooks/reward", reward, keys["only_a"]).status_code == 404
     assert _signed_post(client, "/webhooks/reward", reward, keys["feedback"]).status_code == 200
-    # open endpoints stay open
-    assert client.get("/healthz").status_code == 200 and client.get("/metrics").status_code == 200
+    # probes stay open; metrics and the docs need a metrics (or admin) key
+    assert client.get("/healthz").status_code == 200 and client.get("/livez").status_code == 200
+    for path in ("/metrics", "/docs", "/openapi.json"):
+        assert_error(client.get(path), 401, "unauthorized")
+        assert_error(client.get(path, headers=_auth(keys["decide"])), 403, "forbidden")
+        assert client.get(path, headers=_auth(keys["admin"])).status_code == 200
+    assert client.get("/metrics", headers=_auth(keys["metrics_a"])).status_code == 200
     assert row_counts(url)["rewards"] == 1
 
 

@@ -1,0 +1,83 @@
+"""Authentication before anything else: in keys mode a request without a valid key is a 401
+before its body is read or validated, so a caller without a key learns nothing from the API
+(not even which bodies it would accept).
+
+Only ``/livez`` and ``/healthz`` (probes of load balancers) answer without a key. ``/metrics``
+and the API docs (``/docs``, ``/redoc``, ``/openapi.json``) need a key with the ``metrics`` or
+the ``admin`` scope. The key found is left in the request's state for the endpoints'
+scope checks (``service.auth.deps``), which then do not look it up again.
+"""
+
+from __future__ import annotations
+
+import orjson
+from starlette.concurrency import run_in_threadpool
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.auth.keys import KeyChecker, Principal
+
+PUBLIC = frozenset({"/livez", "/healthz"})
+OPERATOR = frozenset({"/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+OPERATOR_SCOPES = frozenset({"metrics", "admin"})
+STATE_KEY = "caldec_principal"
+
+
+def presented_key(headers: list[tuple[bytes, bytes]]) -> str | None:
+    """The key of ``Authorization: Bearer <key>`` or ``X-API-Key``."""
+    api_key = None
+    for name, value in headers:
+        if name == b"authorization":
+            text = value.decode("latin-1")
+            if text[:7].lower() == "bearer ":
+                return text[7:].strip() or None
+        elif name == b"x-api-key":
+            api_key = value.decode("latin-1").strip() or None
+    return api_key
+
+
+async def _answer(send: Send, status: int, type_: str, detail: str) -> None:
+    body = orjson.dumps({"type": type_, "detail": detail})
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
+    if status == 401:
+        headers.append((b"www-authenticate", b'Bearer realm="caldec"'))
+    await send({"type": "http.response.start", "status": status, "headers": headers})
+    await send({"type": "http.response.body", "body": body})
+
+
+class Authenticate:
+    """Pure ASGI middleware; a no-op in open mode."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["path"] in PUBLIC:
+            await self.app(scope, receive, send)
+            return
+        state = scope["app"].state
+        if state.settings.auth == "open":
+            await self.app(scope, receive, send)
+            return
+        presented = presented_key(scope.get("headers", []))
+        if presented is None or len(presented) > 200:
+            await _answer(send, 401, "unauthorized", "an API key is required: 'Authorization: "
+                          "Bearer <key>'")  # fmt: skip
+            return
+        checker: KeyChecker = state.key_checker
+        hit, principal = checker.cached(presented)
+        if not hit:
+            principal = await run_in_threadpool(checker.check, presented)
+        if principal is None:
+            await _answer(send, 401, "unauthorized", "invalid or revoked API key")
+            return
+        if scope["path"] in OPERATOR and not principal.scopes & OPERATOR_SCOPES:
+            await _answer(send, 403, "forbidden", "this needs a key with the 'metrics' scope")
+            return
+        scope.setdefault("state", {})[STATE_KEY] = principal
+        await self.app(scope, receive, send)
+
+
+def principal_of(scope: Scope) -> Principal | None:
+    """The key ``Authenticate`` found for this request (``None`` in open mode)."""
+    principal: Principal | None = scope.get("state", {}).get(STATE_KEY)
+    return principal

@@ -20,6 +20,7 @@ from service.bandits.scheduler import ElectedRole, Scheduler, single_pass
 from service.bandits.service import decision_conflict
 from service.bandits.tables import DecisionRow
 from service.body_limit import BodySizeLimit
+from service.connections import quiet_accept_errors
 from service.coordination import Coordination
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
@@ -52,6 +53,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app. The database must already be migrated (``caldec migrate``)."""
     settings = settings or Settings()
     configure_logging(settings.log_level, settings.log_format)
+    quiet_accept_errors()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -75,6 +75,7 @@ def serve(
     import tempfile
 
     from service.app import create_app
+    from service.connections import uvicorn_options
     from service.coordination import sqlite_file
 
     settings = Settings()
@@ -83,6 +84,7 @@ def serve(
         "port": port or settings.port,
         "log_level": settings.log_level,
         "log_config": None,  # uvicorn logs through caldec's handler (service/logs.py)
+        **uvicorn_options(settings),  # connection cap and header deadline (connections.py)
     }
     if workers == 1:
         uvicorn.run(create_app(settings), **options)  # type: ignore[arg-type]

@@ -94,14 +94,21 @@ def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult
     """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot.
 
     Refits of one policy are coalesced: a request that arrives while one runs waits for it and
-    gets its result instead of fitting the same data again. Every run is counted in
+    gets its result, and a refit with nothing new logged since the last one returns that one's
+    result, instead of fitting (and storing) the same data again. Every run is counted in
     ``caldec_refit_runs`` by result and timed in ``caldec_refit_duration_seconds``.
     """
     generation = runtime.refit_generation
     with runtime.refit_lock:  # one refit of a policy at a time
-        if runtime.refit_generation != generation and runtime.last_refit is not None:
-            return runtime.last_refit  # one finished while this request waited: join it
+        if runtime.last_refit is not None:
+            joined = runtime.refit_generation != generation  # one finished while we waited
+            with runtime.lock:
+                same_data = runtime.last_refit_data == (runtime.log_position, runtime.version)
+            if joined or same_data:  # the same data again: the same answer, no new version
+                return runtime.last_refit  # type: ignore[no-any-return]
         outcome = _counted_refit(factory, runtime)
+        with runtime.lock:
+            runtime.last_refit_data = (runtime.log_position, runtime.version)
         runtime.last_refit = outcome
         runtime.refit_generation += 1
         return outcome

@@ -54,6 +54,7 @@ class PolicyRuntime:
     refit_lock: threading.Lock = field(default_factory=threading.Lock)
     refit_generation: int = 0
     last_refit: Any = None
+    last_refit_data: tuple[int, int] = (-1, -1)  # (log position, version) after the last refit
 
     @property
     def arm_index(self) -> dict[str, int]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from service.bandits.schemas import EventId, Name
 
@@ -14,6 +14,16 @@ from service.bandits.schemas import EventId, Name
 MAX_UNITS = 1e9
 Units = Annotated[float, Field(strict=True, ge=0.0, le=MAX_UNITS, allow_inf_nan=False)]
 EARLIEST, LATEST = dt.date(1900, 1, 1), dt.date(2199, 12, 31)
+
+
+def _iso_text(value: Any) -> Any:
+    """A date is a "YYYY-MM-DD" string (pydantic alone also takes numbers, as unix seconds)."""
+    if not isinstance(value, str | dt.date):
+        raise ValueError("a date must be a 'YYYY-MM-DD' string")
+    return value
+
+
+IsoDate = Annotated[dt.date, BeforeValidator(_iso_text), Field(ge=EARLIEST, le=LATEST)]
 Planner = Literal["calibrated", "uncalibrated", "heuristic"]
 
 
@@ -24,7 +34,7 @@ class Strict(BaseModel):
 class OrderRequest(Strict):
     item: Name
     store: Name | None = None
-    date: Annotated[dt.date, Field(ge=EARLIEST, le=LATEST)]
+    date: IsoDate
     inventory: list[Units] = Field(min_length=1, max_length=60)
     history: list[Units] | None = Field(default=None, max_length=400)
     planner: Planner = "calibrated"

@@ -88,7 +88,50 @@ def _next_link(request: Request, response: Response, cursor: int | None, limit: 
         response.headers["Link"] = f'<{url}>; rel="next"'
 
 
-@router.post("/policies", status_code=201, response_model=PolicyOut, tags=["policies"])
+# OpenAPI links: what a client (and the stateful fuzz test) does next with a response
+_POLICY_LINKS = {
+    201: {
+        "description": "The policy, created",
+        "links": {
+            "ChooseArm": {
+                "operationId": "choose_arm_choose_arm_post",
+                "requestBody": {"policy": "$response.body#/name"},
+            },
+            "GetPolicy": {
+                "operationId": "get_policy_policies__name__get",
+                "parameters": {"name": "$response.body#/name"},
+            },
+            "GetVersions": {
+                "operationId": "get_versions_policies__name__versions_get",
+                "parameters": {"name": "$response.body#/name"},
+            },
+            "Refit": {
+                "operationId": "refit_policy_policies__name__refit_post",
+                "parameters": {"name": "$response.body#/name"},
+            },
+        },
+    }
+}
+_DECISION_LINKS = {
+    200: {
+        "description": "The chosen arm, logged",
+        "links": {
+            "Reward": {
+                "operationId": "reward_webhook_webhooks_reward_post",
+                "requestBody": {"event_id": "$response.body#/event_id"},
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "/policies",
+    status_code=201,
+    response_model=PolicyOut,
+    tags=["policies"],
+    responses=_POLICY_LINKS,  # type: ignore[arg-type]
+)
 def create_policy(
     body: PolicyCreate,
     factory: SessionFactoryDep,
@@ -176,7 +219,12 @@ def refit_policy(
     )
 
 
-@router.post("/choose-arm", response_model=ChooseArmResponse, tags=["decisions"])
+@router.post(
+    "/choose-arm",
+    response_model=ChooseArmResponse,
+    tags=["decisions"],
+    responses=_DECISION_LINKS,  # type: ignore[arg-type]
+)
 async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmResponse | Response:
     """Score every arm, choose one, and log the decision before answering.
 

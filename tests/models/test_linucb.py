@@ -132,3 +132,75 @@ def test_invalid_config_is_rejected(kwargs: dict[str, float]) -> None:
     values = {"n_arms": 2, "n_features": 2, **kwargs}
     with pytest.raises(ModelInputError):
         LinUCBConfig(**values)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------- finiteness
+def _state(model: LinUCB) -> dict[str, np.ndarray]:
+    return {k: np.array(v, copy=True) for k, v in model.regression_state().items()}
+
+
+@pytest.mark.parametrize("cls", ["linucb", "callinucb"])
+def test_an_update_that_would_overflow_is_refused_and_changes_nothing(cls: str) -> None:
+    from models.callinucb import CalLinUCB, CalLinUCBConfig
+
+    def make(**kw: object) -> LinUCB:
+        if cls == "linucb":
+            return LinUCB(LinUCBConfig(n_arms=2, n_features=2, **kw))  # type: ignore[arg-type]
+        return CalLinUCB(CalLinUCBConfig(n_arms=2, n_features=2, **kw))  # type: ignore[arg-type]
+
+    model = make(ridge=1e6, refactor_every=1, estimate_noise=True)
+    model.update(1, [0.5, -0.2], 0.3)
+    before = _state(model)
+    sigma = model.noise_std()
+    for context, reward in (([1e155, 0.0], 0.0), ([1.0, 0.0], 1e200), ([np.nan, 0.0], 1.0)):
+        with pytest.raises(ModelInputError):
+            model.update(0, context, reward)
+    # a context that fits once but whose second update would overflow the arm's A
+    model.update(0, [1e154, 0.0], 0.0)
+    middle = _state(model)
+    with pytest.raises(ModelInputError, match="overflow"):
+        model.update(0, [1e154, 0.0], 0.0)
+    after = _state(model)
+    for name in after:
+        np.testing.assert_array_equal(after[name], middle[name], err_msg=name)
+        assert np.isfinite(after[name]).all(), name
+    np.testing.assert_array_equal(after["A"][1], before["A"][1])  # the other arm untouched
+    np.testing.assert_array_equal(model.noise_std()[1], sigma[1])
+
+
+def test_scores_that_overflow_are_refused_not_chosen_from() -> None:
+    model = LinUCB(LinUCBConfig(n_arms=3, n_features=2))
+    model.update(0, [1.0, 0.0], 1e150)
+    with pytest.raises(ModelInputError, match="overflow"):
+        model.select([1e200, 1e200], np.random.default_rng(0))
+    arm, scores = model.select([1.0, 0.0], np.random.default_rng(0))
+    assert arm == 0 and np.isfinite(scores.ucb).all()
+
+
+def test_checkpoint_and_restore_put_back_exactly_the_arms_state() -> None:
+    rng = np.random.default_rng(3)
+    model = LinUCB(LinUCBConfig(n_arms=3, n_features=4, refactor_every=3, estimate_noise=True))
+    for _ in range(20):
+        model.update(int(rng.integers(3)), rng.normal(size=4), float(rng.normal()))
+    before = _state(model)
+    saved = model.checkpoint([0, 2])
+    for _ in range(10):
+        model.update(int(rng.choice([0, 2])), rng.normal(size=4), float(rng.normal()))
+    model.restore(saved)
+    for name, value in _state(model).items():
+        np.testing.assert_array_equal(value, before[name], err_msg=name)
+
+
+def test_the_checked_path_learns_what_the_fast_path_learns() -> None:
+    """Rewards near the float range go through the checked update; on data both paths can
+    take they must give the same state (the checks change nothing but the refusal)."""
+    rng = np.random.default_rng(5)
+    fast = LinUCB(LinUCBConfig(n_arms=1, n_features=3, refactor_every=4))
+    checked = LinUCB(LinUCBConfig(n_arms=1, n_features=3, refactor_every=4))
+    for _ in range(12):
+        x, r = rng.normal(size=3), float(rng.normal())
+        fast.update(0, x, r)
+        a_inv_x = checked.A_inv_[0] @ x
+        checked._learn_checked(0, x, r, a_inv_x, 1.0 + float(x @ a_inv_x))
+    for name, value in _state(fast).items():
+        np.testing.assert_allclose(_state(checked)[name], value, rtol=1e-12, err_msg=name)

@@ -152,3 +152,31 @@ def test_keys_cli(migrated_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
     assert revoked.exit_code == 0 and json.loads(revoked.output)["revoked_at"]
     assert runner.invoke(cli, ["keys", "revoke", "nope"]).exit_code == 2
     assert runner.invoke(cli, ["keys", "create", "--name", "x", "--scope", "root"]).exit_code == 2
+
+
+def test_authentication_comes_before_the_body_and_hides_other_policies(locked) -> None:
+    client, keys, _ = locked
+    for name in ("a", "b"):
+        client.post("/policies", json=_policy(name), headers=_auth(keys["admin"]))
+    # without a key nothing about the body is told: malformed JSON, bad fields, unknown paths
+    for body in (b"{not json", b'{"policy": 1}', b"\x00" * 10):
+        assert_error(client.post("/choose-arm", content=body), 401, "unauthorized")
+    assert_error(client.get("/policies/does-not-exist"), 401, "unauthorized")
+    assert_error(client.post("/policies", content=b"[", headers=_auth("cdk_1_x")), 401)
+    # with a valid key, the same malformed JSON is a 422
+    assert_error(
+        client.post("/choose-arm", content=b"{not json", headers=_auth(keys["decide"])), 422
+    )
+    # a restricted key cannot tell another policy's event from one that does not exist
+    other = client.post("/choose-arm", json={"policy": "b", "context": [0.1] * D},
+                        headers=_auth(keys["decide"])).json()["event_id"]  # fmt: skip
+    seen = {}
+    for event in (other, "no-such-event"):
+        reply = _signed_post(client, "/webhooks/reward", {"event_id": event, "reward": 1.0},
+                             keys["only_a"])  # fmt: skip
+        seen[event] = (reply.status_code, reply.json()["type"])
+    assert seen[other] == seen["no-such-event"] == (404, "not_found")
+    # /metrics for a key restricted to policy a names no other policy
+    text = client.get("/metrics", headers=_auth(keys["metrics_a"])).text
+    assert 'policy="a"' in text and 'policy="b"' not in text
+    assert 'policy="b"' in client.get("/metrics", headers=_auth(keys["admin"])).text

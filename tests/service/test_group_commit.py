@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
+import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select
 
@@ -126,4 +127,98 @@ def test_every_decision_log_mode_serves_and_logs(migrated_url: str, mode: str) -
     engine = create_engine(migrated_url)
     with engine.connect() as conn:
         assert sorted(conn.scalars(select(DecisionRow.event_id))) == sorted(events)
+    engine.dispose()
+
+
+@pytest.mark.postgres
+@pytest.mark.parametrize("mode", ["inline", "thread"])
+def test_a_row_the_database_refuses_fails_only_its_own_request_in_a_batch(
+    postgres_url: str, mode: str
+) -> None:
+    """PostgreSQL refuses NUL in text (a DataError): with the batch it used to take down every
+    request waiting on the same commit. Now only that request fails (422), the rest commit."""
+    from service.errors import InvalidInput
+    from service.migrate import upgrade
+
+    upgrade(postgres_url)
+    policy_id = _policy(postgres_url)
+    engine = make_engine(postgres_url, timeout=2.0)
+    committer = GroupCommitter(
+        engine, DecisionRow.__table__, mode=mode, on_conflict=lambda row: Conflict("taken"),
+        wait_seconds=0.02,
+    )  # fmt: skip
+    committer.start()
+    ids = [f"bad\x00{i}" if i % 5 == 0 else f"ok-{i}" for i in range(40)]
+
+    async def run() -> list[BaseException | None]:
+        return list(
+            await asyncio.gather(
+                *(committer.write(_row(e, policy_id)) for e in ids), return_exceptions=True
+            )
+        )
+
+    try:
+        results = asyncio.run(run())
+    finally:
+        committer.stop()
+    failed = {ids[i] for i, r in enumerate(results) if r is not None}
+    assert failed == {e for e in ids if "\x00" in e}
+    assert all(isinstance(r, InvalidInput) for r in results if r is not None)
+    assert committer.batches < 32  # the good rows still shared commits
+    with engine.connect() as conn:
+        assert sorted(conn.scalars(select(DecisionRow.event_id))) == sorted(
+            e for e in ids if "\x00" not in e
+        )
+    engine.dispose()
+
+
+def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(tmp_path: Any) -> None:
+    """Inline group commit on SQLite: while another connection holds the write lock the batch
+    is put back and retried (the loop keeps running), and after ``timeout`` it fails 503."""
+    import sqlite3
+    import time
+
+    from service.errors import DatabaseUnavailable
+    from service.migrate import upgrade
+
+    url = f"sqlite:///{tmp_path / 'locked.db'}"
+    upgrade(url)
+    policy_id = _policy(url)
+    engine = make_engine(url, timeout=0.5)
+    committer = GroupCommitter(
+        engine, DecisionRow.__table__, mode="inline", on_conflict=lambda row: Conflict("taken"),
+        timeout=0.5,
+    )  # fmt: skip
+    holder = sqlite3.connect(str(tmp_path / "locked.db"), isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    ticks: list[float] = []
+
+    async def run() -> BaseException | None:
+        async def tick() -> None:
+            while True:
+                ticks.append(time.perf_counter())
+                await asyncio.sleep(0.01)
+
+        ticker = asyncio.create_task(tick())
+        try:
+            await committer.write(_row("locked", policy_id))
+        except BaseException as exc:  # noqa: BLE001 - the test inspects it
+            return exc
+        finally:
+            ticker.cancel()
+        return None
+
+    started = time.perf_counter()
+    error = asyncio.run(run())
+    elapsed = time.perf_counter() - started
+    holder.execute("ROLLBACK")
+    holder.close()
+    assert isinstance(error, DatabaseUnavailable) and error.status_code == 503
+    assert 0.4 < elapsed < 1.5, elapsed
+    gaps = np.diff(ticks)
+    assert gaps.max() < 0.05, gaps.max()  # the loop never waited on the lock
+    assert committer.retries > 10
+    # and once the lock is gone the same committer writes
+    asyncio.run(committer.write(_row("after", policy_id)))
+    committer.stop()
     engine.dispose()

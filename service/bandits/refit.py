@@ -245,13 +245,15 @@ def _add_version(
 
 
 def prune_blobs(session: Session, policy_id: int, newest: int, keep: int) -> None:
-    """Drop the state blobs of every version but the newest ``keep`` (their rows, numbers and
-    metrics stay): start-up only ever loads the newest version and replays the log after it."""
+    """Drop the state blobs of every version but the newest ``keep`` and the initial one (their
+    rows, numbers and metrics stay): start-up only ever loads the newest version and replays
+    the log after it, and the initial version lets anyone replay the whole log."""
     session.execute(
         update(ModelVersionRow)
         .where(
             ModelVersionRow.policy_id == policy_id,
             ModelVersionRow.version <= newest - keep,
+            ModelVersionRow.reason != "initial",
             ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
         )
         .values(state=b"", recalibrator=None)

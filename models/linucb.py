@@ -278,6 +278,7 @@ class LinUCB:
         denom = 1.0 + float(x @ a_inv_x)
         safe = (
             self._fast_ok
+            and self.since_refactor_[a] < self.config.refactor_every  # not a failed refactor
             and self.mass_[a] + s < SAFE_MASS
             and self.sum_r2_[a] + r2 < SAFE_MASS
             and 1.0 - 1e-9 <= denom < SAFE_MASS

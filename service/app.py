@@ -67,8 +67,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         registry = Registry(
             factory, replay=not coordination.elected, keep_versions=settings.keep_versions
         )
-        with session_scope(factory) as session:
-            registry.load_all(session)
+        # start-up replays the log after each policy's newest version: without the requests'
+        # timeout (a long replay is not a stalled database)
+        loader = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+        try:
+            with session_scope(make_session_factory(loader)) as session:
+                registry.load_all(session)
+        finally:
+            loader.dispose()
         app.state.engine = engine
         app.state.session_factory = factory
         app.state.registry = registry

@@ -70,8 +70,8 @@ class GuardedH11Protocol(H11Protocol):
             GuardedH11Protocol._idle.pop(self, None)
 
     def on_response_complete(self) -> None:
-        super().on_response_complete()
-        if not self.transport.is_closing():
+        super().on_response_complete()  # may start a pipelined request already
+        if not self.transport.is_closing() and (self.cycle is None or self.cycle.response_complete):
             idle = GuardedH11Protocol._idle
             idle.pop(self, None)
             idle[self] = None  # the newest idle connection

@@ -164,14 +164,16 @@ class Coordination:
             yield
 
     @contextmanager
-    def sqlite_writes(self) -> Iterator[None]:
+    def sqlite_writes(self, wait: bool = True) -> Iterator[None]:
         """SQLite under several processes: one writer at a time, queued on a ``flock`` that
-        wakes the next at once (SQLite's own busy handler polls, sleeping up to 100 ms)."""
+        wakes the next at once (SQLite's own busy handler polls, sleeping up to 100 ms).
+        ``wait=False`` (the event loop's group commit) raises ``BlockingIOError`` instead of
+        waiting while another process writes."""
         if self._writes_path is None:
             yield
             return
         with open(self._writes_path, "ab") as handle:
-            fcntl.flock(handle, fcntl.LOCK_EX)
+            fcntl.flock(handle, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
             try:
                 yield
             finally:

@@ -28,6 +28,7 @@ a database error fails every request of that batch (503, see ``service.errors``)
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import queue
 import threading
@@ -38,7 +39,7 @@ from typing import Any
 
 from sqlalchemy import insert
 from sqlalchemy.engine import Connection, Engine
-from sqlalchemy.exc import DataError, DBAPIError, IntegrityError, ProgrammingError
+from sqlalchemy.exc import DataError, DBAPIError, IntegrityError
 
 from service.errors import DatabaseUnavailable, InvalidInput
 
@@ -73,7 +74,7 @@ class GroupCommitter:
         wait_seconds: float = 0.002,
         max_batch: int = 1024,
         on_conflict: Callable[[dict[str, Any]], Exception],
-        serialize: Callable[[], AbstractContextManager[None]] = nullcontext,
+        serialize: Callable[[bool], AbstractContextManager[Any]] = nullcontext,
         name: str = "caldec-group-commit",
         timeout: float = 2.0,
     ) -> None:
@@ -86,8 +87,10 @@ class GroupCommitter:
         self.wait_seconds = wait_seconds
         self.max_batch = max_batch
         self.on_conflict = on_conflict
-        self.serialize = serialize  # held around each SQLite batch (several processes)
+        # held around each SQLite batch (several processes); called with whether to wait
+        self.serialize = serialize
         self.timeout = timeout  # the longest a request waits for its row (then 503)
+        self._busy_ms = max(1, int(timeout * 1000))
         self.retries = 0  # inline SQLite batches put back because the database was locked
         self.batches = 0
         self.rows = 0
@@ -135,6 +138,9 @@ class GroupCommitter:
             expiry.cancel()
 
     def _expire(self, future: asyncio.Future[None]) -> None:
+        # inline: a row still pending is dropped, so the 503 means it was not written (in
+        # thread mode the writer may hold it already: a same-id retry can then be a 409)
+        self._pending = [item for item in self._pending if item[1] is not future]
         if not future.done():
             future.set_exception(
                 DatabaseUnavailable(
@@ -208,6 +214,9 @@ class GroupCommitter:
     def _close(self) -> None:
         if self._raw is not None:
             try:
+                if not self._busy_wait:  # back to the pool as it came: waiting for locks
+                    self._raw.cursor().execute(f"PRAGMA busy_timeout={self._busy_ms}")
+                    self._busy_wait = True
                 self._raw.close()
             except Exception:
                 log.debug("closing the group-commit connection failed", exc_info=True)
@@ -229,7 +238,7 @@ class GroupCommitter:
             try:
                 conn.execute(self.statement, [row for row, _ in batch])
                 conn.commit()
-            except (IntegrityError, DataError, ProgrammingError):
+            except (IntegrityError, DataError):
                 # a clash or one row the database refuses: only those requests fail
                 conn.rollback()
                 errors = self._one_by_one(conn, batch)
@@ -263,26 +272,20 @@ class GroupCommitter:
                 self._busy_wait = True
             raw = self._raw
             if self._busy_wait != wait:  # inline: never wait for a lock on the event loop
-                timeout_ms = int(self.timeout * 1000) if wait else 0
-                raw.cursor().execute(f"PRAGMA busy_timeout={timeout_ms}")
+                raw.cursor().execute(f"PRAGMA busy_timeout={self._busy_ms if wait else 0}")
                 self._busy_wait = wait
             params = [self._params(row) for row, _ in batch]
             try:
-                with self.serialize():
+                with self.serialize(wait):
                     raw.cursor().executemany(self._raw_sql, params)
                     raw.commit()
             except sqlite3.IntegrityError:
                 raw.rollback()
-                for i, (row, _) in enumerate(batch):
-                    try:
-                        with self.serialize():
-                            raw.cursor().execute(self._raw_sql, self._params(row))
-                            raw.commit()
-                    except sqlite3.IntegrityError:
-                        raw.rollback()
-                        errors[i] = self.on_conflict(row)
-            except sqlite3.OperationalError as exc:
-                if wait or not _is_busy(exc):
+                errors = self._sqlite_one_by_one(raw, batch, wait)
+            except (sqlite3.OperationalError, BlockingIOError) as exc:
+                # locked (SQLite's lock, or another worker's on the ordering file): nothing
+                # was written; inline puts the batch back
+                if wait or not (isinstance(exc, BlockingIOError) or _is_busy(exc)):
                     raise
                 raw.rollback()
                 return _BUSY
@@ -294,7 +297,28 @@ class GroupCommitter:
         self.rows += len(batch) - len(errors)
         return errors
 
+    def _sqlite_one_by_one(self, raw: Any, batch: list[Item], wait: bool) -> dict[int, Any]:
+        """After a clash: each row on its own, so only the clashing ones fail (409); a row that
+        meets a lock here fails alone (503) and the rows already committed stay committed."""
+        import sqlite3
+
+        errors: dict[int, BaseException] = {}
+        for i, (row, _) in enumerate(batch):
+            try:
+                with self.serialize(wait):
+                    raw.cursor().execute(self._raw_sql, self._params(row))
+                    raw.commit()
+            except sqlite3.IntegrityError:
+                raw.rollback()
+                errors[i] = self.on_conflict(row)
+            except (sqlite3.OperationalError, BlockingIOError):
+                raw.rollback()
+                errors[i] = DatabaseUnavailable("the database is locked; retry shortly")
+        return errors
+
     def _one_by_one(self, conn: Connection, batch: list[Item]) -> dict[int, BaseException]:
+        """Each row on its own: a clash is that row's 409, a value the database refuses that
+        row's 422, a database that stops answering that row's 503; committed rows stay."""
         errors: dict[int, BaseException] = {}
         for i, (row, _) in enumerate(batch):
             try:
@@ -303,11 +327,15 @@ class GroupCommitter:
             except IntegrityError:
                 conn.rollback()
                 errors[i] = self.on_conflict(row)
-            except (DataError, ProgrammingError) as exc:
+            except DataError as exc:
                 conn.rollback()
                 errors[i] = InvalidInput(
                     f"the database refused this decision: {_first_line(exc.orig)}"
                 )
+            except DBAPIError as exc:
+                with contextlib.suppress(Exception):
+                    conn.rollback()
+                errors[i] = exc
         return errors
 
 

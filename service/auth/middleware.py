@@ -11,6 +11,8 @@ scope checks (``service.auth.deps``), which then do not look it up again.
 from __future__ import annotations
 
 import orjson
+from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -40,6 +42,8 @@ async def _answer(send: Send, status: int, type_: str, detail: str) -> None:
     headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
     if status == 401:
         headers.append((b"www-authenticate", b'Bearer realm="caldec"'))
+    if status == 503:
+        headers.append((b"retry-after", b"1"))
     await send({"type": "http.response.start", "status": status, "headers": headers})
     await send({"type": "http.response.body", "body": body})
 
@@ -51,7 +55,8 @@ class Authenticate:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in PUBLIC:
+        path = _route_path(scope)
+        if scope["type"] != "http" or path in PUBLIC:
             await self.app(scope, receive, send)
             return
         state = scope["app"].state
@@ -66,15 +71,27 @@ class Authenticate:
         checker: KeyChecker = state.key_checker
         hit, principal = checker.cached(presented)
         if not hit:
-            principal = await run_in_threadpool(checker.check, presented)
+            try:
+                principal = await run_in_threadpool(checker.check, presented)
+            except (OperationalError, InterfaceError, PoolTimeout):  # outside the handlers
+                await _answer(send, 503, "database_unavailable",
+                              "the database is not answering; retry shortly")  # fmt: skip
+                return
         if principal is None:
             await _answer(send, 401, "unauthorized", "invalid or revoked API key")
             return
-        if scope["path"] in OPERATOR and not principal.scopes & OPERATOR_SCOPES:
+        if path in OPERATOR and not principal.scopes & OPERATOR_SCOPES:
             await _answer(send, 403, "forbidden", "this needs a key with the 'metrics' scope")
             return
         scope.setdefault("state", {})[STATE_KEY] = principal
         await self.app(scope, receive, send)
+
+
+def _route_path(scope: Scope) -> str:
+    """The path the router matches (without a ``--root-path`` prefix)."""
+    path: str = scope.get("path", "")
+    root: str = scope.get("root_path", "")
+    return path[len(root) :] if root and path.startswith(root) else path
 
 
 def principal_of(scope: Scope) -> Principal | None:

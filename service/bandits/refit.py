@@ -240,7 +240,11 @@ def _add_version(
     except IntegrityError as exc:
         session.rollback()
         raise Conflict("another process stored a version of this policy at the same time") from exc
-    prune_blobs(session, runtime.policy_id, number, runtime.keep_versions)
+    try:  # best effort: the version is stored whatever happens to the old blobs
+        prune_blobs(session, runtime.policy_id, number, runtime.keep_versions)
+    except Exception:
+        session.rollback()
+        log.warning("pruning old version blobs of %s failed", runtime.name, exc_info=True)
     return number
 
 

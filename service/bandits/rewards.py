@@ -128,12 +128,12 @@ def record_rewards(
                         "a reward for one of these events was logged concurrently"
                     ) from exc
                 raise
-            if coordination.learns_inline:
-                for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
-                    _inline_refit(factory, runtime)
-            else:  # the learner applies them from the log; this was only the check
+            if not coordination.learns_inline:  # the learner applies them from the log
                 for runtime, checkpoint in saved:
                     runtime.restore(checkpoint)
+        if coordination.learns_inline:  # after the locks: a refit takes its own lock first
+            for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
+                _inline_refit(factory, runtime)
         for item in response.results:
             REWARDS.labels(runtimes[decisions[item.event_id].policy_id].name, item.status).inc()
         return response

@@ -75,7 +75,7 @@ _NAME = re.compile(NAME_PATTERN)
 
 
 def _known_name(name: str) -> str:
-    if len(name) > 100 or not _NAME.match(name):
+    if len(name) > 100 or not _NAME.fullmatch(name):
         raise NotFound("unknown policy (names are 1-100 of A-Z a-z 0-9 _ . : -)")
     return name
 

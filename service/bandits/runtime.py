@@ -15,6 +15,7 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.callinucb import CalLinUCB
@@ -289,7 +290,9 @@ class Registry:
         keep_versions: int = 20,
     ) -> None:
         self._by_name: dict[str, PolicyRuntime] = {}
-        self.unavailable: dict[str, str] = {}  # policies that failed to load, with why
+        # policies whose stored state could not be loaded, with the error's type (the log has
+        # the whole error); a database error is never one of these (it is retried)
+        self.unavailable: dict[str, str] = {}
         self._lock = threading.Lock()
         self.factory = factory
         self.replay = replay
@@ -324,8 +327,10 @@ class Registry:
                 raise PolicyUnavailable(f"policy {policy.name!r} could not be loaded")
             try:
                 runtime = load_runtime(session, policy, replay=self.replay)
+            except DBAPIError:
+                raise
             except Exception as exc:
-                self.unavailable[policy.name] = f"{type(exc).__name__}: {exc}"[:300]
+                self.unavailable[policy.name] = type(exc).__name__
                 log.exception("policy %s could not be loaded", policy.name)
                 raise PolicyUnavailable(f"policy {policy.name!r} could not be loaded") from exc
             runtime.keep_versions = self.keep_versions
@@ -348,7 +353,9 @@ class Registry:
         for policy in repository.all_policies(session):
             try:
                 self.put(load_runtime(session, policy, replay=self.replay))
+            except DBAPIError:  # the database, not the policy: fail as before (503 or exit)
+                raise
             except Exception as exc:  # one broken policy must not stop the others
                 session.rollback()
-                self.unavailable[policy.name] = f"{type(exc).__name__}: {exc}"[:300]
+                self.unavailable[policy.name] = type(exc).__name__
                 log.exception("policy %s could not be loaded; the others serve", policy.name)

@@ -97,8 +97,8 @@ def get_runtime(registry: Registry, name: str) -> PolicyRuntime:
         return runtime
     if name in registry.unavailable:
         raise PolicyUnavailable(
-            f"policy {name!r} could not be loaded ({registry.unavailable[name]}); "
-            "the other policies serve"
+            f"policy {name!r} could not be loaded ({registry.unavailable[name]}, see the "
+            "server log); the other policies serve"
         )
     runtime = registry.load_named(name)
     if runtime is None:

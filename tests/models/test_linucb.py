@@ -136,7 +136,11 @@ def test_invalid_config_is_rejected(kwargs: dict[str, float]) -> None:
 
 # ---------------------------------------------------------------------------- finiteness
 def _state(model: LinUCB) -> dict[str, np.ndarray]:
-    return {k: np.array(v, copy=True) for k, v in model.regression_state().items()}
+    """Everything an update changes, derived caches included."""
+    state = {k: np.array(v, copy=True) for k, v in model.regression_state().items()}
+    state["mass"] = model.mass_.copy()
+    state["noise_std"] = np.array(model.noise_std(), copy=True)
+    return state
 
 
 @pytest.mark.parametrize("cls", ["linucb", "callinucb"])
@@ -177,30 +181,44 @@ def test_scores_that_overflow_are_refused_not_chosen_from() -> None:
     assert arm == 0 and np.isfinite(scores.ucb).all()
 
 
-def test_checkpoint_and_restore_put_back_exactly_the_arms_state() -> None:
+@pytest.mark.parametrize("cls", ["linucb", "callinucb"])
+def test_checkpoint_and_restore_put_back_exactly_the_arms_state(cls: str) -> None:
+    from models.callinucb import CalLinUCB, CalLinUCBConfig
+
     rng = np.random.default_rng(3)
-    model = LinUCB(LinUCBConfig(n_arms=3, n_features=4, refactor_every=3, estimate_noise=True))
+    kw = {"n_arms": 3, "n_features": 4, "refactor_every": 3, "estimate_noise": True}
+    model = LinUCB(LinUCBConfig(**kw)) if cls == "linucb" else CalLinUCB(CalLinUCBConfig(**kw))
     for _ in range(20):
         model.update(int(rng.integers(3)), rng.normal(size=4), float(rng.normal()))
     before = _state(model)
     saved = model.checkpoint([0, 2])
     for _ in range(10):
-        model.update(int(rng.choice([0, 2])), rng.normal(size=4), float(rng.normal()))
+        model.update(int(rng.choice([0, 2])), rng.normal(size=4), float(rng.normal()) + 3.0)
+    assert not np.array_equal(_state(model)["b"], before["b"])
     model.restore(saved)
     for name, value in _state(model).items():
         np.testing.assert_array_equal(value, before[name], err_msg=name)
+    probe = rng.normal(size=4)
+    fresh = type(model)(model.config).load_state(model.regression_state())
+    np.testing.assert_array_equal(model.score(probe).ucb, fresh.score(probe).ucb)
 
 
 def test_the_checked_path_learns_what_the_fast_path_learns() -> None:
-    """Rewards near the float range go through the checked update; on data both paths can
-    take they must give the same state (the checks change nothing but the refusal)."""
+    """Updates near the float range go through the checked path; on data both can take they
+    must learn the same thing. Every other update here goes the checked path's rebuild branch
+    (the running inverse unusable: A^-1 recomputed from A by Cholesky)."""
     rng = np.random.default_rng(5)
     fast = LinUCB(LinUCBConfig(n_arms=1, n_features=3, refactor_every=4))
     checked = LinUCB(LinUCBConfig(n_arms=1, n_features=3, refactor_every=4))
-    for _ in range(12):
+    rebuilt = 0
+    for step in range(12):
         x, r = rng.normal(size=3), float(rng.normal())
         fast.update(0, x, r)
         a_inv_x = checked.A_inv_[0] @ x
-        checked._learn_checked(0, x, r, a_inv_x, 1.0 + float(x @ a_inv_x))
+        denom = float("nan") if step % 2 else 1.0 + float(x @ a_inv_x)
+        rebuilt += step % 2
+        checked._learn_checked(0, x, r, a_inv_x, denom)
+    assert rebuilt == 6
     for name, value in _state(fast).items():
-        np.testing.assert_allclose(_state(checked)[name], value, rtol=1e-12, err_msg=name)
+        if name != "since_refactor":  # the rebuild refactors at once
+            np.testing.assert_allclose(_state(checked)[name], value, rtol=1e-9, err_msg=name)

@@ -146,9 +146,13 @@ def test_stateful_runs_through_create_decide_and_reward_make_no_server_error(
                 )
             if response.status_code >= 500:
                 SERVER_ERRORS.append(f"{where}: {response.text[:300]}")
+            shape_ok = not (response.status_code >= 400 and response.text.startswith("{")) or (
+                set(response.json()) == {"type", "detail"}
+            )
+            if not shape_ok:
+                SERVER_ERRORS.append(f"{where}: error body {response.text[:200]}")
             assert response.status_code < 500, f"{where}: {response.text[:500]}"
-            if response.status_code >= 400 and response.text.startswith("{"):
-                assert set(response.json()) == {"type", "detail"}, where
+            assert shape_ok, where
 
     runs = 0
     while len(STATEFUL) < STATEFUL_CASES and runs < 200:

@@ -172,12 +172,18 @@ def test_a_row_the_database_refuses_fails_only_its_own_request_in_a_batch(
     engine.dispose()
 
 
-def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(tmp_path: Any) -> None:
-    """Inline group commit on SQLite: while another connection holds the write lock the batch
-    is put back and retried (the loop keeps running), and after ``timeout`` it fails 503."""
+@pytest.mark.parametrize("lock", ["sqlite", "workers"])
+def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(
+    tmp_path: Any, lock: str
+) -> None:
+    """Inline group commit on SQLite: while another connection holds the write lock (or, with
+    several workers, another process holds the ordering ``flock``) the batch is put back and
+    retried (the loop keeps running), and after ``timeout`` it fails 503."""
+    import fcntl
     import sqlite3
     import time
 
+    from service.coordination import Coordination
     from service.errors import DatabaseUnavailable
     from service.migrate import upgrade
 
@@ -185,12 +191,17 @@ def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(tmp_path:
     upgrade(url)
     policy_id = _policy(url)
     engine = make_engine(url, timeout=0.5)
+    coordination = Coordination(engine, "elected" if lock == "workers" else "single")
     committer = GroupCommitter(
         engine, DecisionRow.__table__, mode="inline", on_conflict=lambda row: Conflict("taken"),
-        timeout=0.5,
+        timeout=0.5, serialize=coordination.sqlite_writes,
     )  # fmt: skip
-    holder = sqlite3.connect(str(tmp_path / "locked.db"), isolation_level=None)
-    holder.execute("BEGIN EXCLUSIVE")
+    if lock == "sqlite":
+        holder = sqlite3.connect(str(tmp_path / "locked.db"), isolation_level=None)
+        holder.execute("BEGIN EXCLUSIVE")
+    else:  # what another worker's reward write holds (a separate open file: its own lock)
+        handle = open(f"{tmp_path / 'locked.db'}.writes", "ab")  # noqa: SIM115
+        fcntl.flock(handle, fcntl.LOCK_EX)
     ticks: list[float] = []
 
     async def run() -> BaseException | None:
@@ -211,8 +222,12 @@ def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(tmp_path:
     started = time.perf_counter()
     error = asyncio.run(run())
     elapsed = time.perf_counter() - started
-    holder.execute("ROLLBACK")
-    holder.close()
+    if lock == "sqlite":
+        holder.execute("ROLLBACK")
+        holder.close()
+    else:
+        fcntl.flock(handle, fcntl.LOCK_UN)
+        handle.close()
     assert isinstance(error, DatabaseUnavailable) and error.status_code == 503
     assert 0.4 < elapsed < 1.5, elapsed
     gaps = np.diff(ticks)

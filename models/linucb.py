@@ -284,12 +284,14 @@ class LinUCB:
             and 1.0 - 1e-9 <= denom < SAFE_MASS
         )
         if safe:
-            self._learn(a, x, r, a_inv_x, denom)
+            self._learn(a, x, r, a_inv_x, denom, s)
         else:
             self._learn_checked(a, x, r, a_inv_x, denom)
         return self
 
-    def _learn(self, a: int, x: FloatArray, r: float, a_inv_x: FloatArray, denom: float) -> None:
+    def _learn(
+        self, a: int, x: FloatArray, r: float, a_inv_x: FloatArray, denom: float, s: float
+    ) -> None:
         """The update proper: in-place rank-1 BLAS updates (dger) on the transposed,
         Fortran-ordered views, then a Cholesky refactor every ``refactor_every`` updates."""
         a_inv = self.A_inv_[a]
@@ -299,7 +301,7 @@ class LinUCB:
         b += r * x
         self.n_[a] += 1
         self.sum_r2_[a] += r * r
-        self.mass_[a] += float(x @ x)
+        self.mass_[a] += s  # s = |x|^2
         self.since_refactor_[a] += 1
         if self.since_refactor_[a] >= self.config.refactor_every:
             self._try_refactor(a)
@@ -314,7 +316,7 @@ class LinUCB:
         saved = self.checkpoint([a])
         try:
             if math.isfinite(denom) and denom > 0.0:
-                self._learn(a, x, r, a_inv_x, denom)
+                self._learn(a, x, r, a_inv_x, denom, float(x @ x))
             else:  # the running inverse is no use: rebuild it from A after the update
                 dger(1.0, x, x, a=self.A_[a].T, overwrite_a=1)
                 self.b_[a] += r * x

@@ -14,7 +14,6 @@ arm, so rounding errors never accumulate and no matrix is inverted per request.
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -121,6 +120,8 @@ class LinUCB:
         self.since_refactor_: NDArray[np.int64] = np.zeros(k, dtype=np.int64)
         self.mass_: FloatArray = np.zeros(k)  # sum of |x|^2 per arm (derived: trace A - d lambda)
         self._fast_ok = config.ridge >= 1e-50
+        self._load: list[float] = [0.0] * k  # mass + sum r^2 per arm
+        self._stale: set[int] = set()  # arms whose last refactor failed
         self._alpha_z: FloatArray | None = None
 
     # ----------------------------------------------------------------- inputs
@@ -242,7 +243,8 @@ class LinUCB:
         scores = self.score(contexts)
         arm = int(np.argmax(scores.ucb))
         top = float(scores.ucb[arm])
-        if not _all_finite(scores.ucb):  # NaN is its own argmax; inf would empty the tie set
+        if not math.isfinite(top):  # NaN is its own argmax; inf would empty the tie set (under
+            # the input bounds no score can overflow to -inf, so the top one tells)
             raise ModelInputError(
                 "the scores overflow at this context (values too large for the policy's "
                 "state): nothing was chosen"
@@ -276,12 +278,12 @@ class LinUCB:
             raise ModelInputError("context and reward must be finite (and |reward| < 1e154)")
         a_inv_x = self.A_inv_[a] @ x
         denom = 1.0 + float(x @ a_inv_x)
+        load = self._load[a] + s + r2  # mass + sum r^2 after this update (plain floats: fast)
         safe = (
-            self._fast_ok
-            and self.since_refactor_[a] < self.config.refactor_every  # not a failed refactor
-            and self.mass_[a] + s < SAFE_MASS
-            and self.sum_r2_[a] + r2 < SAFE_MASS
+            load < SAFE_MASS
             and 1.0 - 1e-9 <= denom < SAFE_MASS
+            and self._fast_ok
+            and a not in self._stale  # the last refactor failed: the inverse has drifted
         )
         if safe:
             self._learn(a, x, r, a_inv_x, denom, s)
@@ -302,6 +304,7 @@ class LinUCB:
         self.n_[a] += 1
         self.sum_r2_[a] += r * r
         self.mass_[a] += s  # s = |x|^2
+        self._load[a] += s + r * r
         self.since_refactor_[a] += 1
         if self.since_refactor_[a] >= self.config.refactor_every:
             self._try_refactor(a)
@@ -323,6 +326,7 @@ class LinUCB:
                 self.n_[a] += 1
                 self.sum_r2_[a] += r * r
                 self.mass_[a] += float(x @ x)
+                self._load[a] = float(self.mass_[a] + self.sum_r2_[a])
                 self.refactor(a)
                 self.theta_[a] = self.A_inv_[a] @ self.b_[a]
             ok = self._arm_finite(a)
@@ -349,8 +353,11 @@ class LinUCB:
     def _try_refactor(self, a: int) -> None:
         """``refactor``, keeping the running inverse when ``A`` is numerically singular (the
         next update tries again)."""
-        with contextlib.suppress(np.linalg.LinAlgError):
+        try:
             self.refactor(a)
+            self._stale.discard(a)
+        except np.linalg.LinAlgError:
+            self._stale.add(a)
 
     def checkpoint(self, arms: ArrayLike) -> dict[str, Any]:
         """A copy of the state of ``arms``, for ``restore`` (a batch learned all or nothing)."""
@@ -365,6 +372,13 @@ class LinUCB:
         idx = saved["arms"]
         for name in _ARM_ARRAYS:
             getattr(self, name)[idx] = saved[name]
+        self._derive_bookkeeping()
+
+    def _derive_bookkeeping(self) -> None:
+        """The plain-float copies the hot path reads, from the arrays."""
+        self._load = [float(v) for v in self.mass_ + self.sum_r2_]
+        due = self.since_refactor_ >= self.config.refactor_every
+        self._stale = {int(a) for a in np.flatnonzero(due)}
 
     def update_many(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> Self:
         """Apply ``update`` to each row in order; returns ``self``."""
@@ -419,6 +433,7 @@ class LinUCB:
         self.since_refactor_ = np.asarray(state["since_refactor"], dtype=np.int64).copy()
         self.theta_ = np.asarray(state["theta"], dtype=np.float64).copy()
         self.mass_ = np.trace(self.A_, axis1=1, axis2=2) - d * self.config.ridge
+        self._derive_bookkeeping()
         return self
 
     @classmethod

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import uuid
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -57,7 +58,14 @@ def postgres_server() -> str:
 @pytest.fixture
 def postgres_url(postgres_server: str) -> Iterator[str]:
     """A throwaway database on the server, dropped after the test."""
-    name = f"caldec_test_{uuid.uuid4().hex[:12]}"
+    with throwaway_postgres(postgres_server) as url:
+        yield url
+
+
+@contextmanager
+def throwaway_postgres(postgres_server: str, prefix: str = "caldec_test") -> Iterator[str]:
+    """Create a database on the server for the block, and drop it afterwards."""
+    name = f"{prefix}_{uuid.uuid4().hex[:12]}"
     admin = create_engine(postgres_server, isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
         conn.execute(text(f'CREATE DATABASE "{name}"'))

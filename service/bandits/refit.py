@@ -248,16 +248,22 @@ def _add_version(
     return number
 
 
-def prune_blobs(session: Session, policy_id: int, newest: int, keep: int) -> None:
-    """Drop the state blobs of every version but the newest ``keep`` and the initial one (their
-    rows, numbers and metrics stay): start-up only ever loads the newest version and replays
-    the log after it, and the initial version lets anyone replay the whole log."""
+def prune_blobs(
+    session: Session, policy_id: int, newest: int, keep: int, reason: str | None = None
+) -> None:
+    """Drop the state blobs of every version (of ``reason``, or any but the initial one) older
+    than the newest ``keep``; their rows, numbers and metrics stay: start-up only ever loads the
+    newest version and replays the log after it, and the initial version lets anyone replay
+    the whole log."""
+    which = (
+        ModelVersionRow.reason != "initial" if reason is None else ModelVersionRow.reason == reason
+    )
     session.execute(
         update(ModelVersionRow)
         .where(
             ModelVersionRow.policy_id == policy_id,
             ModelVersionRow.version <= newest - keep,
-            ModelVersionRow.reason != "initial",
+            which,
             ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
         )
         .values(state=b"", recalibrator=None)
@@ -280,17 +286,7 @@ def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 
     number = _store_serving(factory, runtime, "publish", only_if_newest=True)
     if number is not None and keep > 0:
         with session_scope(factory) as session:
-            session.execute(
-                update(ModelVersionRow)
-                .where(
-                    ModelVersionRow.policy_id == runtime.policy_id,
-                    ModelVersionRow.reason == "publish",
-                    ModelVersionRow.version <= number - keep,
-                    ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
-                )
-                .values(state=b"", recalibrator=None)
-            )
-            session.commit()
+            prune_blobs(session, runtime.policy_id, number, keep, reason="publish")
     return number
 
 

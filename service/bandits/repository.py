@@ -115,17 +115,6 @@ def quarantine_reward(session: Session, reward_id: int, reason: str) -> None:
     )
 
 
-def quarantined_count(session: Session, policy_id: int) -> int:
-    return int(
-        session.scalar(
-            select(func.count())
-            .select_from(RewardRow)
-            .where(RewardRow.policy_id == policy_id, RewardRow.quarantined.is_not(None))
-        )
-        or 0
-    )
-
-
 def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: int) -> Sequence[Any]:
     """The newest ``window`` calibration rewards at or before log position ``up_to``: every
     observed reward the regression learned (not defaults, nor events withheld before migration
@@ -204,17 +193,24 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
     decisions = session.scalar(
         select(func.count()).select_from(DecisionRow).where(DecisionRow.policy_id == policy_id)
     )
+    quarantined = RewardRow.quarantined.is_not(None)
     by_split = session.execute(
-        select(DecisionRow.is_calibration, func.count())
+        select(DecisionRow.is_calibration, quarantined, func.count())
         .select_from(RewardRow)
         .join(DecisionRow, DecisionRow.id == RewardRow.decision_id)
-        .where(RewardRow.policy_id == policy_id, RewardRow.quarantined.is_(None))
-        .group_by(DecisionRow.is_calibration)
+        .where(RewardRow.policy_id == policy_id)
+        .group_by(DecisionRow.is_calibration, quarantined)
     ).all()
-    split = {bool(k): int(v) for k, v in by_split}
+    split: dict[bool, int] = {}
+    bad = 0
+    for held_out, is_bad, n in by_split:
+        if is_bad:
+            bad += int(n)
+        else:
+            split[bool(held_out)] = int(n)
     return {
         "decisions": int(decisions or 0),
         "held_out": split.get(True, 0),
         "in_sample": split.get(False, 0),
-        "quarantined": quarantined_count(session, policy_id),
+        "quarantined": bad,
     }

@@ -80,6 +80,10 @@ def _known_name(name: str) -> str:
     return name
 
 
+def _page_size(limit: int | None, settings: Settings) -> int:
+    return min(limit or settings.page_limit, settings.page_limit)
+
+
 def _next_link(request: Request, response: Response, cursor: int | None, limit: int) -> None:
     """Cursor paging: the next page's ``after`` in ``X-Next-Cursor`` and a ``Link`` header."""
     if cursor is not None:
@@ -163,7 +167,7 @@ def list_policies(
 ) -> list[PolicyOut]:
     """A page of the policies (that the key may use), by creation; the next page's cursor is
     in ``X-Next-Cursor`` (and ``Link``) while there are more."""
-    size = min(limit or settings.page_limit, settings.page_limit)
+    size = _page_size(limit, settings)
     allowed = None if key is None else key.policies
     page, cursor = service.list_policies(
         factory, registry, after=after, limit=size, allowed=allowed
@@ -196,7 +200,7 @@ def get_versions(
     """A page of a policy's stored model versions with their refit metrics (cursor paging as
     for ``GET /policies``)."""
     check_policy(key, _known_name(name))
-    size = min(limit or settings.page_limit, settings.page_limit)
+    size = _page_size(limit, settings)
     page, cursor = service.list_versions(factory, registry, name, after=after, limit=size)
     _next_link(request, response, cursor, size)
     return page

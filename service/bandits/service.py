@@ -9,6 +9,7 @@ in-memory state is always a replay of the committed log.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -170,15 +171,21 @@ def list_policies(
     """A page of policies (ids above ``after``) that the key may see, and the cursor of the
     next page (``None`` on the last)."""
     with session_scope(factory) as session:
-        rows = repository.policy_page(session, after, limit + 1)
-        more = len(rows) > limit
-        rows = rows[:limit]
+        rows, cursor = _page(repository.policy_page(session, after, limit + 1), limit, "id")
         page = [
             describe_policy(session, registry, p)
             for p in rows
             if allowed is None or p.name in allowed
         ]
-        return page, (rows[-1].id if more and rows else None)
+        return page, cursor
+
+
+def _page(rows: Sequence[Any], limit: int, key: str) -> tuple[Sequence[Any], int | None]:
+    """``limit + 1`` rows fetched: the page, and the cursor (``key`` of its last row) when more
+    follow."""
+    if len(rows) <= limit:
+        return rows, None
+    return rows[:limit], int(getattr(rows[limit - 1], key))
 
 
 def list_versions(
@@ -191,9 +198,9 @@ def list_versions(
 ) -> tuple[list[ModelVersionOut], int | None]:
     runtime = get_runtime(registry, name)
     with session_scope(factory) as session:
-        rows = repository.versions(session, runtime.policy_id, after, limit + 1)
-        more = len(rows) > limit
-        rows = rows[:limit]
+        rows, cursor = _page(
+            repository.versions(session, runtime.policy_id, after, limit + 1), limit, "version"
+        )
         out = [
             ModelVersionOut(
                 version=v.version,
@@ -205,7 +212,7 @@ def list_versions(
             )
             for v in rows
         ]
-        return out, (rows[-1].version if more and rows else None)
+        return out, cursor
 
 
 def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np.ndarray[Any, Any]]:

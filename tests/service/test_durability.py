@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -36,35 +37,40 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def start_server(env: dict[str, str], port: int, log: Path, wait: float = 60) -> Any:
+    """``caldec serve`` with ``env`` (on top of the environment), once ``/healthz`` answers."""
+    with log.open("ab") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve"],
+            env={**os.environ, **env},
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
+    deadline = time.monotonic() + wait
+    while True:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError(f"server did not start: {log.read_text()[-2000:]}")
+        time.sleep(0.1)
+
+
 @contextmanager
 def server(
     url: str, port: int, log: Path, scheduler: float = 0.1
 ) -> Iterator[subprocess.Popen[bytes]]:
     env = {
-        **os.environ,
         "CALDEC_DATABASE_URL": url,
         "CALDEC_PORT": str(port),
         "CALDEC_SCHEDULER_INTERVAL_SECONDS": str(scheduler),
         "CALDEC_LOG_LEVEL": "warning",
     }
-    with log.open("ab") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve"],
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
+    proc = start_server(env, port, log)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server did not start: {log.read_text()[-2000:]}")
-            time.sleep(0.1)
         yield proc
     finally:
         if proc.poll() is None:

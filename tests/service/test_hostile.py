@@ -9,15 +9,12 @@ it, or hold the database, run last in file order.
 from __future__ import annotations
 
 import json
-import os
 import socket
 import sqlite3
 import statistics
 import subprocess
-import sys
 import threading
 import time
-import uuid
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
@@ -34,8 +31,9 @@ from models.persistence import encode_state
 from service.auth.signatures import HEADER, sign
 from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
 from service.migrate import upgrade
+from tests.conftest import throwaway_postgres
 from tests.service.test_api import row_counts
-from tests.service.test_durability import _free_port
+from tests.service.test_durability import _free_port, start_server
 
 pytestmark = pytest.mark.slow
 
@@ -64,24 +62,8 @@ class Live:
     proc: subprocess.Popen[bytes] | None = None
 
     def start(self) -> None:
-        env = {**os.environ, **ENV, "CALDEC_DATABASE_URL": self.url, "CALDEC_PORT": str(self.port)}
-        with self.log.open("ab") as out:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve"],
-                env=env,
-                stdout=out,
-                stderr=subprocess.STDOUT,
-            )
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{self.base}/healthz", timeout=1).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            if self.proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"server did not start: {self.log.read_text()[-3000:]}")
-            time.sleep(0.1)
+        env = {**ENV, "CALDEC_DATABASE_URL": self.url, "CALDEC_PORT": str(self.port)}
+        self.proc = start_server(env, self.port, self.log, wait=90)
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:
@@ -139,20 +121,6 @@ def assert_4xx(response: httpx.Response, *statuses: int) -> None:
     assert set(body) == {"type", "detail"} and body["detail"], body
 
 
-@contextmanager
-def _postgres_database(admin_url: str) -> Iterator[str]:
-    name = f"caldec_hostile_{uuid.uuid4().hex[:10]}"
-    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    try:
-        yield make_url(admin_url).set(database=name).render_as_string(hide_password=False)
-    finally:
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
-
-
 @pytest.fixture(
     scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 )
@@ -178,7 +146,7 @@ def _database(request: pytest.FixtureRequest, tmp: Path) -> Iterator[str]:
         yield f"sqlite:///{tmp / 'hostile.db'}"
         return
     admin = request.getfixturevalue("postgres_server")
-    with _postgres_database(admin) as url:
+    with throwaway_postgres(admin, "caldec_hostile") as url:
         yield url
 
 

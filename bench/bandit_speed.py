@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 from experiments.bandit.peers import vw_example  # noqa: E402
 from models import __version__  # noqa: E402
-from models.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
-from models.linucb import LinUCB, LinUCBConfig  # noqa: E402
+from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
+from models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
 
 D, K = 50, 10
 console = Console()

@@ -40,8 +40,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from models import __version__  # noqa: E402
-from models.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
-from models.linucb import LinUCB, LinUCBConfig  # noqa: E402
+from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
+from models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
 from service.migrate import upgrade  # noqa: E402
 
 console = Console()

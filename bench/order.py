@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 
 from experiments.inventory.replay import HISTORY_DAYS, progress_bar, replay_planner  # noqa: E402
 from models import __version__  # noqa: E402
-from models.favorita import TEST_START, load_favorita  # noqa: E402
+from models.datasets.favorita import TEST_START, load_favorita  # noqa: E402
 from service.migrate import upgrade  # noqa: E402
 
 console = Console()

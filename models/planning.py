@@ -10,11 +10,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 
 from models.errors import ModelInputError
+from models.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 Objective = Callable[[FloatArray], FloatArray]
 
 

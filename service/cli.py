@@ -192,8 +192,8 @@ def replay_bandit(
     from experiments.bandit.bench import make_task, run_name
     from experiments.bandit.policies import resolve
     from experiments.bandit.replay import ReplayError, replay
-    from models.bandit_data import SYNTHETIC
-    from models.tabular import load_table
+    from models.datasets.bandit_tables import load_table
+    from models.datasets.bandit_tasks import SYNTHETIC
 
     spec = resolve([policy])[0]
     table = None if dataset == SYNTHETIC else load_table(dataset, _search_dirs(data_dir), label)
@@ -232,7 +232,7 @@ def inventory_synth(
     seed: int = typer.Option(0),
 ) -> None:
     """Write seeded, Favorita-shaped sales files (the same loader reads them and Kaggle's)."""
-    from models.favorita_synth import SynthConfig, write
+    from models.datasets.favorita_synth import SynthConfig, write
 
     config = SynthConfig(n_items=items, n_stores=stores, start=start, end=end, seed=seed)
     for path in write(config, out):
@@ -250,10 +250,10 @@ def inventory_train(
     """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact."""
     from rich.progress import Progress
 
-    from models.demand_features import n_features
-    from models.demand_model import DemandModelConfig
-    from models.demand_training import save, train_forecaster
-    from models.favorita import load_favorita
+    from models.datasets.favorita import load_favorita
+    from models.inventory.demand_model import DemandModelConfig
+    from models.inventory.features import n_features
+    from models.inventory.forecaster import save, train_forecaster
 
     panel = load_favorita(data, n_items=items)
     config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
@@ -285,7 +285,7 @@ def replay_inventory(
     from rich.console import Console
 
     from experiments.inventory.replay import ReplayError, progress_bar, replay_planner, write
-    from models.favorita import load_favorita
+    from models.datasets.favorita import load_favorita
 
     console = Console()
     panel = load_favorita(data, n_items=items)
@@ -304,7 +304,7 @@ def replay_inventory(
         raise typer.Exit(1) from exc
     recalibrator = None
     if model is not None:
-        from models.demand_training import load
+        from models.inventory.forecaster import load
 
         recalibrator = load(model).model.recalibrators_[0]
     write(rows, panel, out, console, recalibrator)

@@ -8,6 +8,7 @@ import math
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
+from datetime import UTC, datetime
 from typing import Any
 
 import orjson
@@ -26,6 +27,11 @@ NAMING_CONVENTION = {
 
 # A 64-bit key on PostgreSQL; SQLite's INTEGER PRIMARY KEY (the rowid) on SQLite.
 BigIntKey = BigInteger().with_variant(Integer(), "sqlite")
+
+
+def utcnow() -> datetime:
+    """The time every row is stamped with (timezone-aware UTC)."""
+    return datetime.now(UTC)
 
 
 class Base(DeclarativeBase):

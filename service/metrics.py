@@ -24,6 +24,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.principal import principal_of
+
 REGISTRY = CollectorRegistry()
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
@@ -158,8 +160,6 @@ _POLICY_LABEL = re.compile(rb'policy="((?:[^"\\]|\\.)*)"')
 
 
 def _allowed_policies(request: Request) -> frozenset[str] | None:
-    from service.auth.middleware import principal_of
-
     principal = principal_of(request.scope)
     return None if principal is None else principal.policies
 

@@ -72,7 +72,7 @@ class Settings(BaseSettings):
     # Inventory ordering: the demand model artifact registered at start-up when the database has
     # none (from `caldec inventory train`), the shelf life L, and the planner's settings.
     inventory_model: Path | None = None
-    inventory_shelf_life: int = Field(default=3, ge=1, le=60)  # see models/perishable.py
+    inventory_shelf_life: int = Field(default=3, ge=1, le=60)  # see models/inventory/perishable.py
     inventory_candidates: int = Field(default=5000, ge=1)
     inventory_samples: int = Field(default=300, ge=1)
     inventory_calibration_fraction: float = Field(default=0.2, ge=0.0, le=0.9)

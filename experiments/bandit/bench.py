@@ -34,8 +34,13 @@ from experiments.bandit.policies import (
 )
 from experiments.bandit.trace import Trace, metrics, regret_curve
 from models import __version__
-from models.bandit_data import SYNTHETIC, BanditTask, synthetic_linear_task, task_from_table
-from models.tabular import LabelledTable, load_table
+from models.datasets.bandit_tables import LabelledTable, load_table
+from models.datasets.bandit_tasks import (
+    SYNTHETIC,
+    BanditTask,
+    synthetic_linear_task,
+    task_from_table,
+)
 
 DEFAULT_DATASETS = (
     "mushroom",

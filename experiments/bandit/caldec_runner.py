@@ -4,7 +4,7 @@ The loop follows the service's rules: the same parameter defaults (``PolicyCreat
 seeds keyed on the event id and the policy's seed, every reward trains the regression, the
 forecast logged with each decision is that decision's prequential calibration point (holdout
 policies instead take a fresh ``D_cal`` out of the window at each refit), and an inline refit
-(``models.refit.refit_recalibrator``) every ``refit_every_n`` calibration rewards. A sequential
+(``models.bandits.refit.refit_recalibrator``) every ``refit_every_n`` calibration rewards. A sequential
 HTTP replay of the same stream with the same event ids therefore makes the same decisions.
 
 Event ids are ``{prefix}:{round}``. The benchmark's prefix is the dataset and seed, not the
@@ -21,20 +21,20 @@ import numpy as np
 
 from experiments.bandit.policies import PolicySpec, caldec_policy_body
 from experiments.bandit.trace import Trace, event_id
-from models.bandit_data import BanditTask
-from models.calibration import bernoulli_pit, gaussian_pit
-from models.callinucb import CalLinUCB
-from models.refit import (
+from models.bandits.callinucb import CalLinUCB
+from models.bandits.factory import new_model
+from models.bandits.refit import (
     CalibrationLog,
     RefitNotPossible,
     RefitOutcome,
     holdout_log,
     refit_recalibrator,
 )
-from models.split import tie_break_seed
+from models.calibration.metrics import bernoulli_pit, gaussian_pit
+from models.calibration.split import tie_break_seed
+from models.datasets.bandit_tasks import BanditTask
 from service.bandits.refit import holdout_salt, refit_config
 from service.bandits.schemas import PolicyCreate
-from service.bandits.specs import new_model
 
 
 def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) -> dict[str, Any]:

@@ -9,7 +9,7 @@ import numpy as np
 
 from experiments.bandit.policies import PolicySpec
 from experiments.bandit.trace import Trace
-from models.bandit_data import BanditTask
+from models.datasets.bandit_tasks import BanditTask
 
 
 def run_peer(task: BanditTask, spec: PolicySpec, seed: int) -> Trace:

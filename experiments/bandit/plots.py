@@ -18,7 +18,7 @@ from experiments.bandit.policies import (  # noqa: E402
     REFERENCE_CALLINUCB,
     REFERENCE_LINUCB,
 )
-from models.calibration import reliability_curve  # noqa: E402
+from models.calibration.metrics import reliability_curve  # noqa: E402
 
 CURVE_POLICIES = (
     REFERENCE_LINUCB,

@@ -23,7 +23,7 @@ from experiments.bandit.caldec_runner import run_caldec
 from experiments.bandit.policies import PolicySpec, caldec_policy_body
 from experiments.bandit.trace import Trace, event_id, metrics
 from models import __version__
-from models.bandit_data import BanditTask
+from models.datasets.bandit_tasks import BanditTask
 
 
 class ReplayError(RuntimeError):

@@ -8,10 +8,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bandit_data import BanditTask
-from models.calibration import calibration_error
-
-FloatArray = NDArray[np.float64]
+from models.calibration.metrics import calibration_error
+from models.datasets.bandit_tasks import BanditTask
+from models.types import FloatArray
 
 
 @dataclass

@@ -23,8 +23,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from models import __version__
-from models.favorita import TEST_END, TEST_START, SalesPanel
-from models.perishable import step
+from models.datasets.favorita import TEST_END, TEST_START, SalesPanel
+from models.inventory.perishable import step
 
 HISTORY_DAYS = 40
 
@@ -229,7 +229,7 @@ def reliability(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from models.calibration import calibration_error, gaussian_pit, reliability_curve
+    from models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
 
     runs = [r for r in rows if r["planner"] == "calibrated" and "trace" in r]
     if not runs:

@@ -10,11 +10,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.demand_features import design
-from models.demand_training import DemandForecaster
-from models.favorita import TEST_END, TEST_START, SalesPanel
-from models.inventory_planner import PlannerConfig, heuristic_order, plan_order
-from models.perishable import DEFAULT_SHELF_LIFE, step
+from models.datasets.favorita import TEST_END, TEST_START, SalesPanel
+from models.inventory.features import design
+from models.inventory.forecaster import DemandForecaster
+from models.inventory.perishable import DEFAULT_SHELF_LIFE, step
+from models.inventory.planner import PlannerConfig, heuristic_order, plan_order
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic")
 

@@ -24,7 +24,7 @@ from rich.progress import Progress  # noqa: E402
 
 from experiments.mbrl.episodes import make_env, run_episode, uniform_policy  # noqa: E402
 from experiments.mbrl.pets import CHECKPOINT, _package_version  # noqa: E402
-from models.calibration import thresholds  # noqa: E402
+from models.calibration.metrics import thresholds  # noqa: E402
 from models.errors import ModelInputError  # noqa: E402
 from models.mbrl.dynamics import Dynamics  # noqa: E402
 from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble  # noqa: E402

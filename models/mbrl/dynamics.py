@@ -14,16 +14,13 @@ from __future__ import annotations
 
 from typing import Literal
 
-import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from models.errors import ModelInputError
 from models.mbrl.ensemble import GaussianEnsemble
 from models.mbrl.recalibration import DimensionwiseRecalibrator
 
 Propagation = Literal["ds", "ts"]
-FloatArray = NDArray[np.float64]
 
 
 class Dynamics:

@@ -15,13 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import nn
 from torch.nn import functional as F
 
 from models.errors import ModelInputError
-
-FloatArray = NDArray[np.float64]
+from models.types import FloatArray
 
 
 @dataclass(frozen=True)

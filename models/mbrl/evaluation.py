@@ -14,15 +14,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
-from models.calibration import calibration_error, reliability_curve
+from models.calibration.metrics import calibration_error, reliability_curve
 from models.errors import ModelInputError
 from models.mbrl.dynamics import Dynamics
 from models.mbrl.recalibration import DimensionwiseRecalibrator, gaussian_pits
 from models.mbrl.transitions import Transitions
-
-FloatArray = NDArray[np.float64]
+from models.types import FloatArray
 
 
 @torch.no_grad()

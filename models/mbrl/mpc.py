@@ -14,13 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from models.errors import ModelInputError
 from models.mbrl.dynamics import Dynamics
 from models.planning import cem
+from models.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 TerminationFn = Callable[[torch.Tensor], torch.Tensor]
 

@@ -2,7 +2,7 @@
 
 On held-out transitions, PITs ``p = Phi((y - mu) / sigma)`` are computed per output dimension
 and one recalibrator ``R_d`` is fit per dimension (isotonic by default, the authors'
-sigmoid-on-p as an option; ``models.recalibration``). Sampling the recalibrated forecaster is
+sigmoid-on-p as an option; ``models.calibration.recalibrators``). Sampling the recalibrated forecaster is
 ``y = mu + sigma * Phi^-1(R_d^-1(u))``, ``u ~ U(0, 1)`` [paper]. For speed inside rollouts the
 map ``u -> Phi^-1(R_d^-1(u))`` is tabulated at the ``grid_size`` levels ``(i + 0.5) / G``, and a
 sample is a uniform pick of one level, so one random integer and one gather per number
@@ -16,18 +16,17 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.stats import norm
 
-from models.errors import ModelInputError, NotFittedError
-from models.recalibration import (
+from models.calibration.recalibrators import (
     Recalibrator,
     RecalibratorKind,
     make_recalibrator,
     recalibrator_from_state,
 )
-
-FloatArray = NDArray[np.float64]
+from models.errors import ModelInputError, NotFittedError
+from models.types import FloatArray
 
 
 def gaussian_pits(mean: ArrayLike, std: ArrayLike, y: ArrayLike) -> FloatArray:

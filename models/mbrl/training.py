@@ -14,12 +14,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 
 from models.errors import ModelInputError
 from models.mbrl.ensemble import GaussianEnsemble
-
-FloatArray = NDArray[np.float64]
+from models.types import FloatArray
 
 
 @dataclass(frozen=True)

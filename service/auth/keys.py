@@ -15,30 +15,18 @@ import hmac
 import secrets
 import threading
 import time
-from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.auth.tables import ApiKeyRow
-from service.bandits.tables import utcnow
-from service.db import session_scope
+from service.db import session_scope, utcnow
 from service.errors import InvalidInput, NotFound
+from service.principal import Principal
 
 SCOPES = ("admin", "decide", "feedback", "metrics")
 PREFIX = "cdk"
-
-
-@dataclass(frozen=True)
-class Principal:
-    key_id: str
-    name: str
-    scopes: frozenset[str]
-    policies: frozenset[str] | None  # None: every policy
-
-    def may_use(self, policy: str) -> bool:
-        return self.policies is None or policy in self.policies
 
 
 def _sha256(secret: str) -> str:

@@ -5,7 +5,7 @@ before its body is read or validated, so a caller without a key learns nothing f
 Only ``/livez`` and ``/healthz`` (probes of load balancers) answer without a key. ``/metrics``
 and the API docs (``/docs``, ``/redoc``, ``/openapi.json``) need a key with the ``metrics`` or
 the ``admin`` scope. The key found is left in the request's state for the endpoints'
-scope checks (``service.auth.deps``), which then do not look it up again.
+scope checks (``service.deps``), which then do not look it up again.
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.auth.keys import KeyChecker, Principal
+from service.auth.keys import KeyChecker
+from service.principal import remember
 
 PUBLIC = frozenset({"/livez", "/healthz"})
 OPERATOR = frozenset({"/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
 OPERATOR_SCOPES = frozenset({"metrics", "admin"})
-STATE_KEY = "caldec_principal"
 
 
 def presented_key(headers: list[tuple[bytes, bytes]]) -> str | None:
@@ -83,7 +83,7 @@ class Authenticate:
         if path in OPERATOR and not principal.scopes & OPERATOR_SCOPES:
             await _answer(send, 403, "forbidden", "this needs a key with the 'metrics' scope")
             return
-        scope.setdefault("state", {})[STATE_KEY] = principal
+        remember(scope, principal)
         await self.app(scope, receive, send)
 
 
@@ -93,8 +93,3 @@ def _route_path(scope: Scope) -> str:
     root: str = scope.get("root_path", "")
     return path[len(root) :] if root and path.startswith(root) else path
 
-
-def principal_of(scope: Scope) -> Principal | None:
-    """The key ``Authenticate`` found for this request (``None`` in open mode)."""
-    principal: Principal | None = scope.get("state", {}).get(STATE_KEY)
-    return principal

@@ -8,8 +8,7 @@ from typing import Any
 from sqlalchemy import JSON, DateTime, Integer, String
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.bandits.tables import utcnow
-from service.db import Base
+from service.db import Base, utcnow
 
 
 class ApiKeyRow(Base):

@@ -4,7 +4,7 @@
 2. Read the newest ``calibration_window`` observed rewards up to that position and take their
    predictive forecasts: as logged with the decision (prequential: made before the reward was
    learned), or for a fresh random D_cal under the regression refit without it (holdout).
-3. ``models.refit.refit_recalibrator`` fits a candidate and measures it on held-out events.
+3. ``models.bandits.refit.refit_recalibrator`` fits a candidate and measures it on held-out events.
 4. An accepted candidate is stored as a new model version (the copied regression state at that
    log position plus the recalibrator) and swapped into the serving model atomically.
 Any failure leaves the serving model as it was.
@@ -22,16 +22,16 @@ from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.callinucb import CalLinUCB
-from models.probability_calibration import ProbabilityCalibrator
-from models.recalibration import Recalibrator
-from models.refit import (
+from models.bandits.callinucb import CalLinUCB
+from models.bandits.refit import (
     CalibrationLog,
     RefitConfig,
     RefitNotPossible,
     holdout_log,
     refit_recalibrator,
 )
+from models.calibration.probability import ProbabilityCalibrator
+from models.calibration.recalibrators import Recalibrator
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, model_blobs
 from service.bandits.tables import ModelVersionRow
@@ -53,7 +53,7 @@ class RefitResult:
 def calibration_log(
     runtime: PolicyRuntime, snapshot: CalLinUCB, rows: Any, n_calibration: int
 ) -> CalibrationLog:
-    """The calibration points of this refit (``models.refit``): prequential, the forecast each
+    """The calibration points of this refit (``models.bandits.refit``): prequential, the forecast each
     decision logged (decisions logged before migration 0005 have none and are skipped); holdout, a
     fresh D_cal of the window, forecast by the regression refit without it."""
     if runtime.prequential:

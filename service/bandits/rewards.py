@@ -31,9 +31,9 @@ from models.errors import ModelInputError
 from service.bandits import refit, repository
 from service.bandits.runtime import PolicyRuntime, Registry
 from service.bandits.schemas import RewardEvent, RewardResponse, RewardResult
-from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow, utcnow
+from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
 from service.coordination import Coordination
-from service.db import session_scope
+from service.db import session_scope, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
 from service.metrics import REWARDS
 

@@ -10,18 +10,9 @@ from fastapi import APIRouter, Depends, Path, Query, Request, Response
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.auth.deps import (
-    AdminKey,
-    FeedbackKey,
-    ReadKey,
-    Signed,
-    check_policy,
-    decide_key,
-)
 from service.bandits import refit, rewards, service
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
-    NAME_PATTERN,
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -31,10 +22,21 @@ from service.bandits.schemas import (
     RewardRequest,
     RewardResponse,
 )
-from service.coordination import Coordination
+from service.deps import (
+    AdminKey,
+    CoordinationDep,
+    FeedbackKey,
+    ReadKey,
+    SessionFactoryDep,
+    SettingsDep,
+    Signed,
+    check_policy,
+    decide_key,
+)
 from service.errors import NotFound
 from service.group_commit import GroupCommitter
 from service.metrics import DECISIONS
+from service.schemas import NAME_PATTERN
 from service.settings import Settings
 
 router = APIRouter()
@@ -42,30 +44,12 @@ bench_router = APIRouter(tags=["bench"])
 
 
 # async: FastAPI would run plain functions in its thread pool, one hop per dependency
-async def _factory(request: Request) -> sessionmaker[Session]:
-    factory: sessionmaker[Session] = request.app.state.session_factory
-    return factory
-
-
 async def _registry(request: Request) -> Registry:
     registry: Registry = request.app.state.registry
     return registry
 
 
-async def _settings(request: Request) -> Settings:
-    settings: Settings = request.app.state.settings
-    return settings
-
-
-async def _coordination(request: Request) -> Coordination:
-    coordination: Coordination = request.app.state.coordination
-    return coordination
-
-
-SessionFactoryDep = Annotated[sessionmaker[Session], Depends(_factory)]
 RegistryDep = Annotated[Registry, Depends(_registry)]
-SettingsDep = Annotated[Settings, Depends(_settings)]
-CoordinationDep = Annotated[Coordination, Depends(_coordination)]
 
 
 # a policy name in a path: the same pattern as at creation (so NUL, control characters and

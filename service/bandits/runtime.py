@@ -18,13 +18,13 @@ import numpy as np
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.callinucb import CalLinUCB
+from models.bandits.callinucb import CalLinUCB
+from models.bandits.factory import new_model
+from models.bandits.linucb import LinUCB
 from models.errors import ModelInputError
-from models.linucb import LinUCB
 from models.persistence import decode_state, encode_state
 from service.bandits import repository
 from service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
-from service.bandits.specs import new_model
 from service.bandits.tables import ModelVersionRow, PolicyRow
 from service.errors import PolicyUnavailable
 from service.metrics import QUARANTINED

@@ -5,30 +5,28 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, Field, model_validator
 
-# Numbers are JSON numbers: strict, so "2", true and "1.5" are refused rather than coerced.
-FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-StrictInt = Annotated[int, Field(strict=True)]
-StrictBool = Annotated[bool, Field(strict=True)]
+from service.schemas import (
+    EventId,
+    FiniteFloat,
+    Name,
+    Strict,
+    StrictBool,
+    StrictInt,
+)
+
 # [ours] a reward's square must stay finite (the noise estimate sums r^2): +-1e12 is far beyond
 # any reward in practice and keeps every sum exact enough
 MAX_REWARD = 1e12
 Reward = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
 # [ours] the largest |context value| a policy may set as its feature_bound: with |x| <= 1e30 and
-# d <= 2000 one update adds at most 2e63 to an arm's mass, far below models.linucb.SAFE_MASS
+# d <= 2000 one update adds at most 2e63 to an arm's mass, far below models.bandits.linucb.SAFE_MASS
 MAX_FEATURE_BOUND = 1e30
 DEFAULT_FEATURE_BOUND = 1e9
-NAME_PATTERN = r"^[A-Za-z0-9_.:-]+$"  # no NUL, control characters, spaces or slashes
-Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
 ArmName = Name  # arms are names too (they reach the database and the logs)
-EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
 
 MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class PolicyParams(Strict):
@@ -55,7 +53,7 @@ class PolicyParams(Strict):
     # were 0 or 1 (LinUCB until then), continuous from the first other value on.
     reward_type: Literal["auto", "continuous", "binary"] = "continuous"
     binary_recalibrator: Literal["platt", "isotonic"] = "platt"
-    # how CalLinUCB's score is made from the recalibrated forecast (models/callinucb.py)
+    # how CalLinUCB's score is made from the recalibrated forecast (models/bandits/callinucb.py)
     score: Literal["scaled", "quantile", "mean"] = "quantile"
     per_arm: StrictBool = False
     min_calibration_points: StrictInt = Field(default=30, ge=2, le=1_000_000)

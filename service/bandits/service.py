@@ -16,7 +16,7 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.split import tie_break_seed
+from models.calibration.split import tie_break_seed
 from service.bandits import repository
 from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
 from service.bandits.schemas import (
@@ -27,8 +27,8 @@ from service.bandits.schemas import (
     PolicyCreate,
     PolicyOut,
 )
-from service.bandits.tables import DecisionRow, PolicyRow, utcnow
-from service.db import insert_event_row, new_event_id, session_scope
+from service.bandits.tables import DecisionRow, PolicyRow
+from service.db import insert_event_row, new_event_id, session_scope, utcnow
 from service.errors import (
     Conflict,
     InvalidInput,

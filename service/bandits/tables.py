@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import (
@@ -20,15 +20,12 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, BigIntKey
+from service.db import Base, BigIntKey, utcnow
 
 # The partial index's condition, as each dialect spells it; queries use the same text so that
 # the planner can prove the index applies.
 UNSETTLED = {"postgresql": "settled = false", "sqlite": "settled = 0"}
 
-
-def utcnow() -> datetime:
-    return datetime.now(UTC)
 
 
 class PolicyRow(Base):

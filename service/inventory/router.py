@@ -6,8 +6,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request
 
-from service.auth.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, Signed
-from service.bandits.router import SessionFactoryDep
+from service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
 from service.inventory import service
 from service.inventory.schemas import (
     KpiRow,

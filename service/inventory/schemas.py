@@ -5,9 +5,9 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, Field, model_validator
 
-from service.bandits.schemas import EventId, Name
+from service.schemas import EventId, Name, Strict
 
 # [ours] a billion units of one item in one store-day is beyond any shop; the bound keeps every
 # sum the KPIs take finite (a sales webhook of 1e308 made them null)
@@ -25,10 +25,6 @@ def _iso_text(value: Any) -> Any:
 
 IsoDate = Annotated[dt.date, BeforeValidator(_iso_text), Field(ge=EARLIEST, le=LATEST)]
 Planner = Literal["calibrated", "uncalibrated", "heuristic"]
-
-
-class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class OrderRequest(Strict):

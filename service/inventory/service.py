@@ -21,12 +21,12 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.demand_features import features_before
-from models.demand_model import DemandModelConfig
-from models.demand_training import DemandForecaster, from_bytes, load, to_bytes
-from models.inventory_planner import PlannerConfig, heuristic_order, plan_order
-from models.perishable import step
-from models.split import hash_fraction, in_calibration_set
+from models.calibration.split import hash_fraction, in_calibration_set
+from models.inventory.demand_model import DemandModelConfig
+from models.inventory.features import features_before
+from models.inventory.forecaster import DemandForecaster, from_bytes, load, to_bytes
+from models.inventory.perishable import step
+from models.inventory.planner import PlannerConfig, heuristic_order, plan_order
 from service.db import insert_event_row, new_event_id, session_scope
 from service.errors import Conflict, InvalidInput, NotFound, ServiceError
 from service.inventory.schemas import (
@@ -288,8 +288,8 @@ def refit_demand(
     than ``min_points`` fit points keep the serving one. [ours] Accepted when the mean held-out
     calibration error is no worse than the serving model's.
     """
-    from models.calibration import calibration_error, gaussian_pit
-    from models.recalibration import IsotonicRecalibrator
+    from models.calibration.metrics import calibration_error, gaussian_pit
+    from models.calibration.recalibrators import IsotonicRecalibrator
 
     with runtime.lock:
         forecaster, version = runtime.forecaster, runtime.version

@@ -18,8 +18,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.bandits.tables import utcnow
-from service.db import Base, BigIntKey
+from service.db import Base, BigIntKey, utcnow
 
 
 class DemandModelRow(Base):

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from experiments.bandit.bench import BenchConfig, run_bench, run_one
 from experiments.bandit.policies import INLINE, POLICIES, PolicySpec
 from experiments.bandit.trace import metrics
-from models.bandit_data import load_task, synthetic_linear_task
+from models.datasets.bandit_tasks import load_task, synthetic_linear_task
 from service.cli import app as cli
 
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from experiments.inventory.table2 import run_planner
-from models.demand_features import n_features
-from models.demand_model import DemandModelConfig
-from models.demand_training import load, save, train_forecaster
-from models.favorita import load_favorita
-from models.favorita_synth import SynthConfig, write
-from models.inventory_planner import PlannerConfig
+from models.datasets.favorita import load_favorita
+from models.datasets.favorita_synth import SynthConfig, write
+from models.inventory.demand_model import DemandModelConfig
+from models.inventory.features import n_features
+from models.inventory.forecaster import load, save, train_forecaster
+from models.inventory.planner import PlannerConfig
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models import tabular
-from models.bandit_data import (
+from models.datasets import bandit_tables as tabular
+from models.datasets.bandit_tables import DatasetUnavailable, encode, fetch_public, load_table
+from models.datasets.bandit_tasks import (
     SYNTHETIC,
     classification_task,
     load_task,
@@ -15,7 +16,6 @@ from models.bandit_data import (
     synthetic_linear_task,
 )
 from models.errors import ModelInputError
-from models.tabular import DatasetUnavailable, encode, fetch_public, load_table
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 

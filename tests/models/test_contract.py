@@ -7,8 +7,8 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from models.callinucb import CalLinUCB, CalLinUCBConfig
-from models.linucb import LinUCB, LinUCBConfig
+from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from models.bandits.linucb import LinUCB, LinUCBConfig
 from models.persistence import decode_state, encode_state
 
 

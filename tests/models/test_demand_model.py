@@ -4,10 +4,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.demand_features import WARMUP, design, item_scale, n_features, sales_features
-from models.demand_model import DemandModel, DemandModelConfig
+from models.datasets.favorita_synth import SynthConfig, generate
 from models.errors import NotFittedError
-from models.favorita_synth import SynthConfig, generate
+from models.inventory.demand_model import DemandModel, DemandModelConfig
+from models.inventory.features import WARMUP, design, item_scale, n_features, sales_features
 from models.persistence import decode_state, encode_state
 
 

@@ -3,16 +3,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from models.calibration.recalibrators import IsotonicRecalibrator
 from models.errors import ModelInputError
-from models.inventory_planner import (
+from models.inventory.perishable import simulate
+from models.inventory.planner import (
     PlannerConfig,
     demand_samples,
     heuristic_order,
     plan_order,
     rollout_value,
 )
-from models.perishable import simulate
-from models.recalibration import IsotonicRecalibrator
 
 
 def test_rollout_value_is_the_mean_reward_of_the_simulator_with_expected_issuing() -> None:

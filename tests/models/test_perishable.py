@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from models.errors import ModelInputError
-from models.perishable import simulate, step
+from models.inventory.perishable import simulate, step
 
 
 def test_one_day_follows_the_paper_order_of_events() -> None:

@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 
 from service.app import create_app
 from service.auth.keys import create_key, revoke_key
-from service.auth.signatures import HEADER, sign, verify
 from service.auth.tables import ApiKeyRow
 from service.cli import app as cli
 from service.db import make_engine, make_session_factory
+from service.signatures import HEADER, sign, verify
 from tests.service.conftest import make_settings
 from tests.service.test_api import ARMS, D, assert_error, row_counts
 

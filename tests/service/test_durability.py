@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, select
 
-from models.callinucb import CalLinUCB, CalLinUCBConfig
-from models.linucb import LinUCB, LinUCBConfig
+from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from models.bandits.linucb import LinUCB, LinUCBConfig
 from models.persistence import decode_state
 from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
 

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select
 
-from service.bandits.tables import DecisionRow, PolicyRow, utcnow
-from service.db import make_engine
+from service.bandits.tables import DecisionRow, PolicyRow
+from service.db import make_engine, utcnow
 from service.errors import Conflict
 from service.group_commit import GroupCommitter
 

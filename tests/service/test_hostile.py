@@ -28,9 +28,9 @@ import pytest
 from sqlalchemy import create_engine, insert, make_url, select, text, update
 
 from models.persistence import encode_state
-from service.auth.signatures import HEADER, sign
 from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
 from service.migrate import upgrade
+from service.signatures import HEADER, sign
 from tests.conftest import throwaway_postgres
 from tests.service.test_api import row_counts
 from tests.service.test_durability import _free_port, start_server
@@ -495,6 +495,6 @@ def test_poisoned_rows_are_quarantined_and_the_server_restarts_and_serves(live: 
 
 
 def _now() -> Any:
-    from service.bandits.tables import utcnow
+    from service.db import utcnow
 
     return utcnow()

@@ -12,11 +12,11 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
-from models.demand_features import n_features
-from models.demand_model import DemandModelConfig
-from models.demand_training import save, train_forecaster
-from models.favorita import SalesPanel, load_favorita
-from models.favorita_synth import SynthConfig, write
+from models.datasets.favorita import SalesPanel, load_favorita
+from models.datasets.favorita_synth import SynthConfig, write
+from models.inventory.demand_model import DemandModelConfig
+from models.inventory.features import n_features
+from models.inventory.forecaster import save, train_forecaster
 from service.app import create_app
 from service.inventory.tables import OrderRow, SalesRow
 from tests.service.conftest import make_settings

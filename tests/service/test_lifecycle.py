@@ -108,7 +108,7 @@ def test_cli_refit_makes_a_version_the_server_picks_up(migrated_url: str) -> Non
 def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
     migrated_url: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from models.callinucb import CalLinUCB
+    from models.bandits.callinucb import CalLinUCB
     from service.bandits.scheduler import run_due_work
 
     with TestClient(create_app(make_settings(migrated_url))) as client:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.calibration import calibration_error
+from models.calibration.metrics import calibration_error
 from models.errors import ModelInputError, NotFittedError
 from models.mbrl.recalibration import DimensionwiseRecalibrator, gaussian_pits
 from models.mbrl.transitions import (

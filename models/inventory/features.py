@@ -14,8 +14,8 @@ import pandas as pd
 from numpy.typing import NDArray
 
 from models.errors import ModelInputError
+from models.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 LAGS = 4
 WINDOWS = (7, 14, 28)
 WARMUP = max(WINDOWS) - 1  # first day with a full 28-day window

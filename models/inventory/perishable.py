@@ -25,8 +25,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from models.errors import ModelInputError
+from models.types import FloatArray
 
-FloatArray = NDArray[np.float64]
 Issuing = Literal["random", "proportional"]
 
 DEFAULT_SHELF_LIFE = 3

@@ -11,15 +11,15 @@ from __future__ import annotations
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.special import expit, logit
 from sklearn.isotonic import IsotonicRegression
 from sklearn.linear_model import LogisticRegression
 
 from models.errors import ModelInputError, NotFittedError
+from models.types import FloatArray
 from models.validation import as_finite_array, check_probabilities
 
-FloatArray = NDArray[np.float64]
 BinaryCalibratorKind = Literal["platt", "isotonic"]
 LOGIT_CLIP = 1e-4
 

@@ -8,13 +8,12 @@ the Gaussian forecast ``(y_pred, y_std, y_true)`` in that argument order.
 from __future__ import annotations
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.stats import norm
 
 from models.errors import ModelInputError
+from models.types import FloatArray
 from models.validation import as_finite_array, check_probabilities
-
-FloatArray = NDArray[np.float64]
 
 DEFAULT_THRESHOLDS = 20
 

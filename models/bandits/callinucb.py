@@ -57,21 +57,22 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.stats import norm
 
-from models.calibration import gaussian_pit
-from models.errors import ModelInputError
-from models.linucb import ArmScores, FloatArray, LinUCB, LinUCBConfig
-from models.probability_calibration import (
+from models.bandits.linucb import ArmScores, LinUCB, LinUCBConfig
+from models.calibration.metrics import gaussian_pit
+from models.calibration.probability import (
     BinaryCalibratorKind,
     ProbabilityCalibrator,
     make_probability_calibrator,
     probability_calibrator_from_state,
 )
-from models.recalibration import (
+from models.calibration.recalibrators import (
     Recalibrator,
     RecalibratorKind,
     make_recalibrator,
     recalibrator_from_state,
 )
+from models.errors import ModelInputError
+from models.types import FloatArray
 from models.validation import as_finite_array
 
 GLOBAL = "global"

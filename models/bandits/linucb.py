@@ -25,9 +25,8 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dger
 
 from models.errors import ModelInputError
+from models.types import FloatArray
 from models.validation import as_finite_array
-
-FloatArray = NDArray[np.float64]
 
 # [ours] While an arm's mass sum |x|^2 and sum r^2 stay below this (and ridge >= 1e-50), every
 # quantity derived from them (|b| <= sqrt(sum r^2 * mass), |theta| <= |b| / ridge, the residual

@@ -15,14 +15,12 @@ from typing import Any
 
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import nn
 
-from models.calibration import calibration_error, gaussian_pit
+from models.calibration.metrics import calibration_error, gaussian_pit
+from models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
 from models.errors import ModelInputError, NotFittedError
-from models.recalibration import IsotonicRecalibrator, recalibrator_from_state
-
-FloatArray = NDArray[np.float64]
+from models.types import FloatArray
 
 
 @dataclass(frozen=True)

@@ -20,13 +20,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.stats import norm
 
+from models.calibration.recalibrators import Recalibrator
 from models.errors import ModelInputError
-from models.perishable import step
+from models.inventory.perishable import step
 from models.planning import Objective, cem, random_shooting
-from models.recalibration import Recalibrator
+from models.types import FloatArray
 from models.validation import as_finite_array
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

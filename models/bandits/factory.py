@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from models.callinucb import CalLinUCB, CalLinUCBConfig
-from models.linucb import LinUCB, LinUCBConfig
+from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from models.bandits.linucb import LinUCB, LinUCBConfig
 
 LINUCB_FIELDS = ("alpha", "ridge", "estimate_noise", "refactor_every")
 CALLINUCB_FIELDS = (

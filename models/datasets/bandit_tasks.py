@@ -19,10 +19,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from models.datasets.bandit_tables import LabelledTable, load_table
 from models.errors import ModelInputError
-from models.tabular import LabelledTable, load_table
-
-FloatArray = NDArray[np.float64]
+from models.types import FloatArray
 
 SYNTHETIC = "synthetic"
 

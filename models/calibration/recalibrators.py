@@ -2,7 +2,7 @@
 
 ``IsotonicRecalibrator`` is the paper's method (Kuleshov, Fenner and Ermon, 2018; the paper's
 Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does. Platt scaling for
-discrete (binary) outcomes (paper section 2.3) is ``models.probability_calibration``. See NOTES
+discrete (binary) outcomes (paper section 2.3) is ``models.calibration.probability``. See NOTES
 section 1.
 """
 
@@ -11,16 +11,16 @@ from __future__ import annotations
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.special import expit, logit
 from scipy.stats import norm
 from sklearn.isotonic import IsotonicRegression
 
-from models.calibration import empirical_cdf
+from models.calibration.metrics import empirical_cdf
 from models.errors import ModelInputError, NotFittedError
+from models.types import FloatArray
 from models.validation import as_finite_array, check_probabilities
 
-FloatArray = NDArray[np.float64]
 RecalibratorKind = Literal["isotonic", "sigmoid"]
 
 

@@ -17,10 +17,11 @@ import numpy as np
 import pandas as pd
 
 from models import __version__
-from models.demand_features import design, item_scale, n_features
-from models.demand_model import DemandModel, DemandModelConfig, FloatArray
-from models.favorita import TEST_END, TEST_START, TRAIN_END, TRAIN_START, SalesPanel
+from models.datasets.favorita import TEST_END, TEST_START, TRAIN_END, TRAIN_START, SalesPanel
+from models.inventory.demand_model import DemandModel, DemandModelConfig
+from models.inventory.features import design, item_scale, n_features
 from models.persistence import decode_state, encode_state
+from models.types import FloatArray
 
 
 @dataclass

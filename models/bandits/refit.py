@@ -13,7 +13,7 @@ Calibration points are forecasts of rewards the model had not learned when it ma
   it, which is at least as good, and calibrate it with the cross-fitted forecasts].
 
 The calibration points are split by hash into a fit part and an evaluation part
-(``models.split.in_evaluation_part``). The candidate is fit on the first; the calibration error
+(``models.calibration.split.in_evaluation_part``). The candidate is fit on the first; the calibration error
 of the raw forecasts, of the serving recalibrator and of the candidate are measured on the
 second: eq. 2 of the PIT values for continuous rewards, the reliability term of the Brier score
 for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the evaluation part than
@@ -29,13 +29,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.calibration import brier_reliability, calibration_error, gaussian_pit, sharpness
-from models.callinucb import CalLinUCB
+from models.bandits.callinucb import CalLinUCB
+from models.calibration.metrics import brier_reliability, calibration_error, gaussian_pit, sharpness
+from models.calibration.probability import ProbabilityCalibrator
+from models.calibration.recalibrators import Recalibrator
+from models.calibration.split import hash_fraction, in_evaluation_part
 from models.errors import ModelError, ModelInputError
-from models.linucb import FloatArray
-from models.probability_calibration import ProbabilityCalibrator
-from models.recalibration import Recalibrator
-from models.split import hash_fraction, in_evaluation_part
+from models.types import FloatArray
 
 
 class RefitNotPossible(ModelError):

@@ -1,17 +1,52 @@
-"""FastAPI dependencies: who is calling (API key), with which scope, and signed webhooks."""
+"""FastAPI dependencies every domain's router shares: the session factory, the settings, the
+coordination of workers, who is calling (API key) with which scope, and signed webhooks.
+
+The key lookup itself is ``service.auth``'s (``app.state.key_checker``); this module only asks
+it, so the domains depend on this module and never on ``service.auth``.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Protocol
 
 from fastapi import Depends, Request
+from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.auth.keys import KeyChecker, Principal
-from service.auth.middleware import principal_of
-from service.auth.signatures import HEADER, verify
+from service.coordination import Coordination
 from service.errors import Forbidden, Unauthorized
+from service.principal import Principal, principal_of
 from service.settings import Settings
+from service.signatures import HEADER, verify
+
+
+class KeyLookup(Protocol):
+    """What ``app.state.key_checker`` answers (``service.auth.keys.KeyChecker``)."""
+
+    def cached(self, presented: str) -> tuple[bool, Principal | None]: ...
+
+    def check(self, presented: str) -> Principal | None: ...
+
+
+# async: FastAPI would run plain functions in its thread pool, one hop per dependency
+async def _factory(request: Request) -> sessionmaker[Session]:
+    factory: sessionmaker[Session] = request.app.state.session_factory
+    return factory
+
+
+async def _settings(request: Request) -> Settings:
+    settings: Settings = request.app.state.settings
+    return settings
+
+
+async def _coordination(request: Request) -> Coordination:
+    coordination: Coordination = request.app.state.coordination
+    return coordination
+
+
+SessionFactoryDep = Annotated[sessionmaker[Session], Depends(_factory)]
+SettingsDep = Annotated[Settings, Depends(_settings)]
+CoordinationDep = Annotated[Coordination, Depends(_coordination)]
 
 
 def _presented_key(request: Request) -> str | None:
@@ -35,7 +70,7 @@ async def current_principal(request: Request) -> Principal | None:
     presented = _presented_key(request)
     if presented is None:
         raise Unauthorized("an API key is required: 'Authorization: Bearer <key>'")
-    checker: KeyChecker = request.app.state.key_checker
+    checker: KeyLookup = request.app.state.key_checker
     hit, principal = checker.cached(presented)
     if not hit:
         principal = await run_in_threadpool(checker.check, presented)

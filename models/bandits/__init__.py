@@ -1,0 +1,1 @@
+"""Contextual-bandit policies: LinUCB, CalLinUCB, their factory, serving rules and refit."""

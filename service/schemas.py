@@ -1,0 +1,21 @@
+"""Schema pieces every domain shares: strict JSON numbers, names, event ids, the strict base."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# Numbers are JSON numbers: strict, so "2", true and "1.5" are refused rather than coerced.
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+StrictInt = Annotated[int, Field(strict=True)]
+StrictBool = Annotated[bool, Field(strict=True)]
+NAME_PATTERN = r"^[A-Za-z0-9_.:-]+$"  # no NUL, control characters, spaces or slashes
+Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
+EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
+
+
+class Strict(BaseModel):
+    """A request body: unknown fields are refused (422), never ignored."""
+
+    model_config = ConfigDict(extra="forbid")

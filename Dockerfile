@@ -7,6 +7,7 @@ COPY models ./models
 COPY service ./service
 COPY migrations ./migrations
 COPY experiments ./experiments
+COPY cli ./cli
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
  && /opt/venv/bin/pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu .

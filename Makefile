@@ -20,7 +20,7 @@ run: $(STAMP)
 	$(BIN)/caldec serve
 
 lint: $(STAMP)
-	$(BIN)/ruff check models service tests bench migrations experiments
+	$(BIN)/ruff check models service tests bench migrations experiments cli
 	$(BIN)/mypy
 
 test: $(STAMP) lint

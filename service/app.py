@@ -13,10 +13,10 @@ from models import __version__
 from service import health
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
+from service.bandits.jobs import BanditJob
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
-from service.bandits.scheduler import ElectedRole, Scheduler, single_pass
 from service.bandits.service import decision_conflict
 from service.bandits.tables import DecisionRow
 from service.body_limit import BodySizeLimit
@@ -25,16 +25,16 @@ from service.coordination import Coordination
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
 from service.group_commit import GroupCommitter
+from service.inventory.jobs import InventoryJob
 from service.inventory.router import router as inventory_router
 from service.inventory.service import InventoryRuntime
 from service.inventory.service import load_runtime as load_inventory
-from service.inventory.service import refit_if_due as refit_inventory_if_due
-from service.inventory.service import sync_version as sync_inventory
 from service.json_body import JSONBodies
 from service.logs import configure_logging
 from service.metrics import RequestTimer
 from service.metrics import router as metrics_router
 from service.settings import Settings
+from service.worker import Worker
 
 log = logging.getLogger("caldec")
 
@@ -104,49 +104,33 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         inventory = InventoryRuntime(settings)
         load_inventory(factory, inventory)
         app.state.inventory = inventory
-        role = None
-        if coordination.elected:
-            role = ElectedRole(
-                factory,
-                registry,
-                coordination,
-                snapshot_every=settings.snapshot_every,
-                publish_keep=settings.publish_keep,
-                on_learner=lambda: refit_inventory_if_due(factory, inventory, count_logged=True),
-                on_follower=lambda: sync_inventory(factory, inventory),
-            )
-            work = role.tick
-            role.tick()  # take the learner lock now if it is free
-        else:
-            work = single_pass(
-                factory,
-                registry,
-                coordination,
+        worker = Worker(coordination, interval=settings.scheduler_interval_seconds)
+        worker.register(
+            BanditJob(
+                factory, registry, coordination,
                 snapshot_every=settings.snapshot_every,
                 sync_interval=settings.sync_interval_seconds,
-                extra_work=lambda: refit_inventory_if_due(factory, inventory),
+                publish_keep=settings.publish_keep,
             )
-        app.state.role = role
+        )  # fmt: skip
+        worker.register(InventoryJob(factory, inventory, coordination))
+        if coordination.elected:
+            worker.tick()  # take the learner lock now if it is free
+        app.state.worker = worker
 
         # Everything loaded so far (libraries, models) lives as long as the process: keep it out
         # of the garbage collector's full passes, which otherwise stall the event loop for
         # ~150 ms about once a second under load (the p99 of docs/load).
         gc.collect()
         gc.freeze()
-        scheduler = None
-        if settings.scheduler_interval_seconds > 0:
-            scheduler = Scheduler(work, interval=settings.scheduler_interval_seconds)
-            scheduler.start()
+        worker.start()
         try:
             yield
         finally:
             gc.unfreeze()
-            if scheduler is not None:
-                scheduler.stop()
+            worker.stop()
             if committer is not None:
                 committer.stop()
-            if role is not None:
-                role.stop()
             engine.dispose()
 
     app = FastAPI(
@@ -172,3 +156,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.bench_endpoints:
         app.include_router(bench_router)
     return app
+
+
+def create_elected_app() -> FastAPI:
+    """The app of one of ``caldec serve --workers N``'s processes: the settings from the
+    environment, in elected mode (one learner among the workers)."""
+    return create_app(Settings(coordination="elected"))

@@ -8,6 +8,8 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.errors import PayloadTooLarge, RequestTimeout, ServiceError, error_body
+
 
 class _TooLarge(Exception):
     pass
@@ -50,16 +52,18 @@ class BodySizeLimit:
         self.timeout = timeout
 
     async def _reject(self, send: Send, slow: bool = False) -> None:
-        status, type_, detail = (
-            (408, "request_timeout", f"request body not received within {self.timeout:g} s")
+        # Rendered here, before any handler exists to catch it, but from the same error classes
+        # (type and status) and the same ``{"type", "detail"}`` body as service.errors' handler.
+        error: ServiceError = (
+            RequestTimeout(f"request body not received within {self.timeout:g} s")
             if slow
-            else (413, "payload_too_large", f"request body over {self.max_bytes} bytes")
+            else PayloadTooLarge(f"request body over {self.max_bytes} bytes")
         )
-        body = json.dumps({"type": type_, "detail": detail}).encode()
+        body = json.dumps(error_body(error.type, error.message)).encode()
         await send(
             {
                 "type": "http.response.start",
-                "status": status,
+                "status": error.status_code,
                 "headers": [
                     (b"content-type", b"application/json"),
                     (b"content-length", str(len(body)).encode()),

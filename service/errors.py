@@ -52,8 +52,17 @@ class QuotaExceeded(ServiceError):
 
 
 class PayloadTooLarge(ServiceError):
+    """A request body over ``CALDEC_MAX_BODY_BYTES`` (``service.body_limit`` answers it)."""
+
     status_code = 413
     type = "payload_too_large"
+
+
+class RequestTimeout(ServiceError):
+    """A body not received within ``CALDEC_BODY_TIMEOUT_SECONDS`` (``service.body_limit``)."""
+
+    status_code = 408
+    type = "request_timeout"
 
 
 class Unauthorized(ServiceError):

@@ -5,17 +5,20 @@ inserted with one ``executemany`` and committed once, then their requests are wo
 So each answer still goes out only after its row is durable, but concurrent requests share a
 commit (one fsync) instead of queueing for one each.
 
-Two ways to run the writes (``CALDEC_DECISION_LOG``):
+Two ways to run the writes, chosen by ``CALDEC_DECISION_LOG`` through
+``service.app.decision_log_mode``: ``auto`` (the default) is ``inline`` on SQLite and ``thread``
+on PostgreSQL; ``off`` uses no group commit (one transaction per decision in the thread pool).
 
 - ``inline``: on the event loop itself, ``wait_seconds`` after the first row of a batch arrived
   (``CALDEC_DECISION_LOG_WAIT_MS``, 2 ms: a commit costs ~0.2 ms of fsync plus ~0.1 ms of
   Python whatever the batch, so fuller batches are cheaper per decision).
   No thread hand-offs and no GIL contention: the cheapest per decision, but the loop waits for
-  the commit. The default for SQLite, where a commit is a local fsync.
+  the commit (on SQLite never for a lock: a locked file puts the batch back and retries). What
+  ``auto`` picks on SQLite, where a commit is a local fsync.
 - ``thread``: one writer thread takes every row waiting (after the same wait), writes and
   commits while the loop goes on, then wakes the batch with a single ``call_soon_threadsafe``.
-  The default for PostgreSQL, where a commit waits on the network and a stalled server must
-  not stall the loop.
+  What ``auto`` picks on PostgreSQL, where a commit waits on the network and a stalled server
+  must not stall the loop.
 
 On SQLite the rows go straight to the driver's ``executemany`` through each column's own
 SQLAlchemy bind processor (the stored text is what the ORM writes and reads), which skips

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from service.db import database_answers
+from service.worker import Worker
 
 router = APIRouter(tags=["health"])
 
@@ -17,11 +18,15 @@ def healthz(request: Request) -> JSONResponse:
     """200 when the database answers, 503 otherwise. Says which process answered and its
     role: single, or learner / follower under ``caldec serve --workers N``."""
     if database_answers(request.app.state.engine):
-        role = getattr(request.app.state, "role", None)
-        return JSONResponse(
-            {"status": "ok", "pid": os.getpid(), "role": "single" if role is None else role.name}
-        )
+        worker = getattr(request.app.state, "worker", None)
+        return JSONResponse({"status": "ok", "pid": os.getpid(), "role": _role(worker)})
     return JSONResponse({"type": "unavailable", "detail": "database does not answer"}, 503)
+
+
+def _role(worker: Worker | None) -> str:
+    if worker is None or not worker.coordination.elected:
+        return "single"
+    return worker.role
 
 
 @router.get("/livez")

@@ -1,11 +1,9 @@
 """Prometheus metrics (``GET /metrics``) and the request-timing middleware.
 
-Counters and histograms live in one module-level ``REGISTRY`` and count what this process did:
-decisions, rewards (recorded or duplicate), orders, sales, refit runs (accepted, rejected,
-unavailable, failed) with their durations, and request latency per route template. The
-calibration error per policy and model version is read from the model-versions table at scrape
-time, so it is the same whichever process (server worker, scheduler, ``caldec refit``) did the
-refit.
+Counters and histograms live in one module-level ``REGISTRY`` and count what this process did.
+This module holds the shared ones (request latency per route template, database timeouts) and
+the scrape-time collectors' registration; each domain defines its own counters and gauges
+(``service/bandits/metrics.py``, ``service/inventory/metrics.py``) on the same registry.
 """
 
 from __future__ import annotations
@@ -13,14 +11,10 @@ from __future__ import annotations
 import os
 import re
 import time
-from collections.abc import Iterator
-from typing import Any
 
 from fastapi import APIRouter, Request, Response
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest, multiprocess
-from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -37,104 +31,27 @@ REQUESTS = Histogram(
     buckets=LATENCY_BUCKETS,
     registry=REGISTRY,
 )
-DECISIONS = Counter(
-    "caldec_decisions", "Decisions served and logged.", ["policy"], registry=REGISTRY
-)
-REWARDS = Counter(
-    "caldec_rewards", "Reward events received.", ["policy", "status"], registry=REGISTRY
-)
-QUARANTINED = Counter(
-    "caldec_quarantined_rewards",
-    "Logged rewards the model could not learn (flagged and skipped, see GET /policies/{name}).",
-    ["policy"],
-    registry=REGISTRY,
-)
 DB_TIMEOUTS = Counter(
     "caldec_database_unavailable",
     "Requests answered 503 because the database did not answer in time.",
     registry=REGISTRY,
 )
-ORDERS = Counter("caldec_orders", "Orders served and logged.", ["planner"], registry=REGISTRY)
-SALES = Counter("caldec_sales", "Sales outcomes received.", ["status"], registry=REGISTRY)
-REFITS = Counter(
-    "caldec_refit_runs", "Recalibrator refit runs by result.", ["policy", "result"],
-    registry=REGISTRY,
-)  # fmt: skip
-REFIT_SECONDS = Histogram(
-    "caldec_refit_duration_seconds",
-    "Recalibrator refit duration.",
-    ["policy"],
-    buckets=(0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 30.0, 120.0),
-    registry=REGISTRY,
-)
-
-
-class CalibrationCollector(Collector):
-    """The held-out calibration error of each policy's stored model versions (eq. 2)."""
+class DatabaseCollector(Collector):
+    """Gauges read from the database at scrape time (so every process reports the same numbers,
+    whichever one wrote them). Each ``/metrics`` request binds ``factory`` before collecting."""
 
     def __init__(self) -> None:
         self.factory: sessionmaker[Session] | None = None
 
-    def collect(self) -> Iterator[GaugeMetricFamily]:
-        gauge = GaugeMetricFamily(
-            "caldec_calibration_error",
-            "Held-out calibration error of a policy's model version (eq. 2 of the PIT values; "
-            "the Brier reliability for 0/1 rewards), by recalibrator (raw: before "
-            "recalibration).",
-            labels=["policy", "version", "kind"],
-        )
-        latest = GaugeMetricFamily(
-            "caldec_model_version", "The newest stored model version of each policy.",
-            labels=["policy"],
-        )  # fmt: skip
-        if self.factory is not None:
-            for policy, version, metrics in _version_metrics(self.factory):
-                for kind, value in _calibration_values(metrics).items():
-                    gauge.add_metric([policy, str(version), kind], value)
-            for policy, version in _latest_versions(self.factory):
-                latest.add_metric([policy], float(version))
-        yield gauge
-        yield latest
+
+DATABASE_COLLECTORS: list[DatabaseCollector] = []
 
 
-def _version_metrics(factory: sessionmaker[Session]) -> list[tuple[str, int, dict[str, Any]]]:
-    from service.bandits.tables import ModelVersionRow, PolicyRow
+def register_database_collector(collector: DatabaseCollector) -> None:
+    """A domain's scrape-time gauges (``service/bandits/metrics.py``)."""
+    REGISTRY.register(collector)
+    DATABASE_COLLECTORS.append(collector)
 
-    with factory() as session:
-        rows = session.execute(
-            select(PolicyRow.name, ModelVersionRow.version, ModelVersionRow.metrics)
-            .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-            .where(ModelVersionRow.reason == "refit")
-            .order_by(PolicyRow.name, ModelVersionRow.version)
-        ).all()
-    return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
-
-
-def _latest_versions(factory: sessionmaker[Session]) -> list[tuple[str, int]]:
-    from service.bandits.tables import ModelVersionRow, PolicyRow
-
-    with factory() as session:
-        rows = session.execute(
-            select(PolicyRow.name, func.max(ModelVersionRow.version))
-            .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-            .group_by(PolicyRow.name)
-        ).all()
-    return [(str(n), int(v)) for n, v in rows]
-
-
-def _calibration_values(metrics: dict[str, Any]) -> dict[str, float]:
-    """The ``calibration_error_*`` numbers a refit stored: raw, serving (before), candidate."""
-    kinds = ("raw", "serving", "candidate", "after")
-    out: dict[str, float] = {}
-    for kind in kinds:
-        value = metrics.get(f"calibration_error_{kind}")
-        if isinstance(value, int | float):
-            out[kind] = float(value)
-    return out
-
-
-CALIBRATION = CalibrationCollector()
-REGISTRY.register(CALIBRATION)
 
 router = APIRouter()
 
@@ -143,12 +60,14 @@ router = APIRouter()
 def metrics(request: Request) -> Response:
     """Prometheus text exposition: this process's metrics, or with ``PROMETHEUS_MULTIPROC_DIR``
     set (``caldec serve --workers N``) the sum over every worker."""
-    CALIBRATION.factory = request.app.state.session_factory
+    for collector in DATABASE_COLLECTORS:
+        collector.factory = request.app.state.session_factory
     registry = REGISTRY
     if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         registry = CollectorRegistry()
         multiprocess.MultiProcessCollector(registry)
-        registry.register(CALIBRATION)
+        for collector in DATABASE_COLLECTORS:
+            registry.register(collector)
     text = generate_latest(registry)
     allowed = _allowed_policies(request)
     if allowed is not None:

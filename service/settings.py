@@ -3,82 +3,264 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal, get_args
 
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 class Settings(BaseSettings):
-    """Service configuration; every field can be set as ``CALDEC_<FIELD>``."""
+    """Service configuration; every field can be set as ``CALDEC_<FIELD>``.
+
+    Every field carries a ``description``: ``settings_table()`` renders them as the README's
+    configuration table, and ``tests/service/test_settings.py`` checks that the two agree.
+    """
 
     model_config = SettingsConfigDict(env_prefix="CALDEC_", extra="ignore")
 
-    database_url: str = "sqlite:///./caldec.db"
-    host: str = "127.0.0.1"
-    port: int = Field(default=8000, ge=1, le=65535)
-    data_dir: Path = Path("./data")
-    log_level: Literal["debug", "info", "warning", "error"] = "info"
-    log_format: Literal["json", "text"] = "json"
+    database_url: str = Field(
+        default="sqlite:///./caldec.db",
+        description="SQLAlchemy URL of the database: a SQLite file, or PostgreSQL as "
+        "`postgresql+psycopg://user@host:5432/db`.",
+    )
+    host: str = Field(default="127.0.0.1", description="Address that `caldec serve` binds to.")
+    port: int = Field(
+        default=8000, ge=1, le=65535, description="Port that `caldec serve` listens on."
+    )
+    data_dir: Path = Field(
+        default=Path("./data"),
+        description="Folder searched for datasets (bandit tables, Favorita files) after any "
+        "`--data-dir`, and where `caldec` saves downloaded ones.",
+    )
+    log_level: Literal["debug", "info", "warning", "error"] = Field(
+        default="info",
+        description="Least severe level logged: `debug`, `info`, `warning` or `error`.",
+    )
+    log_format: Literal["json", "text"] = Field(
+        default="json", description="`json`: one JSON object per line; `text`: for humans."
+    )
 
-    # open: no keys needed (local development, the default of `make run`); keys: API keys
-    auth: Literal["open", "keys"] = "open"
-    key_cache_seconds: float = Field(default=5.0, ge=0.0)
-    webhook_secret: SecretStr | None = None  # set: webhooks must carry a valid signature
-    webhook_tolerance_seconds: float = Field(default=300.0, gt=0.0)
+    auth: Literal["open", "keys"] = Field(
+        default="open",
+        description="`open`: no API keys needed (local development, the default of `make run`); "
+        "`keys`: every endpoint but `/healthz` and `/livez` needs an API key.",
+    )
+    key_cache_seconds: float = Field(
+        default=5.0,
+        ge=0.0,
+        description="How long a checked API key is cached: a revoked key stops working within "
+        "this time.",
+    )
+    webhook_secret: SecretStr | None = Field(
+        default=None,
+        description="When set, every webhook must carry a valid `X-Caldec-Signature` "
+        "(HMAC-SHA256 with this secret).",
+    )
+    webhook_tolerance_seconds: float = Field(
+        default=300.0,
+        gt=0.0,
+        description="Largest age of a webhook signature's timestamp; an older one gets 401.",
+    )
 
-    max_body_bytes: int = Field(default=1_048_576, ge=1024)
-    max_batch_events: int = Field(default=1000, ge=1)
+    max_body_bytes: int = Field(
+        default=1_048_576, ge=1024, description="Largest request body; a larger one gets 413."
+    )
+    max_batch_events: int = Field(
+        default=1000, ge=1, description="Most events in one `POST /webhooks/reward` batch."
+    )
 
     # A stalled database becomes a 503 database_unavailable (with Retry-After) within this many
     # seconds: PostgreSQL's statement_timeout and lock_timeout, SQLite's busy timeout, and the
     # longest a decision waits for its group commit. Background work and the CLI wait longer.
-    db_timeout_seconds: float = Field(default=2.0, gt=0.0, le=600.0)
+    db_timeout_seconds: float = Field(
+        default=2.0,
+        gt=0.0,
+        le=600.0,
+        description="Longest a request waits on the database before its 503 "
+        "`database_unavailable` (PostgreSQL `statement_timeout` and `lock_timeout`, SQLite busy "
+        "timeout, pool checkout, decision log); background work and the CLI wait longer.",
+    )
 
     # Quotas: policies per database, the estimated memory of all policies' models together
     # (K * d^2 * 16 bytes each, the A and A^-1 stacks), and the model versions per policy that
     # keep their state blobs (older ones keep their row and metrics; start-up needs only the
     # newest). Pages of GET /policies and /versions hold at most page_limit items.
-    max_policies: int = Field(default=1000, ge=1)
-    max_model_bytes: int = Field(default=4 * 1024**3, ge=1024**2)
-    keep_versions: int = Field(default=20, ge=1)
-    page_limit: int = Field(default=100, ge=1, le=10_000)
+    max_policies: int = Field(
+        default=1000,
+        ge=1,
+        description="Most policies per database; creating one more is 409 `quota_exceeded`.",
+    )
+    max_model_bytes: int = Field(
+        default=4 * 1024**3,
+        ge=1024**2,
+        description="Memory budget (4 GiB) of all policies' `A` and `A^-1` stacks together "
+        "(`16 K d^2` bytes a policy); creating a policy past it is 409 `quota_exceeded`.",
+    )
+    keep_versions: int = Field(
+        default=20,
+        ge=1,
+        description="Model versions per policy that keep their state blobs (older ones keep "
+        "their row and metrics).",
+    )
+    page_limit: int = Field(
+        default=100,
+        ge=1,
+        le=10_000,
+        description="Most items per page of `GET /policies` and `GET /policies/{name}/versions`.",
+    )
 
     # Connections (service/connections.py): at most max_connections open per process (the
     # oldest idle one is closed to make room for a new one); a request's headers must arrive
     # within header_timeout_seconds and its body within body_timeout_seconds (408 otherwise).
-    max_connections: int = Field(default=1000, ge=8)
-    header_timeout_seconds: float = Field(default=10.0, gt=0.0)
-    body_timeout_seconds: float = Field(default=30.0, gt=0.0)
+    max_connections: int = Field(
+        default=1000,
+        ge=8,
+        description="Most open connections per process; one more closes the longest-idle one.",
+    )
+    header_timeout_seconds: float = Field(
+        default=10.0,
+        gt=0.0,
+        description="A request's headers must arrive within this time, else the connection is "
+        "closed.",
+    )
+    body_timeout_seconds: float = Field(
+        default=30.0, gt=0.0, description="A request's body must arrive within this time, else 408."
+    )
 
     # Background work of the server (refits, snapshots, picking up versions made elsewhere).
-    scheduler_interval_seconds: float = Field(default=1.0, ge=0.0)  # 0 turns the scheduler off
-    sync_interval_seconds: float = Field(default=5.0, gt=0.0)
-    snapshot_every: int = Field(default=10_000, ge=1)
+    scheduler_interval_seconds: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="Period of the server's background pass (refits, snapshots, closing reward "
+        "windows, learner election); 0 turns it off.",
+    )
+    sync_interval_seconds: float = Field(
+        default=5.0,
+        gt=0.0,
+        description="How often a server picks up model versions stored by others (such as "
+        "`caldec refit`).",
+    )
+    snapshot_every: int = Field(
+        default=10_000,
+        ge=1,
+        description="Training rewards between stored snapshots of a policy's model.",
+    )
 
     # Several processes on one database (service/coordination.py): single (one process learns
     # inline) or elected (one learner under a lock, the others load its published versions;
     # `caldec serve --workers N` sets it). publish_keep: published versions that keep blobs.
-    coordination: Literal["single", "elected"] = "single"
-    publish_keep: int = Field(default=20, ge=1)
+    coordination: Literal["single", "elected"] = Field(
+        default="single",
+        description="`single`: one process learns inline; `elected`: several processes on one "
+        "database, one learner under a lock (`caldec serve --workers N` sets it).",
+    )
+    publish_keep: int = Field(
+        default=20,
+        ge=1,
+        description="Published versions (elected mode) that keep their state blobs.",
+    )
     # How /choose-arm logs its decisions (service/group_commit.py): group commit on the event
-    # loop (inline, what auto picks) or in a writer thread; off: one transaction per decision in
-    # the thread pool.
-    decision_log: Literal["auto", "inline", "thread", "off"] = "auto"
-    decision_log_wait_ms: float = Field(default=2.0, ge=0.0, le=100.0)  # lets batches fill
+    # loop (inline) or in a writer thread; auto picks inline on SQLite and thread on PostgreSQL
+    # (service.app.decision_log_mode); off: one transaction per decision in the thread pool.
+    decision_log: Literal["auto", "inline", "thread", "off"] = Field(
+        default="auto",
+        description="How `/choose-arm` logs decisions: `inline` (group commit on the event "
+        "loop, never waiting for a lock), `thread` (group commit in a writer thread), `off` (one "
+        "transaction per decision); `auto`: `inline` on SQLite, `thread` on PostgreSQL.",
+    )
+    decision_log_wait_ms: float = Field(
+        default=2.0,
+        ge=0.0,
+        le=100.0,
+        description="How long a group commit waits after a batch's first row, to let it fill.",
+    )
     # POST /bench/parse: the load benchmark's ceiling (same body and model as /choose-arm)
-    bench_endpoints: bool = False
+    bench_endpoints: bool = Field(
+        default=False,
+        description="Serve `POST /bench/parse`, the load benchmark's ceiling (the body and "
+        "model of `/choose-arm`, no work).",
+    )
 
     # Inventory ordering: the demand model artifact registered at start-up when the database has
     # none (from `caldec inventory train`), the shelf life L, and the planner's settings.
-    inventory_model: Path | None = None
-    inventory_shelf_life: int = Field(default=3, ge=1, le=60)  # see models/inventory/perishable.py
-    inventory_candidates: int = Field(default=5000, ge=1)
-    inventory_samples: int = Field(default=300, ge=1)
-    inventory_calibration_fraction: float = Field(default=0.2, ge=0.0, le=0.9)
-    inventory_optimizer: Literal["random_shooting", "cem"] = "random_shooting"
+    inventory_model: Path | None = Field(
+        default=None,
+        description="Demand-model artifact (from `caldec inventory train`) registered at "
+        "start-up when the database has none; without either, `POST /order` is 409 "
+        "`no_demand_model`.",
+    )
+    inventory_shelf_life: int = Field(
+        default=3,
+        ge=1,
+        le=60,
+        description="Shelf life L of ordered units, in days (see "
+        "`models/inventory/perishable.py`); `/order` takes L inventory counts.",
+    )
+    inventory_candidates: int = Field(
+        default=5000, ge=1, description="Order sequences the planner scores for each order."
+    )
+    inventory_samples: int = Field(
+        default=300, ge=1, description="Monte Carlo demand samples that score each sequence."
+    )
+    inventory_calibration_fraction: float = Field(
+        default=0.2,
+        ge=0.0,
+        le=0.9,
+        description="Share of orders (by hash of the event id) held out to refit the demand "
+        "recalibrators.",
+    )
+    inventory_optimizer: Literal["random_shooting", "cem"] = Field(
+        default="random_shooting",
+        description="The planner's optimiser: `random_shooting` (the paper's) or `cem`.",
+    )
     # the server's worker refits the demand recalibrators after this many new outcomes (0: never)
-    inventory_refit_every_n: int = Field(default=500, ge=0)
+    inventory_refit_every_n: int = Field(
+        default=500,
+        ge=0,
+        description="The server refits the demand recalibrators after this many new sales "
+        "outcomes; 0: never.",
+    )
 
     # SQLite only: FULL fsyncs every commit (durable across power loss, not just kill -9).
-    sqlite_synchronous: Literal["OFF", "NORMAL", "FULL"] = "FULL"
+    sqlite_synchronous: Literal["OFF", "NORMAL", "FULL"] = Field(
+        default="FULL",
+        description="SQLite's `synchronous` pragma (`OFF`, `NORMAL` or `FULL`): `FULL` fsyncs "
+        "every commit (durable across power loss, not just `kill -9`).",
+    )
+
+
+def _is_secret(annotation: Any) -> bool:
+    return annotation is SecretStr or SecretStr in get_args(annotation)
+
+
+def _render_default(name: str) -> str:
+    field = Settings.model_fields[name]
+    if _is_secret(field.annotation):
+        return "(secret)"  # never show a secret's value, not even its default
+    value = field.get_default(call_default_factory=True)
+    if value is None:
+        return "unset"
+    if isinstance(value, bool):
+        text = str(value).lower()
+    elif isinstance(value, Path):
+        text = value.as_posix()
+        if not value.is_absolute() and not text.startswith("."):
+            text = f"./{text}"  # Path("./data") prints as "data"
+    else:
+        text = str(value)
+    return f"`{text}`"
+
+
+def settings_table() -> str:
+    """The README's configuration table: one row per ``Settings`` field, in declaration order.
+
+    A secret's default is never shown. The README holds this text between its
+    ``<!-- settings:start -->`` and ``<!-- settings:end -->`` lines; regenerate it with
+    ``python -c "from service.settings import settings_table; print(settings_table())"``.
+    """
+    prefix = str(Settings.model_config.get("env_prefix", ""))
+    lines = ["| variable | default | description |", "|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        description = (field.description or "").replace("|", "\\|")
+        lines.append(f"| `{prefix}{name.upper()}` | {_render_default(name)} | {description} |")
+    return "\n".join(lines)

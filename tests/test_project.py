@@ -11,7 +11,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from service.cli import app as cli
+from cli.main import app as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 

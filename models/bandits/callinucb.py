@@ -1,4 +1,4 @@
-"""CalLinUCB: LinUCB scored from a *recalibrated reward forecast* (NOTES section 3).
+"""CalLinUCB: LinUCB scored from a *recalibrated reward forecast* (docs/paper-notes.md, section 3).
 
 LinUCB's ``N(mu_a, s_a^2)`` is the posterior of arm ``a``'s *mean* reward; its width shrinks like
 ``1/sqrt(n)`` while the reward noise does not, so it cannot be calibrated against observed
@@ -45,111 +45,33 @@ so is every policy until a recalibrator has seen ``min_calibration_points`` poin
 identity ``w = 1, c = 0`` returns ``p`` only within its ``1e-4`` logit clip.) The effective
 ``z_a = (ucb_a - expected_a) / s_a`` is the optimism in posterior standard deviations of the
 mean. docs/table1 compares the forms and the reward types on every data set.
+
+Module layout: the configuration is ``models.bandits.config.CalLinUCBConfig``; the recalibrators
+(fitting, per-arm maps, the widths they imply, their state) are
+``models.bandits.recalibration.WithRecalibrators``; this module scores with them.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, Literal, Self
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.stats import norm
 
-from models.bandits.linucb import ArmScores, LinUCB, LinUCBConfig
+from models.bandits.config import CalLinUCBConfig, RewardType, ScoreForm
+from models.bandits.linucb import ArmScores
+from models.bandits.recalibration import FORECAST, GLOBAL, WithRecalibrators
 from models.calibration.metrics import gaussian_pit
-from models.calibration.probability import (
-    BinaryCalibratorKind,
-    ProbabilityCalibrator,
-    make_probability_calibrator,
-    probability_calibrator_from_state,
-)
-from models.calibration.recalibrators import (
-    Recalibrator,
-    RecalibratorKind,
-    make_recalibrator,
-    recalibrator_from_state,
-)
+from models.calibration.probability import ProbabilityCalibrator
 from models.errors import ModelInputError
 from models.types import FloatArray
 from models.validation import as_finite_array
 
-GLOBAL = "global"
-FORECAST = "predictive"  # stored with every recalibrator state; older states are not loaded
-RewardType = Literal["auto", "continuous", "binary"]
-ScoreForm = Literal["scaled", "quantile", "mean"]
-_GRID = (np.arange(4000) + 0.5) / 4000  # quadrature points of U(0, 1) for m_R and s_R
-_GRID_SD = float(np.std(norm.ppf(_GRID)))  # what the identity map gives (0.9998, not 1)
-_MAX_QUANTILE_Z = 8.0
+__all__ = ["FORECAST", "GLOBAL", "CalLinUCB", "CalLinUCBConfig", "RewardType", "ScoreForm"]
 
 
-@dataclass(frozen=True)
-class CalLinUCBConfig(LinUCBConfig):
-    """LinUCB parameters plus the forecast and recalibration ones.
-
-    Parameters
-    ----------
-    recalibrator
-        Continuous rewards: ``"isotonic"`` (Kuleshov et al., 2018) or ``"sigmoid"`` (the MuJoCo
-        code's sigmoid on the raw PIT).
-    binary_recalibrator
-        0/1 rewards: ``"platt"`` (paper section 2.3) or ``"isotonic"``.
-    reward_type
-        ``"continuous"``, ``"binary"``, or ``"auto"``: binary once ``auto_binary_after`` rewards
-        have arrived and every one was 0 or 1, continuous from the first other value on (for
-        good). Until it is decided no recalibrator is fit and the policy is LinUCB.
-    score
-        How the score is made from the recalibrated forecast (module docstring).
-    per_arm
-        One recalibrator per arm instead of one shared by all arms.
-    min_calibration_points
-        Below this many points a recalibrator is not used and the arm is scored as LinUCB.
-    quantile_clip
-        ``R^-1(u)`` is clipped to ``[clip, 1 - clip]`` before ``Phi^-1`` [ours].
-    seed
-        Seed of the sigmoid recalibrator's minibatch order.
-    """
-
-    recalibrator: RecalibratorKind = "isotonic"
-    binary_recalibrator: BinaryCalibratorKind = "platt"
-    reward_type: RewardType = "continuous"
-    score: ScoreForm = "quantile"
-    per_arm: bool = False
-    min_calibration_points: int = 30
-    quantile_clip: float = 1e-4
-    auto_binary_after: int = 50
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.recalibrator not in ("isotonic", "sigmoid"):
-            raise ModelInputError("recalibrator must be 'isotonic' or 'sigmoid'")
-        if self.binary_recalibrator not in ("platt", "isotonic"):
-            raise ModelInputError("binary_recalibrator must be 'platt' or 'isotonic'")
-        if self.reward_type not in ("auto", "continuous", "binary"):
-            raise ModelInputError("reward_type must be 'auto', 'continuous' or 'binary'")
-        if self.score not in ("scaled", "quantile", "mean"):
-            raise ModelInputError("score must be 'scaled', 'quantile' or 'mean'")
-        if self.min_calibration_points < 2:
-            raise ModelInputError("min_calibration_points must be at least 2")
-        if not 0 < self.quantile_clip < 0.5:
-            raise ModelInputError("quantile_clip must be in (0, 0.5)")
-        if self.auto_binary_after < 1:
-            raise ModelInputError("auto_binary_after must be at least 1")
-
-
-@dataclass(frozen=True)
-class _Width:
-    """What a continuous recalibrator does to the forecast: mean shift ``m`` and width ``c``
-    (both per arm, in units of the forecast's standard deviation)."""
-
-    shift: FloatArray
-    width: FloatArray
-    alpha_width: FloatArray  # alpha * width, for the hot path
-
-
-class CalLinUCB(LinUCB):
+class CalLinUCB(WithRecalibrators):
     """LinUCB scored from a recalibrated predictive forecast.
 
     >>> policy = CalLinUCB(CalLinUCBConfig(n_arms=2, n_features=1, reward_type="continuous"))
@@ -163,25 +85,10 @@ class CalLinUCB(LinUCB):
 
     def __init__(self, config: CalLinUCBConfig) -> None:
         super().__init__(config)
-        self.recalibrators_: dict[str, Recalibrator] = {}
-        self.calibrators_: dict[str, ProbabilityCalibrator] = {}
-        self.n_nonbinary_ = 0
         self.noise_var_: FloatArray = np.ones(config.n_arms)
         self._sigma: FloatArray = np.ones(config.n_arms)  # sqrt(noise_var_), for the hot path
-        self._width: _Width | None = None
-        self._binary_groups_cache: list[tuple[ProbabilityCalibrator, Any]] | None = None
 
     # --------------------------------------------------------------- forecast
-    def reward_type(self) -> Literal["continuous", "binary"] | None:
-        """The reward type the forecast uses; ``None`` while ``auto`` has not decided."""
-        if self.config.reward_type != "auto":
-            return self.config.reward_type
-        if self.n_nonbinary_ != 0:  # -1: a state from before reward types (continuous)
-            return "continuous"
-        if int(self.n_.sum()) >= self.config.auto_binary_after:
-            return "binary"
-        return None
-
     def _noise_var(self, arm: int) -> float:
         """``sigma_a^2`` of one arm (``LinUCB.arm_noise_var``), or 1 without ``estimate_noise``."""
         return self.arm_noise_var(arm) if self.config.estimate_noise else 1.0
@@ -270,55 +177,6 @@ class CalLinUCB(LinUCB):
             out._set_noise(int(arm))
         return out
 
-    # ----------------------------------------------------------- recalibrators
-    def _key(self, arm: int) -> str:
-        return str(arm) if self.config.per_arm else GLOBAL
-
-    def _ready(self, fitted: dict[str, Any], arm: int) -> Any:
-        recal = fitted.get(self._key(arm))
-        if recal is None or recal.n_points_ < self.config.min_calibration_points:
-            return None
-        return recal
-
-    def is_recalibrated(self) -> bool:
-        """Whether any arm is scored from a recalibrated forecast now."""
-        kind = self.reward_type()
-        fitted: dict[str, Any] = self.calibrators_ if kind == "binary" else self.recalibrators_
-        if kind is None:
-            return False
-        return any(self._ready(fitted, a) is not None for a in range(self.config.n_arms))
-
-    def _continuous_width(self) -> _Width:
-        """``m_R`` and ``c`` per arm (0 and 1 where no recalibrator is ready); cached."""
-        if self._width is None:
-            k = self.config.n_arms
-            shift, width = np.zeros(k), np.ones(k)
-            alpha = self.config.alpha
-            clip = self.config.quantile_clip
-            for arm in range(k):
-                recal = self._ready(self.recalibrators_, arm)
-                if recal is None:
-                    continue
-                z = norm.ppf(np.clip(recal.inverse(_GRID), clip, 1.0 - clip))
-                shift[arm] = float(np.mean(z))
-                if self.config.score == "quantile" and alpha > 0:
-                    # measured at the Phi(max(alpha, 1)) quantile: nearer the median an
-                    # isotonic map's steps decide the difference; Phi(a) must stay below 1
-                    a = min(max(alpha, 1.0), _MAX_QUANTILE_Z)
-                    q = float(norm.cdf(a))
-                    level_clip = min(clip, 0.5 * (1.0 - q))  # the identity is never clipped
-                    levels = np.array([0.5, q])
-                    zq = norm.ppf(np.clip(recal.inverse(levels), level_clip, 1.0 - level_clip))
-                    width[arm] = float(zq[1] - zq[0]) / a
-                elif self.config.score != "mean":
-                    width[arm] = float(np.std(z)) / _GRID_SD
-            self._width = _Width(shift, width, alpha * width)
-        return self._width
-
-    def _invalidate(self) -> None:
-        self._width = None
-        self._binary_groups_cache = None
-
     # ----------------------------------------------------------------- scoring
     def score(self, contexts: ArrayLike) -> ArmScores:
         """Score every arm from the recalibrated forecast (module docstring)."""
@@ -364,17 +222,6 @@ class CalLinUCB(LinUCB):
                 ucb[idx] = three[:n] + alpha * slope * s
         return expected, ucb
 
-    def _binary_groups(self) -> list[tuple[ProbabilityCalibrator, Any]]:
-        """The ready binary calibrators with the arms each scores (cached per swap)."""
-        if self._binary_groups_cache is None:
-            groups: dict[int, tuple[ProbabilityCalibrator, list[int]]] = {}
-            for arm in range(self.config.n_arms):
-                g = self._ready(self.calibrators_, arm)
-                if g is not None:
-                    groups.setdefault(id(g), (g, []))[1].append(arm)
-            self._binary_groups_cache = [(g, np.array(arms)) for g, arms in groups.values()]
-        return self._binary_groups_cache
-
     def effective_z(self, contexts: ArrayLike) -> FloatArray:
         """``(ucb_a - expected_a) / s_a`` per arm: the optimism in posterior standard
         deviations of the mean (``alpha`` for LinUCB and for a calibrated forecast)."""
@@ -384,114 +231,13 @@ class CalLinUCB(LinUCB):
             z = (scores.ucb - scores.expected) / scores.std
         return np.where(scores.std > 0, z, self.config.alpha)
 
-    def exploration_z(self, mean: FloatArray, std: FloatArray) -> FloatArray:
+    def exploration_z(self) -> FloatArray:
         """Continuous rewards: ``alpha c_a`` per arm (context-free); otherwise ``alpha``."""
         if self.reward_type() == "continuous" and self.recalibrators_:
             return self.config.alpha * self._continuous_width().width
-        return np.full(self.config.n_arms, self.config.alpha)
-
-    # ------------------------------------------------------------------ fitting
-    def fit_recalibration(self, arms: ArrayLike, pit: ArrayLike) -> CalLinUCB:
-        """Fit the continuous recalibrator(s) on PIT values of the predictive forecast of
-        rewards the model had not learned; returns ``self``. With ``per_arm``, arms with fewer
-        than 2 values get none."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        p = as_finite_array(pit, "pit", ndim=1)
-        if arm_idx.shape != p.shape:
-            raise ModelInputError("arms and pit must have the same length")
-        fitted: dict[str, Recalibrator] = {}
-        for key, rows in self._groups(arm_idx):
-            if rows.sum() >= 2:
-                recal = make_recalibrator(self.config.recalibrator, self.config.seed)
-                fitted[key] = recal.fit(p[rows])
-        self.recalibrators_ = fitted
-        self._invalidate()
-        return self
-
-    def fit_binary_calibration(
-        self, arms: ArrayLike, prob: ArrayLike, rewards: ArrayLike
-    ) -> CalLinUCB:
-        """Fit the 0/1-reward calibrator(s) on forecast probabilities ``clip(mu)`` and the
-        observed rewards; returns ``self``. A group with a single outcome gets none."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        p = np.clip(as_finite_array(prob, "prob", ndim=1), 0.0, 1.0)
-        y = as_finite_array(rewards, "rewards", ndim=1)
-        if not arm_idx.shape == p.shape == y.shape:
-            raise ModelInputError("arms, prob and rewards must have the same length")
-        fitted: dict[str, ProbabilityCalibrator] = {}
-        for key, rows in self._groups(arm_idx):
-            if rows.sum() >= 2 and np.unique(y[rows]).size == 2:
-                g = make_probability_calibrator(self.config.binary_recalibrator)
-                fitted[key] = g.fit(p[rows], y[rows])
-        self.calibrators_ = fitted
-        self._invalidate()
-        return self
-
-    def _groups(self, arm_idx: Any) -> list[tuple[str, Any]]:
-        if self.config.per_arm:
-            return [(str(int(a)), arm_idx == a) for a in np.unique(arm_idx)]
-        return [(GLOBAL, np.ones(arm_idx.shape, dtype=bool))]
-
-    def recalibrated_pit(self, arms: ArrayLike, pit: ArrayLike) -> FloatArray:
-        """``R(p)`` for each continuous PIT value, with the recalibrator each arm is scored
-        with (the identity where none is ready)."""
-        return self._per_arm(self.recalibrators_, arms, as_finite_array(pit, "pit", ndim=1))
-
-    def calibrated_probability(self, arms: ArrayLike, prob: ArrayLike) -> FloatArray:
-        """``g(p)`` for each forecast probability (the identity where none is ready)."""
-        p = np.clip(as_finite_array(prob, "prob", ndim=1), 0.0, 1.0)
-        return self._per_arm(self.calibrators_, arms, p)
-
-    def _per_arm(self, fitted: dict[str, Any], arms: ArrayLike, values: FloatArray) -> FloatArray:
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        out = values.copy()
-        for arm in np.unique(arm_idx):
-            fitted_map = self._ready(fitted, int(arm))
-            if fitted_map is not None:
-                rows = arm_idx == arm
-                out[rows] = fitted_map.transform(values[rows])
-        return out
+        return super().exploration_z()
 
     # -------------------------------------------------------------- persistence
-    def set_recalibrators(
-        self,
-        recalibrators: dict[str, Recalibrator],
-        calibrators: dict[str, ProbabilityCalibrator] | None = None,
-    ) -> CalLinUCB:
-        """Swap in already fitted recalibrators (continuous, binary); returns ``self``."""
-        self.recalibrators_ = dict(recalibrators)
-        self.calibrators_ = dict(calibrators or {})
-        self._invalidate()
-        return self
-
-    def recalibrator_state(self) -> dict[str, Any]:
-        """The recalibrators' states: ``{"forecast", "continuous": {key: state}, "binary":
-        {key: state}}`` with keys ``"global"`` or the arm index."""
-        return {
-            "forecast": FORECAST,
-            "continuous": {k: r.to_state() for k, r in self.recalibrators_.items()},
-            "binary": {k: g.to_state() for k, g in self.calibrators_.items()},
-        }
-
-    def load_recalibrator_state(self, state: dict[str, Any]) -> CalLinUCB:
-        """Restore what ``recalibrator_state`` returned; returns ``self``.
-
-        A state without ``"forecast": "predictive"`` comes from a version that calibrated the
-        posterior of the mean (NOTES section 3): it is not loaded, and the policy is LinUCB
-        until its next refit.
-        """
-        if state.get("forecast") != FORECAST:
-            return self.set_recalibrators({}, {})
-        self.recalibrators_ = {
-            k: recalibrator_from_state(s) for k, s in dict(state.get("continuous", {})).items()
-        }
-        self.calibrators_ = {
-            k: probability_calibrator_from_state(s)
-            for k, s in dict(state.get("binary", {})).items()
-        }
-        self._invalidate()
-        return self
-
     def to_state(self) -> dict[str, Any]:
         state = super().to_state()
         state["recalibrators"] = self.recalibrator_state()

@@ -174,7 +174,7 @@ def _continuous(
         "calibration_error_raw": calibration_error(p, m),
         "calibration_error_serving": calibration_error(model.recalibrated_pit(arms, p), m),
         "calibration_error_candidate": calibration_error(candidate.recalibrated_pit(arms, p), m),
-        "exploration_z": [float(z) for z in candidate.exploration_z(np.zeros(1), np.zeros(1))],
+        "exploration_z": [float(z) for z in candidate.exploration_z()],
     }
 
 

@@ -2,7 +2,8 @@
 
 A Gaussian quantile recalibration of 0/1 rewards is ill-posed (the PIT of a discrete outcome is
 not uniform even for a perfect forecaster); the paper's section 2.3 uses Platt scaling for
-discrete outcomes, and isotonic regression is the non-parametric alternative (NOTES section 1).
+discrete outcomes, and isotonic regression is the non-parametric alternative
+(docs/paper-notes.md, section 1).
 Both are fit on ``(p_t, y_t)`` pairs of a forecast probability and the observed outcome.
 """
 

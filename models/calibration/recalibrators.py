@@ -2,8 +2,8 @@
 
 ``IsotonicRecalibrator`` is the paper's method (Kuleshov, Fenner and Ermon, 2018; the paper's
 Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does. Platt scaling for
-discrete (binary) outcomes (paper section 2.3) is ``models.calibration.probability``. See NOTES
-section 1.
+discrete (binary) outcomes (paper section 2.3) is ``models.calibration.probability``. See
+docs/paper-notes.md, section 1.
 """
 
 from __future__ import annotations
@@ -121,7 +121,7 @@ class SigmoidRecalibrator:
 
     Adam with learning rate 5e-2, 200 epochs, batch 32, applied to the raw ``p`` (not
     ``logit(p)``), as in the released code. It cannot represent the identity: even a calibrated
-    forecaster gets ``R(0) ~ 0.07`` and ``R(1) ~ 0.93`` (NOTES section 1).
+    forecaster gets ``R(0) ~ 0.07`` and ``R(1) ~ 0.93`` (docs/paper-notes.md, section 1).
     """
 
     def __init__(
@@ -221,7 +221,8 @@ def recalibrated_gaussian_quantile(
     level: float,
     clip: float = 1e-10,
 ) -> FloatArray:
-    """Quantile ``F^-1(R^-1(q))`` of recalibrated Gaussian forecasts (NOTES section 1).
+    """Quantile ``F^-1(R^-1(q))`` of recalibrated Gaussian forecasts (docs/paper-notes.md,
+    section 1).
 
     >>> r = IsotonicRecalibrator().fit(np.linspace(0.0, 1.0, 101))  # already calibrated
     >>> abs(float(recalibrated_gaussian_quantile([0.0], [1.0], r, 0.5)[0])) < 0.02

@@ -3,16 +3,13 @@
 Names resolve, in order, to scikit-learn's bundled sets (``digits``, ``wine``, ``iris``,
 ``breast_cancer``), then to ``NAME.csv.gz``, ``NAME.csv`` or ``NAME.parquet`` in each search
 directory and its ``uci/`` folder (the caller passes ``CALDEC_DATA_DIR`` and, in this repository,
-``../shared/data``). ``fetch_public`` downloads the public UCI sources that no package ships
-(covertype, census, ...) into a data directory, and fails with a clear message when offline.
+``../shared/data``). The public UCI sources that no package ships (covertype, census, ...) are
+listed in ``PUBLIC_SOURCES``; ``caldec data fetch NAME`` (``experiments/datasets.py``) downloads
+one into a data directory when the machine is online.
 """
 
 from __future__ import annotations
 
-import gzip
-import io
-import urllib.error
-import urllib.request
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +26,7 @@ SUFFIXES = (".csv.gz", ".csv", ".parquet")
 # Columns that hold the label when a file has no ``label`` column.
 KNOWN_LABELS = {"adult": "income", "census": "dOccup", "covertype": "label"}
 
-# Public sources, for users who are online (``fetch_public``). Attribution: Dua and Graff, UCI
+# Public sources, for users who are online (``caldec data fetch``). Attribution: Dua and Graff, UCI
 # Machine Learning Repository (CC BY 4.0).
 PUBLIC_SOURCES = {
     "covertype": "https://archive.ics.uci.edu/ml/machine-learning-databases/covtype/covtype.data.gz",
@@ -97,7 +94,7 @@ def load_frame(name_or_path: str, search_dirs: Sequence[Path] = ()) -> tuple[str
         return name_or_path, read_frame(found)
     where = ", ".join(str(d) for d in search_dirs) or "no directory"
     hint = (
-        f"; `fetch_public('{name_or_path}', DIR)` downloads it when online"
+        f"; `caldec data fetch {name_or_path}` downloads it when online"
         if name_or_path in PUBLIC_SOURCES
         else ""
     )
@@ -151,34 +148,3 @@ def load_table(
     """Load and encode a labelled table by name or path."""
     name, frame = load_frame(name_or_path, search_dirs)
     return encode(frame, label_column(name, frame, label), name)
-
-
-def fetch_public(name: str, data_dir: Path, timeout: float = 30.0) -> Path:
-    """Download a public dataset into ``data_dir`` as ``NAME.csv.gz`` with a ``label`` column.
-
-    Raises ``DatasetUnavailable`` with the URL when the machine is offline.
-    """
-    if name not in PUBLIC_SOURCES:
-        raise ModelInputError(f"no public source known for {name!r}: {sorted(PUBLIC_SOURCES)}")
-    url = PUBLIC_SOURCES[name]
-    try:
-        with urllib.request.urlopen(url, timeout=timeout) as response:  # noqa: S310
-            raw = response.read()
-    except (urllib.error.URLError, TimeoutError, OSError) as exc:
-        raise DatasetUnavailable(
-            f"could not download {name} from {url} ({exc}); this machine may be offline. "
-            f"Download it by hand and save it as {data_dir / (name + '.csv.gz')} "
-            "with a 'label' column."
-        ) from exc
-    if url.endswith(".gz"):
-        raw = gzip.decompress(raw)
-    if url.endswith(".Z"):
-        raise DatasetUnavailable(f"{url} is compress(1) data: unpack it by hand into {data_dir}")
-    header = 0 if name == "census" else None
-    frame = pd.read_csv(io.BytesIO(raw), header=header)
-    if header is None:
-        frame.columns = [f"x{i}" for i in range(frame.shape[1] - 1)] + ["label"]
-    data_dir.mkdir(parents=True, exist_ok=True)
-    out = data_dir / f"{name}.csv.gz"
-    frame.to_csv(out, index=False, compression="gzip")
-    return out

@@ -1,11 +1,11 @@
 """Contextual-bandit tasks made from labelled tables and from a synthetic linear model.
 
-Protocol (NOTES section 3, following Riquelme et al., 2018) [ours]: one arm per class, reward 1
-when the arm is the true class and 0 otherwise; contexts standardised; rows in a seeded random
-order, the first ``horizon`` of them played; a constant 1 is prepended to every context as an
-intercept column (the regressions have no separate bias term). Mushroom has two arms, eat and
-skip: skipping gives 0, eating an edible mushroom +5, eating a poisonous one -35 or +5 with
-probability 1/2 each.
+Protocol (docs/paper-notes.md, section 3, following Riquelme et al., 2018) [ours]: one arm per
+class, reward 1 when the arm is the true class and 0 otherwise; contexts standardised; rows in a
+seeded random order, the first ``horizon`` of them played; a constant 1 is prepended to every
+context as an intercept column (the regressions have no separate bias term). Mushroom has two
+arms, eat and skip: skipping gives 0, eating an edible mushroom +5, eating a poisonous one
+-35 or +5 with probability 1/2 each.
 Every task carries the realised reward of every arm and its expectation, so the oracle (argmax of
 the expectation) and the regret against it are exact.
 """

@@ -1,9 +1,9 @@
 """Load Corporacion Favorita sales (Kaggle's ``train.csv`` and ``items.csv``) as a daily panel.
 
 The paper uses the 100 top-selling items, trains on 2014-01-01..2016-05-31 and tests on
-2016-06-01..2016-08-31, with sales standing in for demand (NOTES section 4). The Kaggle
-``train.csv`` (125 million rows) lists only item-store-days with a sale, so it is read in chunks
-and the missing days are filled with zero sales.
+2016-06-01..2016-08-31, with sales standing in for demand (docs/paper-notes.md, section 4). The
+Kaggle ``train.csv`` (125 million rows) lists only item-store-days with a sale, so it is read in
+chunks and the missing days are filled with zero sales.
 
 [ours] Demand is summed over all stores unless ``store`` is given. Negative ``unit_sales`` are
 returns: they are not demand, so a day's demand is the sum of its positive rows, and the returns

@@ -1,4 +1,4 @@
-"""Features and targets of the demand model (paper section 6.2.1, NOTES section 4).
+"""Features and targets of the demand model (paper section 6.2.1, docs/paper-notes.md, section 4).
 
 For item ``i`` on day ``t`` (knowing sales up to and including ``t``): sales of the past 4 days;
 7-, 14- and 28-day rolling means; one-hot day of week and week of year; sine and cosine of the

@@ -1,4 +1,5 @@
-"""The perishable-inventory MDP of the paper's section 6.2.1 (NOTES section 4), vectorised.
+"""The perishable-inventory MDP of the paper's section 6.2.1 (docs/paper-notes.md, section 4),
+vectorised.
 
 State: ``q`` of shape ``(..., L)``, ``q[..., l]`` the units that expire in ``l + 1`` days. One day:
 

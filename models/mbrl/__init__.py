@@ -1,4 +1,5 @@
-"""Calibrated PETS (paper section 6.3, NOTES section 5): the pieces, free of environments.
+"""Calibrated PETS (paper section 6.2.2, docs/paper-notes.md, section 5): the pieces, free of
+environments.
 
 - ``ensemble``: a probabilistic ensemble (PE) of Gaussian MLPs with batched member weights.
 - ``training``: the PETS training step (bootstrapped members, Gaussian NLL, log-variance bounds).

@@ -1,9 +1,9 @@
 """A probabilistic ensemble (PE) of Gaussian MLPs with batched member weights (PETS).
 
 Each member maps a normalised ``(obs, act)`` to the mean and log-variance of the state delta
-``next_obs - obs`` (NOTES section 5, [paper, code]). Member weights are stacked as
-``(E, in, out)`` so that every layer of every member is one batched matmul. The log-variance is
-softly bounded by learned ``max_logvar`` and ``min_logvar`` (Chua et al., 2018, appendix A.1):
+``next_obs - obs`` (docs/paper-notes.md, section 5, [paper, code]). Member weights are stacked
+as ``(E, in, out)`` so that every layer of every member is one batched matmul. The log-variance
+is softly bounded by learned ``max_logvar`` and ``min_logvar`` (Chua et al., 2018, appendix A.1):
 ``logvar = max - softplus(max - raw)``, then ``logvar = min + softplus(logvar - min)``.
 Activations are swish; initial weights are truncated normals with std ``1 / (2 sqrt(in))``
 and initial bounds 0.5 and -10, as in the PETS code.

@@ -1,4 +1,4 @@
-"""Diagnostics of a dynamics model on held-out transitions (NOTES section 1).
+"""Diagnostics of a dynamics model on held-out transitions (docs/paper-notes.md, section 1).
 
 - ``calibration_report``: Gaussian NLL of the predictive distribution (nats per dimension),
   calibration error (eq. 2, 20 thresholds, averaged over dimensions) of the raw forecast and of

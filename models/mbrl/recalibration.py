@@ -1,4 +1,5 @@
-"""Per-dimension recalibration of predictive Gaussians, sampled by inverse CDF (NOTES 1 and 5).
+"""Per-dimension recalibration of predictive Gaussians, sampled by inverse CDF
+(docs/paper-notes.md, sections 1 and 5).
 
 On held-out transitions, PITs ``p = Phi((y - mu) / sigma)`` are computed per output dimension
 and one recalibrator ``R_d`` is fit per dimension (isotonic by default, the authors'

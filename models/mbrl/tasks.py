@@ -15,9 +15,9 @@ The planner scores imagined transitions with these plain functions of ``(obs, ac
 - ``caldec/CartpoleSwingup-v0`` (our model file, ``experiments/mbrl/cartpole.py``): the PETS
   code's ``exp(-|tip - (0, 0.6)|^2 / 0.6^2) - 0.01 |a|^2``. Exact.
 
-Settings per task (``TaskSettings``): Cartpole, HalfCheetah and Pusher are NOTES section 5's
-[code] values (Cartpole's trial count, 15, is ours), Reacher is the PETS code's, and
-InvertedPendulum (not in the paper) is ours and small.
+Settings per task (``TaskSettings``): Cartpole, HalfCheetah and Pusher are the [code] values of
+docs/paper-notes.md, section 5 (Cartpole's trial count, 15, is ours), Reacher is the PETS
+code's, and InvertedPendulum (not in the paper) is ours and small.
 """
 
 from __future__ import annotations

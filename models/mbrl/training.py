@@ -1,4 +1,4 @@
-"""Training the probabilistic ensemble as the PETS code does (NOTES section 5).
+"""Training the probabilistic ensemble as the PETS code does (docs/paper-notes.md, section 5).
 
 Each member sees its own bootstrap resample of the training set, reshuffled every epoch. The
 loss per member is the Gaussian NLL on state deltas, ``mean((mu - y)^2 exp(-logvar) + logvar)``,

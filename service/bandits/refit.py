@@ -33,12 +33,12 @@ from models.bandits.refit import (
 from models.calibration.probability import ProbabilityCalibrator
 from models.calibration.recalibrators import Recalibrator
 from service.bandits import repository
+from service.bandits.metrics import REFIT_SECONDS, REFITS
 from service.bandits.runtime import PolicyRuntime, model_blobs
 from service.bandits.tables import ModelVersionRow
 from service.coordination import lock_policy
 from service.db import session_scope
 from service.errors import Conflict, RefitUnavailable
-from service.metrics import REFIT_SECONDS, REFITS
 
 log = logging.getLogger("caldec.refit")
 

@@ -214,3 +214,24 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
         "in_sample": split.get(False, 0),
         "quarantined": bad,
     }
+
+
+def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
+    """``(policy, version, metrics)`` of every refit version, for the calibration gauges."""
+    rows = session.execute(
+        select(PolicyRow.name, ModelVersionRow.version, ModelVersionRow.metrics)
+        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
+        .where(ModelVersionRow.reason == "refit")
+        .order_by(PolicyRow.name, ModelVersionRow.version)
+    ).all()
+    return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
+
+
+def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
+    """``(policy, newest version number)`` of every policy."""
+    rows = session.execute(
+        select(PolicyRow.name, func.max(ModelVersionRow.version))
+        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
+        .group_by(PolicyRow.name)
+    ).all()
+    return [(str(n), int(v)) for n, v in rows]

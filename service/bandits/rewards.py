@@ -29,13 +29,13 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.errors import ModelInputError
 from service.bandits import refit, repository
+from service.bandits.metrics import REWARDS
 from service.bandits.runtime import PolicyRuntime, Registry
 from service.bandits.schemas import RewardEvent, RewardResponse, RewardResult
 from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
 from service.coordination import Coordination
 from service.db import session_scope, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
-from service.metrics import REWARDS
 
 log = logging.getLogger("caldec.rewards")
 SETTLE_BATCH = 2000

@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
 from service.bandits import refit, rewards, service
+from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
     ChooseArmRequest,
@@ -35,7 +36,6 @@ from service.deps import (
 )
 from service.errors import NotFound
 from service.group_commit import GroupCommitter
-from service.metrics import DECISIONS
 from service.schemas import NAME_PATTERN
 from service.settings import Settings
 

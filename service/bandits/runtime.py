@@ -24,10 +24,10 @@ from models.bandits.linucb import LinUCB
 from models.errors import ModelInputError
 from models.persistence import decode_state, encode_state
 from service.bandits import repository
+from service.bandits.metrics import QUARANTINED
 from service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
 from service.bandits.tables import ModelVersionRow, PolicyRow
 from service.errors import PolicyUnavailable
-from service.metrics import QUARANTINED
 
 log = logging.getLogger("caldec.runtime")
 

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.calibration.split import tie_break_seed
 from service.bandits import repository
+from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
 from service.bandits.schemas import (
     ChooseArmRequest,
@@ -36,7 +37,6 @@ from service.errors import (
     PolicyUnavailable,
     QuotaExceeded,
 )
-from service.metrics import DECISIONS
 
 
 def model_bytes(n_arms: int, n_features: int) -> int:

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Request
 
 from service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
 from service.inventory import service
+from service.inventory.metrics import ORDERS, SALES
 from service.inventory.schemas import (
     KpiRow,
     OrderRequest,
@@ -15,7 +16,6 @@ from service.inventory.schemas import (
     SalesRequest,
     SalesResponse,
 )
-from service.metrics import ORDERS, SALES
 
 router = APIRouter(tags=["inventory"])
 

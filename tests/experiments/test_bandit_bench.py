@@ -8,11 +8,11 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from cli.main import app as cli
 from experiments.bandit.bench import BenchConfig, run_bench, run_one
 from experiments.bandit.policies import INLINE, POLICIES, PolicySpec
 from experiments.bandit.trace import metrics
 from models.datasets.bandit_tasks import load_task, synthetic_linear_task
-from service.cli import app as cli
 
 
 @pytest.fixture(scope="module")

@@ -9,12 +9,12 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
+from cli.main import app as cli
 from models.datasets.favorita import load_favorita
 from models.datasets.favorita_synth import SynthConfig, write
 from models.inventory.demand_model import DemandModelConfig
 from models.inventory.features import n_features
 from models.inventory.forecaster import save, train_forecaster
-from service.cli import app as cli
 from tests.service.test_durability import _free_port, server
 
 pytestmark = pytest.mark.slow

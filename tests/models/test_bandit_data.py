@@ -6,8 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.datasets import bandit_tables as tabular
-from models.datasets.bandit_tables import DatasetUnavailable, encode, fetch_public, load_table
+from models.datasets.bandit_tables import DatasetUnavailable, encode, load_table
 from models.datasets.bandit_tasks import (
     SYNTHETIC,
     classification_task,
@@ -109,20 +108,9 @@ def test_shared_uci_files_load_by_name() -> None:
 
 
 def test_missing_data_and_labels_are_clear_errors(tmp_path: Path) -> None:
-    with pytest.raises(DatasetUnavailable, match="fetch_public"):
+    with pytest.raises(DatasetUnavailable, match="caldec data fetch covertype"):
         load_table("covertype", [tmp_path])
     pd.DataFrame({"a": [1.0, 2.0], "b": ["x", "y"]}).to_csv(tmp_path / "nolabel.csv", index=False)
     with pytest.raises(ModelInputError, match="label"):
         load_table(str(tmp_path / "nolabel.csv"))
     assert load_table(str(tmp_path / "nolabel.csv"), label="b").labels.tolist() == ["x", "y"]
-
-
-def test_fetching_a_public_source_while_offline_fails_with_a_clear_message(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # Port 9 on loopback refuses connections: the same failure an offline machine gives.
-    monkeypatch.setitem(tabular.PUBLIC_SOURCES, "covertype", "http://127.0.0.1:9/covtype.data.gz")
-    with pytest.raises(DatasetUnavailable, match="offline"):
-        fetch_public("covertype", tmp_path, timeout=2)
-    with pytest.raises(ModelInputError):
-        fetch_public("no-such-set", tmp_path)

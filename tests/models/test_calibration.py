@@ -88,7 +88,7 @@ def test_recalibration_cuts_held_out_calibration_error_on_a_miscalibrated_stream
     raw_pit = gaussian_pit(mu[test], sd[test], y[test])
     raw, recal = calibration_error(raw_pit), calibration_error(r.transform(raw_pit))
     assert raw > 0.5
-    # the authors' sigmoid-on-p cannot fit as closely (NOTES section 1)
+    # the authors' sigmoid-on-p cannot fit as closely (docs/paper-notes.md, section 1)
     limit = raw / 50 if recalibrator is IsotonicRecalibrator else raw / 3
     assert recal < limit, (raw, recal)
 
@@ -143,7 +143,8 @@ def test_recalibrated_quantiles_and_samples_are_calibrated_on_held_out_data() ->
 
 
 def test_sigmoid_on_p_cannot_represent_the_identity() -> None:
-    # NOTES section 1: even a calibrated forecaster gets R(0) ~ 0.07 and R(1) ~ 0.93.
+    # docs/paper-notes.md, section 1: even a calibrated forecaster gets R(0) ~ 0.07 and
+    # R(1) ~ 0.93.
     pit = np.random.default_rng(3).uniform(size=3000)
     r = SigmoidRecalibrator().fit(pit)
     r0, r1 = r.transform([0.0, 1.0])

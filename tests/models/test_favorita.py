@@ -7,10 +7,10 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+from cli.main import app as cli
 from models.datasets.bandit_tables import DatasetUnavailable
 from models.datasets.favorita import load_favorita
 from models.datasets.favorita_synth import SynthConfig, generate, write
-from service.cli import app as cli
 
 # A few rows in Kaggle's exact layout: only days with a sale appear; onpromotion is empty early;
 # one return (negative unit_sales).

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
 from service.app import create_app
-from service.bandits.scheduler import sync_from_database
+from service.bandits.jobs import sync_from_database
 from service.cli import app as cli
 from tests.service.conftest import make_settings
 from tests.service.test_api import ARMS, D, choose, create
@@ -109,7 +109,7 @@ def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
     migrated_url: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     from models.bandits.callinucb import CalLinUCB
-    from service.bandits.scheduler import run_due_work
+    from service.bandits.jobs import run_due_work
 
     with TestClient(create_app(make_settings(migrated_url))) as client:
         create(client, "cal", refit_every_n=5, calibration_fraction=0.5)
@@ -121,7 +121,7 @@ def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
 
         monkeypatch.setattr(CalLinUCB, "fit_recalibration", broken)
         state = client.app.state  # type: ignore[attr-defined]
-        with caplog.at_level("ERROR", logger="caldec.scheduler"):
+        with caplog.at_level("ERROR", logger="caldec.bandits.jobs"):
             run_due_work(state.session_factory, state.registry, 10**9, state.coordination)
         assert "serving model unchanged" in caplog.text
         assert "injected fault" in caplog.text

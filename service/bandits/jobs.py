@@ -1,22 +1,17 @@
-"""The server's background worker.
+"""The bandit domain's background job (``service/worker.py`` runs it).
 
-Single mode (one process): settle closed reward windows, refit what is due, snapshot long
-replays, and pick up versions made by other processes (``caldec refit``).
+Single mode: settle closed reward windows, refit what is due, snapshot long replays, and pick
+up versions made by other processes (``caldec refit``) every ``CALDEC_SYNC_INTERVAL_SECONDS``.
 
-Elected mode (``caldec serve --workers N``): each pass, a process that does not hold the learner
-lock tries to take it. The learner applies the rewards every worker logged (in log order,
-exactly once), settles windows, refits, and publishes a version whenever its model changed; the
-others load each newly published version. A logged reward therefore reaches every worker's
-decisions within two passes (``CALDEC_SCHEDULER_INTERVAL_SECONDS`` each) plus the time to
-load a version.
+Elected mode: the learner applies the rewards every worker logged (in log order, exactly once),
+settles windows, refits, and publishes a version whenever its model changed; the others load
+each newly published version.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 import time
-from collections.abc import Callable
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -27,7 +22,7 @@ from service.coordination import Coordination
 from service.db import session_scope
 from service.errors import RefitUnavailable
 
-log = logging.getLogger("caldec.scheduler")
+log = logging.getLogger("caldec.bandits.jobs")
 
 
 def refit_due(runtime: PolicyRuntime, now: float, *, inline_allowed: bool = True) -> bool:
@@ -96,8 +91,10 @@ def sync_from_database(factory: sessionmaker[Session], registry: Registry) -> No
             log.debug("picked up version %d of %s", runtime.version, runtime.name)
 
 
-class ElectedRole:
-    """One process's part in elected mode: learner (holds the lock) or follower."""
+class BanditJob:
+    """The bandit policies' share of each background pass."""
+
+    name = "bandits"
 
     def __init__(
         self,
@@ -106,46 +103,35 @@ class ElectedRole:
         coordination: Coordination,
         *,
         snapshot_every: int,
+        sync_interval: float,
         publish_keep: int = 20,
-        on_learner: Callable[[], None] | None = None,
-        on_follower: Callable[[], None] | None = None,
     ) -> None:
-        if coordination.learner is None:
-            raise ValueError("elected mode needs a learner lock")
         self.factory = factory
         self.registry = registry
         self.coordination = coordination
         self.snapshot_every = snapshot_every
+        self.sync_interval = sync_interval
         self.publish_keep = publish_keep
-        self.on_learner = on_learner
-        self.on_follower = on_follower
-        self.is_learner = False
-        registry.replay = False
+        self._last_sync = time.monotonic()
+        if coordination.elected:
+            registry.replay = False  # a follower until elected
 
-    @property
-    def name(self) -> str:
-        return "learner" if self.is_learner else "follower"
-
-    def _switch(self, learner: bool) -> None:
-        """Become learner (replay the log onto the newest versions) or follower."""
-        self.is_learner = learner
+    def role_changed(self, learner: bool) -> None:
+        """Become learner (replay the log onto the newest versions) or follower (serve them)."""
         self.registry.replay = learner
         with session_scope(self.factory) as session:
             for runtime in self.registry.all():
                 reload_into(session, runtime, replay=learner)
-        log.info("this process is now the %s", self.name)
 
-    def tick(self) -> None:
-        lock = self.coordination.learner
-        assert lock is not None
-        if self.is_learner and not lock.still_held():
-            self._switch(False)
-        if not self.is_learner and lock.try_acquire():
-            self._switch(True)
+    def run(self, learner: bool) -> None:
+        if not self.coordination.elected:
+            run_due_work(self.factory, self.registry, self.snapshot_every, self.coordination)
+            if time.monotonic() - self._last_sync >= self.sync_interval:
+                sync_from_database(self.factory, self.registry)
+                self._last_sync = time.monotonic()
+            return
         sync_from_database(self.factory, self.registry)
-        if not self.is_learner:
-            if self.on_follower is not None:
-                self.on_follower()
+        if not learner:
             return
         for runtime in self.registry.all():
             with runtime.lock, session_scope(self.factory) as session:
@@ -157,57 +143,3 @@ class ElectedRole:
                     refit.publish(self.factory, runtime, keep=self.publish_keep)
                 except Exception:
                     log.exception("publishing a version of %s failed", runtime.name)
-        if self.on_learner is not None:
-            self.on_learner()
-
-    def stop(self) -> None:
-        lock = self.coordination.learner
-        if lock is not None:
-            lock.release()
-
-
-class Scheduler:
-    """A daemon thread that runs ``work`` every ``interval`` seconds; errors are logged."""
-
-    def __init__(self, work: Callable[[], None], *, interval: float) -> None:
-        self.work = work
-        self.interval = interval
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._loop, name="caldec-scheduler", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=30)
-
-    def _loop(self) -> None:
-        while not self._stop.wait(self.interval):
-            try:
-                self.work()
-            except Exception:
-                log.exception("scheduler pass failed")
-
-
-def single_pass(
-    factory: sessionmaker[Session],
-    registry: Registry,
-    coordination: Coordination,
-    *,
-    snapshot_every: int,
-    sync_interval: float,
-    extra_work: Callable[[], None] | None = None,
-) -> Callable[[], None]:
-    """The single-mode scheduler's work: due work every pass, syncing every ``sync_interval``."""
-    last_sync = [time.monotonic()]
-
-    def work() -> None:
-        run_due_work(factory, registry, snapshot_every, coordination)
-        if extra_work is not None:
-            extra_work()
-        if time.monotonic() - last_sync[0] >= sync_interval:
-            sync_from_database(factory, registry)
-            last_sync[0] = time.monotonic()
-
-    return work

@@ -7,14 +7,12 @@ from pathlib import Path
 
 import typer
 
+from cli.common import csv_list
+
 mbrl_app = typer.Typer(
     help="Calibrated PETS on gymnasium MuJoCo tasks (offline jobs, optionally on Ray).",
     no_args_is_help=True,
 )
-
-
-def _csv(value: str) -> list[str]:
-    return [v.strip() for v in value.split(",") if v.strip()]
 
 
 def _device(name: str) -> str:
@@ -82,7 +80,7 @@ def mbrl_run(
     try:
         configs = [
             make_config(task, variant, s, **overrides)
-            for task in _csv(env)
+            for task in csv_list(env)
             for s in range(seed, seed + seeds)
             for variant in variants
         ]
@@ -152,7 +150,7 @@ def mbrl_replay(
             ensemble_size=ensemble_size,
             propagation=propagation,
             test_fraction=test_fraction,
-            ks=tuple(int(k) for k in _csv(ks)),
+            ks=tuple(int(k) for k in csv_list(ks)),
             plots=plots,
         )
     except (ModelInputError, ValueError) as exc:

@@ -1,0 +1,101 @@
+"""``caldec inventory synth|train`` and ``caldec replay inventory`` (Table 2)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from cli.common import csv_list
+
+inventory_app = typer.Typer(
+    help="Perishable inventory (Table 2) data and models.", no_args_is_help=True
+)
+
+
+@inventory_app.command("synth")
+def inventory_synth(
+    out: Path = typer.Option(..., help="folder for train.csv, items.csv, holidays_events.csv"),
+    items: int = typer.Option(100, min=1),
+    stores: int = typer.Option(5, min=1),
+    start: str = typer.Option("2013-01-01"),
+    end: str = typer.Option("2017-08-15"),
+    seed: int = typer.Option(0),
+) -> None:
+    """Write seeded, Favorita-shaped sales files (the same loader reads them and Kaggle's)."""
+    from models.datasets.favorita_synth import SynthConfig, write
+
+    config = SynthConfig(n_items=items, n_stores=stores, start=start, end=end, seed=seed)
+    for path in write(config, out):
+        typer.echo(f"wrote {path}")
+
+
+@inventory_app.command("train")
+def inventory_train(
+    data: Path = typer.Option(..., help="folder with Favorita train.csv and items.csv"),
+    out: Path = typer.Option(Path("artifacts"), help="folder for demand-vN.npz/.json"),
+    items: int = typer.Option(100, min=1, help="top-selling items"),
+    epochs: int = typer.Option(20, min=1),
+    seed: int = typer.Option(0),
+) -> None:
+    """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact."""
+    from rich.progress import Progress
+
+    from models.datasets.favorita import load_favorita
+    from models.inventory.demand_model import DemandModelConfig
+    from models.inventory.features import n_features
+    from models.inventory.forecaster import save, train_forecaster
+
+    panel = load_favorita(data, n_items=items)
+    config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
+    with Progress() as progress:
+        bar = progress.add_task("training demand model", total=epochs)
+
+        def advance(epoch: int, loss: float) -> None:
+            progress.update(bar, advance=1, description=f"epoch {epoch + 1} loss {loss:.4f}")
+
+        forecaster = train_forecaster(panel, config, progress=advance)
+    path = save(forecaster, out)
+    typer.echo(json.dumps({"artifact": str(path), **forecaster.metrics}, indent=2))
+
+
+def replay_inventory(
+    data: Path = typer.Option(..., help="folder with Favorita train.csv and items.csv"),
+    url: str = typer.Option("http://127.0.0.1:8000"),
+    planner: str = typer.Option("calibrated,uncalibrated,heuristic", help="comma-separated"),
+    out: Path = typer.Option(Path("results/inventory")),
+    items: int = typer.Option(100, min=1, help="top-selling items (the model must know them)"),
+    seeds: int = typer.Option(3, min=1),
+    shelf_life: int = typer.Option(3, min=1, help="must match CALDEC_INVENTORY_SHELF_LIFE"),
+    concurrency: int = typer.Option(2, min=1, help="items of one day asked at once"),
+    run: str = typer.Option("replay", help="event id prefix (unique per server database)"),
+    model: Path | None = typer.Option(None, help="the served artifact, for reliability.png"),
+) -> None:
+    """Walk the test period day by day for every item through the API; Table 2 and plots."""
+    from rich.console import Console
+
+    from experiments.inventory.replay import ReplayError, progress_bar, replay_planner, write
+    from models.datasets.favorita import load_favorita
+
+    console = Console()
+    panel = load_favorita(data, n_items=items)
+    rows = []
+    try:
+        with progress_bar(console) as progress:
+            for seed in range(seeds):
+                for name in csv_list(planner):
+                    rows.append(
+                        replay_planner(
+                            url, panel, name, seed, shelf_life, run, concurrency, progress
+                        )
+                    )
+    except ReplayError as exc:
+        typer.echo(f"replay failed: {exc}", err=True)
+        raise typer.Exit(1) from exc
+    recalibrator = None
+    if model is not None:
+        from models.inventory.forecaster import load
+
+        recalibrator = load(model).model.recalibrators_[0]
+    write(rows, panel, out, console, recalibrator)

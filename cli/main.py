@@ -1,0 +1,31 @@
+"""``caldec``: the service's own commands plus the experiments' (bench, replay, inventory, mbrl,
+data)."""
+
+from __future__ import annotations
+
+import typer
+
+from cli.bandit import bench_bandit, replay_bandit
+from cli.data import data_app
+from cli.inventory import inventory_app, replay_inventory
+from cli.mbrl import mbrl_app
+from service.cli import app as service_app
+
+app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
+app.registered_commands += service_app.registered_commands
+app.registered_groups += service_app.registered_groups
+
+bench_app = typer.Typer(help="Benchmarks run in process.", no_args_is_help=True)
+bench_app.command("bandit")(bench_bandit)
+replay_app = typer.Typer(help="Replays through the HTTP API.", no_args_is_help=True)
+replay_app.command("bandit")(replay_bandit)
+replay_app.command("inventory")(replay_inventory)
+
+app.add_typer(bench_app, name="bench")
+app.add_typer(replay_app, name="replay")
+app.add_typer(inventory_app, name="inventory")
+app.add_typer(mbrl_app, name="mbrl")
+app.add_typer(data_app, name="data")
+
+if __name__ == "__main__":
+    app()

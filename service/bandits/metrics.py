@@ -1,0 +1,81 @@
+"""The bandit domain's Prometheus counters and its scrape-time gauges: the held-out
+calibration error of each policy's refit versions and its newest version number, read from the
+model-versions table (``repository``) so they are the same whichever process did the refit."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from prometheus_client import Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+
+from service.bandits import repository
+from service.metrics import REGISTRY, DatabaseCollector, register_database_collector
+
+DECISIONS = Counter(
+    "caldec_decisions", "Decisions served and logged.", ["policy"], registry=REGISTRY
+)
+REWARDS = Counter(
+    "caldec_rewards", "Reward events received.", ["policy", "status"], registry=REGISTRY
+)
+QUARANTINED = Counter(
+    "caldec_quarantined_rewards",
+    "Logged rewards the model could not learn (flagged and skipped, see GET /policies/{name}).",
+    ["policy"],
+    registry=REGISTRY,
+)
+REFITS = Counter(
+    "caldec_refit_runs", "Recalibrator refit runs by result.", ["policy", "result"],
+    registry=REGISTRY,
+)  # fmt: skip
+REFIT_SECONDS = Histogram(
+    "caldec_refit_duration_seconds",
+    "Recalibrator refit duration.",
+    ["policy"],
+    buckets=(0.01, 0.05, 0.1, 0.5, 1.0, 5.0, 30.0, 120.0),
+    registry=REGISTRY,
+)
+
+
+
+class CalibrationCollector(DatabaseCollector):
+    """The held-out calibration error of each policy's stored model versions (eq. 2)."""
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        gauge = GaugeMetricFamily(
+            "caldec_calibration_error",
+            "Held-out calibration error of a policy's model version (eq. 2 of the PIT values; "
+            "the Brier reliability for 0/1 rewards), by recalibrator (raw: before "
+            "recalibration).",
+            labels=["policy", "version", "kind"],
+        )
+        latest = GaugeMetricFamily(
+            "caldec_model_version", "The newest stored model version of each policy.",
+            labels=["policy"],
+        )  # fmt: skip
+        if self.factory is not None:
+            with self.factory() as session:
+                refits = repository.refit_metrics(session)
+                newest = repository.newest_version_by_name(session)
+            for policy, version, metrics in refits:
+                for kind, value in _calibration_values(metrics).items():
+                    gauge.add_metric([policy, str(version), kind], value)
+            for policy, version in newest:
+                latest.add_metric([policy], float(version))
+        yield gauge
+        yield latest
+
+
+def _calibration_values(metrics: dict[str, Any]) -> dict[str, float]:
+    """The ``calibration_error_*`` numbers a refit stored: raw, serving (before), candidate."""
+    kinds = ("raw", "serving", "candidate", "after")
+    out: dict[str, float] = {}
+    for kind in kinds:
+        value = metrics.get(f"calibration_error_{kind}")
+        if isinstance(value, int | float):
+            out[kind] = float(value)
+    return out
+
+
+register_database_collector(CalibrationCollector())

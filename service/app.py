@@ -27,8 +27,8 @@ from service.errors import install_error_handlers
 from service.group_commit import GroupCommitter
 from service.inventory.jobs import InventoryJob
 from service.inventory.router import router as inventory_router
-from service.inventory.service import InventoryRuntime
-from service.inventory.service import load_runtime as load_inventory
+from service.inventory.runtime import InventoryRuntime
+from service.inventory.runtime import load_runtime as load_inventory
 from service.json_body import JSONBodies
 from service.logs import configure_logging
 from service.metrics import RequestTimer

@@ -93,23 +93,17 @@ def refit(policy: str = typer.Option(..., "--policy", help="policy name")) -> No
 
     A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.
     """
-    from service.bandits import refit as refit_job
-    from service.bandits import repository
-    from service.bandits.runtime import load_runtime
+    from service.bandits.refit import refit_named
     from service.db import make_engine, make_session_factory
-    from service.errors import ServiceError
+    from service.errors import NotFound, ServiceError
 
     settings = Settings()
     engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
-    factory = make_session_factory(engine)
     try:
-        with factory() as session:
-            row = repository.policy_by_name(session, policy)
-            if row is None:
-                typer.echo(f"unknown policy {policy!r}", err=True)
-                raise typer.Exit(2)
-            runtime = load_runtime(session, row)
-        result = refit_job.refit(factory, runtime)
+        result = refit_named(make_session_factory(engine), policy)
+    except NotFound as exc:
+        typer.echo(exc.message, err=True)
+        raise typer.Exit(2) from exc
     except ServiceError as exc:
         typer.echo(f"refit not possible: {exc.message}", err=True)
         raise typer.Exit(1) from exc

@@ -1,11 +1,12 @@
 """caldec's own policies in process, exactly as the server runs them.
 
-The loop follows the service's rules: the same parameter defaults (``PolicyCreate``), tie-break
-seeds keyed on the event id and the policy's seed, every reward trains the regression, the
-forecast logged with each decision is that decision's prequential calibration point (holdout
-policies instead take a fresh ``D_cal`` out of the window at each refit), and an inline refit
-(``models.bandits.refit.refit_recalibrator``) every ``refit_every_n`` calibration rewards. A sequential
-HTTP replay of the same stream with the same event ids therefore makes the same decisions.
+The loop drives the same ``models.bandits.serving.ServedPolicy`` as the server's runtime, with
+the same parameter defaults (``PolicyCreate``): its tie-breaks, what each reward trains and
+calibrates, the calibration log of a refit and its acceptance are the server's by construction.
+What this module keeps is the window of logged calibration points (the server's decision log)
+and the inline refit trigger (``refit_mode="inline"``: exactly at every ``refit_every_n``-th
+calibration reward). A sequential HTTP replay of the same stream with the same event ids
+therefore makes the same decisions.
 
 Event ids are ``{prefix}:{round}``. The benchmark's prefix is the dataset and seed, not the
 policy, so every policy of a seed sees the same event ids, splits and tie-breaks: differences
@@ -23,17 +24,10 @@ from experiments.bandit.policies import PolicySpec, caldec_policy_body
 from experiments.bandit.trace import Trace, event_id
 from models.bandits.callinucb import CalLinUCB
 from models.bandits.factory import new_model
-from models.bandits.refit import (
-    CalibrationLog,
-    RefitNotPossible,
-    RefitOutcome,
-    holdout_log,
-    refit_recalibrator,
-)
+from models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
+from models.bandits.serving import ServedPolicy, ServingRules
 from models.calibration.metrics import bernoulli_pit, gaussian_pit
-from models.calibration.split import tie_break_seed
 from models.datasets.bandit_tasks import BanditTask
-from service.bandits.refit import holdout_salt, refit_config
 from service.bandits.schemas import PolicyCreate
 
 
@@ -61,19 +55,30 @@ class _CalibrationWindow:
         self.mean.append(mean)
         self.fstd.append(fstd)
 
-    def log(self, model: CalLinUCB, params: dict[str, Any], salt: str) -> CalibrationLog:
+    def log(self, policy: ServedPolicy) -> CalibrationLog:
         """The newest ``calibration_window`` points, as the server's refit reads them."""
-        sl = slice(max(0, len(self.event) - int(params["calibration_window"])), None)
-        events = self.event[sl]
+        start = max(0, len(self.event) - policy.serving.calibration_window)
+        sl = slice(start, None)
         arms = np.array(self.arm[sl], dtype=np.int64)
         rewards = np.array(self.reward[sl], dtype=np.float64)
-        if params["calibration"] == "prequential":
+        model = policy.model
+        assert isinstance(model, CalLinUCB)
+        forecasts = contexts = None
+        if policy.serving.prequential:
             mean = np.array(self.mean[sl], dtype=np.float64)
             fstd = np.array(self.fstd[sl], dtype=np.float64)
-            return CalibrationLog(list(events), arms, mean, fstd, rewards)
-        contexts = np.array(self.x[sl], dtype=np.float64)
-        fraction = float(params["calibration_fraction"])
-        return holdout_log(model, events, arms, contexts, rewards, fraction, salt)
+            forecasts = (mean, fstd)
+        else:
+            contexts = np.array(self.x[sl], dtype=np.float64)
+        return policy.calibration_log(
+            model,
+            self.event[sl],
+            arms,
+            rewards,
+            forecasts=forecasts,
+            contexts=contexts,
+            n_calibration=policy.n_calibration,
+        )
 
 
 def run_caldec(
@@ -87,10 +92,12 @@ def run_caldec(
     """Play ``task`` with ``spec``; event ids are ``{event_prefix or name}:{t}``."""
     algorithm = str(spec.params["algorithm"])
     params = resolved_params(spec, task, name, seed)
-    model = new_model(algorithm, len(task.arms), task.n_features, params)
+    policy = ServedPolicy(
+        model=new_model(algorithm, len(task.arms), task.n_features, params),
+        serving=ServingRules.of(params),
+    )
+    model = policy.model
     calibrated = isinstance(model, CalLinUCB)
-    every_n = int(params["refit_every_n"])
-    config = refit_config(params)
     prefix = event_prefix or name
     n, k = task.n_rounds, len(task.arms)
     chosen = np.empty(n, dtype=np.int64)
@@ -99,35 +106,32 @@ def run_caldec(
     recorded = {key: np.empty((n, k)) for key in ("mean", "expected", "std", "z")}
     window = _CalibrationWindow()
     z_trace: list[tuple[int, list[float]]] = []
-    n_calibration = mark = refits = 0
+    refits = 0
     start = time.perf_counter()
     for t in range(n):
         x = task.contexts[t]
         event = event_id(prefix, t)
-        arm, s = model.select(
-            x, lambda e=event: np.random.default_rng(tie_break_seed(e, int(params["seed"])))
-        )
+        arm, s = policy.decide(x, event)
         reward = float(task.rewards[t, arm])
         chosen[t] = arm
         chosen_mean[t] = s.mean[arm]
         chosen_fstd[t] = s.forecast_std[arm] if s.forecast_std is not None else 1.0
         if record_scores:
             _record(recorded, t, s, model.config.alpha)
-        model.update(arm, x, reward)
-        if not isinstance(model, CalLinUCB):
+        policy.learn(arm, x, reward)
+        if not policy.recalibrates:
             continue
         window.add(event, arm, x, reward, s.mean[arm], chosen_fstd[t])
-        n_calibration += 1
-        if n_calibration - mark < every_n:
+        if not policy.refit_count_reached():
             continue
-        mark = n_calibration
+        policy.refit_mark = policy.n_calibration
         try:
-            log = window.log(model, params, salt=holdout_salt(params, n_calibration))
-            outcome = refit_recalibrator(model, str(params["seed"]), log, config)
+            assert isinstance(model, CalLinUCB)
+            outcome = policy.fit_candidate(model, window.log(policy))
         except RefitNotPossible:
             continue
         if outcome.accepted:
-            model.set_recalibrators(outcome.recalibrators, outcome.calibrators)
+            policy.adopt(outcome)
             swaps.append((t + 1, outcome))
             refits += 1
             z_trace.append((t + 1, [float(z) for z in outcome.metrics["exploration_z"]]))

@@ -32,10 +32,20 @@ def in_evaluation_part(policy: str, event_id: str, eval_fraction: float) -> bool
     return hash_fraction("eval", policy, event_id) < eval_fraction
 
 
+def event_seed(salt: str | int, event_id: str) -> int:
+    """A 64-bit seed determined by ``salt`` and ``event_id``: the first 8 bytes of
+    ``sha256(salt ":" event_id)`` read big-endian.
+
+    >>> event_seed("order", "e1") == event_seed("order", "e1") != event_seed("order", "e2")
+    True
+    """
+    return int.from_bytes(hashlib.sha256(f"{salt}:{event_id}".encode()).digest()[:8], "big")
+
+
 def tie_break_seed(event_id: str, seed: int) -> int:
     """Seed of the generator that breaks ties between equal scores for one event.
 
     [ours] It depends on the event and the policy's ``seed`` only, not on the policy's name,
     so two policies shown the same event ids break their ties alike (paired comparisons).
     """
-    return int.from_bytes(hashlib.sha256(f"{seed}:{event_id}".encode()).digest()[:8], "big")
+    return event_seed(seed, event_id)

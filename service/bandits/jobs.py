@@ -15,7 +15,7 @@ import time
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import refit, repository
+from service.bandits import refit, repository, versions
 from service.bandits.rewards import settle_due
 from service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from service.coordination import Coordination
@@ -26,21 +26,12 @@ log = logging.getLogger("caldec.bandits.jobs")
 
 
 def refit_due(runtime: PolicyRuntime, now: float, *, inline_allowed: bool = True) -> bool:
-    """After ``refit_every_n`` new calibration rewards, or ``refit_every_seconds`` with any.
-
-    ``refit_mode="inline"`` policies refit in the reward request instead, except under an
-    elected learner (``inline_allowed=False``), where rewards are learned in the background.
-    """
-    if not runtime.recalibrates:
+    """The background trigger (``ServedPolicy.background_refit_due``). ``refit_mode="inline"``
+    policies refit in the reward request instead, except under an elected learner
+    (``inline_allowed=False``), where rewards are learned in the background."""
+    if inline_allowed and runtime.serving.refit_mode == "inline":
         return False
-    if inline_allowed and runtime.params.get("refit_mode") == "inline":
-        return False
-    pending = runtime.pending_calibration
-    if pending <= 0:
-        return False
-    if pending >= int(runtime.params["refit_every_n"]):
-        return True
-    return now - runtime.last_refit_at >= float(runtime.params["refit_every_seconds"])
+    return runtime.background_refit_due(now - runtime.last_refit_at)
 
 
 def run_due_work(
@@ -70,7 +61,7 @@ def run_due_work(
                     runtime.refit_mark = runtime.n_calibration
         if coordination.learns_inline and runtime.updates_since_version >= snapshot_every:
             try:
-                refit.snapshot(factory, runtime)
+                versions.snapshot(factory, runtime)
             except Exception:
                 log.exception("snapshot of %s failed", runtime.name)
 
@@ -78,7 +69,7 @@ def run_due_work(
 def sync_from_database(factory: sessionmaker[Session], registry: Registry) -> None:
     """Load policies created elsewhere and versions newer than the ones being served."""
     with session_scope(factory) as session:
-        newest = repository.newest_version_numbers(session)
+        newest = versions.newest_version_numbers(session)
         policies = {p.id: p for p in repository.all_policies(session)}
     served = {r.policy_id: r for r in registry.all()}
     for policy_id, number in newest.items():
@@ -140,6 +131,6 @@ class BanditJob:
         for runtime in self.registry.all():
             if runtime.updates_since_version > 0:
                 try:
-                    refit.publish(self.factory, runtime, keep=self.publish_keep)
+                    versions.publish(self.factory, runtime, keep=self.publish_keep)
                 except Exception:
                     log.exception("publishing a version of %s failed", runtime.name)

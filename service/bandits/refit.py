@@ -4,7 +4,8 @@
 2. Read the newest ``calibration_window`` observed rewards up to that position and take their
    predictive forecasts: as logged with the decision (prequential: made before the reward was
    learned), or for a fresh random D_cal under the regression refit without it (holdout).
-3. ``models.bandits.refit.refit_recalibrator`` fits a candidate and measures it on held-out events.
+3. The policy's driver (``models.bandits.serving.ServedPolicy``) fits a candidate and
+   measures it on held-out events.
 4. An accepted candidate is stored as a new model version (the copied regression state at that
    log position plus the recalibrator) and swapped into the serving model atomically.
 Any failure leaves the serving model as it was.
@@ -18,27 +19,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import update
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.bandits.callinucb import CalLinUCB
-from models.bandits.refit import (
-    CalibrationLog,
-    RefitConfig,
-    RefitNotPossible,
-    holdout_log,
-    refit_recalibrator,
-)
-from models.calibration.probability import ProbabilityCalibrator
-from models.calibration.recalibrators import Recalibrator
-from service.bandits import repository
+from models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
+from service.bandits import repository, versions
 from service.bandits.metrics import REFIT_SECONDS, REFITS
-from service.bandits.runtime import PolicyRuntime, model_blobs
-from service.bandits.tables import ModelVersionRow
-from service.coordination import lock_policy
+from service.bandits.runtime import PolicyRuntime, load_runtime
 from service.db import session_scope
-from service.errors import Conflict, RefitUnavailable
+from service.errors import NotFound, RefitUnavailable
 
 log = logging.getLogger("caldec.refit")
 
@@ -53,41 +42,40 @@ class RefitResult:
 def calibration_log(
     runtime: PolicyRuntime, snapshot: CalLinUCB, rows: Any, n_calibration: int
 ) -> CalibrationLog:
-    """The calibration points of this refit (``models.bandits.refit``): prequential, the forecast each
-    decision logged (decisions logged before migration 0005 have none and are skipped); holdout, a
-    fresh D_cal of the window, forecast by the regression refit without it."""
-    if runtime.prequential:
+    """The calibration points of this refit from the logged window: prequential, the forecast
+    each decision logged (decisions logged before migration 0005 have none and are skipped);
+    holdout, a fresh D_cal of the window, forecast by the regression refit without it."""
+    prequential = runtime.serving.prequential
+    if prequential:
         rows = [row for row in rows if "forecast_std" in row.scores[row.arm_index]]
     arms = np.array([row.arm_index for row in rows], dtype=np.int64)
     rewards = np.array([row.reward for row in rows], dtype=np.float64)
     events = [row.event_id for row in rows]
-    if runtime.prequential:
+    if prequential:
         chosen = [row.scores[row.arm_index] for row in rows]
         mean = np.array([s["mean"] for s in chosen], dtype=np.float64)
         fstd = np.array([s["forecast_std"] for s in chosen], dtype=np.float64)
-        return CalibrationLog(events, arms, mean, fstd, rewards)
+        return runtime.calibration_log(
+            snapshot, events, arms, rewards, forecasts=(mean, fstd), n_calibration=n_calibration
+        )
     contexts = np.empty((len(rows), runtime.n_features))
     for i, row in enumerate(rows):
         x = runtime.context_matrix(row.context)
         contexts[i] = x[row.arm_index] if x.ndim == 2 else x
-    return holdout_log(
-        snapshot,
-        events,
-        arms,
-        contexts,
-        rewards,
-        float(runtime.params["calibration_fraction"]),
-        salt=holdout_salt(runtime.params, n_calibration),
+    return runtime.calibration_log(
+        snapshot, events, arms, rewards, contexts=contexts, n_calibration=n_calibration
     )
 
 
-def holdout_salt(params: dict[str, Any], n_calibration: int) -> str:
-    """A new random partition for every refit, the same on every replay of the log."""
-    return f"{params['seed']}:{n_calibration}"
-
-
-def refit_config(params: dict[str, Any]) -> RefitConfig:
-    return RefitConfig(eval_fraction=float(params["calibration_eval_fraction"]))
+def refit_named(factory: sessionmaker[Session], name: str) -> RefitResult:
+    """Refit the stored policy ``name`` in this process (``caldec refit``): load it from the
+    database, refit, and store the accepted version for the servers to pick up."""
+    with factory() as session:
+        row = repository.policy_by_name(session, name)
+        if row is None:
+            raise NotFound(f"unknown policy {name!r}")
+        runtime = load_runtime(session, row)
+    return refit(factory, runtime)
 
 
 def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
@@ -141,52 +129,43 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
         position, n_calibration = runtime.log_position, runtime.n_calibration
     with session_scope(factory) as session:
         rows = repository.calibration_rows(
-            session, runtime.policy_id, position, window=int(runtime.params["calibration_window"])
+            session, runtime.policy_id, position, window=runtime.serving.calibration_window
         )
     try:
-        outcome = refit_recalibrator(
-            snapshot,
-            str(runtime.params["seed"]),
-            calibration_log(runtime, snapshot, rows, n_calibration),
-            refit_config(runtime.params),
+        outcome = runtime.fit_candidate(
+            snapshot, calibration_log(runtime, snapshot, rows, n_calibration)
         )
     except RefitNotPossible as exc:
-        with runtime.lock:  # wait for the next trigger before trying again
-            runtime.refit_mark = n_calibration
-            runtime.last_refit_at = time.monotonic()
+        _tried(runtime, n_calibration)  # wait for the next trigger before trying again
         raise RefitUnavailable(str(exc)) from exc
     metrics = {**outcome.metrics, "log_position": int(position)}
     metrics["seconds"] = round(time.perf_counter() - started, 4)
     if not outcome.accepted:
         log.warning("refit of %s rejected: %s", runtime.name, metrics)
-        with runtime.lock:
-            runtime.refit_mark = n_calibration
-            runtime.last_refit_at = time.monotonic()
+        _tried(runtime, n_calibration)
         return RefitResult(False, runtime.version, metrics)
-    return _store_and_swap(
-        factory,
-        runtime,
-        snapshot,
-        (outcome.recalibrators, outcome.calibrators),
-        metrics,
-        position,
-        n_calibration,
-    )
+    return _store_and_swap(factory, runtime, snapshot, outcome, metrics, position, n_calibration)
+
+
+def _tried(runtime: PolicyRuntime, n_calibration: int) -> None:
+    with runtime.lock:
+        runtime.refit_mark = n_calibration
+        runtime.last_refit_at = time.monotonic()
 
 
 def _store_and_swap(
     factory: sessionmaker[Session],
     runtime: PolicyRuntime,
     snapshot: CalLinUCB,
-    fitted: tuple[dict[str, Recalibrator], dict[str, ProbabilityCalibrator]],
+    outcome: RefitOutcome,
     metrics: dict[str, Any],
     position: int,
     n_calibration: int,
 ) -> RefitResult:
-    snapshot.set_recalibrators(*fitted)
-    state, recal_blob = model_blobs(snapshot)
+    snapshot.set_recalibrators(outcome.recalibrators, outcome.calibrators)
+    state, recal_blob = versions.model_blobs(snapshot)
     with runtime.lock, session_scope(factory) as session:
-        number = _add_version(
+        number = versions.add_version(
             session,
             runtime,
             "refit",
@@ -197,120 +176,9 @@ def _store_and_swap(
             n_calibration,
             metrics,
         )
-        model = runtime.model
-        if isinstance(model, CalLinUCB):
-            model.set_recalibrators(*fitted)
+        runtime.adopt(outcome)
         runtime.version = number
         runtime.refit_mark = n_calibration
         runtime.last_refit_at = time.monotonic()
     log.info("refit %s -> version %d: %s", runtime.name, number, metrics)
     return RefitResult(True, number, metrics)
-
-
-def _add_version(
-    session: Session,
-    runtime: PolicyRuntime,
-    reason: str,
-    state: bytes,
-    recalibrator: bytes | None,
-    position: int,
-    n_calibration: int,
-    refit_mark: int,
-    metrics: dict[str, Any],
-) -> int:
-    """Commit the policy's next model version; returns its number. Call with the lock held."""
-    lock_policy(session, runtime.policy_id)
-    newest = repository.latest_version(session, runtime.policy_id)
-    number = (newest.version if newest else 0) + 1
-    session.add(
-        ModelVersionRow(
-            policy_id=runtime.policy_id,
-            version=number,
-            reason=reason,
-            state=state,
-            recalibrator=recalibrator,
-            log_position=position,
-            n_calibration=n_calibration,
-            refit_mark=refit_mark,
-            metrics=metrics,
-        )
-    )
-    try:
-        session.commit()
-    except IntegrityError as exc:
-        session.rollback()
-        raise Conflict("another process stored a version of this policy at the same time") from exc
-    try:  # best effort: the version is stored whatever happens to the old blobs
-        prune_blobs(session, runtime.policy_id, number, runtime.keep_versions)
-    except Exception:
-        session.rollback()
-        log.warning("pruning old version blobs of %s failed", runtime.name, exc_info=True)
-    return number
-
-
-def prune_blobs(
-    session: Session, policy_id: int, newest: int, keep: int, reason: str | None = None
-) -> None:
-    """Drop the state blobs of every version (of ``reason``, or any but the initial one) older
-    than the newest ``keep``; their rows, numbers and metrics stay: start-up only ever loads the
-    newest version and replays the log after it, and the initial version lets anyone replay
-    the whole log."""
-    which = (
-        ModelVersionRow.reason != "initial" if reason is None else ModelVersionRow.reason == reason
-    )
-    session.execute(
-        update(ModelVersionRow)
-        .where(
-            ModelVersionRow.policy_id == policy_id,
-            ModelVersionRow.version <= newest - keep,
-            which,
-            ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
-        )
-        .values(state=b"", recalibrator=None)
-    )
-    session.commit()
-
-
-def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
-    """Store the serving model as a new version so start-up replays fewer rewards."""
-    number = _store_serving(factory, runtime, "snapshot", only_if_newest=False)
-    assert number is not None
-    return number
-
-
-def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:
-    """The elected learner's new version for the other workers to load; ``None`` when another
-    process stored a newer version first (the learner then reloads from it). The blobs of all
-    but the newest ``keep`` published versions are dropped: their rows (number, log position)
-    stay, and the log replays them from an older full version."""
-    number = _store_serving(factory, runtime, "publish", only_if_newest=True)
-    if number is not None and keep > 0:
-        with session_scope(factory) as session:
-            prune_blobs(session, runtime.policy_id, number, keep, reason="publish")
-    return number
-
-
-def _store_serving(
-    factory: sessionmaker[Session], runtime: PolicyRuntime, reason: str, *, only_if_newest: bool
-) -> int | None:
-    with runtime.lock, session_scope(factory) as session:
-        if only_if_newest:
-            lock_policy(session, runtime.policy_id)
-            newest = repository.latest_version(session, runtime.policy_id)
-            if newest is not None and newest.version != runtime.version:
-                return None
-        state, recal = model_blobs(runtime.model)
-        number = _add_version(
-            session,
-            runtime,
-            reason,
-            state,
-            recal,
-            runtime.log_position,
-            runtime.n_calibration,
-            runtime.refit_mark,
-            {},
-        )
-        runtime.version = number
-        runtime.updates_since_version = 0
-        return number

@@ -7,12 +7,11 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import func, select, text, update
-from sqlalchemy.orm import Session, defer
+from sqlalchemy.orm import Session
 
 from service.bandits.tables import (
     UNSETTLED,
     DecisionRow,
-    ModelVersionRow,
     PolicyRow,
     RewardMessageRow,
     RewardRow,
@@ -43,48 +42,6 @@ def policy_count(session: Session) -> int:
     return int(session.scalar(select(func.count()).select_from(PolicyRow)) or 0)
 
 
-_NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
-
-
-def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
-    return session.scalars(
-        select(ModelVersionRow)
-        .where(ModelVersionRow.policy_id == policy_id)
-        .order_by(ModelVersionRow.version.desc())
-        .limit(1)
-    ).first()
-
-
-def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
-    return session.scalars(
-        select(ModelVersionRow)
-        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.reason == "refit")
-        .options(*_NO_BLOBS)
-        .order_by(ModelVersionRow.version.desc())
-        .limit(1)
-    ).first()
-
-
-def versions(
-    session: Session, policy_id: int, after: int = 0, limit: int | None = None
-) -> Sequence[ModelVersionRow]:
-    """A policy's versions above ``after`` in order, without their blobs (cursor paging)."""
-    query = (
-        select(ModelVersionRow)
-        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.version > after)
-        .options(*_NO_BLOBS)
-        .order_by(ModelVersionRow.version)
-    )
-    return session.scalars(query if limit is None else query.limit(limit)).all()
-
-
-def newest_version_numbers(session: Session) -> dict[int, int]:
-    rows = session.execute(
-        select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version)).group_by(
-            ModelVersionRow.policy_id
-        )
-    ).all()
-    return {int(pid): int(v) for pid, v in rows}
 
 
 def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[Any]:
@@ -216,22 +173,3 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
     }
 
 
-def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
-    """``(policy, version, metrics)`` of every refit version, for the calibration gauges."""
-    rows = session.execute(
-        select(PolicyRow.name, ModelVersionRow.version, ModelVersionRow.metrics)
-        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-        .where(ModelVersionRow.reason == "refit")
-        .order_by(PolicyRow.name, ModelVersionRow.version)
-    ).all()
-    return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
-
-
-def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
-    """``(policy, newest version number)`` of every policy."""
-    rows = session.execute(
-        select(PolicyRow.name, func.max(ModelVersionRow.version))
-        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-        .group_by(PolicyRow.name)
-    ).all()
-    return [(str(n), int(v)) for n, v in rows]

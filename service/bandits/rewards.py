@@ -254,11 +254,7 @@ def _add_message(
 
 def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> None:
     """Refit now for ``refit_mode="inline"`` policies that reached ``refit_every_n``."""
-    if (
-        runtime.recalibrates
-        and runtime.params.get("refit_mode") == "inline"
-        and runtime.pending_calibration >= int(runtime.params["refit_every_n"])
-    ):
+    if runtime.inline_refit_due():
         try:
             refit.refit(factory, runtime)
         except RefitUnavailable as exc:

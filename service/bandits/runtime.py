@@ -18,36 +18,30 @@ import numpy as np
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.factory import new_model
-from models.bandits.linucb import LinUCB
+from models.bandits.serving import ServedPolicy, ServingRules
 from models.errors import ModelInputError
-from models.persistence import decode_state, encode_state
-from service.bandits import repository
+from service.bandits import repository, versions
 from service.bandits.metrics import QUARANTINED
 from service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
-from service.bandits.tables import ModelVersionRow, PolicyRow
+from service.bandits.tables import PolicyRow
 from service.errors import PolicyUnavailable
 
 log = logging.getLogger("caldec.runtime")
 
 
-@dataclass
-class PolicyRuntime:
-    """A served policy. ``lock`` guards the model and every counter below it."""
+@dataclass(kw_only=True)
+class PolicyRuntime(ServedPolicy):
+    """A served policy: the model and serving counters (``ServedPolicy``, shared with the
+    in-process runner) plus what the server keeps. ``lock`` guards the model and every
+    counter."""
 
     policy_id: int
     name: str
     algorithm: str
     arms: list[str]
     n_features: int
-    params: dict[str, Any]
-    model: LinUCB
+    params: dict[str, Any]  # as stored and shown; parsed once into ``serving`` and ``rules``
     version: int = 1
-    log_position: int = 0  # id of the newest reward applied
-    n_calibration: int = 0  # calibration rewards seen in all
-    refit_mark: int = 0  # n_calibration when the serving recalibrator was fit
-    updates_since_version: int = 0
     last_refit_at: float = field(default_factory=time.monotonic)
     lock: threading.RLock = field(default_factory=threading.RLock)
     keep_versions: int = 20  # versions whose blobs are kept (CALDEC_KEEP_VERSIONS)
@@ -60,32 +54,6 @@ class PolicyRuntime:
     @property
     def arm_index(self) -> dict[str, int]:
         return {arm: i for i, arm in enumerate(self.arms)}
-
-    @property
-    def recalibrates(self) -> bool:
-        return isinstance(self.model, CalLinUCB)
-
-    @property
-    def prequential(self) -> bool:
-        return bool(self.params["calibration"] == "prequential")
-
-    @property
-    def pending_calibration(self) -> int:
-        return self.n_calibration - self.refit_mark
-
-    def trains_on(self, is_calibration: bool) -> bool:
-        """Every reward trains the regression. ``is_calibration`` is only ever true for events
-        logged before migration 0005 by a holdout policy, which withheld them for ever: they stay
-        withheld, so replaying an old log rebuilds the model it built."""
-        return self.prequential or not is_calibration
-
-    def calibrates_on(self, is_calibration: bool, source: str = "webhook") -> bool:
-        """Every observed reward of a CalLinUCB policy is a calibration point (prequential: its
-        logged forecast; holdout: a candidate for each refit's fresh D_cal). [ours] A default
-        reward is an assumption, not an observation: it trains (as in Personalizer) but never
-        reaches a recalibrator; nor does a legacy withheld event (it never trained, so a
-        holdout refit cannot take it back out)."""
-        return self.recalibrates and source != "default" and self.trains_on(is_calibration)
 
     @cached_property
     def rules(self) -> RewardRules:
@@ -108,13 +76,15 @@ class PolicyRuntime:
         source: str = "webhook",
     ) -> None:
         """Apply one logged reward (in log order). Call with ``lock`` held."""
-        if self.trains_on(is_calibration):
-            x = self.context_matrix(context)
-            self.model.update(arm_index, x[arm_index] if x.ndim == 2 else x, reward)
-        self.updates_since_version += 1
-        if self.calibrates_on(is_calibration, source):
-            self.n_calibration += 1
-        self.log_position = max(self.log_position, reward_id)
+        x = self.context_matrix(context)
+        self.learn(
+            arm_index,
+            x[arm_index] if x.ndim == 2 else x,
+            reward,
+            is_calibration=is_calibration,
+            source=source,
+            position=reward_id,
+        )
 
     def apply_logged(self, session: Session) -> int:
         """Apply the rewards logged after ``log_position``, in log order; how many. Call with
@@ -202,49 +172,20 @@ class RewardRules:
         return None
 
 
-def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
-    """The regression state and (for CalLinUCB) the recalibrators, as npz blobs."""
-    recal = encode_state(model.recalibrator_state()) if isinstance(model, CalLinUCB) else None
-    return encode_state(model.regression_state()), recal
-
-
-def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
-    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
-    model.load_state(decode_state(version.state))
-    if isinstance(model, CalLinUCB) and version.recalibrator is not None:
-        model.load_recalibrator_state(decode_state(version.recalibrator))
-    return model
-
-
-def initial_version(policy: PolicyRow) -> ModelVersionRow:
-    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
-    state, recal = model_blobs(model)
-    return ModelVersionRow(
-        policy_id=policy.id,
-        version=1,
-        reason="initial",
-        state=state,
-        recalibrator=recal,
-        log_position=0,
-        n_calibration=0,
-        refit_mark=0,
-        metrics={},
-    )
-
-
 def load_runtime(session: Session, policy: PolicyRow, *, replay: bool = True) -> PolicyRuntime:
     """Rebuild a policy from its latest version plus (``replay``) the rewards logged after it."""
-    version = repository.latest_version(session, policy.id)
+    version = versions.latest_version(session, policy.id)
     if version is None:
         raise LookupError(f"policy {policy.name!r} has no stored model version")
     runtime = PolicyRuntime(
+        serving=ServingRules.of(policy.params),
         policy_id=policy.id,
         name=policy.name,
         algorithm=policy.algorithm,
         arms=list(policy.arms),
         n_features=policy.n_features,
         params=dict(policy.params),
-        model=model_from_version(policy, version),
+        model=versions.model_from_version(policy, version),
         version=version.version,
         log_position=version.log_position,
         n_calibration=version.n_calibration,

@@ -16,10 +16,9 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.calibration.split import tie_break_seed
-from service.bandits import repository
+from service.bandits import repository, versions
 from service.bandits.metrics import DECISIONS
-from service.bandits.runtime import PolicyRuntime, Registry, initial_version, load_runtime
+from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from service.bandits.schemas import (
     ChooseArmRequest,
     ChooseArmResponse,
@@ -82,7 +81,7 @@ def create_policy(
         session.add(policy)
         try:
             session.flush()
-            session.add(initial_version(policy))
+            session.add(versions.initial_version(policy))
             session.commit()
         except IntegrityError as exc:
             session.rollback()
@@ -110,13 +109,13 @@ def get_runtime(registry: Registry, name: str) -> PolicyRuntime:
 def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> PolicyOut:
     counts = repository.counts(session, policy.id)
     held_out, in_sample = counts["held_out"], counts["in_sample"]
-    latest = repository.latest_refit(session, policy.id)
+    latest = versions.latest_refit(session, policy.id)
     try:
         runtime: PolicyRuntime | None = get_runtime(registry, policy.name)
     except PolicyUnavailable:
         runtime = None
     if runtime is None:
-        stored = repository.latest_version(session, policy.id)
+        stored = versions.latest_version(session, policy.id)
         version, recalibrated, n_calibration, prequential = (
             0 if stored is None else stored.version,
             False,
@@ -127,7 +126,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
         version, n_calibration, prequential = (
             runtime.version,
             runtime.n_calibration,
-            runtime.prequential,
+            runtime.serving.prequential,
         )
         recalibrated = bool(getattr(runtime.model, "is_recalibrated", lambda: False)())
     return PolicyOut(
@@ -199,7 +198,7 @@ def list_versions(
     runtime = get_runtime(registry, name)
     with session_scope(factory) as session:
         rows, cursor = _page(
-            repository.versions(session, runtime.policy_id, after, limit + 1), limit, "version"
+            versions.page(session, runtime.policy_id, after, limit + 1), limit, "version"
         )
         out = [
             ModelVersionOut(
@@ -254,11 +253,8 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     stored, x = _context(runtime, request)
     event_id = request.event_id or new_event_id()
 
-    def tie_breaker() -> np.random.Generator:
-        return np.random.default_rng(tie_break_seed(event_id, runtime.params["seed"]))
-
     with runtime.lock:
-        arm, scores = runtime.model.select(x, tie_breaker)
+        arm, scores = runtime.decide(x, event_id)
         version = runtime.version
     columns = [scores.mean.tolist(), scores.std.tolist(), scores.ucb.tolist()]
     keys = ["mean", "std", "ucb"]

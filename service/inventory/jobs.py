@@ -8,7 +8,8 @@ from __future__ import annotations
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.coordination import Coordination
-from service.inventory.service import InventoryRuntime, refit_if_due, sync_version
+from service.inventory.refit import refit_if_due
+from service.inventory.runtime import InventoryRuntime, sync_version
 
 
 class InventoryJob:

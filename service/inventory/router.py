@@ -9,6 +9,8 @@ from fastapi import APIRouter, Depends, Request
 from service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
 from service.inventory import service
 from service.inventory.metrics import ORDERS, SALES
+from service.inventory.refit import refit_demand
+from service.inventory.runtime import InventoryRuntime
 from service.inventory.schemas import (
     KpiRow,
     OrderRequest,
@@ -20,12 +22,12 @@ from service.inventory.schemas import (
 router = APIRouter(tags=["inventory"])
 
 
-def _runtime(request: Request) -> service.InventoryRuntime:
-    runtime: service.InventoryRuntime = request.app.state.inventory
+def _runtime(request: Request) -> InventoryRuntime:
+    runtime: InventoryRuntime = request.app.state.inventory
     return runtime
 
 
-InventoryDep = Annotated[service.InventoryRuntime, Depends(_runtime)]
+InventoryDep = Annotated[InventoryRuntime, Depends(_runtime)]
 
 
 @router.post("/order", response_model=OrderResponse)
@@ -61,4 +63,4 @@ def kpis(factory: SessionFactoryDep, _key: ReadKey, by_item: bool = False) -> li
 @router.post("/inventory/refit")
 def refit(factory: SessionFactoryDep, runtime: InventoryDep, _key: AdminKey) -> dict[str, Any]:
     """Refit the demand model's recalibrators on held-out logged outcomes."""
-    return service.refit_demand(factory, runtime)
+    return refit_demand(factory, runtime)

@@ -1,0 +1,222 @@
+"""A bandit policy's model versions, the one home for them: reading (newest, latest refit, a
+page, the newest number of each policy), building a model from one, and writing one (initial,
+refit, snapshot, publish) with the pruning of old blobs.
+
+A version is the regression state, the recalibrators (CalLinUCB) and the log position they
+stand at; the serving model is always the newest version plus the rewards logged after its
+position (``service/bandits/runtime.py``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, defer, sessionmaker
+
+from models.bandits.callinucb import CalLinUCB
+from models.bandits.factory import new_model
+from models.bandits.linucb import LinUCB
+from models.persistence import decode_state, encode_state
+from service.bandits.tables import ModelVersionRow, PolicyRow
+from service.coordination import lock_policy
+from service.db import session_scope
+from service.errors import Conflict
+
+if TYPE_CHECKING:
+    from service.bandits.runtime import PolicyRuntime
+
+log = logging.getLogger("caldec.versions")
+
+_NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
+
+
+def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id)
+        .order_by(ModelVersionRow.version.desc())
+        .limit(1)
+    ).first()
+
+def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.reason == "refit")
+        .options(*_NO_BLOBS)
+        .order_by(ModelVersionRow.version.desc())
+        .limit(1)
+    ).first()
+
+def page(
+    session: Session, policy_id: int, after: int = 0, limit: int | None = None
+) -> Sequence[ModelVersionRow]:
+    """A policy's versions above ``after`` in order, without their blobs (cursor paging)."""
+    query = (
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.version > after)
+        .options(*_NO_BLOBS)
+        .order_by(ModelVersionRow.version)
+    )
+    return session.scalars(query if limit is None else query.limit(limit)).all()
+
+def newest_version_numbers(session: Session) -> dict[int, int]:
+    rows = session.execute(
+        select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version)).group_by(
+            ModelVersionRow.policy_id
+        )
+    ).all()
+    return {int(pid): int(v) for pid, v in rows}
+
+def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
+    """``(policy, version, metrics)`` of every refit version, for the calibration gauges."""
+    rows = session.execute(
+        select(PolicyRow.name, ModelVersionRow.version, ModelVersionRow.metrics)
+        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
+        .where(ModelVersionRow.reason == "refit")
+        .order_by(PolicyRow.name, ModelVersionRow.version)
+    ).all()
+    return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
+
+def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
+    """``(policy, newest version number)`` of every policy."""
+    rows = session.execute(
+        select(PolicyRow.name, func.max(ModelVersionRow.version))
+        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
+        .group_by(PolicyRow.name)
+    ).all()
+    return [(str(n), int(v)) for n, v in rows]
+
+def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
+    """The regression state and (for CalLinUCB) the recalibrators, as npz blobs."""
+    recal = encode_state(model.recalibrator_state()) if isinstance(model, CalLinUCB) else None
+    return encode_state(model.regression_state()), recal
+
+def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
+    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    model.load_state(decode_state(version.state))
+    if isinstance(model, CalLinUCB) and version.recalibrator is not None:
+        model.load_recalibrator_state(decode_state(version.recalibrator))
+    return model
+
+def initial_version(policy: PolicyRow) -> ModelVersionRow:
+    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    state, recal = model_blobs(model)
+    return ModelVersionRow(
+        policy_id=policy.id,
+        version=1,
+        reason="initial",
+        state=state,
+        recalibrator=recal,
+        log_position=0,
+        n_calibration=0,
+        refit_mark=0,
+        metrics={},
+    )
+
+def add_version(
+    session: Session,
+    runtime: PolicyRuntime,
+    reason: str,
+    state: bytes,
+    recalibrator: bytes | None,
+    position: int,
+    n_calibration: int,
+    refit_mark: int,
+    metrics: dict[str, Any],
+) -> int:
+    """Commit the policy's next model version; returns its number. Call with the lock held."""
+    lock_policy(session, runtime.policy_id)
+    newest = latest_version(session, runtime.policy_id)
+    number = (newest.version if newest else 0) + 1
+    session.add(
+        ModelVersionRow(
+            policy_id=runtime.policy_id,
+            version=number,
+            reason=reason,
+            state=state,
+            recalibrator=recalibrator,
+            log_position=position,
+            n_calibration=n_calibration,
+            refit_mark=refit_mark,
+            metrics=metrics,
+        )
+    )
+    try:
+        session.commit()
+    except IntegrityError as exc:
+        session.rollback()
+        raise Conflict("another process stored a version of this policy at the same time") from exc
+    try:  # best effort: the version is stored whatever happens to the old blobs
+        prune_blobs(session, runtime.policy_id, number, runtime.keep_versions)
+    except Exception:
+        session.rollback()
+        log.warning("pruning old version blobs of %s failed", runtime.name, exc_info=True)
+    return number
+
+def prune_blobs(
+    session: Session, policy_id: int, newest: int, keep: int, reason: str | None = None
+) -> None:
+    """Drop the state blobs of every version (of ``reason``, or any but the initial one) older
+    than the newest ``keep``; their rows, numbers and metrics stay: start-up only ever loads the
+    newest version and replays the log after it, and the initial version lets anyone replay
+    the whole log."""
+    which = (
+        ModelVersionRow.reason != "initial" if reason is None else ModelVersionRow.reason == reason
+    )
+    session.execute(
+        update(ModelVersionRow)
+        .where(
+            ModelVersionRow.policy_id == policy_id,
+            ModelVersionRow.version <= newest - keep,
+            which,
+            ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
+        )
+        .values(state=b"", recalibrator=None)
+    )
+    session.commit()
+
+def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
+    """Store the serving model as a new version so start-up replays fewer rewards."""
+    number = _store_serving(factory, runtime, "snapshot", only_if_newest=False)
+    assert number is not None
+    return number
+
+def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:
+    """The elected learner's new version for the other workers to load; ``None`` when another
+    process stored a newer version first (the learner then reloads from it). The blobs of all
+    but the newest ``keep`` published versions are dropped: their rows (number, log position)
+    stay, and the log replays them from an older full version."""
+    number = _store_serving(factory, runtime, "publish", only_if_newest=True)
+    if number is not None and keep > 0:
+        with session_scope(factory) as session:
+            prune_blobs(session, runtime.policy_id, number, keep, reason="publish")
+    return number
+
+def _store_serving(
+    factory: sessionmaker[Session], runtime: PolicyRuntime, reason: str, *, only_if_newest: bool
+) -> int | None:
+    with runtime.lock, session_scope(factory) as session:
+        if only_if_newest:
+            lock_policy(session, runtime.policy_id)
+            newest = latest_version(session, runtime.policy_id)
+            if newest is not None and newest.version != runtime.version:
+                return None
+        state, recal = model_blobs(runtime.model)
+        number = add_version(
+            session,
+            runtime,
+            reason,
+            state,
+            recal,
+            runtime.log_position,
+            runtime.n_calibration,
+            runtime.refit_mark,
+            {},
+        )
+        runtime.version = number
+        runtime.updates_since_version = 0
+        return number

@@ -1,0 +1,108 @@
+"""The demand model's refit: read the logged orders and outcomes, refit the per-day-ahead
+recalibrators (``models.inventory.recalibration``), and store and serve an accepted candidate;
+``refit_if_due`` is the server worker's periodic pass (``service/inventory/jobs.py``)."""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.inventory.forecaster import from_bytes, to_bytes
+from models.inventory.recalibration import (
+    LoggedOrder,
+    RecalibrationConfig,
+    RecalibrationNotPossible,
+    refit_recalibrators,
+)
+from service.db import session_scope
+from service.errors import Conflict
+from service.inventory import repository
+from service.inventory.runtime import InventoryRuntime, NoDemandModel, sync_version
+
+log = logging.getLogger("caldec.inventory")
+
+
+def _logged_orders(factory: sessionmaker[Session]) -> list[LoggedOrder]:
+    with session_scope(factory) as session:
+        rows = repository.forecasts_with_demand(session)
+    return [
+        LoggedOrder(
+            event_id=r.event_id,
+            item=r.item,
+            store=r.store,
+            day=r.day,
+            mean=r.forecast["mean"],
+            std=r.forecast["std"],
+            is_calibration=r.is_calibration,
+            demand=r.demand,
+        )
+        for r in rows
+    ]
+
+
+def refit_demand(
+    factory: sessionmaker[Session],
+    runtime: InventoryRuntime,
+    min_points: int = 20,
+    eval_fraction: float = 0.25,
+) -> dict[str, Any]:
+    """Refit the per-day-ahead recalibrators on held-out logged outcomes and swap them in.
+
+    What is fit on what, and the acceptance rule: ``models.inventory.recalibration``. An
+    accepted candidate is stored as the next version and served; the answer is its metrics
+    with the serving ``model_version``.
+    """
+    with runtime.lock:
+        forecaster, version = runtime.forecaster, runtime.version
+        runtime.outcomes_since_refit = 0
+    if forecaster is None or version is None:
+        raise NoDemandModel("no demand model is loaded")
+    config = RecalibrationConfig(min_points=min_points, eval_fraction=eval_fraction)
+    try:
+        outcome = refit_recalibrators(
+            _logged_orders(factory), forecaster.model.recalibrators_, config
+        )
+    except RecalibrationNotPossible as exc:
+        raise Conflict(str(exc)) from exc
+    if not outcome.accepted:
+        return {"model_version": version, **outcome.metrics}
+    fresh = from_bytes(to_bytes(forecaster), forecaster.model.config, forecaster.metrics)
+    fresh.model.recalibrators_ = outcome.recalibrators
+    with runtime.lock, session_scope(factory) as session:
+        number = repository.add_version(session, "refit", fresh, outcome.metrics)
+        runtime.forecaster, runtime.version = fresh, number
+    return {"model_version": number, **outcome.metrics}
+
+
+def outcomes_since_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> int:
+    """Outcomes logged (by any process) since the serving demand model was stored."""
+    with session_scope(factory) as session:
+        return repository.outcomes_since(session, runtime.version)
+
+
+def refit_if_due(
+    factory: sessionmaker[Session], runtime: InventoryRuntime, *, count_logged: bool = False
+) -> None:
+    """The server worker's periodic demand refit: after ``inventory_refit_every_n`` outcomes
+    (counted by this process, or with ``count_logged`` in the log, for an elected learner).
+    A failed refit is logged and leaves the serving model as it was."""
+    every = runtime.settings.inventory_refit_every_n
+    if every <= 0 or runtime.forecaster is None:
+        return
+    if count_logged:
+        sync_version(factory, runtime)
+        logged = outcomes_since_version(factory, runtime)
+        if logged < runtime.logged_at_last_refit:  # a new version: count from it
+            runtime.logged_at_last_refit = 0
+        runtime.outcomes_since_refit = logged - runtime.logged_at_last_refit
+        if runtime.outcomes_since_refit >= every:
+            runtime.logged_at_last_refit = logged
+    if runtime.outcomes_since_refit < every:
+        return
+    try:
+        result = refit_demand(factory, runtime)
+        log.info("demand refit: %s", {k: v for k, v in result.items() if k != "per_day_ahead"})
+    except Exception:
+        log.exception("demand refit failed; the serving model is unchanged")

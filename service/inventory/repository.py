@@ -1,0 +1,106 @@
+"""Database access of the inventory domain: every query the inventory service makes lives here."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.inventory.forecaster import DemandForecaster, to_bytes
+from service.db import insert_event_row
+from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
+
+
+def newest_version_number(session: Session) -> int | None:
+    return session.scalar(
+        select(DemandModelRow.version).order_by(DemandModelRow.version.desc()).limit(1)
+    )
+
+
+def newest_version(session: Session) -> DemandModelRow | None:
+    return session.scalars(
+        select(DemandModelRow).order_by(DemandModelRow.version.desc()).limit(1)
+    ).first()
+
+
+def add_version(
+    session: Session, reason: str, forecaster: DemandForecaster, metrics: dict[str, Any]
+) -> int:
+    """Commit ``forecaster`` as the next demand-model version; returns its number."""
+    number = (newest_version_number(session) or 0) + 1
+    session.add(
+        DemandModelRow(
+            version=number,
+            reason=reason,
+            artifact=to_bytes(forecaster),
+            config=asdict(forecaster.model.config),
+            metrics=metrics,
+        )
+    )
+    session.commit()
+    return number
+
+
+def insert_order(factory: sessionmaker[Session], row: dict[str, Any]) -> None:
+    """Commit one order (Core insert); a taken ``event_id`` is a 409 and writes nothing."""
+    insert_event_row(factory, OrderRow.__table__, row, row["event_id"])
+
+
+def order_by_event(session: Session, event_id: str) -> OrderRow | None:
+    return session.scalars(select(OrderRow).where(OrderRow.event_id == event_id)).first()
+
+
+def outcome_of(session: Session, order_id: int) -> SalesRow | None:
+    return session.scalars(select(SalesRow).where(SalesRow.order_id == order_id)).first()
+
+
+def add_outcome(session: Session, order_id: int, outcome: dict[str, float]) -> None:
+    """Stage an order's outcome; the caller commits (and maps a concurrent duplicate)."""
+    session.add(SalesRow(order_id=order_id, **outcome))
+
+
+def kpi_rows(session: Session) -> Sequence[Any]:
+    """Every order with an outcome: item, planner, quantity, demand, waste and stock-outs."""
+    return session.execute(
+        select(
+            OrderRow.item,
+            OrderRow.planner,
+            OrderRow.order_quantity,
+            SalesRow.demand,
+            SalesRow.waste,
+            SalesRow.stockouts,
+        ).join(SalesRow, SalesRow.order_id == OrderRow.id)
+    ).all()
+
+
+def forecasts_with_demand(session: Session) -> Sequence[Any]:
+    """Every order with an outcome: its event, item, store, day, logged forecast, calibration
+    flag and the demand logged for it (in the database's order, as the refit has read them)."""
+    return session.execute(
+        select(
+            OrderRow.event_id,
+            OrderRow.item,
+            OrderRow.store,
+            OrderRow.day,
+            OrderRow.forecast,
+            OrderRow.is_calibration,
+            SalesRow.demand,
+        ).join(SalesRow, SalesRow.order_id == OrderRow.id)
+    ).all()
+
+
+def outcomes_since(session: Session, version: int | None) -> int:
+    """Outcomes logged (by any process) after demand-model ``version`` was stored (0 when that
+    version is not stored)."""
+    made = session.scalar(
+        select(DemandModelRow.created_at).where(DemandModelRow.version == version)
+    )
+    if made is None:
+        return 0
+    return int(
+        session.scalar(select(func.count()).select_from(SalesRow).where(SalesRow.created_at > made))
+        or 0
+    )

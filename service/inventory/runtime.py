@@ -1,0 +1,84 @@
+"""The serving demand model: the newest ``demand_models`` version, loaded, synced and swapped.
+
+``register_artifact`` stores a forecaster trained by ``caldec inventory train`` as the next
+version; ``load_runtime`` serves the newest one (registering ``CALDEC_INVENTORY_MODEL`` when
+none is stored); ``sync_version`` follows versions another process stored.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.inventory.demand_model import DemandModelConfig
+from models.inventory.forecaster import DemandForecaster, from_bytes, load
+from models.inventory.planner import PlannerConfig
+from service.db import session_scope
+from service.errors import ServiceError
+from service.inventory import repository
+from service.settings import Settings
+
+
+class NoDemandModel(ServiceError):
+    status_code = 409
+    type = "no_demand_model"
+
+
+@dataclass
+class InventoryRuntime:
+    """The serving demand model; ``lock`` guards swapping it."""
+
+    settings: Settings
+    forecaster: DemandForecaster | None = None
+    version: int | None = None
+    outcomes_since_refit: int = 0  # [ours] counted in memory: a restart starts the count afresh
+    logged_at_last_refit: int = 0  # elected learner: the logged count when it last tried
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def planner_config(self) -> PlannerConfig:
+        return PlannerConfig(
+            n_candidates=self.settings.inventory_candidates,
+            n_samples=self.settings.inventory_samples,
+            optimizer=self.settings.inventory_optimizer,
+        )
+
+    def serving(self, missing: str) -> tuple[DemandForecaster, int]:
+        """The serving forecaster and its version; ``NoDemandModel(missing)`` when none."""
+        with self.lock:
+            forecaster, version = self.forecaster, self.version
+        if forecaster is None or version is None:
+            raise NoDemandModel(missing)
+        return forecaster, version
+
+
+def register_artifact(factory: sessionmaker[Session], path: Path) -> int:
+    """Store a trained artifact as the next demand-model version; returns its number."""
+    forecaster = load(path)
+    with session_scope(factory) as session:
+        return repository.add_version(session, "trained", forecaster, forecaster.metrics)
+
+
+def load_runtime(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
+    """Serve the newest stored demand model (registering ``CALDEC_INVENTORY_MODEL`` if none)."""
+    with session_scope(factory) as session:
+        row = repository.newest_version(session)
+    if row is None and runtime.settings.inventory_model is not None:
+        register_artifact(factory, runtime.settings.inventory_model)
+        return load_runtime(factory, runtime)
+    if row is None:
+        return
+    forecaster = from_bytes(row.artifact, DemandModelConfig(**row.config), row.metrics)
+    with runtime.lock:
+        runtime.forecaster, runtime.version = forecaster, row.version
+
+
+def sync_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
+    """Serve a newer demand-model version stored by another process (elected followers)."""
+    with session_scope(factory) as session:
+        newest = repository.newest_version_number(session)
+    if newest is not None and (runtime.version is None or newest > runtime.version):
+        load_runtime(factory, runtime)

@@ -13,18 +13,16 @@ from models import __version__
 from service import health
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
+from service.bandits import decision_log
 from service.bandits.jobs import BanditJob
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
-from service.bandits.service import decision_conflict
-from service.bandits.tables import DecisionRow
 from service.body_limit import BodySizeLimit
 from service.connections import quiet_accept_errors
 from service.coordination import Coordination
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
-from service.group_commit import GroupCommitter
 from service.inventory.jobs import InventoryJob
 from service.inventory.router import router as inventory_router
 from service.inventory.runtime import InventoryRuntime
@@ -37,16 +35,6 @@ from service.settings import Settings
 from service.worker import Worker
 
 log = logging.getLogger("caldec")
-
-
-def decision_log_mode(setting: str, dialect: str) -> str:
-    """``auto``: on SQLite ``inline`` (group commit on the event loop, which never waits for a
-    lock: a locked database puts the batch back, see ``service/group_commit.py``); on
-    PostgreSQL ``thread`` (a commit waits on the network, and a stalled server must not stall
-    the loop). docs/load and issue 12's stall measurements chose these."""
-    if setting != "auto":
-        return setting
-    return "inline" if dialect == "sqlite" else "thread"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -79,16 +67,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.session_factory = factory
         app.state.registry = registry
         app.state.coordination = coordination
-        committer = None
-        mode = decision_log_mode(settings.decision_log, engine.dialect.name)
-        if mode != "off":
-            committer = GroupCommitter(
-                engine, DecisionRow.__table__, mode=mode, on_conflict=decision_conflict,
-                wait_seconds=settings.decision_log_wait_ms / 1000.0,
-                serialize=coordination.sqlite_writes, name="caldec-decision-log",
-                timeout=settings.db_timeout_seconds,
-            )  # fmt: skip
-            committer.start()
+        committer = decision_log.start(engine, settings, coordination)
         app.state.decision_log = committer
         app.state.key_checker = KeyChecker(factory, settings.key_cache_seconds)
         if settings.auth == "open":

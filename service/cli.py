@@ -87,8 +87,8 @@ def serve(
             shutil.rmtree(made, ignore_errors=True)
 
 
-@app.command()
-def refit(policy: str = typer.Option(..., "--policy", help="policy name")) -> None:
+@app.command("refit")
+def refit_command(policy: str = typer.Option(..., "--policy", help="policy name")) -> None:
     """Refit a CalLinUCB policy's recalibrator on its logged rewards and store a new version.
 
     A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.

@@ -161,7 +161,8 @@ class Settings(BaseSettings):
     )
     # How /choose-arm logs its decisions (service/group_commit.py): group commit on the event
     # loop (inline) or in a writer thread; auto picks inline on SQLite and thread on PostgreSQL
-    # (service.app.decision_log_mode); off: one transaction per decision in the thread pool.
+    # (service.bandits.decision_log.decision_log_mode); off: one transaction per decision in
+    # the thread pool.
     decision_log: Literal["auto", "inline", "thread", "off"] = Field(
         default="auto",
         description="How `/choose-arm` logs decisions: `inline` (group commit on the event "

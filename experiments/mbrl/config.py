@@ -8,6 +8,9 @@ from typing import Any
 from models.errors import ModelInputError
 from models.mbrl.tasks import get_task
 
+# fields renamed since checkpoints were written (old name -> new), read under the new name
+RENAMED = {"cal_fraction": "calibration_fraction"}
+
 
 @dataclass(frozen=True)
 class RunConfig:
@@ -27,7 +30,7 @@ class RunConfig:
     ensemble_size: int = 5
     propagation: str = "ds"
     recalibrator: str = "isotonic"
-    cal_fraction: float = 0.2  # Algorithm 1's held-out share, re-split every trial [code]
+    calibration_fraction: float = 0.2  # Algorithm 1's held-out share, re-split every trial [code]
     batch_size: int = 32
     learning_rate: float = 1e-3
     device: str = "cpu"
@@ -49,6 +52,7 @@ class RunConfig:
         """Whether a checkpoint's config describes this run (``trials`` and ``device`` aside)."""
         mine = self.to_dict()
         skip = {"trials", "device", "threads"}
+        other = {RENAMED.get(k, k): v for k, v in other.items()}
         return all(other.get(k) == v for k, v in mine.items() if k not in skip)
 
 
@@ -68,6 +72,6 @@ def make_config(env: str, calibrate: bool, seed: int, **overrides: Any) -> RunCo
         raise ModelInputError("propagation must be 'ds' or 'ts'")
     if config.recalibrator not in ("isotonic", "sigmoid"):
         raise ModelInputError("recalibrator must be 'isotonic' or 'sigmoid'")
-    if not 0.0 < config.cal_fraction < 1.0:
-        raise ModelInputError("cal_fraction must lie in (0, 1)")
+    if not 0.0 < config.calibration_fraction < 1.0:
+        raise ModelInputError("calibration_fraction must lie in (0, 1)")
     return config

@@ -29,7 +29,7 @@ from models.errors import ModelInputError  # noqa: E402
 from models.mbrl.dynamics import Dynamics  # noqa: E402
 from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble  # noqa: E402
 from models.mbrl.evaluation import calibration_report, k_step_error, transition_pits  # noqa: E402
-from models.mbrl.mpc import MPCAgent, PlannerConfig  # noqa: E402
+from models.mbrl.mpc import MPCAgent, MPCConfig  # noqa: E402
 from models.mbrl.recalibration import DimensionwiseRecalibrator  # noqa: E402
 from models.mbrl.tasks import get_task  # noqa: E402
 from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs  # noqa: E402
@@ -70,7 +70,7 @@ def _checkpoint_agent(env_id: str, run_dir: Path, seed: int) -> tuple[MPCAgent, 
         task.termination,
         low,
         high,
-        PlannerConfig(c["horizon"], c["population"], c["elites"], c["iterations"], c["particles"]),
+        MPCConfig(c["horizon"], c["population"], c["elites"], c["iterations"], c["particles"]),
         np.random.default_rng(seed),
         torch.Generator().manual_seed(seed),
     )
@@ -149,7 +149,7 @@ def replay(
     layers: int = 3,
     ensemble_size: int = 5,
     propagation: str = "ds",
-    cal_fraction: float = 0.2,
+    calibration_fraction: float = 0.2,
     test_fraction: float = 0.2,
     ks: tuple[int, ...] = (1, 5, 10),
     plots: bool = True,
@@ -160,7 +160,7 @@ def replay(
     data = load_transitions(transitions)
     fit_data, test = _split_episodes(data, test_fraction)
     rng = np.random.default_rng(seed)
-    train_idx, cal_idx = random_split(len(fit_data), cal_fraction, rng)
+    train_idx, cal_idx = random_split(len(fit_data), calibration_fraction, rng)
     train, cal = fit_data.take(train_idx), fit_data.take(cal_idx)
     if len(cal) < 2:
         raise ModelInputError("too few transitions for a calibration split")
@@ -208,7 +208,7 @@ def replay(
             "layers": layers,
             "ensemble_size": ensemble_size,
             "propagation": propagation,
-            "cal_fraction": cal_fraction,
+            "calibration_fraction": calibration_fraction,
             "test_fraction": test_fraction,
         },
         "wall_seconds": time.perf_counter() - t0,

@@ -30,7 +30,7 @@ from experiments.mbrl.episodes import make_env, run_episode, uniform_policy
 from models.mbrl.dynamics import Dynamics
 from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
 from models.mbrl.evaluation import calibration_report, transition_pits
-from models.mbrl.mpc import MPCAgent, PlannerConfig
+from models.mbrl.mpc import MPCAgent, MPCConfig
 from models.mbrl.recalibration import DimensionwiseRecalibrator
 from models.mbrl.tasks import get_task
 from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
@@ -176,7 +176,7 @@ class PetsRun:
     def _model_trial(self, trial: int, on_step: Callable[[], None] | None) -> dict[str, Any]:
         c = self.config
         assert self.data is not None  # noqa: S101 - trial 0 always comes first
-        train, held = random_split(len(self.data), c.cal_fraction, self.rng)
+        train, held = random_split(len(self.data), c.calibration_fraction, self.rng)
         d_train, d_cal = self.data.take(train), self.data.take(held)
         t0 = time.perf_counter()
         losses = self.trainer.train(
@@ -194,7 +194,7 @@ class PetsRun:
             self.task.termination,
             self.low,
             self.high,
-            PlannerConfig(c.horizon, c.population, c.elites, c.iterations, c.particles),
+            MPCConfig(c.horizon, c.population, c.elites, c.iterations, c.particles),
             self.rng,
             self.generator,
         )

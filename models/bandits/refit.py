@@ -13,11 +13,11 @@ Calibration points are forecasts of rewards the model had not learned when it ma
   it, which is at least as good, and calibrate it with the cross-fitted forecasts].
 
 The calibration points are split by hash into a fit part and an evaluation part
-(``models.calibration.split.in_evaluation_part``). The candidate is fit on the first; the calibration error
-of the raw forecasts, of the serving recalibrator and of the candidate are measured on the
-second: eq. 2 of the PIT values for continuous rewards, the reliability term of the Brier score
-for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the evaluation part than
-the serving recalibrator by more than the tolerance.
+(``models.calibration.split.in_evaluation_part``). The candidate is fit on the first; the
+calibration error of the raw forecasts, of the serving recalibrator and of the candidate are
+measured on the second: eq. 2 of the PIT values for continuous rewards, the reliability term
+of the Brier score for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the evaluation part than
+the serving recalibrator by more than the tolerance (``models.calibration.acceptance``).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.bandits.callinucb import CalLinUCB
+from models.calibration.acceptance import accept
 from models.calibration.metrics import brier_reliability, calibration_error, gaussian_pit, sharpness
 from models.calibration.probability import ProbabilityCalibrator
 from models.calibration.recalibrators import Recalibrator
@@ -131,14 +132,16 @@ def refit_recalibrator(
             tolerance = config.accept_tolerance
     except (ModelInputError, np.linalg.LinAlgError) as exc:  # e.g. a non-0/1 reward in binary
         raise RefitNotPossible(f"the calibration points cannot be fit: {exc}") from exc
-    accepted = metrics["calibration_error_candidate"] <= (
-        metrics["calibration_error_serving"] + tolerance
+    accepted = accept(
+        metrics["calibration_error_candidate"], metrics["calibration_error_serving"], tolerance
     )
     metrics.update(
         {
             "reward_type": kind,
             "n_fit": int(fit.sum()),
             "n_eval": int(ev.sum()),
+            # the summary pair every refit answers with (the inventory refit's too): before is
+            # the serving recalibrator's held-out error, after the one serving from now on
             "calibration_error_before": metrics["calibration_error_serving"],
             "calibration_error_after": metrics[
                 "calibration_error_candidate" if accepted else "calibration_error_serving"

@@ -76,7 +76,7 @@ class ServingRules:
         return self.calibration == "prequential"
 
     @property
-    def refit(self) -> RefitConfig:
+    def refit_config(self) -> RefitConfig:
         return RefitConfig(eval_fraction=self.calibration_eval_fraction)
 
     def holdout_salt(self, n_calibration: int) -> str:
@@ -193,7 +193,7 @@ class ServedPolicy:
     def fit_candidate(self, snapshot: CalLinUCB, log: CalibrationLog) -> RefitOutcome:
         """A candidate recalibrator for ``snapshot`` (a copy of the serving model) and whether
         it is accepted; raises ``RefitNotPossible`` when the log cannot fit and measure one."""
-        return refit_recalibrator(snapshot, str(self.serving.seed), log, self.serving.refit)
+        return refit_recalibrator(snapshot, str(self.serving.seed), log, self.serving.refit_config)
 
     def adopt(self, outcome: RefitOutcome) -> None:
         """Swap an accepted candidate's recalibrators into the serving model."""

@@ -19,16 +19,17 @@ DEFAULT_THRESHOLDS = 20
 
 
 def gaussian_pit(y_pred: ArrayLike, y_std: ArrayLike, y_true: ArrayLike) -> FloatArray:
-    """PIT values ``Phi((y_true - y_pred) / y_std)`` of Gaussian forecasts.
+    """PIT values ``Phi((y_true - y_pred) / y_std)`` of Gaussian forecasts, elementwise over
+    arrays of one shape (one value per forecast, or ``(n, D)`` per output dimension).
 
     A zero ``y_std`` is a point forecast: its PIT is 0, 0.5 or 1.
 
     >>> gaussian_pit([0.0], [1.0], [0.0]).tolist()
     [0.5]
     """
-    mu = as_finite_array(y_pred, "y_pred", ndim=1)
-    sd = as_finite_array(y_std, "y_std", ndim=1)
-    y = as_finite_array(y_true, "y_true", ndim=1)
+    mu = as_finite_array(y_pred, "y_pred")
+    sd = as_finite_array(y_std, "y_std")
+    y = as_finite_array(y_true, "y_true")
     if not mu.shape == sd.shape == y.shape:
         raise ModelInputError("y_pred, y_std and y_true must have the same shape")
     if np.any(sd < 0):

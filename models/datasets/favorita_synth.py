@@ -1,8 +1,9 @@
 """A seeded generator of Favorita-shaped files: ``train.csv``, ``items.csv``, holidays.
 
 No package ships Favorita data, so the inventory experiments run on these files through the same
-loader (``models.datasets.favorita.load_favorita``) as the real ones. Daily unit sales of item ``i`` in
-store ``s`` follow a negative binomial (heavy right tail; slow items have many zero days) around
+loader (``models.datasets.favorita.load_favorita``) as the real ones. Daily unit sales of item
+``i`` in store ``s`` follow a negative binomial (heavy right tail; slow items have many zero
+days) around
 
     level_i * size_s * trend * weekly_i(dow) * yearly_i(doy) * payday * holiday * promo
 

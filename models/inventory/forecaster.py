@@ -60,7 +60,7 @@ def train_forecaster(
     panel: SalesPanel,
     config: DemandModelConfig | None = None,
     progress: Callable[[int, float], None] | None = None,
-    calibration_share: float = 0.2,
+    calibration_fraction: float = 0.2,
 ) -> DemandForecaster:
     config = config or DemandModelConfig(n_features=n_features())
     dates = panel.dates
@@ -68,7 +68,7 @@ def train_forecaster(
     scale = item_scale(panel.demand[train_days])
     x, y, valid = design(panel.demand, dates, scale, config.horizon)
     train_dates = dates[train_days]
-    cut = train_dates[int(len(train_dates) * (1 - calibration_share))]
+    cut = train_dates[int(len(train_dates) * (1 - calibration_fraction))]
     # targets reach `horizon` days ahead: stop training rows that far before the cut
     fit_mask = valid & train_days & (dates < cut - pd.Timedelta(days=config.horizon))
     cal_mask = (

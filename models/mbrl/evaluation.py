@@ -15,10 +15,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.calibration.metrics import calibration_error, reliability_curve
+from models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
 from models.errors import ModelInputError
 from models.mbrl.dynamics import Dynamics
-from models.mbrl.recalibration import DimensionwiseRecalibrator, gaussian_pits
+from models.mbrl.recalibration import DimensionwiseRecalibrator
 from models.mbrl.transitions import Transitions
 from models.types import FloatArray
 
@@ -43,7 +43,7 @@ def transition_pits(dynamics: Dynamics, data: Transitions) -> FloatArray:
     mean, std = predictive_numpy(dynamics, data.obs, data.act)
     y = np.broadcast_to(data.next_obs, mean.shape)
     d = data.obs_dim
-    return gaussian_pits(mean, std, y).reshape(-1, d)
+    return gaussian_pit(mean, std, y).reshape(-1, d)
 
 
 def gaussian_nll(mean: FloatArray, std: FloatArray, y: FloatArray) -> float:
@@ -64,7 +64,7 @@ def calibration_report(
         raise ModelInputError("calibration_report needs at least one transition")
     mean, std = predictive_numpy(dynamics, data.obs, data.act)
     y = np.broadcast_to(data.next_obs, mean.shape)
-    raw = gaussian_pits(mean, std, y).reshape(-1, data.obs_dim)
+    raw = gaussian_pit(mean, std, y).reshape(-1, data.obs_dim)
     report: dict[str, Any] = {
         "n": len(data),
         "nll": gaussian_nll(mean, std, y),

@@ -25,7 +25,7 @@ TerminationFn = Callable[[torch.Tensor], torch.Tensor]
 
 
 @dataclass(frozen=True)
-class PlannerConfig:
+class MPCConfig:
     horizon: int = 25
     population: int = 400
     elites: int = 40
@@ -44,7 +44,7 @@ class MPCAgent:
         termination_fn: TerminationFn,
         low: FloatArray,
         high: FloatArray,
-        config: PlannerConfig,
+        config: MPCConfig,
         rng: np.random.Generator,
         generator: torch.Generator,
     ) -> None:

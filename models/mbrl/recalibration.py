@@ -3,7 +3,8 @@
 
 On held-out transitions, PITs ``p = Phi((y - mu) / sigma)`` are computed per output dimension
 and one recalibrator ``R_d`` is fit per dimension (isotonic by default, the authors'
-sigmoid-on-p as an option; ``models.calibration.recalibrators``). Sampling the recalibrated forecaster is
+sigmoid-on-p as an option; ``models.calibration.recalibrators``). Sampling the recalibrated
+forecaster is
 ``y = mu + sigma * Phi^-1(R_d^-1(u))``, ``u ~ U(0, 1)`` [paper]. For speed inside rollouts the
 map ``u -> Phi^-1(R_d^-1(u))`` is tabulated at the ``grid_size`` levels ``(i + 0.5) / G``, and a
 sample is a uniform pick of one level, so one random integer and one gather per number
@@ -30,19 +31,12 @@ from models.errors import ModelInputError, NotFittedError
 from models.types import FloatArray
 
 
-def gaussian_pits(mean: ArrayLike, std: ArrayLike, y: ArrayLike) -> FloatArray:
-    """``Phi((y - mean) / std)`` elementwise; arrays of one shape."""
-    mu, sd, obs = (np.asarray(a, dtype=np.float64) for a in (mean, std, y))
-    if mu.shape != sd.shape or mu.shape != obs.shape:
-        raise ModelInputError("mean, std and y must have one shape")
-    return np.asarray(norm.cdf((obs - mu) / np.maximum(sd, 1e-12)), dtype=np.float64)
-
-
 class DimensionwiseRecalibrator:
     """One recalibrator per output dimension; ``fit(pit (n, D))`` returns ``self``.
 
+    >>> from models.calibration.metrics import gaussian_pit
     >>> rng = np.random.default_rng(0)
-    >>> pit = gaussian_pits(np.zeros((500, 2)), np.full((500, 2), 0.5), rng.normal(size=(500, 2)))
+    >>> pit = gaussian_pit(np.zeros((500, 2)), np.full((500, 2), 0.5), rng.normal(size=(500, 2)))
     >>> r = DimensionwiseRecalibrator().fit(pit)   # forecasts twice too sharp
     >>> z = r.sample(torch.Size([20000, 2]), torch.Generator().manual_seed(0))
     >>> [round(float(s), 1) for s in z.std(dim=0)]   # samples widen by about 2x

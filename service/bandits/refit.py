@@ -75,10 +75,10 @@ def refit_named(factory: sessionmaker[Session], name: str) -> RefitResult:
         if row is None:
             raise NotFound(f"unknown policy {name!r}")
         runtime = load_runtime(session, row)
-    return refit(factory, runtime)
+    return run_refit(factory, runtime)
 
 
-def refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
+def run_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
     """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot.
 
     Refits of one policy are coalesced: a request that arrives while one runs waits for it and

@@ -256,7 +256,7 @@ def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> Non
     """Refit now for ``refit_mode="inline"`` policies that reached ``refit_every_n``."""
     if runtime.inline_refit_due():
         try:
-            refit.refit(factory, runtime)
+            refit.run_refit(factory, runtime)
         except RefitUnavailable as exc:
             log.info("inline refit of %s skipped: %s", runtime.name, exc.message)
         except Exception:  # the rewards are recorded; a failed refit must not fail the request

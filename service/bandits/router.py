@@ -198,7 +198,7 @@ def refit_policy(
     request while a refit of the policy runs joins it."""
     check_policy(key, _known_name(name))
     runtime = service.get_runtime(registry, name)
-    result = refit.refit(factory, runtime)
+    result = refit.run_refit(factory, runtime)
     return RefitOut(
         policy=name,
         accepted=result.accepted,

@@ -16,7 +16,7 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import repository, versions
+from service.bandits import decision_log, repository, versions
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from service.bandits.schemas import (
@@ -27,8 +27,8 @@ from service.bandits.schemas import (
     PolicyCreate,
     PolicyOut,
 )
-from service.bandits.tables import DecisionRow, PolicyRow
-from service.db import insert_event_row, new_event_id, session_scope, utcnow
+from service.bandits.tables import PolicyRow
+from service.db import new_event_id, session_scope, utcnow
 from service.errors import (
     Conflict,
     InvalidInput,
@@ -287,15 +287,11 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     return decision, answer
 
 
-def decision_conflict(row: dict[str, Any]) -> Exception:
-    return Conflict(f"event_id {row['event_id']!r} was already used")
-
-
 def choose_arm(
     factory: sessionmaker[Session], registry: Registry, request: ChooseArmRequest
 ) -> ChooseArmResponse:
     """Decide and log the decision in its own transaction, then answer (no group commit)."""
     decision, answer = decide(registry, request)
-    insert_event_row(factory, DecisionRow.__table__, decision, answer["event_id"])
+    decision_log.write_now(factory, decision)
     DECISIONS.labels(request.policy).inc()
     return ChooseArmResponse.model_validate(answer)

@@ -66,8 +66,8 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
 
     from models.persistence import encode_state
     from service.bandits.runtime import load_runtime
-    from service.bandits.versions import initial_version
     from service.bandits.tables import ModelVersionRow, PolicyRow
+    from service.bandits.versions import initial_version
 
     config = alembic_config(database_url)
     command.upgrade(config, "0004")

@@ -10,7 +10,7 @@ from models.errors import ModelInputError
 from models.mbrl.dynamics import Dynamics
 from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
 from models.mbrl.evaluation import calibration_report, k_step_error
-from models.mbrl.mpc import MPCAgent, PlannerConfig
+from models.mbrl.mpc import MPCAgent, MPCConfig
 from models.mbrl.recalibration import DimensionwiseRecalibrator
 from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
 from models.mbrl.transitions import make_transitions
@@ -140,7 +140,7 @@ def test_mpc_agent_drives_the_learned_system_to_the_origin(system) -> None:
         never,
         np.array([-1.0]),
         np.array([1.0]),
-        PlannerConfig(horizon=5, population=60, elites=6, iterations=3, particles=4),
+        MPCConfig(horizon=5, population=60, elites=6, iterations=3, particles=4),
         np.random.default_rng(0),
         torch.Generator().manual_seed(0),
     )
@@ -165,7 +165,7 @@ def test_agent_rejects_bad_settings(system) -> None:
         MPCAgent(
             Dynamics(model, "ts"),
             *args,
-            PlannerConfig(particles=4),
+            MPCConfig(particles=4),
             np.random.default_rng(0),
             torch.Generator(),
         )
@@ -176,7 +176,7 @@ def test_agent_rejects_bad_settings(system) -> None:
             args[1],
             np.array([1.0]),
             np.array([-1.0]),
-            PlannerConfig(),
+            MPCConfig(),
             np.random.default_rng(0),
             torch.Generator(),
         )

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from models.calibration.metrics import calibration_error
+from models.calibration.metrics import calibration_error, gaussian_pit
 from models.errors import ModelInputError, NotFittedError
-from models.mbrl.recalibration import DimensionwiseRecalibrator, gaussian_pits
+from models.mbrl.recalibration import DimensionwiseRecalibrator
 from models.mbrl.transitions import (
     concatenate,
     load_transitions,
@@ -25,14 +25,14 @@ def test_recalibrated_samples_are_calibrated_for_the_truth(kind: str) -> None:
     # forecasts N(0, 1) per dimension; truth N(0.5, 2^2) in dim 0 and N(0, 0.5^2) in dim 1
     rng = np.random.default_rng(0)
     truth = np.column_stack([rng.normal(0.5, 2.0, 3000), rng.normal(0.0, 0.5, 3000)])
-    pit = gaussian_pits(np.zeros_like(truth), np.ones_like(truth), truth)
+    pit = gaussian_pit(np.zeros_like(truth), np.ones_like(truth), truth)
     r = DimensionwiseRecalibrator(kind).fit(pit)
     z = r.sample(torch.Size([40000, 2]), torch.Generator().manual_seed(1)).numpy()
     fresh = np.column_stack([rng.normal(0.5, 2.0, 3000), rng.normal(0.0, 0.5, 3000)])
     for d in range(2):
         # PITs of fresh truth under the empirical CDF of the recalibrated samples
         p = np.searchsorted(np.sort(z[:, d]), fresh[:, d]) / z.shape[0]
-        raw = calibration_error(gaussian_pits(np.zeros(3000), np.ones(3000), fresh[:, d]))
+        raw = calibration_error(gaussian_pit(np.zeros(3000), np.ones(3000), fresh[:, d]))
         limit = 0.02 if kind == "isotonic" else 0.5 * raw  # sigmoid-on-p cannot be exact
         assert calibration_error(p) < limit < raw
 

@@ -7,7 +7,8 @@ commit (one fsync) instead of queueing for one each.
 
 Two ways to run the writes, chosen by ``CALDEC_DECISION_LOG`` through
 ``service.bandits.decision_log.decision_log_mode``: ``auto`` (the default) is ``inline`` on
-SQLite and ``thread`` on PostgreSQL; ``off`` uses no group commit (one transaction per decision in the thread pool).
+SQLite and ``thread`` on PostgreSQL; ``off`` uses no group commit (one transaction per
+decision in the thread pool).
 
 - ``inline``: on the event loop itself, ``wait_seconds`` after the first row of a batch arrived
   (``CALDEC_DECISION_LOG_WAIT_MS``, 2 ms: a commit costs ~0.2 ms of fsync plus ~0.1 ms of

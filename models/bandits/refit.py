@@ -16,8 +16,9 @@ The calibration points are split by hash into a fit part and an evaluation part
 (``models.calibration.split.in_evaluation_part``). The candidate is fit on the first; the
 calibration error of the raw forecasts, of the serving recalibrator and of the candidate are
 measured on the second: eq. 2 of the PIT values for continuous rewards, the reliability term
-of the Brier score for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the evaluation part than
-the serving recalibrator by more than the tolerance (``models.calibration.acceptance``).
+of the Brier score for 0/1 rewards. [ours] The candidate is accepted unless it is worse on the
+evaluation part than the serving recalibrator by more than the tolerance
+(``models.calibration.acceptance``).
 """
 
 from __future__ import annotations

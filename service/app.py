@@ -25,8 +25,7 @@ from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
 from service.inventory.jobs import InventoryJob
 from service.inventory.router import router as inventory_router
-from service.inventory.runtime import InventoryRuntime
-from service.inventory.runtime import load_runtime as load_inventory
+from service.inventory.runtime import InventoryRuntime, load_demand_model
 from service.json_body import JSONBodies
 from service.logs import configure_logging
 from service.metrics import RequestTimer
@@ -81,7 +80,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "webhooks signed" if settings.webhook_secret else "webhooks unsigned",
             )
         inventory = InventoryRuntime(settings)
-        load_inventory(factory, inventory)
+        load_demand_model(factory, inventory)
         app.state.inventory = inventory
         worker = Worker(coordination, interval=settings.scheduler_interval_seconds)
         worker.register(

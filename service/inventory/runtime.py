@@ -1,7 +1,7 @@
 """The serving demand model: the newest ``demand_models`` version, loaded, synced and swapped.
 
 ``register_artifact`` stores a forecaster trained by ``caldec inventory train`` as the next
-version; ``load_runtime`` serves the newest one (registering ``CALDEC_INVENTORY_MODEL`` when
+version; ``load_demand_model`` serves the newest one (registering ``CALDEC_INVENTORY_MODEL`` when
 none is stored); ``sync_version`` follows versions another process stored.
 """
 
@@ -62,13 +62,13 @@ def register_artifact(factory: sessionmaker[Session], path: Path) -> int:
         return repository.add_version(session, "trained", forecaster, forecaster.metrics)
 
 
-def load_runtime(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
+def load_demand_model(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:
     """Serve the newest stored demand model (registering ``CALDEC_INVENTORY_MODEL`` if none)."""
     with session_scope(factory) as session:
         row = repository.newest_version(session)
     if row is None and runtime.settings.inventory_model is not None:
         register_artifact(factory, runtime.settings.inventory_model)
-        return load_runtime(factory, runtime)
+        return load_demand_model(factory, runtime)
     if row is None:
         return
     forecaster = from_bytes(row.artifact, DemandModelConfig(**row.config), row.metrics)
@@ -81,4 +81,4 @@ def sync_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> N
     with session_scope(factory) as session:
         newest = repository.newest_version_number(session)
     if newest is not None and (runtime.version is None or newest > runtime.version):
-        load_runtime(factory, runtime)
+        load_demand_model(factory, runtime)

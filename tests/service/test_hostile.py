@@ -32,7 +32,7 @@ from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, Rewa
 from service.migrate import upgrade
 from service.signatures import HEADER, sign
 from tests.conftest import throwaway_postgres
-from tests.service.test_api import row_counts
+from tests.service.bandits.test_api import row_counts
 from tests.service.test_durability import _free_port, start_server
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,7 @@ from sqlalchemy import create_engine, select
 from service.bandits.rewards import settle_due
 from service.bandits.runtime import load_runtime
 from service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
-from tests.service.test_api import assert_error, choose, create
+from tests.service.bandits.test_api import assert_error, choose, create
 
 WINDOW = 0.6
 

@@ -16,7 +16,7 @@ from models.datasets.bandit_tasks import (
 )
 from models.errors import ModelInputError
 
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
+SHARED = Path(__file__).resolve().parents[4] / "shared" / "data"
 
 
 def _frame(n: int = 60) -> pd.DataFrame:

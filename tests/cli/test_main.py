@@ -1,0 +1,46 @@
+"""The ``caldec`` command line: the service's own commands plus the experiments'."""
+
+from __future__ import annotations
+
+from typer.main import get_command
+from typer.testing import CliRunner
+
+from cli.main import app
+from service.cli import app as service_app
+
+SERVICE_COMMANDS = {"serve", "migrate", "seed", "refit", "keys"}
+EXPERIMENT_COMMANDS = {"bench", "replay", "inventory", "mbrl", "data"}
+
+
+def _names(typer_app) -> set[str]:  # type: ignore[no-untyped-def]
+    return set(get_command(typer_app).commands)  # type: ignore[attr-defined]
+
+
+def test_caldec_extends_the_service_commands_with_the_experiments() -> None:
+    assert _names(service_app) == SERVICE_COMMANDS  # the service knows no experiment
+    assert _names(app) == SERVICE_COMMANDS | EXPERIMENT_COMMANDS
+
+
+def test_every_command_group_answers_help() -> None:
+    runner = CliRunner()
+    for name in sorted(_names(app)):
+        result = runner.invoke(app, [name, "--help"])
+        assert result.exit_code == 0, f"caldec {name} --help: {result.output}"
+    groups = {"bench": {"bandit"}, "replay": {"bandit", "inventory"}, "data": {"fetch"}}
+    for group, subcommands in groups.items():
+        command = get_command(app).commands[group]  # type: ignore[attr-defined]
+        assert set(command.commands) == subcommands
+
+
+def test_caldec_refit_of_an_unknown_policy_is_a_one_line_error(
+    monkeypatch, tmp_path
+) -> None:  # type: ignore[no-untyped-def]
+    from service.migrate import upgrade
+
+    url = f"sqlite:///{tmp_path / 'cli.db'}"
+    upgrade(url)
+    monkeypatch.setenv("CALDEC_DATABASE_URL", url)
+    result = CliRunner().invoke(app, ["refit", "--policy", "no-such-policy"])
+    assert result.exit_code == 2
+    assert "unknown policy 'no-such-policy'" in result.output
+    assert "Traceback" not in result.output

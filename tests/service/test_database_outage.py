@@ -8,8 +8,8 @@ from sqlalchemy import create_engine, make_url, text
 
 from service.app import create_app
 from service.migrate import upgrade
-from tests.service.conftest import make_settings
 from tests.service.bandits.test_api import choose, create, row_counts
+from tests.service.conftest import make_settings
 
 
 def _set_connections(admin_url: str, name: str, allowed: bool) -> None:

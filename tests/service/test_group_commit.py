@@ -110,8 +110,8 @@ def test_every_decision_log_mode_serves_and_logs(migrated_url: str, mode: str) -
     from fastapi.testclient import TestClient
 
     from service.app import create_app
-    from tests.service.conftest import make_settings
     from tests.service.bandits.test_api import choose, create
+    from tests.service.conftest import make_settings
 
     with TestClient(create_app(make_settings(migrated_url, decision_log=mode))) as client:
         create(client, algorithm="linucb")

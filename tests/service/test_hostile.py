@@ -12,14 +12,11 @@ import json
 import socket
 import sqlite3
 import statistics
-import subprocess
 import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import httpx
@@ -29,129 +26,28 @@ from sqlalchemy import create_engine, insert, make_url, select, text, update
 
 from models.persistence import encode_state
 from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
-from service.migrate import upgrade
 from service.signatures import HEADER, sign
-from tests.conftest import throwaway_postgres
 from tests.service.bandits.test_api import row_counts
-from tests.service.test_durability import _free_port, start_server
+from tests.service.live_server import (
+    DATABASES,
+    DB_TIMEOUT,
+    MAX_POLICIES,
+    SECRET,
+    Live,
+    assert_4xx,
+    serve_live,
+    unchanged,
+)
 
 pytestmark = pytest.mark.slow
 
-SECRET = "hostile-test-secret"
-DB_TIMEOUT = 1.0
-MAX_POLICIES = 40
-ENV = {
-    "CALDEC_WEBHOOK_SECRET": SECRET,
-    "CALDEC_DB_TIMEOUT_SECONDS": str(DB_TIMEOUT),
-    "CALDEC_MAX_POLICIES": str(MAX_POLICIES),
-    "CALDEC_MAX_CONNECTIONS": "200",
-    "CALDEC_HEADER_TIMEOUT_SECONDS": "2",
-    "CALDEC_BODY_TIMEOUT_SECONDS": "2",
-    "CALDEC_PAGE_LIMIT": "25",
-    "CALDEC_SCHEDULER_INTERVAL_SECONDS": "0.2",
-    "CALDEC_LOG_LEVEL": "warning",
-}
 
 
-@dataclass
-class Live:
-    url: str  # the database
-    base: str  # the server
-    port: int
-    log: Path
-    proc: subprocess.Popen[bytes] | None = None
-
-    def start(self) -> None:
-        env = {**ENV, "CALDEC_DATABASE_URL": self.url, "CALDEC_PORT": str(self.port)}
-        self.proc = start_server(env, self.port, self.log, wait=90)
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=20)
-        self.proc = None
-
-    def restart(self) -> None:
-        self.stop()
-        self.start()
-
-    # ------------------------------------------------------------- requests
-    def post(self, path: str, body: Any, **kw: Any) -> httpx.Response:
-        return httpx.post(f"{self.base}{path}", json=body, timeout=30, **kw)
-
-    def get(self, path: str, **kw: Any) -> httpx.Response:
-        return httpx.get(f"{self.base}{path}", timeout=30, **kw)
-
-    def raw_post(self, path: str, raw: bytes, headers: dict[str, Any] | None = None) -> Any:
-        return httpx.post(
-            f"{self.base}{path}",
-            content=raw,
-            headers={"content-type": "application/json", **(headers or {})},
-            timeout=30,
-        )
-
-    def reward(self, body: Any) -> httpx.Response:
-        raw = json.dumps(body).encode()
-        return self.raw_post("/webhooks/reward", raw, {HEADER: sign(SECRET, raw)})
-
-    def sales(self, body: Any) -> httpx.Response:
-        raw = json.dumps(body).encode()
-        return self.raw_post("/webhooks/sales", raw, {HEADER: sign(SECRET, raw)})
-
-    def policy(self, name: str, **params: Any) -> dict[str, Any]:
-        body = {"name": name, "algorithm": "linucb", "arms": ["a", "b"], "n_features": 2}
-        response = self.post("/policies", {**body, **params})
-        assert response.status_code == 201, response.text
-        return dict(response.json())
-
-    def choose(self, policy: str, context: Any = (0.5, 0.5), **kw: Any) -> httpx.Response:
-        return self.post("/choose-arm", {"policy": policy, "context": list(context), **kw})
-
-    def log_text(self) -> str:
-        return self.log.read_text(errors="replace")
-
-
-def assert_4xx(response: httpx.Response, *statuses: int) -> None:
-    assert response.status_code in (statuses or range(400, 500)), response.text
-    body = response.json()
-    assert set(body) == {"type", "detail"} and body["detail"], body
-
-
-@pytest.fixture(
-    scope="module", params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
-)
+@pytest.fixture(scope="module", params=DATABASES)
 def live(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Live]:
-    tmp = tmp_path_factory.mktemp(f"hostile-{request.param}")
-    with _database(request, tmp) as url:
-        upgrade(url)
-        port = _free_port()
-        server = Live(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
-        server.start()
-        try:
-            yield server
-        finally:
-            server.stop()
-        assert "unhandled error" not in server.log_text(), server.log_text()[-3000:]
-
-
-@contextmanager
-def _database(request: pytest.FixtureRequest, tmp: Path) -> Iterator[str]:
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp / 'hostile.db'}"
-        return
-    admin = request.getfixturevalue("postgres_server")
-    with throwaway_postgres(admin, "caldec_hostile") as url:
-        yield url
-
-
-def _unchanged(live: Live, before: dict[str, int]) -> None:
-    assert row_counts(live.url) == before
+    yield from serve_live(request, tmp_path_factory)
 
 
 # ---------------------------------------------------------------------------- magnitudes
@@ -162,7 +58,7 @@ def test_overflowing_contexts_are_refused_before_anything_is_written(live: Live)
         assert_4xx(live.choose("pB", context), 422)
     per_arm = {"policy": "pB", "contexts": {"a": [0.1, 0.1], "b": [1e200, 0.0]}}
     assert_4xx(live.post("/choose-arm", per_arm), 422)
-    _unchanged(live, before)
+    unchanged(live, before)
     # a bound beyond what keeps the model finite cannot be configured
     assert_4xx(live.post("/policies", {"name": "wide", "algorithm": "linucb", "arms": ["a"],
                                        "n_features": 2, "feature_bound": 1e155}), 422)  # fmt: skip
@@ -189,7 +85,7 @@ def test_huge_and_out_of_range_rewards_are_refused_and_write_nothing(live: Live)
         assert_4xx(live.raw_post("/webhooks/reward", body, {HEADER: sign(SECRET, body)}), 422)
     batch = {"events": [{"event_id": event, "reward": 0.5}, {"event_id": event, "reward": 9.0}]}
     assert_4xx(live.reward(batch))
-    _unchanged(live, before)
+    unchanged(live, before)
     assert live.reward({"event_id": event, "reward": 1.0}).status_code == 200
     assert live.choose("pR").status_code == 200
     assert_4xx(live.post("/policies", {"name": "bad-range", "algorithm": "linucb", "arms": ["a"],
@@ -231,7 +127,7 @@ def test_nul_and_control_characters_never_reach_the_database(live: Live) -> None
     assert_4xx(live.post("/order", {**order, "store": "s1", "item": "i\u0000"}), 422)
     assert_4xx(live.sales({"event_id": "e\u0000", "demand": 1.0}), 422)
     assert_4xx(live.reward({"event_id": "e\u0000", "reward": 1.0}), 422)
-    _unchanged(live, before)
+    unchanged(live, before)
     # NUL-bearing requests racing good ones: refused at the boundary, the good ones all commit
     # (a row the database itself refuses fails alone in its batch: test_group_commit.py)
     live.policy("mixed")
@@ -438,7 +334,7 @@ def test_quotas_and_cursor_paging(live: Live) -> None:
                                    "arms": ["a"], "n_features": 1})  # fmt: skip
     assert_4xx(over, 409)
     assert over.json()["type"] == "quota_exceeded"
-    _unchanged(live, before)
+    unchanged(live, before)
 
 
 # ---------------------------------------------------------------------------- restarts

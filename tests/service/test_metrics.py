@@ -9,7 +9,8 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from service.logs import JsonFormatter
-from tests.service.bandits.test_api import _miscalibrated_stream, create
+from tests.service.bandits.test_api import create
+from tests.service.bandits.test_refit_api import _miscalibrated_stream
 
 
 def _samples(client: TestClient) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:

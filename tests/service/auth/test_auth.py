@@ -17,8 +17,8 @@ from service.auth.tables import ApiKeyRow
 from service.cli import app as cli
 from service.db import make_engine, make_session_factory
 from service.signatures import HEADER, sign, verify
-from tests.service.conftest import make_settings
 from tests.service.bandits.test_api import ARMS, D, assert_error, row_counts
+from tests.service.conftest import make_settings
 
 SECRET = "whsec-test"
 

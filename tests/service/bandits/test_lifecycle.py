@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 from service.app import create_app
 from service.bandits.jobs import sync_from_database
 from service.cli import app as cli
-from tests.service.conftest import make_settings
 from tests.service.bandits.test_api import ARMS, D, choose, create
+from tests.service.conftest import make_settings
 
 
 def _feed(client: TestClient, policy: str, n: int, seed: int = 0) -> None:

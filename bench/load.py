@@ -127,7 +127,6 @@ class Server:
             self.proc.wait(timeout=10)
 
 
-
 def _loadgen(
     port: int,
     path: str,
@@ -254,7 +253,6 @@ def run_config(
             decisions_answered=answered,
         )
     return runs
-
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ import torch
 from experiments.mbrl.episodes import make_env
 from models.mbrl.dynamics import Dynamics
 from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
-from models.mbrl.mpc import MPCAgent, PlannerConfig
+from models.mbrl.mpc import MPCAgent, MPCConfig
 from models.mbrl.recalibration import DimensionwiseRecalibrator
 from models.mbrl.tasks import TASKS, get_task
 
@@ -50,7 +50,7 @@ def measure(
         task.termination,
         low,
         high,
-        PlannerConfig(
+        MPCConfig(
             cfg["horizon"],
             cfg["population"],
             cfg["elites"],

@@ -1,4 +1,4 @@
-"""caldec's web and data layer: FastAPI routers, SQLAlchemy tables, the refit scheduler."""
+"""caldec's web and data layer: FastAPI routers, SQLAlchemy tables, the background worker."""
 
 from models import __version__
 

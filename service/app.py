@@ -109,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             worker.stop()
             if committer is not None:
                 committer.stop()
+            worker.release()
             engine.dispose()
 
     app = FastAPI(

@@ -100,10 +100,11 @@ class BodySizeLimit:
             if complete or deadline is None:
                 message = await receive()
             else:  # the whole body must arrive by the deadline, however it trickles in
-                message = await _receive_by(receive, deadline - loop.time())
-                if message is None:
+                arrived = await _receive_by(receive, deadline - loop.time())
+                if arrived is None:
                     exceeded = slow = True
                     raise _TooSlow
+                message = arrived
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:

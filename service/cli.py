@@ -70,7 +70,7 @@ def serve(
         **uvicorn_options(settings),  # connection cap and header deadline (connections.py)
     }
     if workers == 1:
-        uvicorn.run(create_app(settings), **options)  # type: ignore[arg-type]
+        uvicorn.run(create_app(settings), **options)
         return
     if settings.database_url.startswith("sqlite") and sqlite_file(settings.database_url) is None:
         typer.echo("--workers needs a database file or PostgreSQL, not in-memory SQLite", err=True)
@@ -81,7 +81,7 @@ def serve(
         os.environ["PROMETHEUS_MULTIPROC_DIR"] = made
     try:
         # each worker process builds its app from the environment, in elected mode
-        uvicorn.run("service.app:create_elected_app", factory=True, workers=workers, **options)  # type: ignore[arg-type]
+        uvicorn.run("service.app:create_elected_app", factory=True, workers=workers, **options)
     finally:
         if made is not None:
             shutil.rmtree(made, ignore_errors=True)

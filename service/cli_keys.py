@@ -5,11 +5,12 @@ from __future__ import annotations
 import json
 
 import typer
+from sqlalchemy.orm import Session, sessionmaker
 
 keys_app = typer.Typer(help="API keys (stored hashed) with scopes.", no_args_is_help=True)
 
 
-def _factory():  # type: ignore[no-untyped-def]
+def _factory() -> sessionmaker[Session]:
     from service.db import make_engine, make_session_factory
     from service.settings import Settings
 

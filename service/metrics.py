@@ -36,6 +36,8 @@ DB_TIMEOUTS = Counter(
     "Requests answered 503 because the database did not answer in time.",
     registry=REGISTRY,
 )
+
+
 class DatabaseCollector(Collector):
     """Gauges read from the database at scrape time (so every process reports the same numbers,
     whichever one wrote them). Each ``/metrics`` request binds ``factory`` before collecting."""
@@ -65,7 +67,7 @@ def metrics(request: Request) -> Response:
     registry = REGISTRY
     if os.environ.get("PROMETHEUS_MULTIPROC_DIR"):
         registry = CollectorRegistry()
-        multiprocess.MultiProcessCollector(registry)
+        multiprocess.MultiProcessCollector(registry)  # type: ignore[no-untyped-call]
         for collector in DATABASE_COLLECTORS:
             registry.register(collector)
     text = generate_latest(registry)

@@ -83,9 +83,13 @@ class Worker:
             self._thread.start()
 
     def stop(self) -> None:
+        """Stop the thread (the learner lock stays held until ``release``)."""
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=30)
+
+    def release(self) -> None:
+        """Give up the learner lock (elected mode), after the last decision is logged."""
         if self.coordination.learner is not None:
             self.coordination.learner.release()
 

@@ -4,9 +4,10 @@ The loop drives the same ``models.bandits.serving.ServedPolicy`` as the server's
 the same parameter defaults (``PolicyCreate``): its tie-breaks, what each reward trains and
 calibrates, the calibration log of a refit and its acceptance are the server's by construction.
 What this module keeps is the window of logged calibration points (the server's decision log)
-and the inline refit trigger (``refit_mode="inline"``: exactly at every ``refit_every_n``-th
-calibration reward). A sequential HTTP replay of the same stream with the same event ids
-therefore makes the same decisions.
+and the refit trigger: exactly at every ``refit_every_n``-th calibration reward, as the
+server's ``refit_mode="inline"`` (every bench policy's mode; in process no time passes for the
+background mode's ``refit_every_seconds``). A sequential HTTP replay of the same stream with
+the same event ids therefore makes the same decisions.
 
 Event ids are ``{prefix}:{round}``. The benchmark's prefix is the dataset and seed, not the
 policy, so every policy of a seed sees the same event ids, splits and tie-breaks: differences

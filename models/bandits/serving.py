@@ -57,7 +57,7 @@ class ServingRules:
         return cls(
             calibration=str(params.get("calibration", defaults.calibration)),
             calibration_fraction=float(
-                params.get("calibration_fraction") or defaults.calibration_fraction
+                params.get("calibration_fraction", defaults.calibration_fraction)
             ),
             calibration_window=int(params.get("calibration_window", defaults.calibration_window)),
             calibration_eval_fraction=float(
@@ -91,7 +91,7 @@ class ServingRules:
 @dataclass(kw_only=True)
 class ServedPolicy:
     """A policy's model and the counters its serving rules keep. Not thread-safe: the server
-    holds its runtime's lock around every call."""
+    holds its runtime's lock around every call that changes the model or a counter."""
 
     model: LinUCB
     serving: ServingRules
@@ -128,15 +128,18 @@ class ServedPolicy:
     def learn(
         self,
         arm: int,
-        x: FloatArray,
+        x: FloatArray | None,
         reward: float,
         *,
         is_calibration: bool = False,
         source: str = "webhook",
         position: int = 0,
     ) -> None:
-        """Learn one observed reward of ``arm`` for its context row ``x`` (in log order)."""
+        """Learn one observed reward of ``arm`` for its context row ``x`` (in log order);
+        ``x`` may be ``None`` only for a reward it does not train on (``trains_on``)."""
         if self.trains_on(is_calibration):
+            if x is None:
+                raise ValueError("a reward the policy trains on needs its context")
             self.model.update(arm, x, reward)
         self.updates_since_version += 1
         if self.calibrates_on(is_calibration, source):

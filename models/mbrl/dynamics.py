@@ -7,7 +7,7 @@
   particle keeps its member along the whole horizon, and samples from that member's Gaussian.
 
 With a ``DimensionwiseRecalibrator`` the standard normal draw is replaced by the recalibrated
-one, ``Phi^-1(R_d^-1(u))``: this is calibrated PETS (paper section 6.3).
+one, ``Phi^-1(R_d^-1(u))``: this is calibrated PETS (paper section 6.2.2).
 """
 
 from __future__ import annotations

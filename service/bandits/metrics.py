@@ -1,6 +1,6 @@
 """The bandit domain's Prometheus counters and its scrape-time gauges: the held-out
 calibration error of each policy's refit versions and its newest version number, read from the
-model-versions table (``repository``) so they are the same whichever process did the refit."""
+model-versions table (``versions``) so they are the same whichever process did the refit."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 from prometheus_client import Counter, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
-from service.bandits import repository
+from service.bandits import versions
 from service.metrics import REGISTRY, DatabaseCollector, register_database_collector
 
 DECISIONS = Counter(
@@ -38,7 +38,6 @@ REFIT_SECONDS = Histogram(
 )
 
 
-
 class CalibrationCollector(DatabaseCollector):
     """The held-out calibration error of each policy's stored model versions (eq. 2)."""
 
@@ -56,8 +55,8 @@ class CalibrationCollector(DatabaseCollector):
         )  # fmt: skip
         if self.factory is not None:
             with self.factory() as session:
-                refits = repository.refit_metrics(session)
-                newest = repository.newest_version_by_name(session)
+                refits = versions.refit_metrics(session)
+                newest = versions.newest_version_by_name(session)
             for policy, version, metrics in refits:
                 for kind, value in _calibration_values(metrics).items():
                     gauge.add_metric([policy, str(version), kind], value)

@@ -42,8 +42,6 @@ def policy_count(session: Session) -> int:
     return int(session.scalar(select(func.count()).select_from(PolicyRow)) or 0)
 
 
-
-
 def rewards_after(session: Session, policy_id: int, position: int) -> Sequence[Any]:
     """Rewards of a policy logged after ``position``, in log order, with their decisions."""
     return session.execute(
@@ -171,5 +169,3 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
         "in_sample": split.get(False, 0),
         "quarantined": bad,
     }
-
-

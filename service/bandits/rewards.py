@@ -31,7 +31,13 @@ from models.errors import ModelInputError
 from service.bandits import refit, repository
 from service.bandits.metrics import REWARDS
 from service.bandits.runtime import PolicyRuntime, Registry
-from service.bandits.schemas import RewardEvent, RewardResponse, RewardResult
+from service.bandits.schemas import (
+    RewardEvent,
+    RewardResponse,
+    RewardResult,
+    RewardStatus,
+    UsedFor,
+)
 from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
 from service.coordination import Coordination
 from service.db import session_scope, utcnow
@@ -46,7 +52,7 @@ def _aware(moment: datetime) -> datetime:
     return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
-def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> str:
+def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> UsedFor:
     if not runtime.trains_on(is_calibration):
         return "calibration"  # a legacy withheld event (before migration 0005)
     return "both" if runtime.recalibrates else "training"
@@ -134,8 +140,8 @@ def record_rewards(
         if coordination.learns_inline:  # after the locks: a refit takes its own lock first
             for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
                 _inline_refit(factory, runtime)
-        for item in response.results:
-            REWARDS.labels(runtimes[decisions[item.event_id].policy_id].name, item.status).inc()
+        for result in response.results:
+            REWARDS.labels(runtimes[decisions[result.event_id].policy_id].name, result.status).inc()
         return response
 
 
@@ -180,7 +186,9 @@ def _record_locked(
         runtime = runtimes[decision.policy_id]
         rules = runtime.rules
         used = _used_for(runtime, decision.is_calibration)
-        status = _classify(decision, rules.window, learned_rows, messages, key, value, now)
+        status: RewardStatus = _classify(
+            decision, rules.window, learned_rows, messages, key, value, now
+        )
         if status == "duplicate":
             pass
         elif status == "recorded" and rules.combine == "sum":
@@ -212,7 +220,7 @@ def _classify(
     key: str,
     value: float,
     now: datetime,
-) -> str:
+) -> RewardStatus:
     """duplicate, recorded (learnable now) or late; raises Conflict for a changed value."""
     event_id = decision.event_id
     message = messages.get((decision.id, key))

@@ -76,10 +76,13 @@ class PolicyRuntime(ServedPolicy):
         source: str = "webhook",
     ) -> None:
         """Apply one logged reward (in log order). Call with ``lock`` held."""
-        x = self.context_matrix(context)
+        row = None
+        if self.trains_on(is_calibration):  # a legacy withheld row is never read
+            x = self.context_matrix(context)
+            row = x[arm_index] if x.ndim == 2 else x
         self.learn(
             arm_index,
-            x[arm_index] if x.ndim == 2 else x,
+            row,
             reward,
             is_calibration=is_calibration,
             source=source,

@@ -191,13 +191,17 @@ class RewardRequest(Strict):
         return [RewardEvent(event_id=self.event_id, reward=self.reward, reward_id=self.reward_id)]
 
 
+RewardStatus = Literal["recorded", "pending", "late", "duplicate"]
+UsedFor = Literal["training", "calibration", "both"]
+
+
 class RewardResult(BaseModel):
     event_id: str
     # recorded: what the learner learns for this event. pending: kept to be added up when the
     # window closes (sum). late: after the window closed, logged but not learned.
     # duplicate: this reward was already logged (a retry).
-    status: Literal["recorded", "pending", "late", "duplicate"]
-    used_for: Literal["training", "calibration", "both"]
+    status: RewardStatus
+    used_for: UsedFor
 
 
 class RewardResponse(BaseModel):

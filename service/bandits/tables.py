@@ -27,7 +27,6 @@ from service.db import Base, BigIntKey, utcnow
 UNSETTLED = {"postgresql": "settled = false", "sqlite": "settled = 0"}
 
 
-
 class PolicyRow(Base):
     __tablename__ = "policies"
 

@@ -42,6 +42,7 @@ def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
         .limit(1)
     ).first()
 
+
 def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
     return session.scalars(
         select(ModelVersionRow)
@@ -50,6 +51,7 @@ def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
         .order_by(ModelVersionRow.version.desc())
         .limit(1)
     ).first()
+
 
 def page(
     session: Session, policy_id: int, after: int = 0, limit: int | None = None
@@ -63,6 +65,7 @@ def page(
     )
     return session.scalars(query if limit is None else query.limit(limit)).all()
 
+
 def newest_version_numbers(session: Session) -> dict[int, int]:
     rows = session.execute(
         select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version)).group_by(
@@ -70,6 +73,7 @@ def newest_version_numbers(session: Session) -> dict[int, int]:
         )
     ).all()
     return {int(pid): int(v) for pid, v in rows}
+
 
 def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
     """``(policy, version, metrics)`` of every refit version, for the calibration gauges."""
@@ -81,6 +85,7 @@ def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
     ).all()
     return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
 
+
 def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
     """``(policy, newest version number)`` of every policy."""
     rows = session.execute(
@@ -90,10 +95,12 @@ def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
     ).all()
     return [(str(n), int(v)) for n, v in rows]
 
+
 def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
     """The regression state and (for CalLinUCB) the recalibrators, as npz blobs."""
     recal = encode_state(model.recalibrator_state()) if isinstance(model, CalLinUCB) else None
     return encode_state(model.regression_state()), recal
+
 
 def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
     model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
@@ -101,6 +108,7 @@ def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
     if isinstance(model, CalLinUCB) and version.recalibrator is not None:
         model.load_recalibrator_state(decode_state(version.recalibrator))
     return model
+
 
 def initial_version(policy: PolicyRow) -> ModelVersionRow:
     model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
@@ -116,6 +124,7 @@ def initial_version(policy: PolicyRow) -> ModelVersionRow:
         refit_mark=0,
         metrics={},
     )
+
 
 def add_version(
     session: Session,
@@ -157,6 +166,7 @@ def add_version(
         log.warning("pruning old version blobs of %s failed", runtime.name, exc_info=True)
     return number
 
+
 def prune_blobs(
     session: Session, policy_id: int, newest: int, keep: int, reason: str | None = None
 ) -> None:
@@ -179,11 +189,13 @@ def prune_blobs(
     )
     session.commit()
 
+
 def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
     """Store the serving model as a new version so start-up replays fewer rewards."""
     number = _store_serving(factory, runtime, "snapshot", only_if_newest=False)
     assert number is not None
     return number
+
 
 def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:
     """The elected learner's new version for the other workers to load; ``None`` when another
@@ -195,6 +207,7 @@ def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 
         with session_scope(factory) as session:
             prune_blobs(session, runtime.policy_id, number, keep, reason="publish")
     return number
+
 
 def _store_serving(
     factory: sessionmaker[Session], runtime: PolicyRuntime, reason: str, *, only_if_newest: bool

@@ -32,9 +32,7 @@ def test_every_command_group_answers_help() -> None:
         assert set(command.commands) == subcommands
 
 
-def test_caldec_refit_of_an_unknown_policy_is_a_one_line_error(
-    monkeypatch, tmp_path
-) -> None:  # type: ignore[no-untyped-def]
+def test_caldec_refit_of_an_unknown_policy_is_a_one_line_error(monkeypatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from service.migrate import upgrade
 
     url = f"sqlite:///{tmp_path / 'cli.db'}"

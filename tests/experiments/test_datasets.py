@@ -18,7 +18,9 @@ def test_fetching_a_public_source_while_offline_fails_with_a_clear_message(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Port 9 on loopback refuses connections: the same failure an offline machine gives.
-    monkeypatch.setitem(bandit_tables.PUBLIC_SOURCES, "covertype", "http://127.0.0.1:9/covtype.data.gz")
+    monkeypatch.setitem(
+        bandit_tables.PUBLIC_SOURCES, "covertype", "http://127.0.0.1:9/covtype.data.gz"
+    )
     with pytest.raises(DatasetUnavailable, match="offline"):
         fetch_public("covertype", tmp_path, timeout=2)
     with pytest.raises(ModelInputError):

@@ -42,7 +42,6 @@ from tests.service.live_server import (
 pytestmark = pytest.mark.slow
 
 
-
 @pytest.fixture(scope="module", params=DATABASES)
 def live(
     request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory

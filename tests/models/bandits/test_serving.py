@@ -44,9 +44,8 @@ def test_rules_read_stored_parameters_and_give_older_policies_the_defaults() -> 
 def test_ties_are_broken_by_the_event_and_the_seed_only() -> None:
     def chosen(seed: int, event: str) -> int:
         model = LinUCB(LinUCBConfig(n_arms=8, n_features=2))  # untrained: every arm ties
-        return ServedPolicy(model=model, serving=ServingRules(seed=seed)).decide(
-            np.ones(2), event
-        )[0]
+        policy = ServedPolicy(model=model, serving=ServingRules(seed=seed))
+        return policy.decide(np.ones(2), event)[0]
 
     assert chosen(0, "e1") == chosen(0, "e1")  # the same in every process and replay
     picks = {chosen(0, f"e{i}") for i in range(40)}

@@ -21,6 +21,7 @@ run: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check models service tests bench migrations experiments cli
+	$(BIN)/ruff format --check models service tests bench migrations experiments cli
 	$(BIN)/mypy
 
 test: $(STAMP) lint

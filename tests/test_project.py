@@ -9,6 +9,7 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from cli.main import app as cli
@@ -16,30 +17,57 @@ from cli.main import app as cli
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_models_import_nothing_from_the_web_or_database_layers() -> None:
+CONTRACTS = (
+    "floors: cli > experiments > migrations > service > models",
+    "models/ is pure",
+    "the service's domains are independent",
+    "the service's shared pieces know no domain",
+    "models/ domains are independent",
+    "models/ shared pieces know no domain",
+)
+
+
+def _lint_imports(cwd: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
     lint = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
     assert lint is not None, "import-linter is not installed"
-    result = subprocess.run([lint, "--no-cache"], cwd=ROOT, capture_output=True, text=True)
+    return subprocess.run([lint, "--no-cache"], cwd=cwd, capture_output=True, text=True, env=env)
+
+
+def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
+    result = _lint_imports(ROOT)
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "models/ is pure" in result.stdout and "KEPT" in result.stdout
+    for name in CONTRACTS:
+        assert name in result.stdout, name
+    assert result.stdout.count("KEPT") == len(CONTRACTS) and "BROKEN" not in result.stdout
 
 
-def test_the_import_rule_would_catch_a_violation(tmp_path: Path) -> None:
-    # Run the same contract over a copy of models/ with one forbidden import added.
-    shutil.copytree(ROOT / "models", tmp_path / "models")
-    shutil.copytree(ROOT / "service", tmp_path / "service")
-    (tmp_path / "models" / "leak.py").write_text("import sqlalchemy\n")
+@pytest.mark.parametrize(
+    ("leak", "code", "contract"),
+    [
+        ("models/leak.py", "import sqlalchemy\n", "models/ is pure"),
+        ("service/leak.py", "import experiments.bandit.bench\n", "floors"),
+        ("experiments/leak.py", "import cli.main\n", "floors"),
+        ("service/inventory/leak.py", "import service.bandits.tables\n", "domains are independent"),
+        ("service/db_leak.py", "", "shared pieces know no domain"),
+        ("models/inventory/leak.py", "import models.bandits.linucb\n", "domains are independent"),
+    ],
+)
+def test_the_import_rules_would_catch_a_violation(
+    tmp_path: Path, leak: str, code: str, contract: str
+) -> None:
+    # Run the same contracts over a copy of the tree with one forbidden import added.
+    for package in ("models", "service", "experiments", "cli", "migrations"):
+        shutil.copytree(ROOT / package, tmp_path / package)
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    lint = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
-    assert lint is not None
-    result = subprocess.run(
-        [lint, "--no-cache"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        env={"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"},
-    )
+    if leak == "service/db_leak.py":  # a shared piece reaching into a domain
+        db = tmp_path / "service" / "db.py"
+        db.write_text(db.read_text() + "\n\ndef _leak() -> None:\n    import service.bandits\n")
+    else:
+        (tmp_path / leak).write_text(code)
+    result = _lint_imports(tmp_path, {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
     assert result.returncode != 0 and "BROKEN" in result.stdout
+    broken = result.stdout.split("Broken contracts")[-1]
+    assert contract in broken, result.stdout
 
 
 def _dockerfile() -> str:
@@ -81,3 +109,17 @@ def test_every_dependency_is_pinned() -> None:
     unpinned = [d for d in deps if "==" not in d]
     assert unpinned == []
     assert "torch==2.13.0" in project["dependencies"]
+
+
+def test_no_module_is_over_400_lines() -> None:
+    tracked = subprocess.run(
+        ["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    long = {}
+    for name in tracked:
+        path = ROOT / name
+        if path.is_file():
+            lines = path.read_text().count("\n")
+            if lines > 400:
+                long[name] = lines
+    assert tracked and long == {}, f"split these modules: {long}"

@@ -63,11 +63,9 @@ def test_overflowing_contexts_are_refused_before_anything_is_written(live: Live)
                                        "n_features": 2, "feature_bound": 1e155}), 422)  # fmt: skip
     assert_4xx(live.post("/policies", {"name": "tiny", "algorithm": "linucb", "arms": ["a"],
                                        "n_features": 2, "ridge": 1e-300}), 422)  # fmt: skip
-    # large contexts within a policy's own bound are learned and scored, and stay finite. They
-    # point in different directions: the same 1e30 context learned n times gives
-    # A = I + n x x' whose ridge is below float64's resolution (A is singular in floating point),
-    # and whether its rank-1 update still passes then depends on the CPU's rounding; such an
-    # update is refused with a 422 and learns nothing (the model tests cover that refusal)
+    # large contexts within a policy's own bound are learned and scored, and stay finite (in
+    # several directions: one 1e30 context repeated makes A = I + n x x' singular in float64,
+    # and whether that update passes or is refused with a 422 depends on the CPU's rounding)
     live.policy("big", feature_bound=1e30)
     contexts = ([1e30, -1e30], [1e30, 5e29], [-3e29, 1e30], [7e29, 2e29], [-1e30, -4e29])
     for context in contexts:

@@ -71,27 +71,52 @@ def replay_inventory(
     concurrency: int = typer.Option(2, min=1, help="items of one day asked at once"),
     run: str = typer.Option("replay", help="event id prefix (unique per server database)"),
     model: Path | None = typer.Option(None, help="the served artifact, for reliability.png"),
+    resume: bool = typer.Option(
+        False, help="keep the planner-seed runs already finished in OUT/runs.jsonl"
+    ),
 ) -> None:
-    """Walk the test period day by day for every item through the API; Table 2 and plots."""
+    """Walk the test period day by day for every item through the API; Table 2 and plots.
+
+    Each planner and seed is written to OUT/runs.jsonl as soon as it finishes; after a failure
+    (which names the item and day) --resume replays only what is missing.
+    """
     from rich.console import Console
 
-    from experiments.inventory.replay import ReplayError, progress_bar, replay_planner, write
+    from experiments.inventory.replay import (
+        ReplayError,
+        RunLog,
+        progress_bar,
+        replay_planner,
+        write,
+    )
     from models.datasets.favorita import load_favorita
 
     console = Console()
     panel = load_favorita(data, n_items=items)
+    runs = RunLog(out / "runs.jsonl", resume=resume)
     rows = []
     try:
+        runs.check(len(panel.items), shelf_life)
         with progress_bar(console) as progress:
             for seed in range(seeds):
                 for name in csv_list(planner):
-                    rows.append(
-                        replay_planner(
-                            url, panel, name, seed, shelf_life, run, concurrency, progress
-                        )
+                    if (name, seed) in runs.done:
+                        console.print(f"{name} seed {seed}: kept from {runs.path}")
+                        rows.append(runs.done[(name, seed)])
+                        continue
+                    attempt = runs.start(name, seed)
+                    row = replay_planner(
+                        url, panel, name, seed, shelf_life, run, concurrency, progress, attempt
                     )
+                    runs.finish(row)
+                    rows.append(row)
     except ReplayError as exc:
         typer.echo(f"replay failed: {exc}", err=True)
+        if runs.done:
+            typer.echo(
+                f"{len(runs.done)} finished run(s) are kept in {runs.path}: rerun with --resume",
+                err=True,
+            )
         raise typer.Exit(1) from exc
     recalibrator = None
     if model is not None:

@@ -33,12 +33,75 @@ class ReplayError(RuntimeError):
     pass
 
 
+class RunLog:
+    """``OUT/runs.jsonl``: each planner-seed run written the moment it finishes, so a failed or
+    interrupted replay keeps the work done (``caldec replay inventory --resume``).
+
+    A ``started`` line marks each attempt: a run retried after a failure takes new event ids
+    (the server refuses a logged event id twice), ``{run}-{planner}-s{seed}-a{attempt}-...``.
+    """
+
+    def __init__(self, path: Path, *, resume: bool) -> None:
+        self.path = path
+        self.done: dict[tuple[str, int], dict[str, Any]] = {}
+        self.attempts: dict[tuple[str, int], int] = {}
+        if resume and path.is_file():
+            for line in path.read_text().splitlines():
+                if not line.strip():
+                    continue
+                record = json.loads(line)
+                if "started" in record:
+                    key = (str(record["started"][0]), int(record["started"][1]))
+                    self.attempts[key] = self.attempts.get(key, 0) + 1
+                else:
+                    self.done[(str(record["planner"]), int(record["seed"]))] = record
+        else:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text("")
+
+    def check(self, items: int, shelf_life: int) -> None:
+        """Refuse to resume runs made with another configuration."""
+        for (planner, seed), row in self.done.items():
+            theirs = (row["items"], row["parameters"]["shelf_life"])
+            if theirs != (items, shelf_life):
+                raise ReplayError(
+                    f"{self.path} holds {planner} seed {seed} with items, shelf life = {theirs},"
+                    f" not {(items, shelf_life)}: use another --out or drop --resume"
+                )
+
+    def start(self, planner: str, seed: int) -> int:
+        """Mark an attempt; returns how many attempts came before it."""
+        key = (planner, seed)
+        before = self.attempts.get(key, 0)
+        self.attempts[key] = before + 1
+        self._append({"started": [planner, seed]})
+        return before
+
+    def finish(self, row: dict[str, Any]) -> None:
+        self.done[(row["planner"], row["seed"])] = row
+        self._append(row)
+
+    def _append(self, record: dict[str, Any]) -> None:
+        with self.path.open("a") as handle:
+            handle.write(json.dumps(record) + "\n")
+
+
 def _post(client: httpx.Client, path: str, body: dict[str, Any]) -> dict[str, Any]:
     response = client.post(path, json=body)
     if response.status_code >= 400:
         raise ReplayError(f"{path}: HTTP {response.status_code} {response.text[:300]}")
     out: dict[str, Any] = response.json()
     return out
+
+
+def _call(client: httpx.Client, path: str, body: dict[str, Any], where: str) -> dict[str, Any]:
+    """``_post``, with the planner, seed, item and day of the request in any failure."""
+    try:
+        return _post(client, path, body)
+    except ReplayError as exc:
+        raise ReplayError(f"{where}: {exc}") from exc
+    except httpx.HTTPError as exc:
+        raise ReplayError(f"{where}: {path}: {type(exc).__name__}: {exc}") from exc
 
 
 def replay_planner(
@@ -50,7 +113,11 @@ def replay_planner(
     run: str,
     concurrency: int,
     progress: Progress | None = None,
+    attempt: int = 0,
 ) -> dict[str, Any]:
+    """One planner and seed over the test period; a failure names the item and the day."""
+    prefix = f"{run}-{planner}-s{seed}" + (f"-a{attempt}" if attempt else "")
+    where = f"{planner} seed {seed}"
     days = np.flatnonzero(
         (panel.dates >= pd.Timestamp(TEST_START)) & (panel.dates <= pd.Timestamp(TEST_END))
     )
@@ -74,7 +141,7 @@ def replay_planner(
                 i: int, day: int = day, date: str = date, state: np.ndarray = inventory
             ) -> dict[str, Any]:
                 t0 = time.perf_counter()
-                out = _post(
+                out = _call(
                     client,
                     "/order",
                     {
@@ -83,8 +150,9 @@ def replay_planner(
                         "planner": planner,
                         "inventory": state[i].tolist(),
                         "history": panel.demand[day - HISTORY_DAYS : day, i].tolist(),
-                        "event_id": f"{run}-{planner}-s{seed}-{panel.items[i]}-{date}",
+                        "event_id": f"{prefix}-{panel.items[i]}-{date}",
                     },
+                    f"{where}, item {panel.items[i]}, day {date}",
                 )
                 latencies.append(time.perf_counter() - t0)
                 return out
@@ -95,7 +163,7 @@ def replay_planner(
             trace["inventory"].append(inventory.sum(axis=1).tolist())
             out = step(inventory, orders, demand, store)
             for i, answer in enumerate(answers):
-                _post(
+                _call(
                     client,
                     "/webhooks/sales",
                     {
@@ -105,6 +173,7 @@ def replay_planner(
                         "waste": float(out.waste[i]),
                         "stockouts": float(out.stockouts[i]),
                     },
+                    f"{where}, item {panel.items[i]}, day {date}",
                 )
             inventory = out.inventory
             totals["shipped"] += float(orders.sum())
@@ -112,8 +181,10 @@ def replay_planner(
             totals["stockouts"] += float(out.stockouts.sum())
             totals["demand"] += float(demand.sum())
             trace["orders"].append(orders.tolist())
-            trace["mean"].append([a["expected"]["demand_mean"][0] for a in answers])
-            trace["std"].append([a["expected"]["demand_std"][0] for a in answers])
+            # the network's Gaussian (before censoring at 0): the PIT of reliability.png and
+            # the band of orders.png
+            trace["mean"].append([a["expected"]["demand_loc"][0] for a in answers])
+            trace["std"].append([a["expected"]["demand_scale"][0] for a in answers])
             if progress is not None and task is not None:
                 progress.advance(task)
     seconds = time.perf_counter() - started
@@ -131,7 +202,12 @@ def replay_planner(
             "order_p50_ms": float(np.percentile(lat, 50)),
             "order_p99_ms": float(np.percentile(lat, 99)),
         },
-        "parameters": {"shelf_life": shelf_life, "concurrency": concurrency, "url": url},
+        "parameters": {
+            "shelf_life": shelf_life,
+            "concurrency": concurrency,
+            "url": url,
+            "event_prefix": prefix,
+        },
         "wall_seconds": seconds,
         "version": __version__,
         "trace": trace,

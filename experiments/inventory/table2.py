@@ -14,7 +14,7 @@ from models.datasets.favorita import TEST_END, TEST_START, SalesPanel
 from models.inventory.features import design
 from models.inventory.forecaster import DemandForecaster
 from models.inventory.perishable import DEFAULT_SHELF_LIFE, step
-from models.inventory.planner import PlannerConfig, heuristic_order, plan_order
+from models.inventory.planner import PlannerConfig, demand_moments, heuristic_order, plan_order
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic")
 
@@ -60,7 +60,8 @@ def run_planner(
         orders = np.zeros(n_items)
         for i in range(n_items):
             if planner == "heuristic":
-                orders[i] = heuristic_order(inventory[i], mean[i, 0], mean[i, 1])
+                expected, _ = demand_moments(mean[i, :2], std[i, :2])  # never negative
+                orders[i] = heuristic_order(inventory[i], expected[0], expected[1])
             else:
                 orders[i] = plan_order(inventory[i], mean[i], std[i], rng, config, recal).order
         out = step(inventory, orders, np.round(panel.demand[day, :n_items]), store_rng)

@@ -103,6 +103,32 @@ def demand_samples(
     return np.asarray(np.maximum(np.round(mu + sd * z), 0.0), dtype=np.float64)
 
 
+def demand_moments(loc: ArrayLike, scale: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Mean and standard deviation of ``max(X, 0)``, ``X ~ N(loc, scale^2)``: the forecast
+    demand that ``demand_samples`` draws (before rounding to units).
+
+    [ours] The network's Gaussian puts mass below zero for slow items, and demand cannot be
+    negative. The forecast is that Gaussian *censored* at 0 (its mass below 0 is a day without
+    demand), which is what the planner samples; not truncated, which would move that mass onto
+    the positive days. Its mean ``loc * Phi(a) + scale * phi(a)``, ``a = loc / scale``, is never
+    negative and is ``loc`` for a forecast well above 0.
+
+    >>> [round(float(v), 4) for v in demand_moments([-1.0, 0.0, 50.0], [1.0, 1.0, 1.0])[0]]
+    [0.0833, 0.3989, 50.0]
+    """
+    mu = as_finite_array(loc, "loc")
+    sd = as_finite_array(scale, "scale")
+    if mu.shape != sd.shape or np.any(sd < 0):
+        raise ModelInputError("loc and scale must match and scale must be non-negative")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = np.where(sd > 0, mu / np.where(sd > 0, sd, 1.0), np.sign(mu) * np.inf)
+    cdf, pdf = norm.cdf(a), norm.pdf(a)
+    mean = np.where(sd > 0, mu * cdf + sd * pdf, np.maximum(mu, 0.0))
+    second = np.where(sd > 0, (mu * mu + sd * sd) * cdf + mu * sd * pdf, np.maximum(mu, 0.0) ** 2)
+    std = np.sqrt(np.maximum(second - mean * mean, 0.0))
+    return np.asarray(np.maximum(mean, 0.0), dtype=np.float64), np.asarray(std, dtype=np.float64)
+
+
 def inventory_objective(inventory: ArrayLike, demands: ArrayLike) -> Objective:
     def objective(candidates: FloatArray) -> FloatArray:
         return rollout_value(inventory, candidates, demands)

@@ -6,6 +6,7 @@ serving demand model is ``service.inventory.runtime``'s; its refit is ``service.
 
 from __future__ import annotations
 
+import logging
 from collections import defaultdict
 from typing import Any
 
@@ -15,12 +16,13 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.calibration.split import event_seed
+from models.errors import ModelInputError
 from models.inventory.features import features_before
 from models.inventory.perishable import step
-from models.inventory.planner import heuristic_order, plan_order
+from models.inventory.planner import demand_moments, heuristic_order, plan_order
 from models.inventory.recalibration import is_calibration_order
 from service.db import new_event_id, session_scope
-from service.errors import Conflict, InvalidInput, NotFound
+from service.errors import Conflict, InvalidInput, NotFound, ServiceError
 from service.inventory import repository
 from service.inventory.runtime import InventoryRuntime
 from service.inventory.schemas import (
@@ -30,6 +32,8 @@ from service.inventory.schemas import (
     SalesRequest,
     SalesResponse,
 )
+
+log = logging.getLogger("caldec.inventory")
 
 
 def _forecast(
@@ -57,6 +61,43 @@ def _forecast(
     return mean[0], std[0], recal, version
 
 
+class PlanningFailed(ServiceError):
+    """A failure of the server's own forecast or planner: a logged 500 with its cause, never a
+    422 that blames the caller."""
+
+    status_code = 500
+    type = "planning_failed"
+
+
+def _plan(
+    runtime: InventoryRuntime,
+    request: OrderRequest,
+    inventory: np.ndarray[Any, Any],
+    loc: np.ndarray[Any, Any],
+    scale: np.ndarray[Any, Any],
+    recal: list[Any],
+    seed: int,
+) -> tuple[dict[str, Any], int]:
+    """The order and what is expected of it. The forecast demand is the network's Gaussian
+    ``N(loc, scale^2)`` censored at 0 (``models.inventory.planner.demand_moments``): its mean and
+    standard deviation are reported and the heuristic orders from that mean, so neither is ever
+    negative; the planners sample the same censored distribution."""
+    mean, std = demand_moments(loc, scale)
+    expected: dict[str, Any] = {
+        "demand_mean": mean.tolist(),
+        "demand_std": std.tolist(),
+        "demand_loc": loc.tolist(),
+        "demand_scale": scale.tolist(),
+    }
+    if request.planner == "heuristic":
+        return expected, heuristic_order(inventory, float(mean[0]), float(mean[1]))
+    plan = plan_order(
+        inventory, loc, scale, np.random.default_rng(seed), runtime.planner_config, recal
+    )
+    expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})
+    return expected, plan.order
+
+
 def order(
     factory: sessionmaker[Session], runtime: InventoryRuntime, request: OrderRequest
 ) -> OrderResponse:
@@ -69,15 +110,17 @@ def order(
     seed = event_seed("order", event_id)
     mean, std, recal, version = _forecast(runtime, request, seed)
     inventory = np.asarray(request.inventory, dtype=np.float64)
-    expected: dict[str, Any] = {"demand_mean": mean.tolist(), "demand_std": std.tolist()}
-    if request.planner == "heuristic":
-        quantity = heuristic_order(inventory, float(mean[0]), float(mean[1]))
-    else:
-        plan = plan_order(
-            inventory, mean, std, np.random.default_rng(seed), runtime.planner_config, recal
-        )
-        quantity = plan.order
-        expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})
+    try:
+        expected, quantity = _plan(runtime, request, inventory, mean, std, recal, seed)
+    except ModelInputError as exc:  # the server's own forecast or state, not the request
+        log.error(
+            "planning the order of item %s on %s (%s) failed: %s",
+            request.item, request.date, request.planner, exc,
+        )  # fmt: skip
+        raise PlanningFailed(
+            f"planning the order of item {request.item!r} on {request.date} failed inside the "
+            "server (logged); the request itself is valid"
+        ) from exc
     row = {
         "event_id": event_id,
         "item": request.item,
@@ -86,7 +129,7 @@ def order(
         "inventory": inventory.tolist(),
         "planner": request.planner,
         "model_version": version,
-        "forecast": {"mean": mean.tolist(), "std": std.tolist()},
+        "forecast": {"mean": mean.tolist(), "std": std.tolist()},  # the Gaussian (loc, scale)
         "order_quantity": quantity,
         "expected": expected,
         "is_calibration": is_calibration_order(

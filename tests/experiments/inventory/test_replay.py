@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import pytest
 from typer.testing import CliRunner
@@ -68,3 +69,53 @@ def test_replay_walks_the_test_period_and_writes_table_2(
     table = (out / "results.md").read_text()
     assert "| Reward |" in table and "Calibrated" in table
     assert (out / "orders.png").stat().st_size > 10_000
+
+
+def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
+    migrated_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    data = tmp_path / "favorita"
+    write(SynthConfig(n_items=2, n_stores=1, start="2013-06-01", end="2016-08-31", seed=5), data)
+    artifact = save(
+        train_forecaster(
+            load_favorita(data, n_items=2),
+            DemandModelConfig(n_features=n_features(), epochs=2, mc_samples=10),
+        ),
+        tmp_path / "art",
+    )
+    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
+    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
+    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+    port = _free_port()
+    out = tmp_path / "out"
+
+    def replay(planners: str, *extra: str) -> Any:
+        args = ["replay", "inventory", "--data", str(data), "--url", f"http://127.0.0.1:{port}"]
+        args += ["--items", "2", "--seeds", "1", "--planner", planners, "--out", str(out)]
+        return CliRunner().invoke(cli, [*args, *extra], env=dict(os.environ))
+
+    # no server yet: the first request fails, and the failure names the run, item and day
+    failed = replay("heuristic")
+    assert failed.exit_code == 1
+    assert "heuristic seed 0, item" in failed.output and "day 2016-06-01" in failed.output
+    with server(migrated_url, port, tmp_path / "server.log", scheduler=0.0):
+        first = replay("heuristic", "--resume")  # the failed attempt is retried, new event ids
+        assert first.exit_code == 0, first.output
+        rows = _runs(out)
+        assert [r["parameters"]["event_prefix"] for r in rows] == ["replay-heuristic-s0-a1"]
+        second = replay("heuristic,uncalibrated", "--resume")
+        assert second.exit_code == 0, second.output
+        assert "heuristic seed 0: kept from" in second.output
+    rows = _runs(out)
+    assert [(r["planner"], r["seed"]) for r in rows] == [("heuristic", 0), ("uncalibrated", 0)]
+    table = json.loads((out / "results.json").read_text())
+    assert {r["planner"] for r in table} == {"heuristic", "uncalibrated"}
+    kept = next(r for r in table if r["planner"] == "heuristic")
+    assert kept["metrics"] == rows[0]["metrics"]  # the kept run, not a rerun
+    # a fresh run (no --resume) starts over
+    assert replay("heuristic").exit_code == 1 and _runs(out) == []
+
+
+def _runs(out: Path) -> list[dict[str, Any]]:
+    lines = (out / "runs.jsonl").read_text().splitlines()
+    return [json.loads(line) for line in lines if line and "started" not in json.loads(line)]

@@ -74,3 +74,29 @@ def test_heuristic_tops_up_to_one_and_a_half_times_expected_demand() -> None:
     assert heuristic_order([0, 0, 30], 10.0, 10.0) == 0  # 20 left after today covers 15
     with pytest.raises(ModelInputError):
         plan_order([0, 0], [1.0] * 3, [1.0] * 3, np.random.default_rng(0))
+
+
+def test_the_forecast_demand_is_the_gaussian_censored_at_zero() -> None:
+    from models.inventory.planner import demand_moments, demand_samples
+
+    loc = np.array([-3.0, -1.0, 0.0, 2.0, 40.0])
+    scale = np.array([2.0, 1.0, 1.5, 3.0, 5.0])
+    mean, std = demand_moments(loc, scale)
+    assert np.all(mean >= 0.0) and np.all(std >= 0.0)
+    rng = np.random.default_rng(0)
+    draws = np.maximum(loc + scale * rng.normal(size=(400_000, loc.size)), 0.0)
+    tolerance = 4 * scale / np.sqrt(draws.shape[0])  # four Monte Carlo standard errors
+    assert np.all(np.abs(mean - draws.mean(axis=0)) < tolerance)
+    assert np.all(np.abs(std - draws.std(axis=0)) < tolerance)
+    assert abs(mean[-1] - 40.0) < 1e-6  # far above zero: the Gaussian's own mean
+    # the planner samples this very distribution (up to rounding to units)
+    samples = demand_samples(loc, scale, 200_000, np.random.default_rng(1))
+    assert np.all(np.abs(samples.mean(axis=0) - mean) < 0.3 + 4 * scale / np.sqrt(200_000))
+
+
+def test_the_heuristic_orders_from_a_negative_gaussian_forecast() -> None:
+    from models.inventory.planner import demand_moments
+
+    mean, _ = demand_moments(np.array([-0.8, -0.5]), np.array([0.6, 0.7]))
+    order = heuristic_order(np.zeros(3), float(mean[0]), float(mean[1]))
+    assert order == round(1.5 * mean[1]) and order >= 0

@@ -1,0 +1,42 @@
+"""A trained demand model on seeded Favorita-shaped files, and a shop serving it."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from models.datasets.favorita import SalesPanel, load_favorita
+from models.datasets.favorita_synth import SynthConfig, write
+from models.inventory.demand_model import DemandModelConfig
+from models.inventory.features import n_features
+from models.inventory.forecaster import save, train_forecaster
+from service.app import create_app
+from tests.service.conftest import make_settings
+
+
+@pytest.fixture(scope="module")
+def artifact(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SalesPanel]:
+    data = tmp_path_factory.mktemp("favorita")
+    write(SynthConfig(n_items=4, n_stores=1, start="2013-06-01", end="2016-08-31", seed=5), data)
+    panel = load_favorita(data, n_items=4)
+    forecaster = train_forecaster(
+        panel, DemandModelConfig(n_features=n_features(), epochs=2, mc_samples=20)
+    )
+    return save(forecaster, tmp_path_factory.mktemp("artifacts")), panel
+
+
+@pytest.fixture
+def shop(migrated_url: str, artifact: tuple[Path, SalesPanel]) -> Iterator[TestClient]:
+    settings = make_settings(
+        migrated_url,
+        inventory_model=artifact[0],
+        inventory_shelf_life=5,
+        inventory_candidates=300,
+        inventory_samples=40,
+        inventory_calibration_fraction=0.5,
+    )
+    with TestClient(create_app(settings)) as client:
+        yield client

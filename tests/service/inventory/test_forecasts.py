@@ -1,0 +1,58 @@
+"""The served demand forecast respects the world: never a negative mean, and a failure of the
+server's own model is a logged 500 with its cause, never a 422 about the caller (issue 14)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from models.datasets.favorita import SalesPanel
+from models.inventory.planner import demand_moments
+from service.inventory.tables import OrderRow
+from tests.service.inventory.test_api import _body, _count
+
+
+def test_a_slow_item_gets_a_non_negative_forecast_and_every_planner_answers(
+    shop: TestClient,
+    artifact: tuple[Path, SalesPanel],
+) -> None:
+    panel = artifact[1]
+    day = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    for planner in ("calibrated", "uncalibrated", "heuristic"):
+        # forty days without a sale: the network's Gaussian may well sit below zero
+        body = _body(panel, 1, day, planner=planner, history=[0.0] * 40)
+        out = shop.post("/order", json=body)
+        assert out.status_code == 200, out.text
+        expected = out.json()["expected"]
+        assert min(expected["demand_mean"]) >= 0.0 and min(expected["demand_std"]) >= 0.0
+        mean, std = demand_moments(expected["demand_loc"], expected["demand_scale"])
+        np.testing.assert_allclose(expected["demand_mean"], mean)
+        np.testing.assert_allclose(expected["demand_std"], std)
+
+
+def test_a_broken_model_is_a_logged_500_and_writes_nothing(
+    shop: TestClient,
+    artifact: tuple[Path, SalesPanel],
+    migrated_url: str,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    panel = artifact[1]
+    day = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    served = shop.app.state.inventory.forecaster  # type: ignore[attr-defined]
+    with torch.no_grad():  # a model whose weights went NaN (a corrupt artifact, say)
+        for weight in served.model.net_.parameters():
+            weight.fill_(float("nan"))
+    before = _count(migrated_url, OrderRow)
+    with caplog.at_level(logging.ERROR, logger="caldec.inventory"):
+        out = shop.post("/order", json=_body(panel, 0, day, planner="heuristic"))
+    assert out.status_code == 500, out.text
+    assert out.json()["type"] == "planning_failed"
+    assert "the request itself is valid" in out.json()["detail"]
+    assert any("failed" in r.getMessage() and "finite" in r.getMessage() for r in caplog.records)
+    assert _count(migrated_url, OrderRow) == before

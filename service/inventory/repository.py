@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.inventory.forecaster import DemandForecaster, to_bytes
 from service.db import insert_event_row
+from service.inventory.schemas import KpiQuery
 from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 
 
@@ -62,18 +63,28 @@ def add_outcome(session: Session, order_id: int, outcome: dict[str, float]) -> N
     session.add(SalesRow(order_id=order_id, **outcome))
 
 
-def kpi_rows(session: Session) -> Sequence[Any]:
-    """Every order with an outcome: item, planner, quantity, demand, waste and stock-outs."""
-    return session.execute(
-        select(
-            OrderRow.item,
-            OrderRow.planner,
-            OrderRow.order_quantity,
-            SalesRow.demand,
-            SalesRow.waste,
-            SalesRow.stockouts,
-        ).join(SalesRow, SalesRow.order_id == OrderRow.id)
-    ).all()
+def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
+    """The orders with an outcome that ``query`` selects: item, day, planner, quantity, demand,
+    waste and stock-outs."""
+    statement = select(
+        OrderRow.item,
+        OrderRow.day,
+        OrderRow.planner,
+        OrderRow.order_quantity,
+        SalesRow.demand,
+        SalesRow.waste,
+        SalesRow.stockouts,
+    ).join(SalesRow, SalesRow.order_id == OrderRow.id)
+    if query.start is not None:
+        statement = statement.where(OrderRow.day >= query.start)
+    if query.end is not None:
+        statement = statement.where(OrderRow.day <= query.end)
+    if query.store is not None:
+        statement = statement.where(OrderRow.store == query.store)
+    if query.event_prefix is not None:
+        prefix = OrderRow.event_id.startswith(query.event_prefix, autoescape=True)
+        statement = statement.where(prefix)
+    return session.execute(statement).all()
 
 
 def forecasts_with_demand(session: Session) -> Sequence[Any]:

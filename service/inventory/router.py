@@ -4,14 +4,17 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
+from pydantic import ValidationError
 
 from service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
+from service.errors import InvalidInput
 from service.inventory import service
 from service.inventory.metrics import ORDERS, SALES
 from service.inventory.refit import refit_demand
 from service.inventory.runtime import InventoryRuntime
 from service.inventory.schemas import (
+    KpiQuery,
     KpiRow,
     OrderRequest,
     OrderResponse,
@@ -55,9 +58,35 @@ def sales(
 
 
 @router.get("/inventory/kpis", response_model=list[KpiRow])
-def kpis(factory: SessionFactoryDep, _key: ReadKey, by_item: bool = False) -> list[KpiRow]:
-    """Shipped, waste, stock-outs, their percentages and reward per planner (and item)."""
-    return service.kpis(factory, by_item)
+def kpis(
+    factory: SessionFactoryDep,
+    _key: ReadKey,
+    by_item: bool = False,
+    by_day: bool = False,
+    start: Annotated[str | None, Query(alias="from", max_length=10)] = None,
+    end: Annotated[str | None, Query(alias="to", max_length=10)] = None,
+    store: Annotated[str | None, Query(max_length=100)] = None,
+    event_prefix: Annotated[str | None, Query(max_length=128)] = None,
+) -> list[KpiRow]:
+    """Shipped, waste, stock-outs, their percentages and reward per planner (and item, and day)
+    of the outcomes on days ``from..to`` (inclusive, YYYY-MM-DD), of one ``store``, of the
+    orders whose event id starts with ``event_prefix`` (one replay's run)."""
+    try:
+        query = KpiQuery.model_validate(
+            {
+                "start": start,
+                "end": end,
+                "store": store,
+                "event_prefix": event_prefix,
+                "by_item": by_item,
+                "by_day": by_day,
+            }
+        )
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"]) or "query"
+        raise InvalidInput(f"{where}: {first['msg']}") from exc
+    return service.kpis(factory, query)
 
 
 @router.post("/inventory/refit")

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, Field, model_validator
 
-from service.schemas import EventId, Name, Strict
+from service.schemas import NAME_PATTERN, EventId, Name, Strict
 
 # [ours] a billion units of one item in one store-day is beyond any shop; the bound keeps every
 # sum the KPIs take finite (a sales webhook of 1e308 made them null)
@@ -68,8 +68,31 @@ class SalesResponse(BaseModel):
     stockouts: float
 
 
+EventPrefix = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
+
+
+class KpiQuery(Strict):
+    """Which outcomes ``GET /inventory/kpis`` sums: days ``start..end`` (inclusive), one store,
+    orders whose event id starts with ``event_prefix`` (one replay's run); grouped by planner,
+    and by item and/or day when asked (``by_day``: a daily series to plot)."""
+
+    start: IsoDate | None = None
+    end: IsoDate | None = None
+    store: Name | None = None
+    event_prefix: EventPrefix | None = None
+    by_item: bool = False
+    by_day: bool = False
+
+    @model_validator(mode="after")
+    def _ordered(self) -> KpiQuery:
+        if self.start is not None and self.end is not None and self.start > self.end:
+            raise ValueError("'from' must not be after 'to'")
+        return self
+
+
 class KpiRow(BaseModel):
     item: str | None
+    day: dt.date | None = None
     planner: str
     days: int
     shipped: float

@@ -26,6 +26,7 @@ from service.errors import Conflict, InvalidInput, NotFound, ServiceError
 from service.inventory import repository
 from service.inventory.runtime import InventoryRuntime
 from service.inventory.schemas import (
+    KpiQuery,
     KpiRow,
     OrderRequest,
     OrderResponse,
@@ -183,16 +184,19 @@ def record_sales(
     return SalesResponse(event_id=request.event_id, status="recorded", **outcome)
 
 
-def kpis(factory: sessionmaker[Session], by_item: bool) -> list[KpiRow]:
-    """Shipped (units ordered), waste, stock-outs and reward per planner (and item)."""
+def kpis(factory: sessionmaker[Session], query: KpiQuery) -> list[KpiRow]:
+    """Shipped (units ordered), waste, stock-outs and reward per planner (and item, and day) of
+    the outcomes ``query`` selects."""
     with session_scope(factory) as session:
-        rows = repository.kpi_rows(session)
-    groups: dict[tuple[str | None, str], list[Any]] = defaultdict(list)
+        rows = repository.kpi_rows(session, query)
+    groups: dict[tuple[str | None, Any, str], list[Any]] = defaultdict(list)
     for row in rows:
-        groups[(row.item if by_item else None, row.planner)].append(row)
+        item = row.item if query.by_item else None
+        day = row.day if query.by_day else None
+        groups[(item, day, row.planner)].append(row)
     out = []
-    for (item, planner), members in sorted(
-        groups.items(), key=lambda kv: (str(kv[0][0]), kv[0][1])
+    for (item, day, planner), members in sorted(
+        groups.items(), key=lambda kv: (str(kv[0][0]), str(kv[0][1]), kv[0][2])
     ):
         shipped = float(sum(m.order_quantity for m in members))
         wasted = float(sum(m.waste for m in members))
@@ -201,6 +205,7 @@ def kpis(factory: sessionmaker[Session], by_item: bool) -> list[KpiRow]:
         out.append(
             KpiRow(
                 item=item,
+                day=day,
                 planner=planner,
                 days=len(members),
                 shipped=shipped,

@@ -4,10 +4,33 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from cli.common import csv_list
+
+if TYPE_CHECKING:
+    from models.datasets.favorita import Calendar
+
+# the calendar options every inventory command takes (defaults: the paper's)
+TRAIN_START = typer.Option("2014-01-01", help="first training day (YYYY-MM-DD)")
+TRAIN_END = typer.Option("2016-05-31", help="last training day; its last 20% calibrate")
+TEST_START = typer.Option("2016-06-01", help="first test day")
+TEST_END = typer.Option("2016-08-31", help="last test day")
+
+
+def _calendar(train_start: str, train_end: str, test_start: str, test_end: str) -> Calendar:
+    """The calendar of the options, or a one-line error (exit 2)."""
+    from models.datasets.favorita import Calendar
+    from models.errors import ModelInputError
+
+    try:
+        return Calendar(train_start, train_end, test_start, test_end)
+    except ModelInputError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from exc
+
 
 inventory_app = typer.Typer(
     help="Perishable inventory (Table 2) data and models.", no_args_is_help=True
@@ -38,16 +61,22 @@ def inventory_train(
     items: int = typer.Option(100, min=1, help="top-selling items"),
     epochs: int = typer.Option(20, min=1),
     seed: int = typer.Option(0),
+    train_start: str = TRAIN_START,
+    train_end: str = TRAIN_END,
+    test_start: str = TEST_START,
+    test_end: str = TEST_END,
 ) -> None:
-    """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact."""
+    """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact (with
+    its calendar: the server refuses orders for days it trained on)."""
     from rich.progress import Progress
 
-    from models.datasets.favorita import load_favorita
+    from models.datasets.favorita import load_panel
     from models.inventory.demand_model import DemandModelConfig
     from models.inventory.features import n_features
     from models.inventory.forecaster import save, train_forecaster
 
-    panel = load_favorita(data, n_items=items)
+    calendar = _calendar(train_start, train_end, test_start, test_end)
+    panel = load_panel(data, n_items=items, calendar=calendar)
     config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
     with Progress() as progress:
         bar = progress.add_task("training demand model", total=epochs)
@@ -55,7 +84,7 @@ def inventory_train(
         def advance(epoch: int, loss: float) -> None:
             progress.update(bar, advance=1, description=f"epoch {epoch + 1} loss {loss:.4f}")
 
-        forecaster = train_forecaster(panel, config, progress=advance)
+        forecaster = train_forecaster(panel, config, progress=advance, calendar=calendar)
     path = save(forecaster, out)
     typer.echo(json.dumps({"artifact": str(path), **forecaster.metrics}, indent=2))
 
@@ -74,6 +103,10 @@ def replay_inventory(
     resume: bool = typer.Option(
         False, help="keep the planner-seed runs already finished in OUT/runs.jsonl"
     ),
+    train_start: str = TRAIN_START,
+    train_end: str = TRAIN_END,
+    test_start: str = TEST_START,
+    test_end: str = TEST_END,
 ) -> None:
     """Walk the test period day by day for every item through the API; Table 2 and plots.
 
@@ -89,14 +122,15 @@ def replay_inventory(
         replay_planner,
         write,
     )
-    from models.datasets.favorita import load_favorita
+    from models.datasets.favorita import load_panel
 
+    calendar = _calendar(train_start, train_end, test_start, test_end)
     console = Console()
-    panel = load_favorita(data, n_items=items)
+    panel = load_panel(data, n_items=items, calendar=calendar)
     runs = RunLog(out / "runs.jsonl", resume=resume)
     rows = []
     try:
-        runs.check(len(panel.items), shelf_life)
+        runs.check(len(panel.items), shelf_life, calendar)
         with progress_bar(console) as progress:
             for seed in range(seeds):
                 for name in csv_list(planner):
@@ -106,7 +140,16 @@ def replay_inventory(
                         continue
                     attempt = runs.start(name, seed)
                     row = replay_planner(
-                        url, panel, name, seed, shelf_life, run, concurrency, progress, attempt
+                        url,
+                        panel,
+                        name,
+                        seed,
+                        shelf_life,
+                        run,
+                        concurrency,
+                        progress,
+                        attempt,
+                        calendar,
                     )
                     runs.finish(row)
                     rows.append(row)

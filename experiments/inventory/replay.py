@@ -13,17 +13,17 @@ from __future__ import annotations
 import json
 import time
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
-import pandas as pd
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from models import __version__
-from models.datasets.favorita import TEST_END, TEST_START, SalesPanel
+from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.inventory.perishable import step
 
 HISTORY_DAYS = 40
@@ -59,14 +59,16 @@ class RunLog:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text("")
 
-    def check(self, items: int, shelf_life: int) -> None:
+    def check(self, items: int, shelf_life: int, calendar: Calendar = PAPER) -> None:
         """Refuse to resume runs made with another configuration."""
+        ours = (items, shelf_life, asdict(calendar))
         for (planner, seed), row in self.done.items():
-            theirs = (row["items"], row["parameters"]["shelf_life"])
-            if theirs != (items, shelf_life):
+            parameters = row["parameters"]
+            theirs = (row["items"], parameters["shelf_life"], parameters.get("calendar"))
+            if theirs != ours:
                 raise ReplayError(
-                    f"{self.path} holds {planner} seed {seed} with items, shelf life = {theirs},"
-                    f" not {(items, shelf_life)}: use another --out or drop --resume"
+                    f"{self.path} holds {planner} seed {seed} with items, shelf life, calendar "
+                    f"= {theirs}, not {ours}: use another --out or drop --resume"
                 )
 
     def start(self, planner: str, seed: int) -> int:
@@ -114,13 +116,12 @@ def replay_planner(
     concurrency: int,
     progress: Progress | None = None,
     attempt: int = 0,
+    calendar: Calendar = PAPER,
 ) -> dict[str, Any]:
     """One planner and seed over the test period; a failure names the item and the day."""
     prefix = f"{run}-{planner}-s{seed}" + (f"-a{attempt}" if attempt else "")
     where = f"{planner} seed {seed}"
-    days = np.flatnonzero(
-        (panel.dates >= pd.Timestamp(TEST_START)) & (panel.dates <= pd.Timestamp(TEST_END))
-    )
+    days = np.flatnonzero(calendar.test_days(panel.dates))
     n_items = len(panel.items)
     inventory = np.zeros((n_items, shelf_life))
     store = np.random.default_rng(seed)
@@ -207,11 +208,18 @@ def replay_planner(
             "concurrency": concurrency,
             "url": url,
             "event_prefix": prefix,
+            "calendar": asdict(calendar),
         },
         "wall_seconds": seconds,
         "version": __version__,
         "trace": trace,
     }
+
+
+def _calendar(rows: list[dict[str, Any]]) -> Calendar:
+    """The calendar the rows were replayed on (the paper's for rows made before it was kept)."""
+    stored = rows[0]["parameters"].get("calendar") if rows else None
+    return Calendar(**stored) if isinstance(stored, dict) else PAPER
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
@@ -222,6 +230,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     ]
     seeds = sorted({r["seed"] for r in rows})
     items = rows[0]["items"] if rows else 0
+    calendar = _calendar(rows)
 
     def cell(planner: str, key: str, digits: int = 0) -> str:
         values = [r["metrics"][key] for r in rows if r["planner"] == planner]
@@ -230,7 +239,8 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         return f"{mean:,.{digits}f}{spread}"
 
     lines = [
-        f"Units over {items} items and the test period ({TEST_START}..{TEST_END}), mean ± std "
+        f"Units over {items} items and the test period ({calendar.test_start}.."
+        f"{calendar.test_end}), mean ± std "
         f"over {len(seeds)} seeds, through the HTTP API.",
         "",
         "| | " + " | ".join(p.capitalize() for p in planners) + " |",
@@ -256,9 +266,7 @@ def plot(rows: list[dict[str, Any]], panel: SalesPanel, out: Path, n_items: int 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    days = panel.dates[
-        (panel.dates >= pd.Timestamp(TEST_START)) & (panel.dates <= pd.Timestamp(TEST_END))
-    ]
+    days = panel.dates[_calendar(rows).test_days(panel.dates)]
     runs = {r["planner"]: r for r in rows if r["seed"] == min(x["seed"] for x in rows)}
     shown = min(n_items, len(panel.items))
     fig, axes = plt.subplots(shown, 1, figsize=(11, 2.8 * shown), squeeze=False)
@@ -310,9 +318,7 @@ def reliability(
     runs = [r for r in rows if r["planner"] == "calibrated" and "trace" in r]
     if not runs:
         return None
-    days = np.flatnonzero(
-        (panel.dates >= pd.Timestamp(TEST_START)) & (panel.dates <= pd.Timestamp(TEST_END))
-    )
+    days = np.flatnonzero(_calendar(rows).test_days(panel.dates))
     demand = np.round(panel.demand[days]).ravel()
     mean = np.array(runs[0]["trace"]["mean"]).ravel()
     std = np.array(runs[0]["trace"]["std"]).ravel()

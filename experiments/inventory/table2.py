@@ -8,9 +8,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pandas as pd
 
-from models.datasets.favorita import TEST_END, TEST_START, SalesPanel
+from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.inventory.features import design
 from models.inventory.forecaster import DemandForecaster
 from models.inventory.perishable import DEFAULT_SHELF_LIFE, step
@@ -38,13 +37,12 @@ def run_planner(
     items: int | None = None,
     config: PlannerConfig | None = None,
     shelf_life: int = DEFAULT_SHELF_LIFE,
+    calendar: Calendar = PAPER,
 ) -> dict[str, Any]:
     """Shipped (units ordered), waste and stock-outs summed over items and test days."""
     config = config or PlannerConfig()
     x, _, _ = design(panel.demand, panel.dates, forecaster.scale, config.horizon)
-    days = np.flatnonzero(
-        (panel.dates >= pd.Timestamp(TEST_START)) & (panel.dates <= pd.Timestamp(TEST_END))
-    )
+    days = np.flatnonzero(calendar.test_days(panel.dates))
     n_items = items or len(panel.items)
     rng = np.random.default_rng(seed)
     store_rng = np.random.default_rng(seed + 10_000)

@@ -12,6 +12,7 @@ are kept beside it. Items are ranked by their positive sales inside the date ran
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +27,46 @@ from models.errors import ModelInputError
 TRAIN_START, TRAIN_END = "2014-01-01", "2016-05-31"
 TEST_START, TEST_END = "2016-06-01", "2016-08-31"
 CHUNK_ROWS = 2_000_000
+
+
+@dataclass(frozen=True)
+class Calendar:
+    """The training and test ranges of an inventory experiment, inclusive ``YYYY-MM-DD`` dates
+    (the paper's by default). ``caldec inventory train`` stores it with the model; ``/order``
+    refuses days the model trained on."""
+
+    train_start: str = TRAIN_START
+    train_end: str = TRAIN_END
+    test_start: str = TEST_START
+    test_end: str = TEST_END
+
+    def __post_init__(self) -> None:
+        days = []
+        for name in ("train_start", "train_end", "test_start", "test_end"):
+            value = getattr(self, name)
+            try:
+                days.append(dt.date.fromisoformat(value))
+            except (TypeError, ValueError) as exc:
+                raise ModelInputError(f"{name} must be a YYYY-MM-DD date, got {value!r}") from exc
+        train_start, train_end, test_start, test_end = days
+        if not train_start < train_end < test_start <= test_end:
+            raise ModelInputError(
+                "the calendar must satisfy train_start < train_end < test_start <= test_end, "
+                f"got {self}"
+            )
+
+    @property
+    def last_training_day(self) -> dt.date:
+        return dt.date.fromisoformat(self.train_end)
+
+    def test_days(self, dates: pd.DatetimeIndex) -> NDArray[np.bool_]:
+        """Which of ``dates`` fall in the test range."""
+        return np.asarray(
+            (dates >= pd.Timestamp(self.test_start)) & (dates <= pd.Timestamp(self.test_end))
+        )
+
+
+PAPER = Calendar()
 
 
 @dataclass(frozen=True)
@@ -105,3 +146,15 @@ def load_favorita(
         info = pd.read_csv(items_file).set_index("item_nbr")
         perishable = np.array([bool(info["perishable"].get(i, 0)) for i in top])
     return SalesPanel(dates, top, demand, returns, perishable)
+
+
+def load_panel(data_dir: Path, n_items: int = 100, calendar: Calendar = PAPER) -> SalesPanel:
+    """``load_favorita`` over ``calendar``: from the first training day to the last test day,
+    the top sellers ranked on the training range."""
+    return load_favorita(
+        data_dir,
+        n_items=n_items,
+        start=calendar.train_start,
+        end=calendar.test_end,
+        rank_end=calendar.train_end,
+    )

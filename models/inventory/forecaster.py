@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from models import __version__
-from models.datasets.favorita import TEST_END, TEST_START, TRAIN_END, TRAIN_START, SalesPanel
+from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.inventory.demand_model import DemandModel, DemandModelConfig
 from models.inventory.features import design, item_scale, n_features
 from models.persistence import decode_state, encode_state
@@ -32,6 +32,13 @@ class DemandForecaster:
     items: list[int]
     scale: FloatArray
     metrics: dict[str, Any]
+
+    @property
+    def calendar(self) -> Calendar:
+        """The ranges it was trained and tested on (the paper's for artifacts made before
+        they were stored)."""
+        stored = self.metrics.get("calendar")
+        return Calendar(**stored) if isinstance(stored, dict) else PAPER
 
     def forecast(
         self,
@@ -61,22 +68,20 @@ def train_forecaster(
     config: DemandModelConfig | None = None,
     progress: Callable[[int, float], None] | None = None,
     calibration_fraction: float = 0.2,
+    calendar: Calendar = PAPER,
 ) -> DemandForecaster:
     config = config or DemandModelConfig(n_features=n_features())
     dates = panel.dates
-    train_days = (dates >= pd.Timestamp(TRAIN_START)) & (dates <= pd.Timestamp(TRAIN_END))
+    train_end = pd.Timestamp(calendar.train_end)
+    train_days = (dates >= pd.Timestamp(calendar.train_start)) & (dates <= train_end)
     scale = item_scale(panel.demand[train_days])
     x, y, valid = design(panel.demand, dates, scale, config.horizon)
     train_dates = dates[train_days]
     cut = train_dates[int(len(train_dates) * (1 - calibration_fraction))]
     # targets reach `horizon` days ahead: stop training rows that far before the cut
     fit_mask = valid & train_days & (dates < cut - pd.Timedelta(days=config.horizon))
-    cal_mask = (
-        valid
-        & (dates >= cut)
-        & (dates <= pd.Timestamp(TRAIN_END) - pd.Timedelta(days=config.horizon))
-    )
-    test_mask = valid & (dates >= pd.Timestamp(TEST_START)) & (dates <= pd.Timestamp(TEST_END))
+    cal_mask = valid & (dates >= cut) & (dates <= train_end - pd.Timedelta(days=config.horizon))
+    test_mask = valid & calendar.test_days(dates)
     model = DemandModel(config).fit(*_rows(x, y, fit_mask), progress=progress)
     cal_x, cal_y = _rows(x, y, cal_mask)
     mean, std = model.predict(cal_x, seed=config.seed)
@@ -85,6 +90,7 @@ def train_forecaster(
         "n_train": int(fit_mask.sum() * len(panel.items)),
         "n_calibration": int(cal_y.shape[0]),
         "calibration_start": str(cut.date()),
+        "calendar": asdict(calendar),
     }
     if test_mask.any():
         test_x, test_y = _rows(x, y, test_mask)

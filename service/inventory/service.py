@@ -44,6 +44,13 @@ def _forecast(
         "no demand model is loaded: train one with `caldec inventory train` "
         "and set CALDEC_INVENTORY_MODEL"
     )
+    last = forecaster.calendar.last_training_day
+    if request.date <= last:
+        raise InvalidInput(
+            f"the demand model was trained on days up to {last}: an order for {request.date} "
+            "would be forecast from its own training data (train another model with "
+            "`caldec inventory train --train-end ...`)"
+        )
     items = {str(i): k for k, i in enumerate(forecaster.items)}
     if request.item not in items:
         raise InvalidInput(f"the demand model does not know item {request.item!r}")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +12,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cli.main import app as cli
-from models.datasets.favorita import load_favorita
+from models.datasets.favorita import Calendar, load_favorita, load_panel
 from models.datasets.favorita_synth import SynthConfig, write
 from models.inventory.demand_model import DemandModelConfig
 from models.inventory.features import n_features
@@ -76,10 +77,13 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
 ) -> None:
     data = tmp_path / "favorita"
     write(SynthConfig(n_items=2, n_stores=1, start="2013-06-01", end="2016-08-31", seed=5), data)
+    # a calendar of its own: train to April, test 20 days of May
+    calendar = Calendar("2014-01-01", "2016-04-30", "2016-05-01", "2016-05-20")
     artifact = save(
         train_forecaster(
-            load_favorita(data, n_items=2),
+            load_panel(data, n_items=2, calendar=calendar),
             DemandModelConfig(n_features=n_features(), epochs=2, mc_samples=10),
+            calendar=calendar,
         ),
         tmp_path / "art",
     )
@@ -92,12 +96,14 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
     def replay(planners: str, *extra: str) -> Any:
         args = ["replay", "inventory", "--data", str(data), "--url", f"http://127.0.0.1:{port}"]
         args += ["--items", "2", "--seeds", "1", "--planner", planners, "--out", str(out)]
+        args += ["--train-end", "2016-04-30", "--test-start", "2016-05-01"]
+        args += ["--test-end", "2016-05-20"]
         return CliRunner().invoke(cli, [*args, *extra], env=dict(os.environ))
 
     # no server yet: the first request fails, and the failure names the run, item and day
     failed = replay("heuristic")
     assert failed.exit_code == 1
-    assert "heuristic seed 0, item" in failed.output and "day 2016-06-01" in failed.output
+    assert "heuristic seed 0, item" in failed.output and "day 2016-05-01" in failed.output
     with server(migrated_url, port, tmp_path / "server.log", scheduler=0.0):
         first = replay("heuristic", "--resume")  # the failed attempt is retried, new event ids
         assert first.exit_code == 0, first.output
@@ -108,6 +114,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
         assert "heuristic seed 0: kept from" in second.output
     rows = _runs(out)
     assert [(r["planner"], r["seed"]) for r in rows] == [("heuristic", 0), ("uncalibrated", 0)]
+    assert all(r["days"] == 20 and r["parameters"]["calendar"] == asdict(calendar) for r in rows)
     table = json.loads((out / "results.json").read_text())
     assert {r["planner"] for r in table} == {"heuristic", "uncalibrated"}
     kept = next(r for r in table if r["planner"] == "heuristic")

@@ -11,6 +11,7 @@ from cli.main import app as cli
 from models.datasets.bandit_tables import DatasetUnavailable
 from models.datasets.favorita import load_favorita
 from models.datasets.favorita_synth import SynthConfig, generate, write
+from models.errors import ModelInputError
 
 # A few rows in Kaggle's exact layout: only days with a sale appear; onpromotion is empty early;
 # one return (negative unit_sales).
@@ -115,3 +116,20 @@ def test_cli_writes_synthetic_files(tmp_path: Path) -> None:
     )
     assert result.exit_code == 0, result.output
     assert {p.name for p in tmp_path.iterdir()} == {"train.csv", "items.csv", "holidays_events.csv"}
+
+
+def test_a_calendar_is_checked_and_selects_its_test_days() -> None:
+    from models.datasets.favorita import PAPER, Calendar
+
+    assert (PAPER.train_end, PAPER.test_start) == ("2016-05-31", "2016-06-01")
+    mine = Calendar("2015-01-01", "2015-12-31", "2016-01-01", "2016-01-10")
+    dates = pd.date_range("2015-12-25", "2016-01-20", freq="D")
+    assert dates[mine.test_days(dates)].tolist() == list(pd.date_range("2016-01-01", "2016-01-10"))
+    for bad in (
+        ("2015-01-01", "2015-13-01", "2016-01-01", "2016-01-10"),  # no month 13
+        ("2015-01-01", "2016-01-01", "2016-01-01", "2016-01-10"),  # test starts inside training
+        ("2015-01-01", "2015-12-31", "2016-02-01", "2016-01-10"),  # test ends before it starts
+        ("1/1/2015", "2015-12-31", "2016-01-01", "2016-01-10"),  # not ISO
+    ):
+        with pytest.raises(ModelInputError):
+            Calendar(*bad)

@@ -12,7 +12,7 @@ import pytest
 import torch
 from fastapi.testclient import TestClient
 
-from models.datasets.favorita import SalesPanel
+from models.datasets.favorita import PAPER, SalesPanel
 from models.inventory.planner import demand_moments
 from service.inventory.tables import OrderRow
 from tests.service.inventory.test_api import _body, _count
@@ -56,3 +56,17 @@ def test_a_broken_model_is_a_logged_500_and_writes_nothing(
     assert "the request itself is valid" in out.json()["detail"]
     assert any("failed" in r.getMessage() and "finite" in r.getMessage() for r in caplog.records)
     assert _count(migrated_url, OrderRow) == before
+
+
+def test_an_order_for_a_day_the_model_trained_on_is_refused(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    served = shop.app.state.inventory.forecaster  # type: ignore[attr-defined]
+    assert served.calendar == PAPER  # trained with the defaults, and the calendar stored
+    day = int(np.flatnonzero(panel.dates == pd.Timestamp(PAPER.train_end))[0])
+    out = shop.post("/order", json=_body(panel, 0, day, planner="heuristic"))
+    assert out.status_code == 422, out.text
+    assert "trained on days up to 2016-05-31" in out.json()["detail"]
+    after = shop.post("/order", json=_body(panel, 0, day + 1, planner="heuristic"))
+    assert after.status_code == 200, after.text

@@ -40,9 +40,10 @@ class OrderRequest(Strict):
 class OrderResponse(BaseModel):
     event_id: str
     order_quantity: int
-    planner: str
+    planner: str  # the planner that ordered (the heuristic for an item the model does not know)
     model_version: int | None
     expected: dict[str, Any]
+    fallback: str | None = None  # why another planner than the one asked for ordered
 
 
 class SalesRequest(Strict):

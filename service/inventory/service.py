@@ -53,7 +53,7 @@ def _forecast(
         )
     items = {str(i): k for k, i in enumerate(forecaster.items)}
     if request.item not in items:
-        raise InvalidInput(f"the demand model does not know item {request.item!r}")
+        raise UnknownItem(forecaster.model.config.horizon)
     if request.history is None or len(request.history) < 28:
         raise InvalidInput("history must hold at least 28 days of the item's sales, oldest first")
     index = items[request.item]
@@ -106,6 +106,39 @@ def _plan(
     return expected, plan.order
 
 
+class UnknownItem(Exception):
+    """The demand model does not know the item (``order`` falls back to the heuristic)."""
+
+    def __init__(self, horizon: int) -> None:
+        super().__init__("unknown item")
+        self.horizon = horizon
+
+
+FALLBACK_DAYS = 7
+
+
+def _fallback(
+    request: OrderRequest, inventory: np.ndarray[Any, Any], horizon: int
+) -> tuple[dict[str, Any], int, str]:
+    """[ours] An item the demand model does not know gets the 1.5 x E[D] heuristic with E[D] the
+    mean of its last ``FALLBACK_DAYS`` days of sales (the response says so)."""
+    history = request.history or []
+    if len(history) < FALLBACK_DAYS:
+        raise InvalidInput(
+            f"the demand model does not know item {request.item!r}; the heuristic it falls "
+            f"back to needs at least {FALLBACK_DAYS} days of its history"
+        )
+    recent = np.asarray(history[-FALLBACK_DAYS:], dtype=np.float64)
+    mean, std = float(recent.mean()), float(recent.std())
+    expected: dict[str, Any] = {"demand_mean": [mean] * horizon, "demand_std": [std] * horizon}
+    reason = (
+        f"the demand model does not know item {request.item!r}: ordered by the 1.5 x E[D] "
+        f"heuristic with E[D] the mean of its last {FALLBACK_DAYS} days"
+    )
+    expected["fallback"] = reason
+    return expected, heuristic_order(inventory, mean, mean), reason
+
+
 def order(
     factory: sessionmaker[Session], runtime: InventoryRuntime, request: OrderRequest
 ) -> OrderResponse:
@@ -116,8 +149,33 @@ def order(
         )
     event_id = request.event_id or new_event_id()
     seed = event_seed("order", event_id)
-    mean, std, recal, version = _forecast(runtime, request, seed)
     inventory = np.asarray(request.inventory, dtype=np.float64)
+    try:
+        mean, std, recal, version = _forecast(runtime, request, seed)
+    except UnknownItem as unknown:
+        expected, quantity, reason = _fallback(request, inventory, unknown.horizon)
+        row = {
+            "event_id": event_id,
+            "item": request.item,
+            "store": request.store,
+            "day": request.date,
+            "inventory": inventory.tolist(),
+            "planner": "heuristic",
+            "model_version": None,
+            "forecast": {"mean": expected["demand_mean"], "std": expected["demand_std"]},
+            "order_quantity": quantity,
+            "expected": expected,
+            "is_calibration": False,  # not the model's forecast: never a calibration point
+        }
+        repository.insert_order(factory, row)
+        return OrderResponse(
+            event_id=event_id,
+            order_quantity=quantity,
+            planner="heuristic",
+            model_version=None,
+            expected=expected,
+            fallback=reason,
+        )
     try:
         expected, quantity = _plan(runtime, request, inventory, mean, std, recal, seed)
     except ModelInputError as exc:  # the server's own forecast or state, not the request

@@ -109,7 +109,7 @@ def _order_quantity(url: str, event_id: str) -> int:
         {"inventory": [1, 2]},
         {"inventory": [1, 2, 3, 4, -1]},
         {"history": [1.0] * 10},
-        {"item": "no-such-item"},
+        {"item": "no-such-item", "history": [1.0, 2.0]},  # unknown: the fallback needs 7 days
         {"planner": "psychic"},
         {"date": "2016-13-01"},
         {"inventory": [1, 2, 3, 4, float("nan")]},

@@ -11,6 +11,7 @@ import pandas as pd
 import pytest
 import torch
 from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, select
 
 from models.datasets.favorita import PAPER, SalesPanel
 from models.inventory.planner import demand_moments
@@ -70,3 +71,32 @@ def test_an_order_for_a_day_the_model_trained_on_is_refused(
     assert "trained on days up to 2016-05-31" in out.json()["detail"]
     after = shop.post("/order", json=_body(panel, 0, day + 1, planner="heuristic"))
     assert after.status_code == 200, after.text
+
+
+def test_an_unknown_item_falls_back_to_the_heuristic_and_says_so(
+    shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str
+) -> None:
+    panel = artifact[1]
+    day = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    history = [4.0, 6.0, 5.0, 5.0, 3.0, 7.0, 5.0, 5.0]
+    body = {**_body(panel, 0, day, planner="calibrated"), "item": "999999", "history": history}
+    body["inventory"] = [0, 0, 0, 0, 0]
+    out = shop.post("/order", json={**body, "event_id": "fallback-1"})
+    assert out.status_code == 200, out.text
+    answer = out.json()
+    assert answer["planner"] == "heuristic" and answer["model_version"] is None
+    assert "does not know item '999999'" in answer["fallback"]
+    mean = float(np.mean(history[-7:]))
+    assert answer["expected"]["demand_mean"][0] == pytest.approx(mean)
+    assert answer["order_quantity"] == round(1.5 * mean)  # nothing in stock
+    engine = create_engine(migrated_url)
+    with engine.connect() as conn:
+        logged = conn.execute(
+            select(OrderRow.planner, OrderRow.is_calibration).where(
+                OrderRow.event_id == "fallback-1"
+            )
+        ).one()
+    engine.dispose()
+    assert tuple(logged) == ("heuristic", False)  # never a calibration point of the model
+    short = shop.post("/order", json={**body, "history": [1.0, 2.0]})
+    assert short.status_code == 422 and "at least 7 days" in short.json()["detail"]

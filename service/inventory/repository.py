@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
@@ -115,3 +116,23 @@ def outcomes_since(session: Session, version: int | None) -> int:
         session.scalar(select(func.count()).select_from(SalesRow).where(SalesRow.created_at > made))
         or 0
     )
+
+
+def logged_demand(
+    session: Session, item: str, store: str | None, before: dt.date, days: int
+) -> dict[dt.date, float]:
+    """The demand logged for ``item`` (in ``store``) on each of the ``days`` days before
+    ``before``; where several orders of one day have an outcome, the newest outcome counts."""
+    where_store = OrderRow.store.is_(None) if store is None else OrderRow.store == store
+    rows = session.execute(
+        select(OrderRow.day, SalesRow.demand)
+        .join(SalesRow, SalesRow.order_id == OrderRow.id)
+        .where(
+            OrderRow.item == item,
+            where_store,
+            OrderRow.day >= before - dt.timedelta(days=days),
+            OrderRow.day < before,
+        )
+        .order_by(SalesRow.id)
+    ).all()
+    return {day: float(demand) for day, demand in rows}

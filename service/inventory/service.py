@@ -6,6 +6,7 @@ serving demand model is ``service.inventory.runtime``'s; its refit is ``service.
 
 from __future__ import annotations
 
+import datetime as dt
 import logging
 from collections import defaultdict
 from typing import Any
@@ -54,11 +55,14 @@ def _forecast(
     items = {str(i): k for k, i in enumerate(forecaster.items)}
     if request.item not in items:
         raise UnknownItem(forecaster.model.config.horizon)
-    if request.history is None or len(request.history) < 28:
-        raise InvalidInput("history must hold at least 28 days of the item's sales, oldest first")
+    history = request.history
+    if history is None or len(history) < MIN_HISTORY:
+        raise InvalidInput(
+            f"history must hold at least {MIN_HISTORY} days of the item's sales, oldest first"
+        )
     index = items[request.item]
     x = features_before(
-        np.asarray(request.history), pd.Timestamp(request.date), float(forecaster.scale[index])
+        np.asarray(history), pd.Timestamp(request.date), float(forecaster.scale[index])
     )
     mean, std, recal = forecaster.forecast(
         x[None, :],
@@ -106,6 +110,36 @@ def _plan(
     return expected, plan.order
 
 
+MIN_HISTORY = 28  # days the demand features look back
+KEPT_HISTORY = 40  # days of logged outcomes an order without history is given
+
+
+def with_logged_history(factory: sessionmaker[Session], request: OrderRequest) -> OrderRequest:
+    """``request`` with its history taken from the outcomes the server logged for the item (and
+    store) when it sends none: the demand of each of the ``KEPT_HISTORY`` days before its date,
+    as far back as every day is known. [ours] A day without a logged outcome is not a day
+    without sales, so the consecutive known days must cover ``MIN_HISTORY``, else 422."""
+    if request.history is not None:
+        return request
+    with session_scope(factory) as session:
+        known = repository.logged_demand(
+            session, request.item, request.store, request.date, KEPT_HISTORY
+        )
+    history: list[float] = []
+    day = request.date - dt.timedelta(days=1)
+    while len(history) < KEPT_HISTORY and day in known:
+        history.append(known[day])
+        day -= dt.timedelta(days=1)
+    if len(history) < MIN_HISTORY:
+        store = "" if request.store is None else f" in store {request.store!r}"
+        raise InvalidInput(
+            f"no history sent, and the server has logged outcomes for only the {len(history)} "
+            f"days before {request.date} of item {request.item!r}{store} ({MIN_HISTORY} needed): "
+            "send history, or report each day's sales through /webhooks/sales"
+        )
+    return request.model_copy(update={"history": history[::-1]})
+
+
 class UnknownItem(Exception):
     """The demand model does not know the item (``order`` falls back to the heuristic)."""
 
@@ -149,6 +183,7 @@ def order(
         )
     event_id = request.event_id or new_event_id()
     seed = event_seed("order", event_id)
+    request = with_logged_history(factory, request)
     inventory = np.asarray(request.inventory, dtype=np.float64)
     try:
         mean, std, recal, version = _forecast(runtime, request, seed)

@@ -15,6 +15,8 @@ from sqlalchemy import create_engine, select
 
 from models.datasets.favorita import PAPER, SalesPanel
 from models.inventory.planner import demand_moments
+from service.inventory.schemas import OrderRequest
+from service.inventory.service import with_logged_history
 from service.inventory.tables import OrderRow
 from tests.service.inventory.test_api import _body, _count
 
@@ -100,3 +102,31 @@ def test_an_unknown_item_falls_back_to_the_heuristic_and_says_so(
     assert tuple(logged) == ("heuristic", False)  # never a calibration point of the model
     short = shop.post("/order", json={**body, "history": [1.0, 2.0]})
     assert short.status_code == 422 and "at least 7 days" in short.json()["detail"]
+
+
+def test_an_order_without_history_uses_the_outcomes_the_server_logged(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    first = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    for day in range(first, first + 30):  # a store reports 30 days of item 0
+        body = {**_body(panel, 0, day, planner="heuristic"), "store": "s9"}
+        out = shop.post("/order", json={**body, "event_id": f"h-{day}"})
+        assert out.status_code == 200, out.text
+        demand = float(panel.demand[day, 0])
+        assert shop.post(
+            "/webhooks/sales", json={"event_id": f"h-{day}", "demand": demand}
+        ).is_success
+    day = first + 30
+    sent = {**_body(panel, 0, day, planner="heuristic"), "store": "s9"}
+    kept = {key: value for key, value in sent.items() if key != "history"}
+    factory = shop.app.state.session_factory  # type: ignore[attr-defined]
+    filled = with_logged_history(factory, OrderRequest.model_validate(kept))
+    assert filled.history == [float(v) for v in panel.demand[first:day, 0]]  # oldest first
+    without = shop.post("/order", json=kept)
+    assert without.status_code == 200, without.text
+    assert min(without.json()["expected"]["demand_mean"]) >= 0.0
+    # another store has reported nothing: a clear 422 that says what to send
+    other = shop.post("/order", json={**kept, "store": "s10"})
+    assert other.status_code == 422
+    assert "only the 0 days" in other.json()["detail"] and "send history" in other.json()["detail"]

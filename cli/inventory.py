@@ -127,10 +127,13 @@ def replay_inventory(
     calendar = _calendar(train_start, train_end, test_start, test_end)
     console = Console()
     panel = load_panel(data, n_items=items, calendar=calendar)
-    runs = RunLog(out / "runs.jsonl", resume=resume)
     rows = []
+    running = False
+    runs = None
     try:
+        runs = RunLog(out / "runs.jsonl", resume=resume)
         runs.check(len(panel.items), shelf_life, calendar)
+        running = True
         with progress_bar(console) as progress:
             for seed in range(seeds):
                 for name in csv_list(planner):
@@ -155,7 +158,7 @@ def replay_inventory(
                     rows.append(row)
     except ReplayError as exc:
         typer.echo(f"replay failed: {exc}", err=True)
-        if runs.done:
+        if running and runs is not None and runs.done:
             typer.echo(
                 f"{len(runs.done)} finished run(s) are kept in {runs.path}: rerun with --resume",
                 err=True,

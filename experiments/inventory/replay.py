@@ -38,26 +38,49 @@ class RunLog:
     interrupted replay keeps the work done (``caldec replay inventory --resume``).
 
     A ``started`` line marks each attempt: a run retried after a failure takes new event ids
-    (the server refuses a logged event id twice), ``{run}-{planner}-s{seed}-a{attempt}-...``.
+    (the server refuses a logged event id twice), ``{run}-{planner}-s{seed}-a{attempt}-...``;
+    each finished row records its ``event_prefix`` (what ``GET /inventory/kpis`` filters on).
+    A last line cut short by a crash is dropped; without ``resume`` a file that already holds
+    finished runs is refused rather than emptied.
     """
 
     def __init__(self, path: Path, *, resume: bool) -> None:
         self.path = path
         self.done: dict[tuple[str, int], dict[str, Any]] = {}
         self.attempts: dict[tuple[str, int], int] = {}
-        if resume and path.is_file():
-            for line in path.read_text().splitlines():
-                if not line.strip():
-                    continue
-                record = json.loads(line)
-                if "started" in record:
-                    key = (str(record["started"][0]), int(record["started"][1]))
-                    self.attempts[key] = self.attempts.get(key, 0) + 1
-                else:
-                    self.done[(str(record["planner"]), int(record["seed"]))] = record
-        else:
+        records = self._read() if path.is_file() else []
+        finished = sum(1 for r in records if "started" not in r)
+        if not resume:
+            if finished:
+                raise ReplayError(
+                    f"{path} holds {finished} finished run(s): pass --resume to keep them, or "
+                    "use another --out"
+                )
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text("")
+            return
+        for record in records:
+            if "started" in record:
+                key = (str(record["started"][0]), int(record["started"][1]))
+                self.attempts[key] = self.attempts.get(key, 0) + 1
+            else:
+                self.done[(str(record["planner"]), int(record["seed"]))] = record
+
+    def _read(self) -> list[dict[str, Any]]:
+        text = self.path.read_text()
+        lines = text.split("\n")
+        records = []
+        for number, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as exc:
+                if number == len(lines) - 1:  # cut short by a crash: drop it, keep the rest
+                    self.path.write_text("\n".join(lines[:-1]) + ("\n" if number else ""))
+                    break
+                raise ReplayError(f"{self.path}, line {number + 1}: not JSON ({exc})") from exc
+        return records
 
     def check(self, items: int, shelf_life: int, calendar: Calendar = PAPER) -> None:
         """Refuse to resume runs made with another configuration."""
@@ -119,7 +142,7 @@ def replay_planner(
     calendar: Calendar = PAPER,
 ) -> dict[str, Any]:
     """One planner and seed over the test period; a failure names the item and the day."""
-    prefix = f"{run}-{planner}-s{seed}" + (f"-a{attempt}" if attempt else "")
+    prefix = f"{run}-{planner}-s{seed}-a{attempt}"
     where = f"{planner} seed {seed}"
     days = np.flatnonzero(calendar.test_days(panel.dates))
     n_items = len(panel.items)
@@ -207,7 +230,7 @@ def replay_planner(
             "shelf_life": shelf_life,
             "concurrency": concurrency,
             "url": url,
-            "event_prefix": prefix,
+            "event_prefix": f"{prefix}-",
             "calendar": asdict(calendar),
         },
         "wall_seconds": seconds,

@@ -71,7 +71,10 @@ def refit_demand(
     fresh = from_bytes(to_bytes(forecaster), forecaster.model.config, forecaster.metrics)
     fresh.model.recalibrators_ = outcome.recalibrators
     with runtime.lock, session_scope(factory) as session:
-        number = repository.add_version(session, "refit", fresh, outcome.metrics)
+        stored = dict(outcome.metrics)
+        if "calendar" in forecaster.metrics:  # a refit keeps the model's calendar
+            stored["calendar"] = forecaster.metrics["calendar"]
+        number = repository.add_version(session, "refit", fresh, stored)
         runtime.forecaster, runtime.version = fresh, number
     return {"model_version": number, **outcome.metrics}
 

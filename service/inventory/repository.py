@@ -83,8 +83,9 @@ def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
     if query.store is not None:
         statement = statement.where(OrderRow.store == query.store)
     if query.event_prefix is not None:
-        prefix = OrderRow.event_id.startswith(query.event_prefix, autoescape=True)
-        statement = statement.where(prefix)
+        # substr, not LIKE: case-sensitive on SQLite too, and no wildcards to escape
+        prefix = query.event_prefix
+        statement = statement.where(func.substr(OrderRow.event_id, 1, len(prefix)) == prefix)
     return session.execute(statement).all()
 
 

@@ -57,8 +57,13 @@ def sales(
     return response
 
 
+KPI_PARAMETERS = {"from": "start", "to": "end", "store": "store", "event_prefix": "event_prefix",
+                  "by_item": "by_item", "by_day": "by_day"}  # fmt: skip
+
+
 @router.get("/inventory/kpis", response_model=list[KpiRow])
 def kpis(
+    request: Request,
     factory: SessionFactoryDep,
     _key: ReadKey,
     by_item: bool = False,
@@ -70,21 +75,20 @@ def kpis(
 ) -> list[KpiRow]:
     """Shipped, waste, stock-outs, their percentages and reward per planner (and item, and day)
     of the outcomes on days ``from..to`` (inclusive, YYYY-MM-DD), of one ``store``, of the
-    orders whose event id starts with ``event_prefix`` (one replay's run)."""
-    try:
-        query = KpiQuery.model_validate(
-            {
-                "start": start,
-                "end": end,
-                "store": store,
-                "event_prefix": event_prefix,
-                "by_item": by_item,
-                "by_day": by_day,
-            }
+    orders whose event id starts with ``event_prefix`` (case-sensitive; a replay's runs record
+    theirs). An unknown parameter is a 422, not an unfiltered total."""
+    unknown = sorted(set(request.query_params) - set(KPI_PARAMETERS))
+    if unknown:
+        raise InvalidInput(
+            f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(KPI_PARAMETERS)}"
         )
+    values = {"start": start, "end": end, "store": store, "event_prefix": event_prefix}
+    try:
+        query = KpiQuery.model_validate({**values, "by_item": by_item, "by_day": by_day})
     except ValidationError as exc:
         first = exc.errors()[0]
-        where = ".".join(str(part) for part in first["loc"]) or "query"
+        names = {field: name for name, field in KPI_PARAMETERS.items()}
+        where = ".".join(names.get(str(part), str(part)) for part in first["loc"]) or "query"
         raise InvalidInput(f"{where}: {first['msg']}") from exc
     return service.kpis(factory, query)
 

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.calibration.split import event_seed
 from models.errors import ModelInputError
 from models.inventory.features import features_before
+from models.inventory.forecaster import DemandForecaster
 from models.inventory.perishable import step
 from models.inventory.planner import demand_moments, heuristic_order, plan_order
 from models.inventory.recalibration import is_calibration_order
@@ -38,9 +39,11 @@ from service.inventory.schemas import (
 log = logging.getLogger("caldec.inventory")
 
 
-def _forecast(
-    runtime: InventoryRuntime, request: OrderRequest, seed: int
-) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any], list[Any], int]:
+def _served_model(
+    runtime: InventoryRuntime, request: OrderRequest
+) -> tuple[DemandForecaster, int, int | None]:
+    """The serving model (409 without one), after checking that the order's day is not one it
+    trained on (422), and the item's index in it (``None``: the model does not know it)."""
     forecaster, version = runtime.serving(
         "no demand model is loaded: train one with `caldec inventory train` "
         "and set CALDEC_INVENTORY_MODEL"
@@ -53,14 +56,17 @@ def _forecast(
             "`caldec inventory train --train-end ...`)"
         )
     items = {str(i): k for k, i in enumerate(forecaster.items)}
-    if request.item not in items:
-        raise UnknownItem(forecaster.model.config.horizon)
+    return forecaster, version, items.get(request.item)
+
+
+def _forecast(
+    forecaster: DemandForecaster, index: int, request: OrderRequest, seed: int
+) -> tuple[np.ndarray[Any, Any], np.ndarray[Any, Any], list[Any]]:
     history = request.history
     if history is None or len(history) < MIN_HISTORY:
         raise InvalidInput(
             f"history must hold at least {MIN_HISTORY} days of the item's sales, oldest first"
         )
-    index = items[request.item]
     x = features_before(
         np.asarray(history), pd.Timestamp(request.date), float(forecaster.scale[index])
     )
@@ -70,7 +76,7 @@ def _forecast(
         seed=seed % 2**31,
         calibrated=request.planner == "calibrated",
     )
-    return mean[0], std[0], recal, version
+    return mean[0], std[0], recal
 
 
 class PlanningFailed(ServiceError):
@@ -114,11 +120,13 @@ MIN_HISTORY = 28  # days the demand features look back
 KEPT_HISTORY = 40  # days of logged outcomes an order without history is given
 
 
-def with_logged_history(factory: sessionmaker[Session], request: OrderRequest) -> OrderRequest:
+def with_logged_history(
+    factory: sessionmaker[Session], request: OrderRequest, needed: int = MIN_HISTORY
+) -> OrderRequest:
     """``request`` with its history taken from the outcomes the server logged for the item (and
     store) when it sends none: the demand of each of the ``KEPT_HISTORY`` days before its date,
     as far back as every day is known. [ours] A day without a logged outcome is not a day
-    without sales, so the consecutive known days must cover ``MIN_HISTORY``, else 422."""
+    without sales, so the consecutive known days must cover ``needed``, else 422."""
     if request.history is not None:
         return request
     with session_scope(factory) as session:
@@ -130,22 +138,14 @@ def with_logged_history(factory: sessionmaker[Session], request: OrderRequest) -
     while len(history) < KEPT_HISTORY and day in known:
         history.append(known[day])
         day -= dt.timedelta(days=1)
-    if len(history) < MIN_HISTORY:
+    if len(history) < needed:
         store = "" if request.store is None else f" in store {request.store!r}"
         raise InvalidInput(
             f"no history sent, and the server has logged outcomes for only the {len(history)} "
-            f"days before {request.date} of item {request.item!r}{store} ({MIN_HISTORY} needed): "
+            f"days before {request.date} of item {request.item!r}{store} ({needed} needed): "
             "send history, or report each day's sales through /webhooks/sales"
         )
     return request.model_copy(update={"history": history[::-1]})
-
-
-class UnknownItem(Exception):
-    """The demand model does not know the item (``order`` falls back to the heuristic)."""
-
-    def __init__(self, horizon: int) -> None:
-        super().__init__("unknown item")
-        self.horizon = horizon
 
 
 FALLBACK_DAYS = 7
@@ -164,7 +164,12 @@ def _fallback(
         )
     recent = np.asarray(history[-FALLBACK_DAYS:], dtype=np.float64)
     mean, std = float(recent.mean()), float(recent.std())
-    expected: dict[str, Any] = {"demand_mean": [mean] * horizon, "demand_std": [std] * horizon}
+    expected: dict[str, Any] = {
+        "demand_mean": [mean] * horizon,
+        "demand_std": [std] * horizon,
+        "demand_loc": [mean] * horizon,  # the same keys as a model's answer
+        "demand_scale": [std] * horizon,
+    }
     reason = (
         f"the demand model does not know item {request.item!r}: ordered by the 1.5 x E[D] "
         f"heuristic with E[D] the mean of its last {FALLBACK_DAYS} days"
@@ -183,12 +188,12 @@ def order(
         )
     event_id = request.event_id or new_event_id()
     seed = event_seed("order", event_id)
-    request = with_logged_history(factory, request)
     inventory = np.asarray(request.inventory, dtype=np.float64)
-    try:
-        mean, std, recal, version = _forecast(runtime, request, seed)
-    except UnknownItem as unknown:
-        expected, quantity, reason = _fallback(request, inventory, unknown.horizon)
+    forecaster, version, index = _served_model(runtime, request)
+    request = with_logged_history(factory, request, FALLBACK_DAYS if index is None else MIN_HISTORY)
+    if index is None:
+        horizon = forecaster.model.config.horizon
+        expected, quantity, reason = _fallback(request, inventory, horizon)
         row = {
             "event_id": event_id,
             "item": request.item,
@@ -211,10 +216,11 @@ def order(
             expected=expected,
             fallback=reason,
         )
+    mean, std, recal = _forecast(forecaster, index, request, seed)
     try:
         expected, quantity = _plan(runtime, request, inventory, mean, std, recal, seed)
     except ModelInputError as exc:  # the server's own forecast or state, not the request
-        log.error(
+        log.exception(
             "planning the order of item %s on %s (%s) failed: %s",
             request.item, request.date, request.planner, exc,
         )  # fmt: skip

@@ -108,7 +108,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
         first = replay("heuristic", "--resume")  # the failed attempt is retried, new event ids
         assert first.exit_code == 0, first.output
         rows = _runs(out)
-        assert [r["parameters"]["event_prefix"] for r in rows] == ["replay-heuristic-s0-a1"]
+        assert [r["parameters"]["event_prefix"] for r in rows] == ["replay-heuristic-s0-a1-"]
         second = replay("heuristic,uncalibrated", "--resume")
         assert second.exit_code == 0, second.output
         assert "heuristic seed 0: kept from" in second.output
@@ -119,10 +119,32 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
     assert {r["planner"] for r in table} == {"heuristic", "uncalibrated"}
     kept = next(r for r in table if r["planner"] == "heuristic")
     assert kept["metrics"] == rows[0]["metrics"]  # the kept run, not a rerun
-    # a fresh run (no --resume) starts over
-    assert replay("heuristic").exit_code == 1 and _runs(out) == []
+    # forgetting --resume does not empty the file of finished runs
+    again = replay("heuristic")
+    assert again.exit_code == 1 and "pass --resume to keep them" in again.output
+    assert len(_runs(out)) == 2
 
 
 def _runs(out: Path) -> list[dict[str, Any]]:
     lines = (out / "runs.jsonl").read_text().splitlines()
     return [json.loads(line) for line in lines if line and "started" not in json.loads(line)]
+
+
+def test_a_run_log_cut_short_by_a_crash_keeps_its_complete_lines(tmp_path: Path) -> None:
+    from experiments.inventory.replay import ReplayError, RunLog
+
+    path = tmp_path / "runs.jsonl"
+    row = {"planner": "heuristic", "seed": 0, "items": 2, "parameters": {"shelf_life": 3}}
+    path.write_text(json.dumps({"started": ["heuristic", 0]}) + "\n" + json.dumps(row) + "\n")
+    with path.open("a") as handle:
+        handle.write('{"planner": "calibrated", "seed": 0, "met')  # killed mid-write
+    log = RunLog(path, resume=True)
+    assert list(log.done) == [("heuristic", 0)] and log.attempts == {("heuristic", 0): 1}
+    assert path.read_text().endswith("\n")  # the next append starts on a line of its own
+    log.start("calibrated", 0)
+    assert [json.loads(line) for line in path.read_text().splitlines()][-1] == {
+        "started": ["calibrated", 0]
+    }
+    path.write_text("not json\n" + json.dumps(row) + "\n")  # damage inside: refuse, say where
+    with pytest.raises(ReplayError, match="line 1"):
+        RunLog(path, resume=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -11,9 +12,9 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
-from models.datasets.favorita import SalesPanel
+from models.datasets.favorita import PAPER, SalesPanel
 from service.app import create_app
-from service.inventory.tables import OrderRow, SalesRow
+from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 from tests.service.conftest import make_settings
 
 
@@ -55,7 +56,10 @@ def test_order_without_a_demand_model_is_a_clear_409(migrated_url: str) -> None:
             "/order",
             json={"item": "1", "date": "2016-06-01", "inventory": [0] * 3, "history": [1.0] * 30},
         )
-    assert response.status_code == 409 and response.json()["type"] == "no_demand_model"
+        assert response.status_code == 409 and response.json()["type"] == "no_demand_model"
+        # without history too: the missing model is named, not the history
+        bare = client.post("/order", json={"item": "1", "date": "2016-06-01", "inventory": [0] * 3})
+    assert bare.status_code == 409 and bare.json()["type"] == "no_demand_model"
 
 
 def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
@@ -147,6 +151,12 @@ def test_refit_on_held_out_outcomes_lowers_their_calibration_error(
     if metrics["accepted"]:
         assert metrics["model_version"] == 2
         assert shop.post("/order", json=_body(panel, 0, start + 61)).json()["model_version"] == 2
+        # the stored refit keeps the model's calendar: a restart still refuses training days
+        engine = create_engine(shop.app.state.settings.database_url)  # type: ignore[attr-defined]
+        with engine.connect() as conn:
+            stored = conn.scalar(select(DemandModelRow.metrics).where(DemandModelRow.version == 2))
+        engine.dispose()
+        assert stored["calendar"] == asdict(PAPER)
 
 
 def test_the_server_worker_refits_the_demand_model_after_n_outcomes(

@@ -72,6 +72,7 @@ def test_kpis_filter_by_days_store_and_run_and_give_a_daily_series(
         {"store": "s 1"},  # a space: not a name
         {"event_prefix": "run\x00"},  # NUL
         {"to": "x" * 11},  # too long
+        {"form": "2016-06-01"},  # a typo: not an unfiltered total
     ],
 )
 def test_bad_kpi_queries_are_a_clear_422(shop: TestClient, params: dict[str, str]) -> None:
@@ -79,3 +80,17 @@ def test_bad_kpi_queries_are_a_clear_422(shop: TestClient, params: dict[str, str
     assert out.status_code == 422, out.text
     body = out.json()
     assert set(body) == {"type", "detail"} and body["detail"]
+
+
+def test_kpi_errors_name_the_parameters_and_prefixes_are_case_sensitive(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    first = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    _order(shop, panel, 0, first, "Run8-0")
+    out = shop.get("/inventory/kpis", params={"from": "2016-07-01", "to": "2016-06-01"})
+    assert out.status_code == 422 and "'from' must not be after 'to'" in out.json()["detail"]
+    bad = shop.get("/inventory/kpis", params={"from": "June"})
+    assert bad.status_code == 422 and bad.json()["detail"].startswith("from:")
+    assert shop.get("/inventory/kpis", params={"event_prefix": "run8-"}).json() == []
+    assert shop.get("/inventory/kpis", params={"event_prefix": "Run8-"}).json()[0]["days"] == 1

@@ -118,9 +118,11 @@ def test_stateful_runs_through_create_decide_and_reward_make_no_server_error(
                 ours = isinstance(policy, str) and policy.startswith("fz") and policy in MADE
                 if ours or len(DECISIONS_SEEN) % 2 == 0:
                     drawn = case.body.get("context")
+                    if not isinstance(drawn, list):  # a generated scalar or object
+                        drawn = []
                     values = [
                         max(-10.0, min(10.0, float(v)))
-                        for v in drawn or []
+                        for v in drawn
                         if isinstance(v, float | int) and not isinstance(v, bool)
                     ][:2]
                     if not ours:

@@ -194,28 +194,10 @@ def order(
     if index is None:
         horizon = forecaster.model.config.horizon
         expected, quantity, reason = _fallback(request, inventory, horizon)
-        row = {
-            "event_id": event_id,
-            "item": request.item,
-            "store": request.store,
-            "day": request.date,
-            "inventory": inventory.tolist(),
-            "planner": "heuristic",
-            "model_version": None,
-            "forecast": {"mean": expected["demand_mean"], "std": expected["demand_std"]},
-            "order_quantity": quantity,
-            "expected": expected,
-            "is_calibration": False,  # not the model's forecast: never a calibration point
-        }
-        repository.insert_order(factory, row)
-        return OrderResponse(
-            event_id=event_id,
-            order_quantity=quantity,
-            planner="heuristic",
-            model_version=None,
-            expected=expected,
-            fallback=reason,
-        )
+        forecast = {"mean": expected["demand_mean"], "std": expected["demand_std"]}
+        # not the model's forecast: never a calibration point
+        return _log_order(factory, request, event_id, inventory, "heuristic", None, forecast,
+                          quantity, expected, is_calibration=False, fallback=reason)  # fmt: skip
     mean, std, recal = _forecast(forecaster, index, request, seed)
     try:
         expected, quantity = _plan(runtime, request, inventory, mean, std, recal, seed)
@@ -228,28 +210,48 @@ def order(
             f"planning the order of item {request.item!r} on {request.date} failed inside the "
             "server (logged); the request itself is valid"
         ) from exc
+    forecast = {"mean": mean.tolist(), "std": std.tolist()}  # the Gaussian (loc, scale)
+    calibration = is_calibration_order(event_id, runtime.settings.inventory_calibration_fraction)
+    return _log_order(factory, request, event_id, inventory, request.planner, version, forecast,
+                      quantity, expected, is_calibration=calibration)  # fmt: skip
+
+
+def _log_order(
+    factory: sessionmaker[Session],
+    request: OrderRequest,
+    event_id: str,
+    inventory: np.ndarray[Any, Any],
+    planner: str,
+    version: int | None,
+    forecast: dict[str, Any],
+    quantity: int,
+    expected: dict[str, Any],
+    *,
+    is_calibration: bool,
+    fallback: str | None = None,
+) -> OrderResponse:
+    """Commit the order, then answer it (a taken event id is a 409 and writes nothing)."""
     row = {
         "event_id": event_id,
         "item": request.item,
         "store": request.store,
         "day": request.date,
         "inventory": inventory.tolist(),
-        "planner": request.planner,
+        "planner": planner,
         "model_version": version,
-        "forecast": {"mean": mean.tolist(), "std": std.tolist()},  # the Gaussian (loc, scale)
+        "forecast": forecast,
         "order_quantity": quantity,
         "expected": expected,
-        "is_calibration": is_calibration_order(
-            event_id, runtime.settings.inventory_calibration_fraction
-        ),
+        "is_calibration": is_calibration,
     }
     repository.insert_order(factory, row)
     return OrderResponse(
         event_id=event_id,
         order_quantity=quantity,
-        planner=request.planner,
+        planner=planner,
         model_version=version,
         expected=expected,
+        fallback=fallback,
     )
 
 

@@ -4,13 +4,15 @@ vectorised.
 State: ``q`` of shape ``(..., L)``, ``q[..., l]`` the units that expire in ``l + 1`` days. One day:
 
 1. demand ``D`` arrives; ``sales = min(t, D)`` with ``t = sum_l q_l``; ``stockouts = D - sales``;
-2. the sold units are drawn at random from all units in stock, whatever their age (not FIFO);
+2. the sold units are drawn at random from all units in stock, whatever their age (the paper's;
+   ``issuing="fifo"`` sells the oldest first instead);
 3. the shelf lives of the units left drop by one; those that reach 0 are thrown away (waste);
 4. the order placed that day arrives with shelf life ``L`` before the next state.
 
 The reward is ``-(waste + stockouts)`` in units (Table 2). ``issuing="random"`` draws the ages of
 the sold units exactly (sequential hypergeometric draws); ``issuing="proportional"`` takes their
 expectation, ``sales * q_l / t``, in real numbers: the cheap model a planner can roll out in bulk.
+``issuing="fifo"`` is deterministic: the oldest units go first (a shelf rotated by the staff).
 [ours] ``L`` is a per-item parameter; ``DEFAULT_SHELF_LIFE`` is 3 days. It must be shorter than
 the planner's 5-day horizon for the planner to see any waste from its own orders: an order
 arrives the next day and expires ``L`` days later (see docs/table2, where L = 5 shows the
@@ -28,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 from models.errors import ModelInputError
 from models.types import FloatArray
 
-Issuing = Literal["random", "proportional"]
+Issuing = Literal["random", "proportional", "fifo"]
 
 DEFAULT_SHELF_LIFE = 3
 
@@ -100,6 +102,10 @@ def step(
         with np.errstate(invalid="ignore", divide="ignore"):  # the share of each age kept
             kept = np.where(total > 0, np.maximum(total - d, 0.0) / total, 0.0)
         left = q * kept[..., None]
+    elif issuing == "fifo":
+        older = np.cumsum(q, axis=-1) - q  # the units older than each age
+        sold_fifo = np.clip(sales[..., None] - older, 0.0, q)
+        left = q - sold_fifo
     else:
         raise ModelInputError(f"unknown issuing {issuing!r}")
     waste = left[..., 0]

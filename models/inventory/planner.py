@@ -2,28 +2,29 @@
 each scored by its expected reward under Monte Carlo demand samples, and the 1.5 x E[D] heuristic.
 
 Defaults are the paper's: 5,000 random sequences over a 5-day horizon, 300 demand samples. The
-same demand samples score every candidate (common random numbers), and the rollout uses the
-simulator's expected (proportional) issuing in float32 so that one decision takes tens of
-milliseconds. The first day's outcome is the same for every candidate (an order arrives only
-before the next day), so it is computed once. [ours] Orders are drawn from
-``0..ceil(max_order_factor * max forecast mean)``; demand samples are rounded and clipped at 0.
+same demand samples score every candidate of an item (common random numbers); the rollout
+(``models.inventory.rollout``, compiled) plays random issuing's expectation (or FIFO) in float32.
+[ours] Orders are drawn from the feasible orders (``Replenishment``: case packs, minimum order)
+in ``0..ceil(max_order_factor * max forecast mean)``; demand samples are rounded and clipped at 0.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 from scipy.stats import norm
 
 from models.calibration.recalibrators import Recalibrator
 from models.errors import ModelInputError
 from models.inventory.perishable import step
-from models.planning import Objective, cem, random_shooting
+from models.inventory.replenishment import PAPER_RULES, Replenishment
+from models.inventory.rollout import rollout_values
+from models.planning import cem
 from models.types import FloatArray
 from models.validation import as_finite_array
 
@@ -52,31 +53,18 @@ class OrderPlan:
 
 
 def rollout_value(inventory: ArrayLike, orders: ArrayLike, demands: ArrayLike) -> FloatArray:
-    """Mean over demand samples of the total reward ``-(waste + stockouts)`` of each sequence.
+    """Mean over demand samples of the total reward ``-(waste + stockouts)`` of each sequence,
+    the paper's setting (``models.inventory.rollout.rollout_values`` for one item).
 
     ``inventory`` is ``(L,)``, ``orders`` ``(n, H)``, ``demands`` ``(S, H)``; returns ``(n,)``.
     """
-    q0 = as_finite_array(inventory, "inventory", ndim=1).astype(np.float32)
-    a = as_finite_array(orders, "orders", ndim=2).astype(np.float32)
-    d = as_finite_array(demands, "demands", ndim=2).astype(np.float32)
+    q0 = as_finite_array(inventory, "inventory", ndim=1)
+    a = as_finite_array(orders, "orders", ndim=2)
+    d = as_finite_array(demands, "demands", ndim=2)
     if a.shape[1] != d.shape[1]:
         raise ModelInputError("orders and demands must cover the same horizon")
-    n_samples = d.shape[0]
-    ages: list[NDArray[np.float32]] = [np.full(n_samples, v, dtype=np.float32) for v in q0]
-    value: NDArray[np.float32] = np.zeros(n_samples, dtype=np.float32)
-    for day in range(d.shape[1]):
-        demand = d[:, day]
-        total = ages[0].copy()
-        for units in ages[1:]:
-            total = total + units
-        with np.errstate(divide="ignore", invalid="ignore"):
-            kept = np.where(total > 0, np.maximum(total - demand, 0) / total, 0).astype(np.float32)
-        value = value - (ages[0] * kept + np.maximum(demand - total, 0))
-        ages = [units * kept for units in ages[1:]] + [a[:, day : day + 1]]
-    if value.ndim == 1:  # a one-day horizon: no order matters, every candidate ties
-        return np.full(a.shape[0], float(value.mean()))
-    means: FloatArray = value.mean(axis=-1).astype(np.float64)
-    return means
+    values: FloatArray = rollout_values(q0[None], np.zeros((1, 0)), a[None], d[None])[0]
+    return values
 
 
 def demand_samples(
@@ -129,11 +117,106 @@ def demand_moments(loc: ArrayLike, scale: ArrayLike) -> tuple[FloatArray, FloatA
     return np.asarray(np.maximum(mean, 0.0), dtype=np.float64), np.asarray(std, dtype=np.float64)
 
 
-def inventory_objective(inventory: ArrayLike, demands: ArrayLike) -> Objective:
-    def objective(candidates: FloatArray) -> FloatArray:
-        return rollout_value(inventory, candidates, demands)
+@dataclass(frozen=True)
+class ItemToPlan:
+    """One item's planning problem: its shelf (``inventory`` ``(L,)``, ``pipeline``
+    ``(lead - 1,)``), the Gaussian forecast ``N(loc, scale^2)`` per day ahead (censored at 0 when
+    sampled), the recalibrators to sample with, its rules and its own seeded generator."""
 
-    return objective
+    inventory: FloatArray
+    loc: FloatArray
+    scale: FloatArray
+    rng: np.random.Generator
+    recalibrators: Sequence[Recalibrator | None] | None = None
+    rules: Replenishment = PAPER_RULES
+    pipeline: FloatArray = field(default_factory=lambda: np.zeros(0))
+
+
+def _check(item: ItemToPlan, config: PlannerConfig) -> None:
+    if np.size(item.loc) != config.horizon:
+        raise ModelInputError(f"forecast must cover the {config.horizon}-day horizon")
+    if np.size(item.inventory) != item.rules.shelf_life:
+        raise ModelInputError(f"inventory must list {item.rules.shelf_life} ages")
+    if np.size(item.pipeline) != item.rules.pipeline_length:
+        raise ModelInputError(f"the pipeline must list {item.rules.pipeline_length} orders")
+    if item.rules.lead_time >= config.horizon:
+        raise ModelInputError(
+            f"a lead time of {item.rules.lead_time} days leaves no day of the "
+            f"{config.horizon}-day horizon on which the order is on the shelf"
+        )
+
+
+def _levels(item: ItemToPlan, config: PlannerConfig) -> FloatArray:
+    """[ours] The feasible orders from 0 to ``max_order_factor`` x the largest forecast mean."""
+    high = max(1, math.ceil(config.max_order_factor * float(np.max(item.loc))))
+    return item.rules.order_levels(high)
+
+
+def plan_orders(
+    items: Sequence[ItemToPlan], config: PlannerConfig = PlannerConfig()
+) -> list[OrderPlan]:
+    """The first order of the best sequence for every item, vectorised across items: each item
+    draws its demand samples and then its candidates from its own generator (so an item's plan
+    does not depend on the others in the batch), and items that share a shelf life, lead time
+    and issuing are rolled out in one compiled call."""
+    for item in items:
+        _check(item, config)
+    demands = [
+        demand_samples(i.loc, i.scale, config.n_samples, i.rng, i.recalibrators) for i in items
+    ]
+    if config.optimizer == "cem":
+        return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
+    candidates = []
+    for item in items:
+        levels = _levels(item, config)
+        pick = item.rng.integers(0, levels.size, size=(config.n_candidates, config.horizon))
+        candidates.append(levels[pick])
+    groups: dict[tuple[int, int, str], list[int]] = {}
+    for k, item in enumerate(items):
+        key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
+        groups.setdefault(key, []).append(k)
+    plans: list[OrderPlan | None] = [None] * len(items)
+    for (_, _, issuing), members in groups.items():
+        values = rollout_values(
+            np.stack([items[k].inventory for k in members]),
+            np.stack([items[k].pipeline for k in members]),
+            np.stack([candidates[k] for k in members]),
+            np.stack([demands[k] for k in members]),
+            [items[k].rules.waste_cost for k in members],
+            [items[k].rules.stockout_cost for k in members],
+            issuing,
+        )
+        for row, k in enumerate(members):
+            best = int(np.argmax(values[row]))
+            sequence = candidates[k][best]
+            plans[k] = OrderPlan(int(sequence[0]), sequence, float(values[row, best]))
+    return [p for p in plans if p is not None]
+
+
+def _plan_cem(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> OrderPlan:
+    rules = item.rules
+
+    def objective(candidates: FloatArray) -> FloatArray:
+        feasible = rules.feasible(candidates)
+        values: FloatArray = rollout_values(
+            item.inventory[None], item.pipeline[None], feasible[None], demands[None],
+            rules.waste_cost, rules.stockout_cost, rules.rollout_issuing,
+        )[0]  # fmt: skip
+        return values
+
+    high = float(_levels(item, config)[-1])
+    result = cem(
+        objective,
+        0,
+        high,
+        config.horizon,
+        item.rng,
+        population=config.cem_population,
+        elites=config.cem_elites,
+        iterations=config.cem_iterations,
+    )
+    sequence = rules.feasible(result.best)
+    return OrderPlan(int(sequence[0]), sequence, result.value)
 
 
 def plan_order(
@@ -143,43 +226,50 @@ def plan_order(
     rng: np.random.Generator,
     config: PlannerConfig = PlannerConfig(),
     recalibrators: Sequence[Recalibrator | None] | None = None,
+    rules: Replenishment | None = None,
+    pipeline: ArrayLike = (),
 ) -> OrderPlan:
-    """The first order of the best of ``n_candidates`` random order sequences."""
-    mu = as_finite_array(mean, "mean", ndim=1)
-    if mu.size != config.horizon:
-        raise ModelInputError(f"forecast must cover the {config.horizon}-day horizon")
-    demands = demand_samples(mu, std, config.n_samples, rng, recalibrators)
-    high = max(1, math.ceil(config.max_order_factor * float(mu.max())))
-    objective = inventory_objective(inventory, demands)
-    if config.optimizer == "cem":
-        result = cem(
-            objective,
-            0,
-            high,
-            config.horizon,
-            rng,
-            population=config.cem_population,
-            elites=config.cem_elites,
-            iterations=config.cem_iterations,
-        )
-    else:
-        result = random_shooting(objective, 0, high, config.horizon, config.n_candidates, rng)
-    return OrderPlan(int(result.best[0]), result.best, result.value)
+    """The first order of the best of ``n_candidates`` random order sequences (one item;
+    ``rules`` default to the paper's with the shelf life ``inventory`` lists)."""
+    q = as_finite_array(inventory, "inventory", ndim=1)
+    item = ItemToPlan(
+        q,
+        as_finite_array(mean, "mean", ndim=1),
+        as_finite_array(std, "std", ndim=1),
+        rng,
+        recalibrators,
+        rules or replace(PAPER_RULES, shelf_life=q.size),
+        np.asarray(pipeline, dtype=np.float64).ravel(),
+    )
+    return plan_orders([item], config)[0]
 
 
 def heuristic_order(
-    inventory: ArrayLike, mean_today: float, mean_tomorrow: float, factor: float = 1.5
+    inventory: ArrayLike,
+    means: ArrayLike,
+    factor: float = 1.5,
+    rules: Replenishment = PAPER_RULES,
+    pipeline: ArrayLike = (),
 ) -> int:
-    """Order up to ``factor * E[D]`` of tomorrow (the paper's baseline).
+    """Order up to ``factor * E[D]`` of the day the order arrives (the paper's baseline, whose
+    order arrives tomorrow).
 
-    [ours] What is left for tomorrow is today's stock after today's expected demand and spoilage
-    (proportional issuing); the order tops it up to ``factor * E[D_tomorrow]``.
+    [ours] What is left on that day is the shelf played forward through the days before it with
+    their expected demand (``means[h]`` for day ``h``), the pipeline's arrivals and spoilage (the
+    rollout's issuing); the order tops it up to ``factor * means[lead_time]``, rounded to a
+    feasible order.
 
-    >>> heuristic_order([0, 0, 0], 10.0, 10.0)
+    >>> heuristic_order([0, 0, 0], [10.0, 10.0])
     15
     """
-    after = step(
-        np.asarray(inventory, dtype=np.float64), 0.0, mean_today, issuing="proportional"
-    ).inventory
-    left = float(np.asarray(after)[..., :-1].sum())
-    return max(0, int(round(factor * mean_tomorrow - left)))
+    mu = as_finite_array(means, "means", ndim=1)
+    lead = rules.lead_time
+    if mu.size < lead + 1:
+        raise ModelInputError(f"the heuristic needs {lead + 1} days of forecast")
+    q = as_finite_array(inventory, "inventory", ndim=1)
+    queue = [float(v) for v in np.asarray(pipeline, dtype=np.float64).ravel()] + [0.0]
+    for h in range(lead):
+        q = step(q, queue[h], float(mu[h]), issuing=rules.rollout_issuing).inventory
+    left = float(np.asarray(q)[..., :-1].sum())
+    raw = max(0, int(round(factor * float(mu[lead]) - left)))
+    return int(rules.feasible(raw))

@@ -70,8 +70,8 @@ def test_recalibrated_demand_samples_follow_the_recalibrator() -> None:
 
 
 def test_heuristic_tops_up_to_one_and_a_half_times_expected_demand() -> None:
-    assert heuristic_order([0, 0, 0], 10.0, 10.0) == 15
-    assert heuristic_order([0, 0, 30], 10.0, 10.0) == 0  # 20 left after today covers 15
+    assert heuristic_order([0, 0, 0], [10.0, 10.0]) == 15
+    assert heuristic_order([0, 0, 30], [10.0, 10.0]) == 0  # 20 left after today covers 15
     with pytest.raises(ModelInputError):
         plan_order([0, 0], [1.0] * 3, [1.0] * 3, np.random.default_rng(0))
 
@@ -98,5 +98,5 @@ def test_the_heuristic_orders_from_a_negative_gaussian_forecast() -> None:
     from models.inventory.planner import demand_moments
 
     mean, _ = demand_moments(np.array([-0.8, -0.5]), np.array([0.6, 0.7]))
-    order = heuristic_order(np.zeros(3), float(mean[0]), float(mean[1]))
+    order = heuristic_order(np.zeros(3), mean[:2])
     assert order == round(1.5 * mean[1]) and order >= 0

@@ -59,7 +59,7 @@ def run_planner(
         for i in range(n_items):
             if planner == "heuristic":
                 expected, _ = demand_moments(mean[i, :2], std[i, :2])  # never negative
-                orders[i] = heuristic_order(inventory[i], expected[0], expected[1])
+                orders[i] = heuristic_order(inventory[i], expected)
             else:
                 orders[i] = plan_order(inventory[i], mean[i], std[i], rng, config, recal).order
         out = step(inventory, orders, np.round(panel.demand[day, :n_items]), store_rng)

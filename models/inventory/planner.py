@@ -132,7 +132,7 @@ class ItemToPlan:
     pipeline: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
-def _check(item: ItemToPlan, config: PlannerConfig) -> None:
+def check_item(item: ItemToPlan, config: PlannerConfig) -> None:
     if np.size(item.loc) != config.horizon:
         raise ModelInputError(f"forecast must cover the {config.horizon}-day horizon")
     if np.size(item.inventory) != item.rules.shelf_life:
@@ -146,7 +146,7 @@ def _check(item: ItemToPlan, config: PlannerConfig) -> None:
         )
 
 
-def _levels(item: ItemToPlan, config: PlannerConfig) -> FloatArray:
+def candidate_levels(item: ItemToPlan, config: PlannerConfig) -> FloatArray:
     """[ours] The feasible orders from 0 to ``max_order_factor`` x the largest forecast mean."""
     high = max(1, math.ceil(config.max_order_factor * float(np.max(item.loc))))
     return item.rules.order_levels(high)
@@ -160,7 +160,7 @@ def plan_orders(
     does not depend on the others in the batch), and items that share a shelf life, lead time
     and issuing are rolled out in one compiled call."""
     for item in items:
-        _check(item, config)
+        check_item(item, config)
     demands = [
         demand_samples(i.loc, i.scale, config.n_samples, i.rng, i.recalibrators) for i in items
     ]
@@ -168,7 +168,7 @@ def plan_orders(
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
     candidates = []
     for item in items:
-        levels = _levels(item, config)
+        levels = candidate_levels(item, config)
         pick = item.rng.integers(0, levels.size, size=(config.n_candidates, config.horizon))
         candidates.append(levels[pick])
     groups: dict[tuple[int, int, str], list[int]] = {}
@@ -204,7 +204,7 @@ def _plan_cem(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> O
         )[0]  # fmt: skip
         return values
 
-    high = float(_levels(item, config)[-1])
+    high = float(candidate_levels(item, config)[-1])
     result = cem(
         objective,
         0,

@@ -7,11 +7,13 @@ from collections.abc import Sequence
 from dataclasses import asdict
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.inventory.forecaster import DemandForecaster, to_bytes
-from service.db import insert_event_row
+from service.db import insert_event_row, session_scope
+from service.errors import Conflict
 from service.inventory.schemas import KpiQuery
 from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 
@@ -49,6 +51,24 @@ def add_version(
 def insert_order(factory: sessionmaker[Session], row: dict[str, Any]) -> None:
     """Commit one order (Core insert); a taken ``event_id`` is a 409 and writes nothing."""
     insert_event_row(factory, OrderRow.__table__, row, row["event_id"])
+
+
+def insert_orders(factory: sessionmaker[Session], rows: Sequence[dict[str, Any]]) -> None:
+    """Commit a batch of orders in one transaction: all of them, or (an event id taken) none,
+    a 409 that names the taken ids."""
+    if len(rows) == 1:
+        return insert_order(factory, rows[0])
+    ids = [row["event_id"] for row in rows]
+    with session_scope(factory) as session:
+        taken = session.scalars(select(OrderRow.event_id).where(OrderRow.event_id.in_(ids))).all()
+        if taken:
+            raise Conflict(f"event_id(s) already used: {', '.join(sorted(taken)[:10])}")
+        try:
+            session.execute(insert(OrderRow), list(rows))
+            session.commit()
+        except IntegrityError as exc:  # taken by a concurrent request
+            session.rollback()
+            raise Conflict("an event_id of this batch was used concurrently") from exc
 
 
 def order_by_event(session: Session, event_id: str) -> OrderRow | None:
@@ -120,20 +140,23 @@ def outcomes_since(session: Session, version: int | None) -> int:
 
 
 def logged_demand(
-    session: Session, item: str, store: str | None, before: dt.date, days: int
-) -> dict[dt.date, float]:
-    """The demand logged for ``item`` (in ``store``) on each of the ``days`` days before
+    session: Session, items: Sequence[str], store: str | None, before: dt.date, days: int
+) -> dict[str, dict[dt.date, float]]:
+    """Per item, the demand logged for it (in ``store``) on each of the ``days`` days before
     ``before``; where several orders of one day have an outcome, the newest outcome counts."""
     where_store = OrderRow.store.is_(None) if store is None else OrderRow.store == store
     rows = session.execute(
-        select(OrderRow.day, SalesRow.demand)
+        select(OrderRow.item, OrderRow.day, SalesRow.demand)
         .join(SalesRow, SalesRow.order_id == OrderRow.id)
         .where(
-            OrderRow.item == item,
+            OrderRow.item.in_(list(items)),
             where_store,
             OrderRow.day >= before - dt.timedelta(days=days),
             OrderRow.day < before,
         )
         .order_by(SalesRow.id)
     ).all()
-    return {day: float(demand) for day, demand in rows}
+    out: dict[str, dict[dt.date, float]] = {item: {} for item in items}
+    for item, day, demand in rows:
+        out[item][day] = float(demand)
+    return out

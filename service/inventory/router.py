@@ -14,10 +14,14 @@ from service.inventory.metrics import ORDERS, SALES
 from service.inventory.refit import refit_demand
 from service.inventory.runtime import InventoryRuntime
 from service.inventory.schemas import (
+    EvaluateRequest,
+    EvaluateResponse,
     KpiQuery,
     KpiRow,
     OrderRequest,
     OrderResponse,
+    OrdersRequest,
+    OrdersResponse,
     SalesRequest,
     SalesResponse,
 )
@@ -41,6 +45,27 @@ def order(
     response = service.order(factory, runtime, body)
     ORDERS.labels(response.planner).inc()
     return response
+
+
+@router.post("/orders", response_model=OrdersResponse)
+def orders(
+    body: OrdersRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+) -> OrdersResponse:
+    """Plan every item of one store-day in one request (one forecast pass, one vectorised
+    plan); the orders are logged together, all or none, before the answer."""
+    response = service.orders(factory, runtime, body)
+    for answer in response.orders:
+        ORDERS.labels(answer.planner).inc()
+    return response
+
+
+@router.post("/orders/evaluate", response_model=EvaluateResponse)
+def evaluate(
+    body: EvaluateRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+) -> EvaluateResponse:
+    """What-if: the expected waste, stock-outs and cost distribution over the horizon of each
+    item's quantity (or the planner's order). Logs nothing."""
+    return service.evaluate(factory, runtime, body)
 
 
 @router.post("/webhooks/sales", response_model=SalesResponse)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, Field, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, Field, model_validator
 
 from service.schemas import NAME_PATTERN, EventId, Name, Strict
 
@@ -27,23 +27,127 @@ IsoDate = Annotated[dt.date, BeforeValidator(_iso_text), Field(ge=EARLIEST, le=L
 Planner = Literal["calibrated", "uncalibrated", "heuristic"]
 
 
-class OrderRequest(Strict):
+MAX_SHELF_LIFE = 60
+Count = Annotated[int, Field(strict=True, ge=0, le=int(MAX_UNITS))]
+UnitCost = Annotated[float, Field(strict=True, ge=0.0, le=1e6, allow_inf_nan=False)]
+
+
+class Rules(Strict):
+    """Replenishment parameters (``models.inventory.replenishment.Replenishment``); a field left
+    out takes the request's value, then the default (the paper's; the shelf life is the
+    server's ``CALDEC_INVENTORY_SHELF_LIFE``)."""
+
+    shelf_life: Annotated[int, Field(strict=True, ge=1, le=MAX_SHELF_LIFE)] | None = None
+    lead_time: Annotated[int, Field(strict=True, ge=1, le=30)] | None = None
+    waste_cost: UnitCost | None = None
+    stockout_cost: UnitCost | None = None
+    issuing: Literal["random", "fifo"] | None = None
+    case_pack: Annotated[int, Field(strict=True, ge=1, le=int(MAX_UNITS))] | None = None
+    min_order: Count | None = None
+
+
+class ItemState(Strict):
+    """One item's shelf: units by days left (1..L), the orders on their way (``pipeline``,
+    ``lead_time - 1`` of them, the one arriving tomorrow first) and its sales history."""
+
     item: Name
+    inventory: list[Units] = Field(min_length=1, max_length=MAX_SHELF_LIFE)
+    pipeline: list[Units] = Field(default_factory=list, max_length=30)
+    history: list[Units] | None = Field(default=None, max_length=400)
+    parameters: Rules | None = None
+
+
+class OrderRequest(ItemState):
     store: Name | None = None
     date: IsoDate
-    inventory: list[Units] = Field(min_length=1, max_length=60)
-    history: list[Units] | None = Field(default=None, max_length=400)
     planner: Planner = "calibrated"
     event_id: EventId | None = None
 
 
+class BatchItem(ItemState):
+    event_id: EventId | None = None  # default: "{the request's event_id}-{item}"
+
+
+MAX_BATCH = 1000
+
+
+def _unique_items(items: list[Any]) -> list[Any]:
+    seen: set[str] = set()
+    for entry in items:
+        if entry.item in seen:
+            raise ValueError(f"item {entry.item!r} is listed twice")
+        seen.add(entry.item)
+    return items
+
+
+class OrdersRequest(Strict):
+    """Every item of one store-day; ``parameters`` apply to every item (an item's own
+    ``parameters`` override them field by field)."""
+
+    store: Name | None = None
+    date: IsoDate
+    planner: Planner = "calibrated"
+    event_id: EventId | None = None
+    parameters: Rules | None = None
+    items: Annotated[list[BatchItem], AfterValidator(_unique_items)] = Field(
+        min_length=1, max_length=MAX_BATCH
+    )
+
+
+class WhatIfItem(BatchItem):
+    quantity: Count | None = None  # default: the planner's order
+
+
+class EvaluateRequest(OrdersRequest):
+    items: Annotated[list[WhatIfItem], AfterValidator(_unique_items)] = Field(  # type: ignore[assignment]
+        min_length=1, max_length=MAX_BATCH
+    )
+
+
 class OrderResponse(BaseModel):
     event_id: str
+    item: str | None = None
     order_quantity: int
     planner: str  # the planner that ordered (the heuristic for an item the model does not know)
     model_version: int | None
     expected: dict[str, Any]
+    parameters: dict[str, Any] | None = None  # the replenishment rules it ordered under
     fallback: str | None = None  # why another planner than the one asked for ordered
+
+
+class OrdersResponse(BaseModel):
+    event_id: str
+    orders: list[OrderResponse]
+
+
+class CostSummary(BaseModel):
+    mean: float
+    std: float
+    p5: float
+    p50: float
+    p95: float
+
+
+class WhatIf(BaseModel):
+    """What ordering ``quantity`` today is expected to do over the horizon, the later days
+    ordered by the planner's best continuation (``sequence``)."""
+
+    item: str
+    quantity: int
+    planner: str
+    model_version: int | None
+    sequence: list[float]
+    expected_waste: list[float]  # per day ahead
+    expected_stockouts: list[float]
+    cost: CostSummary  # the horizon's cost over the demand samples
+    demand_mean: list[float]
+    parameters: dict[str, Any]
+    fallback: str | None = None
+
+
+class EvaluateResponse(BaseModel):
+    evaluations: list[WhatIf]
+    logged: bool = False  # a what-if writes nothing
 
 
 class SalesRequest(Strict):

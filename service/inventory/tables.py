@@ -46,6 +46,9 @@ class OrderRow(Base):
     store: Mapped[str | None] = mapped_column(String(100), nullable=True)
     day: Mapped[date] = mapped_column(Date)
     inventory: Mapped[list[float]] = mapped_column(JSON)
+    pipeline: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)  # on their way
+    parameters: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)  # the rules
+    batch_id: Mapped[str | None] = mapped_column(String(128), nullable=True, index=True)
     planner: Mapped[str] = mapped_column(String(20))
     model_version: Mapped[int | None] = mapped_column(Integer, nullable=True)
     forecast: Mapped[dict[str, Any]] = mapped_column(JSON)

@@ -1,0 +1,62 @@
+"""What-if: what an order is expected to do, for ``POST /orders/evaluate``.
+
+[ours] Ordering ``quantity`` today is scored as MPC scores a candidate: over the demand samples
+of the item's forecast, with the later days of the horizon ordered by the best continuation the
+planner finds (its candidates with their first order set to ``quantity``). The samples and the
+candidates come from the item's own generator in the planner's order, so the what-if of the
+planner's own order (same event id) replays its plan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.errors import ModelInputError
+from models.inventory.planner import (
+    ItemToPlan,
+    PlannerConfig,
+    candidate_levels,
+    check_item,
+    demand_samples,
+)
+from models.inventory.rollout import rollout_values, sequence_outcomes
+from models.types import FloatArray
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """``waste`` and ``stockouts`` are expected per day ahead; ``cost`` is the horizon's cost
+    under each demand sample (``S``)."""
+
+    quantity: float
+    sequence: FloatArray
+    waste: FloatArray
+    stockouts: FloatArray
+    cost: FloatArray
+
+
+def evaluate_order(
+    item: ItemToPlan, quantity: float, config: PlannerConfig | None = None
+) -> Evaluation:
+    config = config or PlannerConfig()
+    check_item(item, config)
+    if not np.isfinite(quantity) or quantity < 0:
+        raise ModelInputError("the quantity must be finite and non-negative")
+    rules = item.rules
+    demands = demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
+    levels = candidate_levels(item, config)
+    pick = item.rng.integers(0, levels.size, size=(config.n_candidates, config.horizon))
+    candidates = levels[pick]
+    candidates[:, 0] = quantity
+    values = rollout_values(
+        item.inventory[None], item.pipeline[None], candidates[None], demands[None],
+        rules.waste_cost, rules.stockout_cost, rules.rollout_issuing,
+    )[0]  # fmt: skip
+    sequence = candidates[int(np.argmax(values))]
+    waste, stockouts = sequence_outcomes(
+        item.inventory, item.pipeline, sequence, demands, rules.rollout_issuing
+    )
+    cost = rules.cost(waste, stockouts).sum(axis=1)
+    return Evaluation(float(quantity), sequence, waste.mean(axis=0), stockouts.mean(axis=0), cost)

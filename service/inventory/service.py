@@ -135,6 +135,7 @@ def evaluate(
     Nothing is logged, and no event id is taken."""
     batch_id = request.event_id or new_event_id()
     entries = _batch_entries(runtime, request, batch_id)
+    _taken_twice([e.event_id for e in entries])
     prepared, version = prepare(
         factory, runtime, entries, request.date, request.store,
         request.planner != "uncalibrated", event_seed("orders", batch_id),

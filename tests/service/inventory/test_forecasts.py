@@ -15,8 +15,8 @@ from sqlalchemy import create_engine, select
 
 from models.datasets.favorita import PAPER, SalesPanel
 from models.inventory.planner import demand_moments
-from service.inventory.schemas import OrderRequest
 from service.inventory.history import with_logged_history
+from service.inventory.schemas import OrderRequest
 from service.inventory.tables import OrderRow
 from tests.service.inventory.test_api import _body, _count
 

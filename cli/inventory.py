@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -92,14 +93,27 @@ def inventory_train(
 def replay_inventory(
     data: Path = typer.Option(..., help="folder with Favorita train.csv and items.csv"),
     url: str = typer.Option("http://127.0.0.1:8000"),
-    planner: str = typer.Option("calibrated,uncalibrated,heuristic", help="comma-separated"),
+    planner: str = typer.Option(
+        "calibrated,uncalibrated,heuristic",
+        help="comma-separated; through the API: calibrated, uncalibrated, heuristic; in process: "
+        "oracle (the true demand distribution; needs synthetic --data) and calibrated-refit "
+        "(refits its recalibrators every --refit-every days; needs --model)",
+    ),
     out: Path = typer.Option(Path("results/inventory")),
     items: int = typer.Option(100, min=1, help="top-selling items (the model must know them)"),
     seeds: int = typer.Option(3, min=1),
-    shelf_life: int = typer.Option(3, min=1, help="must match CALDEC_INVENTORY_SHELF_LIFE"),
-    concurrency: int = typer.Option(2, min=1, help="items of one day asked at once"),
+    first_seed: int = typer.Option(0, min=0, help="seeds first_seed..first_seed+seeds-1"),
+    shelf_life: int = typer.Option(3, min=1, help="days a unit keeps"),
+    lead_time: int = typer.Option(1, min=1, help="days until an order is on the shelf"),
+    issuing: str = typer.Option("random", help="how the store sells: random or fifo"),
+    waste_cost: float = typer.Option(1.0, min=0.0, help="cost of a unit thrown away"),
+    stockout_cost: float = typer.Option(1.0, min=0.0, help="cost of a unit of demand missed"),
+    case_pack: int = typer.Option(1, min=1, help="orders are whole case packs"),
+    min_order: int = typer.Option(0, min=0, help="an order is 0 or at least this"),
+    refit_every: int = typer.Option(7, min=1, help="days between calibrated-refit's refits"),
+    concurrency: int = typer.Option(2, min=1, help="sales webhooks sent at once"),
     run: str = typer.Option("replay", help="event id prefix (unique per server database)"),
-    model: Path | None = typer.Option(None, help="the served artifact, for reliability.png"),
+    model: Path | None = typer.Option(None, help="the served artifact (reliability, refit arm)"),
     resume: bool = typer.Option(
         False, help="keep the planner-seed runs already finished in OUT/runs.jsonl"
     ),
@@ -108,23 +122,37 @@ def replay_inventory(
     test_start: str = TEST_START,
     test_end: str = TEST_END,
 ) -> None:
-    """Walk the test period day by day for every item through the API; Table 2 and plots.
+    """Walk the test period day by day for every item (one POST /orders a day); Table 2 and
+    plots.
 
     Each planner and seed is written to OUT/runs.jsonl as soon as it finishes; after a failure
-    (which names the item and day) --resume replays only what is missing.
+    (which names the day and the items) --resume replays only what is missing.
     """
     from rich.console import Console
 
-    from experiments.inventory.replay import (
-        ReplayError,
-        RunLog,
-        progress_bar,
-        replay_planner,
-        write,
-    )
+    from experiments.inventory.arms import ArmError, check_arms, run_arm
+    from experiments.inventory.replay import progress_bar
+    from experiments.inventory.report import write
+    from experiments.inventory.runlog import ReplayError, RunLog
     from models.datasets.favorita import load_panel
+    from models.errors import ModelInputError
+    from models.inventory.replenishment import Replenishment
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
+    try:
+        rules = Replenishment(
+            shelf_life, lead_time, waste_cost, stockout_cost, issuing,  # type: ignore[arg-type]
+            case_pack, min_order,
+        )  # fmt: skip
+    except ModelInputError as exc:
+        typer.echo(f"bad replenishment options: {exc}", err=True)
+        raise typer.Exit(2) from exc
+    arms = csv_list(planner)
+    try:
+        check_arms(arms, data, model)
+    except ArmError as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(2) from exc
     console = Console()
     panel = load_panel(data, n_items=items, calendar=calendar)
     rows = []
@@ -132,31 +160,24 @@ def replay_inventory(
     runs = None
     try:
         runs = RunLog(out / "runs.jsonl", resume=resume)
-        runs.check(len(panel.items), shelf_life, calendar)
+        runs.check(len(panel.items), asdict(rules), calendar)
         running = True
         with progress_bar(console) as progress:
-            for seed in range(seeds):
-                for name in csv_list(planner):
+            for seed in range(first_seed, first_seed + seeds):
+                for name in arms:
                     if (name, seed) in runs.done:
                         console.print(f"{name} seed {seed}: kept from {runs.path}")
                         rows.append(runs.done[(name, seed)])
                         continue
                     attempt = runs.start(name, seed)
-                    row = replay_planner(
-                        url,
-                        panel,
-                        name,
-                        seed,
-                        shelf_life,
-                        run,
-                        concurrency,
-                        progress,
-                        attempt,
-                        calendar,
-                    )
+                    row = run_arm(
+                        name, seed, attempt, panel=panel, data=data, url=url, rules=rules,
+                        run=run, concurrency=concurrency, calendar=calendar, model=model,
+                        refit_every=refit_every, progress=progress,
+                    )  # fmt: skip
                     runs.finish(row)
                     rows.append(row)
-    except ReplayError as exc:
+    except (ReplayError, ArmError) as exc:
         typer.echo(f"replay failed: {exc}", err=True)
         if running and runs is not None and runs.done:
             typer.echo(
@@ -164,9 +185,9 @@ def replay_inventory(
                 err=True,
             )
         raise typer.Exit(1) from exc
-    recalibrator = None
+    recalibrators = None
     if model is not None:
         from models.inventory.forecaster import load
 
-        recalibrator = load(model).model.recalibrators_[0]
-    write(rows, panel, out, console, recalibrator)
+        recalibrators = list(load(model).model.recalibrators_)
+    write(rows, panel, out, console, recalibrators)

@@ -1,32 +1,48 @@
 """Table 2 in process: every item walks the test period day by day, the store simulated exactly
-(random issuing), the historical sales as demand; planners: calibrated MPC, uncalibrated MPC and
-the 1.5 x E[D] heuristic. (The HTTP replay of the same walk is the next step of issue 4.)"""
+(random or FIFO issuing, seeded as the HTTP replay seeds it), the historical sales as demand;
+planners: calibrated MPC, uncalibrated MPC and the 1.5 x E[D] heuristic.
+
+With ``refit_every`` the calibrated planner also refits its per-day-ahead recalibrators every
+that many days on the held-out outcomes it has seen so far, with the server's own rule
+(``models.inventory.recalibration.refit_recalibrators``: a hashed calibration set, a hashed
+evaluation part, accepted only when no worse): the refitting arm, Algorithm 1 iterated. The
+paper's arms never refit.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+import datetime as dt
+import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
+from rich.progress import Progress
 
+from models import __version__
 from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.inventory.features import design
 from models.inventory.forecaster import DemandForecaster
-from models.inventory.perishable import DEFAULT_SHELF_LIFE, step
-from models.inventory.planner import PlannerConfig, demand_moments, heuristic_order, plan_order
+from models.inventory.perishable import step
+from models.inventory.planner import (
+    ItemToPlan,
+    PlannerConfig,
+    demand_moments,
+    heuristic_order,
+    plan_orders,
+)
+from models.inventory.recalibration import (
+    LoggedOrder,
+    RecalibrationConfig,
+    RecalibrationNotPossible,
+    is_calibration_order,
+    refit_recalibrators,
+)
+from models.inventory.replenishment import PAPER_RULES, Replenishment
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic")
-
-
-@dataclass(frozen=True)
-class Totals:
-    shipped: float
-    wasted: float
-    stockouts: float
-
-    @property
-    def reward(self) -> float:
-        return -(self.wasted + self.stockouts)
+CALIBRATION_FRACTION = 0.2  # the server's default share of orders kept to calibrate
 
 
 def run_planner(
@@ -36,45 +52,127 @@ def run_planner(
     seed: int,
     items: int | None = None,
     config: PlannerConfig | None = None,
-    shelf_life: int = DEFAULT_SHELF_LIFE,
+    rules: Replenishment = PAPER_RULES,
     calendar: Calendar = PAPER,
+    refit_every: int = 0,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Shipped (units ordered), waste and stock-outs summed over items and test days."""
     config = config or PlannerConfig()
+    forecaster = copy.deepcopy(forecaster) if refit_every else forecaster  # refits stay here
     x, _, _ = design(panel.demand, panel.dates, forecaster.scale, config.horizon)
     days = np.flatnonzero(calendar.test_days(panel.dates))
     n_items = items or len(panel.items)
-    rng = np.random.default_rng(seed)
-    store_rng = np.random.default_rng(seed + 10_000)
-    inventory = np.zeros((n_items, shelf_life))
+    rng = np.random.default_rng([seed, 3])
+    store_rng = np.random.default_rng(seed)  # as the HTTP replay's store
+    inventory = np.zeros((n_items, rules.shelf_life))
+    pipeline = np.zeros((n_items, rules.pipeline_length))
     shipped = wasted = stockouts = 0.0
-    for day in days:
-        mean, std, recal = forecaster.forecast(
+    trace: dict[str, list[Any]] = {"orders": [], "inventory": []}
+    started = time.perf_counter()
+    logged: list[LoggedOrder] = []
+    refits: list[dict[str, Any]] = []
+    name = planner + ("-refit" if refit_every else "")
+    task = (
+        progress.add_task(f"{name} seed {seed} (in process)", total=days.size) if progress else None
+    )
+    for n, day in enumerate(days):
+        if refit_every and n and n % refit_every == 0:
+            refits.append(_refit(forecaster, logged))
+        loc, scale, recal = forecaster.forecast(
             x[day - 1, :n_items],
             np.arange(n_items),
-            seed=int(day),
+            seed=int(day) + 1000 * seed,
             calibrated=planner == "calibrated",
         )
-        orders = np.zeros(n_items)
-        for i in range(n_items):
-            if planner == "heuristic":
-                expected, _ = demand_moments(mean[i, :2], std[i, :2])  # never negative
-                orders[i] = heuristic_order(inventory[i], expected)
-            else:
-                orders[i] = plan_order(inventory[i], mean[i], std[i], rng, config, recal).order
-        out = step(inventory, orders, np.round(panel.demand[day, :n_items]), store_rng)
+        if planner == "heuristic":
+            mean, _ = demand_moments(loc, scale)  # never negative
+            orders = np.array(
+                [heuristic_order(inventory[i], mean[i], 1.5, rules, pipeline[i])
+                 for i in range(n_items)], dtype=np.float64,
+            )  # fmt: skip
+        else:
+            problems = [
+                ItemToPlan(inventory[i], loc[i], scale[i], rng, recal, rules, pipeline[i])
+                for i in range(n_items)
+            ]
+            orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
+        if rules.pipeline_length:
+            arriving = pipeline[:, 0].copy()
+            pipeline = np.concatenate([pipeline[:, 1:], orders[:, None]], axis=1)
+        else:
+            arriving = orders
+        demand = np.round(panel.demand[day, :n_items])
+        trace["inventory"].append(inventory.sum(axis=1).tolist())
+        trace["orders"].append(orders.tolist())
+        out = step(inventory, arriving, demand, store_rng, issuing=rules.issuing)
         inventory = out.inventory
         shipped += float(orders.sum())
         wasted += float(out.waste.sum())
         stockouts += float(out.stockouts.sum())
-    totals = Totals(shipped, wasted, stockouts)
+        if refit_every:
+            date = panel.dates[day].date()
+            logged.extend(_logged(panel, n_items, date, loc, scale, demand, seed))
+        if progress is not None and task is not None:
+            progress.advance(task)
+    cost = rules.waste_cost * wasted + rules.stockout_cost * stockouts
+    demand_total = float(np.round(panel.demand[days, :n_items]).sum())
     return {
-        "planner": planner,
+        "planner": name,
         "seed": seed,
         "items": n_items,
         "days": int(days.size),
-        "shipped": shipped,
-        "wasted": wasted,
-        "stockouts": stockouts,
-        "reward": totals.reward,
+        "metrics": {
+            "shipped": shipped,
+            "wasted": wasted,
+            "stockouts": stockouts,
+            "demand": demand_total,
+            "reward": -cost,
+            "waste_percent": 100 * wasted / max(shipped, 1.0),
+            "stockout_percent": 100 * stockouts / max(demand_total, 1.0),
+        },
+        "parameters": {
+            "rules": asdict(rules),
+            "shelf_life": rules.shelf_life,
+            "calendar": asdict(calendar),
+            "refit_every": refit_every,
+            "refits": refits,
+            "in_process": True,
+        },
+        "wall_seconds": time.perf_counter() - started,
+        "version": __version__,
+        "trace": trace,
     }
+
+
+def _logged(
+    panel: SalesPanel,
+    n_items: int,
+    date: dt.date,
+    loc: np.ndarray[Any, Any],
+    scale: np.ndarray[Any, Any],
+    demand: np.ndarray[Any, Any],
+    seed: int,
+) -> list[LoggedOrder]:
+    """The day's orders as the server would log them (event ids hashed into the calibration
+    set as the server hashes them)."""
+    out = []
+    for i in range(n_items):
+        event = f"inproc-s{seed}-{panel.items[i]}-{date}"
+        out.append(
+            LoggedOrder(event, str(panel.items[i]), None, date, loc[i].tolist(), scale[i].tolist(),
+                        is_calibration_order(event, CALIBRATION_FRACTION), float(demand[i]))
+        )  # fmt: skip
+    return out
+
+
+def _refit(forecaster: DemandForecaster, logged: list[LoggedOrder]) -> dict[str, Any]:
+    serving = list(forecaster.model.recalibrators_)
+    try:
+        outcome = refit_recalibrators(logged, serving, RecalibrationConfig())
+    except RecalibrationNotPossible as exc:
+        return {"accepted": False, "detail": str(exc)}
+    if outcome.accepted:
+        forecaster.model.recalibrators_ = list(outcome.recalibrators)
+    keep = ("accepted", "calibration_error_before", "calibration_error_after")
+    return {k: outcome.metrics[k] for k in keep}

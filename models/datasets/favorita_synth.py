@@ -16,7 +16,8 @@ Kaggle's file, only rows with non-zero sales are written, ``onpromotion`` is emp
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,42 @@ def _holiday_factor(dates: pd.DatetimeIndex) -> tuple[np.ndarray, np.ndarray]:
     return factor, closed
 
 
+@dataclass(frozen=True)
+class TrueDemand:
+    """The distribution the files were drawn from: per store, day and item the negative
+    binomial's mean (0 where stores are shut), with shape ``dispersion``."""
+
+    dates: pd.DatetimeIndex
+    item_nbr: np.ndarray
+    mean: np.ndarray  # (stores, days, items)
+    dispersion: float
+
+    def sample(
+        self, item_nbr: int, days: np.ndarray, n: int, rng: np.random.Generator
+    ) -> np.ndarray:
+        """``(n, len(days))`` draws of the item's demand summed over stores (what the panel
+        holds), days given as positions in ``dates``."""
+        k = int(np.flatnonzero(self.item_nbr == item_nbr)[0])
+        mean = self.mean[:, days, k]  # (stores, H)
+        p = self.dispersion / (self.dispersion + mean)
+        draws = rng.negative_binomial(self.dispersion, p, size=(n, *mean.shape))
+        return np.asarray(draws.sum(axis=1), dtype=np.float64)
+
+
 def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """Return ``(train, items, holidays)`` frames in Kaggle's column layout."""
+    train, items, holidays, _ = _generate(config)
+    return train, items, holidays
+
+
+def true_demand(config: SynthConfig) -> TrueDemand:
+    """The distribution behind ``generate(config)``'s sales (same seed, same draws)."""
+    return _generate(config)[3]
+
+
+def _generate(
+    config: SynthConfig,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, TrueDemand]:
     rng = np.random.default_rng(config.seed)
     dates = pd.date_range(config.start, config.end, freq="D")
     n_days, n_items, n_stores = dates.size, config.n_items, config.n_stores
@@ -76,11 +111,13 @@ def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFr
     holiday, closed = _holiday_factor(dates)
     base = level[None, :] * trend[:, None] * weekly * yearly * (payday * holiday)[:, None]
     rows = []
+    means = []
     promo_known = dates >= pd.Timestamp("2014-04-01")
     for s in range(n_stores):
         promo = rng.uniform(size=(n_days, n_items)) < config.promo_rate
         lift = np.where(promo, rng.uniform(1.3, 2.0, size=(n_days, n_items)), 1.0)
         mean = base * store_size[s] * lift
+        means.append(np.where(closed[:, None], 0.0, mean))
         p = config.dispersion / (config.dispersion + mean)
         sales = rng.negative_binomial(config.dispersion, p).astype(np.float64)
         sales[closed, :] = 0.0
@@ -124,15 +161,27 @@ def generate(config: SynthConfig) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFr
             "transferred": False,
         }
     )
-    return train, items, holidays
+    truth = TrueDemand(dates, item_nbr, np.stack(means), config.dispersion)
+    return train, items, holidays, truth
+
+
+SYNTH_FILE = "synth.json"  # the generator's configuration, beside the files it wrote
 
 
 def write(config: SynthConfig, out: Path) -> list[Path]:
-    """Write the three files into ``out``; returns their paths."""
+    """Write the three files into ``out`` (and ``synth.json``, what made them); returns their
+    paths."""
     train, items, holidays = generate(config)
     out.mkdir(parents=True, exist_ok=True)
-    paths = [out / "train.csv", out / "items.csv", out / "holidays_events.csv"]
+    paths = [out / "train.csv", out / "items.csv", out / "holidays_events.csv", out / SYNTH_FILE]
     train.to_csv(paths[0], index=False)
     items.to_csv(paths[1], index=False)
     holidays.to_csv(paths[2], index=False)
+    paths[3].write_text(json.dumps(asdict(config), indent=1))
     return paths
+
+
+def written_config(folder: Path) -> SynthConfig | None:
+    """The configuration that wrote ``folder``'s files (``None``: not written by ``write``)."""
+    path = folder / SYNTH_FILE
+    return SynthConfig(**json.loads(path.read_text())) if path.is_file() else None

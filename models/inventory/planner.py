@@ -130,6 +130,7 @@ class ItemToPlan:
     recalibrators: Sequence[Recalibrator | None] | None = None
     rules: Replenishment = PAPER_RULES
     pipeline: FloatArray = field(default_factory=lambda: np.zeros(0))
+    samples: FloatArray | None = None  # demand paths (S, H) to plan on instead of the forecast's
 
 
 def check_item(item: ItemToPlan, config: PlannerConfig) -> None:
@@ -162,7 +163,10 @@ def plan_orders(
     for item in items:
         check_item(item, config)
     demands = [
-        demand_samples(i.loc, i.scale, config.n_samples, i.rng, i.recalibrators) for i in items
+        i.samples
+        if i.samples is not None
+        else demand_samples(i.loc, i.scale, config.n_samples, i.rng, i.recalibrators)
+        for i in items
     ]
     if config.optimizer == "cem":
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]

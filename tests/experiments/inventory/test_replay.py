@@ -54,22 +54,38 @@ def test_replay_walks_the_test_period_and_writes_table_2(
                 "--seeds",
                 "1",
                 "--planner",
-                "calibrated,heuristic",
+                "calibrated,heuristic,oracle,calibrated-refit",
+                "--model",
+                str(artifact),
+                "--lead-time",
+                "2",
+                "--issuing",
+                "fifo",
+                "--refit-every",
+                "30",
                 "--out",
                 str(out),
             ],
             env=dict(os.environ),
         )
     assert result.exit_code == 0, result.output
-    rows = json.loads((out / "results.json").read_text())
-    assert {r["planner"] for r in rows} == {"calibrated", "heuristic"}
+    results = json.loads((out / "results.json").read_text())
+    rows = results["runs"]
+    assert [r["planner"] for r in rows] == ["calibrated", "heuristic", "oracle", "calibrated-refit"]
     for row in rows:
         m = row["metrics"]
         assert row["days"] == 92 and m["shipped"] > 0
         assert m["reward"] == -(m["wasted"] + m["stockouts"])
+        assert row["parameters"]["rules"]["lead_time"] == 2
+        assert row["parameters"]["rules"]["issuing"] == "fifo"
+    assert len(rows[-1]["parameters"]["refits"]) == 3  # days 30, 60 and 90
+    # the forecast's calibration per day ahead on the test range
+    assert [c["day_ahead"] for c in results["calibration"]] == [0, 1, 2, 3, 4]
     table = (out / "results.md").read_text()
-    assert "| Reward |" in table and "Calibrated" in table
+    assert "| Reward |" in table and "Calibrated" in table and "Oracle" in table
+    assert "| day ahead |" in table
     assert (out / "orders.png").stat().st_size > 10_000
+    assert (out / "reliability.png").stat().st_size > 10_000
 
 
 def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
@@ -103,7 +119,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
     # no server yet: the first request fails, and the failure names the run, item and day
     failed = replay("heuristic")
     assert failed.exit_code == 1
-    assert "heuristic seed 0, item" in failed.output and "day 2016-05-01" in failed.output
+    assert "heuristic seed 0, items" in failed.output and "day 2016-05-01" in failed.output
     with server(migrated_url, port, tmp_path / "server.log", scheduler=0.0):
         first = replay("heuristic", "--resume")  # the failed attempt is retried, new event ids
         assert first.exit_code == 0, first.output
@@ -115,7 +131,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
     rows = _runs(out)
     assert [(r["planner"], r["seed"]) for r in rows] == [("heuristic", 0), ("uncalibrated", 0)]
     assert all(r["days"] == 20 and r["parameters"]["calendar"] == asdict(calendar) for r in rows)
-    table = json.loads((out / "results.json").read_text())
+    table = json.loads((out / "results.json").read_text())["runs"]
     assert {r["planner"] for r in table} == {"heuristic", "uncalibrated"}
     kept = next(r for r in table if r["planner"] == "heuristic")
     assert kept["metrics"] == rows[0]["metrics"]  # the kept run, not a rerun
@@ -131,7 +147,7 @@ def _runs(out: Path) -> list[dict[str, Any]]:
 
 
 def test_a_run_log_cut_short_by_a_crash_keeps_its_complete_lines(tmp_path: Path) -> None:
-    from experiments.inventory.replay import ReplayError, RunLog
+    from experiments.inventory.runlog import ReplayError, RunLog
 
     path = tmp_path / "runs.jsonl"
     row = {"planner": "heuristic", "seed": 0, "items": 2, "parameters": {"shelf_life": 3}}

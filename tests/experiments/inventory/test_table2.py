@@ -51,5 +51,17 @@ def test_the_three_planners_walk_the_test_period(trained) -> None:
         for p in ("calibrated", "uncalibrated", "heuristic")
     }
     for r in results.values():
-        assert r["days"] == 92 and r["shipped"] > 0
-        assert r["reward"] == -(r["wasted"] + r["stockouts"])
+        m = r["metrics"]
+        assert r["days"] == 92 and m["shipped"] > 0
+        assert m["reward"] == -(m["wasted"] + m["stockouts"])
+
+
+def test_the_refitting_arm_refits_on_what_it_has_seen(trained) -> None:
+    panel, forecaster = trained
+    quick = PlannerConfig(n_candidates=200, n_samples=30)
+    before = list(forecaster.model.recalibrators_)
+    r = run_planner(panel, forecaster, "calibrated", seed=0, items=6, config=quick, refit_every=30)
+    refits = r["parameters"]["refits"]
+    assert r["planner"] == "calibrated-refit" and len(refits) == 3  # days 30, 60 and 90
+    assert all("accepted" in f for f in refits)
+    assert forecaster.model.recalibrators_ == before  # the caller's forecaster is untouched

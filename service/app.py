@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import gc
 import logging
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
 from models import __version__
+from models.inventory.rollout import warm_up
 from service import health
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
@@ -81,6 +83,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         inventory = InventoryRuntime(settings)
         load_demand_model(factory, inventory)
+        if inventory.forecaster is not None:  # compile the planner now, not on the first order
+            threading.Thread(target=warm_up, name="caldec-planner-warm-up", daemon=True).start()
         app.state.inventory = inventory
         worker = Worker(coordination, interval=settings.scheduler_interval_seconds)
         worker.register(

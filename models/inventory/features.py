@@ -9,6 +9,8 @@ every size; predictions are multiplied back.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
@@ -84,5 +86,12 @@ def features_before(history: FloatArray, day: pd.Timestamp, scale: float) -> Flo
         raise ModelInputError(f"history needs at least {max(WINDOWS)} days of sales")
     scaled = sales[-max(WINDOWS) :, None] / scale
     last = sales_features(scaled)[-1, 0]
-    calendar = calendar_features(pd.DatetimeIndex([day - pd.Timedelta(days=1)]))[0]
-    return np.concatenate([last, calendar])
+    return np.concatenate([last, _calendar_row(pd.Timestamp(day) - pd.Timedelta(days=1))])
+
+
+@lru_cache(maxsize=4096)
+def _calendar_row(day: pd.Timestamp) -> FloatArray:
+    """The calendar features of one day (cached: every item of a store-day shares them)."""
+    row = calendar_features(pd.DatetimeIndex([day]))[0]
+    row.setflags(write=False)
+    return row

@@ -74,7 +74,8 @@ def _kernel(
     on_hand: Any,  # (B, L)
     pipeline: Any,  # (B, P)
     orders: Any,  # (B, n, H)
-    levels: Any,  # (B, K): the distinct first orders of each item
+    levels: Any,  # (B, K): the distinct first orders of each item, padded
+    n_levels: Any,  # (B,): how many of them each item has
     first: Any,  # (B, n): each candidate's first order, as an index into levels
     demands: Any,  # (B, H, S)
     waste_cost: Any,  # (B,)
@@ -86,45 +87,43 @@ def _kernel(
     n_samples = demands.shape[2]
     n_ages = on_hand.shape[1]
     lead = pipeline.shape[1]
-    n_levels = levels.shape[1]
-    base = np.empty((n_items, n_levels, n_ages, n_samples), np.float32)
-    base_cost = np.empty((n_items, n_levels, n_samples), np.float32)
-    for job in prange(n_items * n_levels):
-        b = job // n_levels
-        k = job - b * n_levels
-        ages = np.empty((n_ages, n_samples), np.float32)
-        acc = np.zeros(n_samples, np.float32)
-        for age in range(n_ages):
-            for s in range(n_samples):
-                ages[age, s] = on_hand[b, age]
-        for d in range(min(lead + 1, horizon)):
-            _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
-            arriving = pipeline[b, d] if d < lead else levels[b, k]
-            for s in range(n_samples):
-                ages[n_ages - 1, s] = arriving
-        if lead + 1 < horizon:
-            _day(ages, acc, demands[b, lead + 1], waste_cost[b], stockout_cost[b], fifo)
-        base[b, k] = ages
-        base_cost[b, k] = acc
     n_chunks = (n_candidates + _CHUNK - 1) // _CHUNK
-    for job in prange(n_items * n_chunks):
-        b = job // n_chunks
-        start = (job - b * n_chunks) * _CHUNK
-        ages = np.empty((n_ages, n_samples), np.float32)
-        acc = np.empty(n_samples, np.float32)
-        for c in range(start, min(start + _CHUNK, n_candidates)):
-            k = first[b, c]
-            ages[:, :] = base[b, k]
-            acc[:] = base_cost[b, k]
-            for d in range(lead + 2, horizon):
-                arriving = orders[b, c, d - lead - 1]
+    for b in range(n_items):  # one item at a time: its shared states stay small and cached
+        k_b = n_levels[b]
+        base = np.empty((k_b, n_ages, n_samples), np.float32)
+        base_cost = np.empty((k_b, n_samples), np.float32)
+        for k in prange(k_b):
+            ages = np.empty((n_ages, n_samples), np.float32)
+            acc = np.zeros(n_samples, np.float32)
+            for age in range(n_ages):
+                for s in range(n_samples):
+                    ages[age, s] = on_hand[b, age]
+            for d in range(min(lead + 1, horizon)):
+                _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
+                arriving = pipeline[b, d] if d < lead else levels[b, k]
                 for s in range(n_samples):
                     ages[n_ages - 1, s] = arriving
-                _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
-            total = np.float32(0.0)
-            for s in range(n_samples):
-                total += acc[s]
-            out[b, c] = -total / n_samples
+            if lead + 1 < horizon:
+                _day(ages, acc, demands[b, lead + 1], waste_cost[b], stockout_cost[b], fifo)
+            base[k] = ages
+            base_cost[k] = acc
+        for chunk in prange(n_chunks):
+            start = chunk * _CHUNK
+            ages = np.empty((n_ages, n_samples), np.float32)
+            acc = np.empty(n_samples, np.float32)
+            for c in range(start, min(start + _CHUNK, n_candidates)):
+                k = first[b, c]
+                ages[:, :] = base[k]
+                acc[:] = base_cost[k]
+                for d in range(lead + 2, horizon):
+                    arriving = orders[b, c, d - lead - 1]
+                    for s in range(n_samples):
+                        ages[n_ages - 1, s] = arriving
+                    _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
+                total = np.float32(0.0)
+                for s in range(n_samples):
+                    total += acc[s]
+                out[b, c] = -total / n_samples
 
 
 def rollout_values(
@@ -167,6 +166,7 @@ def rollout_values(
     distinct = [np.unique(row) for row in first_orders]
     width = max(len(u) for u in distinct)
     levels = np.zeros((n_items, width), dtype=np.float32)
+    counts = np.array([len(u) for u in distinct], dtype=np.int64)
     first = np.empty(first_orders.shape, dtype=np.int64)
     for b, u in enumerate(distinct):
         levels[b, : len(u)] = u
@@ -178,6 +178,7 @@ def rollout_values(
             np.ascontiguousarray(p, dtype=np.float32),
             np.ascontiguousarray(a, dtype=np.float32),
             levels,
+            counts,
             first,
             np.ascontiguousarray(d.transpose(0, 2, 1), dtype=np.float32),
             np.ascontiguousarray(costs[0]),

@@ -9,6 +9,7 @@ output. Trained on squared error with Adam; 50 dropout samples per forecast by d
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +22,8 @@ from models.calibration.metrics import calibration_error, gaussian_pit
 from models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
 from models.errors import ModelInputError, NotFittedError
 from models.types import FloatArray
+
+_PREDICT_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -106,7 +109,8 @@ class DemandModel:
         """MC-dropout Gaussian per day ahead: ``(mean, std)``, each ``(n, H)``."""
         net = self._net()
         net.train()  # dropout stays on: each pass is a sample of the approximate posterior
-        with torch.random.fork_rng(devices=[]), torch.no_grad():
+        # [ours] the seed is torch's global generator's: two requests at once must not interleave
+        with _PREDICT_LOCK, torch.random.fork_rng(devices=[]), torch.no_grad():
             torch.manual_seed(seed)
             xt = torch.as_tensor(np.asarray(x, dtype=np.float64), dtype=torch.float32)
             # one forward pass over every (sample, row): each copy draws its own dropout masks

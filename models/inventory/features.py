@@ -92,6 +92,6 @@ def features_before(history: FloatArray, day: pd.Timestamp, scale: float) -> Flo
 @lru_cache(maxsize=4096)
 def _calendar_row(day: pd.Timestamp) -> FloatArray:
     """The calendar features of one day (cached: every item of a store-day shares them)."""
-    row = calendar_features(pd.DatetimeIndex([day]))[0]
+    row: FloatArray = calendar_features(pd.DatetimeIndex([day]))[0]
     row.setflags(write=False)
     return row

@@ -147,10 +147,23 @@ def check_item(item: ItemToPlan, config: PlannerConfig) -> None:
         )
 
 
-def candidate_levels(item: ItemToPlan, config: PlannerConfig) -> FloatArray:
-    """[ours] The feasible orders from 0 to ``max_order_factor`` x the largest forecast mean."""
-    high = max(1, math.ceil(config.max_order_factor * float(np.max(item.loc))))
-    return item.rules.order_levels(high)
+MAX_ORDER = 1e9  # [ours] the largest order a planner considers (a request's unit bound)
+
+
+def order_range(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> float:
+    """[ours] Orders are searched from 0 to ``max_order_factor`` x the largest forecast mean, or
+    to the largest day's 99th percentile of demand if that is higher (a slow item's Gaussian
+    may sit below 0 with a long tail above it), at most ``MAX_ORDER``."""
+    tail = float(np.max(np.percentile(demands, 99, axis=0))) if demands.size else 0.0
+    high = max(1.0, config.max_order_factor * float(np.max(item.loc)), tail)
+    return min(float(math.ceil(high)), MAX_ORDER)
+
+
+def draw_candidates(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> FloatArray:
+    """``(n_candidates, horizon)`` feasible order sequences, uniform over the feasible orders."""
+    n_levels = item.rules.n_levels(order_range(item, demands, config))
+    pick = item.rng.integers(0, n_levels, size=(config.n_candidates, config.horizon))
+    return item.rules.level(pick)
 
 
 def plan_orders(
@@ -170,11 +183,7 @@ def plan_orders(
     ]
     if config.optimizer == "cem":
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
-    candidates = []
-    for item in items:
-        levels = candidate_levels(item, config)
-        pick = item.rng.integers(0, levels.size, size=(config.n_candidates, config.horizon))
-        candidates.append(levels[pick])
+    candidates = [draw_candidates(i, d, config) for i, d in zip(items, demands, strict=True)]
     groups: dict[tuple[int, int, str], list[int]] = {}
     for k, item in enumerate(items):
         key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
@@ -208,7 +217,8 @@ def _plan_cem(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> O
         )[0]  # fmt: skip
         return values
 
-    high = float(candidate_levels(item, config)[-1])
+    rules = item.rules
+    high = float(rules.level(rules.n_levels(order_range(item, demands, config)) - 1))
     result = cem(
         objective,
         0,

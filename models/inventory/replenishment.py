@@ -50,6 +50,8 @@ class Replenishment:
             and self.stockout_cost >= 0
         ):
             raise ModelInputError("unit costs must be finite and non-negative")
+        if self.waste_cost + self.stockout_cost <= 0:
+            raise ModelInputError("at least one unit cost must be positive (else every order ties)")
         if self.issuing not in ("random", "fifo"):
             raise ModelInputError(f"unknown issuing {self.issuing!r}")
 
@@ -82,11 +84,21 @@ class Replenishment:
         out: FloatArray = np.where(packs > 0, np.maximum(packs, self.smallest_order), 0.0)
         return out
 
-    def order_levels(self, high: float) -> FloatArray:
-        """Every feasible order from 0 up to at least ``high``, ascending."""
+    def n_levels(self, high: float) -> int:
+        """How many feasible orders there are from 0 up to at least ``high`` (0 included)."""
         top = max(self.smallest_order, math.ceil(max(high, 0.0) / self.case_pack) * self.case_pack)
-        packs = np.arange(self.smallest_order, top + 1, self.case_pack, dtype=np.float64)
-        return np.concatenate([[0.0], packs])
+        return 2 + (top - self.smallest_order) // self.case_pack
+
+    def level(self, index: ArrayLike) -> FloatArray:
+        """The feasible orders of ``index`` in ``0..n_levels - 1``: 0, then the smallest order
+        and whole case packs above it (no array of every level is ever built)."""
+        j = np.asarray(index, dtype=np.float64)
+        out: FloatArray = np.where(j > 0, self.smallest_order + (j - 1) * self.case_pack, 0.0)
+        return out
+
+    def order_levels(self, high: float) -> FloatArray:
+        """Every feasible order from 0 up to at least ``high``, ascending (small ranges only)."""
+        return self.level(np.arange(self.n_levels(high)))
 
     def cost(self, waste: ArrayLike, stockouts: ArrayLike) -> FloatArray:
         out: FloatArray = self.waste_cost * np.asarray(waste, dtype=np.float64) + (

@@ -31,6 +31,7 @@ from models.validation import as_finite_array
 F32 = NDArray[np.float32]
 _KERNEL_LOCK = threading.Lock()
 _CHUNK = 64  # candidates per parallel task
+_LEVEL_BLOCK = 256  # first orders whose shared states are held at once (memory: 256 x L x S)
 
 
 @njit(fastmath=True, cache=True, inline="always")
@@ -73,57 +74,61 @@ def _day(ages: Any, acc: Any, demand: Any, waste_cost: Any, stockout_cost: Any, 
 def _kernel(
     on_hand: Any,  # (B, L)
     pipeline: Any,  # (B, P)
-    orders: Any,  # (B, n, H)
-    levels: Any,  # (B, K): the distinct first orders of each item, padded
+    orders: Any,  # (B, n, H), each item's candidates sorted by their first order
+    levels: Any,  # (B, K): the distinct first orders of each item, ascending, padded
     n_levels: Any,  # (B,): how many of them each item has
-    first: Any,  # (B, n): each candidate's first order, as an index into levels
+    level_start: Any,  # (B, K + 1): where each level's candidates begin in the sorted order
     demands: Any,  # (B, H, S)
     waste_cost: Any,  # (B,)
     stockout_cost: Any,  # (B,)
     fifo: bool,
-    out: Any,  # (B, n)
+    out: Any,  # (B, n), in the sorted order
 ) -> None:
-    n_items, n_candidates, horizon = orders.shape
     n_samples = demands.shape[2]
     n_ages = on_hand.shape[1]
+    horizon = orders.shape[2]
     lead = pipeline.shape[1]
-    n_chunks = (n_candidates + _CHUNK - 1) // _CHUNK
-    for b in range(n_items):  # one item at a time: its shared states stay small and cached
-        k_b = n_levels[b]
-        base = np.empty((k_b, n_ages, n_samples), np.float32)
-        base_cost = np.empty((k_b, n_samples), np.float32)
-        for k in prange(k_b):
-            ages = np.empty((n_ages, n_samples), np.float32)
-            acc = np.zeros(n_samples, np.float32)
-            for age in range(n_ages):
-                for s in range(n_samples):
-                    ages[age, s] = on_hand[b, age]
-            for d in range(min(lead + 1, horizon)):
-                _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
-                arriving = pipeline[b, d] if d < lead else levels[b, k]
-                for s in range(n_samples):
-                    ages[n_ages - 1, s] = arriving
-            if lead + 1 < horizon:
-                _day(ages, acc, demands[b, lead + 1], waste_cost[b], stockout_cost[b], fifo)
-            base[k] = ages
-            base_cost[k] = acc
-        for chunk in prange(n_chunks):
-            start = chunk * _CHUNK
-            ages = np.empty((n_ages, n_samples), np.float32)
-            acc = np.empty(n_samples, np.float32)
-            for c in range(start, min(start + _CHUNK, n_candidates)):
-                k = first[b, c]
-                ages[:, :] = base[k]
-                acc[:] = base_cost[k]
-                for d in range(lead + 2, horizon):
-                    arriving = orders[b, c, d - lead - 1]
+    for b in range(orders.shape[0]):  # one item, and one block of levels, at a time
+        for lo in range(0, n_levels[b], _LEVEL_BLOCK):
+            hi = min(lo + _LEVEL_BLOCK, n_levels[b])
+            base = np.empty((hi - lo, n_ages, n_samples), np.float32)
+            base_cost = np.empty((hi - lo, n_samples), np.float32)
+            for k in prange(hi - lo):
+                ages = np.empty((n_ages, n_samples), np.float32)
+                acc = np.zeros(n_samples, np.float32)
+                for age in range(n_ages):
+                    for s in range(n_samples):
+                        ages[age, s] = on_hand[b, age]
+                for d in range(min(lead + 1, horizon)):
+                    _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
+                    arriving = pipeline[b, d] if d < lead else levels[b, lo + k]
                     for s in range(n_samples):
                         ages[n_ages - 1, s] = arriving
-                    _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
-                total = np.float32(0.0)
-                for s in range(n_samples):
-                    total += acc[s]
-                out[b, c] = -total / n_samples
+                if lead + 1 < horizon:
+                    _day(ages, acc, demands[b, lead + 1], waste_cost[b], stockout_cost[b], fifo)
+                base[k] = ages
+                base_cost[k] = acc
+            first_c, last_c = level_start[b, lo], level_start[b, hi]
+            n_chunks = (last_c - first_c + _CHUNK - 1) // _CHUNK
+            for chunk in prange(n_chunks):
+                start = first_c + chunk * _CHUNK
+                ages = np.empty((n_ages, n_samples), np.float32)
+                acc = np.empty(n_samples, np.float32)
+                k = lo
+                for c in range(start, min(start + _CHUNK, last_c)):
+                    while level_start[b, k + 1] <= c:
+                        k += 1
+                    ages[:, :] = base[k - lo]
+                    acc[:] = base_cost[k - lo]
+                    for d in range(lead + 2, horizon):
+                        arriving = orders[b, c, d - lead - 1]
+                        for s in range(n_samples):
+                            ages[n_ages - 1, s] = arriving
+                        _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
+                    total = np.float32(0.0)
+                    for s in range(n_samples):
+                        total += acc[s]
+                    out[b, c] = -total / n_samples
 
 
 def rollout_values(
@@ -162,15 +167,18 @@ def rollout_values(
         np.broadcast_to(np.asarray(c, dtype=np.float32), (n_items,))
         for c in (waste_cost, stockout_cost)
     ]
-    first_orders = a[:, :, 0]
-    distinct = [np.unique(row) for row in first_orders]
-    width = max(len(u) for u in distinct)
+    # each item's candidates sorted by their first order, so that one level's are contiguous
+    sort = np.argsort(a[:, :, 0], axis=1, kind="stable")
+    a = np.take_along_axis(a, sort[:, :, None], axis=1)
+    distinct = [np.unique(row, return_counts=True) for row in a[:, :, 0]]
+    width = max(len(u) for u, _ in distinct)
     levels = np.zeros((n_items, width), dtype=np.float32)
-    counts = np.array([len(u) for u in distinct], dtype=np.int64)
-    first = np.empty(first_orders.shape, dtype=np.int64)
-    for b, u in enumerate(distinct):
+    counts = np.array([len(u) for u, _ in distinct], dtype=np.int64)
+    level_start = np.zeros((n_items, width + 1), dtype=np.int64)
+    for b, (u, n) in enumerate(distinct):
         levels[b, : len(u)] = u
-        first[b] = np.searchsorted(u, first_orders[b])
+        level_start[b, 1 : len(u) + 1] = np.cumsum(n)
+        level_start[b, len(u) + 1 :] = a.shape[1]
     out = np.empty((n_items, a.shape[1]), dtype=np.float32)
     with _KERNEL_LOCK:
         _kernel(
@@ -179,14 +187,16 @@ def rollout_values(
             np.ascontiguousarray(a, dtype=np.float32),
             levels,
             counts,
-            first,
+            level_start,
             np.ascontiguousarray(d.transpose(0, 2, 1), dtype=np.float32),
             np.ascontiguousarray(costs[0]),
             np.ascontiguousarray(costs[1]),
             issuing == "fifo",
             out,
         )
-    return out.astype(np.float64)
+    values = np.empty_like(out, dtype=np.float64)
+    np.put_along_axis(values, sort, out.astype(np.float64), axis=1)
+    return values
 
 
 def warm_up() -> None:

@@ -17,9 +17,9 @@ from models.errors import ModelInputError
 from models.inventory.planner import (
     ItemToPlan,
     PlannerConfig,
-    candidate_levels,
     check_item,
     demand_samples,
+    draw_candidates,
 )
 from models.inventory.rollout import rollout_values, sequence_outcomes
 from models.types import FloatArray
@@ -40,15 +40,14 @@ class Evaluation:
 def evaluate_order(
     item: ItemToPlan, quantity: float, config: PlannerConfig | None = None
 ) -> Evaluation:
+    """``quantity`` as given (the caller makes it feasible: ``Replenishment.feasible``)."""
     config = config or PlannerConfig()
     check_item(item, config)
     if not np.isfinite(quantity) or quantity < 0:
         raise ModelInputError("the quantity must be finite and non-negative")
     rules = item.rules
     demands = demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
-    levels = candidate_levels(item, config)
-    pick = item.rng.integers(0, levels.size, size=(config.n_candidates, config.horizon))
-    candidates = levels[pick]
+    candidates = draw_candidates(item, demands, config)
     candidates[:, 0] = quantity
     values = rollout_values(
         item.inventory[None], item.pipeline[None], candidates[None], demands[None],

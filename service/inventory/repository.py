@@ -86,7 +86,7 @@ def add_outcome(session: Session, order_id: int, outcome: dict[str, float]) -> N
 
 def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
     """The orders with an outcome that ``query`` selects: item, day, planner, quantity, demand,
-    waste and stock-outs."""
+    waste, stock-outs and the rules (unit costs) the order was planned under."""
     statement = select(
         OrderRow.item,
         OrderRow.day,
@@ -95,6 +95,7 @@ def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
         SalesRow.demand,
         SalesRow.waste,
         SalesRow.stockouts,
+        OrderRow.parameters,
     ).join(SalesRow, SalesRow.order_id == OrderRow.id)
     if query.start is not None:
         statement = statement.where(OrderRow.day >= query.start)

@@ -42,7 +42,7 @@ class Rules(Strict):
     waste_cost: UnitCost | None = None
     stockout_cost: UnitCost | None = None
     issuing: Literal["random", "fifo"] | None = None
-    case_pack: Annotated[int, Field(strict=True, ge=1, le=int(MAX_UNITS))] | None = None
+    case_pack: Annotated[int, Field(strict=True, ge=1, le=1_000_000)] | None = None
     min_order: Count | None = None
 
 
@@ -130,10 +130,12 @@ class CostSummary(BaseModel):
 
 class WhatIf(BaseModel):
     """What ordering ``quantity`` today is expected to do over the horizon, the later days
-    ordered by the planner's best continuation (``sequence``)."""
+    ordered by the planner's best continuation (``sequence``). ``quantity`` is the requested
+    one made feasible (whole case packs, the minimum order)."""
 
     item: str
     quantity: int
+    requested_quantity: int | None = None
     planner: str
     model_version: int | None
     sequence: list[float]
@@ -196,6 +198,9 @@ class KpiQuery(Strict):
 
 
 class KpiRow(BaseModel):
+    """``reward`` is the paper's, ``-(wasted + stockouts)``; ``cost`` weighs them with each
+    order's unit costs (the same when they are 1)."""
+
     item: str | None
     day: dt.date | None = None
     planner: str
@@ -207,3 +212,4 @@ class KpiRow(BaseModel):
     waste_percent: float
     stockout_percent: float
     reward: float
+    cost: float

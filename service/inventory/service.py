@@ -91,8 +91,17 @@ def order(
     return _log(factory, decisions, version, runtime, request.date, request.store, None)[0]
 
 
+MAX_BATCH_AGES = 6000  # [ours] items x shelf life one request may plan (the planner's work)
+
+
 def _batch_entries(runtime: InventoryRuntime, request: OrdersRequest, batch_id: str) -> list[Entry]:
-    return [
+    for item in request.items:
+        if item.event_id is None and len(batch_id) + 1 + len(item.item) > 128:
+            raise InvalidInput(
+                f"item {item.item!r}: its default event id {batch_id}-{item.item} would be over "
+                "128 characters; give the item an event_id or the request a shorter one"
+            )
+    entries = [
         entry_of(
             runtime,
             item,
@@ -102,6 +111,13 @@ def _batch_entries(runtime: InventoryRuntime, request: OrdersRequest, batch_id: 
         )  # fmt: skip
         for item in request.items
     ]
+    ages = sum(e.rules.shelf_life for e in entries)
+    if ages > MAX_BATCH_AGES:
+        raise InvalidInput(
+            f"the batch asks to plan {len(entries)} items with {ages} shelf ages in all, more "
+            f"than the {MAX_BATCH_AGES} one request may: split it"
+        )
+    return entries
 
 
 def orders(
@@ -147,10 +163,11 @@ def evaluate(
     for p in prepared:
         e = p.entry
         decision = planned.get(e.item)
-        quantity = e.quantity if decision is None else decision.quantity
+        requested = e.quantity if decision is None else decision.quantity
+        quantity = int(e.rules.feasible(float(requested or 0)))
         planner = request.planner if decision is None else decision.planner
         try:
-            result = evaluate_order(item_to_plan(p), float(quantity or 0), config)
+            result = evaluate_order(item_to_plan(p), float(quantity), config)
         except ModelInputError as exc:
             log.exception("the what-if of item %s failed: %s", e.item, exc)
             raise PlanningFailed(
@@ -160,7 +177,8 @@ def evaluate(
         out.append(
             WhatIf(
                 item=e.item,
-                quantity=int(quantity or 0),
+                quantity=quantity,
+                requested_quantity=e.quantity,
                 planner=planner,
                 model_version=None if p.fallback else version,
                 sequence=result.sequence.tolist(),
@@ -242,6 +260,12 @@ def kpis(factory: sessionmaker[Session], query: KpiQuery) -> list[KpiRow]:
         wasted = float(sum(m.waste for m in members))
         stockouts = float(sum(m.stockouts for m in members))
         demand = float(sum(m.demand for m in members))
+        cost = float(
+            sum(
+                _unit_cost(m, "waste_cost") * m.waste + _unit_cost(m, "stockout_cost") * m.stockouts
+                for m in members
+            )
+        )
         out.append(
             KpiRow(
                 item=item,
@@ -255,6 +279,12 @@ def kpis(factory: sessionmaker[Session], query: KpiQuery) -> list[KpiRow]:
                 waste_percent=100.0 * wasted / shipped if shipped else 0.0,
                 stockout_percent=100.0 * stockouts / demand if demand else 0.0,
                 reward=-(wasted + stockouts),
+                cost=cost,
             )
         )
     return out
+
+
+def _unit_cost(row: Any, name: str) -> float:
+    """An order's unit cost (1, the paper's, for orders logged before rules were kept)."""
+    return float((row.parameters or {}).get(name, 1.0))

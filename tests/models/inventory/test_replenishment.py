@@ -3,6 +3,7 @@ the compiled rollout checked against a brute-force play of the simulator."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
 import numpy as np
@@ -48,6 +49,21 @@ def test_rollout_values_match_a_brute_force_play_of_the_simulator(issuing, lead,
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
 
 
+def test_rollout_values_hold_with_many_first_orders_and_items_that_have_few():
+    """More distinct first orders than one block of shared states (256), beside an item with
+    four: the padding and the blocks must not mix candidates up."""
+    rng = np.random.default_rng(9)
+    n, samples = 700, 12
+    orders = rng.integers(0, 4, (2, n, 5)).astype(float)
+    orders[0, :, 0] = rng.permutation(np.arange(n) % 600)  # 600 levels, shuffled
+    q0, pipe = rng.integers(0, 9, (2, 3)).astype(float), np.zeros((2, 0))
+    demands = rng.poisson(5, (2, samples, 5)).astype(float)
+    costs = np.ones(2)
+    got = rollout_values(q0, pipe, orders, demands, costs, costs, "proportional")
+    want = _brute_force(q0, pipe, orders, demands, costs, costs, "proportional")
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
+
+
 def test_fifo_sells_the_oldest_units_first():
     day = step([[4, 5, 6]], [0], [7], issuing="fifo")
     # 4 units expiring tomorrow and 3 of the next age sold; nothing left to waste
@@ -64,9 +80,28 @@ def test_feasible_orders_are_whole_case_packs_and_zero_or_at_least_the_minimum()
     assert PAPER_RULES.order_levels(3).tolist() == [0, 1, 2, 3]
 
 
+def test_a_huge_order_range_is_never_built_as_an_array():
+    rules = Replenishment(case_pack=7)
+    assert rules.n_levels(3e9) == 2 + (math.ceil(3e9 / 7) * 7 - 7) // 7
+    assert rules.level([0, 1, 2, rules.n_levels(3e9) - 1]).tolist()[:3] == [0, 7, 14]
+    plan = plan_order([0, 0, 0], [9e8] * 5, [1e7] * 5, np.random.default_rng(0),
+                      PlannerConfig(n_candidates=200, n_samples=20))  # fmt: skip
+    assert 0 <= plan.order <= 1e9
+
+
+def test_a_slow_item_with_a_long_tail_is_searched_past_its_gaussian_mean():
+    """loc -2, scale 10: the censored mean is about 3 and the 95% quantile about 14; the old
+    range (3 x max loc) offered only orders 0 and 1."""
+    config = PlannerConfig(n_candidates=2000, n_samples=300)
+    plan = plan_order([0, 0, 0], [-2.0] * 5, [10.0] * 5, np.random.default_rng(0), config,
+                      rules=replace(PAPER_RULES, stockout_cost=10.0))  # fmt: skip
+    assert plan.order > 1
+
+
 def test_bad_rules_are_refused():
     for bad in ({"lead_time": 0}, {"shelf_life": 0}, {"case_pack": 0}, {"waste_cost": -1.0},
-                {"stockout_cost": float("inf")}, {"issuing": "lifo"}):  # fmt: skip
+                {"stockout_cost": float("inf")}, {"issuing": "lifo"},
+                {"waste_cost": 0.0, "stockout_cost": 0.0}):  # fmt: skip
         with pytest.raises(ModelInputError):
             Replenishment(**bad)
 

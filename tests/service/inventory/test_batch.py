@@ -113,7 +113,14 @@ def _bad_batches(panel: SalesPanel) -> list[tuple[str, dict[str, Any]]]:
         ("a missing pipeline", pipeline),
         ("a lead time as long as the horizon", lead),
         ("no items", {**good, "items": []}),
-        ("too many items", {**good, "items": good["items"] * 300}),
+        ("too many items", {**good, "items": [{**good["items"][0], "item": f"i{k}"}
+                                              for k in range(1001)]}),
+        ("too much work", {**good, "parameters": {"shelf_life": 60}, "items": [
+            {**good["items"][0], "item": f"i{k}", "inventory": [0] * 60} for k in range(101)]}),
+        ("a default event id over 128 characters", {**good, "event_id": "e" * 100,
+            "items": [{**good["items"][0], "item": "x" * 40}]}),
+        ("a negative minimum order", {**good, "parameters": {"min_order": -1}}),
+        ("no unit cost", {**good, "parameters": {"waste_cost": 0.0, "stockout_cost": 0.0}}),
         ("a case pack of 0", {**good, "parameters": {"case_pack": 0}}),
         ("a unit cost of 1e308", huge_cost),
         ("an unknown rule", {**good, "parameters": {"holding_cost": 1.0}}),
@@ -137,7 +144,36 @@ def test_bad_batches_are_4xx_and_write_nothing(
             out = shop.post(path, json=body)
             assert 400 <= out.status_code < 500, (what, path, out.text)
             assert set(out.json()) == {"type", "detail"}, (what, out.text)
+    # the single /order refuses the same way
+    good = _batch(panel)
+    one = {**good["items"][0], "date": good["date"]}
+    for bad in ({**one, "parameters": {"lead_time": 2}},  # its pipeline is missing
+                {**one, "parameters": {"case_pack": 10**7}},
+                {**one, "pipeline": [1.0] * 31}, {**one, "inventory": [1e308] * 5}):  # fmt: skip
+        out = shop.post("/order", json=bad)
+        assert out.status_code == 422 and set(out.json()) == {"type", "detail"}, out.text
     assert _count(migrated_url, OrderRow) == before
+
+
+def test_extreme_but_valid_requests_are_answered_not_5xx(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    body = _batch(panel, event_id="x1", parameters={"case_pack": 10**6, "min_order": 10**9})
+    body["items"].append({"item": "unknown", "inventory": [1e9] * 5, "history": [1e9] * 7})
+    for path in ("/orders/evaluate", "/orders"):
+        out = shop.post(path, json=body)
+        assert out.status_code == 200, (path, out.text)
+
+
+def test_a_what_if_quantity_is_made_feasible(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    panel = artifact[1]
+    body = _batch(panel, parameters={"case_pack": 6, "min_order": 20})
+    body["items"] = [{**body["items"][0], "quantity": 7}]
+    e = shop.post("/orders/evaluate", json=body).json()["evaluations"][0]
+    assert (e["requested_quantity"], e["quantity"]) == (7, 24)
 
 
 def test_the_replenishment_parameters_shape_the_orders_and_are_logged(
@@ -164,6 +200,11 @@ def test_the_replenishment_parameters_shape_the_orders_and_are_logged(
     # FIFO is how the day's unreported waste is derived: the oldest units sell first
     sale = shop.post("/webhooks/sales", json={"event_id": logged[0].event_id, "demand": 1.0})
     assert sale.json()["waste"] == 0.0  # the one unit expiring today was sold
+    sale = shop.post("/webhooks/sales", json={"event_id": logged[1].event_id, "demand": 9.0})
+    kpis = shop.get("/inventory/kpis", params={"event_prefix": "p-calibrated"}).json()
+    (row,) = kpis
+    assert row["cost"] == pytest.approx(0.5 * row["wasted"] + 4.0 * row["stockouts"])
+    assert row["stockouts"] > 0  # 9 wanted, 6 on the shelf: the cost weighs them
     # a single /order takes the same parameters
     single = shop.post("/order", json={**body["items"][0], "date": body["date"],
                                        "parameters": rules, "event_id": "p-one"})  # fmt: skip
@@ -215,11 +256,12 @@ def test_every_planner_answers_a_batch(
     assert {o["planner"] for o in out.json()["orders"]} == {planner}
 
 
-def test_concurrent_batches_are_all_planned(
+def test_concurrent_batches_are_all_planned_and_reproducible(
     shop: TestClient, artifact: tuple[Path, SalesPanel]
 ) -> None:
     """The compiled planner must not be entered by two threads at once (numba's default
-    threading layer aborts the process): concurrent requests queue for it."""
+    threading layer aborts the process), and the forecast's seeded dropout must not interleave
+    between threads: the same what-if asked six times at once answers six times the same."""
     from concurrent.futures import ThreadPoolExecutor
 
     panel = artifact[1]
@@ -228,4 +270,9 @@ def test_concurrent_batches_are_all_planned(
             pool.map(lambda k: shop.post("/orders", json=_batch(panel, event_id=f"cc{k}")),
                      range(12))
         )  # fmt: skip
+        same = list(
+            pool.map(lambda _: shop.post("/orders/evaluate", json=_batch(panel, event_id="cc")),
+                     range(6))
+        )  # fmt: skip
     assert [a.status_code for a in answers] == [200] * 12
+    assert all(a.json() == same[0].json() for a in same)

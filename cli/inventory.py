@@ -62,13 +62,17 @@ def inventory_train(
     items: int = typer.Option(100, min=1, help="top-selling items"),
     epochs: int = typer.Option(20, min=1),
     seed: int = typer.Option(0),
+    by: str = typer.Option(
+        "item", help="item: one series per item, summed over stores; store: one per store and item"
+    ),
     train_start: str = TRAIN_START,
     train_end: str = TRAIN_END,
     test_start: str = TEST_START,
     test_end: str = TEST_END,
 ) -> None:
     """Train the MC-dropout demand model, recalibrate it, and store a versioned artifact (with
-    its calendar: the server refuses orders for days it trained on)."""
+    its calendar: the server refuses orders for days it trained on). With --by store, /order
+    forecasts the named store's own series (and requires the store)."""
     from rich.progress import Progress
 
     from models.datasets.favorita import load_panel
@@ -77,7 +81,10 @@ def inventory_train(
     from models.inventory.forecaster import save, train_forecaster
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
-    panel = load_panel(data, n_items=items, calendar=calendar)
+    if by not in ("item", "store"):
+        typer.echo(f"--by must be item or store, not {by!r}", err=True)
+        raise typer.Exit(2)
+    panel = load_panel(data, n_items=items, calendar=calendar, by_store=by == "store")
     config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
     with Progress() as progress:
         bar = progress.add_task("training demand model", total=epochs)

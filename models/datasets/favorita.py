@@ -71,19 +71,22 @@ PAPER = Calendar()
 
 @dataclass(frozen=True)
 class SalesPanel:
-    """Daily demand of ``items`` (columns) on ``dates`` (rows), and the units returned."""
+    """Daily demand of ``items`` (columns) on ``dates`` (rows), and the units returned; with
+    ``stores``, column ``k`` is item ``items[k]`` in store ``stores[k]`` (a panel by store)."""
 
     dates: pd.DatetimeIndex
     items: list[int]
     demand: NDArray[np.float64]
     returns: NDArray[np.float64]
     perishable: NDArray[np.bool_]
+    stores: list[int] | None = None
 
     def between(self, start: str, end: str) -> SalesPanel:
         mask = (self.dates >= pd.Timestamp(start)) & (self.dates <= pd.Timestamp(end))
         return SalesPanel(
-            self.dates[mask], self.items, self.demand[mask], self.returns[mask], self.perishable
-        )
+            self.dates[mask], self.items, self.demand[mask], self.returns[mask], self.perishable,
+            self.stores,
+        )  # fmt: skip
 
 
 def _chunks(path: Path, store: int | None, start: str, end: str) -> Iterator[pd.DataFrame]:
@@ -108,8 +111,10 @@ def load_favorita(
     end: str = TEST_END,
     store: int | None = None,
     rank_end: str = TRAIN_END,
+    by_store: bool = False,
 ) -> SalesPanel:
-    """The ``n_items`` top sellers (ranked on ``start..rank_end``) as a daily panel."""
+    """The ``n_items`` top sellers (ranked on ``start..rank_end``) as a daily panel, summed
+    over stores, or (``by_store``) one series per store and top seller, item by item."""
     train, items_file = data_dir / "train.csv", data_dir / "items.csv"
     if not train.is_file():
         gz = data_dir / "train.csv.gz"
@@ -122,39 +127,54 @@ def load_favorita(
     if n_items < 1:
         raise ModelInputError("n_items must be at least 1")
     totals: pd.Series = pd.Series(dtype="float64")
+    seen_stores: set[int] = set()
     for chunk in _chunks(train, store, start, rank_end):
         positive = chunk[chunk["unit_sales"] > 0]
         totals = totals.add(positive.groupby("item_nbr")["unit_sales"].sum(), fill_value=0.0)
+        seen_stores.update(int(s) for s in chunk["store_nbr"].unique())
     if totals.empty:
         raise ModelInputError(f"no sales between {start} and {rank_end}")
     top = [int(i) for i in totals.sort_values(ascending=False, kind="stable").index[:n_items]]
+    stores = sorted(seen_stores) if by_store else None
+    series = [(s, i) for i in top for s in stores] if stores else [(0, i) for i in top]
     dates = pd.date_range(start, end, freq="D")
-    position = {item: j for j, item in enumerate(top)}
-    demand = np.zeros((dates.size, len(top)))
-    returns = np.zeros((dates.size, len(top)))
+    item_at = {item: j for j, item in enumerate(top)}
+    store_at = {s: j for j, s in enumerate(stores or [])}
+    width = len(stores) if stores else 1
+    demand = np.zeros((dates.size, len(series)))
+    returns = np.zeros((dates.size, len(series)))
     for chunk in _chunks(train, store, start, end):
-        chunk = chunk[chunk["item_nbr"].isin(position)]
+        chunk = chunk[chunk["item_nbr"].isin(top)]
         if chunk.empty:
             continue
         rows = dates.get_indexer(pd.to_datetime(chunk["date"]))
-        cols = chunk["item_nbr"].map(position).to_numpy()
+        cols = chunk["item_nbr"].map(item_at).to_numpy() * width  # series are item-major
+        if stores:
+            cols = cols + chunk["store_nbr"].map(store_at).fillna(-1e9).to_numpy().astype(int)
+            keep = cols >= 0  # a store that sold nothing on the ranking days has no series
+            rows, cols, chunk = rows[keep], cols[keep], chunk[keep]
         sales = chunk["unit_sales"].to_numpy()
         np.add.at(demand, (rows, cols), np.where(sales > 0, sales, 0.0))
         np.add.at(returns, (rows, cols), np.where(sales < 0, -sales, 0.0))
-    perishable = np.zeros(len(top), dtype=bool)
+    perishable = np.zeros(len(series), dtype=bool)
     if items_file.is_file():
         info = pd.read_csv(items_file).set_index("item_nbr")
-        perishable = np.array([bool(info["perishable"].get(i, 0)) for i in top])
-    return SalesPanel(dates, top, demand, returns, perishable)
+        perishable = np.array([bool(info["perishable"].get(i, 0)) for _, i in series])
+    items = [i for _, i in series]
+    by = [s for s, _ in series] if stores else None
+    return SalesPanel(dates, items, demand, returns, perishable, by)
 
 
-def load_panel(data_dir: Path, n_items: int = 100, calendar: Calendar = PAPER) -> SalesPanel:
+def load_panel(
+    data_dir: Path, n_items: int = 100, calendar: Calendar = PAPER, by_store: bool = False
+) -> SalesPanel:
     """``load_favorita`` over ``calendar``: from the first training day to the last test day,
-    the top sellers ranked on the training range."""
+    the top sellers ranked on the training range (by store when asked)."""
     return load_favorita(
         data_dir,
         n_items=n_items,
         start=calendar.train_start,
         end=calendar.test_end,
         rank_end=calendar.train_end,
+        by_store=by_store,
     )

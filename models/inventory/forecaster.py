@@ -26,12 +26,23 @@ from models.types import FloatArray
 
 @dataclass
 class DemandForecaster:
-    """A trained model with the items it knows and their scales."""
+    """A trained model with the series it knows and their scales: one per item (summed over
+    stores), or with ``stores`` one per store and item (``caldec inventory train --by store``)."""
 
     model: DemandModel
     items: list[int]
     scale: FloatArray
     metrics: dict[str, Any]
+    stores: list[int] | None = None
+
+    def series_index(self) -> dict[tuple[str | None, str], int]:
+        """``(store, item)`` (``store`` ``None`` when forecasting per item) -> series."""
+        if self.stores is None:
+            return {(None, str(i)): k for k, i in enumerate(self.items)}
+        return {
+            (str(s), str(i)): k
+            for k, (s, i) in enumerate(zip(self.stores, self.items, strict=True))
+        }
 
     @property
     def calendar(self) -> Calendar:
@@ -87,6 +98,7 @@ def train_forecaster(
     mean, std = model.predict(cal_x, seed=config.seed)
     model.fit_recalibration(mean, std, cal_y)
     metrics: dict[str, Any] = {
+        "by": "store" if panel.stores is not None else "item",
         "n_train": int(fit_mask.sum() * len(panel.items)),
         "n_calibration": int(cal_y.shape[0]),
         "calibration_start": str(cut.date()),
@@ -106,18 +118,20 @@ def train_forecaster(
                 ),
             }
         )
-    return DemandForecaster(model, list(panel.items), scale, metrics)
+    stores = list(panel.stores) if panel.stores is not None else None
+    return DemandForecaster(model, list(panel.items), scale, metrics, stores)
 
 
 def to_bytes(forecaster: DemandForecaster) -> bytes:
     """The forecaster's weights, items, scales and recalibrators as npz bytes."""
-    return encode_state(
-        {
-            "model": forecaster.model.to_state(),
-            "items": np.array(forecaster.items),
-            "scale": forecaster.scale,
-        }
-    )
+    state: dict[str, Any] = {
+        "model": forecaster.model.to_state(),
+        "items": np.array(forecaster.items),
+        "scale": forecaster.scale,
+    }
+    if forecaster.stores is not None:
+        state["stores"] = np.array(forecaster.stores)
+    return encode_state(state)
 
 
 def from_bytes(
@@ -125,11 +139,13 @@ def from_bytes(
 ) -> DemandForecaster:
     state = decode_state(blob)
     model = DemandModel.from_state(config, state["model"])
+    stores = state.get("stores")
     return DemandForecaster(
         model,
         [int(i) for i in np.asarray(state["items"])],
         np.asarray(state["scale"], dtype=np.float64),
         metrics or {},
+        None if stores is None else [int(s) for s in np.asarray(stores)],
     )
 
 

@@ -165,7 +165,18 @@ def prepare(
 ) -> tuple[list[Prepared], int]:
     """Forecast every entry in one pass of the demand model; returns them and its version."""
     forecaster, version = _serving(runtime, date)
-    index = {str(i): k for k, i in enumerate(forecaster.items)}
+    series = forecaster.series_index()
+    by_store = forecaster.stores is not None
+    if by_store and store is None:
+        raise InvalidInput(
+            "the demand model forecasts each store's series (trained with --by store): "
+            "name the store"
+        )
+    index = {
+        e.item: series[key]
+        for e in entries
+        if (key := (store if by_store else None, e.item)) in series
+    }
     needs = [MIN_HISTORY if e.item in index else FALLBACK_DAYS for e in entries]
     wanted = [(e.item, n) for e, n in zip(entries, needs, strict=True) if e.history is None]
     filled = logged_histories(factory, wanted, store, date)
@@ -206,9 +217,10 @@ def prepare(
         if out[k] is None:
             recent = np.asarray(histories[k][-FALLBACK_DAYS:], dtype=np.float64)
             m, s = np.full(horizon, recent.mean()), np.full(horizon, recent.std())
+            where = f" in store {store!r}" if by_store else ""
             reason = (
-                f"the demand model does not know item {entry.item!r}: ordered by the 1.5 x E[D] "
-                f"heuristic with E[D] the mean of its last {FALLBACK_DAYS} days"
+                f"the demand model does not know item {entry.item!r}{where}: ordered by the "
+                f"1.5 x E[D] heuristic with E[D] the mean of its last {FALLBACK_DAYS} days"
             )
             out[k] = Prepared(entry, m, s, m, s, [None] * horizon, reason)
     return [p for p in out if p is not None], version

@@ -69,6 +69,8 @@ class DemandModel:
     def __init__(self, config: DemandModelConfig) -> None:
         self.config = config
         self.recalibrators_: list[IsotonicRecalibrator | None] = [None] * config.horizon
+        # [ours] per day ahead, what the MC-dropout std is multiplied by before recalibration
+        self.variance_scale_: FloatArray = np.ones(config.horizon)
 
     def fit(
         self, x: FloatArray, y: FloatArray, progress: Callable[[int, float], None] | None = None
@@ -122,9 +124,20 @@ class DemandModel:
         return mean, np.maximum(std, 1e-6)
 
     def fit_recalibration(self, mean: FloatArray, std: FloatArray, y: FloatArray) -> DemandModel:
-        """One isotonic recalibrator per day ahead, on held-out calibration forecasts."""
+        """One isotonic recalibrator per day ahead, on held-out calibration forecasts, after a
+        variance scale.
+
+        [ours] MC dropout's spread can be far too narrow (about 17 times on the synthetic
+        Favorita files): most held-out PIT values are then 0 or 1 to within 1e-6, an isotonic
+        map of them cannot widen the forecast past the sampler's clip (4.75 sigma), and the
+        recalibrated upper tail stays short. So each day ahead's std is first multiplied by
+        ``sqrt(mean(z^2))`` on the calibration set (the scale's maximum likelihood with the mean
+        fixed), and the paper's isotonic recalibrator is fit on the PITs of that Gaussian."""
+        z = (y - mean) / np.maximum(std, 1e-12)
+        self.variance_scale_ = np.clip(np.sqrt(np.mean(z * z, axis=0)), 1e-3, 1e6)
+        scaled = std * self.variance_scale_[None, :]
         self.recalibrators_ = [
-            IsotonicRecalibrator().fit(gaussian_pit(mean[:, h], std[:, h], y[:, h]))
+            IsotonicRecalibrator().fit(gaussian_pit(mean[:, h], scaled[:, h], y[:, h]))
             for h in range(self.config.horizon)
         ]
         return self
@@ -132,13 +145,13 @@ class DemandModel:
     def calibration_errors(
         self, mean: FloatArray, std: FloatArray, y: FloatArray
     ) -> dict[str, list[float]]:
-        """Eq. 2 per day ahead, raw and after the fitted recalibrators."""
+        """Eq. 2 per day ahead, raw and after the variance scale and the recalibrators."""
         raw, recal = [], []
         for h in range(self.config.horizon):
-            pit = gaussian_pit(mean[:, h], std[:, h], y[:, h])
-            raw.append(calibration_error(pit))
+            raw.append(calibration_error(gaussian_pit(mean[:, h], std[:, h], y[:, h])))
             r = self.recalibrators_[h]
-            recal.append(calibration_error(r.transform(pit)) if r is not None else raw[-1])
+            scaled = gaussian_pit(mean[:, h], std[:, h] * self.variance_scale_[h], y[:, h])
+            recal.append(calibration_error(r.transform(scaled)) if r is not None else raw[-1])
         return {"raw": raw, "recalibrated": recal}
 
     def to_state(self) -> dict[str, Any]:
@@ -147,7 +160,7 @@ class DemandModel:
             for k, v in self._net().state_dict().items()
         }
         recal = {str(h): r.to_state() for h, r in enumerate(self.recalibrators_) if r is not None}
-        return {"weights": weights, "recalibrators": recal}
+        return {"weights": weights, "recalibrators": recal, "variance_scale": self.variance_scale_}
 
     @classmethod
     def from_state(cls, config: DemandModelConfig, state: dict[str, Any]) -> DemandModel:
@@ -160,6 +173,8 @@ class DemandModel:
             }
         )
         model.net_ = net
+        if "variance_scale" in state:  # artifacts made before it was fit have none: 1
+            model.variance_scale_ = np.asarray(state["variance_scale"], dtype=np.float64)
         for key, value in dict(state.get("recalibrators", {})).items():
             recal = recalibrator_from_state(value)
             if isinstance(recal, IsotonicRecalibrator):

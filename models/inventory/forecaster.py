@@ -59,13 +59,20 @@ class DemandForecaster:
         calibrated: bool = True,
     ) -> tuple[FloatArray, FloatArray, list[Any]]:
         """Unscaled ``(mean, std)`` per day ahead for feature rows ``x`` of the given items,
-        and the recalibrators to sample with (``None`` entries when uncalibrated)."""
+        and the recalibrators to sample with: calibrated, the std is the variance-scaled one
+        the recalibrators apply to (``DemandModel.fit_recalibration``); uncalibrated, the raw
+        MC-dropout std and ``None`` recalibrators."""
         mean, std = self.model.predict(x, seed=seed)
         s = self.scale[item_index][:, None]
-        recal = (
-            list(self.model.recalibrators_) if calibrated else [None] * self.model.config.horizon
-        )
-        return mean * s, std * s, recal
+        if not calibrated:
+            return mean * s, std * s, [None] * self.model.config.horizon
+        scaled = std * self.model.variance_scale_[None, :]
+        return mean * s, scaled * s, list(self.model.recalibrators_)
+
+    @property
+    def variance_scale(self) -> FloatArray:
+        """Per day ahead, the factor from the raw MC-dropout std to the recalibrators' base."""
+        return self.model.variance_scale_
 
 
 def _rows(

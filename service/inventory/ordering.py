@@ -82,6 +82,7 @@ class Prepared:
     std: FloatArray
     recal: list[Any]
     fallback: str | None = None
+    logged_scale: FloatArray | None = None  # the std logged for the refit (default: scale)
 
 
 @dataclass
@@ -211,8 +212,11 @@ def prepare(
                 x, rows, seed=forecast_seed % 2**31, calibrated=calibrated
             )
             mean, std = demand_moments(loc, scale)
+        # the refit's PITs are always of the Gaussian the recalibrators apply to (the variance-
+        # scaled one), whichever planner ordered
+        base = scale if calibrated else scale * forecaster.variance_scale[None, :]
         for j, k in enumerate(known):
-            out[k] = Prepared(entries[k], loc[j], scale[j], mean[j], std[j], recal)
+            out[k] = Prepared(entries[k], loc[j], scale[j], mean[j], std[j], recal, None, base[j])
     for k, entry in enumerate(entries):
         if out[k] is None:
             recent = np.asarray(histories[k][-FALLBACK_DAYS:], dtype=np.float64)
@@ -276,8 +280,9 @@ def order_row(
     calibration_fraction: float,
     batch_id: str | None,
 ) -> dict[str, Any]:
-    """The ``orders`` row of a decision. The forecast logged is the network's Gaussian
-    (loc, scale), the refit's PIT; a fallback's is not the model's, never a calibration point."""
+    """The ``orders`` row of a decision. The forecast logged is the network's Gaussian with the
+    std the recalibrators apply to (the refit's PIT); a fallback's is not the model's, never a
+    calibration point."""
     p, e = d.prepared, d.prepared.entry
     model = p.fallback is None
     return {
@@ -291,7 +296,10 @@ def order_row(
         "batch_id": batch_id,
         "planner": d.planner,
         "model_version": version if model else None,
-        "forecast": {"mean": p.loc.tolist(), "std": p.scale.tolist()},
+        "forecast": {
+            "mean": p.loc.tolist(),
+            "std": (p.scale if p.logged_scale is None else p.logged_scale).tolist(),
+        },
         "order_quantity": d.quantity,
         "expected": d.expected,
         "is_calibration": model and is_calibration_order(e.event_id, calibration_fraction),

@@ -41,6 +41,8 @@ def test_artifacts_are_versioned_and_load_back(trained, tmp_path: Path) -> None:
         restored.forecast(x, np.arange(4))[0], forecaster.forecast(x, np.arange(4))[0], rtol=1e-6
     )
     assert restored.items == forecaster.items
+    np.testing.assert_allclose(restored.variance_scale, forecaster.variance_scale)
+    assert np.all(forecaster.variance_scale > 1)  # MC dropout is too narrow on these files
 
 
 def test_the_three_planners_walk_the_test_period(trained) -> None:

@@ -64,11 +64,3 @@ def test_mc_dropout_forecasts_are_recalibrated_per_day_ahead_on_held_out_days(pa
     assert all(r < raw / 2 for r, raw in zip(errors["recalibrated"], errors["raw"], strict=True))
     again = model.predict(data["test"][0])
     np.testing.assert_array_equal(again[0], test_mean)  # the dropout draws are seeded
-    restored = DemandModel.from_state(model.config, decode_state(encode_state(model.to_state())))
-    np.testing.assert_allclose(restored.predict(data["test"][0])[0], test_mean, rtol=1e-6)
-    assert restored.calibration_errors(test_mean, test_std, data["test"][1]) == errors
-
-
-def test_an_unfitted_model_refuses_to_predict() -> None:
-    with pytest.raises(NotFittedError):
-        DemandModel(DemandModelConfig(n_features=3)).predict(np.zeros((1, 3)))

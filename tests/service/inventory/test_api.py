@@ -146,8 +146,10 @@ def test_refit_on_held_out_outcomes_lowers_their_calibration_error(
     metrics = result.json()
     days = metrics["per_day_ahead"]
     assert len(days) == 5 and all(d["n_fit"] >= 20 for d in days)
+    # "raw" is the logged Gaussian the recalibrators apply to (MC dropout, variance-scaled on
+    # the training's calibration days): recalibration on logged outcomes improves on it
     raw = np.mean([d["raw"] for d in days])
-    assert np.mean([d["candidate"] for d in days]) < raw / 2  # recalibration on logged outcomes
+    assert np.mean([d["candidate"] for d in days]) < 0.9 * raw
     if metrics["accepted"]:
         assert metrics["model_version"] == 2
         assert shop.post("/order", json=_body(panel, 0, start + 61)).json()["model_version"] == 2

@@ -92,9 +92,9 @@ def _pits(
 def calibration(
     rows: list[dict[str, Any]], panel: SalesPanel, recalibrators: list[Any] | None
 ) -> list[dict[str, Any]]:
-    """Per day ahead (1 = tomorrow's forecast... numbered from the order's day, 0 = the day
-    itself): eq. 2 of the raw and recalibrated forecasts on the test range, and how often
-    demand fell above their 95% quantile (5% when calibrated), overall and per month."""
+    """Per day ahead (0 = the order's day): eq. 2 of the raw and recalibrated forecasts on the
+    test range, and how often demand fell above their 95% quantile (5% when calibrated),
+    overall and per month."""
     found = _pits(rows, panel)
     if found is None:
         return []
@@ -125,7 +125,9 @@ def calibration_markdown(summary: list[dict[str, Any]]) -> str:
     lines = [
         "Forecast calibration on the test range, per day ahead (0 = the order's day), the "
         "calibrated run of the first seed: eq. 2 (0 is perfect) and the share of days whose "
-        "demand fell above the forecast's 95% quantile (5% if calibrated).",
+        "demand fell above the forecast's 95% quantile (5% if calibrated). Raw is the Gaussian "
+        "the calibrated planner was given before its isotonic recalibrators: MC dropout's, its "
+        "std times the model's variance scale where the artifact has one.",
         "",
         "| day ahead | n | eq. 2 raw | eq. 2 recalibrated | > q95 raw | > q95 recal. | "
         + " | ".join(f"> q95 recal., month {m}" for m in months)

@@ -5,10 +5,8 @@ import pandas as pd
 import pytest
 
 from models.datasets.favorita_synth import SynthConfig, generate
-from models.errors import NotFittedError
 from models.inventory.demand_model import DemandModel, DemandModelConfig
 from models.inventory.features import WARMUP, design, item_scale, n_features, sales_features
-from models.persistence import decode_state, encode_state
 
 
 def test_sales_features_are_lags_and_rolling_means() -> None:

@@ -5,8 +5,10 @@ import pandas as pd
 import pytest
 
 from models.datasets.favorita_synth import SynthConfig, generate
+from models.errors import NotFittedError
 from models.inventory.demand_model import DemandModel, DemandModelConfig
 from models.inventory.features import WARMUP, design, item_scale, n_features, sales_features
+from models.persistence import decode_state, encode_state
 
 
 def test_sales_features_are_lags_and_rolling_means() -> None:
@@ -62,3 +64,49 @@ def test_mc_dropout_forecasts_are_recalibrated_per_day_ahead_on_held_out_days(pa
     assert all(r < raw / 2 for r, raw in zip(errors["recalibrated"], errors["raw"], strict=True))
     again = model.predict(data["test"][0])
     np.testing.assert_array_equal(again[0], test_mean)  # the dropout draws are seeded
+    restored = DemandModel.from_state(model.config, decode_state(encode_state(model.to_state())))
+    np.testing.assert_allclose(restored.predict(data["test"][0])[0], test_mean, rtol=1e-6)
+    assert restored.calibration_errors(test_mean, test_std, data["test"][1]) == errors
+    np.testing.assert_array_equal(restored.variance_scale_, model.variance_scale_)
+
+
+def test_an_unfitted_model_refuses_to_predict() -> None:
+    with pytest.raises(NotFittedError):
+        DemandModel(DemandModelConfig(n_features=3)).predict(np.zeros((1, 3)))
+
+
+def _known(sd_factor: float, n: int = 20_000):
+    """Forecasts whose mean is the truth and whose std is the true one times ``sd_factor``."""
+    rng = np.random.default_rng(0)
+    mean = rng.uniform(20, 200, size=(n, 5))
+    true_sd = 0.2 * mean
+    y = rng.normal(mean, true_sd)
+    return mean, true_sd * sd_factor, y, true_sd
+
+
+def test_a_well_specified_forecast_keeps_its_spread_and_looks_calibrated() -> None:
+    mean, sd, y, _ = _known(1.0)
+    model = DemandModel(DemandModelConfig(n_features=3)).fit_recalibration(mean, sd, y)
+    np.testing.assert_allclose(model.variance_scale_, 1.0, atol=0.03)
+    errors = model.calibration_errors(mean, sd, y)
+    assert max(errors["raw"]) < 0.01 and max(errors["recalibrated"]) < 0.01
+
+
+def test_a_far_too_narrow_forecast_is_widened_before_it_is_recalibrated() -> None:
+    """MC dropout 17 times too narrow (as on the synthetic Favorita files): the PITs saturate,
+    and without the variance scale the recalibrated samples could not reach the upper tail."""
+    from models.inventory.planner import demand_samples
+
+    mean, sd, y, true_sd = _known(1 / 17)
+    model = DemandModel(DemandModelConfig(n_features=3)).fit_recalibration(mean, sd, y)
+    np.testing.assert_allclose(model.variance_scale_, 17.0, rtol=0.03)
+    errors = model.calibration_errors(mean, sd, y)
+    assert min(errors["raw"]) > 1.0 and max(errors["recalibrated"]) < 0.01
+    # the recalibrated samples of one forecast reach its true 95% quantile
+    samples = demand_samples(
+        mean[0], sd[0] * model.variance_scale_, 20_000, np.random.default_rng(1),
+        model.recalibrators_,
+    )  # fmt: skip
+    np.testing.assert_allclose(
+        np.percentile(samples, 95, axis=0), mean[0] + 1.645 * true_sd[0], rtol=0.03
+    )

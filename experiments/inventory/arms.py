@@ -3,6 +3,7 @@ process beside them (the oracle, a diagnostic; the refitting calibrated planner)
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,13 @@ def check_arms(names: list[str], data: Path, model: Path | None) -> None:
         )
     if "calibrated-refit" in names and model is None:
         raise ArmError("the calibrated-refit arm needs --model (the artifact to start from)")
+    if model is not None and model.with_suffix(".json").is_file():
+        metrics = json.loads(model.with_suffix(".json").read_text()).get("metrics", {})
+        if metrics.get("by") == "store":
+            raise ArmError(
+                f"{model} forecasts per store (trained with --by store); the replay plays each "
+                "item summed over stores: train one with --by item"
+            )
 
 
 def run_arm(

@@ -172,7 +172,7 @@ def plot(rows: list[dict[str, Any]], panel: SalesPanel, out: Path, n_items: int 
             mean = np.array(calibrated["trace"]["loc"])[:, k, 0]
             std = np.array(calibrated["trace"]["scale"])[:, k, 0]
             ax.fill_between(days, mean - 1.645 * std, mean + 1.645 * std, alpha=0.2,
-                            label="raw forecast, 90% (MC dropout)")  # fmt: skip
+                            label="forecast given, 90% (before isotonic)")  # fmt: skip
         ax.set_title(f"item {panel.items[k]}")
     axes[0, 0].legend(fontsize=7, ncol=3)
     fig.tight_layout()
@@ -184,8 +184,9 @@ def plot(rows: list[dict[str, Any]], panel: SalesPanel, out: Path, n_items: int 
 def reliability(
     rows: list[dict[str, Any]], panel: SalesPanel, out: Path, recalibrators: list[Any] | None
 ) -> str | None:
-    """Reliability curves of the forecasts the calibrated run was given, per day ahead: raw
-    MC-dropout Gaussians (left) and after the artifact's recalibrators (right)."""
+    """Reliability curves of the forecasts the calibrated run was given, per day ahead: the
+    Gaussians before the isotonic recalibrators (left: MC dropout's, variance-scaled where the
+    artifact has a scale) and after them (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -195,7 +196,7 @@ def reliability(
     if found is None:
         return None
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5), sharey=True)
-    for ax, title in zip(axes, ("raw MC dropout", "recalibrated"), strict=True):
+    for ax, title in zip(axes, ("raw (before isotonic)", "recalibrated"), strict=True):
         ax.plot([0, 1], [0, 1], color="grey", linewidth=0.8)
         for h, raw in enumerate(found[0]):
             recal = recalibrators[h] if recalibrators else None

@@ -128,19 +128,27 @@ def load_favorita(
         raise ModelInputError("n_items must be at least 1")
     totals: pd.Series = pd.Series(dtype="float64")
     seen_stores: set[int] = set()
+    sold: set[tuple[int, int]] = set()  # (store, item) pairs with sales on the ranking days
     for chunk in _chunks(train, store, start, rank_end):
         positive = chunk[chunk["unit_sales"] > 0]
         totals = totals.add(positive.groupby("item_nbr")["unit_sales"].sum(), fill_value=0.0)
         seen_stores.update(int(s) for s in chunk["store_nbr"].unique())
+        if by_store:
+            pairs = zip(
+                positive["store_nbr"].astype(int), positive["item_nbr"].astype(int), strict=True
+            )
+            sold.update(pairs)
     if totals.empty:
         raise ModelInputError(f"no sales between {start} and {rank_end}")
     top = [int(i) for i in totals.sort_values(ascending=False, kind="stable").index[:n_items]]
     stores = sorted(seen_stores) if by_store else None
-    series = [(s, i) for i in top for s in stores] if stores else [(0, i) for i in top]
+    # by store: each top item in every store that sold it on the ranking days, item-major
+    series = (
+        [(s, i) for i in top for s in stores if (s, i) in sold] if stores else [(0, i) for i in top]
+    )
     dates = pd.date_range(start, end, freq="D")
     item_at = {item: j for j, item in enumerate(top)}
-    store_at = {s: j for j, s in enumerate(stores or [])}
-    width = len(stores) if stores else 1
+    column = {s * 10_000_000 + i: k for k, (s, i) in enumerate(series)}  # item_nbr < 1e7
     demand = np.zeros((dates.size, len(series)))
     returns = np.zeros((dates.size, len(series)))
     for chunk in _chunks(train, store, start, end):
@@ -148,11 +156,13 @@ def load_favorita(
         if chunk.empty:
             continue
         rows = dates.get_indexer(pd.to_datetime(chunk["date"]))
-        cols = chunk["item_nbr"].map(item_at).to_numpy() * width  # series are item-major
         if stores:
-            cols = cols + chunk["store_nbr"].map(store_at).fillna(-1e9).to_numpy().astype(int)
-            keep = cols >= 0  # a store that sold nothing on the ranking days has no series
-            rows, cols, chunk = rows[keep], cols[keep], chunk[keep]
+            key = chunk["store_nbr"].astype(np.int64) * 10_000_000 + chunk["item_nbr"]
+            found = key.map(column)
+            keep = found.notna().to_numpy()  # a pair that sold nothing on the ranking days
+            rows, cols, chunk = rows[keep], found[keep].to_numpy().astype(int), chunk[keep]
+        else:
+            cols = chunk["item_nbr"].map(item_at).to_numpy()
         sales = chunk["unit_sales"].to_numpy()
         np.add.at(demand, (rows, cols), np.where(sales > 0, sales, 0.0))
         np.add.at(returns, (rows, cols), np.where(sales < 0, -sales, 0.0))

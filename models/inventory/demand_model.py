@@ -134,6 +134,10 @@ class DemandModel:
         ``sqrt(mean(z^2))`` on the calibration set (the scale's maximum likelihood with the mean
         fixed), and the paper's isotonic recalibrator is fit on the PITs of that Gaussian."""
         z = (y - mean) / np.maximum(std, 1e-12)
+        # a few points at the std's floor must not blow the scale up: |z| is clipped at 50
+        # robust sigmas (median |z| / 0.6745) first
+        robust = np.median(np.abs(z), axis=0) / 0.6745
+        z = np.clip(z, -50 * robust, 50 * robust)
         self.variance_scale_ = np.clip(np.sqrt(np.mean(z * z, axis=0)), 1e-3, 1e6)
         scaled = std * self.variance_scale_[None, :]
         self.recalibrators_ = [

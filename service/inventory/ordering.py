@@ -207,14 +207,18 @@ def prepare(
                 for k, row in zip(known, rows, strict=True)
             ]
         )
+        vs = forecaster.variance_scale[None, :]
         with _internal([entries[k].item for k in known], "the forecast"):
             loc, scale, recal = forecaster.forecast(
                 x, rows, seed=forecast_seed % 2**31, calibrated=calibrated
             )
-            mean, std = demand_moments(loc, scale)
+            # the demand reported (and the heuristic's E[D]): MC dropout's own Gaussian,
+            # censored at 0, whichever planner; the calibrated planner samples the
+            # variance-scaled one through its recalibrators
+            mean, std = demand_moments(loc, scale / vs if calibrated else scale)
         # the refit's PITs are always of the Gaussian the recalibrators apply to (the variance-
         # scaled one), whichever planner ordered
-        base = scale if calibrated else scale * forecaster.variance_scale[None, :]
+        base = scale if calibrated else scale * vs
         for j, k in enumerate(known):
             out[k] = Prepared(entries[k], loc[j], scale[j], mean[j], std[j], recal, None, base[j])
     for k, entry in enumerate(entries):

@@ -24,9 +24,14 @@ from service.inventory.runtime import InventoryRuntime, NoDemandModel, sync_vers
 log = logging.getLogger("caldec.inventory")
 
 
-def _logged_orders(factory: sessionmaker[Session]) -> list[LoggedOrder]:
+def _logged_orders(factory: sessionmaker[Session], version: int) -> list[LoggedOrder]:
+    """Every order with an outcome (their demand is every later day's); only the calibration
+    orders that the serving model's lineage forecast are calibration points: another trained
+    model's forecasts are of another kind (an older artifact logged MC dropout's raw std, a
+    newer one its variance-scaled std)."""
     with session_scope(factory) as session:
         rows = repository.forecasts_with_demand(session)
+        start = repository.lineage_start(session, version)
     return [
         LoggedOrder(
             event_id=r.event_id,
@@ -35,7 +40,9 @@ def _logged_orders(factory: sessionmaker[Session]) -> list[LoggedOrder]:
             day=r.day,
             mean=r.forecast["mean"],
             std=r.forecast["std"],
-            is_calibration=r.is_calibration,
+            is_calibration=bool(
+                r.is_calibration and r.model_version is not None and r.model_version >= start
+            ),
             demand=r.demand,
         )
         for r in rows
@@ -62,7 +69,7 @@ def refit_demand(
     config = RecalibrationConfig(min_points=min_points, eval_fraction=eval_fraction)
     try:
         outcome = refit_recalibrators(
-            _logged_orders(factory), forecaster.model.recalibrators_, config
+            _logged_orders(factory, version), forecaster.model.recalibrators_, config
         )
     except RecalibrationNotPossible as exc:
         raise Conflict(str(exc)) from exc

@@ -122,8 +122,20 @@ def forecasts_with_demand(session: Session) -> Sequence[Any]:
             OrderRow.forecast,
             OrderRow.is_calibration,
             SalesRow.demand,
+            OrderRow.model_version,
         ).join(SalesRow, SalesRow.order_id == OrderRow.id)
     ).all()
+
+
+def lineage_start(session: Session, version: int) -> int:
+    """The trained version that ``version`` descends from by refits (refits only swap the
+    recalibrators: the forecasts of every version since then are of one kind)."""
+    trained = session.scalar(
+        select(func.max(DemandModelRow.version)).where(
+            DemandModelRow.reason == "trained", DemandModelRow.version <= version
+        )
+    )
+    return int(trained) if trained is not None else version
 
 
 def outcomes_since(session: Session, version: int | None) -> int:

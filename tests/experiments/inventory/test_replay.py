@@ -164,3 +164,18 @@ def test_a_run_log_cut_short_by_a_crash_keeps_its_complete_lines(tmp_path: Path)
     path.write_text("not json\n" + json.dumps(row) + "\n")  # damage inside: refuse, say where
     with pytest.raises(ReplayError, match="line 1"):
         RunLog(path, resume=True)
+
+
+def test_arms_that_cannot_run_are_refused_before_anything_runs(tmp_path: Path) -> None:
+    from experiments.inventory.arms import ArmError, check_arms
+
+    with pytest.raises(ArmError, match="unknown planner"):
+        check_arms(["calibrated", "clairvoyant"], tmp_path, None)
+    with pytest.raises(ArmError, match="synth.json"):
+        check_arms(["oracle"], tmp_path, None)
+    with pytest.raises(ArmError, match="needs --model"):
+        check_arms(["calibrated-refit"], tmp_path, None)
+    model = tmp_path / "demand-v1.npz"
+    model.with_suffix(".json").write_text(json.dumps({"metrics": {"by": "store"}}))
+    with pytest.raises(ArmError, match="per store"):
+        check_arms(["calibrated"], tmp_path, model)

@@ -110,3 +110,10 @@ def test_a_far_too_narrow_forecast_is_widened_before_it_is_recalibrated() -> Non
     np.testing.assert_allclose(
         np.percentile(samples, 95, axis=0), mean[0] + 1.645 * true_sd[0], rtol=0.03
     )
+
+
+def test_a_few_points_at_the_std_floor_do_not_blow_the_scale_up() -> None:
+    mean, sd, y, _ = _known(1 / 17)
+    sd[:3, 0] = 1e-6  # three forecasts at predict()'s floor: |z| near 1e8
+    model = DemandModel(DemandModelConfig(n_features=3)).fit_recalibration(mean, sd, y)
+    assert 15 < model.variance_scale_[0] < 25  # 17 without them; 545,000 unclipped

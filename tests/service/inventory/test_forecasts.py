@@ -34,7 +34,13 @@ def test_a_slow_item_gets_a_non_negative_forecast_and_every_planner_answers(
         assert out.status_code == 200, out.text
         expected = out.json()["expected"]
         assert min(expected["demand_mean"]) >= 0.0 and min(expected["demand_std"]) >= 0.0
-        mean, std = demand_moments(expected["demand_loc"], expected["demand_scale"])
+        # the moments of MC dropout's own Gaussian censored at 0; the calibrated planner is
+        # given (and reports as demand_scale) the variance-scaled std its recalibrators take
+        served = shop.app.state.inventory.forecaster  # type: ignore[attr-defined]
+        raw_scale = np.asarray(expected["demand_scale"])
+        if planner == "calibrated":
+            raw_scale = raw_scale / served.variance_scale
+        mean, std = demand_moments(expected["demand_loc"], raw_scale)
         np.testing.assert_allclose(expected["demand_mean"], mean)
         np.testing.assert_allclose(expected["demand_std"], std)
 
@@ -130,3 +136,26 @@ def test_an_order_without_history_uses_the_outcomes_the_server_logged(
     other = shop.post("/order", json={**kept, "store": "s10"})
     assert other.status_code == 422
     assert "only the 0 days" in other.json()["detail"] and "send history" in other.json()["detail"]
+
+
+def test_a_refit_after_a_new_trained_model_uses_only_that_models_forecasts(
+    shop: TestClient, artifact: tuple[Path, SalesPanel]
+) -> None:
+    """Another trained model's logged forecasts are of another kind (an older artifact logged
+    MC dropout's raw std): they still give later days' demand, never calibration points."""
+    from service.inventory.runtime import load_demand_model, register_artifact
+    from tests.service.inventory.test_api import _feed
+
+    panel = artifact[1]
+    start = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    _feed(shop, panel, range(start, start + 60), "old")
+    app = shop.app  # type: ignore[attr-defined]
+    assert register_artifact(app.state.session_factory, artifact[0]) == 2  # a new trained one
+    load_demand_model(app.state.session_factory, app.state.inventory)
+    refused = shop.post("/inventory/refit")
+    assert refused.status_code == 409, refused.text  # no calibration point of version 2 yet
+    _feed(shop, panel, range(start + 60, start + 90), "new")
+    again = shop.post("/inventory/refit")
+    assert again.status_code == 200, again.text
+    fit = [d["n_fit"] + d["n_eval"] for d in again.json()["per_day_ahead"]]
+    assert 0 < max(fit) < 100  # version 2's ~60 (half of 4 x 30), not all ~180

@@ -221,15 +221,18 @@ def write(
     console: Console,
     recalibrators: list[Any] | None = None,
 ) -> None:
-    """``results.json`` (the rows without their traces, which stay in ``runs.jsonl``, and the
-    calibration summary), ``results.md`` and the plots."""
+    """``results.json`` (one object per run, without its trace, which stays in
+    ``runs.jsonl``), ``calibration.json`` (the forecast's calibration per day ahead),
+    ``results.md`` and the plots."""
     out.mkdir(parents=True, exist_ok=True)
     summary = calibration(rows, panel, recalibrators)
     slim = [{k: v for k, v in r.items() if k != "trace"} for r in rows]
-    (out / "results.json").write_text(json.dumps({"runs": slim, "calibration": summary}, indent=1))
+    (out / "results.json").write_text(json.dumps(slim, indent=1))
+    (out / "calibration.json").write_text(json.dumps(summary, indent=1))
     text = markdown(rows) + "\n" + calibration_markdown(summary)
     (out / "results.md").write_text(text)
     made = [plot(rows, panel, out), reliability(rows, panel, out, recalibrators)]
     console.print(text)
-    files = ", ".join(str(out / m) for m in ("results.json", "results.md", *made) if m)
+    written = ("results.json", "calibration.json", "results.md", *made)
+    files = ", ".join(str(out / m) for m in written if m)
     console.print(f"wrote {files}")

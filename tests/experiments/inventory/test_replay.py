@@ -69,8 +69,7 @@ def test_replay_walks_the_test_period_and_writes_table_2(
             env=dict(os.environ),
         )
     assert result.exit_code == 0, result.output
-    results = json.loads((out / "results.json").read_text())
-    rows = results["runs"]
+    rows = json.loads((out / "results.json").read_text())  # one object per run
     assert [r["planner"] for r in rows] == ["calibrated", "heuristic", "oracle", "calibrated-refit"]
     for row in rows:
         m = row["metrics"]
@@ -80,7 +79,8 @@ def test_replay_walks_the_test_period_and_writes_table_2(
         assert row["parameters"]["rules"]["issuing"] == "fifo"
     assert len(rows[-1]["parameters"]["refits"]) == 3  # days 30, 60 and 90
     # the forecast's calibration per day ahead on the test range
-    assert [c["day_ahead"] for c in results["calibration"]] == [0, 1, 2, 3, 4]
+    calibration = json.loads((out / "calibration.json").read_text())
+    assert [c["day_ahead"] for c in calibration] == [0, 1, 2, 3, 4]
     table = (out / "results.md").read_text()
     assert "| Reward |" in table and "Calibrated" in table and "Oracle" in table
     assert "| day ahead |" in table
@@ -131,7 +131,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
     rows = _runs(out)
     assert [(r["planner"], r["seed"]) for r in rows] == [("heuristic", 0), ("uncalibrated", 0)]
     assert all(r["days"] == 20 and r["parameters"]["calendar"] == asdict(calendar) for r in rows)
-    table = json.loads((out / "results.json").read_text())["runs"]
+    table = json.loads((out / "results.json").read_text())
     assert {r["planner"] for r in table} == {"heuristic", "uncalibrated"}
     kept = next(r for r in table if r["planner"] == "heuristic")
     assert kept["metrics"] == rows[0]["metrics"]  # the kept run, not a rerun

@@ -29,6 +29,7 @@ class RunLog:
         self.path = path
         self.done: dict[tuple[str, int], dict[str, Any]] = {}
         self.attempts: dict[tuple[str, int], int] = {}
+        path.parent.mkdir(parents=True, exist_ok=True)  # --resume of a run never started too
         records = self._read() if path.is_file() else []
         finished = sum(1 for r in records if "started" not in r)
         if not resume:
@@ -37,7 +38,6 @@ class RunLog:
                     f"{path} holds {finished} finished run(s): pass --resume to keep them, or "
                     "use another --out"
                 )
-            path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text("")
             return
         for record in records:

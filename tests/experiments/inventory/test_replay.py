@@ -179,3 +179,11 @@ def test_arms_that_cannot_run_are_refused_before_anything_runs(tmp_path: Path) -
     model.with_suffix(".json").write_text(json.dumps({"metrics": {"by": "store"}}))
     with pytest.raises(ArmError, match="per store"):
         check_arms(["calibrated"], tmp_path, model)
+
+
+def test_resume_of_a_replay_never_started_starts_it(tmp_path: Path) -> None:
+    from experiments.inventory.runlog import RunLog
+
+    log = RunLog(tmp_path / "new" / "out" / "runs.jsonl", resume=True)
+    assert log.start("heuristic", 0) == 0  # the folder is made, the attempt marked
+    assert (tmp_path / "new" / "out" / "runs.jsonl").read_text().count("started") == 1

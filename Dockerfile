@@ -20,7 +20,8 @@ USER caldec
 ENV PATH=/opt/venv/bin:$PATH \
     CALDEC_HOST=0.0.0.0 \
     CALDEC_PORT=8000 \
-    CALDEC_DATABASE_URL=sqlite:////home/caldec/caldec.db
+    CALDEC_DATABASE_URL=sqlite:////home/caldec/caldec.db \
+    NUMBA_CACHE_DIR=/home/caldec/.cache/numba
 EXPOSE 8000
 HEALTHCHECK CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"
 CMD ["sh", "-c", "caldec migrate && caldec serve"]

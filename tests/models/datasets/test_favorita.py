@@ -115,7 +115,9 @@ def test_cli_writes_synthetic_files(tmp_path: Path) -> None:
         ],
     )
     assert result.exit_code == 0, result.output
-    assert {p.name for p in tmp_path.iterdir()} == {"train.csv", "items.csv", "holidays_events.csv"}
+    written = {p.name for p in tmp_path.iterdir()}
+    # synth.json: what made the files (the oracle arm rebuilds their true distribution from it)
+    assert written == {"train.csv", "items.csv", "holidays_events.csv", "synth.json"}
 
 
 def test_a_calendar_is_checked_and_selects_its_test_days() -> None:
@@ -133,3 +135,22 @@ def test_a_calendar_is_checked_and_selects_its_test_days() -> None:
     ):
         with pytest.raises(ModelInputError):
             Calendar(*bad)
+
+
+def test_the_true_distribution_is_what_the_files_were_drawn_from(tmp_path) -> None:
+    from models.datasets.favorita import load_favorita
+    from models.datasets.favorita_synth import SynthConfig, true_demand, write, written_config
+
+    config = SynthConfig(n_items=3, n_stores=2, start="2014-01-01", end="2016-08-31", seed=3)
+    write(config, tmp_path)
+    assert written_config(tmp_path) == config
+    truth = true_demand(config)
+    panel = load_favorita(tmp_path, n_items=3, start="2014-01-01", end="2016-08-31")
+    days = truth.dates.get_indexer(panel.dates)
+    expected = truth.mean.sum(axis=0)[days][:, [list(truth.item_nbr).index(i) for i in panel.items]]
+    # the files' total sales match the generator's means within 4 negative-binomial standard
+    # deviations of the total (returns aside: 0.2% of store-days)
+    per_store = truth.mean[:, days][:, :, [list(truth.item_nbr).index(i) for i in panel.items]]
+    sd = np.sqrt((per_store + per_store**2 / truth.dispersion).sum(axis=(0, 1)))
+    gap = np.abs(panel.demand.sum(axis=0) - expected.sum(axis=0))
+    assert np.all(gap < 4 * sd + 0.005 * expected.sum(axis=0)), (gap, sd)

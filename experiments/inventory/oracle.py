@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
+from experiments.inventory.store import Store
 from models import __version__
 from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.datasets.favorita_synth import TrueDemand
-from models.inventory.perishable import step
 from models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders
 from models.inventory.replenishment import Replenishment
 
@@ -40,12 +40,8 @@ def oracle_run(
         raise ValueError("the generator's dates do not cover the test period")
     last = truth.dates.size - 1  # [ours] days ahead past the files' end repeat their last day
     n_items = len(panel.items)
-    inventory = np.zeros((n_items, rules.shelf_life))
-    pipeline = np.zeros((n_items, rules.pipeline_length))
-    store = np.random.default_rng(seed)
+    store = Store(n_items, rules, np.random.default_rng(seed))
     planner_rng = np.random.default_rng([seed, 7])
-    totals = {"shipped": 0.0, "wasted": 0.0, "stockouts": 0.0, "demand": 0.0}
-    trace: dict[str, list[Any]] = {"orders": [], "inventory": []}
     task = progress.add_task(f"oracle seed {seed}", total=days.size) if progress else None
     started = time.perf_counter()
     for day in days:
@@ -56,45 +52,26 @@ def oracle_run(
             mean = samples.mean(axis=0)
             problems.append(
                 ItemToPlan(
-                    inventory[i],
+                    store.inventory[i],
                     mean,
                     samples.std(axis=0),
                     planner_rng,
                     None,
                     rules,
-                    pipeline[i],
+                    store.pipeline[i],
                     samples,
                 )  # fmt: skip
             )
         orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
-        demand = np.round(panel.demand[day])
-        trace["inventory"].append(inventory.sum(axis=1).tolist())
-        if rules.pipeline_length:
-            arriving = pipeline[:, 0].copy()
-            pipeline = np.concatenate([pipeline[:, 1:], orders[:, None]], axis=1)
-        else:
-            arriving = orders
-        out = step(inventory, arriving, demand, store, issuing=rules.issuing)
-        inventory = out.inventory
-        totals["shipped"] += float(orders.sum())
-        totals["wasted"] += float(out.waste.sum())
-        totals["stockouts"] += float(out.stockouts.sum())
-        totals["demand"] += float(demand.sum())
-        trace["orders"].append(orders.tolist())
+        store.play(orders, np.round(panel.demand[day]))
         if progress is not None and task is not None:
             progress.advance(task)
-    cost = rules.waste_cost * totals["wasted"] + rules.stockout_cost * totals["stockouts"]
     return {
         "planner": "oracle",
         "seed": seed,
         "items": n_items,
         "days": int(days.size),
-        "metrics": {
-            **totals,
-            "reward": -cost,
-            "waste_percent": 100 * totals["wasted"] / max(totals["shipped"], 1.0),
-            "stockout_percent": 100 * totals["stockouts"] / max(totals["demand"], 1.0),
-        },
+        "metrics": store.metrics(),
         "parameters": {
             "rules": asdict(rules),
             "shelf_life": rules.shelf_life,
@@ -104,5 +81,5 @@ def oracle_run(
         },
         "wall_seconds": time.perf_counter() - started,
         "version": __version__,
-        "trace": trace,
+        "trace": store.trace,
     }

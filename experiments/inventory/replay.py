@@ -22,9 +22,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from experiments.inventory.runlog import ReplayError
+from experiments.inventory.store import Store
 from models import __version__
 from models.datasets.favorita import PAPER, Calendar, SalesPanel
-from models.inventory.perishable import step
 from models.inventory.replenishment import PAPER_RULES, Replenishment
 
 HISTORY_DAYS = 40
@@ -79,11 +79,9 @@ def replay_planner(
     days = np.flatnonzero(calendar.test_days(panel.dates))
     names = [str(i) for i in panel.items]
     n_items = len(names)
-    inventory = np.zeros((n_items, rules.shelf_life))
-    pipeline = np.zeros((n_items, rules.pipeline_length))
-    store = np.random.default_rng(seed)
-    totals = {"shipped": 0.0, "wasted": 0.0, "stockouts": 0.0, "demand": 0.0}
-    trace: dict[str, list[Any]] = {"orders": [], "loc": [], "scale": [], "inventory": []}
+    store = Store(n_items, rules, np.random.default_rng(seed))
+    trace = store.trace
+    trace.update({"loc": [], "scale": []})
     task = progress.add_task(f"{planner} seed {seed}", total=days.size) if progress else None
     started = time.perf_counter()
     latencies: list[float] = []
@@ -106,8 +104,8 @@ def replay_planner(
                 "items": [
                     {
                         "item": names[i],
-                        "inventory": inventory[i].tolist(),
-                        "pipeline": pipeline[i].tolist(),
+                        "inventory": store.inventory[i].tolist(),
+                        "pipeline": store.pipeline[i].tolist(),
                         "history": panel.demand[day - HISTORY_DAYS : day, i].tolist(),
                         "event_id": f"{prefix}-{names[i]}-{date}",
                     }
@@ -120,13 +118,7 @@ def replay_planner(
             placed = answers["orders"]
             orders = np.array([a["order_quantity"] for a in placed], dtype=np.float64)
             demand = np.round(panel.demand[day])
-            trace["inventory"].append(inventory.sum(axis=1).tolist())
-            if rules.pipeline_length:
-                arriving = pipeline[:, 0].copy()
-                pipeline = np.concatenate([pipeline[:, 1:], orders[:, None]], axis=1)
-            else:
-                arriving = orders
-            out = step(inventory, arriving, demand, store, issuing=rules.issuing)
+            out = store.play(orders, demand)
 
             def report(
                 i: int, date: str = date, out: Any = out, demand: Any = demand,
@@ -146,12 +138,6 @@ def replay_planner(
                 )
 
             list(pool.map(report, range(n_items)))
-            inventory = out.inventory
-            totals["shipped"] += float(orders.sum())
-            totals["wasted"] += float(out.waste.sum())
-            totals["stockouts"] += float(out.stockouts.sum())
-            totals["demand"] += float(demand.sum())
-            trace["orders"].append(orders.tolist())
             # the network's Gaussian per day ahead (before censoring at 0): the PITs of the
             # calibration report and the band of orders.png
             trace["loc"].append([a["expected"]["demand_loc"] for a in placed])
@@ -160,17 +146,13 @@ def replay_planner(
                 progress.advance(task)
     seconds = time.perf_counter() - started
     lat = np.array(latencies) * 1e3
-    cost = rules.waste_cost * totals["wasted"] + rules.stockout_cost * totals["stockouts"]
     return {
         "planner": planner + ("-refit" if refit_every else ""),
         "seed": seed,
         "items": n_items,
         "days": int(days.size),
         "metrics": {
-            **totals,
-            "reward": -cost,
-            "waste_percent": 100 * totals["wasted"] / max(totals["shipped"], 1.0),
-            "stockout_percent": 100 * totals["stockouts"] / max(totals["demand"], 1.0),
+            **store.metrics(),
             "orders_p50_ms": float(np.percentile(lat, 50)),
             "orders_p99_ms": float(np.percentile(lat, 99)),
         },

@@ -20,11 +20,11 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
+from experiments.inventory.store import Store
 from models import __version__
 from models.datasets.favorita import PAPER, Calendar, SalesPanel
 from models.inventory.features import design
 from models.inventory.forecaster import DemandForecaster
-from models.inventory.perishable import step
 from models.inventory.planner import (
     ItemToPlan,
     PlannerConfig,
@@ -64,11 +64,8 @@ def run_planner(
     days = np.flatnonzero(calendar.test_days(panel.dates))
     n_items = items or len(panel.items)
     rng = np.random.default_rng([seed, 3])
-    store_rng = np.random.default_rng(seed)  # as the HTTP replay's store
-    inventory = np.zeros((n_items, rules.shelf_life))
-    pipeline = np.zeros((n_items, rules.pipeline_length))
-    shipped = wasted = stockouts = 0.0
-    trace: dict[str, list[Any]] = {"orders": [], "inventory": []}
+    store = Store(n_items, rules, np.random.default_rng(seed))  # as the HTTP replay's store
+    inventory, pipeline = store.inventory, store.pipeline
     started = time.perf_counter()
     logged: list[LoggedOrder] = []
     refits: list[dict[str, Any]] = []
@@ -97,40 +94,20 @@ def run_planner(
                 for i in range(n_items)
             ]
             orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
-        if rules.pipeline_length:
-            arriving = pipeline[:, 0].copy()
-            pipeline = np.concatenate([pipeline[:, 1:], orders[:, None]], axis=1)
-        else:
-            arriving = orders
         demand = np.round(panel.demand[day, :n_items])
-        trace["inventory"].append(inventory.sum(axis=1).tolist())
-        trace["orders"].append(orders.tolist())
-        out = step(inventory, arriving, demand, store_rng, issuing=rules.issuing)
-        inventory = out.inventory
-        shipped += float(orders.sum())
-        wasted += float(out.waste.sum())
-        stockouts += float(out.stockouts.sum())
+        store.play(orders, demand)
+        inventory, pipeline = store.inventory, store.pipeline
         if refit_every:
             date = panel.dates[day].date()
             logged.extend(_logged(panel, n_items, date, loc, scale, demand, seed))
         if progress is not None and task is not None:
             progress.advance(task)
-    cost = rules.waste_cost * wasted + rules.stockout_cost * stockouts
-    demand_total = float(np.round(panel.demand[days, :n_items]).sum())
     return {
         "planner": name,
         "seed": seed,
         "items": n_items,
         "days": int(days.size),
-        "metrics": {
-            "shipped": shipped,
-            "wasted": wasted,
-            "stockouts": stockouts,
-            "demand": demand_total,
-            "reward": -cost,
-            "waste_percent": 100 * wasted / max(shipped, 1.0),
-            "stockout_percent": 100 * stockouts / max(demand_total, 1.0),
-        },
+        "metrics": store.metrics(),
         "parameters": {
             "rules": asdict(rules),
             "shelf_life": rules.shelf_life,
@@ -141,7 +118,7 @@ def run_planner(
         },
         "wall_seconds": time.perf_counter() - started,
         "version": __version__,
-        "trace": trace,
+        "trace": store.trace,
     }
 
 

@@ -276,3 +276,44 @@ def test_concurrent_batches_are_all_planned_and_reproducible(
         )  # fmt: skip
     assert [a.status_code for a in answers] == [200] * 12
     assert all(a.json() == same[0].json() for a in same)
+
+
+@pytest.mark.postgres
+def test_a_vanished_database_is_a_503_for_batches_and_they_go_through_after(
+    postgres_server: str, postgres_url: str, artifact: tuple[Path, SalesPanel]
+) -> None:
+    from sqlalchemy import make_url
+
+    from service.app import create_app
+    from service.migrate import upgrade
+    from tests.service.conftest import make_settings
+    from tests.service.test_database_outage import _set_connections
+
+    upgrade(postgres_url)
+    name = make_url(postgres_url).database
+    assert name
+    settings = make_settings(postgres_url, inventory_model=artifact[0], inventory_shelf_life=5,
+                             inventory_candidates=300, inventory_samples=40)  # fmt: skip
+    body = _batch(artifact[1], event_id="outage")
+    with TestClient(create_app(settings)) as client:
+        _set_connections(postgres_server, name, allowed=False)
+        try:
+            for path in ("/orders", "/orders/evaluate"):
+                down = client.post(
+                    path,
+                    json={
+                        **body,
+                        "items": [
+                            {k: v for k, v in i.items() if k != "history"} for i in body["items"]
+                        ],
+                    },
+                )
+                # without history the server must read its log: the database is gone
+                assert down.status_code == 503, (path, down.text)
+            down = client.post("/orders", json=body)  # the forecast is fine, the commit is not
+            assert down.status_code == 503, down.text
+        finally:
+            _set_connections(postgres_server, name, allowed=True)
+        again = client.post("/orders", json=body)  # the retried batch goes through, once
+        assert again.status_code == 200, again.text
+    assert _count(postgres_url, OrderRow) == len(body["items"])

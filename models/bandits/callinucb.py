@@ -197,6 +197,33 @@ class CalLinUCB(WithRecalibrators):
             ucb = mean + alpha * std
         return ArmScores(mean=mean, std=std, ucb=ucb, expected=expected, forecast_std=fstd)
 
+    def thompson_draws(self, contexts: ArrayLike, n: int, rng: np.random.Generator) -> FloatArray:
+        """``n`` draws ``(n, K)`` of each arm's mean reward from its *recalibrated* posterior.
+
+        Continuous: ``expected_a + s_a (t - m_R)`` with ``t = Phi^-1(R^-1(Phi(z)))``,
+        ``z ~ N(0, 1)``: the posterior of the mean takes the shape and width the recalibrator
+        found in the forecast's errors (rewards that spread ``c`` times wider than forecast
+        widen it ``c`` times, as ``score="quantile"`` widens the bound). Binary:
+        ``g(mu_a + s_a z)``, the calibrated probability at a draw of the mean. With an identity
+        recalibrator, or none yet, both are LinUCB's ``N(mu_a, s_a^2)``.
+        """
+        mean, lev = self.mean_and_leverage(contexts)
+        std = self._sigma * np.sqrt(lev)
+        z = rng.standard_normal((int(n), mean.shape[0]))
+        kind = self.reward_type()
+        if kind == "continuous" and self.recalibrators_:
+            width = self._continuous_width()
+            expected = mean + np.hypot(self._sigma, std) * width.shift
+            return expected + std * (self.recalibrated_normal(z) - width.shift)
+        draws = mean + std * z
+        if kind == "binary" and self.calibrators_:
+            for g, idx in self._binary_groups():
+                s = np.sqrt(lev[idx]) * g.noise_ if self.config.estimate_noise else std[idx]
+                draws[:, idx] = _extended(g, (mean[idx] + s * z[:, idx]).ravel()).reshape(
+                    z.shape[0], idx.size
+                )
+        return draws
+
     def _binary_scores(
         self, mean: FloatArray, std: FloatArray, lev: FloatArray
     ) -> tuple[FloatArray, FloatArray]:

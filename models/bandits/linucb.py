@@ -136,6 +136,12 @@ class LinUCB(RidgeArms):
         ucb = mean + self._z() * std
         return ArmScores(mean=mean, std=std, ucb=ucb)
 
+    def thompson_draws(self, contexts: ArrayLike, n: int, rng: np.random.Generator) -> FloatArray:
+        """``n`` draws ``(n, K)`` of each arm's mean reward from its posterior ``N(mu, s^2)``
+        (``models.bandits.exploration``'s ``thompson``)."""
+        mean, std = self.predict(contexts)
+        return mean + std * rng.standard_normal((int(n), mean.shape[0]))
+
     def select(
         self,
         contexts: ArrayLike,

@@ -34,6 +34,11 @@ FORECAST = "predictive"  # stored with every recalibrator state; older states ar
 _GRID = (np.arange(4000) + 0.5) / 4000  # quadrature points of U(0, 1) for m_R and s_R
 _GRID_SD = float(np.std(norm.ppf(_GRID)))  # what the identity map gives (0.9998, not 1)
 _MAX_QUANTILE_Z = 8.0
+# where a recalibrated forecast's quantiles are tabulated for Thompson draws (standard units)
+Z_GRID = np.linspace(-6.0, 6.0, 1201)
+# [ours] Thompson draws clip R^-1(u) here, not at quantile_clip: the draws need the tails (a
+# 3x overconfident forecast's 2.6-sigma draw is Phi^-1(1e-15)); near 1 a float holds no more
+_DRAW_CLIP = 1e-15
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,7 @@ class WithRecalibrators(LinUCB):
         self.n_nonbinary_ = 0
         self._width: _Width | None = None
         self._binary_groups_cache: list[tuple[ProbabilityCalibrator, Any]] | None = None
+        self._quantiles: list[tuple[FloatArray, Any]] | None = None
 
     def reward_type(self) -> Literal["continuous", "binary"] | None:
         """The reward type the forecast uses; ``None`` while ``auto`` has not decided."""
@@ -114,9 +120,34 @@ class WithRecalibrators(LinUCB):
             self._width = _Width(shift, width, alpha * width)
         return self._width
 
+    def recalibrated_normal(self, z: FloatArray) -> FloatArray:
+        """Map standard-normal draws ``z`` (``(n, K)``) through each arm's recalibrator:
+        ``Phi^-1(R_a^-1(Phi(z)))``, a draw of the recalibrated forecast in the forecast's own
+        standard deviations (``z`` itself where no recalibrator is ready). Tabulated once per
+        swap on ``Z_GRID`` and interpolated, one ``np.interp`` per distinct recalibrator."""
+        if not self.recalibrators_ or self.reward_type() != "continuous":
+            return z
+        if self._quantiles is None:
+            clip = _DRAW_CLIP
+            levels = norm.cdf(Z_GRID)
+            groups: dict[int, tuple[FloatArray, list[int]]] = {}
+            for arm in range(self.config.n_arms):
+                recal = self._ready(self.recalibrators_, arm)
+                if recal is not None:
+                    if id(recal) not in groups:
+                        t = norm.ppf(np.clip(recal.inverse(levels), clip, 1.0 - clip))
+                        groups[id(recal)] = (np.asarray(t, dtype=np.float64), [])
+                    groups[id(recal)][1].append(arm)
+            self._quantiles = [(t, np.array(arms)) for t, arms in groups.values()]
+        out = z.copy()
+        for t, arms in self._quantiles:
+            out[:, arms] = np.interp(z[:, arms], Z_GRID, t)
+        return out
+
     def _invalidate(self) -> None:
         self._width = None
         self._binary_groups_cache = None
+        self._quantiles: list[tuple[FloatArray, Any]] | None = None
 
     def _binary_groups(self) -> list[tuple[ProbabilityCalibrator, Any]]:
         """The ready binary calibrators with the arms each scores (cached per swap)."""

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.bandits.callinucb import CalLinUCB
+from models.bandits.exploration import Choice, Exploration, choose, eligible_mask
 from models.bandits.linucb import ArmScores, LinUCB
 from models.bandits.refit import (
     CalibrationLog,
@@ -50,6 +51,7 @@ class ServingRules:
     refit_every_seconds: float = 300.0
     refit_mode: str = "background"  # or "inline": the N-th reward's request refits
     seed: int = 0
+    exploration: Exploration = Exploration()
 
     @classmethod
     def of(cls, params: Mapping[str, Any]) -> ServingRules:
@@ -69,6 +71,12 @@ class ServingRules:
             ),
             refit_mode=str(params.get("refit_mode", defaults.refit_mode)),
             seed=int(params.get("seed", defaults.seed)),
+            exploration=Exploration(
+                kind=params.get("exploration", "ucb"),
+                epsilon=float(params.get("epsilon", 0.1)),
+                temperature=float(params.get("temperature", 1.0)),
+                draws=int(params.get("thompson_draws", 1000)),
+            ),
         )
 
     @property
@@ -123,7 +131,18 @@ class ServedPolicy:
 
     def decide(self, x: FloatArray, event_id: str) -> tuple[int, ArmScores]:
         """The arm to play for context ``x`` (``(d,)`` shared or ``(K, d)`` per arm)."""
-        return self.model.select(x, self.serving.tie_breaker(event_id))
+        choice, scores = self.choose(x, event_id)
+        return choice.arm, scores
+
+    def choose(
+        self, x: FloatArray, event_id: str, eligible: Sequence[int] | None = None
+    ) -> tuple[Choice, ArmScores]:
+        """The arm to play among the ``eligible`` arm indices (all by default), by the
+        policy's exploration rule, with its probability (``models.bandits.exploration``)."""
+        mask = eligible_mask(self.model.config.n_arms, eligible)
+        return choose(
+            self.model, x, self.serving.exploration, self.serving.tie_breaker(event_id), mask
+        )
 
     def learn(
         self,

@@ -47,12 +47,12 @@ def calibration_log(
     holdout, a fresh D_cal of the window, forecast by the regression refit without it."""
     prequential = runtime.serving.prequential
     if prequential:
-        rows = [row for row in rows if "forecast_std" in row.scores[row.arm_index]]
+        rows = [row for row in rows if "forecast_std" in _chosen_score(row, runtime.arms)]
     arms = np.array([row.arm_index for row in rows], dtype=np.int64)
     rewards = np.array([row.reward for row in rows], dtype=np.float64)
     events = [row.event_id for row in rows]
     if prequential:
-        chosen = [row.scores[row.arm_index] for row in rows]
+        chosen = [_chosen_score(row, runtime.arms) for row in rows]
         mean = np.array([s["mean"] for s in chosen], dtype=np.float64)
         fstd = np.array([s["forecast_std"] for s in chosen], dtype=np.float64)
         return runtime.calibration_log(
@@ -65,6 +65,14 @@ def calibration_log(
     return runtime.calibration_log(
         snapshot, events, arms, rewards, contexts=contexts, n_calibration=n_calibration
     )
+
+
+def _chosen_score(row: Any, arms: list[str]) -> dict[str, Any]:
+    """The chosen arm's logged score (a decision among eligible arms logs only theirs)."""
+    scores, name = row.scores, arms[row.arm_index]
+    if row.arm_index < len(scores) and scores[row.arm_index].get("arm") == name:
+        return dict(scores[row.arm_index])
+    return next((dict(s) for s in scores if s.get("arm") == name), {})
 
 
 def refit_named(factory: sessionmaker[Session], name: str) -> RefitResult:

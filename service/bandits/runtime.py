@@ -55,6 +55,11 @@ class PolicyRuntime(ServedPolicy):
     def arm_index(self) -> dict[str, int]:
         return {arm: i for i, arm in enumerate(self.arms)}
 
+    @property
+    def retired(self) -> frozenset[str]:
+        """Arms retired from the live policy: kept in its history, never chosen again."""
+        return frozenset(self.params.get("retired_arms", ()))
+
     @cached_property
     def rules(self) -> RewardRules:
         """Parsed once: ``params`` never change after a policy is created (hot path)."""
@@ -62,8 +67,9 @@ class PolicyRuntime(ServedPolicy):
 
     def context_matrix(self, context: Any) -> np.ndarray[Any, np.dtype[np.float64]]:
         """A stored decision context as the ``(d,)`` or ``(K, d)`` array the model scores."""
-        if isinstance(context, dict):
-            return np.array([context[arm] for arm in self.arms], dtype=np.float64)
+        if isinstance(context, dict):  # an ineligible arm's context may be missing: zeros
+            zeros = [0.0] * self.n_features
+            return np.array([context.get(arm, zeros) for arm in self.arms], dtype=np.float64)
         return np.asarray(context, dtype=np.float64)
 
     def apply_reward(

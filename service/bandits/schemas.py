@@ -77,6 +77,15 @@ class PolicyParams(Strict):
     default_reward: Reward | None = None
     # several rewards for one event: the earliest counts, or (with a window) their sum
     multiple_rewards: Literal["earliest", "sum"] = "earliest"
+    # How a decision is drawn from the scores (models/bandits/exploration.py); every decision
+    # logs and returns the probability of its arm. ucb: the top bound (ties shared). epsilon:
+    # a uniformly random eligible arm with probability epsilon. softmax: exp(ucb / temperature).
+    # thompson: the top draw from each arm's (recalibrated) posterior, its probability a
+    # Monte-Carlo estimate over thompson_draws draws seeded by the event.
+    exploration: Literal["ucb", "epsilon", "softmax", "thompson"] = "ucb"
+    epsilon: FiniteFloat = Field(default=0.1, ge=0.0, le=1.0)
+    temperature: FiniteFloat = Field(default=1.0, gt=0.0, le=1e12)
+    thompson_draws: StrictInt = Field(default=1000, ge=10, le=100_000)
 
     @model_validator(mode="after")
     def _reward_rules(self) -> PolicyParams:
@@ -146,17 +155,26 @@ class ChooseArmRequest(Strict):
     context: list[FiniteFloat] | None = Field(default=None, max_length=2000)
     contexts: dict[ArmName, list[FiniteFloat]] | None = Field(default=None, max_length=1000)
     event_id: EventId | None = None
+    # the arms this request may choose from (all by default), or the ones it may not;
+    # per-arm contexts are then needed for the eligible arms only
+    arms: list[ArmName] | None = Field(default=None, min_length=1, max_length=1000)
+    excluded_arms: list[ArmName] | None = Field(default=None, max_length=1000)
 
     @model_validator(mode="after")
     def _one_of(self) -> ChooseArmRequest:
         if (self.context is None) == (self.contexts is None):
             raise ValueError("give exactly one of 'context' (shared) or 'contexts' (per arm)")
+        if self.arms is not None and self.excluded_arms is not None:
+            raise ValueError("give at most one of 'arms' (eligible) or 'excluded_arms'")
         return self
 
 
 class ChooseArmResponse(BaseModel):
     event_id: str
     arm: str
+    # the probability with which the policy chose this arm (exact, or thompson's Monte-Carlo
+    # estimate): the propensity that off-policy evaluation divides by
+    probability: float
     model_version: int
     scores: list[ArmScore]
 

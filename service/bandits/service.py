@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+
 from service.bandits import decision_log, repository, versions
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
@@ -214,8 +215,35 @@ def list_versions(
         return out, cursor
 
 
-def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np.ndarray[Any, Any]]:
-    """The context as stored (JSON) and as scored (array), after checking its shape."""
+def eligible_arms(runtime: PolicyRuntime, request: ChooseArmRequest) -> list[int] | None:
+    """The indices of the arms this request may choose from (``None``: every arm), after
+    checking the names: ``arms`` (a subset) or ``excluded_arms``, minus retired arms."""
+    index = runtime.arm_index
+    named = request.arms if request.arms is not None else request.excluded_arms
+    if named is not None:
+        unknown = sorted(set(named) - set(index))
+        if unknown:
+            raise InvalidInput(f"unknown arm(s): {', '.join(unknown)}")
+        if len(set(named)) != len(named):
+            raise InvalidInput("an arm is named twice")
+    retired = runtime.retired
+    if request.arms is not None:
+        chosen = [index[a] for a in runtime.arms if a in set(request.arms) and a not in retired]
+    elif request.excluded_arms or retired:
+        excluded = set(request.excluded_arms or ()) | retired
+        chosen = [index[a] for a in runtime.arms if a not in excluded]
+    else:
+        return None
+    if not chosen:
+        raise InvalidInput("no eligible arm is left to choose from (all excluded or retired)")
+    return None if len(chosen) == len(runtime.arms) else chosen
+
+
+def _context(
+    runtime: PolicyRuntime, request: ChooseArmRequest, eligible: list[int] | None
+) -> tuple[Any, np.ndarray[Any, Any]]:
+    """The context as stored (JSON) and as scored (array), after checking its shape; with
+    per-arm contexts only the eligible arms' are needed (the others score as zeros, unused)."""
     d = runtime.n_features
     if request.context is not None:
         if len(request.context) != d:
@@ -225,14 +253,16 @@ def _context(runtime: PolicyRuntime, request: ChooseArmRequest) -> tuple[Any, np
     unknown = sorted(set(contexts) - set(runtime.arms))
     if unknown:
         raise InvalidInput(f"unknown arm(s) in contexts: {', '.join(unknown)}")
-    missing = [arm for arm in runtime.arms if arm not in contexts]
+    needed = runtime.arms if eligible is None else [runtime.arms[i] for i in eligible]
+    missing = [arm for arm in needed if arm not in contexts]
     if missing:
         raise InvalidInput(f"contexts is missing arm(s): {', '.join(missing)}")
-    bad = [arm for arm in runtime.arms if len(contexts[arm]) != d]
+    bad = [arm for arm in contexts if len(contexts[arm]) != d]
     if bad:
         raise InvalidInput(f"contexts for {', '.join(bad)} must have {d} values")
-    stored = {arm: list(contexts[arm]) for arm in runtime.arms}
-    matrix = np.array([stored[arm] for arm in runtime.arms], dtype=np.float64)
+    stored = {arm: list(contexts[arm]) for arm in runtime.arms if arm in contexts}
+    zeros = [0.0] * d
+    matrix = np.array([stored.get(arm, zeros) for arm in runtime.arms], dtype=np.float64)
     return stored, _bounded(runtime, matrix)
 
 
@@ -250,12 +280,14 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     """Score every arm and pick one: the decision row to log, and the answer (a
     ``ChooseArmResponse`` as a plain dict) to send once the row is durable."""
     runtime = get_runtime(registry, request.policy)
-    stored, x = _context(runtime, request)
+    eligible = eligible_arms(runtime, request)
+    stored, x = _context(runtime, request, eligible)
     event_id = request.event_id or new_event_id()
 
     with runtime.lock:
-        arm, scores = runtime.decide(x, event_id)
+        choice, scores = runtime.choose(x, event_id, eligible)
         version = runtime.version
+    arm = choice.arm
     columns = [scores.mean.tolist(), scores.std.tolist(), scores.ucb.tolist()]
     keys = ["mean", "std", "ucb"]
     if scores.expected is not None and scores.forecast_std is not None:
@@ -266,6 +298,10 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         {"arm": name, **dict(zip(keys, values, strict=True))}
         for name, *values in zip(runtime.arms, *columns, strict=True)
     ]
+    names = None
+    if eligible is not None:  # only the eligible arms were scored for this request
+        score_rows = [score_rows[i] for i in eligible]
+        names = [runtime.arms[i] for i in eligible]
     decision = {
         "event_id": event_id,
         "policy_id": runtime.policy_id,
@@ -277,10 +313,13 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         "is_calibration": False,  # nothing is withheld from the regression (since migration 0005)
         "created_at": utcnow(),
         "settled": None if runtime.rules.window is None else False,
+        "probability": choice.probability,
+        "eligible": names,
     }
     answer = {
         "event_id": event_id,
         "arm": runtime.arms[arm],
+        "probability": choice.probability,
         "model_version": version,
         "scores": score_rows,
     }

@@ -57,6 +57,10 @@ class DecisionRow(Base):
     # NULL: the policy has no reward window. False: the window is open or not yet settled.
     # True: settled (the default or summed reward, if any, is in ``rewards``).
     settled: Mapped[bool | None] = mapped_column(Boolean, nullable=True, default=None)
+    # the probability with which the policy chose ``arm`` (its propensity; NULL: logged before
+    # migration 0008, unknown), and the arms it could choose from (NULL: every arm)
+    probability: Mapped[float | None] = mapped_column(Float, nullable=True, default=None)
+    eligible: Mapped[list[str] | None] = mapped_column(JSON, nullable=True, default=None)
 
     __table_args__ = (
         Index(
@@ -122,3 +126,21 @@ class ModelVersionRow(Base):
     refit_mark: Mapped[int] = mapped_column(Integer, default=0)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class EvaluationRow(Base):
+    """An offline evaluation of candidate settings on a policy's log (``POST
+    /policies/{name}/evaluations``): queued, running, done or failed, with its result."""
+
+    __tablename__ = "evaluations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    status: Mapped[str] = mapped_column(String(10))  # queued | running | done | failed
+    request: Mapped[dict[str, Any]] = mapped_column(JSON)
+    result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True, default=None)
+    error: Mapped[str | None] = mapped_column(String(1000), nullable=True, default=None)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(
+        DateTime(timezone=True), nullable=True, default=None
+    )

@@ -16,6 +16,7 @@ TABLES = {
     "rewards",
     "model_versions",
     "demand_models",
+    "evaluations",
     "orders",
     "sales_outcomes",
     "api_keys",

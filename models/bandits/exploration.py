@@ -1,0 +1,224 @@
+"""How a policy turns its scores into a decision, and the probability of that decision.
+
+Every decision carries the probability with which the policy chose its arm (the *propensity*),
+so that any other policy can be evaluated on the log afterwards (``models.ope``). Four rules,
+each over the arms eligible for the request:
+
+* ``ucb``: the arm with the largest bound; ties are broken uniformly at random, so the
+  probability is 1 or one over the number of tied arms (the tie share). LinUCB's and
+  CalLinUCB's own rule, unchanged.
+* ``epsilon``: with probability ``epsilon`` an eligible arm uniformly at random, otherwise the
+  ``ucb`` choice: ``p(a) = (1 - epsilon) greedy(a) + epsilon / K_eligible``. Exact.
+* ``softmax``: ``p(a) proportional to exp(ucb_a / temperature)`` over the bound (the temperature
+  is in reward units). Exact.
+* ``thompson``: play the arm whose draw from the posterior of its mean reward is the largest.
+  For CalLinUCB the draws come from the *recalibrated* forecast
+  (``CalLinUCB.thompson_draws``): an arm whose forecasts the recalibrator found too narrow is
+  drawn from a wider posterior. No closed form exists for the probability of the argmax, so it
+  is a Monte-Carlo estimate over ``draws`` draws seeded by the event: the played arm is the
+  argmax of the first draw and its probability is its share of the argmaxes over all ``draws``
+  (at least ``1 / draws``; the estimate's standard error is ``sqrt(p (1 - p) / draws)``).
+
+Randomness comes from a generator made per event (``ServingRules.tie_breaker``), so a decision
+and its probability are the same on every replay of the log.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol
+
+import numpy as np
+
+from models.bandits.linucb import ArmScores
+from models.errors import ModelInputError
+from models.types import FloatArray
+
+ExplorationKind = Literal["ucb", "epsilon", "softmax", "thompson"]
+KINDS: tuple[str, ...] = ("ucb", "epsilon", "softmax", "thompson")
+Generator = np.random.Generator | Callable[[], np.random.Generator]
+
+# ties of the bound, relative to its size (the same tolerance as LinUCB.select)
+TIE_TOLERANCE = 1e-12
+
+
+@dataclass(frozen=True)
+class Exploration:
+    """A policy's exploration rule and its settings (validated when made)."""
+
+    kind: ExplorationKind = "ucb"
+    epsilon: float = 0.1
+    temperature: float = 1.0
+    draws: int = 1000  # thompson: Monte-Carlo draws behind each probability
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ModelInputError(f"exploration must be one of {', '.join(KINDS)}")
+        if not (math.isfinite(self.epsilon) and 0.0 <= self.epsilon <= 1.0):
+            raise ModelInputError("epsilon must be in [0, 1]")
+        if not (math.isfinite(self.temperature) and self.temperature > 0.0):
+            raise ModelInputError("temperature must be finite and positive")
+        if not 1 <= self.draws <= 1_000_000:
+            raise ModelInputError("draws must be in [1, 1000000]")
+
+
+@dataclass(slots=True)
+class Choice:
+    """The arm played, its probability, and the whole distribution it was drawn from (exact,
+    or the Monte-Carlo estimate for ``thompson``); ineligible arms have probability 0."""
+
+    arm: int
+    probability: float
+    probabilities: FloatArray
+
+
+class Scorer(Protocol):
+    """What exploration needs of a policy model (``LinUCB`` and ``CalLinUCB`` have both)."""
+
+    def score(self, contexts: FloatArray) -> ArmScores: ...
+
+    def thompson_draws(
+        self, contexts: FloatArray, n: int, rng: np.random.Generator
+    ) -> FloatArray: ...
+
+
+def eligible_mask(n_arms: int, eligible: Sequence[int] | None) -> FloatArray | None:
+    """A boolean mask of the eligible arm indices (``None``: every arm)."""
+    if eligible is None:
+        return None
+    mask = np.zeros(n_arms, dtype=bool)
+    idx = np.asarray(list(eligible), dtype=np.int64)
+    if idx.size == 0:
+        raise ModelInputError("at least one arm must be eligible")
+    if np.any((idx < 0) | (idx >= n_arms)):
+        raise ModelInputError("eligible arm index out of range")
+    mask[idx] = True
+    return mask
+
+
+def _masked(values: FloatArray, mask: FloatArray | None) -> FloatArray:
+    return values if mask is None else np.where(mask, values, -np.inf)
+
+
+def _top(ucb: FloatArray) -> tuple[int, float]:
+    arm = int(np.argmax(ucb))
+    top = float(ucb[arm])
+    if not math.isfinite(top):  # NaN is its own argmax; -inf means nothing was scored
+        raise ModelInputError(
+            "the scores overflow at this context (values too large for the policy's state): "
+            "nothing was chosen"
+        )
+    return arm, top
+
+
+def _tied(ucb: FloatArray, top: float) -> FloatArray:
+    return ucb >= top - TIE_TOLERANCE * (1.0 + abs(top))
+
+
+def greedy(ucb: FloatArray, mask: FloatArray | None = None) -> FloatArray:
+    """``ucb``'s distribution: the largest eligible bound, ties shared equally."""
+    scores = _masked(ucb, mask)
+    _, top = _top(scores)
+    tied = _tied(scores, top)
+    return tied / float(np.count_nonzero(tied))
+
+
+def uniform(n_arms: int, mask: FloatArray | None = None) -> FloatArray:
+    if mask is None:
+        return np.full(n_arms, 1.0 / n_arms)
+    return mask / float(np.count_nonzero(mask))
+
+
+def softmax(ucb: FloatArray, temperature: float, mask: FloatArray | None = None) -> FloatArray:
+    """``exp(ucb / T)`` normalised over the eligible arms (shifted by the top: no overflow)."""
+    scores = _masked(ucb, mask)
+    _, top = _top(scores)
+    with np.errstate(over="ignore", invalid="ignore"):
+        weights = np.exp((scores - top) / temperature)
+    weights = np.where(np.isfinite(weights), weights, 0.0)  # -inf - top: ineligible
+    return weights / float(weights.sum())
+
+
+def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatArray:
+    """Each arm's share of the argmaxes of ``draws`` (``(n, K)``) over the eligible arms."""
+    scores = draws if mask is None else np.where(mask[None, :], draws, -np.inf)
+    winners = np.argmax(scores, axis=1)
+    return np.bincount(winners, minlength=draws.shape[1]) / float(draws.shape[0])
+
+
+def distribution(
+    model: Scorer,
+    contexts: FloatArray,
+    exploration: Exploration,
+    mask: FloatArray | None = None,
+    rng: np.random.Generator | None = None,
+    scores: ArmScores | None = None,
+) -> FloatArray:
+    """The probability of every arm at ``contexts`` (``rng`` seeds ``thompson``'s draws)."""
+    if exploration.kind == "thompson":
+        generator = rng if rng is not None else np.random.default_rng(0)
+        draws = model.thompson_draws(contexts, exploration.draws, generator)
+        return thompson_shares(draws, mask)
+    ucb = (scores if scores is not None else model.score(contexts)).ucb
+    if exploration.kind == "softmax":
+        return softmax(ucb, exploration.temperature, mask)
+    best = greedy(ucb, mask)
+    if exploration.kind == "epsilon":
+        eps = exploration.epsilon
+        return (1.0 - eps) * best + eps * uniform(ucb.shape[0], mask)
+    return best
+
+
+def choose(
+    model: Scorer,
+    contexts: FloatArray,
+    exploration: Exploration,
+    rng: Generator,
+    mask: FloatArray | None = None,
+) -> tuple[Choice, ArmScores]:
+    """Score every arm, play one by the exploration rule, and say with what probability.
+
+    ``rng`` is the event's generator (or a function that makes it, called only when the
+    decision needs randomness: a ``ucb`` decision without a tie needs none).
+    """
+    scores = model.score(contexts)
+    ucb = _masked(scores.ucb, mask)
+    arm, top = _top(ucb)
+    kind = exploration.kind
+    if kind == "ucb":
+        tied = _tied(ucb, top)
+        n_tied = int(np.count_nonzero(tied))
+        if n_tied > 1:  # the same draw as LinUCB.select, so ucb decisions replay unchanged
+            arm = int(_generator(rng).choice(np.flatnonzero(tied)))
+        probs = tied / float(n_tied)
+        return Choice(arm, float(probs[arm]), probs), scores
+    generator = _generator(rng)
+    if kind == "thompson":
+        draws = model.thompson_draws(contexts, exploration.draws, generator)
+        if mask is not None:
+            draws = np.where(mask[None, :], draws, -np.inf)
+        if not np.all(np.isfinite(draws.max(axis=1))):
+            raise ModelInputError("the posterior draws overflow at this context: nothing chosen")
+        probs = thompson_shares(draws)
+        arm = int(np.argmax(draws[0]))
+        return Choice(arm, float(probs[arm]), probs), scores
+    probs = distribution(model, contexts, exploration, mask, scores=scores)
+    if kind == "epsilon":
+        if generator.random() < exploration.epsilon:
+            eligible = np.flatnonzero(mask) if mask is not None else np.arange(ucb.shape[0])
+            arm = int(generator.choice(eligible))
+        else:
+            tied = np.flatnonzero(_tied(ucb, top))
+            arm = int(generator.choice(tied)) if tied.size > 1 else arm
+        return Choice(arm, float(probs[arm]), probs), scores
+    arm = int(min(np.searchsorted(np.cumsum(probs), generator.random() * probs.sum(), "right"),
+                  probs.shape[0] - 1))  # fmt: skip
+    while probs[arm] == 0.0:  # rounding at the top of the cumulative sum: the last arm with mass
+        arm -= 1
+    return Choice(arm, float(probs[arm]), probs), scores
+
+
+def _generator(rng: Generator) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else rng()

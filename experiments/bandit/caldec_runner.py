@@ -25,8 +25,9 @@ from experiments.bandit.policies import PolicySpec, caldec_policy_body
 from experiments.bandit.trace import Trace, event_id
 from models.bandits.callinucb import CalLinUCB
 from models.bandits.factory import new_model
-from models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
+from models.bandits.refit import RefitNotPossible, RefitOutcome
 from models.bandits.serving import ServedPolicy, ServingRules
+from models.bandits.window import CalibrationWindow
 from models.calibration.metrics import bernoulli_pit, gaussian_pit
 from models.datasets.bandit_tasks import BanditTask
 from service.bandits.schemas import PolicyCreate
@@ -35,51 +36,6 @@ from service.bandits.schemas import PolicyCreate
 def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) -> dict[str, Any]:
     body = caldec_policy_body(spec, name, task.arms, task.n_features, seed)
     return PolicyCreate(**body).resolved_params()
-
-
-class _CalibrationWindow:
-    """The calibration points logged so far (what the server keeps in its decision log)."""
-
-    def __init__(self) -> None:
-        self.event: list[str] = []
-        self.arm: list[int] = []
-        self.x: list[Any] = []
-        self.reward: list[float] = []
-        self.mean: list[float] = []
-        self.fstd: list[float] = []
-
-    def add(self, event: str, arm: int, x: Any, reward: float, mean: float, fstd: float) -> None:
-        self.event.append(event)
-        self.arm.append(arm)
-        self.x.append(x)
-        self.reward.append(reward)
-        self.mean.append(mean)
-        self.fstd.append(fstd)
-
-    def log(self, policy: ServedPolicy) -> CalibrationLog:
-        """The newest ``calibration_window`` points, as the server's refit reads them."""
-        start = max(0, len(self.event) - policy.serving.calibration_window)
-        sl = slice(start, None)
-        arms = np.array(self.arm[sl], dtype=np.int64)
-        rewards = np.array(self.reward[sl], dtype=np.float64)
-        model = policy.model
-        assert isinstance(model, CalLinUCB)
-        forecasts = contexts = None
-        if policy.serving.prequential:
-            mean = np.array(self.mean[sl], dtype=np.float64)
-            fstd = np.array(self.fstd[sl], dtype=np.float64)
-            forecasts = (mean, fstd)
-        else:
-            contexts = np.array(self.x[sl], dtype=np.float64)
-        return policy.calibration_log(
-            model,
-            self.event[sl],
-            arms,
-            rewards,
-            forecasts=forecasts,
-            contexts=contexts,
-            n_calibration=policy.n_calibration,
-        )
 
 
 def run_caldec(
@@ -105,7 +61,7 @@ def run_caldec(
     chosen_mean, chosen_fstd = np.empty(n), np.empty(n)
     swaps: list[tuple[int, RefitOutcome]] = []
     recorded = {key: np.empty((n, k)) for key in ("mean", "expected", "std", "z")}
-    window = _CalibrationWindow()
+    window = CalibrationWindow()
     z_trace: list[tuple[int, list[float]]] = []
     refits = 0
     start = time.perf_counter()

@@ -8,6 +8,7 @@ import typer
 from cli.bandit import bench_bandit, replay_bandit
 from cli.data import data_app
 from cli.inventory import inventory_app, replay_inventory
+from cli.logs import export_command, import_command, ope_command
 from cli.mbrl import mbrl_app
 from service.cli import app as service_app
 
@@ -21,6 +22,9 @@ replay_app = typer.Typer(help="Replays through the HTTP API.", no_args_is_help=T
 replay_app.command("bandit")(replay_bandit)
 replay_app.command("inventory")(replay_inventory)
 
+app.command("export")(export_command)
+app.command("import")(import_command)
+app.command("ope")(ope_command)
 app.add_typer(bench_app, name="bench")
 app.add_typer(replay_app, name="replay")
 app.add_typer(inventory_app, name="inventory")

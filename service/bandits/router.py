@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated
+from collections.abc import Iterator
+from datetime import UTC, datetime
+from itertools import chain
+from typing import Annotated, Literal
 
 import orjson
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
+from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.bandits import refit, rewards, service
+from service.bandits import export, refit, rewards, service
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
@@ -34,7 +38,7 @@ from service.deps import (
     check_policy,
     decide_key,
 )
-from service.errors import NotFound
+from service.errors import InvalidInput, NotFound
 from service.group_commit import GroupCommitter
 from service.schemas import NAME_PATTERN
 from service.settings import Settings
@@ -188,6 +192,46 @@ def get_versions(
     page, cursor = service.list_versions(factory, registry, name, after=after, limit=size)
     _next_link(request, response, cursor, size)
     return page
+
+
+def _utc(moment: datetime | None) -> datetime | None:
+    """A time without a zone is UTC (the log's times are)."""
+    if moment is None or moment.tzinfo is not None:
+        return moment
+    return moment.replace(tzinfo=UTC)
+
+
+@router.get(
+    "/policies/{name}/log",
+    tags=["policies"],
+    response_class=StreamingResponse,
+    responses={200: {"content": {"application/x-ndjson": {}}, "description": "One round per line"}},
+)
+def get_log(
+    name: PolicyName,
+    factory: SessionFactoryDep,
+    key: ReadKey,
+    format: Annotated[Literal["dsjson", "obp"], Query()] = "dsjson",  # noqa: A002
+    start: Annotated[datetime | None, Query(alias="from")] = None,
+    end: Annotated[datetime | None, Query(alias="to")] = None,
+) -> StreamingResponse:
+    """The policy's rewarded rounds, streamed one JSON line each: ``dsjson`` (Vowpal Wabbit's
+    ``--dsjson``) or ``obp`` (Open Bandit Pipeline's fields); ``from <= created_at < to``.
+    Memory stays flat however long the log (pages of decisions)."""
+    check_policy(key, _known_name(name))
+    start, end = _utc(start), _utc(end)
+    if start is not None and end is not None and not start < end:
+        raise InvalidInput("'from' must be before 'to'")
+    shape = export.policy_shape(factory, name)
+    body = export.lines(factory, shape, format, start, end)
+    first = next(body, None)  # the first page here: an outage is a 503, not a cut stream
+    stream: Iterator[bytes] = iter(()) if first is None else chain([first], body)
+    filename = f"{name}.{format}.jsonl"
+    return StreamingResponse(
+        stream,
+        media_type="application/x-ndjson",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])

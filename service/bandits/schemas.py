@@ -144,6 +144,9 @@ class ArmScore(BaseModel):
     mean: float  # the regression's mean reward
     std: float  # posterior standard deviation of the mean
     ucb: float  # the score the policy maximises
+    # the probability that the policy chose this arm (0 for the decision's other arms under
+    # ucb without a tie; thompson: the Monte-Carlo share)
+    probability: float | None = None
     # CalLinUCB only: the recalibrated expected reward, and the standard deviation of the
     # predictive forecast of one reward (logged as the prequential calibration point)
     expected: float | None = None

@@ -16,7 +16,6 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-
 from service.bandits import decision_log, repository, versions
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
@@ -288,8 +287,13 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         choice, scores = runtime.choose(x, event_id, eligible)
         version = runtime.version
     arm = choice.arm
-    columns = [scores.mean.tolist(), scores.std.tolist(), scores.ucb.tolist()]
-    keys = ["mean", "std", "ucb"]
+    columns = [
+        scores.mean.tolist(),
+        scores.std.tolist(),
+        scores.ucb.tolist(),
+        choice.probabilities.tolist(),
+    ]
+    keys = ["mean", "std", "ucb", "probability"]
     if scores.expected is not None and scores.forecast_std is not None:
         # CalLinUCB: the forecast logged here is the reward's prequential calibration point
         columns += [scores.expected.tolist(), scores.forecast_std.tolist()]

@@ -1,0 +1,299 @@
+"""``caldec export``, ``caldec import`` and ``caldec ope``: logs in and out, and off-policy
+evaluation of candidate settings on them."""
+
+from __future__ import annotations
+
+import json
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import typer
+
+FORMAT_HELP = "dsjson (Vowpal Wabbit), obp (Open Bandit Pipeline arrays) or obd (OBD's CSV)"
+
+
+def _fail(message: str, code: int = 2) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code)
+
+
+@contextmanager
+def _database() -> Iterator[Any]:
+    """A session factory on ``CALDEC_DATABASE_URL``; a database that does not answer is a
+    one-line error, not a traceback."""
+    from service.db import database_answers, make_engine, make_session_factory
+    from service.settings import Settings
+
+    settings = Settings()
+    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+    try:
+        if not database_answers(engine):
+            raise _fail(f"the database at {engine.url.render_as_string()} does not answer", 1)
+        yield make_session_factory(engine)
+    finally:
+        engine.dispose()
+
+
+@contextmanager
+def _clean_errors() -> Iterator[None]:
+    from pydantic import ValidationError
+    from sqlalchemy.exc import DBAPIError
+
+    from models.errors import ModelInputError
+    from service.errors import ServiceError
+
+    try:
+        yield
+    except ModelInputError as exc:
+        raise _fail(str(exc)) from exc
+    except ServiceError as exc:
+        raise _fail(exc.message) from exc
+    except DBAPIError as exc:
+        first = str(exc.orig).splitlines()[0] if exc.orig is not None else type(exc).__name__
+        raise _fail(f"database error: {first} (is it migrated? caldec migrate)", 1) from exc
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in exc.errors()
+        )
+        raise _fail(problems) from exc
+
+
+def _time(value: str | None, what: str) -> datetime | None:
+    if value is None:
+        return None
+    try:
+        moment = datetime.fromisoformat(value)
+    except ValueError as exc:
+        raise _fail(f"--{what} must be an ISO date or time, got {value!r}") from exc
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+def export_command(
+    policy: str = typer.Option(..., help="policy name"),
+    format: str = typer.Option("dsjson", help="dsjson or obp"),  # noqa: A002
+    out: Path = typer.Option(..., help="file: .jsonl (lines), or .npz / .parquet for obp"),
+    start: str | None = typer.Option(None, "--from", help="first decision time (ISO)"),
+    end: str | None = typer.Option(None, "--to", help="decisions before this time (ISO)"),
+) -> None:
+    """Write a policy's rewarded rounds to a file VW or OBP reads (constant memory)."""
+    from service.bandits import export
+
+    since, until = _time(start, "from"), _time(end, "to")
+    suffix = out.suffix.lower()
+    if format not in export.FORMATS:
+        raise _fail(f"unknown log format {format!r} (one of {', '.join(export.FORMATS)})")
+    if suffix in (".npz", ".parquet") and format != "obp":
+        raise _fail(f"{suffix} files hold OBP arrays: use --format obp")
+    if suffix not in (".jsonl", ".json", ".npz", ".parquet"):
+        raise _fail("--out must end in .jsonl, .json, .npz or .parquet")
+    with _clean_errors(), _database() as factory:
+        shape = export.policy_shape(factory, policy)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if suffix == ".npz":
+            n = _write_npz(factory, shape, out, since, until)
+        elif suffix == ".parquet":
+            n = _write_parquet(factory, shape, out, since, until)
+        else:
+            n = 0
+            with out.open("wb") as handle:
+                for line in export.lines(factory, shape, format, since, until):
+                    handle.write(line)
+                    n += 1
+    typer.echo(json.dumps({"policy": policy, "format": format, "rounds": n, "out": str(out)}))
+
+
+def _records(factory: Any, shape: Any, since: Any, until: Any) -> Iterator[dict[str, Any]]:
+    from service.bandits import export
+
+    for round_ in export.rounds(factory, shape.policy_id, since, until):
+        yield export.obp_record(round_, shape)
+
+
+def _write_npz(factory: Any, shape: Any, out: Path, since: Any, until: Any) -> int:
+    """OBP's arrays as ``.npz``, filled through memory-mapped temporary files (flat memory)."""
+    import numpy as np
+    from numpy.lib.format import open_memmap
+
+    from service.bandits import export
+
+    n = export.count_rounds(factory, shape.policy_id, since, until)
+    if n == 0:
+        raise _fail(f"policy {shape.name!r} has no rewarded rounds in this range")
+    k = len(shape.arms)
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        arrays: dict[str, Any] = {}
+
+        def array(name: str, shape_: tuple[int, ...], dtype: Any) -> Any:
+            arrays[name] = open_memmap(Path(tmp) / f"{name}.npy", "w+", dtype, shape_)
+            return arrays[name]
+
+        width: int | None = None
+        i = 0
+        for record in _records(factory, shape, since, until):
+            if i >= n:
+                break  # rounds logged since the count: the next export has them
+            if width is None:
+                width = len(record["context"])
+                action, reward = array("action", (n,), np.int64), array("reward", (n,), float)
+                pscore, position = array("pscore", (n,), float), array("position", (n,), np.int64)
+                context, dist = (
+                    array("context", (n, width), float),
+                    array("action_dist", (n, k), float),
+                )
+            action[i], reward[i], position[i] = record["action"], record["reward"], 0
+            pscore[i] = np.nan if record["pscore"] is None else record["pscore"]
+            context[i] = record["context"]
+            dist[i] = np.nan if record["action_dist"] is None else record["action_dist"]
+            i += 1
+        if i == 0:
+            raise _fail(f"policy {shape.name!r} has no rewarded rounds in this range")
+        for a in arrays.values():
+            a.flush()
+        np.savez(
+            out,
+            n_rounds=np.int64(i),
+            n_actions=np.int64(k),
+            **{name: a[:i] for name, a in arrays.items()},
+        )
+    return i
+
+
+def _write_parquet(factory: Any, shape: Any, out: Path, since: Any, until: Any) -> int:
+    """OBP's fields as a ``.parquet`` table, one row per round, written in row groups."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = pa.schema(
+        [
+            ("event_id", pa.string()),
+            ("timestamp", pa.string()),
+            ("action", pa.int64()),
+            ("reward", pa.float64()),
+            ("pscore", pa.float64()),
+            ("position", pa.int64()),
+            ("context", pa.list_(pa.float64())),
+            ("action_dist", pa.list_(pa.float64())),
+            ("eligible", pa.list_(pa.int64())),
+        ]
+    )
+    n = 0
+    batch: list[dict[str, Any]] = []
+    with pq.ParquetWriter(out, schema) as writer:
+        for record in _records(factory, shape, since, until):
+            batch.append(record)
+            if len(batch) == 5000:
+                writer.write_table(pa.Table.from_pylist(batch, schema=schema))
+                n += len(batch)
+                batch = []
+        if batch:
+            writer.write_table(pa.Table.from_pylist(batch, schema=schema))
+            n += len(batch)
+    return n
+
+
+def _candidates(value: str) -> list[dict[str, Any]]:
+    path = Path(value)
+    text = path.read_text() if path.is_file() else value
+    try:
+        parsed = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise _fail(f"--candidates must be JSON or a JSON file ({exc.msg})") from exc
+    return parsed if isinstance(parsed, list) else [parsed]
+
+
+def ope_command(
+    candidates: str = typer.Option(
+        ..., help='JSON list of candidates (or a file): [{"name": ..., "algorithm": ...}]'
+    ),
+    log: Path | None = typer.Option(None, help="a log file (else --policy's log)"),
+    format: str = typer.Option("dsjson", help=FORMAT_HELP),  # noqa: A002
+    policy: str | None = typer.Option(None, help="evaluate on this policy's log"),
+    start: str | None = typer.Option(None, "--from", help="policy log: first decision time"),
+    end: str | None = typer.Option(None, "--to", help="policy log: decisions before this time"),
+    out: Path = typer.Option(Path("results/ope"), help="folder for results.json/.md, ope.png"),
+    resamples: int = typer.Option(500, min=10, max=10_000, help="bootstrap resamples"),
+    level: float = typer.Option(0.95, min=0.5, max=0.999, help="interval level"),
+    seed: int = typer.Option(0, min=0),
+) -> None:
+    """Estimate candidate policies' values on logged data: DM, IPS, SNIPS and DR with
+    bootstrap intervals and effective sample sizes."""
+    from rich.progress import Progress
+
+    from experiments.ope import report
+    from models.ope.logs import read_log
+    from service.bandits.evaluation import EvaluationRequest, evaluate_log
+
+    if (log is None) == (policy is None):
+        raise _fail("give exactly one of --log FILE or --policy NAME")
+    with _clean_errors():
+        request = EvaluationRequest(
+            candidates=_candidates(candidates),  # type: ignore[arg-type]
+            bootstrap_resamples=resamples,
+            level=level,
+            seed=seed,
+        )
+        if log is not None:
+            logged = read_log(log, format)
+            source = str(log)
+        else:
+            from service.bandits import export
+
+            with _database() as factory:
+                shape = export.policy_shape(factory, str(policy))
+                logged = export.bandit_log(factory, shape, _time(start, "from"), _time(end, "to"))
+            source = f"policy {policy}"
+        with Progress(transient=True) as bar:
+            task = bar.add_task("candidates", total=len(request.candidates) * logged.n)
+            done: dict[str, int] = {}
+
+            def step(name: str, i: int) -> None:
+                done[name] = i
+                bar.update(task, completed=sum(done.values()))
+
+            result = evaluate_log(logged, request, step)
+        result["source"] = source
+    report.write(result, out, title=f"Off-policy evaluation of {source}")
+    typer.echo((out / "results.md").read_text())
+    for note in result["notes"]:
+        typer.echo(f"note: {note}", err=True)
+
+
+def import_command(
+    log: Path = typer.Option(..., help="the log file"),
+    format: str = typer.Option("dsjson", help=FORMAT_HELP),  # noqa: A002
+    policy: str = typer.Option(..., help="policy to warm-start (or create, with --create)"),
+    create: bool = typer.Option(False, help="create the policy from the log's shape"),
+    algorithm: str = typer.Option("callinucb", help="--create: linucb or callinucb"),
+    params: str = typer.Option("{}", help='--create: JSON policy parameters, e.g. {"alpha": 0.5}'),
+    event_prefix: str = typer.Option("", help="prefix for the log's event ids"),
+) -> None:
+    """Append a log's rounds to a policy (its propensities kept), creating it if asked; a
+    running server learns them within CALDEC_SYNC_INTERVAL_SECONDS."""
+    from models.ope.logs import read_log
+    from service.bandits.importer import arm_names, import_log
+    from service.bandits.schemas import PolicyCreate
+
+    with _clean_errors():
+        logged = read_log(log, format)
+        body = None
+        if create:
+            try:
+                extra = json.loads(params)
+            except json.JSONDecodeError as exc:
+                raise _fail(f"--params must be a JSON object ({exc.msg})") from exc
+            if not isinstance(extra, dict):
+                raise _fail("--params must be a JSON object")
+            body = PolicyCreate(
+                name=policy,
+                algorithm=algorithm,  # type: ignore[arg-type]
+                arms=arm_names(logged),
+                n_features=int(logged.contexts.shape[-1]),
+                **extra,
+            )
+        with _database() as factory:
+            result = import_log(factory, logged, policy, create=body, event_prefix=event_prefix)
+    typer.echo(json.dumps(result.__dict__))

@@ -1,0 +1,1 @@
+"""Off-policy evaluation reports and the checks behind docs/ope."""

@@ -1,0 +1,127 @@
+"""Offline evaluation of candidate policy settings on logged feedback.
+
+Each candidate (a policy configuration, validated like ``POST /policies``, or ``uniform``) is
+played along the log (``models.bandits.offline.play_candidate``: its action distribution at each
+round, learning the logged rewards as it goes), and its value is estimated by the direct method,
+IPS, SNIPS and doubly robust (``models.ope.estimators``) with bootstrap intervals, effective
+sample sizes and warnings. ``caldec ope`` runs it on a file or a policy's log;
+``POST /policies/{name}/evaluations`` runs it in the background on the policy's own log.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from models.bandits.factory import new_model
+from models.bandits.offline import LoggedStream, play_candidate
+from models.bandits.serving import ServingRules
+from models.errors import ModelInputError
+from models.ope.estimators import ESTIMATORS, BootstrapConfig, evaluate_candidate
+from models.ope.logs import BanditLog
+from models.ope.reward_model import cross_fitted_rewards
+from service.bandits.schemas import PolicyParams
+from service.schemas import Name, Strict, StrictInt
+
+MAX_CANDIDATES = 20
+
+
+class CandidateSpec(PolicyParams):
+    """A candidate: a policy configuration (every ``POST /policies`` parameter), or
+    ``uniform`` (every eligible arm equally likely)."""
+
+    name: Name
+    algorithm: Literal["linucb", "callinucb", "uniform"]
+
+    def resolved_params(self) -> dict[str, Any]:
+        params = self.model_dump(exclude={"name", "algorithm"})
+        calibrated = self.algorithm == "callinucb"
+        if params["calibration_fraction"] is None:
+            params["calibration_fraction"] = 0.2 if calibrated else 0.0
+        if params["estimate_noise"] is None:
+            params["estimate_noise"] = calibrated
+        return params
+
+
+class EvaluationRequest(Strict):
+    candidates: list[CandidateSpec] = Field(min_length=1, max_length=MAX_CANDIDATES)
+    estimators: list[Literal["dm", "ips", "snips", "dr"]] = Field(
+        default_factory=lambda: list(ESTIMATORS), min_length=1
+    )
+    bootstrap_resamples: StrictInt = Field(default=500, ge=10, le=10_000)
+    level: float = Field(default=0.95, ge=0.5, lt=1.0, allow_inf_nan=False)
+    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
+    reward_model_folds: StrictInt = Field(default=2, ge=2, le=10)
+
+
+def candidate_distribution(
+    spec: CandidateSpec, log: BanditLog, progress: Callable[[int], None] | None = None
+) -> np.ndarray:
+    """The candidate's ``(n, K)`` action distribution along the log."""
+    k = log.n_actions
+    if spec.algorithm == "uniform":
+        if log.eligible is None:
+            return np.full((log.n, k), 1.0 / k)
+        out = np.zeros((log.n, k))
+        for i, arms in enumerate(log.eligible):
+            idx = list(range(k)) if arms is None else arms
+            out[i, idx] = 1.0 / len(idx)
+        return out
+    params = spec.resolved_params()
+    d = int(log.contexts.shape[-1])
+    model = new_model(spec.algorithm, k, d, params)
+    stream = LoggedStream(log.contexts, log.actions, log.rewards, log.event_ids, log.eligible)
+    return play_candidate(model, ServingRules.of(params), stream, progress)
+
+
+def evaluate_log(
+    log: BanditLog,
+    request: EvaluationRequest,
+    progress: Callable[[str, int], None] | None = None,
+) -> dict[str, Any]:
+    """Every candidate's estimates on ``log`` (rounds without a propensity are left out, with
+    a note; a log with none is refused)."""
+    start = time.perf_counter()
+    usable = log.usable()
+    feedback = usable.feedback()
+    rng = np.random.default_rng(request.seed)
+    q = cross_fitted_rewards(
+        usable.contexts,
+        usable.actions,
+        usable.rewards,
+        usable.n_actions,
+        n_folds=request.reward_model_folds,
+        rng=rng,
+    )
+    bootstrap = BootstrapConfig(
+        n_resamples=request.bootstrap_resamples, level=request.level, seed=request.seed
+    )
+    results = []
+    for spec in request.candidates:
+        step = None if progress is None else (lambda i, name=spec.name: progress(name, i))
+        try:
+            dist = candidate_distribution(spec, usable, step)
+        except ModelInputError as exc:
+            raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
+        evaluated = evaluate_candidate(feedback, dist, q, tuple(request.estimators), bootstrap)
+        results.append(
+            {
+                "name": spec.name,
+                "algorithm": spec.algorithm,
+                "params": spec.resolved_params(),
+                **evaluated,
+            }
+        )
+    return {
+        "n_rounds": usable.n,
+        "n_actions": usable.n_actions,
+        "logged_value": float(usable.rewards.mean()),
+        "min_pscore": float(usable.pscores.min()),
+        "notes": list(usable.notes),
+        "candidates": results,
+        "seconds": round(time.perf_counter() - start, 3),
+    }

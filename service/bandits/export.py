@@ -1,0 +1,275 @@
+"""A policy's log in the layouts other tools read: Vowpal Wabbit's dsjson and OBP's arrays.
+
+Only rounds with a learned reward are exported (a decision still waiting, or a quarantined
+reward, is not a round of bandit feedback yet); rounds are read from the database in pages of
+``PAGE`` by decision id, so memory stays flat however long the log is.
+
+* ``dsjson``: one line per round in the Decision Service JSON that
+  ``vw --cb_explore_adf --dsjson`` reads. Actions are 1-based indices into the policy's arms,
+  the chosen one first in ``a`` (with ``_labelIndex`` 0) and the other eligible ones after it;
+  ``p`` holds each listed action's probability; the reward becomes the cost
+  ``_label_cost = -reward``. Features: the shared context in namespace ``x`` (``f0``, ``f1``,
+  ...), each action's name in namespace ``arm`` and, with per-arm contexts, its context in
+  ``x``. A round logged before propensities were recorded (migration 0008) cannot be written
+  (VW needs ``_label_probability``) and is skipped.
+* ``obp``: Open Bandit Pipeline's bandit feedback, one JSON object per round (``action``,
+  ``reward``, ``pscore``, ``position`` 0, ``context``, plus ``action_dist`` and ``eligible``);
+  ``caldec export`` assembles them into ``.npz`` or ``.parquet`` arrays. Per-arm contexts are
+  flattened arm by arm into one ``K * d`` vector (OBP has one context per round). A legacy
+  round has ``pscore`` null.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+import orjson
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.ope.logs import BanditLog
+from service.bandits import repository
+from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from service.errors import InvalidInput, NotFound
+
+FORMATS = ("dsjson", "obp")
+PAGE = 2000
+
+
+@dataclass(frozen=True)
+class LoggedRound:
+    decision_id: int
+    event_id: str
+    context: Any
+    arm_index: int
+    scores: list[dict[str, Any]]
+    probability: float | None
+    eligible: list[str] | None
+    created_at: datetime
+    reward: float
+
+
+@dataclass(frozen=True)
+class PolicyShape:
+    name: str
+    policy_id: int
+    arms: list[str]
+    n_features: int
+
+
+def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
+    with factory() as session:
+        row: PolicyRow | None = repository.policy_by_name(session, name)
+        if row is None:
+            raise NotFound(f"unknown policy {name!r}")
+        return PolicyShape(row.name, row.id, list(row.arms), row.n_features)
+
+
+def rounds(
+    factory: sessionmaker[Session],
+    policy_id: int,
+    start: datetime | None = None,
+    end: datetime | None = None,
+    page: int = PAGE,
+) -> Iterator[LoggedRound]:
+    """The policy's rewarded rounds in log order (decision id), ``start <= created_at < end``,
+    one page per short transaction."""
+    after = 0
+    while True:
+        query = (
+            select(
+                DecisionRow.id,
+                DecisionRow.event_id,
+                DecisionRow.context,
+                DecisionRow.arm_index,
+                DecisionRow.scores,
+                DecisionRow.probability,
+                DecisionRow.eligible,
+                DecisionRow.created_at,
+                RewardRow.reward,
+            )
+            .join(RewardRow, RewardRow.decision_id == DecisionRow.id)
+            .where(
+                DecisionRow.policy_id == policy_id,
+                DecisionRow.id > after,
+                RewardRow.quarantined.is_(None),
+            )
+        )
+        if start is not None:
+            query = query.where(DecisionRow.created_at >= start)
+        if end is not None:
+            query = query.where(DecisionRow.created_at < end)
+        with factory() as session:
+            rows = session.execute(query.order_by(DecisionRow.id).limit(page)).all()
+        if not rows:
+            return
+        for row in rows:
+            yield LoggedRound(*row)
+        after = rows[-1][0]
+
+
+def _features(values: list[float]) -> dict[str, float]:
+    return {f"f{i}": float(v) for i, v in enumerate(values)}
+
+
+def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float] | None:
+    """Each logged arm's probability (``None`` if the decision predates them)."""
+    probs = {s["arm"]: s["probability"] for s in round_.scores if "probability" in s}
+    if not probs:
+        return None
+    return probs
+
+
+def dsjson_line(round_: LoggedRound, shape: PolicyShape) -> bytes | None:
+    """One round as a dsjson line, or ``None`` when it has no logged propensity."""
+    if round_.probability is None:
+        return None
+    arms = shape.arms
+    chosen = arms[round_.arm_index]
+    eligible = round_.eligible if round_.eligible is not None else arms
+    order = [chosen, *(a for a in eligible if a != chosen)]
+    index = {a: i for i, a in enumerate(arms)}
+    per_arm = isinstance(round_.context, dict)
+    shared: dict[str, Any] = {} if per_arm else {"x": _features(round_.context)}
+    multi = []
+    for arm in order:
+        action: dict[str, Any] = {"arm": {arm: 1}}
+        if per_arm:
+            action["x"] = _features(round_.context.get(arm, [0.0] * shape.n_features))
+        multi.append(action)
+    line: dict[str, Any] = {
+        "_label_cost": -float(round_.reward),
+        "_label_probability": float(round_.probability),
+        "_label_Action": index[chosen] + 1,
+        "_labelIndex": 0,
+        "o": [{"v": float(round_.reward), "EventId": round_.event_id, "ActionTaken": False}],
+        "Timestamp": round_.created_at.isoformat(),
+        "Version": "1",
+        "EventId": round_.event_id,
+        "a": [index[a] + 1 for a in order],
+        "c": {**shared, "_multi": multi},
+    }
+    probs = _arm_probabilities(round_, arms)
+    if probs is not None:
+        line["p"] = [float(probs.get(a, 0.0)) for a in order]
+    return orjson.dumps(line)
+
+
+def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
+    """One round in OBP's bandit-feedback fields."""
+    if isinstance(round_.context, dict):
+        zeros = [0.0] * shape.n_features
+        context = [v for arm in shape.arms for v in round_.context.get(arm, zeros)]
+    else:
+        context = list(round_.context)
+    probs = _arm_probabilities(round_, shape.arms)
+    index = {a: i for i, a in enumerate(shape.arms)}
+    return {
+        "event_id": round_.event_id,
+        "timestamp": round_.created_at.isoformat(),
+        "action": round_.arm_index,
+        "reward": float(round_.reward),
+        "pscore": round_.probability,
+        "position": 0,
+        "context": context,
+        "action_dist": None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms],
+        "eligible": None if round_.eligible is None else [index[a] for a in round_.eligible],
+    }
+
+
+def lines(
+    factory: sessionmaker[Session],
+    shape: PolicyShape,
+    fmt: str,
+    start: datetime | None = None,
+    end: datetime | None = None,
+) -> Iterator[bytes]:
+    """The log as newline-terminated lines of ``fmt`` (``dsjson`` or ``obp``)."""
+    check_format(fmt)
+    for round_ in rounds(factory, shape.policy_id, start, end):
+        if fmt == "dsjson":
+            line = dsjson_line(round_, shape)
+            if line is None:
+                continue
+        else:
+            line = orjson.dumps(obp_record(round_, shape))
+        yield line + b"\n"
+
+
+def check_format(fmt: str) -> str:
+    if fmt not in FORMATS:
+        raise InvalidInput(f"unknown log format {fmt!r} (one of {', '.join(FORMATS)})")
+    return fmt
+
+
+def count_rounds(
+    factory: sessionmaker[Session],
+    policy_id: int,
+    start: datetime | None = None,
+    end: datetime | None = None,
+) -> int:
+    """How many rounds ``rounds`` yields (for files whose arrays are sized up front)."""
+    query = (
+        select(func.count())
+        .select_from(DecisionRow)
+        .join(RewardRow, RewardRow.decision_id == DecisionRow.id)
+        .where(DecisionRow.policy_id == policy_id, RewardRow.quarantined.is_(None))
+    )
+    if start is not None:
+        query = query.where(DecisionRow.created_at >= start)
+    if end is not None:
+        query = query.where(DecisionRow.created_at < end)
+    with factory() as session:
+        return int(session.scalar(query) or 0)
+
+
+def bandit_log(
+    factory: sessionmaker[Session],
+    shape: PolicyShape,
+    start: datetime | None = None,
+    end: datetime | None = None,
+) -> BanditLog:
+    """The policy's rewarded rounds as a ``BanditLog`` (what ``caldec ope`` and the evaluation
+    jobs read): contexts ``(n, d)`` or ``(n, K, d)``, the logged propensities (NaN before
+    migration 0008), eligible arms and, where logged, the whole action distribution."""
+    k, d = len(shape.arms), shape.n_features
+    index = {a: i for i, a in enumerate(shape.arms)}
+    contexts: list[Any] = []
+    actions, rewards, pscores, events = [], [], [], []
+    eligible: list[list[int] | None] = []
+    dists: list[list[float] | None] = []
+    per_arm = False
+    for round_ in rounds(factory, shape.policy_id, start, end):
+        if isinstance(round_.context, dict):
+            per_arm = True
+            zeros = [0.0] * d
+            contexts.append([round_.context.get(a, zeros) for a in shape.arms])
+        else:
+            contexts.append(round_.context)
+        actions.append(round_.arm_index)
+        rewards.append(round_.reward)
+        pscores.append(np.nan if round_.probability is None else round_.probability)
+        events.append(round_.event_id)
+        eligible.append(None if round_.eligible is None else [index[a] for a in round_.eligible])
+        probs = _arm_probabilities(round_, shape.arms)
+        dists.append(None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms])
+    if not actions:
+        raise InvalidInput(f"policy {shape.name!r} has no rewarded rounds in this range")
+    if per_arm:  # a mix of shared and per-arm rows: the shared ones repeat for every arm
+        contexts = [c if isinstance(c[0], list) else [c] * k for c in contexts]
+    full = all(e is None for e in eligible)
+    return BanditLog(
+        contexts=np.asarray(contexts, dtype=np.float64),
+        actions=np.asarray(actions, dtype=np.int64),
+        rewards=np.asarray(rewards, dtype=np.float64),
+        pscores=np.asarray(pscores, dtype=np.float64),
+        n_actions=k,
+        event_ids=events,
+        action_names=list(shape.arms),
+        eligible=None if full else eligible,
+        action_dist=None if any(p is None for p in dists) else np.asarray(dists),
+    ).check()

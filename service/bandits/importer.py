@@ -1,0 +1,192 @@
+"""Create or warm-start a policy from logged feedback another system collected (``caldec
+import``).
+
+The imported rounds become part of the policy's own log: a decision row per round (the
+logged action, the *logging* policy's propensity, the importing policy's scores and forecast
+of it at that point) and its reward (``source="import"``). The policy then learns them as it
+learns every logged reward: a server replays them on start-up, or picks them up within
+``CALDEC_SYNC_INTERVAL_SECONDS`` when it is running. So the log stays the one source of truth
+(a restart rebuilds the same model), exported logs keep the true propensities, and an
+off-policy evaluation of the policy's log sees where its rounds came from.
+
+How a policy learns from actions another policy chose: each arm's ridge regression learns the
+rewards of the rows on which that arm was played (``models/bandits/offline.py`` says why that is
+unbiased for a well-specified model); the forecast logged with each imported row is made by the
+model before it learns that row, so CalLinUCB calibrates on honest prequential points.
+
+Everything is checked before anything is written, and the rows are written in one
+transaction: a bad file or a taken event id writes nothing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.errors import ModelInputError
+from models.ope.logs import BanditLog
+from service.bandits import repository, versions
+from service.bandits.runtime import load_runtime
+from service.bandits.schemas import PolicyCreate
+from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from service.db import utcnow
+from service.errors import Conflict, InvalidInput, NotFound
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    policy: str
+    created: bool
+    rounds: int
+    skipped_without_propensity: int
+
+
+def arm_names(log: BanditLog) -> list[str]:
+    return list(log.action_names) if log.action_names else [str(a) for a in range(log.n_actions)]
+
+
+def import_log(
+    factory: sessionmaker[Session],
+    log: BanditLog,
+    name: str,
+    *,
+    create: PolicyCreate | None = None,
+    event_prefix: str = "",
+) -> ImportResult:
+    """Append ``log``'s rounds to policy ``name`` (made from ``create`` if given). Rounds
+    without a logged propensity are imported too (they train, but evaluation skips them)."""
+    skipped = int(np.count_nonzero(~np.isfinite(log.pscores)))
+    d = int(log.contexts.shape[-1])
+    with factory() as session:
+        policy = repository.policy_by_name(session, name)
+        created = False
+        if policy is None:
+            if create is None:
+                raise NotFound(f"unknown policy {name!r} (pass --create to make it)")
+            policy = PolicyRow(
+                name=create.name,
+                algorithm=create.algorithm,
+                arms=list(create.arms),
+                n_features=create.n_features,
+                params=create.resolved_params(),
+            )
+            session.add(policy)
+            session.flush()
+            session.add(versions.initial_version(policy))
+            session.flush()
+            created = True
+        elif create is not None:
+            raise Conflict(f"policy {name!r} already exists (leave out --create to warm-start it)")
+        if len(policy.arms) != log.n_actions or policy.n_features != d:
+            raise InvalidInput(
+                f"the log has {log.n_actions} actions and {d} features; policy {name!r} has "
+                f"{len(policy.arms)} arms and {policy.n_features} features"
+            )
+        runtime = load_runtime(session, policy)
+        _check_bounds(runtime.rules, log)
+        events = [f"{event_prefix}{e}" for e in log.event_ids]
+        if len(set(events)) != len(events):
+            raise InvalidInput("the log repeats an event id (give --event-prefix per file)")
+        if any(len(e) > 128 for e in events):
+            raise InvalidInput("an event id is longer than 128 characters")
+        taken = session.scalars(
+            select(DecisionRow.event_id).where(DecisionRow.event_id.in_(events[:1000]))
+        ).first()
+        if taken is not None:
+            raise Conflict(f"event_id {taken!r} was already used (give another --event-prefix)")
+        decisions, rewards = _rows(runtime, log, events, policy.id)
+        try:
+            for start in range(0, len(decisions), 1000):
+                chunk = decisions[start : start + 1000]
+                session.execute(insert(DecisionRow), chunk)
+            rows = session.execute(
+                select(DecisionRow.event_id, DecisionRow.id).where(
+                    DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1
+                )
+            ).all()
+            by_event = dict(rows)
+            ids = [by_event[e] for e in events]
+            for reward, decision_id in zip(rewards, ids, strict=True):
+                reward["decision_id"] = decision_id
+            for start in range(0, len(rewards), 1000):
+                session.execute(insert(RewardRow), rewards[start : start + 1000])
+            session.execute(
+                DecisionRow.__table__.update()
+                .where(DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1)
+                .values(model_version=runtime.version)
+            )
+            session.commit()
+        except IntegrityError as exc:
+            session.rollback()
+            raise Conflict("an event id of the log is already in the database") from exc
+    return ImportResult(name, created, log.n, skipped)
+
+
+def _rows(
+    runtime: Any, log: BanditLog, events: list[str], policy_id: int
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Decision and reward rows for every round, scored by the model as it learns them in
+    order (the scores are the prequential forecast a refit calibrates on)."""
+    model = runtime.model
+    arms = runtime.arms
+    now = utcnow()
+    decisions, rewards = [], []
+    per_arm = log.contexts.ndim == 3
+    for i in range(log.n):
+        x = log.contexts[i]
+        arm = int(log.actions[i])
+        scores = model.score(x)
+        columns = {"mean": scores.mean, "std": scores.std, "ucb": scores.ucb}
+        if scores.expected is not None and scores.forecast_std is not None:
+            columns.update(expected=scores.expected, forecast_std=scores.forecast_std)
+        if log.action_dist is not None:
+            columns["probability"] = log.action_dist[i]
+        score_rows = [
+            {"arm": a, **{key: float(v[j]) for key, v in columns.items()}}
+            for j, a in enumerate(arms)
+        ]
+        context: Any = {a: x[j].tolist() for j, a in enumerate(arms)} if per_arm else x.tolist()
+        p = float(log.pscores[i])
+        eligible = None if log.eligible is None else log.eligible[i]
+        decisions.append(
+            {
+                "event_id": events[i],
+                "policy_id": policy_id,
+                "context": context,
+                "arm": arms[arm],
+                "arm_index": arm,
+                "scores": score_rows,
+                "model_version": -1,  # marks this import's rows until they are all written
+                "is_calibration": False,
+                "created_at": now,
+                "settled": None if runtime.rules.window is None else True,
+                "probability": p if np.isfinite(p) else None,
+                "eligible": None if eligible is None else [arms[j] for j in eligible],
+            }
+        )
+        rewards.append(
+            {"policy_id": policy_id, "reward": float(log.rewards[i]), "source": "import",
+             "created_at": now}
+        )  # fmt: skip
+        row = x[arm] if per_arm else x
+        try:
+            runtime.learn(arm, row, float(log.rewards[i]))
+        except ModelInputError as exc:
+            raise InvalidInput(f"round {i} ({log.event_ids[i]}): {exc}") from exc
+    return decisions, rewards
+
+
+def _check_bounds(rules: Any, log: BanditLog) -> None:
+    """The policy's input bounds, as ``/choose-arm`` and the reward webhook check them."""
+    bound = rules.feature_bound
+    if float(np.abs(log.contexts).max()) > bound:
+        raise InvalidInput(f"context values must lie in [-{bound:g}, {bound:g}] (feature_bound)")
+    for i, r in enumerate(log.rewards):
+        why = rules.reward_error(float(r))
+        if why is not None:
+            raise InvalidInput(f"round {i} ({log.event_ids[i]}): the policy {why}")

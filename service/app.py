@@ -16,6 +16,7 @@ from service import health
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
 from service.bandits import decision_log
+from service.bandits.evaluation_jobs import EvaluationRunner
 from service.bandits.jobs import BanditJob
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
@@ -106,10 +107,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.collect()
         gc.freeze()
         worker.start()
+        evaluations = EvaluationRunner(factory)
+        app.state.evaluations = evaluations
+        evaluations.start()
         try:
             yield
         finally:
             gc.unfreeze()
+            evaluations.stop()
             worker.stop()
             if committer is not None:
                 committer.stop()

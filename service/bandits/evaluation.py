@@ -10,6 +10,7 @@ sample sizes and warnings. ``caldec ope`` runs it on a file or a policy's log;
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from typing import Any, Literal
@@ -116,12 +117,26 @@ def evaluate_log(
                 **evaluated,
             }
         )
-    return {
-        "n_rounds": usable.n,
-        "n_actions": usable.n_actions,
-        "logged_value": float(usable.rewards.mean()),
-        "min_pscore": float(usable.pscores.min()),
-        "notes": list(usable.notes),
-        "candidates": results,
-        "seconds": round(time.perf_counter() - start, 3),
-    }
+    return finite_json(
+        {
+            "n_rounds": usable.n,
+            "n_actions": usable.n_actions,
+            "logged_value": float(usable.rewards.mean()),
+            "min_pscore": float(usable.pscores.min()),
+            "notes": list(usable.notes),
+            "candidates": results,
+            "seconds": round(time.perf_counter() - start, 3),
+        }
+    )
+
+
+def finite_json(value: Any) -> Any:
+    """``value`` with every non-finite float as ``None`` (JSON has no NaN; an estimate whose
+    weights are all 0 has no value)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite_json(v) for v in value]
+    return value

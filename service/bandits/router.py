@@ -6,7 +6,7 @@ import re
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from itertools import chain
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import orjson
 from fastapi import APIRouter, Depends, Path, Query, Request, Response
@@ -14,7 +14,8 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.bandits import export, refit, rewards, service
+from service.bandits import evaluation_jobs, export, refit, rewards, service
+from service.bandits.evaluation import EvaluationRequest
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
@@ -232,6 +233,51 @@ def get_log(
         media_type="application/x-ndjson",
         headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
+
+
+@router.post("/policies/{name}/evaluations", status_code=202, tags=["policies"])
+def create_evaluation(
+    name: PolicyName,
+    body: EvaluationRequest,
+    request: Request,
+    factory: SessionFactoryDep,
+    key: AdminKey,
+    start: Annotated[datetime | None, Query(alias="from")] = None,
+    end: Annotated[datetime | None, Query(alias="to")] = None,
+) -> dict[str, Any]:
+    """Evaluate candidate settings on this policy's log, in the background (like
+    Personalizer's offline evaluation): DM, IPS, SNIPS and DR per candidate, with bootstrap
+    intervals, effective sample sizes and warnings. Answers 202 with the job; ``GET`` it for
+    its status and result. The log's end is fixed now (``to``, default the present)."""
+    check_policy(key, _known_name(name))
+    start, end = _utc(start), _utc(end)
+    if start is not None and end is not None and not start < end:
+        raise InvalidInput("'from' must be before 'to'")
+    job = evaluation_jobs.create(factory, name, body, start, end)
+    request.app.state.evaluations.submit(job["id"])
+    return job
+
+
+@router.get("/policies/{name}/evaluations", tags=["policies"])
+def list_evaluations(
+    name: PolicyName, factory: SessionFactoryDep, key: ReadKey
+) -> list[dict[str, Any]]:
+    """The policy's 100 newest evaluations, newest first."""
+    check_policy(key, _known_name(name))
+    return evaluation_jobs.page(factory, name)
+
+
+@router.get("/policies/{name}/evaluations/{job_id}", tags=["policies"])
+def get_evaluation(
+    name: PolicyName,
+    job_id: Annotated[int, Path(ge=1, le=2**62)],
+    factory: SessionFactoryDep,
+    key: ReadKey,
+) -> dict[str, Any]:
+    """One evaluation: ``queued``, ``running``, ``done`` (with ``result``) or ``failed``
+    (with ``error``)."""
+    check_policy(key, _known_name(name))
+    return evaluation_jobs.get(factory, name, job_id)
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])

@@ -19,14 +19,16 @@ from tests.service.bandits.test_api import assert_error, create, row_counts
 THETA = np.array([[1.0, 0.0, 0.0, 0.2], [0.0, 1.0, 0.0, -0.2], [0.3, 0.3, 0.3, 0.0]])
 
 
-def _play(client: TestClient, n: int, policy: str = "p", seed: int = 0) -> list[dict[str, Any]]:
+def _play(
+    client: TestClient, n: int, policy: str = "p", seed: int = 0, prefix: str = ""
+) -> list[dict[str, Any]]:
     rng = np.random.default_rng(seed)
     out = []
     for t in range(n):
         x = rng.normal(size=4).round(4)
         answer = client.post(
             "/choose-arm",
-            json={"policy": policy, "context": x.tolist(), "event_id": f"{policy}-{t}"},
+            json={"policy": policy, "context": x.tolist(), "event_id": f"{prefix}{policy}-{t}"},
         ).json()
         arm = ["a", "b", "c"].index(answer["arm"])
         reward = float(THETA[arm] @ x + rng.normal(scale=0.1))
@@ -228,3 +230,93 @@ def test_caldec_import_warm_starts_a_policy_with_the_logs_propensities(
     exported = tmp_path / "warm.jsonl"
     assert _cli("export", "--policy", "warm", "--out", str(exported)).exit_code == 0
     assert np.allclose(read_dsjson(exported).pscores, read_dsjson(log).pscores)
+
+
+def _wait(client: TestClient, job: dict[str, Any], seconds: float = 60.0) -> dict[str, Any]:
+    import time
+
+    deadline = time.monotonic() + seconds
+    got: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        got = client.get(f"/policies/p/evaluations/{job['id']}").json()
+        if got["status"] in ("done", "failed"):
+            return got
+        time.sleep(0.1)
+    raise AssertionError(f"evaluation {job['id']} did not finish: {got}")
+
+
+def test_an_evaluation_job_runs_candidates_on_the_policys_own_log(client: TestClient) -> None:
+    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
+    played = _play(client, 200)
+    body = {"candidates": json.loads(CANDIDATES), "bootstrap_resamples": 50}
+    response = client.post("/policies/p/evaluations", json=body)
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert job["status"] in ("queued", "running", "done")
+    _play(client, 10, seed=9, prefix="later-")  # rounds after the job was posted are not part of it
+    done = _wait(client, job)
+    assert done["status"] == "done", done
+    result = done["result"]
+    assert result["n_rounds"] == 200
+    assert result["logged_value"] == pytest.approx(np.mean([p["reward"] for p in played]))
+    names = [c["name"] for c in result["candidates"]]
+    assert names == ["same", "greedy", "uniform"]
+    assert set(result["candidates"][0]["estimates"]) == {"dm", "ips", "snips", "dr"}
+    assert [j["id"] for j in client.get("/policies/p/evaluations").json()] == [job["id"]]
+
+
+def test_an_evaluation_of_a_log_without_rounds_fails_with_its_reason(client: TestClient) -> None:
+    create(client)
+    job = client.post("/policies/p/evaluations", json={"candidates": json.loads(CANDIDATES)}).json()
+    failed = _wait(client, job)
+    assert failed["status"] == "failed" and "no rewarded rounds" in failed["error"]
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        {"candidates": []},
+        {"candidates": [{"name": "x", "algorithm": "magic"}]},
+        {"candidates": [{"name": "x", "algorithm": "linucb", "alpha": 1e308}]},
+        {"candidates": [{"name": "x\u0000", "algorithm": "linucb"}]},
+        {"candidates": [{"name": "x", "algorithm": "linucb"}], "estimators": ["vw"]},
+    ],
+)
+def test_a_bad_evaluation_request_is_a_422_that_stores_nothing(
+    client: TestClient, body: dict[str, Any]
+) -> None:
+    create(client)
+    assert_error(client.post("/policies/p/evaluations", json=body), 422)
+    assert client.get("/policies/p/evaluations").json() == []
+    assert_error(client.get("/policies/p/evaluations/999"), 404, "not_found")
+    good = {"candidates": json.loads(CANDIDATES)}
+    assert_error(client.post("/policies/nope/evaluations", json=good), 404)
+
+
+def test_a_job_whose_process_died_is_run_again_by_the_next_server(migrated_url: str) -> None:
+    from datetime import timedelta
+
+    from sqlalchemy import create_engine, update
+
+    from service.app import create_app
+    from service.bandits.tables import EvaluationRow
+    from service.db import utcnow
+    from tests.service.conftest import make_settings
+
+    with TestClient(create_app(make_settings(migrated_url))) as first:
+        create(first, algorithm="linucb", exploration="epsilon", epsilon=0.3)
+        _play(first, 50)
+        job = first.post("/policies/p/evaluations", json={"candidates": json.loads(CANDIDATES)})
+        job_id = job.json()["id"]
+        _wait(first, job.json())
+    engine = create_engine(migrated_url)  # as if its process died mid-run, long ago
+    with engine.begin() as conn:
+        conn.execute(
+            update(EvaluationRow)
+            .where(EvaluationRow.id == job_id)
+            .values(status="running", result=None, heartbeat_at=utcnow() - timedelta(hours=1))
+        )
+    engine.dispose()
+    with TestClient(create_app(make_settings(migrated_url))) as second:
+        again = _wait(second, {"id": job_id})
+        assert again["status"] == "done" and again["result"]["n_rounds"] == 50

@@ -1,0 +1,229 @@
+"""Offline evaluations as background jobs (``POST /policies/{name}/evaluations``), like
+Personalizer's offline evaluation: candidate settings run on the policy's own log.
+
+A job is a row of ``evaluations``: ``queued`` when posted, ``running`` once a process claims it
+(an atomic update, so with several server processes exactly one runs it), then ``done`` with
+its result or ``failed`` with the reason. The request is stored with the log's end fixed at the
+time it was posted, so a job run again evaluates the same rounds. A running job beats every few
+seconds; one whose process died (no beat for ``STALE_SECONDS``) is queued again and rerun by
+whichever process claims it next, so a restart loses no job.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import func, or_, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.errors import ModelInputError
+from service.bandits import export
+from service.bandits.evaluation import EvaluationRequest, evaluate_log
+from service.bandits.tables import EvaluationRow, PolicyRow
+from service.db import utcnow
+from service.errors import NotFound, QuotaExceeded, ServiceError
+
+log = logging.getLogger("caldec.bandits.evaluations")
+
+STALE_SECONDS = 120.0
+BEAT_SECONDS = 5.0
+SCAN_SECONDS = 30.0
+MAX_UNFINISHED = 20
+
+
+def describe(row: EvaluationRow, policy: str) -> dict[str, Any]:
+    return {
+        "id": row.id,
+        "policy": policy,
+        "status": row.status,
+        "request": row.request,
+        "result": row.result,
+        "error": row.error,
+        "created_at": row.created_at,
+        "finished_at": row.finished_at,
+    }
+
+
+def _policy(session: Session, name: str) -> PolicyRow:
+    policy = session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
+    if policy is None:
+        raise NotFound(f"unknown policy {name!r}")
+    return policy
+
+
+def create(
+    factory: sessionmaker[Session],
+    name: str,
+    request: EvaluationRequest,
+    start: datetime | None,
+    end: datetime | None,
+) -> dict[str, Any]:
+    """Store a queued job (409 ``quota_exceeded`` past ``MAX_UNFINISHED`` unfinished ones)."""
+    with factory() as session:
+        policy = _policy(session, name)
+        unfinished = session.scalar(
+            select(func.count())
+            .select_from(EvaluationRow)
+            .where(EvaluationRow.status.in_(("queued", "running")))
+        )
+        if int(unfinished or 0) >= MAX_UNFINISHED:
+            raise QuotaExceeded(
+                f"{MAX_UNFINISHED} evaluations are queued or running; wait for one to finish"
+            )
+        stored = request.model_dump(mode="json")
+        stored["to"] = (end or utcnow()).isoformat()
+        if start is not None:
+            stored["from"] = start.isoformat()
+        row = EvaluationRow(policy_id=policy.id, status="queued", request=stored)
+        session.add(row)
+        session.commit()
+        return describe(row, name)
+
+
+def get(factory: sessionmaker[Session], name: str, job_id: int) -> dict[str, Any]:
+    with factory() as session:
+        policy = _policy(session, name)
+        row = session.get(EvaluationRow, job_id)
+        if row is None or row.policy_id != policy.id:
+            raise NotFound(f"policy {name!r} has no evaluation {job_id}")
+        return describe(row, name)
+
+
+def page(factory: sessionmaker[Session], name: str, limit: int = 100) -> list[dict[str, Any]]:
+    """The policy's newest evaluations first."""
+    with factory() as session:
+        policy = _policy(session, name)
+        rows = session.scalars(
+            select(EvaluationRow)
+            .where(EvaluationRow.policy_id == policy.id)
+            .order_by(EvaluationRow.id.desc())
+            .limit(limit)
+        ).all()
+        return [describe(row, name) for row in rows]
+
+
+class EvaluationRunner:
+    """One thread per process that runs claimed jobs one at a time."""
+
+    def __init__(self, factory: sessionmaker[Session]) -> None:
+        self.factory = factory
+        self._queue: queue.Queue[int | None] = queue.Queue()
+        self._thread = threading.Thread(target=self._loop, name="caldec-evaluations", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._queue.put(None)
+        self._thread.join(timeout=5)
+
+    def submit(self, job_id: int) -> None:
+        self._queue.put(job_id)
+
+    def _loop(self) -> None:
+        self._requeue_stale()
+        while True:
+            try:
+                job_id = self._queue.get(timeout=SCAN_SECONDS)
+            except queue.Empty:
+                self._requeue_stale()
+                continue
+            if job_id is None:
+                return
+            try:
+                self.run(job_id)
+            except Exception:  # a job's failure is stored by run; this is the database's
+                log.exception("evaluation %s could not be run", job_id)
+
+    def _requeue_stale(self) -> None:
+        """Queue again the jobs whose process stopped beating, then pick up queued ones."""
+        try:
+            with self.factory() as session:
+                cutoff = utcnow() - timedelta(seconds=STALE_SECONDS)
+                session.execute(
+                    update(EvaluationRow)
+                    .where(
+                        EvaluationRow.status == "running",
+                        or_(
+                            EvaluationRow.heartbeat_at.is_(None),
+                            EvaluationRow.heartbeat_at < cutoff,
+                        ),
+                    )
+                    .values(status="queued")
+                )
+                session.commit()
+                queued = session.scalars(
+                    select(EvaluationRow.id).where(EvaluationRow.status == "queued")
+                ).all()
+        except Exception:
+            log.exception("could not scan for evaluations to run")
+            return
+        for job_id in queued:
+            self.submit(int(job_id))
+
+    def _claim(self, job_id: int) -> bool:
+        with self.factory() as session:
+            claimed = session.execute(
+                update(EvaluationRow)
+                .where(EvaluationRow.id == job_id, EvaluationRow.status == "queued")
+                .values(status="running", heartbeat_at=utcnow())
+            ).rowcount
+            session.commit()
+        return bool(claimed)
+
+    def _finish(self, job_id: int, **values: Any) -> None:
+        with self.factory() as session:
+            session.execute(
+                update(EvaluationRow)
+                .where(EvaluationRow.id == job_id)
+                .values(finished_at=utcnow(), **values)
+            )
+            session.commit()
+
+    def run(self, job_id: int) -> None:
+        """Claim and run one job (nothing if another process has it)."""
+        if not self._claim(job_id):
+            return
+        with self.factory() as session:
+            row = session.get(EvaluationRow, job_id)
+            if row is None:
+                return
+            stored = dict(row.request)
+            policy = session.get(PolicyRow, row.policy_id)
+            name = policy.name if policy is not None else ""
+        last_beat = [time.monotonic()]
+
+        def beat(_: str, __: int) -> None:
+            if time.monotonic() - last_beat[0] >= BEAT_SECONDS:
+                last_beat[0] = time.monotonic()
+                with self.factory() as session:
+                    session.execute(
+                        update(EvaluationRow)
+                        .where(EvaluationRow.id == job_id)
+                        .values(heartbeat_at=utcnow())
+                    )
+                    session.commit()
+
+        try:
+            end = datetime.fromisoformat(stored.pop("to"))
+            start = stored.pop("from", None)
+            request = EvaluationRequest.model_validate(stored)
+            shape = export.policy_shape(self.factory, name)
+            logged = export.bandit_log(
+                self.factory, shape, None if start is None else datetime.fromisoformat(start), end
+            )
+            result = evaluate_log(logged, request, beat)
+        except (ModelInputError, ServiceError) as exc:
+            message = exc.message if isinstance(exc, ServiceError) else str(exc)
+            self._finish(job_id, status="failed", error=message[:1000])
+            return
+        except Exception as exc:
+            log.exception("evaluation %s failed", job_id)
+            self._finish(job_id, status="failed", error=f"internal error: {type(exc).__name__}")
+            return
+        self._finish(job_id, status="done", result=result)

@@ -10,6 +10,7 @@ from cli.data import data_app
 from cli.inventory import inventory_app, replay_inventory
 from cli.logs import export_command, import_command, ope_command
 from cli.mbrl import mbrl_app
+from cli.ope_checks import ope_obd, ope_uci
 from service.cli import app as service_app
 
 app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
@@ -18,6 +19,8 @@ app.registered_groups += service_app.registered_groups
 
 bench_app = typer.Typer(help="Benchmarks run in process.", no_args_is_help=True)
 bench_app.command("bandit")(bench_bandit)
+bench_app.command("ope-uci")(ope_uci)
+bench_app.command("ope-obd")(ope_obd)
 replay_app = typer.Typer(help="Replays through the HTTP API.", no_args_is_help=True)
 replay_app.command("bandit")(replay_bandit)
 replay_app.command("inventory")(replay_inventory)

@@ -14,11 +14,12 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.bandits import evaluation_jobs, export, refit, rewards, service
+from service.bandits import arms, evaluation_jobs, export, refit, rewards, service
 from service.bandits.evaluation import EvaluationRequest
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
+    ArmCreate,
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -278,6 +279,35 @@ def get_evaluation(
     (with ``error``)."""
     check_policy(key, _known_name(name))
     return evaluation_jobs.get(factory, name, job_id)
+
+
+@router.post("/policies/{name}/arms", response_model=PolicyOut, status_code=201, tags=["policies"])
+def add_arm(
+    name: PolicyName,
+    body: ArmCreate,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+) -> PolicyOut:
+    """Add an arm to a live policy (it starts from the prior; the others keep what they
+    learned), or bring back a retired one. Stored as a new model version."""
+    check_policy(key, _known_name(name))
+    return arms.add_arm(factory, registry, name, body.arm)
+
+
+@router.delete("/policies/{name}/arms/{arm}", response_model=PolicyOut, tags=["policies"])
+def retire_arm(
+    name: PolicyName,
+    arm: Annotated[str, Path(min_length=1, max_length=200)],
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+) -> PolicyOut:
+    """Retire an arm: never chosen again; its history and pending rewards are kept."""
+    check_policy(key, _known_name(name))
+    if len(arm) > 100 or not _NAME.fullmatch(arm):
+        raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
+    return arms.retire_arm(factory, registry, name, arm)
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])

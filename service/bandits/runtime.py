@@ -216,6 +216,8 @@ def reload_into(session: Session, runtime: PolicyRuntime, *, replay: bool = True
         if policy is None:
             return
         fresh = load_runtime(session, policy, replay=replay)
+        runtime.arms = fresh.arms  # an arm added or retired elsewhere comes with a version
+        runtime.params = fresh.params
         runtime.model = fresh.model
         runtime.version = fresh.version
         runtime.log_position = fresh.log_position

@@ -182,6 +182,10 @@ class ChooseArmResponse(BaseModel):
     scores: list[ArmScore]
 
 
+class ArmCreate(Strict):
+    arm: ArmName
+
+
 class RewardEvent(Strict):
     event_id: EventId
     reward: Reward

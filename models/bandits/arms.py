@@ -1,0 +1,33 @@
+"""A live policy's arm set changes: one more arm, with the prior of a fresh one.
+
+Arms are only ever appended, so every logged ``arm_index`` keeps naming the same arm; a retired
+arm stays in the model (its history and its rewards still pending are kept) and is only left
+out of the eligible set (``service/bandits/service.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from models.bandits.callinucb import CalLinUCB
+from models.bandits.linucb import LinUCB
+
+
+def with_new_arm(model: LinUCB) -> LinUCB:
+    """A copy of ``model`` with one more arm (index ``K``) that has learned nothing: ``A = lambda
+    I``, ``b = 0``; every other arm's regression and recalibrator is carried over unchanged."""
+    config = dataclasses.replace(model.config, n_arms=model.config.n_arms + 1)
+    fresh = type(model)(config)  # its arrays hold the prior, for every arm
+    state = model.regression_state()
+    prior = fresh.regression_state()
+    grown = {
+        key: np.concatenate([np.asarray(value), np.asarray(prior[key])[-1:]], axis=0)
+        for key, value in state.items()
+        if isinstance(value, np.ndarray)
+    }
+    fresh.load_state({**state, **grown})
+    if isinstance(model, CalLinUCB) and isinstance(fresh, CalLinUCB):
+        fresh.load_recalibrator_state(model.recalibrator_state())
+    return fresh

@@ -1,0 +1,103 @@
+"""Arms added to and retired from a live policy (``POST /policies/{name}/arms``, ``DELETE
+/policies/{name}/arms/{arm}``).
+
+Each change is one transaction: the policy's arm list or its ``retired_arms`` parameter, plus
+a new model version (reason ``arms``) holding the model with the new arm's prior, at the
+serving log position, all under the policy's lock so that no decision or reward slips between.
+Other server processes pick the change up with the version. History is kept: an added arm is
+appended (every logged ``arm_index`` keeps its meaning), and a retired arm keeps its regression
+and learns the rewards still due to it; it is only never chosen again (``eligible_arms``).
+"""
+
+from __future__ import annotations
+
+from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm.attributes import flag_modified
+
+from models.bandits.arms import with_new_arm
+from models.bandits.linucb import LinUCB
+from service.bandits import versions
+from service.bandits.runtime import PolicyRuntime, Registry
+from service.bandits.schemas import MAX_MATRIX_ENTRIES, PolicyOut
+from service.bandits.service import describe_policy, get_runtime
+from service.bandits.tables import PolicyRow
+from service.coordination import lock_policy
+from service.db import session_scope
+from service.errors import Conflict, InvalidInput, NotFound
+
+MAX_ARMS = 1000
+
+
+def add_arm(factory: sessionmaker[Session], registry: Registry, name: str, arm: str) -> PolicyOut:
+    """Append ``arm`` (a fresh prior), or bring back a retired one."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        lock_policy(session, runtime.policy_id)
+        policy = session.get(PolicyRow, runtime.policy_id)
+        if policy is None:
+            raise NotFound(f"unknown policy {name!r}")
+        retired = list(policy.params.get("retired_arms", []))
+        model = runtime.model
+        arms = list(policy.arms)
+        if arm in arms:
+            if arm not in retired:
+                raise Conflict(f"policy {name!r} already has arm {arm!r}")
+            retired.remove(arm)
+        else:
+            if len(arms) + 1 > MAX_ARMS:
+                raise InvalidInput(f"a policy has at most {MAX_ARMS} arms")
+            if (len(arms) + 1) * policy.n_features**2 > MAX_MATRIX_ENTRIES:
+                raise InvalidInput(
+                    f"arms * n_features^2 must stay at most {MAX_MATRIX_ENTRIES} (memory bound)"
+                )
+            model = with_new_arm(model)
+            arms.append(arm)
+        return _store(session, registry, runtime, policy, model, arms, retired)
+
+
+def retire_arm(
+    factory: sessionmaker[Session], registry: Registry, name: str, arm: str
+) -> PolicyOut:
+    """Never choose ``arm`` again (its history and pending rewards are kept)."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        lock_policy(session, runtime.policy_id)
+        policy = session.get(PolicyRow, runtime.policy_id)
+        if policy is None:
+            raise NotFound(f"unknown policy {name!r}")
+        if arm not in policy.arms:
+            raise NotFound(f"policy {name!r} has no arm {arm!r}")
+        retired = list(policy.params.get("retired_arms", []))
+        if arm in retired:
+            raise Conflict(f"arm {arm!r} of policy {name!r} is already retired")
+        if len(retired) + 1 >= len(policy.arms):
+            raise Conflict("the policy's last active arm cannot be retired")
+        retired.append(arm)
+        return _store(session, registry, runtime, policy, runtime.model, list(policy.arms), retired)
+
+
+def _store(
+    session: Session,
+    registry: Registry,
+    runtime: PolicyRuntime,
+    policy: PolicyRow,
+    model: LinUCB,
+    arms: list[str],
+    retired: list[str],
+) -> PolicyOut:
+    params = {**policy.params, "retired_arms": retired}
+    policy.arms = arms
+    policy.params = params
+    flag_modified(policy, "arms")
+    flag_modified(policy, "params")
+    state, recal = versions.model_blobs(model)
+    number = versions.add_version(
+        session, runtime, "arms", state, recal, runtime.log_position, runtime.n_calibration,
+        runtime.refit_mark, {"arms": arms, "retired_arms": retired},
+    )  # fmt: skip
+    runtime.model = model
+    runtime.arms = arms
+    runtime.params = params
+    runtime.version = number
+    runtime.updates_since_version = 0
+    return describe_policy(session, registry, policy)

@@ -31,6 +31,7 @@ import orjson
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
+from models.bandits.features import FeatureSchema
 from models.ope.logs import BanditLog
 from service.bandits import repository
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
@@ -59,6 +60,7 @@ class PolicyShape:
     policy_id: int
     arms: list[str]
     n_features: int
+    columns: list[str] | None = None  # the declared features' column names, if any
 
 
 def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
@@ -66,7 +68,9 @@ def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
         row: PolicyRow | None = repository.policy_by_name(session, name)
         if row is None:
             raise NotFound(f"unknown policy {name!r}")
-        return PolicyShape(row.name, row.id, list(row.arms), row.n_features)
+        specs = row.params.get("features")
+        columns = FeatureSchema.of(specs).columns() if specs else None
+        return PolicyShape(row.name, row.id, list(row.arms), row.n_features, columns)
 
 
 def rounds(
@@ -112,8 +116,11 @@ def rounds(
         after = rows[-1][0]
 
 
-def _features(values: list[float]) -> dict[str, float]:
-    return {f"f{i}": float(v) for i, v in enumerate(values)}
+def _features(values: list[float], columns: list[str] | None) -> dict[str, float]:
+    """``f0, f1, ...``, or the declared features' columns (``color=red``, ``user#17``); every
+    column is written, zeros too, so that a reader gets the whole vector back."""
+    names = columns if columns is not None else [f"f{i}" for i in range(len(values))]
+    return {c: float(v) for c, v in zip(names, values, strict=True)}
 
 
 def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float] | None:
@@ -134,12 +141,14 @@ def dsjson_line(round_: LoggedRound, shape: PolicyShape) -> bytes | None:
     order = [chosen, *(a for a in eligible if a != chosen)]
     index = {a: i for i, a in enumerate(arms)}
     per_arm = isinstance(round_.context, dict)
-    shared: dict[str, Any] = {} if per_arm else {"x": _features(round_.context)}
+    shared: dict[str, Any] = {} if per_arm else {"x": _features(round_.context, shape.columns)}
     multi = []
     for arm in order:
         action: dict[str, Any] = {"arm": {arm: 1}}
         if per_arm:
-            action["x"] = _features(round_.context.get(arm, [0.0] * shape.n_features))
+            action["x"] = _features(
+                round_.context.get(arm, [0.0] * shape.n_features), shape.columns
+            )
         multi.append(action)
     line: dict[str, Any] = {
         "_label_cost": -float(round_.reward),

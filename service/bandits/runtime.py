@@ -18,6 +18,7 @@ import numpy as np
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
+from models.bandits.features import FeatureSchema
 from models.bandits.serving import ServedPolicy, ServingRules
 from models.errors import ModelInputError
 from service.bandits import repository, versions
@@ -59,6 +60,12 @@ class PolicyRuntime(ServedPolicy):
     def retired(self) -> frozenset[str]:
         """Arms retired from the live policy: kept in its history, never chosen again."""
         return frozenset(self.params.get("retired_arms", ()))
+
+    @cached_property
+    def features(self) -> FeatureSchema | None:
+        """The declared named features (``None``: contexts are vectors only)."""
+        specs = self.params.get("features")
+        return FeatureSchema.of(specs) if specs else None
 
     @cached_property
     def rules(self) -> RewardRules:

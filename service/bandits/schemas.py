@@ -29,6 +29,44 @@ ArmName = Name  # arms are names too (they reach the database and the logs)
 MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
 
 
+# a category's text: no NUL or control characters (they reach the stored parameters)
+CategoryText = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$")]
+# a named context's value: a number, a category (string) or null (no category)
+FeatureValue = FiniteFloat | CategoryText | None
+
+
+class FeatureSpec(Strict):
+    """One declared feature (models/bandits/features.py): ``numeric`` (one column, required),
+    ``categorical`` (one-hot over ``vocabulary``) or ``hashed`` (one-hot over ``buckets``)."""
+
+    name: Name
+    type: Literal["numeric", "categorical", "hashed"]
+    vocabulary: list[CategoryText] | None = Field(default=None, min_length=1, max_length=10_000)
+    buckets: StrictInt | None = Field(default=None, ge=1, le=100_000)
+
+    @model_validator(mode="after")
+    def _shape(self) -> FeatureSpec:
+        if self.type == "categorical" and self.vocabulary is None:
+            raise ValueError(f"categorical feature {self.name!r} needs a vocabulary")
+        if self.type == "categorical" and len(set(self.vocabulary or ())) != len(
+            self.vocabulary or ()
+        ):
+            raise ValueError(f"the vocabulary of {self.name!r} repeats a value")
+        if self.type == "hashed" and self.buckets is None:
+            raise ValueError(f"hashed feature {self.name!r} needs buckets")
+        if self.type != "categorical" and self.vocabulary is not None:
+            raise ValueError(f"only a categorical feature has a vocabulary ({self.name!r})")
+        if self.type != "hashed" and self.buckets is not None:
+            raise ValueError(f"only a hashed feature has buckets ({self.name!r})")
+        return self
+
+    @property
+    def width(self) -> int:
+        if self.type == "numeric":
+            return 1
+        return len(self.vocabulary or ()) if self.type == "categorical" else int(self.buckets or 0)
+
+
 class PolicyParams(Strict):
     """Parameters of a policy; omitted ones take the documented defaults."""
 
@@ -86,6 +124,9 @@ class PolicyParams(Strict):
     epsilon: FiniteFloat = Field(default=0.1, ge=0.0, le=1.0)
     temperature: FiniteFloat = Field(default=1.0, gt=0.0, le=1e12)
     thompson_draws: StrictInt = Field(default=1000, ge=10, le=100_000)
+    # named features: contexts may then be JSON objects {feature: value}, encoded in this order
+    # into n_features columns (which must equal the schema's width)
+    features: list[FeatureSpec] | None = Field(default=None, min_length=1, max_length=1000)
 
     @model_validator(mode="after")
     def _reward_rules(self) -> PolicyParams:
@@ -117,6 +158,15 @@ class PolicyCreate(PolicyParams):
     def _check(self) -> PolicyCreate:
         if len(set(self.arms)) != len(self.arms):
             raise ValueError("arms must be unique")
+        if self.features is not None:
+            names = [f.name for f in self.features]
+            if len(set(names)) != len(names):
+                raise ValueError("feature names must be unique")
+            width = sum(f.width for f in self.features)
+            if width != self.n_features:
+                raise ValueError(
+                    f"the features encode to {width} columns, so n_features must be {width}"
+                )
         if len(self.arms) * self.n_features**2 > MAX_MATRIX_ENTRIES:
             raise ValueError(
                 f"len(arms) * n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"
@@ -155,8 +205,13 @@ class ArmScore(BaseModel):
 
 class ChooseArmRequest(Strict):
     policy: Name
-    context: list[FiniteFloat] | None = Field(default=None, max_length=2000)
-    contexts: dict[ArmName, list[FiniteFloat]] | None = Field(default=None, max_length=1000)
+    # a vector, or (a policy with named features) an object {feature: value}
+    context: list[FiniteFloat] | dict[Name, FeatureValue] | None = Field(
+        default=None, max_length=2000
+    )
+    contexts: dict[ArmName, list[FiniteFloat] | dict[Name, FeatureValue]] | None = Field(
+        default=None, max_length=1000
+    )
     event_id: EventId | None = None
     # the arms this request may choose from (all by default), or the ones it may not;
     # per-arm contexts are then needed for the eligible arms only

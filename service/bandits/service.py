@@ -16,6 +16,7 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from models.errors import ModelInputError
 from service.bandits import decision_log, repository, versions
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
@@ -245,10 +246,13 @@ def _context(
     per-arm contexts only the eligible arms' are needed (the others score as zeros, unused)."""
     d = runtime.n_features
     if request.context is not None:
-        if len(request.context) != d:
-            raise InvalidInput(f"context has {len(request.context)} values, policy expects {d}")
-        return list(request.context), _bounded(runtime, np.asarray(request.context, dtype=float))
-    contexts = request.contexts or {}
+        vector = _vector(runtime, request.context, "context")
+        if len(vector) != d:
+            raise InvalidInput(f"context has {len(vector)} values, policy expects {d}")
+        return vector, _bounded(runtime, np.asarray(vector, dtype=float))
+    contexts = {
+        arm: _vector(runtime, c, f"contexts[{arm}]") for arm, c in (request.contexts or {}).items()
+    }
     unknown = sorted(set(contexts) - set(runtime.arms))
     if unknown:
         raise InvalidInput(f"unknown arm(s) in contexts: {', '.join(unknown)}")
@@ -263,6 +267,23 @@ def _context(
     zeros = [0.0] * d
     matrix = np.array([stored.get(arm, zeros) for arm in runtime.arms], dtype=np.float64)
     return stored, _bounded(runtime, matrix)
+
+
+def _vector(runtime: PolicyRuntime, context: Any, where: str) -> list[float]:
+    """A context as the vector the model scores (and the log stores): as given, or a JSON
+    object encoded by the policy's feature schema."""
+    if not isinstance(context, dict):
+        return list(context)
+    schema = runtime.features
+    if schema is None:
+        raise InvalidInput(
+            f"{where} is an object, but this policy declares no features (give a list of "
+            f"{runtime.n_features} numbers, or create the policy with 'features')"
+        )
+    try:
+        return schema.encode(context).tolist()
+    except ModelInputError as exc:
+        raise InvalidInput(f"{where}: {exc}") from exc
 
 
 def _bounded(runtime: PolicyRuntime, x: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:

@@ -94,7 +94,9 @@ def test_thompson_probability_is_the_mc_share_and_includes_the_played_arm() -> N
     model = _trained()
     x = np.array([0.2, 0.4])
     for seed in range(30):
-        choice, _ = choose(model, x, Exploration("thompson", draws=100), np.random.default_rng(seed))
+        choice, _ = choose(
+            model, x, Exploration("thompson", draws=100), np.random.default_rng(seed)
+        )
         assert choice.probability >= 1 / 100
         assert choice.probabilities.sum() == pytest.approx(1.0)
         assert choice.probability == choice.probabilities[choice.arm]
@@ -108,7 +110,9 @@ def test_an_ineligible_arm_is_never_chosen_and_has_probability_zero(kind: str) -
     eligible = [a for a in range(3) if a != best]
     mask = eligible_mask(3, eligible)
     for seed in range(200):
-        choice, _ = choose(model, x, Exploration(kind, epsilon=0.5), np.random.default_rng(seed), mask)
+        choice, _ = choose(
+            model, x, Exploration(kind, epsilon=0.5), np.random.default_rng(seed), mask
+        )
         assert choice.arm in eligible
         assert choice.probabilities[best] == 0.0
         assert choice.probabilities.sum() == pytest.approx(1.0)

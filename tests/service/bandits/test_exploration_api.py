@@ -44,7 +44,12 @@ def test_a_learned_ucb_policy_logs_probability_one_for_a_unique_best_arm(
     for i in range(6):
         out = choose(client, event_id=f"t{i}")
         reward = 1.0 if out["arm"] == "b" else 0.0
-        assert client.post("/webhooks/reward", json={"event_id": f"t{i}", "reward": reward}).status_code == 200
+        assert (
+            client.post(
+                "/webhooks/reward", json={"event_id": f"t{i}", "reward": reward}
+            ).status_code
+            == 200
+        )
     assert choose(client, event_id="last")["probability"] in (1.0, 0.5, 1 / 3)
 
 
@@ -67,7 +72,9 @@ def test_per_arm_contexts_are_needed_only_for_the_eligible_arms(client: TestClie
     contexts = {"b": [0.1, 0.2, 0.3, 0.4]}
     out = choose(client, event_id="pa", contexts=contexts, arms=["b"])
     assert out["arm"] == "b" and out["probability"] == 1.0
-    assert client.post("/webhooks/reward", json={"event_id": "pa", "reward": 1.0}).status_code == 200
+    assert (
+        client.post("/webhooks/reward", json={"event_id": "pa", "reward": 1.0}).status_code == 200
+    )
 
 
 @pytest.mark.parametrize(

@@ -43,6 +43,10 @@ def ope_uci(
             typer.echo(f"error: {name}: {exc}", err=True)
             raise typer.Exit(1) from exc
         write(results, out)  # after every set: a failure keeps the finished ones
+    for done_log in (out / "logs").glob("*"):  # large, and made again by the command
+        done_log.unlink()
+    if (out / "logs").exists():
+        (out / "logs").rmdir()
     typer.echo((out / "results.md").read_text())
 
 

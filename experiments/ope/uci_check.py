@@ -85,13 +85,25 @@ def check_dataset(
     task: BanditTask, config: CheckConfig, console: Console | None = None
 ) -> dict[str, Any]:
     console = console or Console()
-    name = f"ope-{task.name}-s{config.seed}-{int(time.time())}"
-    spec = PolicySpec("callinucb-eps0.1", "caldec", _inline(LOGGING))
-    replayed = replay(config.url, task, spec, config.seed, name, console=console)
-    log_path = config.out / f"{task.name}-log.jsonl"
-    _fetch_log(config.url, name, log_path)
+    log_path = config.out / "logs" / f"{task.name}-s{config.seed}.jsonl"
+    meta_path = log_path.with_suffix(".json")
+    if log_path.exists() and meta_path.exists():  # replayed before this run failed: reuse it
+        meta = json.loads(meta_path.read_text())
+        console.print(f"{task.name}: reusing the log replayed earlier ({log_path})")
+    else:
+        name = f"ope-{task.name}-s{config.seed}-{int(time.time())}"
+        spec = PolicySpec("callinucb-eps0.1", "caldec", _inline(LOGGING))
+        replayed = replay(config.url, task, spec, config.seed, name, console=console)
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        _fetch_log(config.url, name, log_path)
+        meta = {
+            "name": name,
+            "rounds_per_second": replayed["metrics"]["rounds_per_second"],
+            "matches_in_process": replayed["matches_in_process"],
+        }
+        meta_path.write_text(json.dumps(meta))
+    name = meta["name"]
     log = read_obp(log_path)
-    log_path.unlink()  # large: the command makes it again
     if log.n != task.n_rounds:
         raise RuntimeError(
             f"the exported log has {log.n} rounds, the replay played {task.n_rounds}"
@@ -103,15 +115,15 @@ def check_dataset(
     rows = []
     for label, params in CANDIDATES.items():
         start = time.perf_counter()
-        cand = CandidateSpec(name=label.replace(" ", "_").replace("(", "").replace(")", ""),
-                             **_inline(params))  # fmt: skip
+        slug = "".join(c if c.isalnum() or c in "._-" else "-" for c in label)
+        cand = CandidateSpec(name=slug, **_inline(params))
         dist = candidate_distribution(cand, log)
         target = float(np.mean(np.sum(dist * task.rewards, axis=1)))
         if params["algorithm"] == "uniform":
             on_policy = float(task.rewards.mean())
         else:
             trace = run_caldec(
-                task, PolicySpec(label, "caldec", _inline(params)), config.seed, label,
+                task, PolicySpec(slug, "caldec", _inline(params)), config.seed, slug,
                 event_prefix=name,
             )  # fmt: skip
             on_policy = float(task.rewards[np.arange(task.n_rounds), trace.chosen].mean())
@@ -136,8 +148,8 @@ def check_dataset(
         "logging_policy": LOGGING,
         "logged_value": float(log.rewards.mean()),
         "http": {
-            "rounds_per_second": replayed["metrics"]["rounds_per_second"],
-            "matches_in_process": replayed["matches_in_process"],
+            "rounds_per_second": meta["rounds_per_second"],
+            "matches_in_process": meta["matches_in_process"],
         },
         "candidates": rows,
         "version": __version__,

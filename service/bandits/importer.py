@@ -2,8 +2,8 @@
 import``).
 
 The imported rounds become part of the policy's own log: a decision row per round (the
-logged action, the *logging* policy's propensity, the importing policy's scores and forecast
-of it at that point) and its reward (``source="import"``). The policy then learns them as it
+logged action, the *logging* policy's propensity, the importing policy's forecast of the logged
+arm at that point) and its reward (``source="import"``). The policy then learns them as it
 learns every logged reward: a server replays them on start-up, or picks them up within
 ``CALDEC_SYNC_INTERVAL_SECONDS`` when it is running. So the log stays the one source of truth
 (a restart rebuilds the same model), exported logs keep the true propensities, and an
@@ -28,6 +28,7 @@ from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
+from models.bandits.callinucb import CalLinUCB
 from models.errors import ModelInputError
 from models.ope.logs import BanditLog
 from service.bandits import repository, versions
@@ -140,16 +141,22 @@ def _rows(
     for i in range(log.n):
         x = log.contexts[i]
         arm = int(log.actions[i])
-        scores = model.score(x)
-        columns = {"mean": scores.mean, "std": scores.std, "ucb": scores.ucb}
-        if scores.expected is not None and scores.forecast_std is not None:
-            columns.update(expected=scores.expected, forecast_std=scores.forecast_std)
+        row = x[arm] if per_arm else x
+        # only the logged arm's forecast is a calibration point: score that one (O(d^2), not
+        # O(K d^2)); every arm keeps its logged probability where the log has them
+        mean, std = model.predict_rows([arm], row[None, :])
+        chosen: dict[str, Any] = {"arm": arms[arm], "mean": float(mean[0]), "std": float(std[0])}
+        if isinstance(model, CalLinUCB):
+            _, fstd = model.forecast_rows([arm], row[None, :])
+            chosen["forecast_std"] = float(fstd[0])
         if log.action_dist is not None:
-            columns["probability"] = log.action_dist[i]
-        score_rows = [
-            {"arm": a, **{key: float(v[j]) for key, v in columns.items()}}
-            for j, a in enumerate(arms)
-        ]
+            chosen["probability"] = float(log.action_dist[i, arm])
+            score_rows = [
+                chosen if j == arm else {"arm": a, "probability": float(log.action_dist[i, j])}
+                for j, a in enumerate(arms)
+            ]
+        else:
+            score_rows = [chosen]
         context: Any = {a: x[j].tolist() for j, a in enumerate(arms)} if per_arm else x.tolist()
         p = float(log.pscores[i])
         eligible = None if log.eligible is None else log.eligible[i]
@@ -173,7 +180,6 @@ def _rows(
             {"policy_id": policy_id, "reward": float(log.rewards[i]), "source": "import",
              "created_at": now}
         )  # fmt: skip
-        row = x[arm] if per_arm else x
         try:
             runtime.learn(arm, row, float(log.rewards[i]))
         except ModelInputError as exc:

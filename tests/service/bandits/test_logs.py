@@ -223,6 +223,11 @@ def test_caldec_import_warm_starts_a_policy_with_the_logs_propensities(
     )
     warm = client.get("/policies/warm").json()
     assert warm["counts"]["rewards"] == 100 and warm["arms"] == ["a", "b", "c"]
+    # the imported rounds carry the forecasts a refit calibrates on
+    refit = client.post("/policies/warm/refit")
+    assert refit.status_code == 200, refit.text
+    assert refit.json()["metrics"]["n_fit"] + refit.json()["metrics"]["n_eval"] == 100
+    after = row_counts(cli_env)
     # the same file again is refused (its event ids are taken) and writes nothing
     again = _cli("import", "--log", str(log), "--policy", "warm", "--event-prefix", "imp-")
     assert again.exit_code != 0 and "already used" in again.output

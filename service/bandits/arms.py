@@ -18,7 +18,7 @@ from models.bandits.arms import with_new_arm
 from models.bandits.linucb import LinUCB
 from service.bandits import versions
 from service.bandits.runtime import PolicyRuntime, Registry
-from service.bandits.schemas import MAX_MATRIX_ENTRIES, PolicyOut
+from service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
 from service.bandits.service import describe_policy, get_runtime
 from service.bandits.tables import PolicyRow
 from service.coordination import lock_policy
@@ -49,6 +49,14 @@ def add_arm(factory: sessionmaker[Session], registry: Registry, name: str, arm: 
             if (len(arms) + 1) * policy.n_features**2 > MAX_MATRIX_ENTRIES:
                 raise InvalidInput(
                     f"arms * n_features^2 must stay at most {MAX_MATRIX_ENTRIES} (memory bound)"
+                )
+            params = policy.params
+            if (
+                params.get("exploration") == "thompson"
+                and (len(arms) + 1) * int(params.get("thompson_draws", 1000)) > MAX_THOMPSON_CELLS
+            ):
+                raise InvalidInput(
+                    f"arms * thompson_draws must stay at most {MAX_THOMPSON_CELLS} (memory bound)"
                 )
             model = with_new_arm(model)
             arms.append(arm)

@@ -25,7 +25,7 @@ from models.errors import ModelInputError
 from models.ope.estimators import ESTIMATORS, BootstrapConfig, evaluate_candidate
 from models.ope.logs import BanditLog
 from models.ope.reward_model import cross_fitted_rewards
-from service.bandits.schemas import PolicyParams
+from service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
 from service.schemas import Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
@@ -73,6 +73,11 @@ def candidate_distribution(
             out[i, idx] = 1.0 / len(idx)
         return out
     params = spec.resolved_params()
+    if spec.exploration == "thompson" and k * spec.thompson_draws > MAX_THOMPSON_CELLS:
+        raise ModelInputError(
+            f"{k} actions x thompson_draws {spec.thompson_draws} is over {MAX_THOMPSON_CELLS} "
+            "draws per round: lower thompson_draws"
+        )
     d = int(log.contexts.shape[-1])
     model = new_model(spec.algorithm, k, d, params)
     stream = LoggedStream(log.contexts, log.actions, log.rewards, log.event_ids, log.eligible)

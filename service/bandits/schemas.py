@@ -27,6 +27,8 @@ DEFAULT_FEATURE_BOUND = 1e9
 ArmName = Name  # arms are names too (they reach the database and the logs)
 
 MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
+# thompson: draws * K floats per decision (40 MB of float64 at most)
+MAX_THOMPSON_CELLS = 5_000_000
 
 
 # a category's text: no NUL or control characters (they reach the stored parameters)
@@ -167,6 +169,13 @@ class PolicyCreate(PolicyParams):
                 raise ValueError(
                     f"the features encode to {width} columns, so n_features must be {width}"
                 )
+        if self.exploration == "thompson" and (
+            len(self.arms) * self.thompson_draws > MAX_THOMPSON_CELLS
+        ):
+            raise ValueError(
+                f"len(arms) * thompson_draws must be at most {MAX_THOMPSON_CELLS} (the draws of "
+                "one decision are held in memory): lower thompson_draws"
+            )
         if len(self.arms) * self.n_features**2 > MAX_MATRIX_ENTRIES:
             raise ValueError(
                 f"len(arms) * n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"

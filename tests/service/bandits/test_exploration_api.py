@@ -113,3 +113,14 @@ def test_bad_exploration_settings_are_refused_at_creation(
 ) -> None:
     body = {"name": "p", "algorithm": "linucb", "arms": ARMS, "n_features": 4, **params}
     assert_error(client.post("/policies", json=body), 422)
+
+
+def test_thompson_draws_times_arms_is_bounded_so_one_decision_cannot_exhaust_memory(
+    client: TestClient,
+) -> None:
+    arms = [f"a{i}" for i in range(1000)]
+    body = {"name": "big", "algorithm": "linucb", "arms": arms, "n_features": 2,
+            "exploration": "thompson", "thompson_draws": 100_000}  # fmt: skip
+    response = client.post("/policies", json=body)
+    assert_error(response, 422)
+    assert "thompson_draws" in response.json()["detail"]

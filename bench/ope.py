@@ -151,49 +151,64 @@ def make_database(path: Path, n: int, seed: int) -> str:
     return url
 
 
-def bench_export(n: int, seed: int, folder: Path) -> dict[str, Any]:
+def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
+    """One export in this (fresh) process: seconds and the process's peak memory."""
     from service.bandits import export
     from service.db import make_engine, make_session_factory
 
-    start = time.perf_counter()
-    url = make_database(folder / "export.db", n, seed)
-    made = time.perf_counter() - start
     engine = make_engine(url)
     factory = make_session_factory(engine)
     shape = export.policy_shape(factory, "bench")
-    out: dict[str, Any] = {"rounds": n, "make_database_seconds": made}
-    for label, limit in (("tenth", n // 10), ("all", n)):
-        base = _peak_mib()
-        start = time.perf_counter()
-        count = 0
-        end = None
-        with (folder / f"{label}.jsonl").open("wb") as handle:
-            for line in export.lines(factory, shape, "dsjson", None, end):
+    start_mib = _peak_mib()
+    start = time.perf_counter()
+    count = 0
+    if kind == "npz":
+        from cli.logs import _write_npz
+
+        count = _write_npz(factory, shape, out, None, None)
+    else:
+        with out.open("wb") as handle:
+            for line in export.lines(factory, shape, kind, None, None):
                 handle.write(line)
                 count += 1
                 if count >= limit:
                     break
-        seconds = time.perf_counter() - start
-        out[f"dsjson_{label}"] = {
-            "rounds": count,
-            "seconds": seconds,
-            "rounds_per_second": count / seconds,
-            "peak_growth_mib": _peak_mib() - base,
-            "bytes": (folder / f"{label}.jsonl").stat().st_size,
-        }
-        (folder / f"{label}.jsonl").unlink()
-    from cli.logs import _write_npz
-
-    base = _peak_mib()
-    start = time.perf_counter()
-    rounds = _write_npz(factory, shape, folder / "log.npz", None, None)
-    out["obp_npz_all"] = {
-        "rounds": rounds,
-        "seconds": time.perf_counter() - start,
-        "peak_growth_mib": _peak_mib() - base,
-    }
+    seconds = time.perf_counter() - start
     engine.dispose()
-    return out
+    return {
+        "kind": kind,
+        "rounds": count,
+        "seconds": seconds,
+        "rounds_per_second": count / seconds,
+        "peak_mib": _peak_mib(),
+        "peak_growth_mib": _peak_mib() - start_mib,
+        "bytes": out.stat().st_size,
+    }
+
+
+def bench_export(n: int, seed: int, folder: Path) -> dict[str, Any]:
+    """Each export in its own process, so that its peak memory is its own."""
+    import subprocess
+
+    start = time.perf_counter()
+    url = make_database(folder / "export.db", n, seed)
+    result: dict[str, Any] = {"rounds": n, "make_database_seconds": time.perf_counter() - start}
+    for label, kind, limit in (
+        ("dsjson_tenth", "dsjson", n // 10),
+        ("dsjson_all", "dsjson", n),
+        ("obp_all", "obp", n),
+        ("obp_npz_all", "npz", n),
+    ):
+        out = folder / f"{label}.{'npz' if kind == 'npz' else 'jsonl'}"
+        done = subprocess.run(
+            [sys.executable, __file__, "--export-child", url, "--kind", kind,
+             "--limit", str(limit), "--child-out", str(out)],
+            capture_output=True, text=True, check=True,
+        )  # fmt: skip
+        result[label] = json.loads(done.stdout.strip().splitlines()[-1])
+        out.unlink()
+        console.print(label, result[label])
+    return result
 
 
 def main() -> None:
@@ -203,7 +218,14 @@ def main() -> None:
     parser.add_argument("--export-rounds", type=int, default=1_000_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
+    parser.add_argument("--export-child", help=argparse.SUPPRESS)
+    parser.add_argument("--kind", default="dsjson", help=argparse.SUPPRESS)
+    parser.add_argument("--limit", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--child-out", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.export_child:
+        print(json.dumps(export_child(args.export_child, args.kind, args.limit, args.child_out)))
+        return
     result: dict[str, Any] = {"version": __version__, "d": D, "k": K}
     console.print(f"estimators over {args.rounds} rounds ...")
     result["estimators"] = bench_estimators(args.rounds, args.seed)
@@ -224,10 +246,11 @@ def main() -> None:
     )
     console.print(
         f"[bold]export[/]: dsjson {exp['dsjson_all']['seconds']:.1f} s for "
-        f"{exp['dsjson_all']['rounds']} rounds (target <= 20 s), peak memory growth "
-        f"{exp['dsjson_tenth']['peak_growth_mib']:.0f} MiB at a tenth, "
-        f"{exp['dsjson_all']['peak_growth_mib']:.0f} MiB at all; npz "
-        f"{exp['obp_npz_all']['seconds']:.1f} s"
+        f"{exp['dsjson_all']['rounds']} rounds (target <= 20 s); the process's peak memory "
+        f"{exp['dsjson_tenth']['peak_mib']:.0f} MiB exporting a tenth, "
+        f"{exp['dsjson_all']['peak_mib']:.0f} MiB exporting all; obp lines "
+        f"{exp['obp_all']['seconds']:.1f} s, npz {exp['obp_npz_all']['seconds']:.1f} s "
+        f"(peak {exp['obp_npz_all']['peak_mib']:.0f} MiB)"
     )
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "ope.json").write_text(json.dumps(result, indent=2, default=str))

@@ -133,22 +133,39 @@ def _write_npz(factory: Any, shape: Any, out: Path, since: Any, until: Any) -> i
 
         width: int | None = None
         i = 0
+        batch: list[dict[str, Any]] = []
+
+        def flush(start: int) -> None:  # a block of rows at once: per-row numpy stores are slow
+            stop = start + len(batch)
+            arrays["action"][start:stop] = [r["action"] for r in batch]
+            arrays["reward"][start:stop] = [r["reward"] for r in batch]
+            arrays["position"][start:stop] = 0
+            arrays["pscore"][start:stop] = [
+                np.nan if r["pscore"] is None else r["pscore"] for r in batch
+            ]
+            arrays["context"][start:stop] = [r["context"] for r in batch]
+            arrays["action_dist"][start:stop] = [
+                [np.nan] * k if r["action_dist"] is None else r["action_dist"] for r in batch
+            ]
+            batch.clear()
+
         for record in _records(factory, shape, since, until):
             if i >= n:
                 break  # rounds logged since the count: the next export has them
             if width is None:
                 width = len(record["context"])
-                action, reward = array("action", (n,), np.int64), array("reward", (n,), float)
-                pscore, position = array("pscore", (n,), float), array("position", (n,), np.int64)
-                context, dist = (
-                    array("context", (n, width), float),
-                    array("action_dist", (n, k), float),
-                )
-            action[i], reward[i], position[i] = record["action"], record["reward"], 0
-            pscore[i] = np.nan if record["pscore"] is None else record["pscore"]
-            context[i] = record["context"]
-            dist[i] = np.nan if record["action_dist"] is None else record["action_dist"]
+                array("action", (n,), np.int64)
+                array("reward", (n,), float)
+                array("pscore", (n,), float)
+                array("position", (n,), np.int64)
+                array("context", (n, width), float)
+                array("action_dist", (n, k), float)
+            batch.append(record)
             i += 1
+            if len(batch) == 5000:
+                flush(i - len(batch))
+        if batch:
+            flush(i - len(batch))
         if i == 0:
             raise _fail(f"policy {shape.name!r} has no rewarded rounds in this range")
         for a in arrays.values():

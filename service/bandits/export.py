@@ -21,14 +21,16 @@ reward, is not a round of bandit feedback yet); rounds are read from the databas
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime
+from functools import cached_property, lru_cache
 from typing import Any
 
 import numpy as np
 import orjson
-from sqlalchemy import func, select
+from sqlalchemy import Text, cast, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.bandits.features import FeatureSchema
@@ -50,7 +52,7 @@ class LoggedRound:
     scores: list[dict[str, Any]]
     probability: float | None
     eligible: list[str] | None
-    created_at: datetime
+    created_at: str  # ISO 8601 with the zone
     reward: float
 
 
@@ -61,6 +63,10 @@ class PolicyShape:
     arms: list[str]
     n_features: int
     columns: list[str] | None = None  # the declared features' column names, if any
+
+    @cached_property
+    def arm_tuple(self) -> tuple[str, ...]:
+        return tuple(self.arms)
 
 
 def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
@@ -82,18 +88,33 @@ def rounds(
 ) -> Iterator[LoggedRound]:
     """The policy's rewarded rounds in log order (decision id), ``start <= created_at < end``,
     one page per short transaction."""
+    for rows in _pages(factory, policy_id, start, end, page):
+        for did, event, context, arm, scores, prob, eligible, created, reward in rows:
+            yield LoggedRound(
+                did, event, _json(context), arm, _json(scores), prob, _json(eligible),
+                _iso(created), reward,
+            )  # fmt: skip
+
+
+def _pages(
+    factory: sessionmaker[Session],
+    policy_id: int,
+    start: datetime | None,
+    end: datetime | None,
+    page: int,
+) -> Iterator[list[Any]]:
     after = 0
     while True:
         query = (
             select(
                 DecisionRow.id,
                 DecisionRow.event_id,
-                DecisionRow.context,
+                cast(DecisionRow.context, Text),  # JSON as text, parsed by orjson (5x faster)
                 DecisionRow.arm_index,
-                DecisionRow.scores,
+                cast(DecisionRow.scores, Text),
                 DecisionRow.probability,
-                DecisionRow.eligible,
-                DecisionRow.created_at,
+                cast(DecisionRow.eligible, Text),
+                cast(DecisionRow.created_at, Text),  # formatted as ISO 8601 as text
                 RewardRow.reward,
             )
             .join(RewardRow, RewardRow.decision_id == DecisionRow.id)
@@ -107,20 +128,49 @@ def rounds(
             query = query.where(DecisionRow.created_at >= start)
         if end is not None:
             query = query.where(DecisionRow.created_at < end)
-        with factory() as session:
-            rows = session.execute(query.order_by(DecisionRow.id).limit(page)).all()
+        with factory() as session:  # Core, not the ORM's row loading: a third of the cost
+            rows = session.connection().execute(query.order_by(DecisionRow.id).limit(page)).all()
         if not rows:
             return
-        for row in rows:
-            yield LoggedRound(*row)
+        yield list(rows)
         after = rows[-1][0]
+
+
+def _json(text: str | None) -> Any:
+    if text is None:
+        return None
+    try:
+        return orjson.loads(text)
+    except orjson.JSONDecodeError:  # NaN or Infinity, which only the standard parser reads
+        return json.loads(text)
+
+
+def _iso(stored: Any) -> str:
+    """A stored time as ISO 8601 with its zone: SQLite keeps ``2026-12-17 06:16:32.123456``
+    (written in UTC), PostgreSQL's text is ``2026-12-17 06:16:32.123456+00``."""
+    if isinstance(stored, datetime):
+        return (stored if stored.tzinfo else stored.replace(tzinfo=UTC)).isoformat()
+    text = str(stored).replace(" ", "T", 1)
+    date_part, _, clock = text.partition("T")
+    for sign in ("+", "-"):
+        if sign in clock:
+            head, _, zone = clock.rpartition(sign)
+            if ":" not in zone:
+                zone = f"{zone[:2]}:{zone[2:] or '00'}"
+            return f"{date_part}T{head}{sign}{zone}"
+    return f"{text}+00:00"
 
 
 def _features(values: list[float], columns: list[str] | None) -> dict[str, float]:
     """``f0, f1, ...``, or the declared features' columns (``color=red``, ``user#17``); every
     column is written, zeros too, so that a reader gets the whole vector back."""
-    names = columns if columns is not None else [f"f{i}" for i in range(len(values))]
-    return {c: float(v) for c, v in zip(names, values, strict=True)}
+    names = columns if columns is not None else _plain_names(len(values))
+    return dict(zip(names, values, strict=True))
+
+
+@lru_cache(maxsize=64)
+def _plain_names(d: int) -> tuple[str, ...]:
+    return tuple(f"f{i}" for i in range(d))
 
 
 def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float] | None:
@@ -131,41 +181,66 @@ def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float]
     return probs
 
 
+@lru_cache(maxsize=4096)
+def _action_order(
+    arms: tuple[str, ...], chosen: int, eligible: tuple[str, ...] | None
+) -> tuple[list[str], list[int], list[dict[str, Any]]]:
+    """The listed actions (chosen first), their 1-based ids and their name features: the same
+    for every round with this chosen arm and eligible set, so made once."""
+    names = eligible if eligible is not None else arms
+    order = [arms[chosen], *(a for a in names if a != arms[chosen])]
+    index = {a: i for i, a in enumerate(arms)}
+    return order, [index[a] + 1 for a in order], [{"arm": {a: 1}} for a in order]
+
+
 def dsjson_line(round_: LoggedRound, shape: PolicyShape) -> bytes | None:
     """One round as a dsjson line, or ``None`` when it has no logged propensity."""
     if round_.probability is None:
         return None
-    arms = shape.arms
-    chosen = arms[round_.arm_index]
-    eligible = round_.eligible if round_.eligible is not None else arms
-    order = [chosen, *(a for a in eligible if a != chosen)]
-    index = {a: i for i, a in enumerate(arms)}
-    per_arm = isinstance(round_.context, dict)
-    shared: dict[str, Any] = {} if per_arm else {"x": _features(round_.context, shape.columns)}
-    multi = []
-    for arm in order:
-        action: dict[str, Any] = {"arm": {arm: 1}}
-        if per_arm:
-            action["x"] = _features(
-                round_.context.get(arm, [0.0] * shape.n_features), shape.columns
-            )
-        multi.append(action)
+    eligible = tuple(round_.eligible) if round_.eligible is not None else None
+    order, ids, names = _action_order(shape.arm_tuple, round_.arm_index, eligible)
+    if isinstance(round_.context, dict):  # per-arm contexts: each action's own features
+        zeros = [0.0] * shape.n_features
+        context: dict[str, Any] = {
+            "_multi": [
+                {**named, "x": _features(round_.context.get(arm, zeros), shape.columns)}
+                for arm, named in zip(order, names, strict=True)
+            ]
+        }
+    else:
+        context = {"x": _features(round_.context, shape.columns), "_multi": names}
+    reward = float(round_.reward)
     line: dict[str, Any] = {
-        "_label_cost": -float(round_.reward),
+        "_label_cost": -reward,
         "_label_probability": float(round_.probability),
-        "_label_Action": index[chosen] + 1,
+        "_label_Action": ids[0],
         "_labelIndex": 0,
-        "o": [{"v": float(round_.reward), "EventId": round_.event_id, "ActionTaken": False}],
-        "Timestamp": round_.created_at.isoformat(),
+        "o": [{"v": reward, "EventId": round_.event_id, "ActionTaken": False}],
+        "Timestamp": round_.created_at,
         "Version": "1",
         "EventId": round_.event_id,
-        "a": [index[a] + 1 for a in order],
-        "c": {**shared, "_multi": multi},
+        "a": ids,
+        "c": context,
     }
-    probs = _arm_probabilities(round_, arms)
-    if probs is not None:
-        line["p"] = [float(probs.get(a, 0.0)) for a in order]
+    p = _listed_probabilities(round_, shape.arms, order, ids)
+    if p is not None:
+        line["p"] = p
     return orjson.dumps(line)
+
+
+def _listed_probabilities(
+    round_: LoggedRound, arms: list[str], order: list[str], ids: list[int]
+) -> list[float] | None:
+    """The listed actions' logged probabilities (``None`` before they were logged)."""
+    scores = round_.scores
+    # every arm scored: a decision writes them in the policy's order (all with a probability
+    # since migration 0008, or none), so index directly; the chosen one's name confirms it
+    if len(scores) == len(arms) and scores[ids[0] - 1].get("arm") == order[0]:
+        if "probability" not in scores[ids[0] - 1]:
+            return None
+        return [scores[i - 1]["probability"] for i in ids]
+    probs = _arm_probabilities(round_, arms)
+    return None if probs is None else [float(probs.get(a, 0.0)) for a in order]
 
 
 def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
@@ -175,17 +250,22 @@ def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
         context = [v for arm in shape.arms for v in round_.context.get(arm, zeros)]
     else:
         context = list(round_.context)
-    probs = _arm_probabilities(round_, shape.arms)
+    scores = round_.scores
+    if len(scores) == len(shape.arms) and "probability" in scores[0]:  # the policy's order
+        dist: list[float] | None = [s["probability"] for s in scores]
+    else:
+        probs = _arm_probabilities(round_, shape.arms)
+        dist = None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms]
     index = {a: i for i, a in enumerate(shape.arms)}
     return {
         "event_id": round_.event_id,
-        "timestamp": round_.created_at.isoformat(),
+        "timestamp": round_.created_at,
         "action": round_.arm_index,
         "reward": float(round_.reward),
         "pscore": round_.probability,
         "position": 0,
         "context": context,
-        "action_dist": None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms],
+        "action_dist": dist,
         "eligible": None if round_.eligible is None else [index[a] for a in round_.eligible],
     }
 

@@ -325,3 +325,32 @@ def test_a_job_whose_process_died_is_run_again_by_the_next_server(migrated_url: 
     with TestClient(create_app(make_settings(migrated_url))) as second:
         again = _wait(second, {"id": job_id})
         assert again["status"] == "done" and again["result"]["n_rounds"] == 50
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"_label_cost": float("nan")},
+        {"_label_cost": -1e308},
+        {"c": {"x": {"f0": 1e308, "f1": 0.0, "f2": 0.0, "f3": 0.0}}},
+        {"_label_probability": 0.0},
+        {"_label_Action": 9},
+    ],
+)
+def test_caldec_import_refuses_a_bad_log_and_writes_nothing(
+    client: TestClient, cli_env: str, tmp_path: Path, change: dict[str, Any]
+) -> None:
+    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
+    _play(client, 20)
+    log = tmp_path / "log.jsonl"
+    assert _cli("export", "--policy", "p", "--out", str(log)).exit_code == 0
+    lines = [json.loads(line) for line in log.read_text().splitlines()]
+    bad = {**lines[7], **change}
+    if "c" in change:
+        bad["c"]["_multi"] = lines[7]["c"]["_multi"]
+    lines[7] = bad
+    log.write_text("\n".join(json.dumps(line) for line in lines) + "\n")
+    before = row_counts(cli_env)
+    result = _cli("import", "--log", str(log), "--policy", "p", "--event-prefix", "again-")
+    assert result.exit_code != 0 and "error:" in result.output and "Traceback" not in result.output
+    assert row_counts(cli_env) == before

@@ -51,6 +51,11 @@ D, K = 50, 10
 
 
 def _peak_mib() -> float:
+    """This process's peak resident memory (``VmHWM``: unlike ``ru_maxrss``, it does not
+    inherit the parent's peak across fork and exec)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
@@ -163,9 +168,9 @@ def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
     start = time.perf_counter()
     count = 0
     if kind == "npz":
-        from cli.logs import _write_npz
+        from service.bandits.export_files import write_npz
 
-        count = _write_npz(factory, shape, out, None, None)
+        count = write_npz(factory, shape, out)
     else:
         with out.open("wb") as handle:
             for line in export.lines(factory, shape, kind, None, None):

@@ -4,7 +4,6 @@ evaluation of candidate settings on them."""
 from __future__ import annotations
 
 import json
-import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
@@ -80,7 +79,7 @@ def export_command(
     end: str | None = typer.Option(None, "--to", help="decisions before this time (ISO)"),
 ) -> None:
     """Write a policy's rewarded rounds to a file VW or OBP reads (constant memory)."""
-    from service.bandits import export
+    from service.bandits import export, export_files
 
     since, until = _time(start, "from"), _time(end, "to")
     suffix = out.suffix.lower()
@@ -94,9 +93,9 @@ def export_command(
         shape = export.policy_shape(factory, policy)
         out.parent.mkdir(parents=True, exist_ok=True)
         if suffix == ".npz":
-            n = _write_npz(factory, shape, out, since, until)
+            n = export_files.write_npz(factory, shape, out, since, until)
         elif suffix == ".parquet":
-            n = _write_parquet(factory, shape, out, since, until)
+            n = export_files.write_parquet(factory, shape, out, since, until)
         else:
             n = 0
             with out.open("wb") as handle:
@@ -104,112 +103,6 @@ def export_command(
                     handle.write(line)
                     n += 1
     typer.echo(json.dumps({"policy": policy, "format": format, "rounds": n, "out": str(out)}))
-
-
-def _records(factory: Any, shape: Any, since: Any, until: Any) -> Iterator[dict[str, Any]]:
-    from service.bandits import export
-
-    for round_ in export.rounds(factory, shape.policy_id, since, until):
-        yield export.obp_record(round_, shape)
-
-
-def _write_npz(factory: Any, shape: Any, out: Path, since: Any, until: Any) -> int:
-    """OBP's arrays as ``.npz``, filled through memory-mapped temporary files (flat memory)."""
-    import numpy as np
-    from numpy.lib.format import open_memmap
-
-    from service.bandits import export
-
-    n = export.count_rounds(factory, shape.policy_id, since, until)
-    if n == 0:
-        raise _fail(f"policy {shape.name!r} has no rewarded rounds in this range")
-    k = len(shape.arms)
-    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        arrays: dict[str, Any] = {}
-
-        def array(name: str, shape_: tuple[int, ...], dtype: Any) -> Any:
-            arrays[name] = open_memmap(Path(tmp) / f"{name}.npy", "w+", dtype, shape_)
-            return arrays[name]
-
-        width: int | None = None
-        i = 0
-        batch: list[dict[str, Any]] = []
-
-        def flush(start: int) -> None:  # a block of rows at once: per-row numpy stores are slow
-            stop = start + len(batch)
-            arrays["action"][start:stop] = [r["action"] for r in batch]
-            arrays["reward"][start:stop] = [r["reward"] for r in batch]
-            arrays["position"][start:stop] = 0
-            arrays["pscore"][start:stop] = [
-                np.nan if r["pscore"] is None else r["pscore"] for r in batch
-            ]
-            arrays["context"][start:stop] = [r["context"] for r in batch]
-            arrays["action_dist"][start:stop] = [
-                [np.nan] * k if r["action_dist"] is None else r["action_dist"] for r in batch
-            ]
-            batch.clear()
-
-        for record in _records(factory, shape, since, until):
-            if i >= n:
-                break  # rounds logged since the count: the next export has them
-            if width is None:
-                width = len(record["context"])
-                array("action", (n,), np.int64)
-                array("reward", (n,), float)
-                array("pscore", (n,), float)
-                array("position", (n,), np.int64)
-                array("context", (n, width), float)
-                array("action_dist", (n, k), float)
-            batch.append(record)
-            i += 1
-            if len(batch) == 5000:
-                flush(i - len(batch))
-        if batch:
-            flush(i - len(batch))
-        if i == 0:
-            raise _fail(f"policy {shape.name!r} has no rewarded rounds in this range")
-        for a in arrays.values():
-            a.flush()
-        np.savez(
-            out,
-            n_rounds=np.int64(i),
-            n_actions=np.int64(k),
-            **{name: a[:i] for name, a in arrays.items()},
-        )
-    return i
-
-
-def _write_parquet(factory: Any, shape: Any, out: Path, since: Any, until: Any) -> int:
-    """OBP's fields as a ``.parquet`` table, one row per round, written in row groups."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    schema = pa.schema(
-        [
-            ("event_id", pa.string()),
-            ("timestamp", pa.string()),
-            ("action", pa.int64()),
-            ("reward", pa.float64()),
-            ("pscore", pa.float64()),
-            ("position", pa.int64()),
-            ("context", pa.list_(pa.float64())),
-            ("action_dist", pa.list_(pa.float64())),
-            ("eligible", pa.list_(pa.int64())),
-        ]
-    )
-    n = 0
-    batch: list[dict[str, Any]] = []
-    with pq.ParquetWriter(out, schema) as writer:
-        for record in _records(factory, shape, since, until):
-            batch.append(record)
-            if len(batch) == 5000:
-                writer.write_table(pa.Table.from_pylist(batch, schema=schema))
-                n += len(batch)
-                batch = []
-        if batch:
-            writer.write_table(pa.Table.from_pylist(batch, schema=schema))
-            n += len(batch)
-    return n
 
 
 def _candidates(value: str) -> list[dict[str, Any]]:

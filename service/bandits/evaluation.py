@@ -26,7 +26,7 @@ from models.ope.estimators import ESTIMATORS, BootstrapConfig, evaluate_candidat
 from models.ope.logs import BanditLog
 from models.ope.reward_model import cross_fitted_rewards
 from service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
-from service.schemas import Name, Strict, StrictInt
+from service.schemas import FiniteFloat, Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
 
@@ -54,7 +54,7 @@ class EvaluationRequest(Strict):
         default_factory=lambda: list(ESTIMATORS), min_length=1
     )
     bootstrap_resamples: StrictInt = Field(default=500, ge=10, le=10_000)
-    level: float = Field(default=0.95, ge=0.5, lt=1.0, allow_inf_nan=False)
+    level: FiniteFloat = Field(default=0.95, ge=0.5, lt=1.0)
     seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
     reward_model_folds: StrictInt = Field(default=2, ge=2, le=10)
 

@@ -29,6 +29,7 @@ def upgrade() -> None:
         sa.Column('error', sa.String(length=1000), nullable=True),
         sa.Column('created_at', sa.DateTime(timezone=True), nullable=False),
         sa.Column('finished_at', sa.DateTime(timezone=True), nullable=True),
+        sa.Column('claim', sa.String(length=36), nullable=True),
         sa.Column('heartbeat_at', sa.DateTime(timezone=True), nullable=True),
         sa.ForeignKeyConstraint(['policy_id'], ['policies.id']),
         sa.PrimaryKeyConstraint('id'),

@@ -195,9 +195,13 @@ def bootstrap_interval(
 
 
 def effective_sample_size(weights: FloatArray) -> float:
-    """Kish's ``(sum w)^2 / sum w^2`` (0 when every weight is 0)."""
-    total2 = float(weights @ weights)
-    return float(weights.sum() ** 2 / total2) if total2 > 0 else 0.0
+    """Kish's ``(sum w)^2 / sum w^2`` (0 when every weight is 0), computed on the weights
+    divided by the largest so that huge weights cannot overflow."""
+    top = float(np.max(np.abs(weights))) if weights.size else 0.0
+    if not np.isfinite(top) or top == 0.0:
+        return 0.0 if top == 0.0 else 1.0
+    w = weights / top
+    return float(w.sum() ** 2 / float(w @ w))
 
 
 def estimate(
@@ -213,8 +217,10 @@ def estimate(
     q = None if reward_model is None else np.asarray(reward_model, dtype=np.float64)
     u, v = round_terms(estimator, log, pi, q)
     total = float(v.sum())
-    value = float(u.sum() / total) if total != 0 else float("nan")
-    low, high = bootstrap_interval(u, v, config)
+    with np.errstate(over="ignore", invalid="ignore"):
+        value = float(u.sum() / total) if total != 0 else float("nan")
+    # no interval around a value that is not finite (a propensity near 0 overflowed a weight)
+    low, high = bootstrap_interval(u, v, config) if np.isfinite(value) else (np.nan, np.nan)
     w = pi[np.arange(log.n), log.actions] / log.pscores
     ess = float(log.n) if estimator == "dm" else effective_sample_size(w)
     return Estimate(estimator, value, low, high, config.level, ess, log.n)

@@ -23,6 +23,7 @@ from models.ope.estimators import LoggedFeedback
 from models.types import FloatArray
 
 LOG_FORMATS = ("dsjson", "obp", "obd")
+MAX_ACTIONS = 100_000
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,12 @@ class BanditLog:
         n = self.n
         if n == 0:
             raise ModelInputError("the log has no rounds")
-        if self.contexts.shape[0] != n or self.rewards.shape != (n,) or len(self.event_ids) != n:
+        if (
+            self.contexts.shape[0] != n
+            or self.rewards.shape != (n,)
+            or self.pscores.shape != (n,)
+            or len(self.event_ids) != n
+        ):
             raise ModelInputError("every round needs a context, an action, a reward and an id")
         if not np.all(np.isfinite(self.contexts)):
             raise ModelInputError("contexts must contain only finite values")
@@ -197,6 +203,8 @@ def read_dsjson(path: Path) -> BanditLog:
         chosen = line["_label_Action"]
         if not isinstance(chosen, int) or chosen not in action_ids:
             raise ModelInputError(f"{where}: _label_Action must be one of 'a'")
+        if max(action_ids) > MAX_ACTIONS:
+            raise ModelInputError(f"{where}: action ids above {MAX_ACTIONS} are not supported")
         n_actions = max(n_actions, *action_ids)
         cost = _number(line["_label_cost"], "_label_cost", where)
         prob = line.get("_label_probability")
@@ -283,8 +291,16 @@ def _obp_arrays(arrays: dict[str, Any], name: str) -> BanditLog:
     events = arrays.get("event_id")
     positions = arrays.get("position")
     dist = arrays.get("action_dist")
+    eligible = arrays.get("eligible")
+    for key in ("reward", "pscore", "position"):
+        if key in arrays and np.asarray(arrays[key]).shape[0] != n:
+            raise ModelInputError(f"{name}: '{key}' has {np.asarray(arrays[key]).shape[0]} rows, "
+                                  f"'action' has {n}")  # fmt: skip
+    context = np.asarray(arrays["context"], dtype=np.float64)
+    if context.shape[0] != n:
+        raise ModelInputError(f"{name}: 'context' has {context.shape[0]} rows, 'action' has {n}")
     return BanditLog(
-        contexts=np.asarray(arrays["context"], dtype=np.float64).reshape(n, -1),
+        contexts=context.reshape(n, -1),
         actions=actions.astype(np.int64),
         rewards=np.asarray(arrays["reward"], dtype=np.float64),
         pscores=pscores,
@@ -292,6 +308,7 @@ def _obp_arrays(arrays: dict[str, Any], name: str) -> BanditLog:
         event_ids=[f"{name}:{i}" for i in range(n)] if events is None else [str(e) for e in events],
         positions=None if positions is None else np.asarray(positions, dtype=np.int64),
         action_dist=None if dist is None else np.asarray(dist, dtype=np.float64),
+        eligible=eligible,
     ).check()
 
 
@@ -322,7 +339,11 @@ def read_obp(path: Path) -> BanditLog:
 def _columns(table: dict[str, list[Any]], name: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for key, values in table.items():
-        if key in ("eligible", "timestamp"):
+        if key == "timestamp":
+            continue
+        if key == "eligible":
+            if any(v is not None for v in values):
+                out[key] = [None if v is None else [int(a) for a in v] for v in values]
             continue
         if key == "pscore":
             out[key] = np.array([np.nan if v is None else v for v in values], dtype=np.float64)
@@ -380,4 +401,12 @@ def read_log(path: Path, fmt: str) -> BanditLog:
     if not path.is_file():
         raise ModelInputError(f"no log file at {path}")
     reader = {"dsjson": read_dsjson, "obp": read_obp, "obd": read_obd}[fmt]
-    return reader(path)
+    try:
+        return reader(path)
+    except ModelInputError:
+        raise
+    except (TypeError, ValueError, KeyError, IndexError, OverflowError, RecursionError,
+            MemoryError, OSError, EOFError) as exc:  # fmt: skip
+        raise ModelInputError(
+            f"{path.name} is not a readable {fmt} log ({type(exc).__name__}: {str(exc)[:200]})"
+        ) from exc

@@ -17,7 +17,7 @@ from sqlalchemy.orm.attributes import flag_modified
 from models.bandits.arms import with_new_arm
 from models.bandits.linucb import LinUCB
 from service.bandits import versions
-from service.bandits.runtime import PolicyRuntime, Registry
+from service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
 from service.bandits.service import describe_policy, get_runtime
 from service.bandits.tables import PolicyRow
@@ -32,10 +32,7 @@ def add_arm(factory: sessionmaker[Session], registry: Registry, name: str, arm: 
     """Append ``arm`` (a fresh prior), or bring back a retired one."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
-        lock_policy(session, runtime.policy_id)
-        policy = session.get(PolicyRow, runtime.policy_id)
-        if policy is None:
-            raise NotFound(f"unknown policy {name!r}")
+        policy = _current(session, runtime, name)
         retired = list(policy.params.get("retired_arms", []))
         model = runtime.model
         arms = list(policy.arms)
@@ -69,10 +66,7 @@ def retire_arm(
     """Never choose ``arm`` again (its history and pending rewards are kept)."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
-        lock_policy(session, runtime.policy_id)
-        policy = session.get(PolicyRow, runtime.policy_id)
-        if policy is None:
-            raise NotFound(f"unknown policy {name!r}")
+        policy = _current(session, runtime, name)
         if arm not in policy.arms:
             raise NotFound(f"policy {name!r} has no arm {arm!r}")
         retired = list(policy.params.get("retired_arms", []))
@@ -82,6 +76,21 @@ def retire_arm(
             raise Conflict("the policy's last active arm cannot be retired")
         retired.append(arm)
         return _store(session, registry, runtime, policy, runtime.model, list(policy.arms), retired)
+
+
+def _current(session: Session, runtime: PolicyRuntime, name: str) -> PolicyRow:
+    """The policy row, with ``runtime`` brought up to the newest stored version first (another
+    process may have changed the arms): an arm change is built on the newest model only."""
+    lock_policy(session, runtime.policy_id)
+    newest = versions.latest_version(session, runtime.policy_id)
+    if newest is not None and newest.version != runtime.version:
+        reload_into(session, runtime, replay=True)
+    policy = session.get(PolicyRow, runtime.policy_id)
+    if policy is None:
+        raise NotFound(f"unknown policy {name!r}")
+    if runtime.model.config.n_arms != len(policy.arms):
+        raise Conflict(f"policy {name!r} is being changed by another process; try again")
+    return policy
 
 
 def _store(

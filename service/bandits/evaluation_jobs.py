@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -154,7 +155,7 @@ class EvaluationRunner:
                             EvaluationRow.heartbeat_at < cutoff,
                         ),
                     )
-                    .values(status="queued")
+                    .values(status="queued", claim=None)
                 )
                 session.commit()
                 queued = session.scalars(
@@ -166,28 +167,39 @@ class EvaluationRunner:
         for job_id in queued:
             self.submit(int(job_id))
 
-    def _claim(self, job_id: int) -> bool:
+    def _claim(self, job_id: int) -> str | None:
+        """Take a queued job: the claim's token, or ``None`` if another process has it."""
+        token = uuid.uuid4().hex
         with self.factory() as session:
             claimed = session.execute(
                 update(EvaluationRow)
                 .where(EvaluationRow.id == job_id, EvaluationRow.status == "queued")
-                .values(status="running", heartbeat_at=utcnow())
+                .values(status="running", claim=token, heartbeat_at=utcnow())
             ).rowcount
             session.commit()
-        return bool(claimed)
+        return token if claimed else None
 
-    def _finish(self, job_id: int, **values: Any) -> None:
+    def _mine(self, job_id: int, token: str, **values: Any) -> bool:
+        """Update the job while this claim still holds it (a requeued and reclaimed job is
+        another run's now)."""
         with self.factory() as session:
-            session.execute(
+            done = session.execute(
                 update(EvaluationRow)
-                .where(EvaluationRow.id == job_id)
-                .values(finished_at=utcnow(), **values)
-            )
+                .where(
+                    EvaluationRow.id == job_id,
+                    EvaluationRow.claim == token,
+                    EvaluationRow.status == "running",
+                )
+                .values(**values)
+            ).rowcount
             session.commit()
+        return bool(done)
 
     def run(self, job_id: int) -> None:
-        """Claim and run one job (nothing if another process has it)."""
-        if not self._claim(job_id):
+        """Claim and run one job (nothing if another process has it); a thread beats every
+        ``BEAT_SECONDS`` while it runs, whatever phase it is in."""
+        token = self._claim(job_id)
+        if token is None:
             return
         with self.factory() as session:
             row = session.get(EvaluationRow, job_id)
@@ -196,19 +208,33 @@ class EvaluationRunner:
             stored = dict(row.request)
             policy = session.get(PolicyRow, row.policy_id)
             name = policy.name if policy is not None else ""
-        last_beat = [time.monotonic()]
+        running = threading.Event()
+        running.set()
 
-        def beat(_: str, __: int) -> None:
-            if time.monotonic() - last_beat[0] >= BEAT_SECONDS:
-                last_beat[0] = time.monotonic()
-                with self.factory() as session:
-                    session.execute(
-                        update(EvaluationRow)
-                        .where(EvaluationRow.id == job_id)
-                        .values(heartbeat_at=utcnow())
-                    )
-                    session.commit()
+        def beat() -> None:
+            while running.is_set():
+                time.sleep(BEAT_SECONDS)
+                if not running.is_set():
+                    return
+                try:
+                    if not self._mine(job_id, token, heartbeat_at=utcnow()):
+                        return
+                except Exception:
+                    log.warning("evaluation %s: heartbeat failed", job_id, exc_info=True)
 
+        beater = threading.Thread(target=beat, name=f"caldec-evaluation-{job_id}", daemon=True)
+        beater.start()
+        try:
+            outcome = self._evaluate(name, stored)
+        finally:
+            running.clear()
+        finished = utcnow()
+        if "error" in outcome:
+            self._mine(job_id, token, status="failed", error=outcome["error"], finished_at=finished)
+        else:
+            self._mine(job_id, token, status="done", result=outcome["result"], finished_at=finished)
+
+    def _evaluate(self, name: str, stored: dict[str, Any]) -> dict[str, Any]:
         try:
             end = datetime.fromisoformat(stored.pop("to"))
             start = stored.pop("from", None)
@@ -217,13 +243,10 @@ class EvaluationRunner:
             logged = export.bandit_log(
                 self.factory, shape, None if start is None else datetime.fromisoformat(start), end
             )
-            result = evaluate_log(logged, request, beat)
+            return {"result": evaluate_log(logged, request)}
         except (ModelInputError, ServiceError) as exc:
             message = exc.message if isinstance(exc, ServiceError) else str(exc)
-            self._finish(job_id, status="failed", error=message[:1000])
-            return
+            return {"error": message[:1000]}
         except Exception as exc:
-            log.exception("evaluation %s failed", job_id)
-            self._finish(job_id, status="failed", error=f"internal error: {type(exc).__name__}")
-            return
-        self._finish(job_id, status="done", result=result)
+            log.exception("evaluation of %s failed", name)
+            return {"error": f"internal error: {type(exc).__name__}"}

@@ -41,6 +41,7 @@ from service.errors import InvalidInput, NotFound
 
 FORMATS = ("dsjson", "obp")
 PAGE = 2000
+PAGE_VALUES = 4_000_000  # about the numbers one page of rows may hold
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,17 @@ class LoggedRound:
     reward: float
 
 
+def eligible_names(round_: LoggedRound, arms: list[str]) -> list[str] | None:
+    """The arms this round could choose from (``None``: every arm). A decision made before
+    an arm was added scored fewer arms than the policy has now: those were its arms."""
+    if round_.eligible is not None:
+        return list(round_.eligible)
+    scores = round_.scores
+    if len(scores) < len(arms) and scores and all("ucb" in s for s in scores):
+        return [s["arm"] for s in scores]  # (an imported round scores only its logged arm)
+    return None
+
+
 @dataclass(frozen=True)
 class PolicyShape:
     name: str
@@ -67,6 +79,13 @@ class PolicyShape:
     @cached_property
     def arm_tuple(self) -> tuple[str, ...]:
         return tuple(self.arms)
+
+    @property
+    def page_rows(self) -> int:
+        """Rows per page: ``PAGE``, fewer for wide policies (a row holds a score per arm and,
+        with per-arm contexts, a context per arm), so a page stays near a few million values."""
+        per_row = len(self.arms) * (6 + self.n_features) + self.n_features
+        return max(50, min(PAGE, PAGE_VALUES // per_row))
 
 
 def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
@@ -181,7 +200,7 @@ def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float]
     return probs
 
 
-@lru_cache(maxsize=4096)
+@lru_cache(maxsize=256)
 def _action_order(
     arms: tuple[str, ...], chosen: int, eligible: tuple[str, ...] | None
 ) -> tuple[list[str], list[int], list[dict[str, Any]]]:
@@ -197,7 +216,8 @@ def dsjson_line(round_: LoggedRound, shape: PolicyShape) -> bytes | None:
     """One round as a dsjson line, or ``None`` when it has no logged propensity."""
     if round_.probability is None:
         return None
-    eligible = tuple(round_.eligible) if round_.eligible is not None else None
+    named = eligible_names(round_, shape.arms)
+    eligible = tuple(named) if named is not None else None
     order, ids, names = _action_order(shape.arm_tuple, round_.arm_index, eligible)
     if isinstance(round_.context, dict):  # per-arm contexts: each action's own features
         zeros = [0.0] * shape.n_features
@@ -257,6 +277,7 @@ def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
         probs = _arm_probabilities(round_, shape.arms)
         dist = None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms]
     index = {a: i for i, a in enumerate(shape.arms)}
+    named = eligible_names(round_, shape.arms)
     return {
         "event_id": round_.event_id,
         "timestamp": round_.created_at,
@@ -266,7 +287,7 @@ def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
         "position": 0,
         "context": context,
         "action_dist": dist,
-        "eligible": None if round_.eligible is None else [index[a] for a in round_.eligible],
+        "eligible": None if named is None else [index[a] for a in named],
     }
 
 
@@ -279,7 +300,7 @@ def lines(
 ) -> Iterator[bytes]:
     """The log as newline-terminated lines of ``fmt`` (``dsjson`` or ``obp``)."""
     check_format(fmt)
-    for round_ in rounds(factory, shape.policy_id, start, end):
+    for round_ in rounds(factory, shape.policy_id, start, end, shape.page_rows):
         if fmt == "dsjson":
             line = dsjson_line(round_, shape)
             if line is None:
@@ -332,7 +353,7 @@ def bandit_log(
     eligible: list[list[int] | None] = []
     dists: list[list[float] | None] = []
     per_arm = False
-    for round_ in rounds(factory, shape.policy_id, start, end):
+    for round_ in rounds(factory, shape.policy_id, start, end, shape.page_rows):
         if isinstance(round_.context, dict):
             per_arm = True
             zeros = [0.0] * d
@@ -343,7 +364,8 @@ def bandit_log(
         rewards.append(round_.reward)
         pscores.append(np.nan if round_.probability is None else round_.probability)
         events.append(round_.event_id)
-        eligible.append(None if round_.eligible is None else [index[a] for a in round_.eligible])
+        named = eligible_names(round_, shape.arms)
+        eligible.append(None if named is None else [index[a] for a in named])
         probs = _arm_probabilities(round_, shape.arms)
         dists.append(None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms])
     if not actions:

@@ -30,7 +30,7 @@ def _records(
     since: datetime | None,
     until: datetime | None,
 ) -> Any:
-    for round_ in export.rounds(factory, shape.policy_id, since, until):
+    for round_ in export.rounds(factory, shape.policy_id, since, until, shape.page_rows):
         yield export.obp_record(round_, shape)
 
 

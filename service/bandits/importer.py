@@ -4,10 +4,12 @@ import``).
 The imported rounds become part of the policy's own log: a decision row per round (the
 logged action, the *logging* policy's propensity, the importing policy's forecast of the logged
 arm at that point) and its reward (``source="import"``). The policy then learns them as it
-learns every logged reward: a server replays them on start-up, or picks them up within
-``CALDEC_SYNC_INTERVAL_SECONDS`` when it is running. So the log stays the one source of truth
-(a restart rebuilds the same model), exported logs keep the true propensities, and an
-off-policy evaluation of the policy's log sees where its rounds came from.
+learns every logged reward. The import stores a model version that has learned them (at the
+import's last reward), so a running server reloads within ``CALDEC_SYNC_INTERVAL_SECONDS``
+and a restart replays nothing twice; writers of the policy wait while the import runs. So the
+log stays the one source of truth (a restart rebuilds the same model), exported logs keep the
+true propensities, and an off-policy evaluation of the policy's log sees where its rounds came
+from.
 
 How a policy learns from actions another policy chose: each arm's ridge regression learns the
 rewards of the rows on which that arm was played (``models/bandits/offline.py`` says why that is
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import insert, select
+from sqlalchemy import func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -35,6 +37,7 @@ from service.bandits import repository, versions
 from service.bandits.runtime import load_runtime
 from service.bandits.schemas import PolicyCreate
 from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from service.coordination import lock_policy
 from service.db import utcnow
 from service.errors import Conflict, InvalidInput, NotFound
 
@@ -45,6 +48,7 @@ class ImportResult:
     created: bool
     rounds: int
     skipped_without_propensity: int
+    model_version: int
 
 
 def arm_names(log: BanditLog) -> list[str]:
@@ -83,6 +87,12 @@ def import_log(
             created = True
         elif create is not None:
             raise Conflict(f"policy {name!r} already exists (leave out --create to warm-start it)")
+        else:  # writers of this policy wait until the import commits (its model is built on
+            # every reward logged before it, and the version it stores says so)
+            lock_policy(session, policy.id)
+            session.execute(
+                update(PolicyRow).where(PolicyRow.id == policy.id).values(name=PolicyRow.name)
+            )  # SQLite: take the write lock now, before reading the log
         if len(policy.arms) != log.n_actions or policy.n_features != d:
             raise InvalidInput(
                 f"the log has {log.n_actions} actions and {d} features; policy {name!r} has "
@@ -121,11 +131,29 @@ def import_log(
                 .where(DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1)
                 .values(model_version=runtime.version)
             )
-            session.commit()
+            session.flush()
         except IntegrityError as exc:
             session.rollback()
             raise Conflict("an event id of the log is already in the database") from exc
-    return ImportResult(name, created, log.n, skipped)
+        # a version holding the model that learned the import, at the import's last reward:
+        # running servers see a newer version and reload (a restart replays nothing twice)
+        runtime.log_position = int(
+            session.scalar(select(func.max(RewardRow.id)).where(RewardRow.policy_id == policy.id))
+            or 0
+        )
+        state, recal = versions.model_blobs(runtime.model)
+        version = versions.add_version(
+            session,
+            runtime,
+            "import",
+            state,
+            recal,
+            runtime.log_position,
+            runtime.n_calibration,
+            runtime.refit_mark,
+            {"imported": log.n},
+        )  # fmt: skip  (commits the rows and the version together)
+    return ImportResult(name, created, log.n, skipped, version)
 
 
 def _rows(

@@ -173,6 +173,10 @@ def _store_and_swap(
     snapshot.set_recalibrators(outcome.recalibrators, outcome.calibrators)
     state, recal_blob = versions.model_blobs(snapshot)
     with runtime.lock, session_scope(factory) as session:
+        if snapshot.config.n_arms != runtime.model.config.n_arms:  # an arm came meanwhile
+            raise versions.StaleVersion(
+                f"an arm of {runtime.name!r} was added during the refit; the next refit has it"
+            )
         number = versions.add_version(
             session,
             runtime,

@@ -30,7 +30,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from models.errors import ModelInputError
 from service.bandits import refit, repository
 from service.bandits.metrics import REWARDS
-from service.bandits.runtime import PolicyRuntime, Registry
+from service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from service.bandits.schemas import (
     RewardEvent,
     RewardResponse,
@@ -119,6 +119,10 @@ def record_rewards(
             if reason is not None:
                 raise InvalidInput(f"policy {runtime.name!r} {reason} (event {event_id!r})")
         with _locked(list(runtimes.values()), coordination, session):
+            for decision in decisions.values():  # an arm added by another process, not loaded
+                runtime = runtimes[decision.policy_id]
+                if decision.arm_index >= runtime.model.config.n_arms:
+                    reload_into(session, runtime, replay=not coordination.elected)
             response, learned = _record_locked(session, runtimes, decisions, values)
             learned.sort(key=lambda pair: pair[0].id)  # log order (ids from the flush)
             saved = _learn_or_refuse(runtimes, learned)

@@ -34,7 +34,7 @@ MAX_THOMPSON_CELLS = 5_000_000
 # a category's text: no NUL or control characters (they reach the stored parameters)
 CategoryText = Annotated[str, Field(min_length=1, max_length=200, pattern=r"^[^\x00-\x1f\x7f]+$")]
 # a named context's value: a number, a category (string) or null (no category)
-FeatureValue = FiniteFloat | CategoryText | None
+FeatureValue = StrictInt | FiniteFloat | CategoryText | None  # int first: 12345 stays an int
 
 
 class FeatureSpec(Strict):

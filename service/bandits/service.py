@@ -300,13 +300,14 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     """Score every arm and pick one: the decision row to log, and the answer (a
     ``ChooseArmResponse`` as a plain dict) to send once the row is durable."""
     runtime = get_runtime(registry, request.policy)
-    eligible = eligible_arms(runtime, request)
-    stored, x = _context(runtime, request, eligible)
     event_id = request.event_id or new_event_id()
 
-    with runtime.lock:
+    with runtime.lock:  # the arms, the model and the version read together (arms can change)
+        eligible = eligible_arms(runtime, request)
+        stored, x = _context(runtime, request, eligible)
         choice, scores = runtime.choose(x, event_id, eligible)
         version = runtime.version
+        arms = runtime.arms
     arm = choice.arm
     columns = [
         scores.mean.tolist(),
@@ -321,17 +322,17 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         keys += ["expected", "forecast_std"]
     score_rows = [
         {"arm": name, **dict(zip(keys, values, strict=True))}
-        for name, *values in zip(runtime.arms, *columns, strict=True)
+        for name, *values in zip(arms, *columns, strict=True)
     ]
     names = None
     if eligible is not None:  # only the eligible arms were scored for this request
         score_rows = [score_rows[i] for i in eligible]
-        names = [runtime.arms[i] for i in eligible]
+        names = [arms[i] for i in eligible]
     decision = {
         "event_id": event_id,
         "policy_id": runtime.policy_id,
         "context": stored,
-        "arm": runtime.arms[arm],
+        "arm": arms[arm],
         "arm_index": arm,
         "scores": score_rows,
         "model_version": version,
@@ -343,7 +344,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     }
     answer = {
         "event_id": event_id,
-        "arm": runtime.arms[arm],
+        "arm": arms[arm],
         "probability": choice.probability,
         "model_version": version,
         "scores": score_rows,

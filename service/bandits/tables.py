@@ -144,6 +144,8 @@ class EvaluationRow(Base):
     finished_at: Mapped[datetime | None] = mapped_column(
         DateTime(timezone=True), nullable=True, default=None
     )
+    # who runs it (a token per claim: a beat or result from an earlier claim changes nothing)
+    claim: Mapped[str | None] = mapped_column(String(36), nullable=True, default=None)
     # a running job's last sign of life: one that stops beating is run again
     heartbeat_at: Mapped[datetime | None] = mapped_column(
         DateTime(timezone=True), nullable=True, default=None

@@ -34,6 +34,10 @@ log = logging.getLogger("caldec.versions")
 _NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
 
 
+class StaleVersion(Conflict):
+    """This process's model is older than the newest stored version."""
+
+
 def latest_version(session: Session, policy_id: int) -> ModelVersionRow | None:
     return session.scalars(
         select(ModelVersionRow)
@@ -137,9 +141,19 @@ def add_version(
     refit_mark: int,
     metrics: dict[str, Any],
 ) -> int:
-    """Commit the policy's next model version; returns its number. Call with the lock held."""
+    """Commit the policy's next model version; returns its number. Call with the lock held.
+
+    Refused (``StaleVersion``, a 409) when the newest stored version is not the one this
+    process serves: a version built on an out-of-date model (another process added an arm or
+    imported a log meanwhile) must never become the newest."""
     lock_policy(session, runtime.policy_id)
     newest = latest_version(session, runtime.policy_id)
+    if newest is not None and newest.version != runtime.version:
+        session.rollback()
+        raise StaleVersion(
+            f"policy {runtime.name!r} has version {newest.version} stored and this process "
+            f"serves {runtime.version}; it reloads, try again"
+        )
     number = (newest.version if newest else 0) + 1
     session.add(
         ModelVersionRow(
@@ -190,11 +204,13 @@ def prune_blobs(
     session.commit()
 
 
-def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int:
-    """Store the serving model as a new version so start-up replays fewer rewards."""
-    number = _store_serving(factory, runtime, "snapshot", only_if_newest=False)
-    assert number is not None
-    return number
+def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int | None:
+    """Store the serving model as a new version so start-up replays fewer rewards (``None``
+    when another process stored a newer version first: the next sync reloads from it)."""
+    try:
+        return _store_serving(factory, runtime, "snapshot", only_if_newest=False)
+    except StaleVersion:
+        return None
 
 
 def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:

@@ -109,3 +109,39 @@ def test_another_server_process_picks_up_an_arm_change_with_the_version(migrated
         for i in range(20):
             out = choose(two, event_id=f"two{i}")
             assert out["arm"] != "a" and [s["arm"] for s in out["scores"]] == ["b", "c", "d"]
+
+
+def test_two_processes_adding_arms_build_on_each_others_versions(migrated_url: str) -> None:
+    """Process two has not seen process one's arm when it adds its own: it reloads first, so
+    the stored model always has one regression per listed arm (a restart loads it)."""
+    with (
+        TestClient(create_app(make_settings(migrated_url))) as one,
+        TestClient(create_app(make_settings(migrated_url))) as two,
+    ):
+        create(one)
+        choose(two, event_id="warm")
+        assert one.post("/policies/p/arms", json={"arm": "d"}).status_code == 201
+        response = two.post("/policies/p/arms", json={"arm": "e"})
+        assert response.status_code == 201, response.text
+        assert response.json()["arms"] == ["a", "b", "c", "d", "e"]
+        out = choose(two, event_id="five")
+        assert [s["arm"] for s in out["scores"]] == ["a", "b", "c", "d", "e"]
+    with TestClient(create_app(make_settings(migrated_url))) as restarted:
+        assert restarted.get("/policies/p").json()["status"] == "serving"
+        assert len(choose(restarted, event_id="after")["scores"]) == 5
+
+
+def test_a_reward_for_an_arm_this_process_has_not_loaded_yet_is_learned(
+    migrated_url: str,
+) -> None:
+    with (
+        TestClient(create_app(make_settings(migrated_url))) as one,
+        TestClient(create_app(make_settings(migrated_url))) as two,
+    ):
+        create(one)
+        choose(two, event_id="warm")
+        assert one.post("/policies/p/arms", json={"arm": "d"}).status_code == 201
+        out = choose(one, event_id="new-arm", arms=["d"])
+        response = two.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": 1.0})
+        assert response.status_code == 200, response.text
+        assert len(choose(two, event_id="two-sees-d")["scores"]) == 4

@@ -354,3 +354,35 @@ def test_caldec_import_refuses_a_bad_log_and_writes_nothing(
     result = _cli("import", "--log", str(log), "--policy", "p", "--event-prefix", "again-")
     assert result.exit_code != 0 and "error:" in result.output and "Traceback" not in result.output
     assert row_counts(cli_env) == before
+
+
+def test_an_import_reaches_a_running_server_and_survives_its_restart(
+    client: TestClient, cli_env: str, tmp_path: Path
+) -> None:
+    from service.app import create_app
+    from service.bandits.jobs import sync_from_database
+    from tests.service.conftest import make_settings
+
+    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
+    _play(client, 60)
+    log = tmp_path / "log.jsonl"
+    assert _cli("export", "--policy", "p", "--out", str(log)).exit_code == 0
+    create(client, "q", algorithm="linucb")
+    choose_q = client.post("/choose-arm", json={"policy": "q", "context": [0.1, 0.2, 0.3, 0.4]})
+    assert choose_q.status_code == 200
+    result = _cli("import", "--log", str(log), "--policy", "q", "--event-prefix", "imp-")
+    assert result.exit_code == 0, result.output
+    state = client.app.state  # type: ignore[attr-defined]
+    sync_from_database(state.session_factory, state.registry)  # the server's periodic sync
+    served = client.get("/policies/q").json()
+    assert served["model_version"] == json.loads(result.output)["model_version"]
+    assert served["counts"]["rewards"] == 60
+    _reward = client.post(
+        "/webhooks/reward", json={"event_id": choose_q.json()["event_id"], "reward": 0.5}
+    )
+    assert _reward.status_code == 200
+    x = {"policy": "q", "context": [0.3, -0.1, 0.2, 0.0]}
+    before = client.post("/choose-arm", json={**x, "event_id": "probe-1"}).json()["scores"]
+    with TestClient(create_app(make_settings(cli_env))) as restarted:
+        after = restarted.post("/choose-arm", json={**x, "event_id": "probe-2"}).json()["scores"]
+    assert [s["mean"] for s in after] == pytest.approx([s["mean"] for s in before], rel=1e-9)

@@ -60,7 +60,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from models.bandits.config import CalLinUCBConfig, RewardType, ScoreForm
-from models.bandits.linucb import ArmScores
+from models.bandits.linucb import ArmScores, ThompsonTransform
 from models.bandits.recalibration import FORECAST, GLOBAL, WithRecalibrators
 from models.calibration.metrics import gaussian_pit
 from models.calibration.probability import ProbabilityCalibrator
@@ -223,6 +223,21 @@ class CalLinUCB(WithRecalibrators):
                     z.shape[0], idx.size
                 )
         return draws
+
+    def thompson_transform(self, contexts: ArrayLike) -> ThompsonTransform | None:
+        """Each arm's draw as ``c + s T(z)`` with ``z ~ N(0, 1)`` (``thompson_draws``), for the
+        exact probability of the argmax; ``None`` for calibrated 0/1 rewards (a calibration map
+        may be flat, so draws tie: their probability stays a Monte-Carlo estimate)."""
+        mean, lev = self.mean_and_leverage(contexts)
+        std = self._sigma * np.sqrt(lev)
+        kind = self.reward_type()
+        if kind == "binary" and self.calibrators_:
+            return None
+        if kind == "continuous" and self.recalibrators_:
+            width = self._continuous_width()
+            expected = mean + np.hypot(self._sigma, std) * width.shift
+            return ThompsonTransform(expected - std * width.shift, std, self.draw_tables())
+        return ThompsonTransform(mean, std, [])
 
     def _binary_scores(
         self, mean: FloatArray, std: FloatArray, lev: FloatArray

@@ -14,10 +14,13 @@ each over the arms eligible for the request:
 * ``thompson``: play the arm whose draw from the posterior of its mean reward is the largest.
   For CalLinUCB the draws come from the *recalibrated* forecast
   (``CalLinUCB.thompson_draws``): an arm whose forecasts the recalibrator found too narrow is
-  drawn from a wider posterior. No closed form exists for the probability of the argmax, so it
-  is a Monte-Carlo estimate over ``draws`` draws seeded by the event: the played arm is the
-  argmax of the first draw and its probability is its share of the argmaxes over all ``draws``
-  (at least ``1 / draws``; the estimate's standard error is ``sqrt(p (1 - p) / draws)``).
+  drawn from a wider posterior. Each arm's draw is a non-decreasing map of its own standard
+  normal, so the probability that arm ``a`` wins is a one-dimensional integral,
+  ``E_z[prod_{b != a} P(draw_b < draw_a(z))]``, computed by Gauss-Hermite quadrature
+  (``thompson_exact``, exact up to quadrature error). Where draws can tie (calibrated 0/1
+  rewards, whose map may be flat) or there are more than ``EXACT_MAX_ARMS`` arms, it is a
+  Monte-Carlo estimate over ``draws`` draws seeded by the event, the played draw among them
+  (at least ``1 / draws``; standard error ``sqrt(p (1 - p) / draws)``).
 
 Randomness comes from a generator made per event (``ServingRules.tie_breaker``), so a decision
 and its probability are the same on every replay of the log.
@@ -31,8 +34,11 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
+from numpy.polynomial.hermite_e import hermegauss
+from scipy.special import log_ndtr
 
-from models.bandits.linucb import ArmScores
+from models.bandits.linucb import ArmScores, ThompsonTransform
+from models.bandits.recalibration import Z_GRID
 from models.errors import ModelInputError
 from models.types import FloatArray
 
@@ -82,6 +88,8 @@ class Scorer(Protocol):
     def thompson_draws(
         self, contexts: FloatArray, n: int, rng: np.random.Generator
     ) -> FloatArray: ...
+
+    def thompson_transform(self, contexts: FloatArray) -> ThompsonTransform | None: ...
 
 
 def eligible_mask(n_arms: int, eligible: Sequence[int] | None) -> FloatArray | None:
@@ -148,6 +156,77 @@ def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatA
     return np.bincount(winners, minlength=draws.shape[1]) / float(draws.shape[0])
 
 
+_NODES, _WEIGHTS = hermegauss(64)  # probabilists' Gauss-Hermite: E[f(Z)] = sum w f(z)
+_WEIGHTS = _WEIGHTS / _WEIGHTS.sum()
+EXACT_MAX_ARMS = 200  # beyond, O(K^2) quadrature costs more than the Monte-Carlo estimate
+
+
+def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> FloatArray | None:
+    """The exact probability that each eligible arm's draw is the largest: with every draw a
+    non-decreasing map of its own standard normal (``c + s T(z)``), ``P(a) = E_z[prod_{b != a}
+    P(draw_b < c_a + s_a T_a(z))]``, each factor ``Phi(T_b^-1((y - c_b) / s_b))``, integrated
+    over ``z`` by 64-node Gauss-Hermite quadrature. ``None`` when draws tie with positive
+    probability (an arm without spread) or there are too many arms: then the Monte-Carlo
+    estimate is used."""
+    c, s = np.asarray(form.c, dtype=np.float64), np.asarray(form.s, dtype=np.float64)
+    k = c.shape[0]
+    eligible = np.arange(k) if mask is None else np.flatnonzero(mask)
+    if eligible.size == 1:
+        out = np.zeros(k)
+        out[eligible] = 1.0
+        return out
+    if (
+        eligible.size > EXACT_MAX_ARMS
+        or np.any(s[eligible] <= 0)
+        or not np.all(np.isfinite(c[eligible]) & np.isfinite(s[eligible]))
+    ):
+        return None
+    tables: dict[int, FloatArray] = {}
+    for t, arms in form.tables:
+        for arm in np.asarray(arms).ravel():
+            tables[int(arm)] = t
+    shape = np.tile(_NODES, (k, 1))  # T_a at the nodes
+    for arm, t in tables.items():
+        shape[arm] = np.interp(_NODES, Z_GRID, t)
+    y = c[:, None] + s[:, None] * shape  # (K, J): arm a's draw at node j
+    log_below = np.zeros((k, _NODES.size))  # sum over b != a of log P(draw_b < y[a, j])
+    for b in eligible:
+        if b in tables:
+            z = np.interp((y - c[b]) / s[b], tables[b], Z_GRID, left=-40.0, right=40.0)
+        else:
+            z = (y - c[b]) / s[b]
+        logf = log_ndtr(z)
+        logf[b] = 0.0  # an arm does not compete with itself
+        log_below += logf
+    probs = np.zeros(k)
+    probs[eligible] = np.exp(log_below[eligible]) @ _WEIGHTS
+    total = float(probs.sum())
+    if not np.isfinite(total) or total <= 0:
+        return None
+    return probs / total
+
+
+def _thompson_probabilities(
+    model: Scorer,
+    contexts: FloatArray,
+    exploration: Exploration,
+    mask: FloatArray | None,
+    rng: np.random.Generator,
+    played: FloatArray | None = None,
+) -> FloatArray:
+    """Exact where the draws' form allows (``thompson_exact``), else the share of argmaxes
+    over ``exploration.draws`` draws (counting the played draw, so it is never 0)."""
+    form = model.thompson_transform(contexts)
+    exact = None if form is None else thompson_exact(form, mask)
+    if exact is not None:
+        return exact
+    extra = exploration.draws - (0 if played is None else played.shape[0])
+    draws = model.thompson_draws(contexts, max(extra, 1), rng)
+    if played is not None:
+        draws = np.concatenate([played, draws], axis=0)
+    return thompson_shares(draws, mask)
+
+
 def distribution(
     model: Scorer,
     contexts: FloatArray,
@@ -159,8 +238,7 @@ def distribution(
     """The probability of every arm at ``contexts`` (``rng`` seeds ``thompson``'s draws)."""
     if exploration.kind == "thompson":
         generator = rng if rng is not None else np.random.default_rng(0)
-        draws = model.thompson_draws(contexts, exploration.draws, generator)
-        return thompson_shares(draws, mask)
+        return _thompson_probabilities(model, contexts, exploration, mask, generator)
     ucb = (scores if scores is not None else model.score(contexts)).ucb
     if exploration.kind == "softmax":
         return softmax(ucb, exploration.temperature, mask)
@@ -196,13 +274,12 @@ def choose(
         return Choice(arm, float(probs[arm]), probs), scores
     generator = _generator(rng)
     if kind == "thompson":
-        draws = model.thompson_draws(contexts, exploration.draws, generator)
-        if mask is not None:
-            draws = np.where(mask[None, :], draws, -np.inf)
-        if not np.all(np.isfinite(draws.max(axis=1))):
+        played = model.thompson_draws(contexts, 1, generator)
+        masked = played if mask is None else np.where(mask[None, :], played, -np.inf)
+        if not np.isfinite(masked.max()):
             raise ModelInputError("the posterior draws overflow at this context: nothing chosen")
-        probs = thompson_shares(draws)
-        arm = int(np.argmax(draws[0]))
+        arm = int(np.argmax(masked[0]))
+        probs = _thompson_probabilities(model, contexts, exploration, mask, generator, played)
         return Choice(arm, float(probs[arm]), probs), scores
     probs = distribution(model, contexts, exploration, mask, scores=scores)
     if kind == "epsilon":

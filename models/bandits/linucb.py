@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Self
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -33,7 +33,7 @@ from models.errors import ModelInputError
 from models.types import FloatArray
 from models.validation import as_finite_array
 
-__all__ = ["SAFE_MASS", "ArmScores", "LinUCB", "LinUCBConfig"]
+__all__ = ["SAFE_MASS", "ArmScores", "LinUCB", "LinUCBConfig", "ThompsonTransform"]
 
 # [ours] While an arm's mass sum |x|^2 and sum r^2 stay below this (and ridge >= 1e-50), every
 # quantity derived from them (|b| <= sqrt(sum r^2 * mass), |theta| <= |b| / ridge, the residual
@@ -52,6 +52,16 @@ class ArmScores:
     ucb: FloatArray
     expected: FloatArray | None = None
     forecast_std: FloatArray | None = None
+
+
+@dataclass(frozen=True)
+class ThompsonTransform:
+    """Arm ``a``'s Thompson draw is ``c[a] + s[a] * T_a(z)``, ``z ~ N(0, 1)``, with ``T_a`` the
+    identity or, for the arms listed in ``tables``, ``np.interp(z, Z_GRID, t)``."""
+
+    c: FloatArray
+    s: FloatArray
+    tables: list[tuple[FloatArray, Any]]
 
 
 class LinUCB(RidgeArms):
@@ -135,6 +145,11 @@ class LinUCB(RidgeArms):
         mean, std = self.predict(contexts)
         ucb = mean + self._z() * std
         return ArmScores(mean=mean, std=std, ucb=ucb)
+
+    def thompson_transform(self, contexts: ArrayLike) -> ThompsonTransform | None:
+        """The draws' form, ``N(mu, s^2) = mu + s z`` (for the exact probability)."""
+        mean, std = self.predict(contexts)
+        return ThompsonTransform(mean, std, [])
 
     def thompson_draws(self, contexts: ArrayLike, n: int, rng: np.random.Generator) -> FloatArray:
         """``n`` draws ``(n, K)`` of each arm's mean reward from its posterior ``N(mu, s^2)``

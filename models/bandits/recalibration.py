@@ -127,6 +127,16 @@ class WithRecalibrators(LinUCB):
         swap on ``Z_GRID`` and interpolated, one ``np.interp`` per distinct recalibrator."""
         if not self.recalibrators_ or self.reward_type() != "continuous":
             return z
+        out = z.copy()
+        for t, arms in self.draw_tables():
+            out[:, arms] = np.interp(z[:, arms], Z_GRID, t)
+        return out
+
+    def draw_tables(self) -> list[tuple[FloatArray, Any]]:
+        """``(t, arms)`` per distinct ready recalibrator: ``t = Phi^-1(R^-1(Phi(Z_GRID)))``,
+        the map ``recalibrated_normal`` interpolates (empty without a continuous one)."""
+        if not self.recalibrators_ or self.reward_type() != "continuous":
+            return []
         if self._quantiles is None:
             clip = _DRAW_CLIP
             levels = norm.cdf(Z_GRID)
@@ -139,10 +149,7 @@ class WithRecalibrators(LinUCB):
                         groups[id(recal)] = (np.asarray(t, dtype=np.float64), [])
                     groups[id(recal)][1].append(arm)
             self._quantiles = [(t, np.array(arms)) for t, arms in groups.values()]
-        out = z.copy()
-        for t, arms in self._quantiles:
-            out[:, arms] = np.interp(z[:, arms], Z_GRID, t)
-        return out
+        return self._quantiles
 
     def _invalidate(self) -> None:
         self._width = None

@@ -7,7 +7,14 @@ import pytest
 from scipy.stats import norm
 
 from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.exploration import Exploration, choose, distribution, eligible_mask
+from models.bandits.exploration import (
+    Exploration,
+    choose,
+    distribution,
+    eligible_mask,
+    thompson_exact,
+    thompson_shares,
+)
 from models.bandits.linucb import LinUCB, LinUCBConfig
 from models.bandits.serving import ServedPolicy, ServingRules
 from models.errors import ModelInputError
@@ -90,16 +97,55 @@ def test_thompson_probability_estimates_the_known_two_arm_answer() -> None:
     assert freq[0] == pytest.approx(exact, abs=0.03)
 
 
-def test_thompson_probability_is_the_mc_share_and_includes_the_played_arm() -> None:
+def test_thompson_probability_is_exact_for_gaussian_posteriors() -> None:
+    """Two arms have a closed form; with five, a million draws agree to 0.002."""
+    model = _trained(n_arms=2)
+    x = np.array([0.3, 1.0])
+    mean, std = model.predict(x)
+    form = model.thompson_transform(x)
+    assert form is not None
+    exact = thompson_exact(form)
+    assert exact is not None
+    assert exact[0] == pytest.approx(norm.cdf((mean[0] - mean[1]) / np.hypot(*std)), abs=1e-6)
+    five = LinUCB(LinUCBConfig(n_arms=5, n_features=2))
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        a = int(rng.integers(5))
+        five.update(a, rng.normal(size=2), float(rng.normal() + 0.3 * a))
+    x5 = np.array([0.5, -0.2])
+    form5 = five.thompson_transform(x5)
+    assert form5 is not None
+    exact5 = thompson_exact(form5)
+    assert exact5 is not None
+    draws = five.thompson_draws(x5, 1_000_000, np.random.default_rng(5))
+    assert np.allclose(exact5, thompson_shares(draws), atol=0.002)
+
+
+def test_thompson_probability_is_exact_for_a_recalibrated_posterior() -> None:
+    rng = np.random.default_rng(0)
+    model = _callinucb_with(norm.cdf(3.0 * rng.standard_normal(3000)))
+    for i in range(40):
+        model.update(i % 2, np.array([1.0]), float(rng.normal() + 0.5 * (i % 2)))
+    x = np.array([1.0])
+    form = model.thompson_transform(x)
+    assert form is not None and form.tables  # the recalibrator's map is used
+    exact = thompson_exact(form)
+    assert exact is not None
+    draws = model.thompson_draws(x, 1_000_000, np.random.default_rng(2))
+    assert np.allclose(exact, thompson_shares(draws), atol=0.003)
+
+
+def test_thompson_logged_probabilities_give_unbiased_importance_weights() -> None:
+    """The propensity is what off-policy evaluation divides by: averaged over decisions,
+    ``1{played a} / p(a)`` must be 1 for every arm."""
     model = _trained()
     x = np.array([0.2, 0.4])
-    for seed in range(30):
-        choice, _ = choose(
-            model, x, Exploration("thompson", draws=100), np.random.default_rng(seed)
-        )
-        assert choice.probability >= 1 / 100
-        assert choice.probabilities.sum() == pytest.approx(1.0)
-        assert choice.probability == choice.probabilities[choice.arm]
+    weights = np.zeros(3)
+    n = 6000
+    for seed in range(n):
+        choice, _ = choose(model, x, Exploration("thompson"), np.random.default_rng(seed))
+        weights[choice.arm] += 1.0 / choice.probability
+    assert np.allclose(weights / n, 1.0, atol=0.08)
 
 
 @pytest.mark.parametrize("kind", ["ucb", "epsilon", "softmax", "thompson"])

@@ -11,6 +11,7 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from models import __version__
+from models.bandits.exploration import warm_up as thompson_warm_up
 from models.inventory.rollout import warm_up
 from service import health
 from service.auth.keys import KeyChecker
@@ -86,6 +87,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         load_demand_model(factory, inventory)
         if inventory.forecaster is not None:  # compile the planner now, not on the first order
             threading.Thread(target=warm_up, name="caldec-planner-warm-up", daemon=True).start()
+        threading.Thread(  # and the exact Thompson probability, not on the first decision
+            target=thompson_warm_up, name="caldec-thompson-warm-up", daemon=True
+        ).start()
         app.state.inventory = inventory
         worker = Worker(coordination, interval=settings.scheduler_interval_seconds)
         worker.register(

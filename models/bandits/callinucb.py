@@ -224,19 +224,30 @@ class CalLinUCB(WithRecalibrators):
                 )
         return draws
 
-    def thompson_transform(self, contexts: ArrayLike) -> ThompsonTransform | None:
+    def thompson_transform(
+        self, contexts: ArrayLike, scores: ArmScores | None = None
+    ) -> ThompsonTransform | None:
         """Each arm's draw as ``c + s T(z)`` with ``z ~ N(0, 1)`` (``thompson_draws``), for the
         exact probability of the argmax; ``None`` for calibrated 0/1 rewards (a calibration map
-        may be flat, so draws tie: their probability stays a Monte-Carlo estimate)."""
-        mean, lev = self.mean_and_leverage(contexts)
-        std = self._sigma * np.sqrt(lev)
+        may be flat, so draws tie: their probability stays a Monte-Carlo estimate). ``scores``
+        of the same contexts, when at hand, save scoring the arms again."""
         kind = self.reward_type()
         if kind == "binary" and self.calibrators_:
             return None
+        if scores is not None and scores.expected is not None:
+            mean, std, expected = scores.mean, scores.std, scores.expected
+        else:
+            mean, lev = self.mean_and_leverage(contexts)
+            std = self._sigma * np.sqrt(lev)
+            expected = None
         if kind == "continuous" and self.recalibrators_:
             width = self._continuous_width()
-            expected = mean + np.hypot(self._sigma, std) * width.shift
-            return ThompsonTransform(expected - std * width.shift, std, self.draw_tables())
+            if expected is None:
+                expected = mean + np.hypot(self._sigma, std) * width.shift
+            rows, nodes, cdfs = self.thompson_tables()
+            return ThompsonTransform(
+                expected - std * width.shift, std, self.draw_tables(), rows, nodes, cdfs
+            )
         return ThompsonTransform(mean, std, [])
 
     def _binary_scores(

@@ -34,10 +34,10 @@ from dataclasses import dataclass
 from typing import Literal, Protocol
 
 import numpy as np
-from numpy.polynomial.hermite_e import hermegauss
-from scipy.special import log_ndtr
+from numba import njit
 
 from models.bandits.linucb import ArmScores, ThompsonTransform
+from models.bandits.quadrature import IDENTITY_NODES, PHI_U, U_GRID, U_STEP, WEIGHTS
 from models.bandits.recalibration import Z_GRID
 from models.errors import ModelInputError
 from models.types import FloatArray
@@ -89,7 +89,9 @@ class Scorer(Protocol):
         self, contexts: FloatArray, n: int, rng: np.random.Generator
     ) -> FloatArray: ...
 
-    def thompson_transform(self, contexts: FloatArray) -> ThompsonTransform | None: ...
+    def thompson_transform(
+        self, contexts: FloatArray, scores: ArmScores | None = None
+    ) -> ThompsonTransform | None: ...
 
 
 def eligible_mask(n_arms: int, eligible: Sequence[int] | None) -> FloatArray | None:
@@ -156,8 +158,6 @@ def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatA
     return np.bincount(winners, minlength=draws.shape[1]) / float(draws.shape[0])
 
 
-_NODES, _WEIGHTS = hermegauss(64)  # probabilists' Gauss-Hermite: E[f(Z)] = sum w f(z)
-_WEIGHTS = _WEIGHTS / _WEIGHTS.sum()
 EXACT_MAX_ARMS = 200  # beyond, O(K^2) quadrature costs more than the Monte-Carlo estimate
 
 
@@ -165,7 +165,7 @@ def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> F
     """The exact probability that each eligible arm's draw is the largest: with every draw a
     non-decreasing map of its own standard normal (``c + s T(z)``), ``P(a) = E_z[prod_{b != a}
     P(draw_b < c_a + s_a T_a(z))]``, each factor ``Phi(T_b^-1((y - c_b) / s_b))``, integrated
-    over ``z`` by 64-node Gauss-Hermite quadrature. ``None`` when draws tie with positive
+    over ``z`` by 32-node Gauss-Hermite quadrature. ``None`` when draws tie with positive
     probability (an arm without spread) or there are too many arms: then the Monte-Carlo
     estimate is used."""
     c, s = np.asarray(form.c, dtype=np.float64), np.asarray(form.s, dtype=np.float64)
@@ -177,33 +177,80 @@ def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> F
         return out
     if (
         eligible.size > EXACT_MAX_ARMS
-        or np.any(s[eligible] <= 0)
-        or not np.all(np.isfinite(c[eligible]) & np.isfinite(s[eligible]))
+        or float(s[eligible].min()) <= 0.0
+        or not (np.isfinite(c).all() and np.isfinite(s).all())
     ):
         return None
-    tables: dict[int, FloatArray] = {}
-    for t, arms in form.tables:
-        for arm in np.asarray(arms).ravel():
-            tables[int(arm)] = t
-    shape = np.tile(_NODES, (k, 1))  # T_a at the nodes
-    for arm, t in tables.items():
-        shape[arm] = np.interp(_NODES, Z_GRID, t)
-    y = c[:, None] + s[:, None] * shape  # (K, J): arm a's draw at node j
-    log_below = np.zeros((k, _NODES.size))  # sum over b != a of log P(draw_b < y[a, j])
-    for b in eligible:
-        if b in tables:
-            z = np.interp((y - c[b]) / s[b], tables[b], Z_GRID, left=-40.0, right=40.0)
-        else:
-            z = (y - c[b]) / s[b]
-        logf = log_ndtr(z)
-        logf[b] = 0.0  # an arm does not compete with itself
-        log_below += logf
-    probs = np.zeros(k)
-    probs[eligible] = np.exp(log_below[eligible]) @ _WEIGHTS
+    if form.rows is None:
+        rows, nodes, cdfs = np.zeros(k, dtype=np.intp), IDENTITY_NODES, PHI_U
+    else:
+        rows, nodes, cdfs = form.rows, form.nodes, form.cdfs
+    wins = _wins(
+        c, s, eligible.astype(np.intp), rows, nodes, cdfs, float(U_GRID[0]), U_STEP,
+        U_GRID.size, WEIGHTS,
+    )  # fmt: skip
+    probs = wins
     total = float(probs.sum())
     if not np.isfinite(total) or total <= 0:
         return None
     return probs / total
+
+
+@njit(cache=True)  # type: ignore[misc]
+def _wins(
+    c: FloatArray,
+    s: FloatArray,
+    eligible: np.ndarray,
+    rows: np.ndarray,
+    nodes: FloatArray,
+    cdfs: FloatArray,
+    u0: float,
+    step: float,
+    size: int,
+    weights: FloatArray,
+) -> FloatArray:  # pragma: no cover - compiled
+    """``P(a) = sum_j w_j prod_{b != a} G_b((c_a + s_a T_a(z_j) - c_b) / s_b)`` over the
+    eligible arms, with ``T_a(z_j) = nodes[rows[a], j]`` and ``G_b`` row ``rows[b]`` of the
+    flattened ``cdfs``, interpolated on the uniform grid; 0 for the other arms."""
+    out = np.zeros(c.shape[0])
+    n_nodes = weights.shape[0]
+    for ia in range(eligible.shape[0]):
+        a = eligible[ia]
+        total = 0.0
+        for j in range(n_nodes):
+            y = c[a] + s[a] * nodes[rows[a], j]
+            product = 1.0
+            for ib in range(eligible.shape[0]):
+                b = eligible[ib]
+                if b == a:
+                    continue
+                pos = ((y - c[b]) / s[b] - u0) / step
+                base = rows[b] * size
+                if pos <= 0.0:
+                    g = cdfs[base]
+                elif pos >= size - 1:
+                    g = cdfs[base + size - 1]
+                else:
+                    cell = int(pos)
+                    frac = pos - cell
+                    g = cdfs[base + cell] * (1.0 - frac) + cdfs[base + cell + 1] * frac
+                product *= g
+                if product == 0.0:
+                    break
+            total += weights[j] * product
+        out[a] = total
+    return out
+
+
+def draw_from(form: ThompsonTransform, rng: np.random.Generator) -> FloatArray:
+    """One ``(1, K)`` draw ``c + s T(z)``: the same numbers ``thompson_draws(x, 1, rng)``
+    gives (one ``standard_normal((1, K))`` from ``rng``), without scoring the arms again."""
+    z = rng.standard_normal((1, form.c.shape[0]))
+    t = z.copy()
+    for table, arms in form.tables:
+        idx = np.asarray(arms).ravel()
+        t[:, idx] = np.interp(z[:, idx], Z_GRID, table)
+    return np.asarray(form.c + form.s * t, dtype=np.float64)
 
 
 def _thompson_probabilities(
@@ -213,10 +260,12 @@ def _thompson_probabilities(
     mask: FloatArray | None,
     rng: np.random.Generator,
     played: FloatArray | None = None,
+    form: ThompsonTransform | None = None,
 ) -> FloatArray:
     """Exact where the draws' form allows (``thompson_exact``), else the share of argmaxes
     over ``exploration.draws`` draws (counting the played draw, so it is never 0)."""
-    form = model.thompson_transform(contexts)
+    if form is None:
+        form = model.thompson_transform(contexts)
     exact = None if form is None else thompson_exact(form, mask)
     if exact is not None:
         return exact
@@ -274,12 +323,17 @@ def choose(
         return Choice(arm, float(probs[arm]), probs), scores
     generator = _generator(rng)
     if kind == "thompson":
-        played = model.thompson_draws(contexts, 1, generator)
+        form = model.thompson_transform(contexts, scores)
+        played = (
+            model.thompson_draws(contexts, 1, generator)
+            if form is None
+            else draw_from(form, generator)
+        )
         masked = played if mask is None else np.where(mask[None, :], played, -np.inf)
         if not np.isfinite(masked.max()):
             raise ModelInputError("the posterior draws overflow at this context: nothing chosen")
         arm = int(np.argmax(masked[0]))
-        probs = _thompson_probabilities(model, contexts, exploration, mask, generator, played)
+        probs = _thompson_probabilities(model, contexts, exploration, mask, generator, played, form)
         return Choice(arm, float(probs[arm]), probs), scores
     probs = distribution(model, contexts, exploration, mask, scores=scores)
     if kind == "epsilon":
@@ -299,3 +353,10 @@ def choose(
 
 def _generator(rng: Generator) -> np.random.Generator:
     return rng if isinstance(rng, np.random.Generator) else rng()
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the exact Thompson kernel, so that the first
+    ``thompson`` decision does not pay for it (the server calls this at start-up)."""
+    form = ThompsonTransform(np.array([0.0, 0.1]), np.array([1.0, 1.0]), [])
+    thompson_exact(form)

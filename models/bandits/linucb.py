@@ -62,6 +62,11 @@ class ThompsonTransform:
     c: FloatArray
     s: FloatArray
     tables: list[tuple[FloatArray, Any]]
+    # for the exact probability: each arm's row of ``nodes`` (its map at the quadrature nodes)
+    # and of ``cdfs`` (its draw's CDF on ``U_GRID``, flattened); ``None``: all the identity
+    rows: Any = None
+    nodes: FloatArray | None = None
+    cdfs: FloatArray | None = None
 
 
 class LinUCB(RidgeArms):
@@ -146,8 +151,13 @@ class LinUCB(RidgeArms):
         ucb = mean + self._z() * std
         return ArmScores(mean=mean, std=std, ucb=ucb)
 
-    def thompson_transform(self, contexts: ArrayLike) -> ThompsonTransform | None:
-        """The draws' form, ``N(mu, s^2) = mu + s z`` (for the exact probability)."""
+    def thompson_transform(
+        self, contexts: ArrayLike, scores: ArmScores | None = None
+    ) -> ThompsonTransform | None:
+        """The draws' form, ``N(mu, s^2) = mu + s z`` (for the exact probability); ``scores``
+        of the same contexts, when at hand, save scoring the arms again."""
+        if scores is not None:
+            return ThompsonTransform(scores.mean, scores.std, [])
         mean, std = self.predict(contexts)
         return ThompsonTransform(mean, std, [])
 

@@ -11,10 +11,12 @@ from typing import Any, Literal, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.special import ndtr
 from scipy.stats import norm
 
 from models.bandits.config import CalLinUCBConfig
 from models.bandits.linucb import LinUCB
+from models.bandits.quadrature import NODES, PHI_U, U_GRID
 from models.calibration.probability import (
     ProbabilityCalibrator,
     make_probability_calibrator,
@@ -64,6 +66,7 @@ class WithRecalibrators(LinUCB):
         self._width: _Width | None = None
         self._binary_groups_cache: list[tuple[ProbabilityCalibrator, Any]] | None = None
         self._quantiles: list[tuple[FloatArray, Any]] | None = None
+        self._cdfs: tuple[Any, FloatArray, FloatArray] | None = None
 
     def reward_type(self) -> Literal["continuous", "binary"] | None:
         """The reward type the forecast uses; ``None`` while ``auto`` has not decided."""
@@ -151,10 +154,27 @@ class WithRecalibrators(LinUCB):
             self._quantiles = [(t, np.array(arms)) for t, arms in groups.values()]
         return self._quantiles
 
+    def thompson_tables(self) -> tuple[Any, FloatArray, FloatArray]:
+        """``(rows, nodes, cdfs)`` for the exact Thompson probability: arm ``a``'s draw map at
+        the quadrature nodes is ``nodes[rows[a]]`` and its CDF on ``U_GRID`` is row ``rows[a]``
+        of ``cdfs`` (row 0: the identity, for arms without a ready recalibrator). Cached per
+        swap."""
+        if self._cdfs is None:
+            k = self.config.n_arms
+            rows = np.zeros(k, dtype=np.intp)
+            nodes, cdfs = [NODES], [PHI_U]
+            for t, arms in self.draw_tables():
+                rows[np.asarray(arms).ravel()] = len(cdfs)
+                nodes.append(np.interp(NODES, Z_GRID, t))
+                cdfs.append(ndtr(np.interp(U_GRID, t, Z_GRID, left=-40.0, right=40.0)))
+            self._cdfs = (rows, np.vstack(nodes), np.vstack(cdfs).ravel())
+        return self._cdfs
+
     def _invalidate(self) -> None:
         self._width = None
         self._binary_groups_cache = None
         self._quantiles: list[tuple[FloatArray, Any]] | None = None
+        self._cdfs: tuple[Any, FloatArray, FloatArray] | None = None
 
     def _binary_groups(self) -> list[tuple[ProbabilityCalibrator, Any]]:
         """The ready binary calibrators with the arms each scores (cached per swap)."""

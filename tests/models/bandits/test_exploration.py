@@ -208,3 +208,15 @@ def test_thompson_draws_widen_where_the_forecast_was_overconfident() -> None:
     _, std = LinUCB.predict(model, np.array([1.0]))
     ratio = draws.std(axis=0) / std
     assert np.all((ratio > 2.6) & (ratio < 3.4))
+
+
+def test_the_played_thompson_draw_is_the_models_own_draw() -> None:
+    from models.bandits.exploration import draw_from
+
+    rng = np.random.default_rng(0)
+    model = _callinucb_with(norm.cdf(2.0 * rng.standard_normal(2000)))
+    x = np.array([0.7])
+    form = model.thompson_transform(x)
+    assert form is not None
+    direct = model.thompson_draws(x, 1, np.random.default_rng(9))
+    assert np.allclose(draw_from(form, np.random.default_rng(9)), direct, rtol=0, atol=1e-12)

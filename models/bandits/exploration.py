@@ -142,12 +142,11 @@ def uniform(n_arms: int, mask: FloatArray | None = None) -> FloatArray:
 
 
 def softmax(ucb: FloatArray, temperature: float, mask: FloatArray | None = None) -> FloatArray:
-    """``exp(ucb / T)`` normalised over the eligible arms (shifted by the top: no overflow)."""
+    """``exp(ucb / T)`` normalised over the eligible arms (shifted by the top: no overflow;
+    an ineligible arm's ``exp(-inf)`` is 0)."""
     scores = _masked(ucb, mask)
     _, top = _top(scores)
-    with np.errstate(over="ignore", invalid="ignore"):
-        weights = np.exp((scores - top) / temperature)
-    weights = np.where(np.isfinite(weights), weights, 0.0)  # -inf - top: ineligible
+    weights = np.exp((scores - top) / temperature)
     return weights / float(weights.sum())
 
 

@@ -75,7 +75,7 @@ def play_candidate(
         arm = int(stream.actions[i])
         mask = None if stream.eligible is None else eligible_mask(k, stream.eligible[i])
         scores = model.score(x)
-        rng = serving.tie_breaker(stream.event_ids[i])() if thompson else None
+        rng = serving.explorer(stream.event_ids[i])() if thompson else None
         out[i] = distribution(model, x, serving.exploration, mask, rng=rng, scores=scores)
         reward = float(stream.rewards[i])
         row = x[arm] if x.ndim == 2 else x
@@ -112,6 +112,6 @@ def frozen_distribution(
     out = np.empty((x.shape[0], model.config.n_arms))
     thompson = serving.exploration.kind == "thompson"
     for i in range(x.shape[0]):
-        rng = serving.tie_breaker(event_ids[i])() if thompson else None
+        rng = serving.explorer(event_ids[i])() if thompson else None
         out[i] = distribution(model, x[i], serving.exploration, rng=rng)
     return out

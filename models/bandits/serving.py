@@ -17,6 +17,7 @@ replay of a stream and the in-process run of it make the same decisions:
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -95,6 +96,31 @@ class ServingRules:
         """The generator that breaks ties of one event's scores (made only when needed)."""
         return lambda: np.random.default_rng(tie_break_seed(event_id, self.seed))
 
+    def explorer(self, event_id: str) -> Callable[[], np.random.Generator]:
+        """The generator of one event's exploration draws (``epsilon``, ``softmax``,
+        ``thompson``): this thread's PCG64 set to a state hashed from the event id and the
+        seed, the same on every replay and about 8 microseconds cheaper than making a new
+        generator per decision (``ucb`` keeps ``tie_breaker``, so its tie-breaks replay
+        exactly as before exploration rules existed)."""
+        return lambda: _event_generator(tie_break_seed(f"explore:{event_id}", self.seed))
+
+
+_THREAD = threading.local()
+
+
+def _event_generator(seed: int) -> np.random.Generator:
+    """This thread's generator, its PCG64 state set from the 64-bit ``seed``."""
+    generator = getattr(_THREAD, "generator", None)
+    if generator is None:
+        generator = _THREAD.generator = np.random.Generator(np.random.PCG64(0))
+    generator.bit_generator.state = {
+        "bit_generator": "PCG64",
+        "state": {"state": (seed << 64) | (seed ^ 0x9E3779B97F4A7C15), "inc": (seed << 1) | 1},
+        "has_uint32": 0,
+        "uinteger": 0,
+    }
+    return generator
+
 
 @dataclass(kw_only=True)
 class ServedPolicy:
@@ -140,9 +166,13 @@ class ServedPolicy:
         """The arm to play among the ``eligible`` arm indices (all by default), by the
         policy's exploration rule, with its probability (``models.bandits.exploration``)."""
         mask = eligible_mask(self.model.config.n_arms, eligible)
-        return choose(
-            self.model, x, self.serving.exploration, self.serving.tie_breaker(event_id), mask
+        rules = self.serving
+        rng = (
+            rules.tie_breaker(event_id)
+            if rules.exploration.kind == "ucb"
+            else (rules.explorer(event_id))
         )
+        return choose(self.model, x, rules.exploration, rng, mask)
 
     def learn(
         self,

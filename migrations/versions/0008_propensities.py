@@ -19,6 +19,7 @@ depends_on = None
 def upgrade() -> None:
     op.add_column('decisions', sa.Column('probability', sa.Float(), nullable=True))
     op.add_column('decisions', sa.Column('eligible', sa.JSON(), nullable=True))
+    op.add_column('decisions', sa.Column('probabilities', sa.JSON(), nullable=True))
     op.create_table(
         'evaluations',
         sa.Column('id', sa.Integer(), nullable=False),
@@ -41,5 +42,6 @@ def downgrade() -> None:
     op.drop_index(op.f('ix_evaluations_policy_id'), table_name='evaluations')
     op.drop_table('evaluations')
     with op.batch_alter_table('decisions') as batch:
+        batch.drop_column('probabilities')
         batch.drop_column('eligible')
         batch.drop_column('probability')

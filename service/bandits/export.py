@@ -50,7 +50,7 @@ class LoggedRound:
     event_id: str
     context: Any
     arm_index: int
-    scores: list[dict[str, Any]]
+    probabilities: list[float] | None  # of the scored arms (eligible, or all at the time)
     probability: float | None
     eligible: list[str] | None
     created_at: str  # ISO 8601 with the zone
@@ -58,14 +58,28 @@ class LoggedRound:
 
 
 def eligible_names(round_: LoggedRound, arms: list[str]) -> list[str] | None:
-    """The arms this round could choose from (``None``: every arm). A decision made before
-    an arm was added scored fewer arms than the policy has now: those were its arms."""
+    """The arms this round could choose from (``None``: every arm). A decision made before an
+    arm was added scored fewer arms than the policy has now; arms are only ever appended, so
+    those were the first ones."""
     if round_.eligible is not None:
         return list(round_.eligible)
-    scores = round_.scores
-    if len(scores) < len(arms) and scores and all("ucb" in s for s in scores):
-        return [s["arm"] for s in scores]  # (an imported round scores only its logged arm)
+    probs = round_.probabilities
+    if probs is not None and len(probs) < len(arms):
+        return arms[: len(probs)]
     return None
+
+
+def arm_distribution(round_: LoggedRound, arms: list[str]) -> list[float] | None:
+    """The logged probability of every arm of the policy now (0 for arms it could not
+    choose), or ``None`` for a decision from before probabilities were logged."""
+    probs = round_.probabilities
+    if probs is None:
+        return None
+    if len(probs) == len(arms) and round_.eligible is None:
+        return [float(p) for p in probs]
+    scored = eligible_names(round_, arms) or arms
+    by_arm = dict(zip(scored, probs, strict=False))
+    return [float(by_arm.get(a, 0.0)) for a in arms]
 
 
 @dataclass(frozen=True)
@@ -108,9 +122,9 @@ def rounds(
     """The policy's rewarded rounds in log order (decision id), ``start <= created_at < end``,
     one page per short transaction."""
     for rows in _pages(factory, policy_id, start, end, page):
-        for did, event, context, arm, scores, prob, eligible, created, reward in rows:
+        for did, event, context, arm, probs, prob, eligible, created, reward in rows:
             yield LoggedRound(
-                did, event, _json(context), arm, _json(scores), prob, _json(eligible),
+                did, event, _json(context), arm, _json(probs), prob, _json(eligible),
                 _iso(created), reward,
             )  # fmt: skip
 
@@ -130,7 +144,7 @@ def _pages(
                 DecisionRow.event_id,
                 cast(DecisionRow.context, Text),  # JSON as text, parsed by orjson (5x faster)
                 DecisionRow.arm_index,
-                cast(DecisionRow.scores, Text),
+                cast(DecisionRow.probabilities, Text),
                 DecisionRow.probability,
                 cast(DecisionRow.eligible, Text),
                 cast(DecisionRow.created_at, Text),  # formatted as ISO 8601 as text
@@ -192,14 +206,6 @@ def _plain_names(d: int) -> tuple[str, ...]:
     return tuple(f"f{i}" for i in range(d))
 
 
-def _arm_probabilities(round_: LoggedRound, arms: list[str]) -> dict[str, float] | None:
-    """Each logged arm's probability (``None`` if the decision predates them)."""
-    probs = {s["arm"]: s["probability"] for s in round_.scores if "probability" in s}
-    if not probs:
-        return None
-    return probs
-
-
 @lru_cache(maxsize=256)
 def _action_order(
     arms: tuple[str, ...], chosen: int, eligible: tuple[str, ...] | None
@@ -242,25 +248,14 @@ def dsjson_line(round_: LoggedRound, shape: PolicyShape) -> bytes | None:
         "a": ids,
         "c": context,
     }
-    p = _listed_probabilities(round_, shape.arms, order, ids)
-    if p is not None:
-        line["p"] = p
+    probs = round_.probabilities
+    if probs is not None:
+        if eligible is None and len(probs) == len(shape.arms):
+            line["p"] = [probs[i - 1] for i in ids]
+        else:
+            by_arm = dict(zip(named or shape.arms, probs, strict=False))
+            line["p"] = [float(by_arm.get(a, 0.0)) for a in order]
     return orjson.dumps(line)
-
-
-def _listed_probabilities(
-    round_: LoggedRound, arms: list[str], order: list[str], ids: list[int]
-) -> list[float] | None:
-    """The listed actions' logged probabilities (``None`` before they were logged)."""
-    scores = round_.scores
-    # every arm scored: a decision writes them in the policy's order (all with a probability
-    # since migration 0008, or none), so index directly; the chosen one's name confirms it
-    if len(scores) == len(arms) and scores[ids[0] - 1].get("arm") == order[0]:
-        if "probability" not in scores[ids[0] - 1]:
-            return None
-        return [scores[i - 1]["probability"] for i in ids]
-    probs = _arm_probabilities(round_, arms)
-    return None if probs is None else [float(probs.get(a, 0.0)) for a in order]
 
 
 def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
@@ -270,12 +265,7 @@ def obp_record(round_: LoggedRound, shape: PolicyShape) -> dict[str, Any]:
         context = [v for arm in shape.arms for v in round_.context.get(arm, zeros)]
     else:
         context = list(round_.context)
-    scores = round_.scores
-    if len(scores) == len(shape.arms) and "probability" in scores[0]:  # the policy's order
-        dist: list[float] | None = [s["probability"] for s in scores]
-    else:
-        probs = _arm_probabilities(round_, shape.arms)
-        dist = None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms]
+    dist = arm_distribution(round_, shape.arms)
     index = {a: i for i, a in enumerate(shape.arms)}
     named = eligible_names(round_, shape.arms)
     return {
@@ -366,8 +356,7 @@ def bandit_log(
         events.append(round_.event_id)
         named = eligible_names(round_, shape.arms)
         eligible.append(None if named is None else [index[a] for a in named])
-        probs = _arm_probabilities(round_, shape.arms)
-        dists.append(None if probs is None else [float(probs.get(a, 0.0)) for a in shape.arms])
+        dists.append(arm_distribution(round_, shape.arms))
     if not actions:
         raise InvalidInput(f"policy {shape.name!r} has no rewarded rounds in this range")
     if per_arm:  # a mix of shared and per-arm rows: the shared ones repeat for every arm

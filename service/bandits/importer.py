@@ -171,20 +171,18 @@ def _rows(
         arm = int(log.actions[i])
         row = x[arm] if per_arm else x
         # only the logged arm's forecast is a calibration point: score that one (O(d^2), not
-        # O(K d^2)); every arm keeps its logged probability where the log has them
+        # O(K d^2)); every arm's logged probability is kept where the log has them
         mean, std = model.predict_rows([arm], row[None, :])
         chosen: dict[str, Any] = {"arm": arms[arm], "mean": float(mean[0]), "std": float(std[0])}
         if isinstance(model, CalLinUCB):
             _, fstd = model.forecast_rows([arm], row[None, :])
             chosen["forecast_std"] = float(fstd[0])
+        score_rows = [chosen]
+        listed = None if log.eligible is None else log.eligible[i]
+        probabilities = None  # the scored (eligible) arms', in the policy's order
         if log.action_dist is not None:
-            chosen["probability"] = float(log.action_dist[i, arm])
-            score_rows = [
-                chosen if j == arm else {"arm": a, "probability": float(log.action_dist[i, j])}
-                for j, a in enumerate(arms)
-            ]
-        else:
-            score_rows = [chosen]
+            row_dist = log.action_dist[i]
+            probabilities = (row_dist if listed is None else row_dist[sorted(listed)]).tolist()
         context: Any = {a: x[j].tolist() for j, a in enumerate(arms)} if per_arm else x.tolist()
         p = float(log.pscores[i])
         eligible = None if log.eligible is None else log.eligible[i]
@@ -202,6 +200,7 @@ def _rows(
                 "settled": None if runtime.rules.window is None else True,
                 "probability": p if np.isfinite(p) else None,
                 "eligible": None if eligible is None else [arms[j] for j in eligible],
+                "probabilities": probabilities,
             }
         )
         rewards.append(

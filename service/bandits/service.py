@@ -309,13 +309,8 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         version = runtime.version
         arms = runtime.arms
     arm = choice.arm
-    columns = [
-        scores.mean.tolist(),
-        scores.std.tolist(),
-        scores.ucb.tolist(),
-        choice.probabilities.tolist(),
-    ]
-    keys = ["mean", "std", "ucb", "probability"]
+    columns = [scores.mean.tolist(), scores.std.tolist(), scores.ucb.tolist()]
+    keys = ["mean", "std", "ucb"]
     if scores.expected is not None and scores.forecast_std is not None:
         # CalLinUCB: the forecast logged here is the reward's prequential calibration point
         columns += [scores.expected.tolist(), scores.forecast_std.tolist()]
@@ -324,10 +319,13 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         {"arm": name, **dict(zip(keys, values, strict=True))}
         for name, *values in zip(arms, *columns, strict=True)
     ]
+    probabilities = choice.probabilities.tolist()
     names = None
     if eligible is not None:  # only the eligible arms were scored for this request
         score_rows = [score_rows[i] for i in eligible]
+        probabilities = [probabilities[i] for i in eligible]
         names = [arms[i] for i in eligible]
+    shown = [{**row, "probability": p} for row, p in zip(score_rows, probabilities, strict=True)]
     decision = {
         "event_id": event_id,
         "policy_id": runtime.policy_id,
@@ -341,13 +339,14 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         "settled": None if runtime.rules.window is None else False,
         "probability": choice.probability,
         "eligible": names,
+        "probabilities": probabilities,
     }
     answer = {
         "event_id": event_id,
         "arm": arms[arm],
         "probability": choice.probability,
         "model_version": version,
-        "scores": score_rows,
+        "scores": shown,
     }
     return decision, answer
 

@@ -61,6 +61,9 @@ class DecisionRow(Base):
     # migration 0008, unknown), and the arms it could choose from (NULL: every arm)
     probability: Mapped[float | None] = mapped_column(Float, nullable=True, default=None)
     eligible: Mapped[list[str] | None] = mapped_column(JSON, nullable=True, default=None)
+    # every scored arm's probability, in the order of ``scores`` (the eligible arms, or all
+    # the policy's arms at the time): what export and off-policy evaluation read
+    probabilities: Mapped[list[float] | None] = mapped_column(JSON, nullable=True, default=None)
 
     __table_args__ = (
         Index(

@@ -85,11 +85,20 @@ def test_choose_arm_logs_the_decision_with_its_scores(
     assert per_arm["event_id"] != "evt-1"
     engine = create_engine(migrated_url)
     with engine.connect() as conn:
-        rows = conn.execute(select(DecisionRow.event_id, DecisionRow.arm, DecisionRow.scores)).all()
+        rows = conn.execute(
+            select(
+                DecisionRow.event_id,
+                DecisionRow.arm,
+                DecisionRow.scores,
+                DecisionRow.probabilities,
+            )
+        ).all()
     engine.dispose()
     assert {r.event_id for r in rows} == {"evt-1", per_arm["event_id"]}
     logged = next(r for r in rows if r.event_id == "evt-1")
-    assert logged.arm == out["arm"] and logged.scores == out["scores"]
+    shown = [{k: v for k, v in s.items() if k != "probability"} for s in out["scores"]]
+    assert logged.arm == out["arm"] and logged.scores == shown
+    assert logged.probabilities == [s["probability"] for s in out["scores"]]
 
 
 def test_rewards_train_the_policy_and_are_idempotent(client: TestClient) -> None:

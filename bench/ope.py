@@ -137,14 +137,14 @@ def make_database(path: Path, n: int, seed: int) -> str:
             a = rng.integers(0, K, size=m)
             decisions = []
             for i in range(m):
-                scores = [{"arm": arm, "mean": 0.1, "std": 0.2, "ucb": 0.3,
-                           "probability": 0.91 if j == a[i] else 0.01}
-                          for j, arm in enumerate(arms)]  # fmt: skip
+                scores = [{"arm": arm, "mean": 0.1, "std": 0.2, "ucb": 0.3} for arm in arms]
+                probabilities = [0.91 if j == a[i] else 0.01 for j in range(K)]
                 decisions.append({
                     "id": start + i + 1, "event_id": f"e{start + i}", "policy_id": 1,
                     "context": x[i].tolist(), "arm": arms[a[i]], "arm_index": int(a[i]),
                     "scores": scores, "model_version": 1, "is_calibration": False,
                     "created_at": now, "settled": None, "probability": 0.91, "eligible": None,
+                    "probabilities": probabilities,
                 })  # fmt: skip
             conn.execute(insert(DecisionRow), decisions)
             conn.execute(

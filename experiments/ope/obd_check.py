@@ -28,7 +28,8 @@ import pandas as pd
 
 from models import __version__
 from models.ope.estimators import BootstrapConfig, bootstrap_interval, evaluate_candidate
-from models.ope.logs import BanditLog, read_obd
+from models.ope.logs import BanditLog
+from models.ope.obd import read_obd
 from models.ope.reward_model import cross_fitted_rewards
 
 FILES = ("random_all.csv.gz", "bts_all.csv.gz")

@@ -31,10 +31,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from models.bandits.linucb import ArmScores, ThompsonTransform
 from models.bandits.quadrature import IDENTITY_NODES, PHI_U, U_GRID, U_STEP, WEIGHTS
@@ -123,8 +124,8 @@ def _top(ucb: FloatArray) -> tuple[int, float]:
     return arm, top
 
 
-def _tied(ucb: FloatArray, top: float) -> FloatArray:
-    return ucb >= top - TIE_TOLERANCE * (1.0 + abs(top))
+def _tied(ucb: FloatArray, top: float) -> NDArray[np.bool_]:
+    return np.asarray(ucb >= top - TIE_TOLERANCE * (1.0 + abs(top)))
 
 
 def greedy(ucb: FloatArray, mask: FloatArray | None = None) -> FloatArray:
@@ -180,9 +181,10 @@ def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> F
         or not (np.isfinite(c).all() and np.isfinite(s).all())
     ):
         return None
-    if form.rows is None:
-        rows, nodes, cdfs = np.zeros(k, dtype=np.intp), IDENTITY_NODES, PHI_U
-    else:
+    rows: Any = np.zeros(k, dtype=np.intp)
+    nodes: FloatArray = IDENTITY_NODES
+    cdfs: FloatArray = PHI_U
+    if form.rows is not None and form.nodes is not None and form.cdfs is not None:
         rows, nodes, cdfs = form.rows, form.nodes, form.cdfs
     wins = _wins(
         c, s, eligible.astype(np.intp), rows, nodes, cdfs, float(U_GRID[0]), U_STEP,
@@ -195,7 +197,7 @@ def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> F
     return probs / total
 
 
-@njit(cache=True)  # type: ignore[misc]
+@njit(cache=True)
 def _wins(
     c: FloatArray,
     s: FloatArray,
@@ -337,11 +339,11 @@ def choose(
     probs = distribution(model, contexts, exploration, mask, scores=scores)
     if kind == "epsilon":
         if generator.random() < exploration.epsilon:
-            eligible = np.flatnonzero(mask) if mask is not None else np.arange(ucb.shape[0])
-            arm = int(generator.choice(eligible))
+            pool = np.flatnonzero(mask) if mask is not None else np.arange(ucb.shape[0])
+            arm = int(generator.choice(pool))
         else:
-            tied = np.flatnonzero(_tied(ucb, top))
-            arm = int(generator.choice(tied)) if tied.size > 1 else arm
+            top_arms = np.flatnonzero(_tied(ucb, top))
+            arm = int(generator.choice(top_arms)) if top_arms.size > 1 else arm
         return Choice(arm, float(probs[arm]), probs), scores
     arm = int(min(np.searchsorted(np.cumsum(probs), generator.random() * probs.sum(), "right"),
                   probs.shape[0] - 1))  # fmt: skip

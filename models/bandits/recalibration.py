@@ -173,8 +173,8 @@ class WithRecalibrators(LinUCB):
     def _invalidate(self) -> None:
         self._width = None
         self._binary_groups_cache = None
-        self._quantiles: list[tuple[FloatArray, Any]] | None = None
-        self._cdfs: tuple[Any, FloatArray, FloatArray] | None = None
+        self._quantiles = None
+        self._cdfs = None
 
     def _binary_groups(self) -> list[tuple[ProbabilityCalibrator, Any]]:
         """The ready binary calibrators with the arms each scores (cached per swap)."""

@@ -166,8 +166,8 @@ def block_sums(
         return u, v
     blocks = rng.permutation(n) % max_blocks  # equal sizes, up to one row
     return (
-        np.bincount(blocks, weights=u, minlength=max_blocks),
-        np.bincount(blocks, weights=v, minlength=max_blocks),
+        np.asarray(np.bincount(blocks, weights=u, minlength=max_blocks), dtype=np.float64),
+        np.asarray(np.bincount(blocks, weights=v, minlength=max_blocks), dtype=np.float64),
     )
 
 

@@ -1,6 +1,7 @@
 """Logged bandit feedback read from the files other tools write: Vowpal Wabbit's dsjson, Open
 Bandit Pipeline's arrays (``.npz``/``.parquet``, or the JSON lines ``caldec export`` and
-``GET /policies/{name}/log?format=obp`` write), and the Open Bandit Dataset's CSV files.
+``GET /policies/{name}/log?format=obp`` write), and the Open Bandit Dataset's CSV files
+(``models.ope.obd``).
 
 Every reader returns a ``BanditLog``: one row per round, in log order. Missing propensities are
 NaN (``BanditLog.feedback`` refuses them, ``usable`` drops them with a count), never invented.
@@ -363,43 +364,14 @@ def _columns(table: dict[str, list[Any]], name: str) -> dict[str, Any]:
     return out
 
 
-def read_obd(path: Path) -> BanditLog:
-    """An Open Bandit Dataset CSV (``item_id, position, click, propensity_score``,
-    ``user_feature_*`` hashed categories, ``user-item_affinity_*``): the context is the
-    one-hot user features, the affinities and the one-hot position (1-3 become 0-2)."""
-    import pandas as pd
-
-    frame = pd.read_csv(path)
-    need = {"item_id", "position", "click", "propensity_score"}
-    if not need <= set(frame.columns):
-        raise ModelInputError(f"{path.name}: an OBD file needs {', '.join(sorted(need))}")
-    user = [c for c in frame.columns if c.startswith("user_feature_")]
-    affinity = [c for c in frame.columns if c.startswith("user-item_affinity_")]
-    onehot = pd.get_dummies(frame[user].astype(str), dtype=float)
-    position = frame["position"].to_numpy(dtype=np.int64) - int(frame["position"].min())
-    slots = pd.get_dummies(position, prefix="position", dtype=float)
-    parts = [onehot, frame[affinity].astype(float), slots]
-    features = pd.concat(parts, axis=1)
-    n_actions = int(frame["item_id"].max()) + 1
-    index = frame.get("Unnamed: 0", frame.index)
-    return BanditLog(
-        contexts=features.to_numpy(dtype=np.float64),
-        actions=frame["item_id"].to_numpy(dtype=np.int64),
-        rewards=frame["click"].to_numpy(dtype=np.float64),
-        pscores=frame["propensity_score"].to_numpy(dtype=np.float64),
-        n_actions=n_actions,
-        event_ids=[f"{path.name.split('.')[0]}:{i}" for i in index],
-        positions=position,
-        feature_names=list(features.columns),
-    ).check()
-
-
 def read_log(path: Path, fmt: str) -> BanditLog:
     """The log at ``path`` in ``fmt`` (``dsjson``, ``obp`` or ``obd``)."""
     if fmt not in LOG_FORMATS:
         raise ModelInputError(f"unknown log format {fmt!r} (one of {', '.join(LOG_FORMATS)})")
     if not path.is_file():
         raise ModelInputError(f"no log file at {path}")
+    from models.ope.obd import read_obd  # (it imports this module)
+
     reader = {"dsjson": read_dsjson, "obp": read_obp, "obd": read_obd}[fmt]
     try:
         return reader(path)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from pydantic import Field
@@ -22,7 +22,7 @@ from models.bandits.factory import new_model
 from models.bandits.offline import LoggedStream, play_candidate
 from models.bandits.serving import ServingRules
 from models.errors import ModelInputError
-from models.ope.estimators import ESTIMATORS, BootstrapConfig, evaluate_candidate
+from models.ope.estimators import BootstrapConfig, evaluate_candidate
 from models.ope.logs import BanditLog
 from models.ope.reward_model import cross_fitted_rewards
 from service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
@@ -48,11 +48,16 @@ class CandidateSpec(PolicyParams):
         return params
 
 
+EstimatorName = Literal["dm", "ips", "snips", "dr"]
+
+
+def _every_estimator() -> list[EstimatorName]:
+    return ["dm", "ips", "snips", "dr"]
+
+
 class EvaluationRequest(Strict):
     candidates: list[CandidateSpec] = Field(min_length=1, max_length=MAX_CANDIDATES)
-    estimators: list[Literal["dm", "ips", "snips", "dr"]] = Field(
-        default_factory=lambda: list(ESTIMATORS), min_length=1
-    )
+    estimators: list[EstimatorName] = Field(default_factory=_every_estimator, min_length=1)
     bootstrap_resamples: StrictInt = Field(default=500, ge=10, le=10_000)
     level: FiniteFloat = Field(default=0.95, ge=0.5, lt=1.0)
     seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
@@ -122,16 +127,19 @@ def evaluate_log(
                 **evaluated,
             }
         )
-    return finite_json(
-        {
-            "n_rounds": usable.n,
-            "n_actions": usable.n_actions,
-            "logged_value": float(usable.rewards.mean()),
-            "min_pscore": float(usable.pscores.min()),
-            "notes": list(usable.notes),
-            "candidates": results,
-            "seconds": round(time.perf_counter() - start, 3),
-        }
+    return cast(
+        dict[str, Any],
+        finite_json(
+            {
+                "n_rounds": usable.n,
+                "n_actions": usable.n_actions,
+                "logged_value": float(usable.rewards.mean()),
+                "min_pscore": float(usable.pscores.min()),
+                "notes": list(usable.notes),
+                "candidates": results,
+                "seconds": round(time.perf_counter() - start, 3),
+            }
+        ),
     )
 
 

@@ -17,9 +17,9 @@ import threading
 import time
 import uuid
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, cast
 
-from sqlalchemy import func, or_, select, update
+from sqlalchemy import CursorResult, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.errors import ModelInputError
@@ -171,10 +171,13 @@ class EvaluationRunner:
         """Take a queued job: the claim's token, or ``None`` if another process has it."""
         token = uuid.uuid4().hex
         with self.factory() as session:
-            claimed = session.execute(
-                update(EvaluationRow)
-                .where(EvaluationRow.id == job_id, EvaluationRow.status == "queued")
-                .values(status="running", claim=token, heartbeat_at=utcnow())
+            claimed = cast(
+                CursorResult[Any],
+                session.execute(
+                    update(EvaluationRow)
+                    .where(EvaluationRow.id == job_id, EvaluationRow.status == "queued")
+                    .values(status="running", claim=token, heartbeat_at=utcnow())
+                ),
             ).rowcount
             session.commit()
         return token if claimed else None
@@ -183,14 +186,17 @@ class EvaluationRunner:
         """Update the job while this claim still holds it (a requeued and reclaimed job is
         another run's now)."""
         with self.factory() as session:
-            done = session.execute(
-                update(EvaluationRow)
-                .where(
-                    EvaluationRow.id == job_id,
-                    EvaluationRow.claim == token,
-                    EvaluationRow.status == "running",
-                )
-                .values(**values)
+            done = cast(
+                CursorResult[Any],
+                session.execute(
+                    update(EvaluationRow)
+                    .where(
+                        EvaluationRow.id == job_id,
+                        EvaluationRow.claim == token,
+                        EvaluationRow.status == "running",
+                    )
+                    .values(**values)
+                ),
             ).rowcount
             session.commit()
         return bool(done)

@@ -127,7 +127,7 @@ def import_log(
             for start in range(0, len(rewards), 1000):
                 session.execute(insert(RewardRow), rewards[start : start + 1000])
             session.execute(
-                DecisionRow.__table__.update()
+                update(DecisionRow)
                 .where(DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1)
                 .values(model_version=runtime.version)
             )

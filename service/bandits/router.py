@@ -387,4 +387,6 @@ def reward_webhook(
 async def parse_only(body: ChooseArmRequest) -> ChooseArmResponse:
     """The load benchmark's ceiling: the /choose-arm body parsed by the same model, no work.
     Served only with ``CALDEC_BENCH_ENDPOINTS=true``."""
-    return ChooseArmResponse(event_id=body.event_id or "bench", arm="", model_version=0, scores=[])
+    return ChooseArmResponse(
+        event_id=body.event_id or "bench", arm="", probability=1.0, model_version=0, scores=[]
+    )

@@ -281,7 +281,7 @@ def _vector(runtime: PolicyRuntime, context: Any, where: str) -> list[float]:
             f"{runtime.n_features} numbers, or create the policy with 'features')"
         )
     try:
-        return schema.encode(context).tolist()
+        return [float(v) for v in schema.encode(context)]
     except ModelInputError as exc:
         raise InvalidInput(f"{where}: {exc}") from exc
 

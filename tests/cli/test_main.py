@@ -10,6 +10,7 @@ from service.cli import app as service_app
 
 SERVICE_COMMANDS = {"serve", "migrate", "seed", "refit", "keys"}
 EXPERIMENT_COMMANDS = {"bench", "replay", "inventory", "mbrl", "data"}
+LOG_COMMANDS = {"export", "import", "ope"}  # logs in and out, off-policy evaluation
 
 
 def _names(typer_app) -> set[str]:  # type: ignore[no-untyped-def]
@@ -18,7 +19,7 @@ def _names(typer_app) -> set[str]:  # type: ignore[no-untyped-def]
 
 def test_caldec_extends_the_service_commands_with_the_experiments() -> None:
     assert _names(service_app) == SERVICE_COMMANDS  # the service knows no experiment
-    assert _names(app) == SERVICE_COMMANDS | EXPERIMENT_COMMANDS
+    assert _names(app) == SERVICE_COMMANDS | EXPERIMENT_COMMANDS | LOG_COMMANDS
 
 
 def test_every_command_group_answers_help() -> None:
@@ -26,7 +27,11 @@ def test_every_command_group_answers_help() -> None:
     for name in sorted(_names(app)):
         result = runner.invoke(app, [name, "--help"])
         assert result.exit_code == 0, f"caldec {name} --help: {result.output}"
-    groups = {"bench": {"bandit"}, "replay": {"bandit", "inventory"}, "data": {"fetch"}}
+    groups = {
+        "bench": {"bandit", "ope-uci", "ope-obd"},
+        "replay": {"bandit", "inventory"},
+        "data": {"fetch"},
+    }
     for group, subcommands in groups.items():
         command = get_command(app).commands[group]  # type: ignore[attr-defined]
         assert set(command.commands) == subcommands

@@ -92,10 +92,11 @@ def test_stateful_runs_through_create_decide_and_reward_make_no_server_error(
     """Schemathesis's state machine follows the schema's OpenAPI links (a created policy's
     name into /choose-arm and GET /policies/{name}, a decision's event_id into the reward
     webhook), so later calls reach real policies and events, not only 404s."""
-    # the log export and the evaluation jobs only read the log (the stateless test above fuzzes
-    # them): left out here so the machine's steps go to the calls that change state
+    # the log export, the evaluation jobs and the arm changes are fuzzed by the stateless test
+    # above and have their own tests (tests/service/bandits/test_logs.py, test_arms.py); left
+    # out here so that the machine's steps reach decisions and their rewards often enough
     schema = schemathesis.openapi.from_url(f"{base_url}/openapi.json").exclude(
-        path_regex=r"/(log|evaluations)"
+        path_regex=r"/(log|evaluations|arms)"
     )
 
     class Machine(schema.as_state_machine()):  # type: ignore[misc]

@@ -39,13 +39,8 @@ class CandidateSpec(PolicyParams):
     algorithm: Literal["linucb", "callinucb", "uniform"]
 
     def resolved_params(self) -> dict[str, Any]:
-        params = self.model_dump(exclude={"name", "algorithm"})
-        calibrated = self.algorithm == "callinucb"
-        if params["calibration_fraction"] is None:
-            params["calibration_fraction"] = 0.2 if calibrated else 0.0
-        if params["estimate_noise"] is None:
-            params["estimate_noise"] = calibrated
-        return params
+        """The same defaults as ``PolicyCreate.resolved_params``."""
+        return self.params_for(self.algorithm, exclude={"name", "algorithm"})
 
 
 EstimatorName = Literal["dm", "ips", "snips", "dr"]

@@ -130,6 +130,16 @@ class PolicyParams(Strict):
     # into n_features columns (which must equal the schema's width)
     features: list[FeatureSpec] | None = Field(default=None, min_length=1, max_length=1000)
 
+    def params_for(self, algorithm: str, exclude: set[str]) -> dict[str, Any]:
+        """These parameters with the algorithm's defaults filled in (``resolved_params``)."""
+        params = self.model_dump(exclude=exclude)
+        calibrated = algorithm == "callinucb"
+        if params["calibration_fraction"] is None:
+            params["calibration_fraction"] = 0.2 if calibrated else 0.0
+        if params["estimate_noise"] is None:
+            params["estimate_noise"] = calibrated
+        return params
+
     @model_validator(mode="after")
     def _reward_rules(self) -> PolicyParams:
         if self.reward_window_seconds is None and self.default_reward is not None:
@@ -189,13 +199,7 @@ class PolicyCreate(PolicyParams):
         D_cal: 0.2 for CalLinUCB, 0 for LinUCB (which never refits). No reward is withheld
         from the regression.
         """
-        params = self.model_dump(exclude={"name", "algorithm", "arms", "n_features"})
-        calibrated = self.algorithm == "callinucb"
-        if params["calibration_fraction"] is None:
-            params["calibration_fraction"] = 0.2 if calibrated else 0.0
-        if params["estimate_noise"] is None:
-            params["estimate_noise"] = calibrated
-        return params
+        return self.params_for(self.algorithm, exclude={"name", "algorithm", "arms", "n_features"})
 
 
 class ArmScore(BaseModel):

@@ -2,7 +2,7 @@
 
 One ``caldec serve`` (SQLite with fsync per commit, one worker), three CalLinUCB policies of 10
 arms and 50 features that differ only in ``exploration`` (``ucb``, ``softmax``, ``thompson``
-with its default 1,000 Monte-Carlo draws), each taught the same 600 rewards first. Maximum-rate
+with its exact probability), each taught the same 600 rewards first. Maximum-rate
 phases (``bench/loadgen.py``, closed loop, ``--connections`` keep-alive connections) alternate
 between the policies for ``--rounds`` rounds, so machine drift hits all three alike; reported:
 each rule's mean decisions/s and its ratio to ``ucb`` (target: at least 0.9), with p50/p99.
@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from load import ARMS, FEATURES, Server, _bodies, _loadgen  # noqa: E402
 
 from models import __version__  # noqa: E402
+from models.bandits.exploration import warm_up  # noqa: E402
 from models.bandits.factory import new_model  # noqa: E402
 from models.bandits.serving import ServedPolicy, ServingRules  # noqa: E402
 from service.migrate import upgrade  # noqa: E402
@@ -65,6 +66,7 @@ def _teach(port: int, rule: str, seed: int, n: int = 600) -> None:
 def in_process(seed: int, n: int = 3000) -> dict[str, float]:
     """Microseconds per decision (score, rule, probability) of a taught policy."""
     rng = np.random.default_rng(seed)
+    warm_up()  # the compiled kernels, as the server loads them at start-up
     out = {}
     for rule in RULES:
         params = {"alpha": 1.0, "ridge": 1.0, "estimate_noise": True, "refactor_every": 256,
@@ -75,6 +77,7 @@ def in_process(seed: int, n: int = 3000) -> dict[str, float]:
         x = rng.normal(size=(n, FEATURES))
         for i in range(600):
             policy.learn(i % ARMS, x[i], float(rng.normal()))
+        policy.choose(x[0], "warm")
         start = time.perf_counter()
         for i in range(n):
             policy.choose(x[i], f"e{i}")

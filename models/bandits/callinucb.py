@@ -244,9 +244,9 @@ class CalLinUCB(WithRecalibrators):
             width = self._continuous_width()
             if expected is None:
                 expected = mean + np.hypot(self._sigma, std) * width.shift
-            rows, nodes, cdfs = self.thompson_tables()
+            rows, nodes, cdfs, maps = self.thompson_tables()
             return ThompsonTransform(
-                expected - std * width.shift, std, self.draw_tables(), rows, nodes, cdfs
+                expected - std * width.shift, std, self.draw_tables(), rows, nodes, cdfs, maps
             )
         return ThompsonTransform(mean, std, [])
 

@@ -34,9 +34,9 @@ from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from models.bandits.exploration_kernels import softmax_pick, thompson_pick, wins
 from models.bandits.linucb import ArmScores, ThompsonTransform
 from models.bandits.quadrature import IDENTITY_NODES, PHI_U, U_GRID, U_STEP, WEIGHTS
 from models.bandits.recalibration import Z_GRID
@@ -144,11 +144,13 @@ def uniform(n_arms: int, mask: FloatArray | None = None) -> FloatArray:
 
 def softmax(ucb: FloatArray, temperature: float, mask: FloatArray | None = None) -> FloatArray:
     """``exp(ucb / T)`` normalised over the eligible arms (shifted by the top: no overflow;
-    an ineligible arm's ``exp(-inf)`` is 0)."""
-    scores = _masked(ucb, mask)
-    _, top = _top(scores)
-    weights = np.exp((scores - top) / temperature)
-    return weights / float(weights.sum())
+    an ineligible arm has probability 0)."""
+    _, top = _top(_masked(ucb, mask))
+    return softmax_pick(ucb, _eligible(ucb.shape[0], mask), temperature, top, 0.0)[0]
+
+
+def _eligible(n_arms: int, mask: FloatArray | None) -> NDArray[np.bool_]:
+    return np.ones(n_arms, dtype=np.bool_) if mask is None else np.asarray(mask, dtype=np.bool_)
 
 
 def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatArray:
@@ -159,6 +161,39 @@ def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatA
 
 
 EXACT_MAX_ARMS = 200  # beyond, O(K^2) quadrature costs more than the Monte-Carlo estimate
+IDENTITY_MAPS = Z_GRID[None, :]  # row 0 of a form's draw maps: the identity (never read)
+
+
+@dataclass(frozen=True, slots=True)
+class _Exact:
+    """The arrays of one exact Thompson computation (``thompson_exact``, ``thompson_pick``)."""
+
+    c: FloatArray
+    s: FloatArray
+    eligible: NDArray[np.intp]
+    rows: Any
+    maps: FloatArray
+    nodes: FloatArray
+    cdfs: FloatArray
+
+
+def _exact_inputs(form: ThompsonTransform, mask: FloatArray | None) -> _Exact | None:
+    """The exact computation's arrays, or ``None`` where it does not apply: draws that tie
+    with positive probability (an eligible arm without spread), non-finite draws, or more
+    than ``EXACT_MAX_ARMS`` eligible arms."""
+    c, s = np.asarray(form.c, dtype=np.float64), np.asarray(form.s, dtype=np.float64)
+    eligible = np.arange(c.shape[0]) if mask is None else np.flatnonzero(mask)
+    if (
+        eligible.size > EXACT_MAX_ARMS
+        or float(s[eligible].min()) <= 0.0
+        or not (np.isfinite(c).all() and np.isfinite(s).all())
+    ):
+        return None
+    if form.rows is not None and form.nodes is not None and form.cdfs is not None:
+        maps = form.maps if form.maps is not None else IDENTITY_MAPS
+        return _Exact(c, s, eligible.astype(np.intp), form.rows, maps, form.nodes, form.cdfs)
+    rows = np.zeros(c.shape[0], dtype=np.intp)
+    return _Exact(c, s, eligible.astype(np.intp), rows, IDENTITY_MAPS, IDENTITY_NODES, PHI_U)
 
 
 def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> FloatArray | None:
@@ -168,79 +203,28 @@ def thompson_exact(form: ThompsonTransform, mask: FloatArray | None = None) -> F
     over ``z`` by 32-node Gauss-Hermite quadrature. ``None`` when draws tie with positive
     probability (an arm without spread) or there are too many arms: then the Monte-Carlo
     estimate is used."""
-    c, s = np.asarray(form.c, dtype=np.float64), np.asarray(form.s, dtype=np.float64)
-    k = c.shape[0]
-    eligible = np.arange(k) if mask is None else np.flatnonzero(mask)
-    if eligible.size == 1:
-        out = np.zeros(k)
-        out[eligible] = 1.0
-        return out
-    if (
-        eligible.size > EXACT_MAX_ARMS
-        or float(s[eligible].min()) <= 0.0
-        or not (np.isfinite(c).all() and np.isfinite(s).all())
-    ):
+    if mask is not None and np.count_nonzero(mask) == 1:
+        return np.asarray(mask, dtype=np.float64)
+    if mask is None and np.asarray(form.c).shape[0] == 1:
+        return np.ones(1)
+    inputs = _exact_inputs(form, mask)
+    if inputs is None:
         return None
-    rows: Any = np.zeros(k, dtype=np.intp)
-    nodes: FloatArray = IDENTITY_NODES
-    cdfs: FloatArray = PHI_U
-    if form.rows is not None and form.nodes is not None and form.cdfs is not None:
-        rows, nodes, cdfs = form.rows, form.nodes, form.cdfs
-    wins = _wins(
-        c, s, eligible.astype(np.intp), rows, nodes, cdfs, float(U_GRID[0]), U_STEP,
-        U_GRID.size, WEIGHTS,
+    return _normalised(_wins(inputs))
+
+
+def _wins(inputs: _Exact) -> FloatArray:
+    return wins(
+        inputs.c, inputs.s, inputs.eligible, inputs.rows, inputs.nodes, inputs.cdfs,
+        float(U_GRID[0]), U_STEP, U_GRID.size, WEIGHTS,
     )  # fmt: skip
-    probs = wins
-    total = float(probs.sum())
+
+
+def _normalised(wins: FloatArray) -> FloatArray | None:
+    total = float(wins.sum())
     if not np.isfinite(total) or total <= 0:
         return None
-    return probs / total
-
-
-@njit(cache=True)
-def _wins(
-    c: FloatArray,
-    s: FloatArray,
-    eligible: np.ndarray,
-    rows: np.ndarray,
-    nodes: FloatArray,
-    cdfs: FloatArray,
-    u0: float,
-    step: float,
-    size: int,
-    weights: FloatArray,
-) -> FloatArray:  # pragma: no cover - compiled
-    """``P(a) = sum_j w_j prod_{b != a} G_b((c_a + s_a T_a(z_j) - c_b) / s_b)`` over the
-    eligible arms, with ``T_a(z_j) = nodes[rows[a], j]`` and ``G_b`` row ``rows[b]`` of the
-    flattened ``cdfs``, interpolated on the uniform grid; 0 for the other arms."""
-    out = np.zeros(c.shape[0])
-    n_nodes = weights.shape[0]
-    for ia in range(eligible.shape[0]):
-        a = eligible[ia]
-        total = 0.0
-        for j in range(n_nodes):
-            y = c[a] + s[a] * nodes[rows[a], j]
-            product = 1.0
-            for ib in range(eligible.shape[0]):
-                b = eligible[ib]
-                if b == a:
-                    continue
-                pos = ((y - c[b]) / s[b] - u0) / step
-                base = rows[b] * size
-                if pos <= 0.0:
-                    g = cdfs[base]
-                elif pos >= size - 1:
-                    g = cdfs[base + size - 1]
-                else:
-                    cell = int(pos)
-                    frac = pos - cell
-                    g = cdfs[base + cell] * (1.0 - frac) + cdfs[base + cell + 1] * frac
-                product *= g
-                if product == 0.0:
-                    break
-            total += weights[j] * product
-        out[a] = total
-    return out
+    return wins / total
 
 
 def draw_from(form: ThompsonTransform, rng: np.random.Generator) -> FloatArray:
@@ -324,32 +308,61 @@ def choose(
         return Choice(arm, float(probs[arm]), probs), scores
     generator = _generator(rng)
     if kind == "thompson":
-        form = model.thompson_transform(contexts, scores)
-        played = (
-            model.thompson_draws(contexts, 1, generator)
-            if form is None
-            else draw_from(form, generator)
+        return _thompson_choice(model, contexts, exploration, mask, generator, scores), scores
+    if kind == "softmax":
+        probs, arm = softmax_pick(
+            ucb, _eligible(ucb.shape[0], mask), exploration.temperature, top, generator.random()
         )
-        masked = played if mask is None else np.where(mask[None, :], played, -np.inf)
-        if not np.isfinite(masked.max()):
-            raise ModelInputError("the posterior draws overflow at this context: nothing chosen")
-        arm = int(np.argmax(masked[0]))
-        probs = _thompson_probabilities(model, contexts, exploration, mask, generator, played, form)
         return Choice(arm, float(probs[arm]), probs), scores
-    probs = distribution(model, contexts, exploration, mask, scores=scores)
-    if kind == "epsilon":
-        if generator.random() < exploration.epsilon:
-            pool = np.flatnonzero(mask) if mask is not None else np.arange(ucb.shape[0])
-            arm = int(generator.choice(pool))
-        else:
-            top_arms = np.flatnonzero(_tied(ucb, top))
-            arm = int(generator.choice(top_arms)) if top_arms.size > 1 else arm
-        return Choice(arm, float(probs[arm]), probs), scores
-    arm = int(min(np.searchsorted(np.cumsum(probs), generator.random() * probs.sum(), "right"),
-                  probs.shape[0] - 1))  # fmt: skip
-    while probs[arm] == 0.0:  # rounding at the top of the cumulative sum: the last arm with mass
-        arm -= 1
+    probs = distribution(model, contexts, exploration, mask, scores=scores)  # epsilon
+    if generator.random() < exploration.epsilon:
+        pool = np.flatnonzero(mask) if mask is not None else np.arange(ucb.shape[0])
+        arm = int(generator.choice(pool))
+    else:
+        top_arms = np.flatnonzero(_tied(ucb, top))
+        arm = int(generator.choice(top_arms)) if top_arms.size > 1 else arm
     return Choice(arm, float(probs[arm]), probs), scores
+
+
+def _thompson_choice(
+    model: Scorer,
+    contexts: FloatArray,
+    exploration: Exploration,
+    mask: FloatArray | None,
+    generator: np.random.Generator,
+    scores: ArmScores,
+) -> Choice:
+    """Play the arm with the largest posterior draw, with its probability: exact where the
+    form allows (the draw and the quadrature in one compiled call, ``thompson_pick``), else
+    the Monte-Carlo share. A played arm whose exact probability underflows to 0 (a draw beyond
+    the quadrature's reach) gets the Monte-Carlo share too, which counts the played draw: a
+    logged propensity is never 0."""
+    form = model.thompson_transform(contexts, scores)
+    exact = False
+    if form is None:  # calibrated 0/1 rewards: draws may tie
+        played = model.thompson_draws(contexts, 1, generator)
+        masked = played if mask is None else np.where(mask[None, :], played, -np.inf)
+        arm = int(np.argmax(masked[0])) if np.isfinite(masked.max()) else -1
+    else:
+        k = form.c.shape[0]
+        eligible = np.arange(k) if mask is None else np.flatnonzero(mask)
+        if form.rows is not None and form.nodes is not None and form.cdfs is not None:
+            rows, nodes, cdfs = form.rows, form.nodes, form.cdfs
+            maps = form.maps if form.maps is not None else IDENTITY_MAPS
+        else:
+            rows, nodes, cdfs, maps = np.zeros(k, np.intp), IDENTITY_NODES, PHI_U, IDENTITY_MAPS
+        draws, arm, probs, exact = thompson_pick(
+            np.asarray(generator.standard_normal(k)), np.asarray(form.c, np.float64),
+            np.asarray(form.s, np.float64), eligible, rows, maps, Z_GRID, nodes, cdfs,
+            float(U_GRID[0]), U_STEP, U_GRID.size, WEIGHTS, EXACT_MAX_ARMS,
+        )  # fmt: skip
+        played = draws[None, :]
+    if arm < 0:
+        raise ModelInputError("the posterior draws overflow at this context: nothing chosen")
+    if not exact or probs[arm] <= 0.0:
+        more = model.thompson_draws(contexts, max(exploration.draws - 1, 1), generator)
+        probs = thompson_shares(np.concatenate([played, more], axis=0), mask)
+    return Choice(arm, float(probs[arm]), probs)
 
 
 def _generator(rng: Generator) -> np.random.Generator:
@@ -357,7 +370,13 @@ def _generator(rng: Generator) -> np.random.Generator:
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the exact Thompson kernel, so that the first
-    ``thompson`` decision does not pay for it (the server calls this at start-up)."""
+    """Compile (or load from numba's cache) the ``softmax`` and ``thompson`` kernels, so that
+    the first such decision does not pay for it (the server calls this at start-up)."""
     form = ThompsonTransform(np.array([0.0, 0.1]), np.array([1.0, 1.0]), [])
     thompson_exact(form)
+    softmax(np.array([0.0, 0.1]), 1.0)
+    rows, eligible = np.zeros(2, dtype=np.intp), np.arange(2)
+    thompson_pick(
+        np.zeros(2), form.c, form.s, eligible, rows, IDENTITY_MAPS, Z_GRID, IDENTITY_NODES,
+        PHI_U, float(U_GRID[0]), U_STEP, U_GRID.size, WEIGHTS, EXACT_MAX_ARMS,
+    )  # fmt: skip

@@ -67,6 +67,8 @@ class ThompsonTransform:
     rows: Any = None
     nodes: FloatArray | None = None
     cdfs: FloatArray | None = None
+    # each row's draw map on ``Z_GRID`` (row ``i`` the ``t`` of ``tables[i - 1]``; row 0 unused)
+    maps: FloatArray | None = None
 
 
 class LinUCB(RidgeArms):

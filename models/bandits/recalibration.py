@@ -66,7 +66,7 @@ class WithRecalibrators(LinUCB):
         self._width: _Width | None = None
         self._binary_groups_cache: list[tuple[ProbabilityCalibrator, Any]] | None = None
         self._quantiles: list[tuple[FloatArray, Any]] | None = None
-        self._cdfs: tuple[Any, FloatArray, FloatArray] | None = None
+        self._cdfs: tuple[Any, FloatArray, FloatArray, FloatArray] | None = None
 
     def reward_type(self) -> Literal["continuous", "binary"] | None:
         """The reward type the forecast uses; ``None`` while ``auto`` has not decided."""
@@ -154,20 +154,21 @@ class WithRecalibrators(LinUCB):
             self._quantiles = [(t, np.array(arms)) for t, arms in groups.values()]
         return self._quantiles
 
-    def thompson_tables(self) -> tuple[Any, FloatArray, FloatArray]:
-        """``(rows, nodes, cdfs)`` for the exact Thompson probability: arm ``a``'s draw map at
-        the quadrature nodes is ``nodes[rows[a]]`` and its CDF on ``U_GRID`` is row ``rows[a]``
-        of ``cdfs`` (row 0: the identity, for arms without a ready recalibrator). Cached per
-        swap."""
+    def thompson_tables(self) -> tuple[Any, FloatArray, FloatArray, FloatArray]:
+        """``(rows, nodes, cdfs, maps)`` for the exact Thompson probability: arm ``a``'s draw
+        map at the quadrature nodes is ``nodes[rows[a]]``, its CDF on ``U_GRID`` is row
+        ``rows[a]`` of ``cdfs`` and its map on ``Z_GRID`` row ``rows[a]`` of ``maps`` (row 0: the
+        identity, for arms without a ready recalibrator). Cached per swap."""
         if self._cdfs is None:
             k = self.config.n_arms
             rows = np.zeros(k, dtype=np.intp)
-            nodes, cdfs = [NODES], [PHI_U]
+            nodes, cdfs, maps = [NODES], [PHI_U], [Z_GRID]
             for t, arms in self.draw_tables():
                 rows[np.asarray(arms).ravel()] = len(cdfs)
                 nodes.append(np.interp(NODES, Z_GRID, t))
                 cdfs.append(ndtr(np.interp(U_GRID, t, Z_GRID, left=-40.0, right=40.0)))
-            self._cdfs = (rows, np.vstack(nodes), np.vstack(cdfs).ravel())
+                maps.append(t)
+            self._cdfs = (rows, np.vstack(nodes), np.vstack(cdfs).ravel(), np.vstack(maps))
         return self._cdfs
 
     def _invalidate(self) -> None:

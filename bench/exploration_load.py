@@ -24,6 +24,7 @@ from typing import Any
 import httpx
 import numpy as np
 from rich.console import Console
+from scipy.stats import norm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -32,6 +33,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from load import ARMS, FEATURES, Server, _bodies, _loadgen  # noqa: E402
 
 from models import __version__  # noqa: E402
+from models.bandits.callinucb import CalLinUCB  # noqa: E402
 from models.bandits.exploration import warm_up  # noqa: E402
 from models.bandits.factory import new_model  # noqa: E402
 from models.bandits.serving import ServedPolicy, ServingRules  # noqa: E402
@@ -64,7 +66,7 @@ def _teach(port: int, rule: str, seed: int, n: int = 600) -> None:
 
 
 def in_process(seed: int, n: int = 3000) -> dict[str, float]:
-    """Microseconds per decision (score, rule, probability) of a taught policy."""
+    """Microseconds per decision (score, rule, probability) of a taught, recalibrated policy."""
     rng = np.random.default_rng(seed)
     warm_up()  # the compiled kernels, as the server loads them at start-up
     out = {}
@@ -75,8 +77,14 @@ def in_process(seed: int, n: int = 3000) -> dict[str, float]:
             model=new_model("callinucb", ARMS, FEATURES, params), serving=ServingRules.of(params)
         )
         x = rng.normal(size=(n, FEATURES))
-        for i in range(600):
-            policy.learn(i % ARMS, x[i], float(rng.normal()))
+        arms, pit = np.arange(600) % ARMS, np.empty(600)
+        for i in range(600):  # prequential PIT values, as the server's refit collects them
+            reward, scores = float(rng.normal()), policy.model.score(x[i])
+            assert scores.expected is not None and scores.forecast_std is not None
+            pit[i] = norm.cdf((reward - scores.expected[arms[i]]) / scores.forecast_std[arms[i]])
+            policy.learn(int(arms[i]), x[i], reward)
+        assert isinstance(policy.model, CalLinUCB)
+        policy.model.fit_recalibration(arms, pit)  # served policies have refit by now too
         policy.choose(x[0], "warm")
         start = time.perf_counter()
         for i in range(n):

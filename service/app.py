@@ -19,6 +19,7 @@ from service.auth.middleware import Authenticate
 from service.bandits import decision_log
 from service.bandits.evaluation_jobs import EvaluationRunner
 from service.bandits.jobs import BanditJob
+from service.bandits.lifecycle_router import router as lifecycle_router
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
@@ -27,6 +28,7 @@ from service.connections import quiet_accept_errors
 from service.coordination import Coordination
 from service.db import make_engine, make_session_factory, session_scope
 from service.errors import install_error_handlers
+from service.events import router as events_router
 from service.inventory.jobs import InventoryJob
 from service.inventory.router import router as inventory_router
 from service.inventory.runtime import InventoryRuntime, load_demand_model
@@ -144,6 +146,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(metrics_router)
     app.include_router(bandit_router)
+    app.include_router(lifecycle_router)
+    app.include_router(events_router)
     app.include_router(inventory_router)
     if settings.bench_endpoints:
         app.include_router(bench_router)

@@ -150,7 +150,16 @@ def softmax(ucb: FloatArray, temperature: float, mask: FloatArray | None = None)
 
 
 def _eligible(n_arms: int, mask: FloatArray | None) -> NDArray[np.bool_]:
-    return np.ones(n_arms, dtype=np.bool_) if mask is None else np.asarray(mask, dtype=np.bool_)
+    if mask is not None:
+        return np.asarray(mask, dtype=np.bool_)
+    every = _EVERY.get(n_arms)
+    if every is None:  # read-only and shared: np.ones costs 3 us a decision here
+        every = _EVERY[n_arms] = np.ones(n_arms, dtype=np.bool_)
+        every.flags.writeable = False
+    return every
+
+
+_EVERY: dict[int, NDArray[np.bool_]] = {}
 
 
 def thompson_shares(draws: FloatArray, mask: FloatArray | None = None) -> FloatArray:

@@ -14,12 +14,11 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.bandits import arms, evaluation_jobs, export, refit, rewards, service
+from service.bandits import evaluation_jobs, events, export, refit, rewards, service
 from service.bandits.evaluation import EvaluationRequest
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import Registry
 from service.bandits.schemas import (
-    ArmCreate,
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -40,7 +39,7 @@ from service.deps import (
     check_policy,
     decide_key,
 )
-from service.errors import InvalidInput, NotFound
+from service.errors import Conflict, InvalidInput, NotFound
 from service.group_commit import GroupCommitter
 from service.schemas import NAME_PATTERN
 from service.settings import Settings
@@ -281,35 +280,6 @@ def get_evaluation(
     return evaluation_jobs.get(factory, name, job_id)
 
 
-@router.post("/policies/{name}/arms", response_model=PolicyOut, status_code=201, tags=["policies"])
-def add_arm(
-    name: PolicyName,
-    body: ArmCreate,
-    factory: SessionFactoryDep,
-    registry: RegistryDep,
-    key: AdminKey,
-) -> PolicyOut:
-    """Add an arm to a live policy (it starts from the prior; the others keep what they
-    learned), or bring back a retired one. Stored as a new model version."""
-    check_policy(key, _known_name(name))
-    return arms.add_arm(factory, registry, name, body.arm)
-
-
-@router.delete("/policies/{name}/arms/{arm}", response_model=PolicyOut, tags=["policies"])
-def retire_arm(
-    name: PolicyName,
-    arm: Annotated[str, Path(min_length=1, max_length=200)],
-    factory: SessionFactoryDep,
-    registry: RegistryDep,
-    key: AdminKey,
-) -> PolicyOut:
-    """Retire an arm: never chosen again; its history and pending rewards are kept."""
-    check_policy(key, _known_name(name))
-    if len(arm) > 100 or not _NAME.fullmatch(arm):
-        raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
-    return arms.retire_arm(factory, registry, name, arm)
-
-
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])
 def refit_policy(
     name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
@@ -345,7 +315,12 @@ async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmRespo
     registry: Registry = state.registry
     committer: GroupCommitter | None = state.decision_log
     if committer is None:
-        return await run_in_threadpool(service.choose_arm, factory, registry, body)
+        try:
+            return await run_in_threadpool(service.choose_arm, factory, registry, body)
+        except service.Replayed as replay:
+            return Response(
+                orjson.dumps(replay.answer), media_type="application/json", headers=_REPLAYED
+            )
     runtime = registry.get(body.policy)
     if runtime is None or not runtime.lock.acquire(blocking=False):
         # a policy to load, or a model being swapped: wait off the event loop
@@ -355,10 +330,20 @@ async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmRespo
             row, answer = service.decide(registry, body)
         finally:
             runtime.lock.release()
-    await committer.write(row)
+    try:
+        await committer.write(row)
+    except Conflict:
+        if body.event_id is None:
+            raise
+        # a retry of a logged request gets the stored decision; another request, the 409
+        stored = await run_in_threadpool(events.stored_answer, factory, row)
+        return Response(orjson.dumps(stored), media_type="application/json", headers=_REPLAYED)
     DECISIONS.labels(body.policy).inc()
     # the answer is built from model outputs of known types: sent as is, not re-validated
     return Response(orjson.dumps(answer), media_type="application/json")
+
+
+_REPLAYED = {"X-Caldec-Replayed": "true"}
 
 
 @router.post("/webhooks/reward", response_model=RewardResponse, tags=["decisions"])

@@ -17,7 +17,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from models.errors import ModelInputError
-from service.bandits import decision_log, repository, versions
+from service.bandits import decision_log, events, repository, versions
 from service.bandits.metrics import DECISIONS
 from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from service.bandits.schemas import (
@@ -356,6 +356,19 @@ def choose_arm(
 ) -> ChooseArmResponse:
     """Decide and log the decision in its own transaction, then answer (no group commit)."""
     decision, answer = decide(registry, request)
-    decision_log.write_now(factory, decision)
+    try:
+        decision_log.write_now(factory, decision)
+    except Conflict:
+        if request.event_id is None:
+            raise
+        raise Replayed(events.stored_answer(factory, decision)) from None
     DECISIONS.labels(request.policy).inc()
     return ChooseArmResponse.model_validate(answer)
+
+
+class Replayed(Exception):  # noqa: N818 - not an error: the stored answer of a retry
+    """A retried request's stored answer (``service/bandits/events.py``)."""
+
+    def __init__(self, answer: dict[str, Any]) -> None:
+        super().__init__("replayed")
+        self.answer = answer

@@ -67,6 +67,7 @@ def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
 ) -> None:
     panel = artifact[1]
     day = int(np.flatnonzero(panel.dates == pd.Timestamp("2016-06-01"))[0])
+    body_of: dict[str, int] = {}
     for planner in ("calibrated", "uncalibrated", "heuristic"):
         out = shop.post(
             "/order", json=_body(panel, 0, day, planner=planner, event_id=f"o-{planner}")
@@ -75,6 +76,7 @@ def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
         body = out.json()
         assert body["order_quantity"] >= 0 and body["model_version"] == 1
         assert len(body["expected"]["demand_mean"]) == 5
+        body_of[planner] = body["order_quantity"]
     assert _count(migrated_url, OrderRow) == 3
     first = shop.post("/webhooks/sales", json={"event_id": "o-calibrated", "demand": 4})
     assert first.status_code == 200 and first.json()["status"] == "recorded"
@@ -87,6 +89,10 @@ def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
         == 409
     )
     assert shop.post("/webhooks/sales", json={"event_id": "nope", "demand": 5}).status_code == 404
+    event = shop.get("/events/o-calibrated").json()  # the order read back, with its outcome
+    assert event["kind"] == "order" and event["order_quantity"] == body_of["calibrated"]
+    assert event["outcome"]["demand"] == 4 and event["outcome"]["waste"] == pytest.approx(1 / 3)
+    assert shop.get("/events/o-heuristic").json()["outcome"] is None
     assert shop.post("/webhooks/sales", json={"event_id": "o-heuristic"}).status_code == 422
     assert _count(migrated_url, SalesRow) == 1
     kpis = shop.get("/inventory/kpis").json()

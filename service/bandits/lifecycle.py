@@ -1,0 +1,116 @@
+"""A policy's model taken back to an earlier stored version (``POST
+/policies/{name}/rollback``) or to its prior (``POST /policies/{name}/reset``).
+
+Either is one transaction under the policy's lock, like an arm change: a **new** model version
+(reason ``rollback`` or ``reset``) whose state is the target's regression and recalibrators,
+at the serving log position. So:
+
+* the history is kept: every version, decision and reward stays as it was, and the version
+  numbers only grow (a rollback can itself be rolled back);
+* the rewards logged after the target version and before the rollback stay in the log but are
+  **not** learned by the rolled-back model, now or after a restart (start-up replays only the
+  rewards after the newest version's position). Rewards from then on are learned as usual;
+* arms added since the target version start from their prior; the policy's arm list and its
+  retired arms are today's, not the target's;
+* a version whose state blobs were pruned (only the newest ``keep_versions`` keep them, and the
+  initial one always does) cannot be a target: 409.
+
+Other server processes pick the change up with the version, as with any new version.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from models.bandits.arms import with_new_arm
+from models.bandits.factory import new_model
+from models.bandits.linucb import LinUCB
+from models.persistence import decode_state
+from service.bandits import versions
+from service.bandits.arms import _current
+from service.bandits.runtime import PolicyRuntime, Registry
+from service.bandits.schemas import PolicyOut
+from service.bandits.service import describe_policy, get_runtime
+from service.bandits.tables import ModelVersionRow, PolicyRow
+from service.db import session_scope
+from service.errors import Conflict, NotFound
+
+
+def rollback(
+    factory: sessionmaker[Session], registry: Registry, name: str, version: int
+) -> PolicyOut:
+    """Serve the model of stored ``version`` again, as a new version."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        policy = _current(session, runtime, name)
+        target = session.scalars(
+            select(ModelVersionRow).where(
+                ModelVersionRow.policy_id == policy.id, ModelVersionRow.version == version
+            )
+        ).first()
+        if target is None:
+            raise NotFound(f"policy {name!r} has no version {version}")
+        if target.version == runtime.version and runtime.updates_since_version == 0:
+            raise Conflict(f"policy {name!r} already serves version {version} as stored")
+        if not target.state:
+            raise Conflict(
+                f"version {version} of policy {name!r} no longer holds its model (only the "
+                f"newest {runtime.keep_versions} versions and the initial one keep theirs)"
+            )
+        stored = versions.model_from_version(_as_of(policy, target), target)
+        model = _with_todays_arms(stored, policy)
+        metrics = {"to_version": version}
+        return _store(session, registry, runtime, policy, model, "rollback", metrics)
+
+
+def reset(factory: sessionmaker[Session], registry: Registry, name: str) -> PolicyOut:
+    """Serve a fresh model (the prior of every arm), as a new version."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        policy = _current(session, runtime, name)
+        model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+        return _store(session, registry, runtime, policy, model, "reset", {})
+
+
+def _as_of(policy: PolicyRow, target: ModelVersionRow) -> PolicyRow:
+    """The policy with the arm count the target version was stored with (its state's shape)."""
+    n_arms = _stored_arms(target)
+    if n_arms == len(policy.arms):
+        return policy
+    return PolicyRow(
+        id=policy.id, name=policy.name, algorithm=policy.algorithm,
+        arms=policy.arms[:n_arms], n_features=policy.n_features, params=policy.params,
+    )  # fmt: skip
+
+
+def _stored_arms(target: ModelVersionRow) -> int:
+    return int(decode_state(target.state)["theta"].shape[0])
+
+
+def _with_todays_arms(model: LinUCB, policy: PolicyRow) -> LinUCB:
+    """Arms appended since the target version get their prior (arms are only ever appended)."""
+    while model.config.n_arms < len(policy.arms):
+        model = with_new_arm(model)
+    return model
+
+
+def _store(
+    session: Session,
+    registry: Registry,
+    runtime: PolicyRuntime,
+    policy: PolicyRow,
+    model: LinUCB,
+    reason: str,
+    metrics: dict[str, int],
+) -> PolicyOut:
+    state, recal = versions.model_blobs(model)
+    number = versions.add_version(
+        session, runtime, reason, state, recal, runtime.log_position, runtime.n_calibration,
+        runtime.n_calibration, {**metrics, "from_version": runtime.version},
+    )  # fmt: skip
+    runtime.model = model
+    runtime.version = number
+    runtime.refit_mark = runtime.n_calibration  # the next refit waits for fresh points
+    runtime.updates_since_version = 0
+    return describe_policy(session, registry, policy)

@@ -1,0 +1,75 @@
+"""HTTP endpoints of a policy's lifecycle: arms added and retired, rollback, reset."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path
+from pydantic import Field
+
+from service.bandits import arms, lifecycle
+from service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
+from service.bandits.schemas import ArmCreate, PolicyOut
+from service.deps import AdminKey, SessionFactoryDep, check_policy
+from service.errors import NotFound
+from service.schemas import Strict
+
+router = APIRouter()
+
+
+class RollbackRequest(Strict):
+    # the stored model version to serve again (GET /policies/{name}/versions lists them)
+    version: Annotated[int, Field(ge=1, le=2**31 - 1, strict=True)]
+
+
+@router.post("/policies/{name}/rollback", response_model=PolicyOut, tags=["policies"])
+def rollback_policy(
+    name: PolicyName,
+    body: RollbackRequest,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+) -> PolicyOut:
+    """Serve an earlier stored model version again, as a new version (history is kept). The
+    rewards logged since that version stay in the log but are not learned; see the README,
+    "Rollback and reset"."""
+    check_policy(key, _known_name(name))
+    return lifecycle.rollback(factory, registry, name, body.version)
+
+
+@router.post("/policies/{name}/reset", response_model=PolicyOut, tags=["policies"])
+def reset_policy(
+    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+) -> PolicyOut:
+    """Serve a fresh model (every arm's prior), as a new version; the log is kept."""
+    check_policy(key, _known_name(name))
+    return lifecycle.reset(factory, registry, name)
+
+
+@router.post("/policies/{name}/arms", response_model=PolicyOut, status_code=201, tags=["policies"])
+def add_arm(
+    name: PolicyName,
+    body: ArmCreate,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+) -> PolicyOut:
+    """Add an arm to a live policy (it starts from the prior; the others keep what they
+    learned), or bring back a retired one. Stored as a new model version."""
+    check_policy(key, _known_name(name))
+    return arms.add_arm(factory, registry, name, body.arm)
+
+
+@router.delete("/policies/{name}/arms/{arm}", response_model=PolicyOut, tags=["policies"])
+def retire_arm(
+    name: PolicyName,
+    arm: Annotated[str, Path(min_length=1, max_length=200)],
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+) -> PolicyOut:
+    """Retire an arm: never chosen again; its history and pending rewards are kept."""
+    check_policy(key, _known_name(name))
+    if len(arm) > 100 or not _NAME.fullmatch(arm):
+        raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
+    return arms.retire_arm(factory, registry, name, arm)

@@ -1,0 +1,50 @@
+"""A logged order read back with its sales outcome (``GET /events/{event_id}``,
+``service/events.py``)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db import session_scope
+from service.inventory.tables import OrderRow, SalesRow
+
+
+def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:
+    """A logged ``/order`` with its outcome (``None`` when unknown)."""
+    with session_scope(factory) as session:
+        order = session.scalars(select(OrderRow).where(OrderRow.event_id == event_id)).first()
+        return None if order is None else _order_view(session, order)
+
+
+def _iso(value: datetime | None) -> str | None:
+    return None if value is None else value.isoformat()
+
+
+def _order_view(session: Session, order: OrderRow) -> dict[str, Any]:
+    sales = session.scalars(select(SalesRow).where(SalesRow.order_id == order.id)).first()
+    return {
+        "kind": "order",
+        "event_id": order.event_id,
+        "item": order.item,
+        "store": order.store,
+        "date": order.day.isoformat(),
+        "created_at": _iso(order.created_at),
+        "planner": order.planner,
+        "model_version": order.model_version,
+        "inventory": order.inventory,
+        "order_quantity": order.order_quantity,
+        "expected": order.expected,
+        "outcome": None
+        if sales is None
+        else {
+            "demand": sales.demand,
+            "sales": sales.sales,
+            "waste": sales.waste,
+            "stockouts": sales.stockouts,
+            "created_at": _iso(sales.created_at),
+        },
+    }

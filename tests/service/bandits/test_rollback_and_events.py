@@ -1,0 +1,134 @@
+"""A policy's lifecycle (rollback, reset), one logged event read back, and a retried
+/choose-arm answered from the log, on real databases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from tests.service.bandits.test_api import ARMS, D, assert_error, choose, create, row_counts
+from tests.service.conftest import make_settings
+
+PROBE = [0.3, -0.2, 0.5, 1.0]
+
+
+def _feed(client: TestClient, policy: str, n: int, seed: int, noise: float = 0.5) -> None:
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=(8, D))  # room for arms added on the way ("d", ...)
+    for i in range(n):
+        x = rng.normal(size=D)
+        out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{seed}-{i}")
+        reward = float(x @ theta["abcdefgh".index(out["arm"])] + noise * rng.normal())
+        assert (
+            client.post(
+                "/webhooks/reward", json={"event_id": out["event_id"], "reward": reward}
+            ).status_code
+            == 200
+        )
+
+
+def _probe(client: TestClient, policy: str) -> list[dict[str, float]]:
+    return [
+        {k: v for k, v in s.items() if k != "probability"}
+        for s in choose(client, policy, PROBE)["scores"]
+    ]
+
+
+@pytest.mark.parametrize("decision_log", ["auto", "off"])
+def test_a_retried_choose_arm_returns_the_stored_decision_and_another_body_is_409(
+    migrated_url: str, decision_log: str
+) -> None:
+    with TestClient(create_app(make_settings(migrated_url, decision_log=decision_log))) as client:
+        create(client, "p", exploration="softmax", temperature=0.5)
+        first = client.post("/choose-arm", json={"policy": "p", "context": PROBE, "event_id": "e1"})
+        assert first.status_code == 200
+        _feed(client, "p", 30, seed=1)  # the model moves on: deciding again would differ
+        before = row_counts(migrated_url)
+        again = client.post("/choose-arm", json={"policy": "p", "context": PROBE, "event_id": "e1"})
+        assert again.status_code == 200 and again.json() == first.json()
+        assert again.headers["x-caldec-replayed"] == "true"
+        assert row_counts(migrated_url) == before  # nothing logged twice
+        other = client.post(
+            "/choose-arm", json={"policy": "p", "context": [0.0] * D, "event_id": "e1"}
+        )
+        assert_error(other, 409, "conflict")
+        narrower = client.post(
+            "/choose-arm",
+            json={"policy": "p", "context": PROBE, "event_id": "e1", "arms": ["a", "b"]},
+        )
+        assert_error(narrower, 409, "conflict")
+        assert row_counts(migrated_url) == before
+
+
+def test_an_event_reads_back_with_its_decision_and_reward(client: TestClient) -> None:
+    create(client, "p")
+    out = choose(client, "p", PROBE, event_id="e1")
+    assert (
+        client.post("/webhooks/reward", json={"event_id": "e1", "reward": 0.75}).status_code == 200
+    )
+    choose(client, "p", PROBE, event_id="e2")
+    event = client.get("/events/e1").json()
+    assert event["kind"] == "decision" and event["policy"] == "p"
+    assert event["arm"] == out["arm"] and event["probability"] == out["probability"]
+    assert event["scores"] == out["scores"] and event["context"] == PROBE
+    assert event["reward"]["reward"] == 0.75 and event["reward"]["source"] == "webhook"
+    assert client.get("/events/e2").json()["reward"] is None
+    assert_error(client.get("/events/nope"), 404, "not_found")
+    assert_error(client.get("/events/bad%00id"), 404, "not_found")
+
+
+def test_rollback_serves_the_stored_version_again_and_survives_a_restart(
+    migrated_url: str,
+) -> None:
+    settings = make_settings(migrated_url)
+    with TestClient(create_app(settings)) as client:
+        # unit noise assumed, 0.1 observed: the refit's recalibrator is accepted (version 2)
+        create(client, "cal", refit_every_n=10**6, estimate_noise=False)
+        prior = _probe(client, "cal")
+        _feed(client, "cal", 120, seed=0, noise=0.1)
+        assert client.post("/policies/cal/refit").json()["model_version"] == 2
+        refit = _probe(client, "cal")  # version 2: no reward after its position yet
+        _feed(client, "cal", 60, seed=1)
+        assert _probe(client, "cal") != refit
+        back = client.post("/policies/cal/rollback", json={"version": 2})
+        assert back.status_code == 200, back.text
+        assert back.json()["model_version"] == 3
+        assert _probe(client, "cal") == refit
+        versions = client.get("/policies/cal/versions").json()
+        assert versions[-1]["reason"] == "rollback"
+        assert versions[-1]["metrics"]["to_version"] == 2
+        assert versions[-1]["metrics"]["from_version"] == 2
+    with TestClient(create_app(settings)) as client:  # the rewards in between stay unlearned
+        assert _probe(client, "cal") == refit
+        assert client.post("/policies/cal/reset").json()["model_version"] == 4
+        assert _probe(client, "cal") == prior
+        assert client.post("/policies/cal/rollback", json={"version": 3}).status_code == 200
+        assert _probe(client, "cal") == refit  # a rollback can be rolled back
+
+
+def test_rollback_gives_arms_added_since_their_prior(client: TestClient) -> None:
+    create(client, "p", algorithm="linucb")
+    _feed(client, "p", 40, seed=0)
+    assert client.post("/policies/p/arms", json={"arm": "d"}).status_code == 201
+    fresh = choose(client, "p", PROBE)["scores"][-1]
+    _feed(client, "p", 10, seed=1)
+    assert client.post("/policies/p/rollback", json={"version": 1}).status_code == 200
+    scores = choose(client, "p", PROBE)["scores"]
+    assert [s["arm"] for s in scores] == [*ARMS, "d"]
+    assert scores[-1]["mean"] == fresh["mean"] == 0.0 and scores[-1]["std"] == fresh["std"]
+
+
+def test_bad_rollbacks_are_4xx_and_change_nothing(client: TestClient, migrated_url: str) -> None:
+    create(client, "p")
+    probe = _probe(client, "p")
+    rows = row_counts(migrated_url)
+    assert_error(client.post("/policies/p/rollback", json={"version": 9}), 404, "not_found")
+    assert_error(client.post("/policies/p/rollback", json={"version": 1}), 409, "conflict")
+    for bad in ({"version": 0}, {"version": 1e308}, {"version": "1"}, {}, {"version": 1, "x": 1}):
+        assert_error(client.post("/policies/p/rollback", json=bad), 422, "validation_error")
+    assert_error(client.post("/policies/nope/rollback", json={"version": 1}), 404, "not_found")
+    assert_error(client.post("/policies/nope/reset"), 404, "not_found")
+    assert row_counts(migrated_url) == rows
+    assert _probe(client, "p") == probe

@@ -3,6 +3,8 @@ data)."""
 
 from __future__ import annotations
 
+import sys
+
 import typer
 
 from cli.bandit import bench_bandit, replay_bandit
@@ -12,6 +14,7 @@ from cli.logs import export_command, import_command, ope_command
 from cli.mbrl import mbrl_app
 from cli.ope_checks import ope_obd, ope_uci
 from service.cli import app as service_app
+from service.settings import Settings
 
 app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
 app.registered_commands += service_app.registered_commands
@@ -34,5 +37,14 @@ app.add_typer(inventory_app, name="inventory")
 app.add_typer(mbrl_app, name="mbrl")
 app.add_typer(data_app, name="data")
 
+
+def main() -> None:
+    """The ``caldec`` console script: ``app`` with expected failures as one line
+    (``cli/failures.py``; ``--debug`` for the traceback)."""
+    from cli.failures import run
+
+    run(app, sys.argv, lambda: Settings().database_url)
+
+
 if __name__ == "__main__":
-    app()
+    main()

@@ -17,6 +17,20 @@ def _factory() -> sessionmaker[Session]:
     return make_session_factory(make_engine(Settings().database_url))
 
 
+def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[str]:
+    """The names in ``names`` that no policy has (a key for them could never be used)."""
+    from sqlalchemy import select
+
+    from service.bandits.tables import PolicyRow
+    from service.db import session_scope
+
+    if not names:
+        return []
+    with session_scope(factory) as session:
+        known = set(session.scalars(select(PolicyRow.name).where(PolicyRow.name.in_(names))))
+    return sorted(set(names) - known)
+
+
 @keys_app.command("create")
 def keys_create(
     name: str = typer.Option(..., help="who or what uses the key"),
@@ -27,8 +41,13 @@ def keys_create(
     from service.auth.keys import create_key
     from service.errors import ServiceError
 
+    factory = _factory()
+    unknown = _unknown_policies(factory, policy or [])
+    if unknown:
+        typer.echo(f"caldec: error: unknown policy: {', '.join(unknown)}", err=True)
+        raise typer.Exit(2)
     try:
-        key, info = create_key(_factory(), name, scope, policy or None)
+        key, info = create_key(factory, name, scope, policy or None)
     except ServiceError as exc:
         typer.echo(exc.message, err=True)
         raise typer.Exit(2) from exc

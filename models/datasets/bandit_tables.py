@@ -96,8 +96,9 @@ def load_frame(name_or_path: str, search_dirs: Sequence[Path] = ()) -> tuple[str
     hint = (
         f"; `caldec data fetch {name_or_path}` downloads it when online"
         if name_or_path in PUBLIC_SOURCES
-        else ""
+        else f" (put {name_or_path}.csv or .csv.gz with a 'label' column there)"
     )
+    hint += "; --data-dir DIR or CALDEC_DATA_DIR say where to look"
     raise DatasetUnavailable(f"dataset {name_or_path!r} not found in {where}{hint}")
 
 

@@ -23,6 +23,7 @@ from service.bandits.lifecycle_router import router as lifecycle_router
 from service.bandits.router import bench_router
 from service.bandits.router import router as bandit_router
 from service.bandits.runtime import Registry
+from service.bandits.stats import router as stats_router
 from service.body_limit import BodySizeLimit
 from service.connections import quiet_accept_errors
 from service.coordination import Coordination
@@ -148,6 +149,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(bandit_router)
     app.include_router(lifecycle_router)
     app.include_router(events_router)
+    app.include_router(stats_router)
     app.include_router(inventory_router)
     if settings.bench_endpoints:
         app.include_router(bench_router)

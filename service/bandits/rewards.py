@@ -29,7 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from models.errors import ModelInputError
 from service.bandits import refit, repository
-from service.bandits.metrics import REWARDS
+from service.bandits.metrics import REWARDS, count_learned
 from service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from service.bandits.schemas import (
     RewardEvent,
@@ -146,6 +146,8 @@ def record_rewards(
                 _inline_refit(factory, runtime)
         for result in response.results:
             REWARDS.labels(runtimes[decisions[result.event_id].policy_id].name, result.status).inc()
+        for reward_row, decision in learned:
+            count_learned(runtimes[decision.policy_id].name, decision.arm, reward_row.reward)
         return response
 
 
@@ -305,6 +307,7 @@ def settle_due(
             learned = repository.rewards_by_decision(session, ids)
             sums = repository.part_sums(session, ids) if rules.combine == "sum" else {}
             sources: dict[str, int] = defaultdict(int)
+            values: list[tuple[str, float]] = []
             for decision in due:
                 if decision.id in learned:
                     continue
@@ -324,6 +327,7 @@ def settle_due(
                     )
                 )
                 sources[source] += 1
+                values.append((decision.arm, value))
             session.flush()
             repository.mark_settled(session, ids)
             session.commit()
@@ -331,6 +335,8 @@ def settle_due(
                 runtime.apply_logged(session)
         for source, n in sources.items():
             REWARDS.labels(runtime.name, source).inc(n)
+        for arm, value in values:
+            count_learned(runtime.name, arm, value)
         settled += len(due)
         if len(due) < SETTLE_BATCH:
             return settled

@@ -338,7 +338,7 @@ async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmRespo
         # a retry of a logged request gets the stored decision; another request, the 409
         stored = await run_in_threadpool(events.stored_answer, factory, row)
         return Response(orjson.dumps(stored), media_type="application/json", headers=_REPLAYED)
-    DECISIONS.labels(body.policy).inc()
+    DECISIONS.labels(body.policy, answer["arm"]).inc()
     # the answer is built from model outputs of known types: sent as is, not re-validated
     return Response(orjson.dumps(answer), media_type="application/json")
 

@@ -362,7 +362,7 @@ def choose_arm(
         if request.event_id is None:
             raise
         raise Replayed(events.stored_answer(factory, decision)) from None
-    DECISIONS.labels(request.policy).inc()
+    DECISIONS.labels(request.policy, answer["arm"]).inc()
     return ChooseArmResponse.model_validate(answer)
 
 

@@ -5,8 +5,11 @@ from __future__ import annotations
 import json
 import logging
 
+import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
+from sqlalchemy import create_engine, text
 
 from service.logs import JsonFormatter
 from tests.service.bandits.test_api import create
@@ -28,7 +31,15 @@ def _value(samples: dict, name: str, **labels: str) -> float:
     return samples.get((name, tuple(sorted(labels.items()))), 0.0)
 
 
-def test_metrics_count_decisions_rewards_refits_and_time_requests(client: TestClient) -> None:
+def _arm_total(samples: dict, name: str, policy: str) -> float:
+    return sum(
+        v for (n, labels), v in samples.items() if n == name and ("policy", policy) in labels
+    )
+
+
+def test_metrics_count_decisions_rewards_refits_and_time_requests(
+    client: TestClient, migrated_url: str
+) -> None:
     before = _samples(client)
     create(client, "m", calibration_fraction=0.3, estimate_noise=False, refit_every_n=10**6)
     _miscalibrated_stream(client, "m", 300)
@@ -41,7 +52,19 @@ def test_metrics_count_decisions_rewards_refits_and_time_requests(client: TestCl
     def delta(name: str, **labels: str) -> float:
         return _value(after, name, **labels) - _value(before, name, **labels)
 
-    assert delta("caldec_decisions_total", policy="m") == 300
+    def arm_delta(name: str) -> float:  # the registry is the process's: earlier tests count
+        return _arm_total(after, name, "m") - _arm_total(before, name, "m")
+
+    assert arm_delta("caldec_decisions_total") == 300
+    arms = {dict(labels)["arm"] for (n, labels) in after if n == "caldec_decisions_total"}
+    assert arms <= {"a", "b", "c"} and len(arms) > 1  # per chosen arm
+    # the value side: what was learned, per arm, adds up to the logged rewards
+    engine = create_engine(migrated_url)
+    with engine.connect() as conn:
+        logged = conn.execute(text("SELECT count(*), sum(reward) FROM rewards")).one()
+    engine.dispose()
+    assert arm_delta("caldec_learned_rewards_total") == logged[0] == 300
+    assert arm_delta("caldec_learned_reward_sum") == pytest.approx(logged[1])
     assert delta("caldec_rewards_total", policy="m", status="recorded") == 300
     assert delta("caldec_refit_runs_total", policy="m", result="accepted") == 1
     assert delta("caldec_refit_duration_seconds_count", policy="m") == 1
@@ -52,11 +75,25 @@ def test_metrics_count_decisions_rewards_refits_and_time_requests(client: TestCl
     # routes are templates, so policy names do not multiply the series
     refit = {"method": "POST", "route": "/policies/{name}/refit", "status": "200"}
     assert delta("caldec_request_duration_seconds_count", **refit) == 1
-    # calibration error of the stored refit version, read from the database
-    raw = _value(after, "caldec_calibration_error", policy="m", version="2", kind="raw")
-    served = _value(after, "caldec_calibration_error", policy="m", version="2", kind="after")
+    # calibration error of the newest refit version, read from the database: one series per
+    # policy and kind however many refits there are (no version label)
+    raw = _value(after, "caldec_calibration_error", policy="m", kind="raw")
+    served = _value(after, "caldec_calibration_error", policy="m", kind="after")
     assert raw > 0 and 0 < served < raw
+    assert _value(after, "caldec_calibration_version", policy="m") == 2
     assert _value(after, "caldec_model_version", policy="m") == 2
+    rng = np.random.default_rng(7)
+    for i in range(80):  # more of the same miscalibration, then a second refit
+        x = rng.normal(size=4).tolist()
+        event = client.post("/choose-arm", json={"policy": "m", "context": x, "event_id": f"n{i}"})
+        reward = {"event_id": f"n{i}", "reward": float(0.5 * rng.normal())}
+        assert client.post("/webhooks/reward", json=reward).status_code == 200, event.text
+    second = client.post("/policies/m/refit").json()
+    again = _samples(client)
+    series = [k for k in again if k[0] == "caldec_calibration_error" and ("policy", "m") in k[1]]
+    assert len(series) == len({dict(k[1])["kind"] for k in series}) == 4
+    newest = second["model_version"] if second["accepted"] else 2
+    assert _value(again, "caldec_calibration_version", policy="m") == newest
 
 
 def test_json_log_lines_carry_level_logger_message_and_extras() -> None:

@@ -132,3 +132,39 @@ def test_bad_rollbacks_are_4xx_and_change_nothing(client: TestClient, migrated_u
     assert_error(client.post("/policies/nope/reset"), 404, "not_found")
     assert row_counts(migrated_url) == rows
     assert _probe(client, "p") == probe
+
+
+def test_stats_count_decisions_rewards_and_arm_shares_per_bucket(
+    client: TestClient, migrated_url: str
+) -> None:
+    create(client, "p")
+    outs = [choose(client, "p", PROBE, event_id=f"s{i}") for i in range(12)]
+    for i, out in enumerate(outs[:8]):  # 8 of the 12 rewarded, reward i
+        body = {"event_id": out["event_id"], "reward": float(i)}
+        assert client.post("/webhooks/reward", json=body).status_code == 200
+    stats = client.get("/policies/p/stats", params={"bucket": "minute"}).json()
+    assert len(stats["buckets"]) >= 24 * 60 and stats["arms"] == ARMS
+    total = {
+        k: sum(b[k] for b in stats["buckets"]) for k in ("decisions", "rewarded", "reward_sum")
+    }
+    assert total == {"decisions": 12, "rewarded": 8, "reward_sum": float(sum(range(8)))}
+    by_arm: dict[str, int] = {}
+    for b in stats["buckets"]:
+        for arm, cell in b["by_arm"].items():
+            by_arm[arm] = by_arm.get(arm, 0) + cell["decisions"]
+    chosen: dict[str, int] = {}
+    for out in outs:
+        chosen[out["arm"]] = chosen.get(out["arm"], 0) + 1
+    assert by_arm == chosen
+    busy = [b for b in stats["buckets"] if b["rewarded"]]
+    assert all(b["reward_mean"] == b["reward_sum"] / b["rewarded"] for b in busy)
+    day = client.get("/policies/p/stats", params={"bucket": "day"}).json()
+    assert sum(b["decisions"] for b in day["buckets"]) == 12 and len(day["buckets"]) <= 2
+    past = client.get("/policies/p/stats", params={"to": "2020-01-01T00:00:00Z"}).json()
+    assert sum(b["decisions"] for b in past["buckets"]) == 0
+    wide = {"from": "2000-01-01T00:00:00Z", "bucket": "minute"}
+    assert_error(client.get("/policies/p/stats", params=wide), 422, "invalid_input")
+    backwards = {"from": "2021-01-01T00:00:00Z", "to": "2020-01-01T00:00:00Z"}
+    assert_error(client.get("/policies/p/stats", params=backwards), 422)
+    assert_error(client.get("/policies/p/stats", params={"bucket": "week"}), 422)
+    assert_error(client.get("/policies/nope/stats"), 404, "not_found")

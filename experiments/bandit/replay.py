@@ -37,6 +37,19 @@ def _check(response: httpx.Response, what: str) -> dict[str, Any]:
     return body
 
 
+def _refit_versions(client: httpx.Client, name: str) -> int:
+    """The refits the server stored for the policy (each accepted refit is a version)."""
+    count, after = 0, 0
+    while True:
+        response = client.get(f"/policies/{name}/versions", params={"after": after})
+        page = response.json() if response.status_code == 200 else []
+        count += sum(1 for v in page if v.get("reason") == "refit")
+        cursor = response.headers.get("X-Next-Cursor")
+        if not page or cursor is None:
+            return count
+        after = int(cursor)
+
+
 def replay(
     url: str,
     task: BanditTask,
@@ -114,7 +127,8 @@ def replay(
                     list(pool.map(play_and_count, range(task.n_rounds)))
         seconds = time.perf_counter() - start
         server = _check(client.get(f"/policies/{name}"), "read policy")
-    http = metrics(task, Trace(chosen=chosen, seconds=seconds))
+        refits = _refit_versions(client, name)
+    http = metrics(task, Trace(chosen=chosen, seconds=seconds, n_refits=refits))
     local_trace = run_caldec(task, spec, seed, name, event_prefix=prefix)
     local = metrics(task, local_trace)
     same = bool(np.array_equal(local_trace.chosen, chosen))

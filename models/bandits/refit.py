@@ -114,7 +114,11 @@ def refit_recalibrator(
         )
     n = len(log.event_ids)
     if n < config.min_points:
-        raise RefitNotPossible(f"only {n} calibration rewards logged; need {config.min_points}")
+        raise RefitNotPossible(
+            f"only {n} calibration rewards logged; a refit needs at least {config.min_points}, "
+            f"and a recalibrator serves an arm once it was fit on "
+            f"{model.config.min_calibration_points} (min_calibration_points)"
+        )
     is_eval = np.array(
         [in_evaluation_part(split_key, e, config.eval_fraction) for e in log.event_ids],
         dtype=bool,

@@ -207,7 +207,12 @@ def _record_locked(
             learned.append((row, decision))
         else:
             _add_message(session, messages, decision, key, value, "late")
-        results.append(RewardResult(event_id=event_id, status=status, used_for=used))
+        # a late reward is logged, not learned: it is used for nothing (and says so)
+        results.append(
+            RewardResult(
+                event_id=event_id, status=status, used_for=None if status == "late" else used
+            )
+        )
     if learned:
         session.flush()  # assigns the ids (log positions) in this order
     new = sum(1 for r in results if r.status != "duplicate")

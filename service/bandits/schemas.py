@@ -294,7 +294,7 @@ class RewardResult(BaseModel):
     # window closes (sum). late: after the window closed, logged but not learned.
     # duplicate: this reward was already logged (a retry).
     status: RewardStatus
-    used_for: UsedFor
+    used_for: UsedFor | None  # null for a late reward (logged, not learned)
 
 
 class RewardResponse(BaseModel):

@@ -54,5 +54,6 @@ def test_sequential_replay_matches_the_in_process_run(
         if policy.startswith("callinucb"):
             assert replay["server"]["model_version"] > 1  # refits happened on the server
             assert replay["in_process"]["n_refits"] == replay["server"]["model_version"] - 1
+            assert replay["metrics"]["n_refits"] == replay["in_process"]["n_refits"]  # the server's
         again = CliRunner().invoke(cli, args)  # the policy name is taken now
         assert again.exit_code == 1 and "already exists" in again.output

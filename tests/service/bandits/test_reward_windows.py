@@ -73,6 +73,7 @@ def test_default_reward_for_silent_events_and_late_rewards_are_logged_not_learne
     before = client.app.state.registry.get("p").model.regression_state()  # type: ignore[attr-defined]
     late = reward(client, events[1], 5.0, reward_id="r1")
     assert status_of(late) == "late" and late.json()["late"] == 1
+    assert late.json()["results"][0]["used_for"] is None  # logged, not learned
     assert status_of(reward(client, events[1], 5.0, reward_id="r1")) == "duplicate"
     assert_error(reward(client, events[1], 6.0, reward_id="r1"), 409)
     after = client.app.state.registry.get("p").model.regression_state()  # type: ignore[attr-defined]

@@ -10,7 +10,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path
 
 from service.bandits.events import decision_view
-from service.deps import ReadKey, SessionFactoryDep, check_policy
+from service.deps import ReadKey, SessionFactoryDep
 from service.errors import NotFound
 from service.inventory.events import order_view
 from service.schemas import NAME_PATTERN
@@ -31,7 +31,9 @@ def get_event(
         raise NotFound("unknown event (event ids are 1-128 of A-Z a-z 0-9 _ . : -)")
     view = decision_view(factory, event_id)
     if view is not None:
-        check_policy(key, view["policy"])
+        if key is not None and not key.may_use(view["policy"]):
+            # another policy's event is a 404 exactly like one that does not exist
+            raise NotFound(f"unknown event {event_id!r}")
         return view
     order = order_view(factory, event_id)
     if order is None:

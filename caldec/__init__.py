@@ -1,0 +1,1 @@
+"""caldec: decisions with calibrated uncertainty. ``caldec.client`` is the Python client."""

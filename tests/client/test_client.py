@@ -1,0 +1,169 @@
+"""``caldec.client`` against a real ``caldec serve`` (uvicorn on SQLite, signed webhooks), and
+its retry rule against a real HTTP peer that fails first."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import Iterator
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from caldec.client import (
+    AsyncClient,
+    Client,
+    Conflict,
+    ConnectionFailed,
+    InvalidInput,
+    NotFound,
+    Unauthorized,
+)
+from service.migrate import upgrade
+from tests.service.live_server import SECRET, Live
+from tests.service.test_durability import _free_port
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+    tmp = tmp_path_factory.mktemp("client")
+    url = f"sqlite:///{tmp / 'client.db'}"
+    upgrade(url)
+    port = _free_port()
+    server = Live(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+    assert "unhandled error" not in server.log_text()
+
+
+def test_the_client_drives_a_policy_from_creation_to_rollback(live: Live) -> None:
+    with Client(live.base, webhook_secret=SECRET) as caldec:
+        caldec.create_policy("c1", "callinucb", ["a", "b", "c"], 2, exploration="softmax")
+        first = caldec.choose_arm("c1", context=[0.5, -0.5])
+        assert first.arm in {"a", "b", "c"} and 0 < first.probability <= 1
+        assert [s.arm for s in first.scores] == ["a", "b", "c"] and not first.replayed
+        ack = caldec.reward(first.event_id, 1.5)
+        assert ack.accepted == 1 and ack.results[0].status == "recorded"
+        assert caldec.reward(first.event_id, 1.5).results[0].status == "duplicate"  # a retry
+        again = caldec.choose_arm("c1", context=[0.5, -0.5], event_id=first.event_id)
+        assert again.replayed and again.arm == first.arm and again.scores == first.scores
+        event = caldec.event(first.event_id)
+        assert event["reward"]["reward"] == 1.5 and event["arm"] == first.arm
+        for i in range(20):
+            d = caldec.choose_arm("c1", context=[0.1 * i, 1.0])
+            caldec.reward(d.event_id, float(i % 3))
+        assert caldec.get_policy("c1")["counts"]["rewards"] == 21
+        stats = caldec.stats("c1", bucket="minute")
+        assert sum(b["decisions"] for b in stats["buckets"]) == 21  # the replay logs none
+        rows = list(caldec.log("c1", format="obp"))
+        assert len(rows) == 21 and {"action", "reward", "pscore"} <= set(rows[0])
+        caldec.add_arm("c1", "d")
+        assert caldec.get_policy("c1")["arms"] == ["a", "b", "c", "d"]
+        caldec.retire_arm("c1", "d")
+        assert caldec.rollback("c1", 1)["model_version"] == len(caldec.versions("c1"))
+        assert caldec.versions("c1")[-1]["reason"] == "rollback"
+        assert caldec.healthz()["status"] == "ok"
+        assert "caldec_decisions_total" in caldec.metrics()
+
+
+def test_the_client_raises_typed_errors(live: Live) -> None:
+    with Client(live.base, webhook_secret=SECRET) as caldec:
+        caldec.create_policy("c2", "linucb", ["a", "b"], 2)
+        with pytest.raises(Conflict) as taken:
+            caldec.create_policy("c2", "linucb", ["a", "b"], 2)
+        assert taken.value.status == 409 and taken.value.type == "conflict"
+        with pytest.raises(NotFound):
+            caldec.choose_arm("nope", context=[0.0, 0.0])
+        with pytest.raises(InvalidInput) as bad:
+            caldec.choose_arm("c2", context=[1e308, 0.0])
+        assert "feature_bound" in bad.value.detail
+        with pytest.raises(NotFound):
+            caldec.event("no-such-event")
+    with Client(live.base) as unsigned, pytest.raises(Unauthorized):
+        unsigned.reward("whatever", 1.0)
+
+
+def test_the_client_lists_every_policy_across_pages(live: Live) -> None:
+    with Client(live.base, webhook_secret=SECRET) as caldec:
+        for i in range(30):  # the server pages by 25
+            caldec.create_policy(f"page-{i:02d}", "linucb", ["a"], 1)
+        names = [p["name"] for p in caldec.list_policies()]
+        assert {f"page-{i:02d}" for i in range(30)} <= set(names)
+        assert len(names) == len(set(names))
+
+
+def test_the_async_client_makes_the_same_calls(live: Live) -> None:
+    async def run() -> tuple[Any, Any, list[str]]:
+        async with AsyncClient(live.base, webhook_secret=SECRET) as caldec:
+            await caldec.create_policy("c3", "callinucb", ["a", "b"], 2)
+            decision = await caldec.choose_arm("c3", context=[0.2, 0.3])
+            ack = await caldec.reward(decision.event_id, 0.5)
+            names = [p["name"] async for p in caldec.list_policies()]
+            return decision, ack, names
+
+    decision, ack, names = asyncio.run(run())
+    assert decision.arm in {"a", "b"} and ack.accepted == 1 and "c3" in names
+
+
+class _FlakyPeer(BaseHTTPRequestHandler):
+    """Answers 503 (Retry-After: 0) to the first request, then a decision; keeps the bodies."""
+
+    bodies: list[dict[str, Any]] = []
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's name
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        type(self).bodies.append(body)
+        if len(type(self).bodies) == 1:
+            self._answer(503, {"type": "database_unavailable", "detail": "try again"}, "0")
+            return
+        answer = {"event_id": body["event_id"], "arm": "a", "probability": 1.0,
+                  "model_version": 1, "scores": []}  # fmt: skip
+        self._answer(200, answer, None)
+
+    def _answer(self, status: int, body: dict[str, Any], retry_after: str | None) -> None:
+        raw = json.dumps(body).encode()
+        self.send_response(status)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(raw)))
+        if retry_after is not None:
+            self.send_header("Retry-After", retry_after)
+        self.end_headers()
+        self.wfile.write(raw)
+
+    def log_message(self, *_: Any) -> None:
+        pass
+
+
+def test_a_retried_decision_repeats_its_event_id() -> None:
+    """The client makes the event id before the first try, so the retry after a 503 is the
+    same request (the server would answer it from the log had the first one been logged)."""
+    peer = ThreadingHTTPServer(("127.0.0.1", 0), _FlakyPeer)
+    thread = threading.Thread(target=peer.serve_forever, daemon=True)
+    thread.start()
+    waits: list[float] = []
+    try:
+        url = f"http://127.0.0.1:{peer.server_address[1]}"
+        with Client(url, sleep=waits.append) as caldec:
+            decision = caldec.choose_arm("p", context=[0.0])
+    finally:
+        peer.shutdown()
+    bodies = _FlakyPeer.bodies
+    assert len(bodies) == 2 and bodies[0] == bodies[1] and bodies[0]["event_id"]
+    assert decision.event_id == bodies[0]["event_id"] and waits == [0.0]
+
+
+def test_a_server_that_never_answers_is_connection_failed_after_the_retries(
+    tmp_path: Path,
+) -> None:
+    waits: list[float] = []
+    with Client(
+        f"http://127.0.0.1:{_free_port()}", retries=3, backoff=0.5, sleep=waits.append
+    ) as c, pytest.raises(ConnectionFailed):
+        c.choose_arm("p", context=[0.0])
+    assert waits == [0.5, 1.0, 2.0]

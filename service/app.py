@@ -13,7 +13,7 @@ from fastapi import FastAPI
 from models import __version__
 from models.bandits.exploration import warm_up as thompson_warm_up
 from models.inventory.rollout import warm_up
-from service import health
+from service import api_docs, health
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
 from service.bandits import decision_log
@@ -133,6 +133,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         description="Contextual bandits with calibrated confidence bounds (CalLinUCB).",
         lifespan=lifespan,
+        docs_url=None,  # served by service/api_docs.py, without a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     install_error_handlers(app)
@@ -145,6 +147,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.add_middleware(Authenticate)  # outermost: no key, no body read
     app.include_router(health.router)
+    app.include_router(api_docs.router)
     app.include_router(metrics_router)
     app.include_router(bandit_router)
     app.include_router(lifecycle_router)

@@ -16,11 +16,14 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.api_docs import ASSET_PATHS
 from service.auth.keys import KeyChecker
 from service.principal import remember
 
 PUBLIC = frozenset({"/livez", "/healthz"})
-OPERATOR = frozenset({"/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+OPERATOR = frozenset(
+    {"/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json", *ASSET_PATHS}
+)
 OPERATOR_SCOPES = frozenset({"metrics", "admin"})
 
 

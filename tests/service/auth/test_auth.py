@@ -81,7 +81,7 @@ def test_keys_and_scopes(locked) -> None:
     assert _signed_post(client, "/webhooks/reward", reward, keys["feedback"]).status_code == 200
     # probes stay open; metrics and the docs need a metrics (or admin) key
     assert client.get("/healthz").status_code == 200 and client.get("/livez").status_code == 200
-    for path in ("/metrics", "/docs", "/openapi.json"):
+    for path in ("/metrics", "/docs", "/redoc", "/openapi.json", "/docs/assets/swagger-ui.css"):
         assert_error(client.get(path), 401, "unauthorized")
         assert_error(client.get(path, headers=_auth(keys["decide"])), 403, "forbidden")
         assert client.get(path, headers=_auth(keys["admin"])).status_code == 200
@@ -141,6 +141,11 @@ def test_signature_helper() -> None:
 def test_keys_cli(migrated_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
     runner = CliRunner()
+    unknown = runner.invoke(cli, ["keys", "create", "--name", "ci", "--scope", "decide",
+                                  "--policy", "a"])  # fmt: skip
+    assert unknown.exit_code == 2 and "unknown policy: a" in unknown.output  # not created yet
+    with TestClient(create_app(make_settings(migrated_url))) as app_client:
+        assert app_client.post("/policies", json=_policy("a")).status_code == 201
     made = runner.invoke(cli, ["keys", "create", "--name", "ci", "--scope", "decide",
                                "--policy", "a"])  # fmt: skip
     assert made.exit_code == 0, made.output

@@ -13,7 +13,7 @@ from fastapi import FastAPI
 from models import __version__
 from models.bandits.exploration import warm_up as thompson_warm_up
 from models.inventory.rollout import warm_up
-from service import api_docs, health
+from service import api_docs, health, openapi
 from service.auth.keys import KeyChecker
 from service.auth.middleware import Authenticate
 from service.bandits import decision_log
@@ -137,6 +137,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         redoc_url=None,
     )
     app.state.settings = settings
+    openapi.install(app)
     install_error_handlers(app)
     app.add_middleware(RequestTimer)  # innermost, to see the matched route
     app.add_middleware(JSONBodies)

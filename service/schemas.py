@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 # Numbers are JSON numbers: strict, so "2", true and "1.5" are refused rather than coerced.
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
@@ -13,6 +14,15 @@ StrictBool = Annotated[bool, Field(strict=True)]
 NAME_PATTERN = r"^[A-Za-z0-9_.:-]+$"  # no NUL, control characters, spaces or slashes
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
 EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
+
+
+def as_utc(moment: datetime) -> datetime:
+    """A stored time with its zone: SQLite hands back UTC times without one."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
+
+
+# an answer's time: always with its zone (RFC 3339, what the schema's date-time promises)
+UtcDatetime = Annotated[datetime, AfterValidator(as_utc)]
 
 
 class Strict(BaseModel):

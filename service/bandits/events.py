@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
 from service.db import session_scope
 from service.errors import Conflict
+from service.schemas import as_utc
 
 
 def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[str, Any]:
@@ -72,7 +73,7 @@ def decision_view(factory: sessionmaker[Session], event_id: str) -> dict[str, An
 
 
 def _iso(value: datetime | None) -> str | None:
-    return None if value is None else value.isoformat()
+    return None if value is None else as_utc(value).isoformat()
 
 
 def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:

@@ -304,11 +304,10 @@ def refit_policy(
     responses=_DECISION_LINKS,  # type: ignore[arg-type]
 )
 async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmResponse | Response:
-    """Score every arm, choose one, and log the decision before answering.
-
-    (The hot path: its key check and state are read inline, not through FastAPI dependencies,
-    which cost more than the decision itself; see docs/load.)
-    """
+    """Score every arm, choose one, and log the decision before answering. A retry with the
+    same ``event_id`` and request answers the stored decision (``X-Caldec-Replayed: true``)."""
+    # the hot path: the key check and state are read inline, not through FastAPI
+    # dependencies, which cost more than the decision itself (docs/load)
     check_policy(await decide_key(request), body.policy)
     state = request.app.state
     factory: sessionmaker[Session] = state.session_factory

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
@@ -14,6 +13,7 @@ from service.schemas import (
     Strict,
     StrictBool,
     StrictInt,
+    UtcDatetime,
 )
 
 # [ours] a reward's square must stay finite (the noise estimate sums r^2): +-1e12 is far beyond
@@ -325,7 +325,7 @@ class PolicyOut(BaseModel):
     unavailable_reason: str | None = None
     counts: PolicyCounts
     calibration: dict[str, Any] | None
-    created_at: datetime
+    created_at: UtcDatetime
 
 
 class ModelVersionOut(BaseModel):
@@ -334,7 +334,7 @@ class ModelVersionOut(BaseModel):
     log_position: int
     n_calibration: int
     metrics: dict[str, Any]
-    created_at: datetime
+    created_at: UtcDatetime
 
 
 class RefitOut(BaseModel):

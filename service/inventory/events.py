@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import session_scope
 from service.inventory.tables import OrderRow, SalesRow
+from service.schemas import as_utc
 
 
 def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:
@@ -21,7 +22,7 @@ def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] 
 
 
 def _iso(value: datetime | None) -> str | None:
-    return None if value is None else value.isoformat()
+    return None if value is None else as_utc(value).isoformat()
 
 
 def _order_view(session: Session, order: OrderRow) -> dict[str, Any]:

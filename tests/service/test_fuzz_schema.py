@@ -1,4 +1,5 @@
-"""Schemathesis against the OpenAPI schema of a real uvicorn server: no input makes a 5xx.
+"""Schemathesis against the OpenAPI schema of a real uvicorn server: no input makes a 5xx,
+and every answer is one the schema documents (status, content type, body).
 
 Every operation gets up to ``EXAMPLES`` generated cases (valid and invalid bodies, path and
 query parameters); the last test checks that at least 1,000 cases ran in all.
@@ -13,6 +14,11 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Flaky
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
 
 from service.migrate import upgrade
 from tests.service.test_durability import _free_port, server
@@ -20,6 +26,7 @@ from tests.service.test_durability import _free_port, server
 pytestmark = pytest.mark.slow
 
 EXAMPLES = 200
+TRUTHFUL = [status_code_conformance, content_type_conformance, response_schema_conformance]
 CALLS: list[int] = []
 
 
@@ -67,6 +74,8 @@ def test_no_input_makes_a_server_error(base_url: str) -> None:
                 content_type = content_type[0] if content_type else ""
             if response.status_code >= 400 and content_type.startswith("application/json"):
                 assert set(response.json()) == {"type", "detail"}, where
+            # the schema tells the truth: the status is documented, and so is the body's shape
+            case.validate_response(response, checks=TRUTHFUL)
 
         check()
 
@@ -92,11 +101,12 @@ def test_stateful_runs_through_create_decide_and_reward_make_no_server_error(
     """Schemathesis's state machine follows the schema's OpenAPI links (a created policy's
     name into /choose-arm and GET /policies/{name}, a decision's event_id into the reward
     webhook), so later calls reach real policies and events, not only 404s."""
-    # the log export, the evaluation jobs and the arm changes are fuzzed by the stateless test
-    # above and have their own tests (tests/service/bandits/test_logs.py, test_arms.py); left
+    # the log export, the evaluation jobs, the arm changes, rollback, reset, stats and events
+    # are fuzzed by the stateless test above and have their own tests (test_logs.py,
+    # test_arms.py, test_rollback_and_events.py in tests/service/bandits); left
     # out here so that the machine's steps reach decisions and their rewards often enough
     schema = schemathesis.openapi.from_url(f"{base_url}/openapi.json").exclude(
-        path_regex=r"/(log|evaluations|arms)"
+        path_regex=r"/(log|evaluations|arms|rollback|reset|stats|events)"
     )
 
     class Machine(schema.as_state_machine()):  # type: ignore[misc]

@@ -13,7 +13,6 @@ from pathlib import Path
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.inventory.demand_model import DemandModelConfig
 from models.inventory.forecaster import DemandForecaster, from_bytes, load
 from models.inventory.planner import PlannerConfig
 from service.db import session_scope
@@ -71,6 +70,8 @@ def load_demand_model(factory: sessionmaker[Session], runtime: InventoryRuntime)
         return load_demand_model(factory, runtime)
     if row is None:
         return
+    from models.inventory.demand_model import DemandModelConfig  # torch, only with a model
+
     forecaster = from_bytes(row.artifact, DemandModelConfig(**row.config), row.metrics)
     with runtime.lock:
         runtime.forecaster, runtime.version = forecaster, row.version

@@ -198,7 +198,12 @@ def run_bench(config: BenchConfig, console: Console | None = None) -> list[dict[
         Progress(*columns, console=console) as progress,
         (config.out / RUNS_FILE).open("a") as runs,
     ):
-        bar = progress.add_task(f"bandit bench ({len(done)} runs kept)", total=len(jobs))
+        # a resumed bench starts its bar at the runs already on disk (kept, not played again)
+        replayed = sum(1 for j in jobs if done and (names[j.dataset], j.spec.name, j.seed) in done)
+        kept = len(done) - replayed
+        bar = progress.add_task(
+            f"bandit bench ({len(done)} runs kept)", total=len(jobs) + kept, completed=kept
+        )
         for job, (row, recorded) in zip(jobs, _results(jobs, config), strict=True):
             names[job.dataset] = row["dataset"]
             key = _key(row)

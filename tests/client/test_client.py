@@ -8,7 +8,6 @@ import json
 import threading
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -158,12 +157,10 @@ def test_a_retried_decision_repeats_its_event_id() -> None:
     assert decision.event_id == bodies[0]["event_id"] and waits == [0.0]
 
 
-def test_a_server_that_never_answers_is_connection_failed_after_the_retries(
-    tmp_path: Path,
-) -> None:
+def test_a_server_that_never_answers_is_connection_failed_after_the_retries() -> None:
     waits: list[float] = []
-    with Client(
-        f"http://127.0.0.1:{_free_port()}", retries=3, backoff=0.5, sleep=waits.append
-    ) as c, pytest.raises(ConnectionFailed):
-        c.choose_arm("p", context=[0.0])
+    url = f"http://127.0.0.1:{_free_port()}"
+    caldec = Client(url, retries=3, backoff=0.5, sleep=waits.append)
+    with caldec, pytest.raises(ConnectionFailed):
+        caldec.choose_arm("p", context=[0.0])
     assert waits == [0.5, 1.0, 2.0]

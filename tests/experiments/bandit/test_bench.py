@@ -6,6 +6,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from rich.console import Console
 from typer.testing import CliRunner
 
 from cli.main import app as cli
@@ -163,6 +164,12 @@ def test_bench_resumes_from_the_runs_on_disk(tmp_path: Path) -> None:
         return [{k: v for k, v in r["metrics"].items() if k not in timing} for r in rows]
 
     assert decided(again) == decided(first)
+    # resumed with a seed-1 run on disk (not played again): the bar counts it as done
+    later = next(json.loads(line) for line in lines if json.loads(line)["seed"] == 1)
+    (tmp_path / "runs.jsonl").write_text(json.dumps(later) + "\n")
+    console = Console(record=True, width=200, force_terminal=False)
+    run_bench(BenchConfig(**{**config.__dict__, "resume": True}), console=console)
+    assert "4/4" in console.export_text() and "3/3" not in console.export_text()
 
 
 def test_cli_bench_bandit_runs(tmp_path: Path) -> None:

@@ -121,11 +121,11 @@ class AsyncClient:
         )
         return out
 
-    async def list_policies(self) -> AsyncIterator[dict[str, Any]]:
+    async def list_policies(self, archived: bool = False) -> AsyncIterator[dict[str, Any]]:
         """Every policy, following the server's pages."""
         after: int | None = None
         while True:
-            response = await self._send(calls.list_policies(after, None))
+            response = await self._send(calls.list_policies(after, None, archived))
             for item in response.json():
                 yield item
             cursor = response.headers.get("X-Next-Cursor")
@@ -155,6 +155,15 @@ class AsyncClient:
 
     async def rollback(self, name: str, version: int) -> dict[str, Any]:
         out: dict[str, Any] = await self._json(calls.rollback(name, version))
+        return out
+
+    async def archive(self, name: str) -> dict[str, Any]:
+        """Stop serving decisions (the log, the model and later rewards stay)."""
+        out: dict[str, Any] = await self._json(calls.archive(name, True))
+        return out
+
+    async def unarchive(self, name: str) -> dict[str, Any]:
+        out: dict[str, Any] = await self._json(calls.archive(name, False))
         return out
 
     async def reset(self, name: str) -> dict[str, Any]:

@@ -23,8 +23,9 @@ def create_policy(
     return Call("POST", "/policies", json={**body, **params})
 
 
-def list_policies(after: int | None, limit: int | None) -> Call:
-    return Call("GET", "/policies", params=without_none(after=after, limit=limit), idempotent=True)
+def list_policies(after: int | None, limit: int | None, archived: bool = False) -> Call:
+    params = without_none(after=after, limit=limit, archived="true" if archived else None)
+    return Call("GET", "/policies", params=params, idempotent=True)
 
 
 def get_policy(name: str) -> Call:
@@ -43,6 +44,10 @@ def refit(name: str) -> Call:
 
 def rollback(name: str, version: int) -> Call:
     return Call("POST", f"/policies/{_name(name)}/rollback", json={"version": version})
+
+
+def archive(name: str, archived: bool) -> Call:
+    return Call("POST", f"/policies/{_name(name)}/{'archive' if archived else 'unarchive'}")
 
 
 def reset(name: str) -> Call:

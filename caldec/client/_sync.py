@@ -120,11 +120,11 @@ class Client:
         )
         return out
 
-    def list_policies(self) -> Iterator[dict[str, Any]]:
+    def list_policies(self, archived: bool = False) -> Iterator[dict[str, Any]]:
         """Every policy, following the server's pages."""
         after: int | None = None
         while True:
-            response = self._send(calls.list_policies(after, None))
+            response = self._send(calls.list_policies(after, None, archived))
             yield from response.json()
             cursor = response.headers.get("X-Next-Cursor")
             if cursor is None:
@@ -153,6 +153,15 @@ class Client:
 
     def rollback(self, name: str, version: int) -> dict[str, Any]:
         out: dict[str, Any] = self._json(calls.rollback(name, version))
+        return out
+
+    def archive(self, name: str) -> dict[str, Any]:
+        """Stop serving decisions (the log, the model and later rewards stay)."""
+        out: dict[str, Any] = self._json(calls.archive(name, True))
+        return out
+
+    def unarchive(self, name: str) -> dict[str, Any]:
+        out: dict[str, Any] = self._json(calls.archive(name, False))
         return out
 
     def reset(self, name: str) -> dict[str, Any]:

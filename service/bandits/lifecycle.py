@@ -1,5 +1,6 @@
 """A policy's model taken back to an earlier stored version (``POST
-/policies/{name}/rollback``) or to its prior (``POST /policies/{name}/reset``).
+/policies/{name}/rollback``) or to its prior (``POST /policies/{name}/reset``), and a policy
+archived or brought back (``POST /policies/{name}/archive``, ``.../unarchive``).
 
 Either is one transaction under the policy's lock, like an arm change: a **new** model version
 (reason ``rollback`` or ``reset``) whose state is the target's regression and recalibrators,
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm.attributes import flag_modified
 
 from models.bandits.arms import with_new_arm
 from models.bandits.factory import new_model
@@ -71,6 +73,35 @@ def reset(factory: sessionmaker[Session], registry: Registry, name: str) -> Poli
         policy = _current(session, runtime, name)
         model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
         return _store(session, registry, runtime, policy, model, "reset", {})
+
+
+def archive(
+    factory: sessionmaker[Session], registry: Registry, name: str, archived: bool
+) -> PolicyOut:
+    """Stop (``archived``) or resume serving decisions. An archived policy answers
+    ``/choose-arm`` with 409 and is left out of ``GET /policies`` unless asked for; everything
+    else stays: its log, its model, rewards for decisions it already made (still learned),
+    export, evaluations, rollback. Stored as a version (reason ``archive`` or ``unarchive``,
+    the model unchanged) so that other processes pick it up."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        policy = _current(session, runtime, name)
+        if bool(policy.params.get("archived", False)) == archived:
+            state = "archived" if archived else "not archived"
+            raise Conflict(f"policy {name!r} is already {state}")
+        params = {**policy.params, "archived": archived}
+        policy.params = params
+        flag_modified(policy, "params")
+        state_blob, recal = versions.model_blobs(runtime.model)
+        number = versions.add_version(
+            session, runtime, "archive" if archived else "unarchive", state_blob, recal,
+            runtime.log_position, runtime.n_calibration, runtime.refit_mark,
+            {"archived": archived},
+        )  # fmt: skip
+        runtime.params = params
+        runtime.version = number
+        runtime.updates_since_version = 0
+        return describe_policy(session, registry, policy)
 
 
 def _as_of(policy: PolicyRow, target: ModelVersionRow) -> PolicyRow:

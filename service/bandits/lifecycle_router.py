@@ -1,4 +1,4 @@
-"""HTTP endpoints of a policy's lifecycle: arms added and retired, rollback, reset."""
+"""HTTP endpoints of a policy's lifecycle: arms added and retired, rollback, reset, archive."""
 
 from __future__ import annotations
 
@@ -35,6 +35,25 @@ def rollback_policy(
     "Rollback and reset"."""
     check_policy(key, _known_name(name))
     return lifecycle.rollback(factory, registry, name, body.version)
+
+
+@router.post("/policies/{name}/archive", response_model=PolicyOut, tags=["policies"])
+def archive_policy(
+    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+) -> PolicyOut:
+    """Stop serving decisions (``/choose-arm`` is 409); the log, the model and rewards for
+    earlier decisions stay. Left out of ``GET /policies`` unless ``?archived=true``."""
+    check_policy(key, _known_name(name))
+    return lifecycle.archive(factory, registry, name, archived=True)
+
+
+@router.post("/policies/{name}/unarchive", response_model=PolicyOut, tags=["policies"])
+def unarchive_policy(
+    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+) -> PolicyOut:
+    """Serve decisions again."""
+    check_policy(key, _known_name(name))
+    return lifecycle.archive(factory, registry, name, archived=False)
 
 
 @router.post("/policies/{name}/reset", response_model=PolicyOut, tags=["policies"])

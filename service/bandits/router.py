@@ -153,13 +153,15 @@ def list_policies(
     key: ReadKey,
     after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    archived: Annotated[bool, Query()] = False,
 ) -> list[PolicyOut]:
-    """A page of the policies (that the key may use), by creation; the next page's cursor is
-    in ``X-Next-Cursor`` (and ``Link``) while there are more."""
+    """A page of the policies (that the key may use; archived ones too with ``archived=true``),
+    by creation; the next page's cursor is in ``X-Next-Cursor`` (and ``Link``) while there are
+    more (a page may hold fewer than ``limit``)."""
     size = _page_size(limit, settings)
     allowed = None if key is None else key.policies
     page, cursor = service.list_policies(
-        factory, registry, after=after, limit=size, allowed=allowed
+        factory, registry, after=after, limit=size, allowed=allowed, archived=archived
     )
     _next_link(request, response, cursor, size)
     return page

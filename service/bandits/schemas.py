@@ -321,7 +321,7 @@ class PolicyOut(BaseModel):
     model_version: int
     recalibrated: bool
     # unavailable: its stored state could not be loaded (requests get 503; the others serve)
-    status: Literal["serving", "unavailable"] = "serving"
+    status: Literal["serving", "unavailable", "archived"] = "serving"
     unavailable_reason: str | None = None
     counts: PolicyCounts
     calibration: dict[str, Any] | None

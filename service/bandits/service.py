@@ -138,7 +138,13 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
         params=dict(policy.params),
         model_version=version,
         recalibrated=recalibrated,
-        status="serving" if runtime is not None else "unavailable",
+        status=(
+            "unavailable"
+            if runtime is None
+            else "archived"
+            if policy.params.get("archived")
+            else "serving"
+        ),
         unavailable_reason=registry.unavailable.get(policy.name) if runtime is None else None,
         counts=PolicyCounts(
             decisions=counts["decisions"],
@@ -167,15 +173,16 @@ def list_policies(
     after: int = 0,
     limit: int = 100,
     allowed: frozenset[str] | None = None,
+    archived: bool = False,
 ) -> tuple[list[PolicyOut], int | None]:
-    """A page of policies (ids above ``after``) that the key may see, and the cursor of the
-    next page (``None`` on the last)."""
+    """A page of policies (ids above ``after``) that the key may see (archived ones only with
+    ``archived``), and the cursor of the next page (``None`` on the last)."""
     with session_scope(factory) as session:
         rows, cursor = _page(repository.policy_page(session, after, limit + 1), limit, "id")
         page = [
             describe_policy(session, registry, p)
             for p in rows
-            if allowed is None or p.name in allowed
+            if (allowed is None or p.name in allowed) and (archived or not p.params.get("archived"))
         ]
         return page, cursor
 
@@ -303,6 +310,11 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     event_id = request.event_id or new_event_id()
 
     with runtime.lock:  # the arms, the model and the version read together (arms can change)
+        if runtime.params.get("archived"):
+            raise Conflict(
+                f"policy {request.policy!r} is archived; POST /policies/{request.policy}/"
+                "unarchive serves it again"
+            )
         eligible = eligible_arms(runtime, request)
         stored, x = _context(runtime, request, eligible)
         choice, scores = runtime.choose(x, event_id, eligible)

@@ -168,3 +168,30 @@ def test_stats_count_decisions_rewards_and_arm_shares_per_bucket(
     assert_error(client.get("/policies/p/stats", params=backwards), 422)
     assert_error(client.get("/policies/p/stats", params={"bucket": "week"}), 422)
     assert_error(client.get("/policies/nope/stats"), 404, "not_found")
+
+
+def test_an_archived_policy_decides_nothing_but_keeps_its_log_and_learns_late_rewards(
+    migrated_url: str,
+) -> None:
+    settings = make_settings(migrated_url)
+    with TestClient(create_app(settings)) as client:
+        create(client, "p")
+        create(client, "q")
+        out = choose(client, "p", PROBE, event_id="before")
+        archived = client.post("/policies/p/archive")
+        assert archived.status_code == 200 and archived.json()["status"] == "archived"
+        refused = client.post("/choose-arm", json={"policy": "p", "context": PROBE})
+        assert_error(refused, 409, "conflict")
+        assert "unarchive" in refused.json()["detail"]
+        late = client.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": 1.0})
+        assert late.status_code == 200 and late.json()["results"][0]["status"] == "recorded"
+        assert client.get("/policies/p").json()["counts"]["rewards"] == 1
+        assert [p["name"] for p in client.get("/policies").json()] == ["q"]
+        listed = client.get("/policies", params={"archived": "true"}).json()
+        assert {p["name"]: p["status"] for p in listed} == {"p": "archived", "q": "serving"}
+        assert_error(client.post("/policies/p/archive"), 409, "conflict")
+        assert client.get("/policies/p/versions").json()[-1]["reason"] == "archive"
+    with TestClient(create_app(settings)) as client:  # it stays archived across a restart
+        assert_error(client.post("/choose-arm", json={"policy": "p", "context": PROBE}), 409)
+        assert client.post("/policies/p/unarchive").json()["status"] == "serving"
+        assert choose(client, "p", PROBE)["arm"] in ARMS

@@ -20,12 +20,20 @@ from pathlib import Path
 
 import httpx
 from sqlalchemy.engine import make_url
-from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
+from sqlalchemy.exc import (
+    ArgumentError,
+    InterfaceError,
+    NoSuchModuleError,
+    OperationalError,
+    ProgrammingError,
+)
 
 from models.errors import ModelError
 from service.errors import ServiceError
 
-MISSING_TABLE = ("no such table", "does not exist", "undefinedtable")
+# SQLite's "no such table", PostgreSQL's 42P01 "relation ... does not exist"
+MISSING_TABLE = ("no such table", "undefinedtable")
+DATABASE_ERRORS = (OperationalError, ProgrammingError, InterfaceError)  # not integrity errors
 # failures a user can fix, with the message they get
 EXPECTED: tuple[type[BaseException], ...] = (
     ModelError,
@@ -36,7 +44,7 @@ EXPECTED: tuple[type[BaseException], ...] = (
     NotADirectoryError,
     PermissionError,
     httpx.HTTPError,
-    DBAPIError,
+    *DATABASE_ERRORS,
     ArgumentError,
     NoSuchModuleError,
 )
@@ -44,17 +52,22 @@ EXPECTED: tuple[type[BaseException], ...] = (
 
 def describe(exc: BaseException, database_url: str) -> str | None:
     """The one line for an expected failure, ``None`` for a bug."""
-    if isinstance(exc, DBAPIError):
-        text = str(exc.orig if exc.orig is not None else exc).strip().splitlines()[0]
+    if isinstance(exc, DATABASE_ERRORS):
+        text = _first_line(exc.orig if exc.orig is not None else exc)
         where = _safe(database_url)
-        if any(marker in text.lower() for marker in MISSING_TABLE):
+        kind = type(exc.orig).__name__.lower()
+        lowered = f"{text.lower()} {kind}"
+        missing = any(marker in lowered for marker in MISSING_TABLE) or (
+            "relation" in lowered and "does not exist" in lowered
+        )
+        if missing:
             return f"the database {where} has no caldec tables: run `caldec migrate` first ({text})"
         return f"cannot use the database {where}: {text}"
     if isinstance(exc, httpx.ConnectError | httpx.ConnectTimeout):
         url = _request_url(exc)
         return f"cannot reach {url}: {exc} (is `caldec serve` running there?)"
     if isinstance(exc, httpx.HTTPStatusError):
-        body = exc.response.text.strip().splitlines()[0][:300] if exc.response.text else ""
+        body = _first_line(exc.response.text)[:300]
         return f"{exc.request.url} answered {exc.response.status_code}: {body}"
     if isinstance(exc, httpx.HTTPError):
         return f"HTTP request to {_request_url(exc)} failed: {exc}"
@@ -66,17 +79,23 @@ def describe(exc: BaseException, database_url: str) -> str | None:
         name = exc.filename if getattr(exc, "filename", None) else str(exc)
         return f"{exc.strerror or 'cannot open'}: {name}" if exc.strerror else str(exc)
     if isinstance(exc, EXPECTED) or _named_failure(exc):
-        text = str(exc).strip()
-        return text.splitlines()[0] if text else type(exc).__name__
+        return _first_line(exc) or type(exc).__name__
     return None
+
+
+def _first_line(value: object) -> str:
+    lines = str(value).strip().splitlines()
+    return lines[0] if lines else ""
 
 
 def _named_failure(exc: BaseException) -> bool:
     """The experiments' own expected failures (imported only once something failed)."""
-    from experiments.bandit.replay import ReplayError
-    from experiments.inventory.arms import ArmError
-    from experiments.inventory.runlog import ReplayError as InventoryReplayError
-
+    try:
+        from experiments.bandit.replay import ReplayError
+        from experiments.inventory.arms import ArmError
+        from experiments.inventory.runlog import ReplayError as InventoryReplayError
+    except ImportError:  # a light install without the experiments: not one of theirs
+        return False
     return isinstance(exc, ReplayError | ArmError | InventoryReplayError)
 
 

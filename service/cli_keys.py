@@ -34,7 +34,7 @@ def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[
 @keys_app.command("create")
 def keys_create(
     name: str = typer.Option(..., help="who or what uses the key"),
-    scope: list[str] = typer.Option(..., help="admin, decide or feedback (repeatable)"),
+    scope: list[str] = typer.Option(..., help="admin, decide, feedback or metrics (repeatable)"),
     policy: list[str] | None = typer.Option(None, help="restrict to these policies (repeatable)"),
 ) -> None:
     """Create a key and print it once; only its hash is stored."""

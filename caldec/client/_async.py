@@ -19,7 +19,7 @@ from caldec.client._wire import (
     Decision,
     RewardAck,
     decision,
-    error_for,
+    error_of,
     retry_delay,
     reward_ack,
     sign,
@@ -101,11 +101,7 @@ class AsyncClient:
                 )
                 continue
             if response.status_code >= 400:
-                try:
-                    body: Any = response.json()
-                except ValueError:
-                    body = response.text
-                raise error_for(response.status_code, body)
+                raise error_of(response)
             return response
 
     async def _json(self, call: Call) -> Any:
@@ -193,13 +189,18 @@ class AsyncClient:
     ) -> AsyncIterator[dict[str, Any]]:
         """The policy's rewarded rounds, one dict per line, streamed."""
         call = calls.log(name, format, start, end)
-        async with self._http.stream(call.method, call.path, params=call.params) as response:
-            if response.status_code >= 400:
-                await response.aread()
-                raise error_for(response.status_code, response.json())
-            async for line in response.aiter_lines():
-                if line.strip():
-                    yield json.loads(line)
+        try:
+            async with self._http.stream(call.method, call.path, params=call.params) as response:
+                if response.status_code >= 400:
+                    await response.aread()
+                    raise error_of(response)
+                async for line in response.aiter_lines():
+                    if line.strip():
+                        yield json.loads(line)
+        except httpx.TransportError as exc:  # streamed: not retried, but still typed
+            raise ConnectionFailed(
+                str(self._http.base_url), str(exc) or type(exc).__name__
+            ) from exc
 
     async def create_evaluation(self, name: str, **body: Any) -> dict[str, Any]:
         out: dict[str, Any] = await self._json(calls.create_evaluation(name, body))

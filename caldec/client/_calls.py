@@ -38,8 +38,9 @@ def versions(name: str, after: int | None, limit: int | None) -> Call:
 
 
 def refit(name: str) -> Call:
-    # a refit while one runs joins it, and one with nothing new answers the last: safe to repeat
-    return Call("POST", f"/policies/{_name(name)}/refit", idempotent=True)
+    # not retried after it may have arrived: with rewards in between, a repeat stores a second
+    # refit version
+    return Call("POST", f"/policies/{_name(name)}/refit")
 
 
 def rollback(name: str, version: int) -> Call:

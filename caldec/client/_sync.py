@@ -18,7 +18,7 @@ from caldec.client._wire import (
     Decision,
     RewardAck,
     decision,
-    error_for,
+    error_of,
     retry_delay,
     reward_ack,
     sign,
@@ -100,11 +100,7 @@ class Client:
                 )
                 continue
             if response.status_code >= 400:
-                try:
-                    body: Any = response.json()
-                except ValueError:
-                    body = response.text
-                raise error_for(response.status_code, body)
+                raise error_of(response)
             return response
 
     def _json(self, call: Call) -> Any:
@@ -191,13 +187,18 @@ class Client:
     ) -> Iterator[dict[str, Any]]:
         """The policy's rewarded rounds, one dict per line, streamed."""
         call = calls.log(name, format, start, end)
-        with self._http.stream(call.method, call.path, params=call.params) as response:
-            if response.status_code >= 400:
-                response.read()
-                raise error_for(response.status_code, response.json())
-            for line in response.iter_lines():
-                if line.strip():
-                    yield json.loads(line)
+        try:
+            with self._http.stream(call.method, call.path, params=call.params) as response:
+                if response.status_code >= 400:
+                    response.read()
+                    raise error_of(response)
+                for line in response.iter_lines():
+                    if line.strip():
+                        yield json.loads(line)
+        except httpx.TransportError as exc:  # streamed: not retried, but still typed
+            raise ConnectionFailed(
+                str(self._http.base_url), str(exc) or type(exc).__name__
+            ) from exc
 
     def create_evaluation(self, name: str, **body: Any) -> dict[str, Any]:
         out: dict[str, Any] = self._json(calls.create_evaluation(name, body))

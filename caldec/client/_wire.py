@@ -127,6 +127,15 @@ _BY_STATUS: dict[int, type[CaldecError]] = {
 }
 
 
+def error_of(response: Any) -> CaldecError:
+    """The typed error of an httpx response that is not 2xx (its body read)."""
+    try:
+        body: Any = response.json()
+    except ValueError:  # an HTML page from a proxy, say
+        body = response.text
+    return error_for(response.status_code, body)
+
+
 def error_for(status: int, body: Any) -> CaldecError:
     """The typed error of a non-2xx answer (its ``{"type", "detail"}`` body)."""
     type_, detail = "http_error", str(body)[:500]
@@ -160,13 +169,19 @@ def new_event_id() -> str:
     return uuid.uuid4().hex
 
 
+_SCORE_FIELDS = frozenset(ArmScore.__dataclass_fields__)  # a newer server's extra fields: ignored
+
+
 def decision(body: dict[str, Any], replayed: bool) -> Decision:
     return Decision(
         event_id=body["event_id"],
         arm=body["arm"],
         probability=float(body["probability"]),
         model_version=int(body["model_version"]),
-        scores=[ArmScore(**score) for score in body["scores"]],
+        scores=[
+            ArmScore(**{k: v for k, v in score.items() if k in _SCORE_FIELDS})
+            for score in body["scores"]
+        ],
         replayed=replayed,
     )
 
@@ -176,7 +191,10 @@ def reward_ack(body: dict[str, Any]) -> RewardAck:
         accepted=int(body["accepted"]),
         duplicates=int(body["duplicates"]),
         late=int(body.get("late", 0)),
-        results=[RewardResult(**r) for r in body.get("results", [])],
+        results=[
+            RewardResult(r["event_id"], r["status"], r.get("used_for"))
+            for r in body.get("results", [])
+        ],
     )
 
 

@@ -21,7 +21,9 @@ Other server processes pick the change up with the version, as with any new vers
 
 from __future__ import annotations
 
-from sqlalchemy import select
+import time
+
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
 
@@ -34,7 +36,7 @@ from service.bandits.arms import _current
 from service.bandits.runtime import PolicyRuntime, Registry
 from service.bandits.schemas import PolicyOut
 from service.bandits.service import describe_policy, get_runtime
-from service.bandits.tables import ModelVersionRow, PolicyRow
+from service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
 from service.db import session_scope
 from service.errors import Conflict, NotFound
 
@@ -136,12 +138,22 @@ def _store(
     metrics: dict[str, int],
 ) -> PolicyOut:
     state, recal = versions.model_blobs(model)
+    # every reward logged so far stays unlearned, including those this process (a follower,
+    # or a learner between passes) has not applied yet: the version stands at the newest
+    logged = session.scalar(
+        select(func.max(RewardRow.id)).where(RewardRow.policy_id == runtime.policy_id)
+    )
+    position = max(runtime.log_position, int(logged or 0))
     number = versions.add_version(
-        session, runtime, reason, state, recal, runtime.log_position, runtime.n_calibration,
+        session, runtime, reason, state, recal, position, runtime.n_calibration,
         runtime.n_calibration, {**metrics, "from_version": runtime.version},
     )  # fmt: skip
     runtime.model = model
     runtime.version = number
-    runtime.refit_mark = runtime.n_calibration  # the next refit waits for fresh points
+    runtime.log_position = position
+    # the next refit waits for refit_every_n fresh points (or refit_every_seconds from now),
+    # and uses only rewards after this position (versions.learning_floor)
+    runtime.refit_mark = runtime.n_calibration
+    runtime.last_refit_at = time.monotonic()
     runtime.updates_since_version = 0
     return describe_policy(session, registry, policy)

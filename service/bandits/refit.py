@@ -137,8 +137,9 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
         position, n_calibration = runtime.log_position, runtime.n_calibration
     with session_scope(factory) as session:
         rows = repository.calibration_rows(
-            session, runtime.policy_id, position, window=runtime.serving.calibration_window
-        )
+            session, runtime.policy_id, position, window=runtime.serving.calibration_window,
+            after=versions.learning_floor(session, runtime.policy_id),
+        )  # fmt: skip
     try:
         outcome = runtime.fit_candidate(
             snapshot, calibration_log(runtime, snapshot, rows, n_calibration)

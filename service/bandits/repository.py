@@ -70,10 +70,13 @@ def quarantine_reward(session: Session, reward_id: int, reason: str) -> None:
     )
 
 
-def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: int) -> Sequence[Any]:
-    """The newest ``window`` calibration rewards at or before log position ``up_to``: every
+def calibration_rows(
+    session: Session, policy_id: int, up_to: int, *, window: int, after: int = 0
+) -> Sequence[Any]:
+    """The newest ``window`` calibration rewards at log positions in ``(after, up_to]``: every
     observed reward the regression learned (not defaults, nor events withheld before migration
-    0005)."""
+    0005; ``after`` is the position of the newest rollback or reset, before which the served
+    model did not learn the log)."""
     query = (
         select(
             RewardRow.id,
@@ -87,6 +90,7 @@ def calibration_rows(session: Session, policy_id: int, up_to: int, *, window: in
         .where(
             RewardRow.policy_id == policy_id,
             RewardRow.id <= up_to,
+            RewardRow.id > after,
             RewardRow.source != "default",  # assumed rewards never calibrate
             RewardRow.quarantined.is_(None),
         )

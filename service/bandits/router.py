@@ -198,10 +198,16 @@ def get_versions(
 
 
 def _utc(moment: datetime | None) -> datetime | None:
-    """A time without a zone is UTC (the log's times are)."""
-    if moment is None or moment.tzinfo is not None:
-        return moment
-    return moment.replace(tzinfo=UTC)
+    """The time in UTC (the log's zone; SQLite compares wall-clock times); one without a zone
+    is UTC already."""
+    if moment is None:
+        return None
+    if moment.tzinfo is None:
+        return moment.replace(tzinfo=UTC)
+    try:
+        return moment.astimezone(UTC)
+    except OverflowError as exc:  # an offset that moves the time past year 1 or 9999
+        raise InvalidInput(f"time out of range: {moment.isoformat()}") from exc
 
 
 @router.get(

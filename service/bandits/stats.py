@@ -10,6 +10,7 @@ long the log. A decision counts in the bucket of its ``created_at``, and its rew
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from datetime import UTC, datetime, timedelta
 from typing import Annotated, Any, Literal
@@ -27,6 +28,8 @@ from service.errors import InvalidInput, NotFound
 router = APIRouter()
 BUCKETS = {"minute": 60, "hour": 3600, "day": 86400}
 MAX_BUCKETS = 2000
+EARLIEST = datetime(1970, 1, 2, tzinfo=UTC)
+LATEST = datetime(2199, 12, 31, tzinfo=UTC)
 
 
 def policy_stats(
@@ -34,7 +37,7 @@ def policy_stats(
 ) -> dict[str, Any]:
     if not start < end:
         raise InvalidInput("'from' must be before 'to'")
-    n_buckets = -(-int((end - start).total_seconds()) // bucket)
+    n_buckets = math.ceil((end - start).total_seconds() / bucket)
     if n_buckets > MAX_BUCKETS:
         raise InvalidInput(
             f"{n_buckets} buckets asked for; at most {MAX_BUCKETS} (a larger bucket or a "
@@ -46,7 +49,10 @@ def policy_stats(
             raise NotFound(f"unknown policy {name!r}")
         rows = session.execute(
             select(DecisionRow.created_at, DecisionRow.arm, RewardRow.reward)
-            .outerjoin(RewardRow, RewardRow.decision_id == DecisionRow.id)
+            .outerjoin(  # a quarantined reward was never learned: not counted
+                RewardRow,
+                (RewardRow.decision_id == DecisionRow.id) & RewardRow.quarantined.is_(None),
+            )
             .where(
                 DecisionRow.policy_id == policy.id,
                 DecisionRow.created_at >= start,
@@ -106,11 +112,17 @@ def get_stats(
     end: Annotated[datetime | None, Query(alias="to")] = None,
     bucket: Annotated[Literal["minute", "hour", "day"], Query()] = "hour",
 ) -> dict[str, Any]:
-    """Decisions, rewarded decisions, reward sum and mean per time bucket, and per arm; ``from
-    <= created_at < to`` (default: the last 24 hours, or the 24 hours before ``to``)."""
+    """Decisions, rewarded decisions, reward sum and mean per time bucket, and per arm, for the
+    decisions with ``created_at < to`` in the buckets from the one holding ``from`` (default:
+    the last 24 hours, or the 24 hours before ``to``; buckets are aligned in UTC, so the first
+    may start before ``from``)."""
     check_policy(key, _known_name(name))
     end = _utc(end) or datetime.now(UTC)
-    start = _utc(start) or end - timedelta(days=1)
+    start = _utc(start)
+    for moment in (start, end):
+        if moment is not None and not EARLIEST <= moment <= LATEST:
+            raise InvalidInput("'from' and 'to' must lie between 1970 and 2199")
+    start = start or end - timedelta(days=1)
     size = BUCKETS[bucket]
     # buckets aligned on the bucket size (whole hours, days in UTC): stable as time moves on
     aligned = datetime.fromtimestamp(start.timestamp() // size * size, tz=UTC)

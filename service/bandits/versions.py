@@ -70,6 +70,20 @@ def page(
     return session.scalars(query if limit is None else query.limit(limit)).all()
 
 
+RESTARTS = ("rollback", "reset")  # versions whose model did not learn the log before them
+
+
+def learning_floor(session: Session, policy_id: int) -> int:
+    """The log position of the policy's newest rollback or reset (0 if none): the served model
+    learned no reward at or before it that came after its target, so refits start after it."""
+    floor = session.scalar(
+        select(func.max(ModelVersionRow.log_position)).where(
+            ModelVersionRow.policy_id == policy_id, ModelVersionRow.reason.in_(RESTARTS)
+        )
+    )
+    return int(floor or 0)
+
+
 def newest_version_numbers(session: Session) -> dict[int, int]:
     rows = session.execute(
         select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version)).group_by(
@@ -80,12 +94,23 @@ def newest_version_numbers(session: Session) -> dict[int, int]:
 
 
 def refit_metrics(session: Session) -> list[tuple[str, int, dict[str, Any]]]:
-    """``(policy, version, metrics)`` of every refit version, for the calibration gauges."""
+    """``(policy, version, metrics)`` of each policy's newest refit version, for the
+    calibration gauges (one row per policy, however many refits)."""
+    newest = (
+        select(ModelVersionRow.policy_id, func.max(ModelVersionRow.version).label("version"))
+        .where(ModelVersionRow.reason == "refit")
+        .group_by(ModelVersionRow.policy_id)
+        .subquery()
+    )
     rows = session.execute(
         select(PolicyRow.name, ModelVersionRow.version, ModelVersionRow.metrics)
         .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-        .where(ModelVersionRow.reason == "refit")
-        .order_by(PolicyRow.name, ModelVersionRow.version)
+        .join(
+            newest,
+            (newest.c.policy_id == ModelVersionRow.policy_id)
+            & (newest.c.version == ModelVersionRow.version),
+        )
+        .order_by(PolicyRow.name)
     ).all()
     return [(str(n), int(v), dict(m or {})) for n, v, m in rows]
 

@@ -56,7 +56,11 @@ def test_metrics_count_decisions_rewards_refits_and_time_requests(
         return _arm_total(after, name, "m") - _arm_total(before, name, "m")
 
     assert arm_delta("caldec_decisions_total") == 300
-    arms = {dict(labels)["arm"] for (n, labels) in after if n == "caldec_decisions_total"}
+    arms = {
+        dict(labels)["arm"]
+        for (n, labels) in after
+        if n == "caldec_decisions_total" and ("policy", "m") in labels
+    }
     assert arms <= {"a", "b", "c"} and len(arms) > 1  # per chosen arm
     # the value side: what was learned, per arm, adds up to the logged rewards
     engine = create_engine(migrated_url)

@@ -96,6 +96,9 @@ def test_rollback_serves_the_stored_version_again_and_survives_a_restart(
         assert back.status_code == 200, back.text
         assert back.json()["model_version"] == 3
         assert _probe(client, "cal") == refit
+        # a refit uses only rewards the served model learned: none since the rollback yet
+        too_soon = client.post("/policies/cal/refit")
+        assert too_soon.status_code == 409 and "only 0 calibration rewards" in too_soon.text
         versions = client.get("/policies/cal/versions").json()
         assert versions[-1]["reason"] == "rollback"
         assert versions[-1]["metrics"]["to_version"] == 2
@@ -167,6 +170,8 @@ def test_stats_count_decisions_rewards_and_arm_shares_per_bucket(
     backwards = {"from": "2021-01-01T00:00:00Z", "to": "2020-01-01T00:00:00Z"}
     assert_error(client.get("/policies/p/stats", params=backwards), 422)
     assert_error(client.get("/policies/p/stats", params={"bucket": "week"}), 422)
+    for edge in ({"to": "0001-01-01T00:00:00Z"}, {"from": "9999-12-31T23:00:00-05:00"}):
+        assert_error(client.get("/policies/p/stats", params=edge), 422)
     assert_error(client.get("/policies/nope/stats"), 404, "not_found")
 
 

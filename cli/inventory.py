@@ -169,7 +169,13 @@ def replay_inventory(
         runs = RunLog(out / "runs.jsonl", resume=resume)
         runs.check(len(panel.items), asdict(rules), calendar)
         running = True
+        planned = [(name, seed) for seed in range(first_seed, first_seed + seeds) for name in arms]
+        kept = sum(1 for key in planned if key in runs.done)
         with progress_bar(console) as progress:
+            # a resumed replay's overall bar starts at the runs kept on disk
+            overall = progress.add_task(
+                f"replay ({kept} runs kept)", total=len(planned), completed=kept
+            )
             for seed in range(first_seed, first_seed + seeds):
                 for name in arms:
                     if (name, seed) in runs.done:
@@ -184,6 +190,7 @@ def replay_inventory(
                     )  # fmt: skip
                     runs.finish(row)
                     rows.append(row)
+                    progress.advance(overall)
     except (ReplayError, ArmError) as exc:
         typer.echo(f"replay failed: {exc}", err=True)
         if running and runs is not None and runs.done:

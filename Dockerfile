@@ -3,6 +3,7 @@
 FROM python:3.11-slim AS build
 WORKDIR /src
 COPY pyproject.toml README.md alembic.ini ./
+COPY caldec ./caldec
 COPY models ./models
 COPY service ./service
 COPY migrations ./migrations

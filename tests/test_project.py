@@ -24,6 +24,7 @@ CONTRACTS = (
     "the service's shared pieces know no domain",
     "models/ domains are independent",
     "models/ shared pieces know no domain",
+    "caldec.client is light",
 )
 
 
@@ -50,13 +51,14 @@ def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
         ("service/inventory/leak.py", "import service.bandits.tables\n", "domains are independent"),
         ("service/db_leak.py", "", "shared pieces know no domain"),
         ("models/inventory/leak.py", "import models.bandits.linucb\n", "domains are independent"),
+        ("caldec/client/leak.py", "import service.signatures\n", "caldec.client is light"),
     ],
 )
 def test_the_import_rules_would_catch_a_violation(
     tmp_path: Path, leak: str, code: str, contract: str
 ) -> None:
     # Run the same contracts over a copy of the tree with one forbidden import added.
-    for package in ("models", "service", "experiments", "cli", "migrations"):
+    for package in ("caldec", "models", "service", "experiments", "cli", "migrations"):
         shutil.copytree(ROOT / package, tmp_path / package)
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     if leak == "service/db_leak.py":  # a shared piece reaching into a domain

@@ -101,12 +101,12 @@ def test_stateful_runs_through_create_decide_and_reward_make_no_server_error(
     """Schemathesis's state machine follows the schema's OpenAPI links (a created policy's
     name into /choose-arm and GET /policies/{name}, a decision's event_id into the reward
     webhook), so later calls reach real policies and events, not only 404s."""
-    # the log export, the evaluation jobs, the arm changes, rollback, reset, stats and events
-    # are fuzzed by the stateless test above and have their own tests (test_logs.py,
+    # the log export, the evaluation jobs, the arm changes, rollback, reset, archive, stats and
+    # events are fuzzed by the stateless test above and have their own tests (test_logs.py,
     # test_arms.py, test_rollback_and_events.py in tests/service/bandits); left
     # out here so that the machine's steps reach decisions and their rewards often enough
     schema = schemathesis.openapi.from_url(f"{base_url}/openapi.json").exclude(
-        path_regex=r"/(log|evaluations|arms|rollback|reset|stats|events)"
+        path_regex=r"/(log|evaluations|arms|rollback|reset|archive|unarchive|stats|events)"
     )
 
     class Machine(schema.as_state_machine()):  # type: ignore[misc]

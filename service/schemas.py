@@ -21,6 +21,11 @@ def as_utc(moment: datetime) -> datetime:
     return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
+def iso_utc(moment: datetime | None) -> str | None:
+    """A stored time as RFC 3339 text with its zone (``None`` stays ``None``)."""
+    return None if moment is None else as_utc(moment).isoformat()
+
+
 # an answer's time: always with its zone (RFC 3339, what the schema's date-time promises)
 UtcDatetime = Annotated[datetime, AfterValidator(as_utc)]
 

@@ -28,7 +28,7 @@ from service.bandits.evaluation import EvaluationRequest, evaluate_log
 from service.bandits.tables import EvaluationRow, PolicyRow
 from service.db import utcnow
 from service.errors import NotFound, QuotaExceeded, ServiceError
-from service.schemas import as_utc
+from service.schemas import iso_utc
 
 log = logging.getLogger("caldec.bandits.evaluations")
 
@@ -46,8 +46,8 @@ def describe(row: EvaluationRow, policy: str) -> dict[str, Any]:
         "request": row.request,
         "result": row.result,
         "error": row.error,
-        "created_at": None if row.created_at is None else as_utc(row.created_at).isoformat(),
-        "finished_at": None if row.finished_at is None else as_utc(row.finished_at).isoformat(),
+        "created_at": iso_utc(row.created_at),
+        "finished_at": iso_utc(row.finished_at),
     }
 
 

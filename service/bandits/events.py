@@ -9,7 +9,6 @@ retry safely. The same ``event_id`` with another request is still a 409.
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -18,7 +17,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
 from service.db import session_scope
 from service.errors import Conflict
-from service.schemas import as_utc
+from service.schemas import iso_utc
 
 
 def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[str, Any]:
@@ -72,10 +71,6 @@ def decision_view(factory: sessionmaker[Session], event_id: str) -> dict[str, An
         return None if decision is None else _decision_view(session, decision)
 
 
-def _iso(value: datetime | None) -> str | None:
-    return None if value is None else as_utc(value).isoformat()
-
-
 def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
     policy = session.get(PolicyRow, decision.policy_id)
     reward = session.scalars(select(RewardRow).where(RewardRow.decision_id == decision.id)).first()
@@ -88,7 +83,7 @@ def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
         "kind": "decision",
         "event_id": decision.event_id,
         "policy": None if policy is None else policy.name,
-        "created_at": _iso(decision.created_at),
+        "created_at": iso_utc(decision.created_at),
         "context": decision.context,
         "eligible": decision.eligible,
         **_answer(decision),
@@ -98,7 +93,7 @@ def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
         else {
             "reward": reward.reward,
             "source": reward.source,
-            "created_at": _iso(reward.created_at),
+            "created_at": iso_utc(reward.created_at),
             "quarantined": reward.quarantined,
         },
         "reward_messages": [
@@ -106,7 +101,7 @@ def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
                 "reward_id": m.reward_key,
                 "reward": m.reward,
                 "kind": m.kind,
-                "created_at": _iso(m.created_at),
+                "created_at": iso_utc(m.created_at),
             }
             for m in messages
         ],

@@ -22,7 +22,7 @@ import logging
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
@@ -42,14 +42,10 @@ from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
 from service.coordination import Coordination
 from service.db import session_scope, utcnow
 from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+from service.schemas import as_utc
 
 log = logging.getLogger("caldec.rewards")
 SETTLE_BATCH = 2000
-
-
-def _aware(moment: datetime) -> datetime:
-    """SQLite hands datetimes back without their (UTC) zone."""
-    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> UsedFor:
@@ -245,7 +241,7 @@ def _classify(
             raise Conflict(f"event {event_id!r} already has reward {prior.reward}, not {value}")
         return "duplicate"
     if window is not None and (
-        prior is not None or now > _aware(decision.created_at) + timedelta(seconds=window)
+        prior is not None or now > as_utc(decision.created_at) + timedelta(seconds=window)
     ):
         return "late"
     return "recorded"

@@ -24,6 +24,7 @@ from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
 from service.db import session_scope
 from service.deps import ReadKey, SessionFactoryDep, check_policy
 from service.errors import InvalidInput, NotFound
+from service.schemas import as_utc
 
 router = APIRouter()
 BUCKETS = {"minute": 60, "hour": 3600, "day": 86400}
@@ -62,8 +63,7 @@ def policy_stats(
         )
         counts: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(_zero))
         for created, arm, reward in rows:
-            moment = created if created.tzinfo else created.replace(tzinfo=UTC)
-            index = int((moment - start).total_seconds() // bucket)
+            index = int((as_utc(created) - start).total_seconds() // bucket)
             cell = counts[index][arm]
             cell[0] += 1
             if reward is not None:

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -11,7 +10,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.db import session_scope
 from service.inventory.tables import OrderRow, SalesRow
-from service.schemas import as_utc
+from service.schemas import iso_utc
 
 
 def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:
@@ -19,10 +18,6 @@ def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] 
     with session_scope(factory) as session:
         order = session.scalars(select(OrderRow).where(OrderRow.event_id == event_id)).first()
         return None if order is None else _order_view(session, order)
-
-
-def _iso(value: datetime | None) -> str | None:
-    return None if value is None else as_utc(value).isoformat()
 
 
 def _order_view(session: Session, order: OrderRow) -> dict[str, Any]:
@@ -33,7 +28,7 @@ def _order_view(session: Session, order: OrderRow) -> dict[str, Any]:
         "item": order.item,
         "store": order.store,
         "date": order.day.isoformat(),
-        "created_at": _iso(order.created_at),
+        "created_at": iso_utc(order.created_at),
         "planner": order.planner,
         "model_version": order.model_version,
         "inventory": order.inventory,
@@ -46,6 +41,6 @@ def _order_view(session: Session, order: OrderRow) -> dict[str, Any]:
             "sales": sales.sales,
             "waste": sales.waste,
             "stockouts": sales.stockouts,
-            "created_at": _iso(sales.created_at),
+            "created_at": iso_utc(sales.created_at),
         },
     }

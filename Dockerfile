@@ -11,7 +11,7 @@ COPY experiments ./experiments
 COPY cli ./cli
 RUN python -m venv /opt/venv \
  && /opt/venv/bin/pip install --no-cache-dir --upgrade pip \
- && /opt/venv/bin/pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu .
+ && /opt/venv/bin/pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu ".[fast,inventory]"
 
 FROM python:3.11-slim AS runtime
 RUN useradd --create-home --uid 10001 caldec

@@ -9,7 +9,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(BIN)/python -m pip install --quiet -e ".[all,dev]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -20,8 +20,8 @@ run: $(STAMP)
 	$(BIN)/caldec serve
 
 lint: $(STAMP)
-	$(BIN)/ruff check models service tests bench migrations experiments cli
-	$(BIN)/ruff format --check models service tests bench migrations experiments cli
+	$(BIN)/ruff check caldec/client caldec/__init__.py models service tests bench migrations experiments cli
+	$(BIN)/ruff format --check caldec/client caldec/__init__.py models service tests bench migrations experiments cli
 	$(BIN)/mypy
 
 test: $(STAMP) lint

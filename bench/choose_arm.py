@@ -39,10 +39,10 @@ from sqlalchemy.engine import make_url
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models import __version__  # noqa: E402
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
-from models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
-from service.migrate import upgrade  # noqa: E402
+from caldec.models import __version__  # noqa: E402
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
+from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()
 D, K = 50, 10
@@ -109,7 +109,7 @@ def _start(url: str, port: int, log: Path) -> subprocess.Popen[bytes]:
     }
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve"],
+            [sys.executable, "-m", "caldec.service.cli", "serve"],
             cwd=ROOT,
             env=env,
             stdout=out,

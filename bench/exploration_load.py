@@ -32,12 +32,12 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from load import ARMS, FEATURES, Server, _bodies, _loadgen  # noqa: E402
 
-from models import __version__  # noqa: E402
-from models.bandits.callinucb import CalLinUCB  # noqa: E402
-from models.bandits.exploration import warm_up  # noqa: E402
-from models.bandits.factory import new_model  # noqa: E402
-from models.bandits.serving import ServedPolicy, ServingRules  # noqa: E402
-from service.migrate import upgrade  # noqa: E402
+from caldec.models import __version__  # noqa: E402
+from caldec.models.bandits.callinucb import CalLinUCB  # noqa: E402
+from caldec.models.bandits.exploration import warm_up  # noqa: E402
+from caldec.models.bandits.factory import new_model  # noqa: E402
+from caldec.models.bandits.serving import ServedPolicy, ServingRules  # noqa: E402
+from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()
 RULES = ("ucb", "softmax", "thompson")

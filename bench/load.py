@@ -47,8 +47,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 from choose_arm import _free_port, _scratch_postgres  # noqa: E402
 from load_report import mean_max, plots, table, verdicts  # noqa: E402
 
-from models import __version__  # noqa: E402
-from service.migrate import upgrade  # noqa: E402
+from caldec.models import __version__  # noqa: E402
+from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()
 ARMS, FEATURES = 10, 50
@@ -77,7 +77,7 @@ class Server:
         env.pop("PROMETHEUS_MULTIPROC_DIR", None)
         with log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve", "--workers", str(workers)],
+                [sys.executable, "-m", "caldec.service.cli", "serve", "--workers", str(workers)],
                 cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
             )  # fmt: skip
         self.memory: list[dict[str, float]] = []
@@ -178,7 +178,7 @@ def _warm_policy(port: int, seed: int, n: int = 600) -> int:
 def _decisions_logged(url: str) -> int:
     from sqlalchemy import create_engine, func, select
 
-    from service.bandits.tables import DecisionRow
+    from caldec.service.bandits.tables import DecisionRow
 
     engine = create_engine(url)
     with engine.connect() as conn:

@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from experiments.mbrl.episodes import make_env
-from models.mbrl.dynamics import Dynamics
-from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
-from models.mbrl.mpc import MPCAgent, MPCConfig
-from models.mbrl.recalibration import DimensionwiseRecalibrator
-from models.mbrl.tasks import TASKS, get_task
+from caldec.experiments.mbrl.episodes import make_env
+from caldec.models.mbrl.dynamics import Dynamics
+from caldec.models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
+from caldec.models.mbrl.mpc import MPCAgent, MPCConfig
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.mbrl.tasks import TASKS, get_task
 
 
 def measure(

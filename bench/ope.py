@@ -34,17 +34,17 @@ from rich.console import Console
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from models import __version__  # noqa: E402
-from models.bandits.factory import new_model  # noqa: E402
-from models.bandits.offline import LoggedStream, play_candidate  # noqa: E402
-from models.bandits.serving import ServingRules  # noqa: E402
-from models.ope.estimators import (  # noqa: E402
+from caldec.models import __version__  # noqa: E402
+from caldec.models.bandits.factory import new_model  # noqa: E402
+from caldec.models.bandits.offline import LoggedStream, play_candidate  # noqa: E402
+from caldec.models.bandits.serving import ServingRules  # noqa: E402
+from caldec.models.ope.estimators import (  # noqa: E402
     ESTIMATORS,
     BootstrapConfig,
     LoggedFeedback,
     evaluate_candidate,
 )
-from models.ope.reward_model import cross_fitted_rewards  # noqa: E402
+from caldec.models.ope.reward_model import cross_fitted_rewards  # noqa: E402
 
 console = Console()
 D, K = 50, 10
@@ -117,8 +117,8 @@ def make_database(path: Path, n: int, seed: int) -> str:
     """A migrated SQLite file with one policy and ``n`` rewarded decisions."""
     from sqlalchemy import create_engine, insert
 
-    from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-    from service.migrate import upgrade
+    from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+    from caldec.service.migrate import upgrade
 
     url = f"sqlite:///{path}"
     upgrade(url)
@@ -158,8 +158,8 @@ def make_database(path: Path, n: int, seed: int) -> str:
 
 def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
     """One export in this (fresh) process: seconds and the process's peak memory."""
-    from service.bandits import export
-    from service.db import make_engine, make_session_factory
+    from caldec.service.bandits import export
+    from caldec.service.db import make_engine, make_session_factory
 
     engine = make_engine(url)
     factory = make_session_factory(engine)
@@ -168,7 +168,7 @@ def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
     start = time.perf_counter()
     count = 0
     if kind == "npz":
-        from service.bandits.export_files import write_npz
+        from caldec.service.bandits.export_files import write_npz
 
         count = write_npz(factory, shape, out)
     else:

@@ -36,11 +36,11 @@ from rich.console import Console
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from experiments.inventory.replay import HISTORY_DAYS, progress_bar, replay_planner  # noqa: E402
-from models import __version__  # noqa: E402
-from models.datasets.favorita import TEST_START, load_favorita  # noqa: E402
-from models.inventory.replenishment import PAPER_RULES  # noqa: E402
-from service.migrate import upgrade  # noqa: E402
+from caldec.experiments.inventory.replay import HISTORY_DAYS, progress_bar, replay_planner  # noqa: E402
+from caldec.models import __version__  # noqa: E402
+from caldec.models.datasets.favorita import TEST_START, load_favorita  # noqa: E402
+from caldec.models.inventory.replenishment import PAPER_RULES  # noqa: E402
+from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()
 
@@ -90,7 +90,9 @@ def main() -> None:
             "CALDEC_INVENTORY_MODEL": str(args.model),
             "CALDEC_LOG_LEVEL": "warning",
         }
-        proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], cwd=ROOT, env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "caldec.service.cli", "serve"], cwd=ROOT, env=env
+        )
         base = f"http://127.0.0.1:{port}"
         try:
             for _ in range(600):

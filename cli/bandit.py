@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from cli.common import csv_list, search_dirs
+from caldec.cli.common import csv_list, search_dirs
 
 
 def bench_bandit(
@@ -26,8 +26,8 @@ def bench_bandit(
     resume: bool = typer.Option(False, help="keep the runs already in OUT/runs.jsonl"),
 ) -> None:
     """Table 1 in process: datasets x policies x seeds -> results.json, results.md, plots."""
-    from experiments.bandit.bench import BenchConfig, run_bench
-    from experiments.bandit.policies import DEFAULT_POLICIES
+    from caldec.experiments.bandit.bench import BenchConfig, run_bench
+    from caldec.experiments.bandit.policies import DEFAULT_POLICIES
 
     names = list(DEFAULT_POLICIES) if policies == "all" else csv_list(policies)
     config = BenchConfig(
@@ -61,11 +61,11 @@ def replay_bandit(
     label: str | None = typer.Option(None),
 ) -> None:
     """Replay a bandit stream through the live API and compare with the in-process run."""
-    from experiments.bandit.bench import make_task, run_name
-    from experiments.bandit.policies import resolve
-    from experiments.bandit.replay import ReplayError, replay
-    from models.datasets.bandit_tables import load_table
-    from models.datasets.bandit_tasks import SYNTHETIC
+    from caldec.experiments.bandit.bench import make_task, run_name
+    from caldec.experiments.bandit.policies import resolve
+    from caldec.experiments.bandit.replay import ReplayError, replay
+    from caldec.models.datasets.bandit_tables import load_table
+    from caldec.models.datasets.bandit_tasks import SYNTHETIC
 
     spec = resolve([policy])[0]
     table = None if dataset == SYNTHETIC else load_table(dataset, search_dirs(data_dir), label)

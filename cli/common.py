@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from service.settings import Settings
+from caldec.service.settings import Settings
 
 
 def csv_list(value: str) -> list[str]:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from service.settings import Settings
+from caldec.service.settings import Settings
 
 data_app = typer.Typer(help="Datasets: fetch the public UCI sources.", no_args_is_help=True)
 
@@ -17,8 +17,8 @@ def data_fetch(
     data_dir: Path | None = typer.Option(None, help="where to save it (default CALDEC_DATA_DIR)"),
 ) -> None:
     """Download NAME into the data folder as NAME.csv.gz with a 'label' column."""
-    from experiments.datasets import fetch_public
-    from models.errors import ModelError
+    from caldec.experiments.datasets import fetch_public
+    from caldec.models.errors import ModelError
 
     try:
         path = fetch_public(name, data_dir or Settings().data_dir)

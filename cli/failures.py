@@ -28,8 +28,8 @@ from sqlalchemy.exc import (
     ProgrammingError,
 )
 
-from models.errors import ModelError
-from service.errors import ServiceError
+from caldec.models.errors import ModelError
+from caldec.service.errors import ServiceError
 
 # SQLite's "no such table", PostgreSQL's 42P01 "relation ... does not exist"
 MISSING_TABLE = ("no such table", "undefinedtable")
@@ -91,9 +91,9 @@ def _first_line(value: object) -> str:
 def _named_failure(exc: BaseException) -> bool:
     """The experiments' own expected failures (imported only once something failed)."""
     try:
-        from experiments.bandit.replay import ReplayError
-        from experiments.inventory.arms import ArmError
-        from experiments.inventory.runlog import ReplayError as InventoryReplayError
+        from caldec.experiments.bandit.replay import ReplayError
+        from caldec.experiments.inventory.arms import ArmError
+        from caldec.experiments.inventory.runlog import ReplayError as InventoryReplayError
     except ImportError:  # a light install without the experiments: not one of theirs
         return False
     return isinstance(exc, ReplayError | ArmError | InventoryReplayError)

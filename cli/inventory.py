@@ -9,10 +9,10 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from cli.common import csv_list
+from caldec.cli.common import csv_list
 
 if TYPE_CHECKING:
-    from models.datasets.favorita import Calendar
+    from caldec.models.datasets.favorita import Calendar
 
 # the calendar options every inventory command takes (defaults: the paper's)
 TRAIN_START = typer.Option("2014-01-01", help="first training day (YYYY-MM-DD)")
@@ -23,8 +23,8 @@ TEST_END = typer.Option("2016-08-31", help="last test day")
 
 def _calendar(train_start: str, train_end: str, test_start: str, test_end: str) -> Calendar:
     """The calendar of the options, or a one-line error (exit 2)."""
-    from models.datasets.favorita import Calendar
-    from models.errors import ModelInputError
+    from caldec.models.datasets.favorita import Calendar
+    from caldec.models.errors import ModelInputError
 
     try:
         return Calendar(train_start, train_end, test_start, test_end)
@@ -48,7 +48,7 @@ def inventory_synth(
     seed: int = typer.Option(0),
 ) -> None:
     """Write seeded, Favorita-shaped sales files (the same loader reads them and Kaggle's)."""
-    from models.datasets.favorita_synth import SynthConfig, write
+    from caldec.models.datasets.favorita_synth import SynthConfig, write
 
     config = SynthConfig(n_items=items, n_stores=stores, start=start, end=end, seed=seed)
     for path in write(config, out):
@@ -75,10 +75,10 @@ def inventory_train(
     forecasts the named store's own series (and requires the store)."""
     from rich.progress import Progress
 
-    from models.datasets.favorita import load_panel
-    from models.inventory.demand_model import DemandModelConfig
-    from models.inventory.features import n_features
-    from models.inventory.forecaster import save, train_forecaster
+    from caldec.models.datasets.favorita import load_panel
+    from caldec.models.inventory.demand_model import DemandModelConfig
+    from caldec.models.inventory.features import n_features
+    from caldec.models.inventory.forecaster import save, train_forecaster
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
     if by not in ("item", "store"):
@@ -137,13 +137,13 @@ def replay_inventory(
     """
     from rich.console import Console
 
-    from experiments.inventory.arms import ArmError, check_arms, run_arm
-    from experiments.inventory.replay import progress_bar
-    from experiments.inventory.report import write
-    from experiments.inventory.runlog import ReplayError, RunLog
-    from models.datasets.favorita import load_panel
-    from models.errors import ModelInputError
-    from models.inventory.replenishment import Replenishment
+    from caldec.experiments.inventory.arms import ArmError, check_arms, run_arm
+    from caldec.experiments.inventory.replay import progress_bar
+    from caldec.experiments.inventory.report import write
+    from caldec.experiments.inventory.runlog import ReplayError, RunLog
+    from caldec.models.datasets.favorita import load_panel
+    from caldec.models.errors import ModelInputError
+    from caldec.models.inventory.replenishment import Replenishment
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
     try:
@@ -201,7 +201,7 @@ def replay_inventory(
         raise typer.Exit(1) from exc
     recalibrators = None
     if model is not None:
-        from models.inventory.forecaster import load
+        from caldec.models.inventory.forecaster import load
 
         recalibrators = list(load(model).model.recalibrators_)
     write(rows, panel, out, console, recalibrators)

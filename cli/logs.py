@@ -24,8 +24,8 @@ def _fail(message: str, code: int = 2) -> typer.Exit:
 def _database() -> Iterator[Any]:
     """A session factory on ``CALDEC_DATABASE_URL``; a database that does not answer is a
     one-line error, not a traceback."""
-    from service.db import database_answers, make_engine, make_session_factory
-    from service.settings import Settings
+    from caldec.service.db import database_answers, make_engine, make_session_factory
+    from caldec.service.settings import Settings
 
     settings = Settings()
     engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
@@ -42,8 +42,8 @@ def _clean_errors() -> Iterator[None]:
     from pydantic import ValidationError
     from sqlalchemy.exc import DBAPIError
 
-    from models.errors import ModelInputError
-    from service.errors import ServiceError
+    from caldec.models.errors import ModelInputError
+    from caldec.service.errors import ServiceError
 
     try:
         yield
@@ -79,7 +79,7 @@ def export_command(
     end: str | None = typer.Option(None, "--to", help="decisions before this time (ISO)"),
 ) -> None:
     """Write a policy's rewarded rounds to a file VW or OBP reads (constant memory)."""
-    from service.bandits import export, export_files
+    from caldec.service.bandits import export, export_files
 
     since, until = _time(start, "from"), _time(end, "to")
     suffix = out.suffix.lower()
@@ -133,9 +133,9 @@ def ope_command(
     bootstrap intervals and effective sample sizes."""
     from rich.progress import Progress
 
-    from experiments.ope import report
-    from models.ope.logs import read_log
-    from service.bandits.evaluation import EvaluationRequest, evaluate_log
+    from caldec.experiments.ope import report
+    from caldec.models.ope.logs import read_log
+    from caldec.service.bandits.evaluation import EvaluationRequest, evaluate_log
 
     if (log is None) == (policy is None):
         raise _fail("give exactly one of --log FILE or --policy NAME")
@@ -150,7 +150,7 @@ def ope_command(
             logged = read_log(log, format)
             source = str(log)
         else:
-            from service.bandits import export
+            from caldec.service.bandits import export
 
             with _database() as factory:
                 shape = export.policy_shape(factory, str(policy))
@@ -183,9 +183,9 @@ def import_command(
 ) -> None:
     """Append a log's rounds to a policy (its propensities kept), creating it if asked; a
     running server learns them within CALDEC_SYNC_INTERVAL_SECONDS."""
-    from models.ope.logs import read_log
-    from service.bandits.importer import arm_names, import_log
-    from service.bandits.schemas import PolicyCreate
+    from caldec.models.ope.logs import read_log
+    from caldec.service.bandits.importer import arm_names, import_log
+    from caldec.service.bandits.schemas import PolicyCreate
 
     with _clean_errors():
         logged = read_log(log, format)

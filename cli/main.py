@@ -7,14 +7,14 @@ import sys
 
 import typer
 
-from cli.bandit import bench_bandit, replay_bandit
-from cli.data import data_app
-from cli.inventory import inventory_app, replay_inventory
-from cli.logs import export_command, import_command, ope_command
-from cli.mbrl import mbrl_app
-from cli.ope_checks import ope_obd, ope_uci
-from service.cli import app as service_app
-from service.settings import Settings
+from caldec.cli.bandit import bench_bandit, replay_bandit
+from caldec.cli.data import data_app
+from caldec.cli.inventory import inventory_app, replay_inventory
+from caldec.cli.logs import export_command, import_command, ope_command
+from caldec.cli.mbrl import mbrl_app
+from caldec.cli.ope_checks import ope_obd, ope_uci
+from caldec.service.cli import app as service_app
+from caldec.service.settings import Settings
 
 app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
 app.registered_commands += service_app.registered_commands
@@ -41,7 +41,7 @@ app.add_typer(data_app, name="data")
 def main() -> None:
     """The ``caldec`` console script: ``app`` with expected failures as one line
     (``cli/failures.py``; ``--debug`` for the traceback)."""
-    from cli.failures import run
+    from caldec.cli.failures import run
 
     run(app, sys.argv, lambda: Settings().database_url)
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from cli.common import csv_list
+from caldec.cli.common import csv_list
 
 mbrl_app = typer.Typer(
     help="Calibrated PETS on gymnasium MuJoCo tasks (offline jobs, optionally on Ray).",
@@ -54,10 +54,10 @@ def mbrl_run(
     progress: bool = typer.Option(True),
 ) -> None:
     """Run PETS (Algorithm 1) calibrated and/or uncalibrated; resumes from checkpoints."""
-    from experiments.mbrl.config import make_config
-    from experiments.mbrl.report import write_results
-    from experiments.mbrl.scale import run_ray, run_serial
-    from models.errors import ModelInputError
+    from caldec.experiments.mbrl.config import make_config
+    from caldec.experiments.mbrl.report import write_results
+    from caldec.experiments.mbrl.scale import run_ray, run_serial
+    from caldec.models.errors import ModelInputError
 
     variants = [True, False] if calibrate is None else [calibrate]
     overrides = {
@@ -110,8 +110,8 @@ def mbrl_collect(
     checkpoint: Path | None = typer.Option(None, help="a run folder: OUT/runs/<run id>"),
 ) -> None:
     """Record transitions (obs, act, next_obs, rew, done, episode) with a policy."""
-    from experiments.mbrl.offline import collect
-    from models.errors import ModelInputError
+    from caldec.experiments.mbrl.offline import collect
+    from caldec.models.errors import ModelInputError
 
     try:
         summary = collect(env, out, episodes, steps, seed, policy, checkpoint)
@@ -136,8 +136,8 @@ def mbrl_replay(
     plots: bool = typer.Option(True),
 ) -> None:
     """Fit the ensemble offline, recalibrate it, and score it on held-out episodes."""
-    from experiments.mbrl.offline import replay
-    from models.errors import ModelInputError
+    from caldec.experiments.mbrl.offline import replay
+    from caldec.models.errors import ModelInputError
 
     try:
         result = replay(

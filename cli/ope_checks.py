@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from cli.common import csv_list, search_dirs
+from caldec.cli.common import csv_list, search_dirs
 
 
 def ope_uci(
@@ -22,10 +22,10 @@ def ope_uci(
 ) -> None:
     """Log a UCI stream with epsilon-greedy CalLinUCB through the API, then estimate other
     policies' values from that log and compare with their true values."""
-    from experiments.bandit.bench import make_task
-    from experiments.bandit.replay import ReplayError
-    from experiments.ope.uci_check import CheckConfig, check_dataset, write
-    from models.datasets.bandit_tables import load_table
+    from caldec.experiments.bandit.bench import make_task
+    from caldec.experiments.bandit.replay import ReplayError
+    from caldec.experiments.ope.uci_check import CheckConfig, check_dataset, write
+    from caldec.models.datasets.bandit_tables import load_table
 
     config = CheckConfig(url=url, out=out, seed=seed, resamples=resamples)
     out.mkdir(parents=True, exist_ok=True)
@@ -58,7 +58,7 @@ def ope_obd(
 ) -> None:
     """The Open Bandit Dataset check: the uniform-random policy's value estimated from the
     Bernoulli-TS log, against the random log's own mean (and Bernoulli TS from the random log)."""
-    from experiments.ope.obd_check import find_obd, run_obd_check, write
+    from caldec.experiments.ope.obd_check import find_obd, run_obd_check, write
 
     folder = find_obd(search_dirs(data_dir))
     if folder is None:

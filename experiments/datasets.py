@@ -13,8 +13,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from models.datasets.bandit_tables import PUBLIC_SOURCES, DatasetUnavailable
-from models.errors import ModelInputError
+from caldec.models.datasets.bandit_tables import PUBLIC_SOURCES, DatasetUnavailable
+from caldec.models.errors import ModelInputError
 
 
 def fetch_public(name: str, data_dir: Path, timeout: float = 30.0) -> Path:

@@ -6,11 +6,11 @@ from __future__ import annotations
 from alembic import context
 from sqlalchemy import pool
 
-import service.auth.tables  # noqa: F401  (registers the tables on the metadata)
-import service.bandits.tables  # noqa: F401
-import service.inventory.tables  # noqa: F401
-from service.db import Base, make_engine
-from service.settings import Settings
+import caldec.service.auth.tables  # noqa: F401  (registers the tables on the metadata)
+import caldec.service.bandits.tables  # noqa: F401
+import caldec.service.inventory.tables  # noqa: F401
+from caldec.service.db import Base, make_engine
+from caldec.service.settings import Settings
 
 config = context.config
 target_metadata = Base.metadata

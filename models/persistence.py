@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ModelInputError
+from caldec.models.errors import ModelInputError
 
 FORMAT_VERSION = 1
 _VERSION_KEY = "__format_version__"

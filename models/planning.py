@@ -11,8 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 Objective = Callable[[FloatArray], FloatArray]
 

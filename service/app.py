@@ -10,35 +10,36 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from models import __version__
-from models.bandits.exploration import warm_up as thompson_warm_up
-from models.inventory.rollout import warm_up
-from service import api_docs, health, openapi
-from service.auth.keys import KeyChecker
-from service.auth.middleware import Authenticate
-from service.bandits import decision_log
-from service.bandits.evaluation_jobs import EvaluationRunner
-from service.bandits.jobs import BanditJob
-from service.bandits.lifecycle_router import router as lifecycle_router
-from service.bandits.router import bench_router
-from service.bandits.router import router as bandit_router
-from service.bandits.runtime import Registry
-from service.bandits.stats import router as stats_router
-from service.body_limit import BodySizeLimit
-from service.connections import quiet_accept_errors
-from service.coordination import Coordination
-from service.db import make_engine, make_session_factory, session_scope
-from service.errors import install_error_handlers
-from service.events import router as events_router
-from service.inventory.jobs import InventoryJob
-from service.inventory.router import router as inventory_router
-from service.inventory.runtime import InventoryRuntime, load_demand_model
-from service.json_body import JSONBodies
-from service.logs import configure_logging
-from service.metrics import RequestTimer
-from service.metrics import router as metrics_router
-from service.settings import Settings
-from service.worker import Worker
+from caldec.models import __version__
+from caldec.models.bandits.exploration import warm_up as thompson_warm_up
+from caldec.service import api_docs, health, openapi, ui
+from caldec.service.auth.keys import KeyChecker
+from caldec.service.auth.middleware import Authenticate
+from caldec.service.bandits import decision_log
+from caldec.service.bandits.evaluation_jobs import EvaluationRunner
+from caldec.service.bandits.jobs import BanditJob
+from caldec.service.bandits.lifecycle_router import router as lifecycle_router
+from caldec.service.bandits.pending import router as pending_router
+from caldec.service.bandits.router import bench_router
+from caldec.service.bandits.router import router as bandit_router
+from caldec.service.bandits.runtime import Registry
+from caldec.service.bandits.stats import router as stats_router
+from caldec.service.body_limit import BodySizeLimit
+from caldec.service.connections import quiet_accept_errors
+from caldec.service.coordination import Coordination
+from caldec.service.db import make_engine, make_session_factory, session_scope
+from caldec.service.errors import install_error_handlers
+from caldec.service.events import router as events_router
+from caldec.service.extras import install_extra_handler, missing_extra, needs_extra_message
+from caldec.service.inventory.jobs import InventoryJob
+from caldec.service.inventory.router import router as inventory_router
+from caldec.service.inventory.runtime import InventoryRuntime, load_demand_model
+from caldec.service.json_body import JSONBodies
+from caldec.service.logs import configure_logging
+from caldec.service.metrics import RequestTimer
+from caldec.service.metrics import router as metrics_router
+from caldec.service.settings import Settings
+from caldec.service.worker import Worker
 
 log = logging.getLogger("caldec")
 
@@ -87,8 +88,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 "webhooks signed" if settings.webhook_secret else "webhooks unsigned",
             )
         inventory = InventoryRuntime(settings)
-        load_demand_model(factory, inventory)
+        try:
+            load_demand_model(factory, inventory)
+        except ModuleNotFoundError as exc:  # a stored demand model, an install without its extra
+            if missing_extra(exc) is None:
+                raise
+            log.warning("the stored demand model is not served: %s", needs_extra_message(exc))
         if inventory.forecaster is not None:  # compile the planner now, not on the first order
+            from caldec.models.inventory.rollout import warm_up
+
             threading.Thread(target=warm_up, name="caldec-planner-warm-up", daemon=True).start()
         threading.Thread(  # and the exact Thompson probability, not on the first decision
             target=thompson_warm_up, name="caldec-thompson-warm-up", daemon=True
@@ -139,6 +147,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     openapi.install(app)
     install_error_handlers(app)
+    install_extra_handler(app)
     app.add_middleware(RequestTimer)  # innermost, to see the matched route
     app.add_middleware(JSONBodies)
     app.add_middleware(
@@ -154,6 +163,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(lifecycle_router)
     app.include_router(events_router)
     app.include_router(stats_router)
+    app.include_router(pending_router)
+    app.include_router(ui.router)
     app.include_router(inventory_router)
     if settings.bench_endpoints:
         app.include_router(bench_router)

@@ -8,7 +8,7 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.errors import PayloadTooLarge, RequestTimeout, ServiceError, error_body
+from caldec.service.errors import PayloadTooLarge, RequestTimeout, ServiceError, error_body
 
 
 class _TooLarge(Exception):

@@ -10,8 +10,8 @@ import json
 import typer
 import uvicorn
 
-from service.cli_keys import keys_app
-from service.settings import Settings
+from caldec.service.cli_keys import keys_app
+from caldec.service.settings import Settings
 
 app = typer.Typer(help="caldec: decisions with calibrated uncertainty.", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")
@@ -20,7 +20,7 @@ app.add_typer(keys_app, name="keys")
 @app.command()
 def migrate() -> None:
     """Migrate the database at CALDEC_DATABASE_URL to the newest schema."""
-    from service.migrate import upgrade
+    from caldec.service.migrate import upgrade
 
     settings = Settings()
     upgrade(settings.database_url)
@@ -30,8 +30,8 @@ def migrate() -> None:
 @app.command()
 def seed() -> None:
     """Create the demo policies (demo-linucb, demo-callinucb) if they are missing."""
-    from service.db import make_engine, make_session_factory
-    from service.seed import seed_demo
+    from caldec.service.db import make_engine, make_session_factory
+    from caldec.service.seed import seed_demo
 
     settings = Settings()
     engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
@@ -57,9 +57,9 @@ def serve(
     import shutil
     import tempfile
 
-    from service.app import create_app
-    from service.connections import uvicorn_options
-    from service.coordination import sqlite_file
+    from caldec.service.app import create_app
+    from caldec.service.connections import uvicorn_options
+    from caldec.service.coordination import sqlite_file
 
     settings = Settings()
     options = {
@@ -81,7 +81,9 @@ def serve(
         os.environ["PROMETHEUS_MULTIPROC_DIR"] = made
     try:
         # each worker process builds its app from the environment, in elected mode
-        uvicorn.run("service.app:create_elected_app", factory=True, workers=workers, **options)
+        uvicorn.run(
+            "caldec.service.app:create_elected_app", factory=True, workers=workers, **options
+        )
     finally:
         if made is not None:
             shutil.rmtree(made, ignore_errors=True)
@@ -93,9 +95,9 @@ def refit_command(policy: str = typer.Option(..., "--policy", help="policy name"
 
     A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.
     """
-    from service.bandits.refit import refit_named
-    from service.db import make_engine, make_session_factory
-    from service.errors import NotFound, ServiceError
+    from caldec.service.bandits.refit import refit_named
+    from caldec.service.db import make_engine, make_session_factory
+    from caldec.service.errors import NotFound, ServiceError
 
     settings = Settings()
     engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)

@@ -11,8 +11,8 @@ keys_app = typer.Typer(help="API keys (stored hashed) with scopes.", no_args_is_
 
 
 def _factory() -> sessionmaker[Session]:
-    from service.db import make_engine, make_session_factory
-    from service.settings import Settings
+    from caldec.service.db import make_engine, make_session_factory
+    from caldec.service.settings import Settings
 
     return make_session_factory(make_engine(Settings().database_url))
 
@@ -21,8 +21,8 @@ def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[
     """The names in ``names`` that no policy has (a key for them could never be used)."""
     from sqlalchemy import select
 
-    from service.bandits.tables import PolicyRow
-    from service.db import session_scope
+    from caldec.service.bandits.tables import PolicyRow
+    from caldec.service.db import session_scope
 
     if not names:
         return []
@@ -38,8 +38,8 @@ def keys_create(
     policy: list[str] | None = typer.Option(None, help="restrict to these policies (repeatable)"),
 ) -> None:
     """Create a key and print it once; only its hash is stored."""
-    from service.auth.keys import create_key
-    from service.errors import ServiceError
+    from caldec.service.auth.keys import create_key
+    from caldec.service.errors import ServiceError
 
     factory = _factory()
     unknown = _unknown_policies(factory, policy or [])
@@ -57,7 +57,7 @@ def keys_create(
 @keys_app.command("list")
 def keys_list() -> None:
     """Every key's id, name, scopes, policies and dates (never the key)."""
-    from service.auth.keys import list_keys
+    from caldec.service.auth.keys import list_keys
 
     typer.echo(json.dumps(list_keys(_factory()), indent=2))
 
@@ -65,8 +65,8 @@ def keys_list() -> None:
 @keys_app.command("revoke")
 def keys_revoke(key_id: str = typer.Argument(..., help="the key id (cdk_<id>_...)")) -> None:
     """Revoke a key; servers stop accepting it within CALDEC_KEY_CACHE_SECONDS."""
-    from service.auth.keys import revoke_key
-    from service.errors import ServiceError
+    from caldec.service.auth.keys import revoke_key
+    from caldec.service.errors import ServiceError
 
     try:
         info = revoke_key(_factory(), key_id)

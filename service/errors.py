@@ -11,8 +11,8 @@ from sqlalchemy.exc import DataError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from models.errors import ModelInputError
-from service.metrics import DB_TIMEOUTS
+from caldec.models.errors import ModelInputError
+from caldec.service.metrics import DB_TIMEOUTS
 
 log = logging.getLogger("caldec")
 RETRY_AFTER_SECONDS = 1

@@ -9,11 +9,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path
 
-from service.bandits.events import decision_view
-from service.deps import ReadKey, SessionFactoryDep
-from service.errors import NotFound
-from service.inventory.events import order_view
-from service.schemas import NAME_PATTERN
+from caldec.service.bandits.events import decision_view
+from caldec.service.deps import ReadKey, SessionFactoryDep
+from caldec.service.errors import NotFound
+from caldec.service.inventory.events import order_view
+from caldec.service.schemas import NAME_PATTERN
 
 router = APIRouter()
 _EVENT_ID = re.compile(NAME_PATTERN)

@@ -45,7 +45,7 @@ from sqlalchemy import insert
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DataError, DBAPIError, IntegrityError
 
-from service.errors import DatabaseUnavailable, InvalidInput
+from caldec.service.errors import DatabaseUnavailable, InvalidInput
 
 log = logging.getLogger("caldec.group_commit")
 _BUSY = object()  # SQLite was locked and nothing was written (inline mode retries)

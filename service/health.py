@@ -7,8 +7,8 @@ import os
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
-from service.db import database_answers
-from service.worker import Worker
+from caldec.service.db import database_answers
+from caldec.service.worker import Worker
 
 router = APIRouter(tags=["health"])
 

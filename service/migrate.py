@@ -12,7 +12,7 @@ from alembic.config import Config
 def script_location() -> Path:
     """The ``migrations`` package's folder, found without importing it: the migrations sit
     above the service (they import its tables), so the service only points Alembic at them."""
-    spec = importlib.util.find_spec("migrations")
+    spec = importlib.util.find_spec("caldec.migrations")
     if spec is None or not spec.submodule_search_locations:
         raise RuntimeError("the migrations package is not installed")
     return Path(next(iter(spec.submodule_search_locations)))

@@ -30,8 +30,11 @@ DESCRIPTIONS = {
     "409": "A conflict: a name or event id taken by another request, or a state that forbids it",
     "413": "The body is over the size limit",
     "422": "Invalid input; nothing was written",
+    "501": "This install lacks the extra the route needs (pip install 'caldec[inventory]')",
     "503": "The database or the policy cannot answer now (see Retry-After)",
 }
+# the routes whose modules come with an extra (service/extras.py)
+EXTRA_PATHS = ("/order", "/orders", "/orders/evaluate", "/webhooks/sales", "/inventory/")
 OPEN_PATHS = frozenset({"/healthz", "/livez"})
 KEYED: list[dict[str, list[str]]] = [{"bearer": []}, {"apiKey": []}, {}]
 
@@ -44,6 +47,8 @@ def _statuses(path: str, method: str, operation: dict[str, Any]) -> list[str]:
         codes.append("404")
     if method in ("post", "delete", "put", "patch"):
         codes += ["400", "408", "409", "413"]
+    if path.startswith(EXTRA_PATHS):
+        codes.append("501")
     return sorted(codes)
 
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import repository, service
-from service.bandits.runtime import Registry
-from service.bandits.schemas import PolicyCreate
+from caldec.service.bandits import repository, service
+from caldec.service.bandits.runtime import Registry
+from caldec.service.bandits.schemas import PolicyCreate
 
 DEMO_POLICIES = (
     PolicyCreate(name="demo-linucb", algorithm="linucb", arms=["a", "b", "c"], n_features=8),

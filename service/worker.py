@@ -19,7 +19,7 @@ import logging
 import threading
 from typing import Protocol
 
-from service.coordination import Coordination
+from caldec.service.coordination import Coordination
 
 log = logging.getLogger("caldec.worker")
 

@@ -7,7 +7,9 @@ server fails them.
 
 from __future__ import annotations
 
+import importlib.abc
 import os
+import sys
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,9 +20,26 @@ from hypothesis import settings as hypothesis_settings
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
-from service.migrate import upgrade
+from caldec.service.migrate import upgrade
 
 PG_ENV = "CALDEC_TEST_POSTGRES_URL"
+
+
+class _NoOldTopLevelNames(importlib.abc.MetaPathFinder):
+    """Installed, the folders are ``caldec.models`` and so on, and nothing named ``models`` or
+    ``service`` exists; in the repository they would still import from the working directory.
+    Refusing them here makes a module found by an old name (a string, say) fail in the tests,
+    as it would for a user."""
+
+    OLD = frozenset({"models", "service", "experiments", "migrations", "cli"})
+
+    def find_spec(self, name: str, path: object = None, target: object = None) -> None:
+        if name.split(".")[0] in self.OLD:
+            raise ModuleNotFoundError(f"import caldec.{name}, not {name}", name=name)
+        return None
+
+
+sys.meta_path.insert(0, _NoOldTopLevelNames())
 
 # Property tests draw the same examples on every run, so CI cannot flake on a rare draw;
 # HYPOTHESIS_PROFILE=explore searches afresh.

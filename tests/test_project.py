@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app as cli
+from caldec.cli.main import app as cli
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -46,12 +46,20 @@ def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
     ("leak", "code", "contract"),
     [
         ("models/leak.py", "import sqlalchemy\n", "models/ is pure"),
-        ("service/leak.py", "import experiments.bandit.bench\n", "floors"),
-        ("experiments/leak.py", "import cli.main\n", "floors"),
-        ("service/inventory/leak.py", "import service.bandits.tables\n", "domains are independent"),
+        ("service/leak.py", "import caldec.experiments.bandit.bench\n", "floors"),
+        ("experiments/leak.py", "import caldec.cli.main\n", "floors"),
+        (
+            "service/inventory/leak.py",
+            "import caldec.service.bandits.tables\n",
+            "domains are independent",
+        ),
         ("service/db_leak.py", "", "shared pieces know no domain"),
-        ("models/inventory/leak.py", "import models.bandits.linucb\n", "domains are independent"),
-        ("caldec/client/leak.py", "import service.signatures\n", "caldec.client is light"),
+        (
+            "models/inventory/leak.py",
+            "import caldec.models.bandits.linucb\n",
+            "domains are independent",
+        ),
+        ("caldec/client/leak.py", "import caldec.service.signatures\n", "caldec.client is light"),
     ],
 )
 def test_the_import_rules_would_catch_a_violation(
@@ -59,11 +67,13 @@ def test_the_import_rules_would_catch_a_violation(
 ) -> None:
     # Run the same contracts over a copy of the tree with one forbidden import added.
     for package in ("caldec", "models", "service", "experiments", "cli", "migrations"):
-        shutil.copytree(ROOT / package, tmp_path / package)
+        shutil.copytree(ROOT / package, tmp_path / package, symlinks=True)
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
     if leak == "service/db_leak.py":  # a shared piece reaching into a domain
         db = tmp_path / "service" / "db.py"
-        db.write_text(db.read_text() + "\n\ndef _leak() -> None:\n    import service.bandits\n")
+        db.write_text(
+            db.read_text() + "\n\ndef _leak() -> None:\n    import caldec.service.bandits\n"
+        )
     else:
         (tmp_path / leak).write_text(code)
     result = _lint_imports(tmp_path, {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"})
@@ -107,10 +117,39 @@ def test_readme_shows_the_two_commands_and_ci_calls_make_test() -> None:
 
 def test_every_dependency_is_pinned() -> None:
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    deps = project["dependencies"] + project["optional-dependencies"]["dev"]
+    extras = project["optional-dependencies"]
+    deps = project["dependencies"] + [d for name, group in extras.items() if name != "all"
+                                      for d in group]  # fmt: skip
     unpinned = [d for d in deps if "==" not in d]
     assert unpinned == []
-    assert "torch==2.13.0" in project["dependencies"]
+    assert "torch==2.13.0" in extras["inventory"] and "torch==2.13.0" in extras["mbrl"]
+    assert not any(
+        d.startswith(("torch", "ray", "mujoco", "gymnasium", "numba", "scikit-learn"))
+        for d in project["dependencies"]
+    ), "the bandit service's core stays light"
+    assert extras["all"] == ["caldec[fast,inventory,mbrl,bench]"]
+
+
+def test_the_package_list_names_every_package_folder() -> None:
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    mapped = config["package-dir"]
+    on_disk = {"caldec", "caldec.client"}
+    for folder in ("models", "service", "experiments", "migrations", "cli"):
+        assert mapped[f"caldec.{folder}"] == folder
+        assert (ROOT / "caldec" / folder).resolve() == (ROOT / folder).resolve()
+        for init in (ROOT / folder).rglob("__init__.py"):
+            parts = init.parent.relative_to(ROOT).parts
+            on_disk.add(".".join(("caldec", *parts)))
+    assert set(config["packages"]) == on_disk
+
+
+def test_no_code_imports_the_folders_by_their_old_top_level_names() -> None:
+    tracked = subprocess.run(
+        ["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True, check=True
+    ).stdout.split()
+    pattern = re.compile(r"^\s*(from|import) (models|service|experiments|migrations|cli)\b", re.M)
+    old = [name for name in tracked if pattern.search((ROOT / name).read_text())]
+    assert old == [], f"import these as caldec.<folder>: {old}"
 
 
 def test_no_module_is_over_400_lines() -> None:

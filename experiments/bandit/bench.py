@@ -22,20 +22,20 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from experiments.bandit import plots, report
-from experiments.bandit.caldec_runner import run_caldec
-from experiments.bandit.peers import run_peer
-from experiments.bandit.policies import (
+from caldec.experiments.bandit import plots, report
+from caldec.experiments.bandit.caldec_runner import run_caldec
+from caldec.experiments.bandit.peers import run_peer
+from caldec.experiments.bandit.policies import (
     ALPHAS,
     BEST_CALLINUCB,
     BEST_LINUCB,
     PolicySpec,
     resolve,
 )
-from experiments.bandit.trace import Trace, metrics, regret_curve
-from models import __version__
-from models.datasets.bandit_tables import LabelledTable, load_table
-from models.datasets.bandit_tasks import (
+from caldec.experiments.bandit.trace import Trace, metrics, regret_curve
+from caldec.models import __version__
+from caldec.models.datasets.bandit_tables import LabelledTable, load_table
+from caldec.models.datasets.bandit_tasks import (
     SYNTHETIC,
     BanditTask,
     synthetic_linear_task,

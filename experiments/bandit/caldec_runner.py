@@ -21,16 +21,16 @@ from typing import Any
 
 import numpy as np
 
-from experiments.bandit.policies import PolicySpec, caldec_policy_body
-from experiments.bandit.trace import Trace, event_id
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.factory import new_model
-from models.bandits.refit import RefitNotPossible, RefitOutcome
-from models.bandits.serving import ServedPolicy, ServingRules
-from models.bandits.window import CalibrationWindow
-from models.calibration.metrics import bernoulli_pit, gaussian_pit
-from models.datasets.bandit_tasks import BanditTask
-from service.bandits.schemas import PolicyCreate
+from caldec.experiments.bandit.policies import PolicySpec, caldec_policy_body
+from caldec.experiments.bandit.trace import Trace, event_id
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.refit import RefitNotPossible, RefitOutcome
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.window import CalibrationWindow
+from caldec.models.calibration.metrics import bernoulli_pit, gaussian_pit
+from caldec.models.datasets.bandit_tasks import BanditTask
+from caldec.service.bandits.schemas import PolicyCreate
 
 
 def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) -> dict[str, Any]:

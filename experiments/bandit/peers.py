@@ -7,9 +7,9 @@ import time
 
 import numpy as np
 
-from experiments.bandit.policies import PolicySpec
-from experiments.bandit.trace import Trace
-from models.datasets.bandit_tasks import BanditTask
+from caldec.experiments.bandit.policies import PolicySpec
+from caldec.experiments.bandit.trace import Trace
+from caldec.models.datasets.bandit_tasks import BanditTask
 
 
 def run_peer(task: BanditTask, spec: PolicySpec, seed: int) -> Trace:

@@ -13,12 +13,12 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.stats import norm  # noqa: E402
 
-from experiments.bandit.policies import (  # noqa: E402
+from caldec.experiments.bandit.policies import (  # noqa: E402
     BEST_LINUCB,
     REFERENCE_CALLINUCB,
     REFERENCE_LINUCB,
 )
-from models.calibration.metrics import reliability_curve  # noqa: E402
+from caldec.models.calibration.metrics import reliability_curve  # noqa: E402
 
 CURVE_POLICIES = (
     REFERENCE_LINUCB,

@@ -19,11 +19,11 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from experiments.bandit.caldec_runner import run_caldec
-from experiments.bandit.policies import PolicySpec, caldec_policy_body
-from experiments.bandit.trace import Trace, event_id, metrics
-from models import __version__
-from models.datasets.bandit_tasks import BanditTask
+from caldec.experiments.bandit.caldec_runner import run_caldec
+from caldec.experiments.bandit.policies import PolicySpec, caldec_policy_body
+from caldec.experiments.bandit.trace import Trace, event_id, metrics
+from caldec.models import __version__
+from caldec.models.datasets.bandit_tasks import BanditTask
 
 
 class ReplayError(RuntimeError):

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.bandit.policies import (
+from caldec.experiments.bandit.policies import (
     ABLATIONS,
     ALPHAS,
     BEST_CALLINUCB,

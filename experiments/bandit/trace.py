@@ -8,9 +8,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.calibration.metrics import calibration_error
-from models.datasets.bandit_tasks import BanditTask
-from models.types import FloatArray
+from caldec.models.calibration.metrics import calibration_error
+from caldec.models.datasets.bandit_tasks import BanditTask
+from caldec.models.types import FloatArray
 
 
 @dataclass

@@ -9,9 +9,9 @@ from typing import Any
 
 from rich.progress import Progress
 
-from experiments.inventory.replay import replay_planner
-from models.datasets.favorita import Calendar, SalesPanel
-from models.inventory.replenishment import Replenishment
+from caldec.experiments.inventory.replay import replay_planner
+from caldec.models.datasets.favorita import Calendar, SalesPanel
+from caldec.models.inventory.replenishment import Replenishment
 
 HTTP_ARMS = ("calibrated", "uncalibrated", "heuristic")
 IN_PROCESS_ARMS = ("oracle", "calibrated-refit")
@@ -23,7 +23,7 @@ class ArmError(RuntimeError):
 
 def check_arms(names: list[str], data: Path, model: Path | None) -> None:
     """Refuse, before anything runs, an unknown arm or one that lacks what it needs."""
-    from models.datasets.favorita_synth import written_config
+    from caldec.models.datasets.favorita_synth import written_config
 
     unknown = [n for n in names if n not in HTTP_ARMS + IN_PROCESS_ARMS]
     if unknown:
@@ -66,8 +66,8 @@ def run_arm(
             url, panel, name, seed, rules, run, concurrency, progress, attempt, calendar
         )
     if name == "oracle":
-        from experiments.inventory.oracle import oracle_run
-        from models.datasets.favorita_synth import true_demand, written_config
+        from caldec.experiments.inventory.oracle import oracle_run
+        from caldec.models.datasets.favorita_synth import true_demand, written_config
 
         config = written_config(data)
         if config is None:
@@ -78,8 +78,8 @@ def run_arm(
         return oracle_run(panel, true_demand(config), seed, rules, calendar=calendar,
                           progress=progress)  # fmt: skip
     if name == "calibrated-refit":
-        from experiments.inventory.table2 import run_planner
-        from models.inventory.forecaster import load
+        from caldec.experiments.inventory.table2 import run_planner
+        from caldec.models.inventory.forecaster import load
 
         if model is None:
             raise ArmError("the calibrated-refit arm needs --model (the artifact to start from)")

@@ -16,12 +16,12 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
-from experiments.inventory.store import Store
-from models import __version__
-from models.datasets.favorita import PAPER, Calendar, SalesPanel
-from models.datasets.favorita_synth import TrueDemand
-from models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders
-from models.inventory.replenishment import Replenishment
+from caldec.experiments.inventory.store import Store
+from caldec.models import __version__
+from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.datasets.favorita_synth import TrueDemand
+from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders
+from caldec.models.inventory.replenishment import Replenishment
 
 
 def oracle_run(

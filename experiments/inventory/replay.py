@@ -21,11 +21,11 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from experiments.inventory.runlog import ReplayError
-from experiments.inventory.store import Store
-from models import __version__
-from models.datasets.favorita import PAPER, Calendar, SalesPanel
-from models.inventory.replenishment import PAPER_RULES, Replenishment
+from caldec.experiments.inventory.runlog import ReplayError
+from caldec.experiments.inventory.store import Store
+from caldec.models import __version__
+from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
 
 HISTORY_DAYS = 40
 

@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 from rich.console import Console
 
-from models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
-from models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
+from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic", "oracle", "calibrated-refit")
 

@@ -7,7 +7,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from models.datasets.favorita import PAPER, Calendar
+from caldec.models.datasets.favorita import PAPER, Calendar
 
 
 class ReplayError(RuntimeError):

@@ -7,8 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from models.inventory.perishable import DayOutcome, step
-from models.inventory.replenishment import Replenishment
+from caldec.models.inventory.perishable import DayOutcome, step
+from caldec.models.inventory.replenishment import Replenishment
 
 
 class Store:

@@ -20,26 +20,26 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
-from experiments.inventory.store import Store
-from models import __version__
-from models.datasets.favorita import PAPER, Calendar, SalesPanel
-from models.inventory.features import design
-from models.inventory.forecaster import DemandForecaster
-from models.inventory.planner import (
+from caldec.experiments.inventory.store import Store
+from caldec.models import __version__
+from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.inventory.features import design
+from caldec.models.inventory.forecaster import DemandForecaster
+from caldec.models.inventory.planner import (
     ItemToPlan,
     PlannerConfig,
     demand_moments,
     heuristic_order,
     plan_orders,
 )
-from models.inventory.recalibration import (
+from caldec.models.inventory.recalibration import (
     LoggedOrder,
     RecalibrationConfig,
     RecalibrationNotPossible,
     is_calibration_order,
     refit_recalibrators,
 )
-from models.inventory.replenishment import PAPER_RULES, Replenishment
+from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic")
 CALIBRATION_FRACTION = 0.2  # the server's default share of orders kept to calibrate

@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from models.errors import ModelInputError
-from models.mbrl.tasks import get_task
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.tasks import get_task
 
 # fields renamed since checkpoints were written (old name -> new), read under the new name
 RENAMED = {"cal_fraction": "calibration_fraction"}

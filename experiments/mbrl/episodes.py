@@ -8,14 +8,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from models.mbrl.transitions import Transitions, make_transitions
+from caldec.models.mbrl.transitions import Transitions, make_transitions
 
 Policy = Callable[[np.ndarray[Any, Any]], np.ndarray[Any, Any]]
 
 
 def make_env(env_id: str, max_steps: int) -> gym.Env[Any, Any]:
     """The gymnasium environment with its time limit set to ``max_steps``."""
-    from experiments.mbrl.cartpole import register
+    from caldec.experiments.mbrl.cartpole import register
 
     register()
     return gym.make(env_id, max_episode_steps=max_steps)

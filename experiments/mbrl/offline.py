@@ -22,18 +22,18 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from rich.progress import Progress  # noqa: E402
 
-from experiments.mbrl.episodes import make_env, run_episode, uniform_policy  # noqa: E402
-from experiments.mbrl.pets import CHECKPOINT, _package_version  # noqa: E402
-from models.calibration.metrics import thresholds  # noqa: E402
-from models.errors import ModelInputError  # noqa: E402
-from models.mbrl.dynamics import Dynamics  # noqa: E402
-from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble  # noqa: E402
-from models.mbrl.evaluation import calibration_report, k_step_error, transition_pits  # noqa: E402
-from models.mbrl.mpc import MPCAgent, MPCConfig  # noqa: E402
-from models.mbrl.recalibration import DimensionwiseRecalibrator  # noqa: E402
-from models.mbrl.tasks import get_task  # noqa: E402
-from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs  # noqa: E402
-from models.mbrl.transitions import (  # noqa: E402
+from caldec.experiments.mbrl.episodes import make_env, run_episode, uniform_policy  # noqa: E402
+from caldec.experiments.mbrl.pets import CHECKPOINT, _package_version  # noqa: E402
+from caldec.models.calibration.metrics import thresholds  # noqa: E402
+from caldec.models.errors import ModelInputError  # noqa: E402
+from caldec.models.mbrl.dynamics import Dynamics  # noqa: E402
+from caldec.models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble  # noqa: E402
+from caldec.models.mbrl.evaluation import calibration_report, k_step_error, transition_pits  # noqa: E402
+from caldec.models.mbrl.mpc import MPCAgent, MPCConfig  # noqa: E402
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator  # noqa: E402
+from caldec.models.mbrl.tasks import get_task  # noqa: E402
+from caldec.models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs  # noqa: E402
+from caldec.models.mbrl.transitions import (  # noqa: E402
     Transitions,
     concatenate,
     load_transitions,

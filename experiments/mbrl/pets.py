@@ -25,16 +25,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from experiments.mbrl.config import RunConfig
-from experiments.mbrl.episodes import make_env, run_episode, uniform_policy
-from models.mbrl.dynamics import Dynamics
-from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
-from models.mbrl.evaluation import calibration_report, transition_pits
-from models.mbrl.mpc import MPCAgent, MPCConfig
-from models.mbrl.recalibration import DimensionwiseRecalibrator
-from models.mbrl.tasks import get_task
-from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
-from models.mbrl.transitions import Transitions, concatenate, random_split
+from caldec.experiments.mbrl.config import RunConfig
+from caldec.experiments.mbrl.episodes import make_env, run_episode, uniform_policy
+from caldec.models.mbrl.dynamics import Dynamics
+from caldec.models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
+from caldec.models.mbrl.evaluation import calibration_report, transition_pits
+from caldec.models.mbrl.mpc import MPCAgent, MPCConfig
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.mbrl.tasks import get_task
+from caldec.models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
+from caldec.models.mbrl.transitions import Transitions, concatenate, random_split
 
 CHECKPOINT = "checkpoint.pt"
 TrialCallback = Callable[[RunConfig, dict[str, Any]], None]

@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from models.calibration.metrics import thresholds  # noqa: E402
+from caldec.models.calibration.metrics import thresholds  # noqa: E402
 
 VARIANTS = ("calibrated", "uncalibrated")
 

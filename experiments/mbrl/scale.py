@@ -15,8 +15,8 @@ from typing import Any
 
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from experiments.mbrl.config import RunConfig
-from experiments.mbrl.pets import run_pets
+from caldec.experiments.mbrl.config import RunConfig
+from caldec.experiments.mbrl.pets import run_pets
 
 
 def _run_one(config: RunConfig, out: str) -> dict[str, Any]:

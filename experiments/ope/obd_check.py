@@ -26,11 +26,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models import __version__
-from models.ope.estimators import BootstrapConfig, bootstrap_interval, evaluate_candidate
-from models.ope.logs import BanditLog
-from models.ope.obd import read_obd
-from models.ope.reward_model import cross_fitted_rewards
+from caldec.models import __version__
+from caldec.models.ope.estimators import BootstrapConfig, bootstrap_interval, evaluate_candidate
+from caldec.models.ope.logs import BanditLog
+from caldec.models.ope.obd import read_obd
+from caldec.models.ope.reward_model import cross_fitted_rewards
 
 FILES = ("random_all.csv.gz", "bts_all.csv.gz")
 ESTIMATORS = ("dm", "ips", "snips", "dr")

@@ -27,15 +27,15 @@ import httpx
 import numpy as np
 from rich.console import Console
 
-from experiments.bandit.caldec_runner import run_caldec
-from experiments.bandit.policies import PolicySpec
-from experiments.bandit.replay import replay
-from models import __version__
-from models.datasets.bandit_tasks import BanditTask
-from models.ope.estimators import BootstrapConfig, evaluate_candidate
-from models.ope.logs import read_obp
-from models.ope.reward_model import cross_fitted_rewards
-from service.bandits.evaluation import CandidateSpec, candidate_distribution
+from caldec.experiments.bandit.caldec_runner import run_caldec
+from caldec.experiments.bandit.policies import PolicySpec
+from caldec.experiments.bandit.replay import replay
+from caldec.models import __version__
+from caldec.models.datasets.bandit_tasks import BanditTask
+from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
+from caldec.models.ope.logs import read_obp
+from caldec.models.ope.reward_model import cross_fitted_rewards
+from caldec.service.bandits.evaluation import CandidateSpec, candidate_distribution
 
 LOGGING = {"algorithm": "callinucb", "alpha": 1.0, "exploration": "epsilon", "epsilon": 0.1}
 CANDIDATES: dict[str, dict[str, Any]] = {

@@ -11,8 +11,8 @@ import dataclasses
 
 import numpy as np
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.linucb import LinUCB
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.linucb import LinUCB
 
 
 def with_new_arm(model: LinUCB) -> LinUCB:

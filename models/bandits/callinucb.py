@@ -59,14 +59,14 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.bandits.config import CalLinUCBConfig, RewardType, ScoreForm
-from models.bandits.linucb import ArmScores, ThompsonTransform
-from models.bandits.recalibration import FORECAST, GLOBAL, WithRecalibrators
-from models.calibration.metrics import gaussian_pit
-from models.calibration.probability import ProbabilityCalibrator
-from models.errors import ModelInputError
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.bandits.config import CalLinUCBConfig, RewardType, ScoreForm
+from caldec.models.bandits.linucb import ArmScores, ThompsonTransform
+from caldec.models.bandits.recalibration import FORECAST, GLOBAL, WithRecalibrators
+from caldec.models.calibration.metrics import gaussian_pit
+from caldec.models.calibration.probability import ProbabilityCalibrator
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 __all__ = ["FORECAST", "GLOBAL", "CalLinUCB", "CalLinUCBConfig", "RewardType", "ScoreForm"]
 

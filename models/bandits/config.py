@@ -11,9 +11,9 @@ from typing import Literal
 
 import numpy as np
 
-from models.calibration.probability import BinaryCalibratorKind
-from models.calibration.recalibrators import RecalibratorKind
-from models.errors import ModelInputError
+from caldec.models.calibration.probability import BinaryCalibratorKind
+from caldec.models.calibration.recalibrators import RecalibratorKind
+from caldec.models.errors import ModelInputError
 
 RewardType = Literal["auto", "continuous", "binary"]
 ScoreForm = Literal["scaled", "quantile", "mean"]

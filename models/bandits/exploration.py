@@ -36,12 +36,12 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bandits.exploration_kernels import softmax_pick, thompson_pick, wins
-from models.bandits.linucb import ArmScores, ThompsonTransform
-from models.bandits.quadrature import IDENTITY_NODES, PHI_U, U_GRID, U_STEP, WEIGHTS
-from models.bandits.recalibration import Z_GRID
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.bandits.exploration_kernels import softmax_pick, thompson_pick, wins
+from caldec.models.bandits.linucb import ArmScores, ThompsonTransform
+from caldec.models.bandits.quadrature import IDENTITY_NODES, PHI_U, U_GRID, U_STEP, WEIGHTS
+from caldec.models.bandits.recalibration import Z_GRID
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 ExplorationKind = Literal["ucb", "epsilon", "softmax", "thompson"]
 KINDS: tuple[str, ...] = ("ucb", "epsilon", "softmax", "thompson")
@@ -79,6 +79,11 @@ class Choice:
     arm: int
     probability: float
     probabilities: FloatArray
+
+    def __post_init__(self) -> None:
+        # a plain int whatever picked it: numpy's integers are stored as bytes by sqlite3, and
+        # the kernels hand back numpy integers when they run without numba
+        object.__setattr__(self, "arm", int(self.arm))
 
 
 class Scorer(Protocol):

@@ -2,6 +2,8 @@
 ``thompson`` pick (the played draw and the exact probability of every arm), each one call per
 decision. For the 10 arms of docs/load a chain of small numpy calls cost more than the maths
 (numpy's per-call overhead is about a microsecond here); one compiled call costs a few.
+numba comes with the ``fast`` extra; without it the same functions run as plain Python, with
+the same answers and slower (README, "Install").
 
 Both follow the numpy code they replace: the same uniform picks the same ``softmax`` arm (the
 first whose cumulative weight exceeds it), and a draw interpolates its arm's map on
@@ -11,10 +13,24 @@ standard normals.
 
 from __future__ import annotations
 
-import numpy as np
-from numba import njit
+from collections.abc import Callable
+from typing import Any
 
-from models.types import FloatArray
+import numpy as np
+
+from caldec.models.types import FloatArray
+
+try:
+    from numba import njit
+
+    COMPILED = True
+except ImportError:  # installed without the `fast` extra: the same loops, as plain Python
+    COMPILED = False
+
+    def njit(*_args: Any, **_kwargs: Any) -> Callable[[Any], Any]:  # type: ignore[no-redef]
+        """Without numba, ``@njit(...)`` leaves the function as written."""
+        return lambda function: function
+
 
 # a term of the Thompson integral below this is dropped: the probabilities it could change
 # move by less than 1e-17 (the quadrature's own error is far larger)

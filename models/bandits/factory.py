@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
 
 LINUCB_FIELDS = ("alpha", "ridge", "estimate_noise", "refactor_every")
 CALLINUCB_FIELDS = (

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 KINDS = ("numeric", "categorical", "hashed")
 

@@ -27,11 +27,11 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.bandits.config import LinUCBConfig
-from models.bandits.ridge import RidgeArms, all_finite
-from models.errors import ModelInputError
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.bandits.config import LinUCBConfig
+from caldec.models.bandits.ridge import RidgeArms, all_finite
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 __all__ = ["SAFE_MASS", "ArmScores", "LinUCB", "LinUCBConfig", "ThompsonTransform"]
 

@@ -24,14 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.exploration import distribution, eligible_mask
-from models.bandits.linucb import LinUCB
-from models.bandits.refit import RefitNotPossible
-from models.bandits.serving import ServedPolicy, ServingRules
-from models.bandits.window import CalibrationWindow
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.exploration import distribution, eligible_mask
+from caldec.models.bandits.linucb import LinUCB
+from caldec.models.bandits.refit import RefitNotPossible
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.window import CalibrationWindow
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 
 @dataclass(frozen=True)

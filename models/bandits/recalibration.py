@@ -11,30 +11,29 @@ from typing import Any, Literal, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.special import ndtr
-from scipy.stats import norm
+from scipy.special import ndtr, ndtri
 
-from models.bandits.config import CalLinUCBConfig
-from models.bandits.linucb import LinUCB
-from models.bandits.quadrature import NODES, PHI_U, U_GRID
-from models.calibration.probability import (
+from caldec.models.bandits.config import CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB
+from caldec.models.bandits.quadrature import NODES, PHI_U, U_GRID
+from caldec.models.calibration.probability import (
     ProbabilityCalibrator,
     make_probability_calibrator,
     probability_calibrator_from_state,
 )
-from models.calibration.recalibrators import (
+from caldec.models.calibration.recalibrators import (
     Recalibrator,
     make_recalibrator,
     recalibrator_from_state,
 )
-from models.errors import ModelInputError
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 GLOBAL = "global"
 FORECAST = "predictive"  # stored with every recalibrator state; older states are not loaded
 _GRID = (np.arange(4000) + 0.5) / 4000  # quadrature points of U(0, 1) for m_R and s_R
-_GRID_SD = float(np.std(norm.ppf(_GRID)))  # what the identity map gives (0.9998, not 1)
+_GRID_SD = float(np.std(ndtri(_GRID)))  # what the identity map gives (0.9998, not 1)
 _MAX_QUANTILE_Z = 8.0
 # where a recalibrated forecast's quantiles are tabulated for Thompson draws (standard units)
 Z_GRID = np.linspace(-6.0, 6.0, 1201)
@@ -107,16 +106,16 @@ class WithRecalibrators(LinUCB):
                 recal = self._ready(self.recalibrators_, arm)
                 if recal is None:
                     continue
-                z = norm.ppf(np.clip(recal.inverse(_GRID), clip, 1.0 - clip))
+                z = ndtri(np.clip(recal.inverse(_GRID), clip, 1.0 - clip))
                 shift[arm] = float(np.mean(z))
                 if self.config.score == "quantile" and alpha > 0:
                     # measured at the Phi(max(alpha, 1)) quantile: nearer the median an
                     # isotonic map's steps decide the difference; Phi(a) must stay below 1
                     a = min(max(alpha, 1.0), _MAX_QUANTILE_Z)
-                    q = float(norm.cdf(a))
+                    q = float(ndtr(a))
                     level_clip = min(clip, 0.5 * (1.0 - q))  # the identity is never clipped
                     levels = np.array([0.5, q])
-                    zq = norm.ppf(np.clip(recal.inverse(levels), level_clip, 1.0 - level_clip))
+                    zq = ndtri(np.clip(recal.inverse(levels), level_clip, 1.0 - level_clip))
                     width[arm] = float(zq[1] - zq[0]) / a
                 elif self.config.score != "mean":
                     width[arm] = float(np.std(z)) / _GRID_SD
@@ -142,13 +141,13 @@ class WithRecalibrators(LinUCB):
             return []
         if self._quantiles is None:
             clip = _DRAW_CLIP
-            levels = norm.cdf(Z_GRID)
+            levels = ndtr(Z_GRID)
             groups: dict[int, tuple[FloatArray, list[int]]] = {}
             for arm in range(self.config.n_arms):
                 recal = self._ready(self.recalibrators_, arm)
                 if recal is not None:
                     if id(recal) not in groups:
-                        t = norm.ppf(np.clip(recal.inverse(levels), clip, 1.0 - clip))
+                        t = ndtri(np.clip(recal.inverse(levels), clip, 1.0 - clip))
                         groups[id(recal)] = (np.asarray(t, dtype=np.float64), [])
                     groups[id(recal)][1].append(arm)
             self._quantiles = [(t, np.array(arms)) for t, arms in groups.values()]

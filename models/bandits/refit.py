@@ -30,14 +30,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bandits.callinucb import CalLinUCB
-from models.calibration.acceptance import accept
-from models.calibration.metrics import brier_reliability, calibration_error, gaussian_pit, sharpness
-from models.calibration.probability import ProbabilityCalibrator
-from models.calibration.recalibrators import Recalibrator
-from models.calibration.split import hash_fraction, in_evaluation_part
-from models.errors import ModelError, ModelInputError
-from models.types import FloatArray
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.calibration.acceptance import accept
+from caldec.models.calibration.metrics import (
+    binned_reliability,
+    brier_reliability,
+    calibration_error,
+    gaussian_pit,
+    reliability_curve,
+    sharpness,
+)
+from caldec.models.calibration.probability import ProbabilityCalibrator
+from caldec.models.calibration.recalibrators import Recalibrator
+from caldec.models.calibration.split import hash_fraction, in_evaluation_part
+from caldec.models.errors import ModelError, ModelInputError
+from caldec.models.types import FloatArray
 
 
 class RefitNotPossible(ModelError):
@@ -177,13 +184,32 @@ def _continuous(
     pit = gaussian_pit(log.mean, log.forecast_std, log.rewards)
     candidate.fit_recalibration(log.arms[fit], pit[fit])
     arms, p, m = log.arms[ev], pit[ev], config.n_thresholds
+    serving, fitted = model.recalibrated_pit(arms, p), candidate.recalibrated_pit(arms, p)
+    levels = reliability_curve(p, m)[0]
     return {
         "calibration_metric": "eq2",
         "calibration_error_raw": calibration_error(p, m),
-        "calibration_error_serving": calibration_error(model.recalibrated_pit(arms, p), m),
-        "calibration_error_candidate": calibration_error(candidate.recalibrated_pit(arms, p), m),
+        "calibration_error_serving": calibration_error(serving, m),
+        "calibration_error_candidate": calibration_error(fitted, m),
         "exploration_z": [float(z) for z in candidate.exploration_z()],
+        # the held-out points' reliability diagram (what the dashboard draws): the observed
+        # share of PIT values at or below each expected level
+        "reliability": {
+            "expected": _rounded(levels),
+            "raw": _rounded(reliability_curve(p, m)[1]),
+            "serving": _rounded(reliability_curve(serving, m)[1]),
+            "candidate": _rounded(reliability_curve(fitted, m)[1]),
+        },
     }
+
+
+def _rounded(values: NDArray[np.float64]) -> list[float]:
+    return [round(float(v), 4) for v in values]
+
+
+def _binned(prob: NDArray[np.float64], y: NDArray[np.float64], bins: int) -> dict[str, list[float]]:
+    mean, freq, count = binned_reliability(np.clip(prob, 0.0, 1.0), y, bins)
+    return {"forecast": _rounded(mean), "observed": _rounded(freq), "count": _rounded(count)}
 
 
 def _binary(
@@ -217,4 +243,10 @@ def _binary(
             candidate.calibrated_probability(arms, p), y, b
         ),
         "exploration_z": z,
+        # per probability bin of the held-out points: mean forecast against observed frequency
+        "reliability": {
+            "raw": _binned(p, y, b),
+            "serving": _binned(model.calibrated_probability(arms, p), y, b),
+            "candidate": _binned(candidate.calibrated_probability(arms, p), y, b),
+        },
     }

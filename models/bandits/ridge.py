@@ -20,9 +20,9 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dger
 
-from models.bandits.config import LinUCBConfig
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.bandits.config import LinUCBConfig
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 _ARM_ARRAYS = ("A_", "A_inv_", "b_", "theta_", "n_", "sum_r2_", "mass_", "since_refactor_")
 

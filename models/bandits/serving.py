@@ -25,18 +25,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.exploration import Choice, Exploration, choose, eligible_mask
-from models.bandits.linucb import ArmScores, LinUCB
-from models.bandits.refit import (
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.exploration import Choice, Exploration, choose, eligible_mask
+from caldec.models.bandits.linucb import ArmScores, LinUCB
+from caldec.models.bandits.refit import (
     CalibrationLog,
     RefitConfig,
     RefitOutcome,
     holdout_log,
     refit_recalibrator,
 )
-from models.calibration.split import tie_break_seed
-from models.types import FloatArray
+from caldec.models.calibration.split import tie_break_seed
+from caldec.models.types import FloatArray
 
 
 @dataclass(frozen=True)

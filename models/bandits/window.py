@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.refit import CalibrationLog
-from models.bandits.serving import ServedPolicy
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.refit import CalibrationLog
+from caldec.models.bandits.serving import ServedPolicy
 
 
 class CalibrationWindow:

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.stats import norm
+from scipy.special import ndtr
 
-from models.errors import ModelInputError
-from models.types import FloatArray
-from models.validation import as_finite_array, check_probabilities
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array, check_probabilities
 
 DEFAULT_THRESHOLDS = 20
 
@@ -38,7 +38,7 @@ def gaussian_pit(y_pred: ArrayLike, y_std: ArrayLike, y_true: ArrayLike) -> Floa
         z = (y - mu) / sd
     point = np.where(y > mu, np.inf, np.where(y < mu, -np.inf, 0.0))
     z = np.where(sd > 0, z, point)
-    return np.asarray(norm.cdf(z), dtype=np.float64)
+    return np.asarray(ndtr(z), dtype=np.float64)
 
 
 def _pit(pit: ArrayLike) -> FloatArray:
@@ -135,6 +135,28 @@ def brier_reliability(y_prob: ArrayLike, y_true: ArrayLike, n_bins: int = 10) ->
     gap = np.bincount(bins, weights=p - y, minlength=n_bins)
     used = count > 0
     return float(np.sum(gap[used] ** 2 / count[used]) / p.size)
+
+
+def binned_reliability(
+    y_prob: ArrayLike, y_true: ArrayLike, n_bins: int = 10
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Per used bin of ``[0, 1]``: the mean forecast probability, the observed frequency of
+    ``y = 1`` and the count (the reliability diagram that ``brier_reliability`` sums up).
+
+    >>> mean, freq, n = binned_reliability([0.25] * 8, [0] * 6 + [1] * 2)
+    >>> mean.tolist(), freq.tolist(), n.tolist()
+    ([0.25], [0.25], [8.0])
+    """
+    p = check_probabilities(as_finite_array(y_prob, "y_prob", ndim=1), "y_prob")
+    y = as_finite_array(y_true, "y_true", ndim=1)
+    if p.shape != y.shape or p.size == 0 or n_bins < 1:
+        raise ModelInputError("y_prob and y_true must be non-empty and of the same shape")
+    bins = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    count = np.bincount(bins, minlength=n_bins).astype(np.float64)
+    used = count > 0
+    mean = np.bincount(bins, weights=p, minlength=n_bins)[used] / count[used]
+    freq = np.bincount(bins, weights=y, minlength=n_bins)[used] / count[used]
+    return mean, freq, count[used]
 
 
 def bernoulli_pit(y_prob: ArrayLike, y_true: ArrayLike, u: ArrayLike) -> FloatArray:

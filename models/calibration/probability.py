@@ -14,12 +14,12 @@ from typing import Any, Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit, logit
-from sklearn.isotonic import IsotonicRegression
-from sklearn.linear_model import LogisticRegression
 
-from models.errors import ModelInputError, NotFittedError
-from models.types import FloatArray
-from models.validation import as_finite_array, check_probabilities
+from caldec.models.calibration.isotonic import isotonic_knots
+from caldec.models.calibration.logistic import fit_logistic
+from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array, check_probabilities
 
 BinaryCalibratorKind = Literal["platt", "isotonic"]
 LOGIT_CLIP = 1e-4
@@ -60,7 +60,8 @@ class ProbabilityCalibrator(Protocol):
 class PlattCalibrator:
     """Platt scaling ``g(p) = sigmoid(w * logit(p) + c)`` (Platt, 1999; paper section 2.3).
 
-    Fit by scikit-learn's logistic regression on ``logit(p)`` with a weak L2 penalty
+    Fit by logistic regression on ``logit(p)`` (``models.calibration.logistic``, the objective
+    of scikit-learn's ``LogisticRegression``) with a weak L2 penalty
     (``C = 1e4``), which keeps the fit finite when the outcomes are separable; ``p`` is clipped
     to ``[1e-4, 1 - 1e-4]`` before ``logit``. The family contains the identity (``w = 1``,
     ``c = 0``).
@@ -79,9 +80,8 @@ class PlattCalibrator:
         p, y = _pairs(prob, y_true)
         if np.unique(y).size < 2:
             raise ModelInputError("Platt scaling needs both outcomes in y_true")
-        u = logit(np.clip(p, LOGIT_CLIP, 1.0 - LOGIT_CLIP)).reshape(-1, 1)
-        model = LogisticRegression(C=self.regularization).fit(u, y.astype(int))
-        self.w_, self.c_ = float(model.coef_[0, 0]), float(model.intercept_[0])
+        u = logit(np.clip(p, LOGIT_CLIP, 1.0 - LOGIT_CLIP))
+        self.w_, self.c_ = fit_logistic(u, y, regularization=self.regularization)
         self.n_points_ = int(p.size)
         self.noise_ = bernoulli_noise(self.transform(p))
         return self
@@ -127,10 +127,7 @@ class IsotonicProbabilityCalibrator:
 
     def fit(self, prob: ArrayLike, y_true: ArrayLike) -> IsotonicProbabilityCalibrator:
         p, y = _pairs(prob, y_true)
-        iso = IsotonicRegression(y_min=0.0, y_max=1.0, increasing=True, out_of_bounds="clip")
-        iso.fit(p, y)
-        self.knots_x_ = np.asarray(iso.X_thresholds_, dtype=np.float64)
-        self.knots_y_ = np.asarray(iso.y_thresholds_, dtype=np.float64)
+        self.knots_x_, self.knots_y_ = isotonic_knots(p, y, y_min=0.0, y_max=1.0)
         self.n_points_ = int(p.size)
         self.noise_ = bernoulli_noise(self.transform(p))
         return self

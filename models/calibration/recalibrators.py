@@ -12,14 +12,13 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.special import expit, logit
-from scipy.stats import norm
-from sklearn.isotonic import IsotonicRegression
+from scipy.special import expit, logit, ndtri
 
-from models.calibration.metrics import empirical_cdf
-from models.errors import ModelInputError, NotFittedError
-from models.types import FloatArray
-from models.validation import as_finite_array, check_probabilities
+from caldec.models.calibration.isotonic import isotonic_knots
+from caldec.models.calibration.metrics import empirical_cdf
+from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array, check_probabilities
 
 RecalibratorKind = Literal["isotonic", "sigmoid"]
 
@@ -63,10 +62,7 @@ class IsotonicRecalibrator:
         if p.size < 2:
             raise ModelInputError("isotonic recalibration needs at least 2 PIT values")
         target = empirical_cdf(p)
-        iso = IsotonicRegression(y_min=0.0, y_max=1.0, increasing=True, out_of_bounds="clip")
-        iso.fit(p, target)
-        x = np.asarray(iso.X_thresholds_, dtype=np.float64)
-        y = np.asarray(iso.y_thresholds_, dtype=np.float64)
+        x, y = isotonic_knots(p, target, y_min=0.0, y_max=1.0)
         if x[0] > 0.0:
             x, y = np.concatenate([[0.0], x]), np.concatenate([[0.0], y])
         if x[-1] < 1.0:
@@ -235,7 +231,7 @@ def recalibrated_gaussian_quantile(
     if not 0.0 <= level <= 1.0:
         raise ModelInputError("level must lie in [0, 1]")
     inv = float(np.clip(recalibrator.inverse([level])[0], clip, 1.0 - clip))
-    return np.asarray(mu + sd * norm.ppf(inv), dtype=np.float64)
+    return np.asarray(mu + sd * ndtri(inv), dtype=np.float64)
 
 
 def sample_recalibrated_gaussian(
@@ -253,4 +249,4 @@ def sample_recalibrated_gaussian(
         raise ModelInputError("y_pred and y_std must have the same shape")
     u = rng.uniform(size=(n_samples, mu.size))
     inv = np.clip(recalibrator.inverse(u.ravel()).reshape(u.shape), clip, 1.0 - clip)
-    return np.asarray(mu + sd * norm.ppf(inv), dtype=np.float64)
+    return np.asarray(mu + sd * ndtri(inv), dtype=np.float64)

@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from models.errors import ModelError, ModelInputError
+from caldec.models.errors import ModelError, ModelInputError
 
 SKLEARN_SETS = ("digits", "wine", "iris", "breast_cancer")
 SUFFIXES = (".csv.gz", ".csv", ".parquet")

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from models.datasets.bandit_tables import LabelledTable, load_table
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.datasets.bandit_tables import LabelledTable, load_table
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 SYNTHETIC = "synthetic"
 

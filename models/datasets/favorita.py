@@ -21,8 +21,8 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from models.datasets.bandit_tables import DatasetUnavailable
-from models.errors import ModelInputError
+from caldec.models.datasets.bandit_tables import DatasetUnavailable
+from caldec.models.errors import ModelInputError
 
 TRAIN_START, TRAIN_END = "2014-01-01", "2016-05-31"
 TEST_START, TEST_END = "2016-06-01", "2016-08-31"

@@ -18,10 +18,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from models.calibration.metrics import calibration_error, gaussian_pit
-from models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
-from models.errors import ModelInputError, NotFittedError
-from models.types import FloatArray
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
+from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.types import FloatArray
 
 _PREDICT_LOCK = threading.Lock()
 

@@ -15,8 +15,8 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 LAGS = 4
 WINDOWS = (7, 14, 28)

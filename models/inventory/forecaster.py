@@ -16,14 +16,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from models import __version__
-from models.datasets.favorita import PAPER, Calendar, SalesPanel
-from models.inventory.features import design, item_scale, n_features
-from models.persistence import decode_state, encode_state
-from models.types import FloatArray
+from caldec.models import __version__
+from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.inventory.features import design, item_scale, n_features
+from caldec.models.persistence import decode_state, encode_state
+from caldec.models.types import FloatArray
 
 if TYPE_CHECKING:  # torch loads only when a demand model is trained or read (start-up speed)
-    from models.inventory.demand_model import DemandModel, DemandModelConfig
+    from caldec.models.inventory.demand_model import DemandModel, DemandModelConfig
 
 
 @dataclass
@@ -90,7 +90,7 @@ def train_forecaster(
     calibration_fraction: float = 0.2,
     calendar: Calendar = PAPER,
 ) -> DemandForecaster:
-    from models.inventory.demand_model import DemandModel, DemandModelConfig
+    from caldec.models.inventory.demand_model import DemandModel, DemandModelConfig
 
     config = config or DemandModelConfig(n_features=n_features())
     dates = panel.dates
@@ -148,7 +148,7 @@ def to_bytes(forecaster: DemandForecaster) -> bytes:
 def from_bytes(
     blob: bytes, config: DemandModelConfig, metrics: dict[str, Any] | None = None
 ) -> DemandForecaster:
-    from models.inventory.demand_model import DemandModel
+    from caldec.models.inventory.demand_model import DemandModel
 
     state = decode_state(blob)
     model = DemandModel.from_state(config, state["model"])
@@ -180,7 +180,7 @@ def save(forecaster: DemandForecaster, folder: Path) -> Path:
 
 
 def load(path: Path) -> DemandForecaster:
-    from models.inventory.demand_model import DemandModelConfig
+    from caldec.models.inventory.demand_model import DemandModelConfig
 
     meta = json.loads(path.with_suffix(".json").read_text())
     return from_bytes(path.read_bytes(), DemandModelConfig(**meta["config"]), meta["metrics"])

@@ -19,14 +19,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.stats import norm
 
-from models.calibration.recalibrators import Recalibrator
-from models.errors import ModelInputError
-from models.inventory.perishable import step
-from models.inventory.replenishment import PAPER_RULES, Replenishment
-from models.inventory.rollout import rollout_values
-from models.planning import cem
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.calibration.recalibrators import Recalibrator
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import step
+from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
+from caldec.models.inventory.rollout import rollout_values
+from caldec.models.planning import cem
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 
 @dataclass(frozen=True)

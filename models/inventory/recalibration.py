@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from models.calibration.acceptance import accept
-from models.calibration.metrics import calibration_error, gaussian_pit
-from models.calibration.recalibrators import IsotonicRecalibrator
-from models.calibration.split import in_calibration_set, in_evaluation_part
-from models.errors import ModelError
-from models.types import FloatArray
+from caldec.models.calibration.acceptance import accept
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator
+from caldec.models.calibration.split import in_calibration_set, in_evaluation_part
+from caldec.models.errors import ModelError
+from caldec.models.types import FloatArray
 
 SPLIT_NAME = "inventory"  # the split key of every inventory order's event id
 

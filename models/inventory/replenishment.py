@@ -18,9 +18,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.errors import ModelInputError
-from models.inventory.perishable import DEFAULT_SHELF_LIFE
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import DEFAULT_SHELF_LIFE
+from caldec.models.types import FloatArray
 
 StoreIssuing = Literal["random", "fifo"]
 

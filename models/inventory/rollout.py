@@ -23,10 +23,10 @@ import numpy as np
 from numba import njit, prange
 from numpy.typing import ArrayLike, NDArray
 
-from models.errors import ModelInputError
-from models.inventory.perishable import step
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import step
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 F32 = NDArray[np.float32]
 _KERNEL_LOCK = threading.Lock()

@@ -13,16 +13,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import ModelInputError
-from models.inventory.planner import (
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.planner import (
     ItemToPlan,
     PlannerConfig,
     check_item,
     demand_samples,
     draw_candidates,
 )
-from models.inventory.rollout import rollout_values, sequence_outcomes
-from models.types import FloatArray
+from caldec.models.inventory.rollout import rollout_values, sequence_outcomes
+from caldec.models.types import FloatArray
 
 
 @dataclass(frozen=True)

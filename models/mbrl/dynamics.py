@@ -16,9 +16,9 @@ from typing import Literal
 
 import torch
 
-from models.errors import ModelInputError
-from models.mbrl.ensemble import GaussianEnsemble
-from models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.ensemble import GaussianEnsemble
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
 
 Propagation = Literal["ds", "ts"]
 

@@ -15,12 +15,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
-from models.errors import ModelInputError
-from models.mbrl.dynamics import Dynamics
-from models.mbrl.recalibration import DimensionwiseRecalibrator
-from models.mbrl.transitions import Transitions
-from models.types import FloatArray
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.dynamics import Dynamics
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.mbrl.transitions import Transitions
+from caldec.models.types import FloatArray
 
 
 @torch.no_grad()

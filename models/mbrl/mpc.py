@@ -15,10 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from models.errors import ModelInputError
-from models.mbrl.dynamics import Dynamics
-from models.planning import cem
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.dynamics import Dynamics
+from caldec.models.planning import cem
+from caldec.models.types import FloatArray
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 TerminationFn = Callable[[torch.Tensor], torch.Tensor]

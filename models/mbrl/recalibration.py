@@ -21,14 +21,14 @@ import torch
 from numpy.typing import ArrayLike
 from scipy.stats import norm
 
-from models.calibration.recalibrators import (
+from caldec.models.calibration.recalibrators import (
     Recalibrator,
     RecalibratorKind,
     make_recalibrator,
     recalibrator_from_state,
 )
-from models.errors import ModelInputError, NotFittedError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.types import FloatArray
 
 
 class DimensionwiseRecalibrator:

@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import torch
 
-from models.errors import ModelInputError
-from models.mbrl.mpc import RewardFn, TerminationFn
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.mpc import RewardFn, TerminationFn
 
 
 @dataclass(frozen=True)

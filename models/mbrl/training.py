@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.errors import ModelInputError
-from models.mbrl.ensemble import GaussianEnsemble
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.ensemble import GaussianEnsemble
+from caldec.models.types import FloatArray
 
 
 @dataclass(frozen=True)

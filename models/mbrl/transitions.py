@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 IntArray = NDArray[np.int64]
 

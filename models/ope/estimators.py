@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.errors import ModelInputError
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
 
 ESTIMATORS: tuple[str, ...] = ("dm", "ips", "snips", "dr")
 NEAR_ZERO_PROPENSITY = 1e-3  # below this a propensity makes its weight explode: warn

@@ -19,9 +19,9 @@ from typing import IO, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.errors import ModelInputError
-from models.ope.estimators import LoggedFeedback
-from models.types import FloatArray
+from caldec.models.errors import ModelInputError
+from caldec.models.ope.estimators import LoggedFeedback
+from caldec.models.types import FloatArray
 
 LOG_FORMATS = ("dsjson", "obp", "obd")
 MAX_ACTIONS = 100_000
@@ -370,7 +370,7 @@ def read_log(path: Path, fmt: str) -> BanditLog:
         raise ModelInputError(f"unknown log format {fmt!r} (one of {', '.join(LOG_FORMATS)})")
     if not path.is_file():
         raise ModelInputError(f"no log file at {path}")
-    from models.ope.obd import read_obd  # (it imports this module)
+    from caldec.models.ope.obd import read_obd  # (it imports this module)
 
     reader = {"dsjson": read_dsjson, "obp": read_obp, "obd": read_obd}[fmt]
     try:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import ModelInputError
-from models.ope.logs import BanditLog
+from caldec.models.errors import ModelInputError
+from caldec.models.ope.logs import BanditLog
 
 
 def read_obd(path: Path) -> BanditLog:

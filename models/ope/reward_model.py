@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models.errors import ModelInputError
-from models.types import FloatArray
-from models.validation import as_finite_array
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
 
 
 def _features(contexts: ArrayLike, n: int, n_actions: int) -> FloatArray:

@@ -20,10 +20,10 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.auth.tables import ApiKeyRow
-from service.db import session_scope, utcnow
-from service.errors import InvalidInput, NotFound
-from service.principal import Principal
+from caldec.service.auth.tables import ApiKeyRow
+from caldec.service.db import session_scope, utcnow
+from caldec.service.errors import InvalidInput, NotFound
+from caldec.service.principal import Principal
 
 SCOPES = ("admin", "decide", "feedback", "metrics")
 PREFIX = "cdk"

@@ -2,7 +2,8 @@
 before its body is read or validated, so a caller without a key learns nothing from the API
 (not even which bodies it would accept).
 
-Only ``/livez`` and ``/healthz`` (probes of load balancers) answer without a key. ``/metrics``
+Only ``/livez`` and ``/healthz`` (probes of load balancers) and the dashboard's static page
+(``/ui``, which holds no data: service/ui.py) answer without a key. ``/metrics``
 and the API docs (``/docs``, ``/redoc``, ``/openapi.json``) need a key with the ``metrics`` or
 the ``admin`` scope. The key found is left in the request's state for the endpoints'
 scope checks (``service.deps``), which then do not look it up again.
@@ -16,11 +17,12 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.api_docs import ASSET_PATHS
-from service.auth.keys import KeyChecker
-from service.principal import remember
+from caldec.service.api_docs import ASSET_PATHS
+from caldec.service.auth.keys import KeyChecker
+from caldec.service.principal import remember
+from caldec.service.ui import UI_PATHS
 
-PUBLIC = frozenset({"/livez", "/healthz"})
+PUBLIC = frozenset({"/livez", "/healthz", *UI_PATHS})  # the dashboard's data needs a key
 OPERATOR = frozenset(
     {"/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json", *ASSET_PATHS}
 )

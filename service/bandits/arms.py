@@ -14,16 +14,16 @@ from __future__ import annotations
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
 
-from models.bandits.arms import with_new_arm
-from models.bandits.linucb import LinUCB
-from service.bandits import versions
-from service.bandits.runtime import PolicyRuntime, Registry, reload_into
-from service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
-from service.bandits.service import describe_policy, get_runtime
-from service.bandits.tables import PolicyRow
-from service.coordination import lock_policy
-from service.db import session_scope
-from service.errors import Conflict, InvalidInput, NotFound
+from caldec.models.bandits.arms import with_new_arm
+from caldec.models.bandits.linucb import LinUCB
+from caldec.service.bandits import versions
+from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
+from caldec.service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
+from caldec.service.bandits.service import describe_policy, get_runtime
+from caldec.service.bandits.tables import PolicyRow
+from caldec.service.coordination import lock_policy
+from caldec.service.db import session_scope
+from caldec.service.errors import Conflict, InvalidInput, NotFound
 
 MAX_ARMS = 1000
 

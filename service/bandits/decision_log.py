@@ -12,12 +12,12 @@ from typing import Any
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits.tables import DecisionRow
-from service.coordination import Coordination
-from service.db import insert_event_row
-from service.errors import Conflict
-from service.group_commit import GroupCommitter
-from service.settings import Settings
+from caldec.service.bandits.tables import DecisionRow
+from caldec.service.coordination import Coordination
+from caldec.service.db import insert_event_row
+from caldec.service.errors import Conflict
+from caldec.service.group_commit import GroupCommitter
+from caldec.service.settings import Settings
 
 
 def decision_log_mode(setting: str, dialect: str) -> str:

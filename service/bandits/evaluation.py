@@ -18,15 +18,15 @@ from typing import Any, Literal, cast
 import numpy as np
 from pydantic import Field
 
-from models.bandits.factory import new_model
-from models.bandits.offline import LoggedStream, play_candidate
-from models.bandits.serving import ServingRules
-from models.errors import ModelInputError
-from models.ope.estimators import BootstrapConfig, evaluate_candidate
-from models.ope.logs import BanditLog
-from models.ope.reward_model import cross_fitted_rewards
-from service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
-from service.schemas import FiniteFloat, Name, Strict, StrictInt
+from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.offline import LoggedStream, play_candidate
+from caldec.models.bandits.serving import ServingRules
+from caldec.models.errors import ModelInputError
+from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
+from caldec.models.ope.logs import BanditLog
+from caldec.models.ope.reward_model import cross_fitted_rewards
+from caldec.service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
+from caldec.service.schemas import FiniteFloat, Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
 

@@ -22,13 +22,13 @@ from typing import Any, cast
 from sqlalchemy import CursorResult, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.errors import ModelInputError
-from service.bandits import export
-from service.bandits.evaluation import EvaluationRequest, evaluate_log
-from service.bandits.tables import EvaluationRow, PolicyRow
-from service.db import utcnow
-from service.errors import NotFound, QuotaExceeded, ServiceError
-from service.schemas import iso_utc
+from caldec.models.errors import ModelInputError
+from caldec.service.bandits import export
+from caldec.service.bandits.evaluation import EvaluationRequest, evaluate_log
+from caldec.service.bandits.tables import EvaluationRow, PolicyRow
+from caldec.service.db import utcnow
+from caldec.service.errors import NotFound, QuotaExceeded, ServiceError
+from caldec.service.schemas import iso_utc
 
 log = logging.getLogger("caldec.bandits.evaluations")
 

@@ -14,10 +14,10 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
-from service.db import session_scope
-from service.errors import Conflict
-from service.schemas import iso_utc
+from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
+from caldec.service.db import session_scope
+from caldec.service.errors import Conflict
+from caldec.service.schemas import iso_utc
 
 
 def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[str, Any]:

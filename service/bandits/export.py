@@ -33,11 +33,11 @@ import orjson
 from sqlalchemy import Text, cast, func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.bandits.features import FeatureSchema
-from models.ope.logs import BanditLog
-from service.bandits import repository
-from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from service.errors import InvalidInput, NotFound
+from caldec.models.bandits.features import FeatureSchema
+from caldec.models.ope.logs import BanditLog
+from caldec.service.bandits import repository
+from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from caldec.service.errors import InvalidInput, NotFound
 
 FORMATS = ("dsjson", "obp")
 PAGE = 2000

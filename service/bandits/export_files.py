@@ -18,8 +18,8 @@ import numpy as np
 from numpy.lib import format as npy
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import export
-from service.errors import InvalidInput
+from caldec.service.bandits import export
+from caldec.service.errors import InvalidInput
 
 BLOCK = 5000
 

@@ -30,16 +30,16 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.bandits.callinucb import CalLinUCB
-from models.errors import ModelInputError
-from models.ope.logs import BanditLog
-from service.bandits import repository, versions
-from service.bandits.runtime import load_runtime
-from service.bandits.schemas import PolicyCreate
-from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from service.coordination import lock_policy
-from service.db import utcnow
-from service.errors import Conflict, InvalidInput, NotFound
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.errors import ModelInputError
+from caldec.models.ope.logs import BanditLog
+from caldec.service.bandits import repository, versions
+from caldec.service.bandits.runtime import load_runtime
+from caldec.service.bandits.schemas import PolicyCreate
+from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from caldec.service.coordination import lock_policy
+from caldec.service.db import utcnow
+from caldec.service.errors import Conflict, InvalidInput, NotFound
 
 
 @dataclass(frozen=True)

@@ -15,12 +15,12 @@ import time
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits import refit, repository, versions
-from service.bandits.rewards import settle_due
-from service.bandits.runtime import PolicyRuntime, Registry, reload_into
-from service.coordination import Coordination
-from service.db import session_scope
-from service.errors import RefitUnavailable
+from caldec.service.bandits import refit, repository, versions
+from caldec.service.bandits.rewards import settle_due
+from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
+from caldec.service.coordination import Coordination
+from caldec.service.db import session_scope
+from caldec.service.errors import RefitUnavailable
 
 log = logging.getLogger("caldec.bandits.jobs")
 

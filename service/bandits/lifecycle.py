@@ -27,18 +27,18 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
 
-from models.bandits.arms import with_new_arm
-from models.bandits.factory import new_model
-from models.bandits.linucb import LinUCB
-from models.persistence import decode_state
-from service.bandits import versions
-from service.bandits.arms import _current
-from service.bandits.runtime import PolicyRuntime, Registry
-from service.bandits.schemas import PolicyOut
-from service.bandits.service import describe_policy, get_runtime
-from service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
-from service.db import session_scope
-from service.errors import Conflict, NotFound
+from caldec.models.bandits.arms import with_new_arm
+from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.linucb import LinUCB
+from caldec.models.persistence import decode_state
+from caldec.service.bandits import versions
+from caldec.service.bandits.arms import _current
+from caldec.service.bandits.runtime import PolicyRuntime, Registry
+from caldec.service.bandits.schemas import PolicyOut
+from caldec.service.bandits.service import describe_policy, get_runtime
+from caldec.service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
+from caldec.service.db import session_scope
+from caldec.service.errors import Conflict, NotFound
 
 
 def rollback(

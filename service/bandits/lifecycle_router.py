@@ -7,12 +7,12 @@ from typing import Annotated
 from fastapi import APIRouter, Path
 from pydantic import Field
 
-from service.bandits import arms, lifecycle
-from service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
-from service.bandits.schemas import ArmCreate, PolicyOut
-from service.deps import AdminKey, SessionFactoryDep, check_policy
-from service.errors import NotFound
-from service.schemas import Strict
+from caldec.service.bandits import arms, lifecycle
+from caldec.service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
+from caldec.service.bandits.schemas import ArmCreate, PolicyOut
+from caldec.service.deps import AdminKey, SessionFactoryDep, check_policy
+from caldec.service.errors import NotFound
+from caldec.service.schemas import Strict
 
 router = APIRouter()
 

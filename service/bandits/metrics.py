@@ -11,8 +11,8 @@ from typing import Any
 from prometheus_client import Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
-from service.bandits import versions
-from service.metrics import REGISTRY, DatabaseCollector, register_database_collector
+from caldec.service.bandits import versions
+from caldec.service.metrics import REGISTRY, DatabaseCollector, register_database_collector
 
 DECISIONS = Counter(
     "caldec_decisions", "Decisions served and logged, by policy and chosen arm.",

@@ -21,13 +21,13 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
-from service.bandits import repository, versions
-from service.bandits.metrics import REFIT_SECONDS, REFITS
-from service.bandits.runtime import PolicyRuntime, load_runtime
-from service.db import session_scope
-from service.errors import NotFound, RefitUnavailable
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
+from caldec.service.bandits import repository, versions
+from caldec.service.bandits.metrics import REFIT_SECONDS, REFITS
+from caldec.service.bandits.runtime import PolicyRuntime, load_runtime
+from caldec.service.db import session_scope
+from caldec.service.errors import NotFound, RefitUnavailable
 
 log = logging.getLogger("caldec.refit")
 

@@ -9,7 +9,7 @@ from typing import Any
 from sqlalchemy import func, select, text, update
 from sqlalchemy.orm import Session
 
-from service.bandits.tables import (
+from caldec.service.bandits.tables import (
     UNSETTLED,
     DecisionRow,
     PolicyRow,

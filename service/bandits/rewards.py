@@ -27,22 +27,22 @@ from datetime import datetime, timedelta
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.errors import ModelInputError
-from service.bandits import refit, repository
-from service.bandits.metrics import REWARDS, count_learned
-from service.bandits.runtime import PolicyRuntime, Registry, reload_into
-from service.bandits.schemas import (
+from caldec.models.errors import ModelInputError
+from caldec.service.bandits import refit, repository
+from caldec.service.bandits.metrics import REWARDS, count_learned
+from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
+from caldec.service.bandits.schemas import (
     RewardEvent,
     RewardResponse,
     RewardResult,
     RewardStatus,
     UsedFor,
 )
-from service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
-from service.coordination import Coordination
-from service.db import session_scope, utcnow
-from service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
-from service.schemas import as_utc
+from caldec.service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
+from caldec.service.coordination import Coordination
+from caldec.service.db import session_scope, utcnow
+from caldec.service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+from caldec.service.schemas import as_utc
 
 log = logging.getLogger("caldec.rewards")
 SETTLE_BATCH = 2000

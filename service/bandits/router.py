@@ -14,11 +14,11 @@ from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from service.bandits import evaluation_jobs, events, export, refit, rewards, service
-from service.bandits.evaluation import EvaluationRequest
-from service.bandits.metrics import DECISIONS
-from service.bandits.runtime import Registry
-from service.bandits.schemas import (
+from caldec.service.bandits import evaluation_jobs, events, export, refit, rewards, service
+from caldec.service.bandits.evaluation import EvaluationRequest
+from caldec.service.bandits.metrics import DECISIONS
+from caldec.service.bandits.runtime import Registry
+from caldec.service.bandits.schemas import (
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -28,7 +28,7 @@ from service.bandits.schemas import (
     RewardRequest,
     RewardResponse,
 )
-from service.deps import (
+from caldec.service.deps import (
     AdminKey,
     CoordinationDep,
     FeedbackKey,
@@ -39,10 +39,10 @@ from service.deps import (
     check_policy,
     decide_key,
 )
-from service.errors import Conflict, InvalidInput, NotFound
-from service.group_commit import GroupCommitter
-from service.schemas import NAME_PATTERN
-from service.settings import Settings
+from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.group_commit import GroupCommitter
+from caldec.service.schemas import NAME_PATTERN
+from caldec.service.settings import Settings
 
 router = APIRouter()
 bench_router = APIRouter(tags=["bench"])

@@ -18,14 +18,14 @@ import numpy as np
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.bandits.features import FeatureSchema
-from models.bandits.serving import ServedPolicy, ServingRules
-from models.errors import ModelInputError
-from service.bandits import repository, versions
-from service.bandits.metrics import QUARANTINED
-from service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
-from service.bandits.tables import PolicyRow
-from service.errors import PolicyUnavailable
+from caldec.models.bandits.features import FeatureSchema
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.errors import ModelInputError
+from caldec.service.bandits import repository, versions
+from caldec.service.bandits.metrics import QUARANTINED
+from caldec.service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
+from caldec.service.bandits.tables import PolicyRow
+from caldec.service.errors import PolicyUnavailable
 
 log = logging.getLogger("caldec.runtime")
 

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
-from service.schemas import (
+from caldec.service.schemas import (
     EventId,
     FiniteFloat,
     Name,

@@ -16,11 +16,11 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.errors import ModelInputError
-from service.bandits import decision_log, events, repository, versions
-from service.bandits.metrics import DECISIONS
-from service.bandits.runtime import PolicyRuntime, Registry, load_runtime
-from service.bandits.schemas import (
+from caldec.models.errors import ModelInputError
+from caldec.service.bandits import decision_log, events, repository, versions
+from caldec.service.bandits.metrics import DECISIONS
+from caldec.service.bandits.runtime import PolicyRuntime, Registry, load_runtime
+from caldec.service.bandits.schemas import (
     ChooseArmRequest,
     ChooseArmResponse,
     ModelVersionOut,
@@ -28,9 +28,9 @@ from service.bandits.schemas import (
     PolicyCreate,
     PolicyOut,
 )
-from service.bandits.tables import PolicyRow
-from service.db import new_event_id, session_scope, utcnow
-from service.errors import (
+from caldec.service.bandits.tables import PolicyRow
+from caldec.service.db import new_event_id, session_scope, utcnow
+from caldec.service.errors import (
     Conflict,
     InvalidInput,
     NotFound,

@@ -19,12 +19,12 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.bandits.router import PolicyName, _known_name, _utc
-from service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from service.db import session_scope
-from service.deps import ReadKey, SessionFactoryDep, check_policy
-from service.errors import InvalidInput, NotFound
-from service.schemas import as_utc
+from caldec.service.bandits.router import PolicyName, _known_name, _utc
+from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
+from caldec.service.db import session_scope
+from caldec.service.deps import ReadKey, SessionFactoryDep, check_policy
+from caldec.service.errors import InvalidInput, NotFound
+from caldec.service.schemas import as_utc
 
 router = APIRouter()
 BUCKETS = {"minute": 60, "hour": 3600, "day": 86400}

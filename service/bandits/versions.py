@@ -17,17 +17,17 @@ from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from models.bandits.callinucb import CalLinUCB
-from models.bandits.factory import new_model
-from models.bandits.linucb import LinUCB
-from models.persistence import decode_state, encode_state
-from service.bandits.tables import ModelVersionRow, PolicyRow
-from service.coordination import lock_policy
-from service.db import session_scope
-from service.errors import Conflict
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.linucb import LinUCB
+from caldec.models.persistence import decode_state, encode_state
+from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
+from caldec.service.coordination import lock_policy
+from caldec.service.db import session_scope
+from caldec.service.errors import Conflict
 
 if TYPE_CHECKING:
-    from service.bandits.runtime import PolicyRuntime
+    from caldec.service.bandits.runtime import PolicyRuntime
 
 log = logging.getLogger("caldec.versions")
 

@@ -8,9 +8,9 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import session_scope
-from service.inventory.tables import OrderRow, SalesRow
-from service.schemas import iso_utc
+from caldec.service.db import session_scope
+from caldec.service.inventory.tables import OrderRow, SalesRow
+from caldec.service.schemas import iso_utc
 
 
 def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:

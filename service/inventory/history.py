@@ -8,10 +8,10 @@ from collections.abc import Sequence
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db import session_scope
-from service.errors import InvalidInput
-from service.inventory import repository
-from service.inventory.schemas import OrderRequest
+from caldec.service.db import session_scope
+from caldec.service.errors import InvalidInput
+from caldec.service.inventory import repository
+from caldec.service.inventory.schemas import OrderRequest
 
 MIN_HISTORY = 28  # days the demand features look back
 KEPT_HISTORY = 40  # days of logged outcomes an order without history is given

@@ -7,9 +7,8 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.coordination import Coordination
-from service.inventory.refit import refit_if_due
-from service.inventory.runtime import InventoryRuntime, sync_version
+from caldec.service.coordination import Coordination
+from caldec.service.inventory.runtime import InventoryRuntime, sync_version
 
 
 class InventoryJob:
@@ -29,9 +28,14 @@ class InventoryJob:
         """Nothing to reload: a learner counts the logged outcomes on its next pass."""
 
     def run(self, learner: bool) -> None:
+        if self.elected and not learner:
+            sync_version(self.factory, self.runtime)
+            return
+        if self.runtime.forecaster is None:  # nothing to refit (and the planner not imported)
+            return
+        from caldec.service.inventory.refit import refit_if_due
+
         if not self.elected:
             refit_if_due(self.factory, self.runtime)
-        elif learner:
-            refit_if_due(self.factory, self.runtime, count_logged=True)
         else:
-            sync_version(self.factory, self.runtime)
+            refit_if_due(self.factory, self.runtime, count_logged=True)

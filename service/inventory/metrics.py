@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prometheus_client import Counter
 
-from service.metrics import REGISTRY
+from caldec.service.metrics import REGISTRY
 
 ORDERS = Counter("caldec_orders", "Orders served and logged.", ["planner"], registry=REGISTRY)
 SALES = Counter("caldec_sales", "Sales outcomes received.", ["status"], registry=REGISTRY)

@@ -18,18 +18,18 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.calibration.split import event_seed
-from models.errors import ModelInputError
-from models.inventory.features import features_before
-from models.inventory.forecaster import DemandForecaster
-from models.inventory.planner import ItemToPlan, demand_moments, heuristic_order, plan_orders
-from models.inventory.recalibration import is_calibration_order
-from models.inventory.replenishment import Replenishment
-from models.types import FloatArray
-from service.errors import InvalidInput, ServiceError
-from service.inventory.history import FALLBACK_DAYS, MIN_HISTORY, logged_histories
-from service.inventory.runtime import InventoryRuntime
-from service.inventory.schemas import ItemState, Rules
+from caldec.models.calibration.split import event_seed
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.features import features_before
+from caldec.models.inventory.forecaster import DemandForecaster
+from caldec.models.inventory.planner import ItemToPlan, demand_moments, heuristic_order, plan_orders
+from caldec.models.inventory.recalibration import is_calibration_order
+from caldec.models.inventory.replenishment import Replenishment
+from caldec.models.types import FloatArray
+from caldec.service.errors import InvalidInput, ServiceError
+from caldec.service.inventory.history import FALLBACK_DAYS, MIN_HISTORY, logged_histories
+from caldec.service.inventory.runtime import InventoryRuntime
+from caldec.service.inventory.schemas import ItemState, Rules
 
 log = logging.getLogger("caldec.inventory")
 

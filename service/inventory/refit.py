@@ -9,17 +9,17 @@ from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.inventory.forecaster import from_bytes, to_bytes
-from models.inventory.recalibration import (
+from caldec.models.inventory.forecaster import from_bytes, to_bytes
+from caldec.models.inventory.recalibration import (
     LoggedOrder,
     RecalibrationConfig,
     RecalibrationNotPossible,
     refit_recalibrators,
 )
-from service.db import session_scope
-from service.errors import Conflict
-from service.inventory import repository
-from service.inventory.runtime import InventoryRuntime, NoDemandModel, sync_version
+from caldec.service.db import session_scope
+from caldec.service.errors import Conflict
+from caldec.service.inventory import repository
+from caldec.service.inventory.runtime import InventoryRuntime, NoDemandModel, sync_version
 
 log = logging.getLogger("caldec.inventory")
 

@@ -5,17 +5,19 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Sequence
 from dataclasses import asdict
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.inventory.forecaster import DemandForecaster, to_bytes
-from service.db import insert_event_row, session_scope
-from service.errors import Conflict
-from service.inventory.schemas import KpiQuery
-from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
+from caldec.service.db import insert_event_row, session_scope
+from caldec.service.errors import Conflict
+from caldec.service.inventory.schemas import KpiQuery
+from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
+
+if TYPE_CHECKING:
+    from caldec.models.inventory.forecaster import DemandForecaster
 
 
 def newest_version_number(session: Session) -> int | None:
@@ -34,6 +36,8 @@ def add_version(
     session: Session, reason: str, forecaster: DemandForecaster, metrics: dict[str, Any]
 ) -> int:
     """Commit ``forecaster`` as the next demand-model version; returns its number."""
+    from caldec.models.inventory.forecaster import to_bytes  # the planner's modules
+
     number = (newest_version_number(session) or 0) + 1
     session.add(
         DemandModelRow(

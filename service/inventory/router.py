@@ -7,13 +7,11 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import ValidationError
 
-from service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
-from service.errors import InvalidInput
-from service.inventory import service
-from service.inventory.metrics import ORDERS, SALES
-from service.inventory.refit import refit_demand
-from service.inventory.runtime import InventoryRuntime
-from service.inventory.schemas import (
+from caldec.service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
+from caldec.service.errors import InvalidInput
+from caldec.service.inventory.metrics import ORDERS, SALES
+from caldec.service.inventory.runtime import InventoryRuntime
+from caldec.service.inventory.schemas import (
     EvaluateRequest,
     EvaluateResponse,
     KpiQuery,
@@ -27,6 +25,9 @@ from service.inventory.schemas import (
 )
 
 router = APIRouter(tags=["inventory"])
+# Each handler imports the planner and its demand model (numba, pandas, torch: the `inventory`
+# extra) when first called, so that the bandit service starts without them; a missing extra
+# is a 501 (service/extras.py).
 
 
 def _runtime(request: Request) -> InventoryRuntime:
@@ -42,7 +43,9 @@ def order(
     body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
 ) -> OrderResponse:
     """Plan today's order for one item; the decision is logged before the answer."""
-    response = service.order(factory, runtime, body)
+    from caldec.service.inventory import service as planning
+
+    response = planning.order(factory, runtime, body)
     ORDERS.labels(response.planner).inc()
     return response
 
@@ -53,7 +56,9 @@ def orders(
 ) -> OrdersResponse:
     """Plan every item of one store-day in one request (one forecast pass, one vectorised
     plan); the orders are logged together, all or none, before the answer."""
-    response = service.orders(factory, runtime, body)
+    from caldec.service.inventory import service as planning
+
+    response = planning.orders(factory, runtime, body)
     for answer in response.orders:
         ORDERS.labels(answer.planner).inc()
     return response
@@ -65,7 +70,9 @@ def evaluate(
 ) -> EvaluateResponse:
     """What-if: the expected waste, stock-outs and cost distribution over the horizon of each
     item's quantity (or the planner's order). Logs nothing."""
-    return service.evaluate(factory, runtime, body)
+    from caldec.service.inventory import service as planning
+
+    return planning.evaluate(factory, runtime, body)
 
 
 @router.post("/webhooks/sales", response_model=SalesResponse)
@@ -77,7 +84,9 @@ def sales(
     _signed: Signed,
 ) -> SalesResponse:
     """Record the outcome of an order's day (idempotent per event)."""
-    response = service.record_sales(factory, body, runtime)
+    from caldec.service.inventory import service as planning
+
+    response = planning.record_sales(factory, body, runtime)
     SALES.labels(response.status).inc()
     return response
 
@@ -102,6 +111,8 @@ def kpis(
     of the outcomes on days ``from..to`` (inclusive, YYYY-MM-DD), of one ``store``, of the
     orders whose event id starts with ``event_prefix`` (case-sensitive; a replay's runs record
     theirs). An unknown parameter is a 422, not an unfiltered total."""
+    from caldec.service.inventory import service as planning
+
     unknown = sorted(set(request.query_params) - set(KPI_PARAMETERS))
     if unknown:
         raise InvalidInput(
@@ -115,10 +126,12 @@ def kpis(
         names = {field: name for name, field in KPI_PARAMETERS.items()}
         where = ".".join(names.get(str(part), str(part)) for part in first["loc"]) or "query"
         raise InvalidInput(f"{where}: {first['msg']}") from exc
-    return service.kpis(factory, query)
+    return planning.kpis(factory, query)
 
 
 @router.post("/inventory/refit")
 def refit(factory: SessionFactoryDep, runtime: InventoryDep, _key: AdminKey) -> dict[str, Any]:
     """Refit the demand model's recalibrators on held-out logged outcomes."""
+    from caldec.service.inventory.refit import refit_demand
+
     return refit_demand(factory, runtime)

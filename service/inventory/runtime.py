@@ -10,15 +10,18 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.inventory.forecaster import DemandForecaster, from_bytes, load
-from models.inventory.planner import PlannerConfig
-from service.db import session_scope
-from service.errors import ServiceError
-from service.inventory import repository
-from service.settings import Settings
+from caldec.service.db import session_scope
+from caldec.service.errors import ServiceError
+from caldec.service.inventory import repository
+from caldec.service.settings import Settings
+
+if TYPE_CHECKING:  # the planner's modules load with the first demand model (README, "Install")
+    from caldec.models.inventory.forecaster import DemandForecaster
+    from caldec.models.inventory.planner import PlannerConfig
 
 
 class NoDemandModel(ServiceError):
@@ -39,6 +42,8 @@ class InventoryRuntime:
 
     @property
     def planner_config(self) -> PlannerConfig:
+        from caldec.models.inventory.planner import PlannerConfig
+
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,
@@ -56,6 +61,8 @@ class InventoryRuntime:
 
 def register_artifact(factory: sessionmaker[Session], path: Path) -> int:
     """Store a trained artifact as the next demand-model version; returns its number."""
+    from caldec.models.inventory.forecaster import load
+
     forecaster = load(path)
     with session_scope(factory) as session:
         return repository.add_version(session, "trained", forecaster, forecaster.metrics)
@@ -70,7 +77,8 @@ def load_demand_model(factory: sessionmaker[Session], runtime: InventoryRuntime)
         return load_demand_model(factory, runtime)
     if row is None:
         return
-    from models.inventory.demand_model import DemandModelConfig  # torch, only with a model
+    from caldec.models.inventory.demand_model import DemandModelConfig  # torch, only with a model
+    from caldec.models.inventory.forecaster import from_bytes
 
     forecaster = from_bytes(row.artifact, DemandModelConfig(**row.config), row.metrics)
     with runtime.lock:

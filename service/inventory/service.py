@@ -17,14 +17,14 @@ import numpy as np
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from models.calibration.split import event_seed
-from models.errors import ModelInputError
-from models.inventory.perishable import step
-from models.inventory.whatif import evaluate_order
-from service.db import new_event_id, session_scope
-from service.errors import Conflict, InvalidInput, NotFound
-from service.inventory import repository
-from service.inventory.ordering import (
+from caldec.models.calibration.split import event_seed
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import step
+from caldec.models.inventory.whatif import evaluate_order
+from caldec.service.db import new_event_id, session_scope
+from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.inventory import repository
+from caldec.service.inventory.ordering import (
     Decision,
     Entry,
     PlanningFailed,
@@ -34,8 +34,8 @@ from service.inventory.ordering import (
     order_row,
     prepare,
 )
-from service.inventory.runtime import InventoryRuntime
-from service.inventory.schemas import (
+from caldec.service.inventory.runtime import InventoryRuntime
+from caldec.service.inventory.schemas import (
     CostSummary,
     EvaluateRequest,
     EvaluateResponse,

@@ -18,7 +18,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
-from service.db import Base, BigIntKey, utcnow
+from caldec.service.db import Base, BigIntKey, utcnow
 
 
 class DemandModelRow(Base):

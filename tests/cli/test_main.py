@@ -5,8 +5,8 @@ from __future__ import annotations
 from typer.main import get_command
 from typer.testing import CliRunner
 
-from cli.main import app
-from service.cli import app as service_app
+from caldec.cli.main import app
+from caldec.service.cli import app as service_app
 
 SERVICE_COMMANDS = {"serve", "migrate", "seed", "refit", "keys"}
 EXPERIMENT_COMMANDS = {"bench", "replay", "inventory", "mbrl", "data"}
@@ -38,7 +38,7 @@ def test_every_command_group_answers_help() -> None:
 
 
 def test_caldec_refit_of_an_unknown_policy_is_a_one_line_error(monkeypatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from service.migrate import upgrade
+    from caldec.service.migrate import upgrade
 
     url = f"sqlite:///{tmp_path / 'cli.db'}"
     upgrade(url)

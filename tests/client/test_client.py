@@ -21,7 +21,7 @@ from caldec.client import (
     NotFound,
     Unauthorized,
 )
-from service.migrate import upgrade
+from caldec.service.migrate import upgrade
 from tests.service.live_server import SECRET, Live
 from tests.service.test_durability import _free_port
 

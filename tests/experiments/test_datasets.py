@@ -7,11 +7,11 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app
-from experiments.datasets import fetch_public
-from models.datasets import bandit_tables
-from models.datasets.bandit_tables import DatasetUnavailable
-from models.errors import ModelInputError
+from caldec.cli.main import app
+from caldec.experiments.datasets import fetch_public
+from caldec.models.datasets import bandit_tables
+from caldec.models.datasets.bandit_tables import DatasetUnavailable
+from caldec.models.errors import ModelInputError
 
 
 def test_fetching_a_public_source_while_offline_fails_with_a_clear_message(

@@ -5,10 +5,10 @@ from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
 from sqlalchemy import create_engine, inspect
 
-import service.bandits.tables  # noqa: F401  (registers the tables)
-import service.inventory.tables  # noqa: F401
-from service.db import Base
-from service.migrate import alembic_config, upgrade
+import caldec.service.bandits.tables  # noqa: F401  (registers the tables)
+import caldec.service.inventory.tables  # noqa: F401
+from caldec.service.db import Base
+from caldec.service.migrate import alembic_config, upgrade
 
 TABLES = {
     "policies",
@@ -65,10 +65,10 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
     posterior of the mean) loads after the upgrade, as LinUCB until its next refit."""
     from sqlalchemy.orm import Session
 
-    from models.persistence import encode_state
-    from service.bandits.runtime import load_runtime
-    from service.bandits.tables import ModelVersionRow, PolicyRow
-    from service.bandits.versions import initial_version
+    from caldec.models.persistence import encode_state
+    from caldec.service.bandits.runtime import load_runtime
+    from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
+    from caldec.service.bandits.versions import initial_version
 
     config = alembic_config(database_url)
     command.upgrade(config, "0004")

@@ -5,8 +5,8 @@ from collections.abc import Iterator
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
-from service.settings import Settings
+from caldec.service.app import create_app
+from caldec.service.settings import Settings
 
 
 def make_settings(url: str, **overrides: object) -> Settings:

@@ -6,8 +6,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, make_url, text
 
-from service.app import create_app
-from service.migrate import upgrade
+from caldec.service.app import create_app
+from caldec.service.migrate import upgrade
 from tests.service.bandits.test_api import choose, create, row_counts
 from tests.service.conftest import make_settings
 

@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, select
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.persistence import decode_state
-from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.persistence import decode_state
+from caldec.service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
 
 pytestmark = pytest.mark.slow
 
@@ -41,7 +41,7 @@ def start_server(env: dict[str, str], port: int, log: Path, wait: float = 60) ->
     """``caldec serve`` with ``env`` (on top of the environment), once ``/healthz`` answers."""
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve"],
+            [sys.executable, "-m", "caldec.service.cli", "serve"],
             env={**os.environ, **env},
             stdout=out,
             stderr=subprocess.STDOUT,

@@ -20,7 +20,7 @@ from schemathesis.specs.openapi.checks import (
     status_code_conformance,
 )
 
-from service.migrate import upgrade
+from caldec.service.migrate import upgrade
 from tests.service.test_durability import _free_port, server
 
 pytestmark = pytest.mark.slow

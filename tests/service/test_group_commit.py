@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select
 
-from service.bandits.tables import DecisionRow, PolicyRow
-from service.db import make_engine, utcnow
-from service.errors import Conflict
-from service.group_commit import GroupCommitter
+from caldec.service.bandits.tables import DecisionRow, PolicyRow
+from caldec.service.db import make_engine, utcnow
+from caldec.service.errors import Conflict
+from caldec.service.group_commit import GroupCommitter
 
 
 def _row(event_id: str, policy_id: int) -> dict[str, Any]:
@@ -109,7 +109,7 @@ def test_a_refused_row_fails_alone_and_the_committer_goes_on(
 def test_every_decision_log_mode_serves_and_logs(migrated_url: str, mode: str) -> None:
     from fastapi.testclient import TestClient
 
-    from service.app import create_app
+    from caldec.service.app import create_app
     from tests.service.bandits.test_api import choose, create
     from tests.service.conftest import make_settings
 
@@ -137,8 +137,8 @@ def test_a_row_the_database_refuses_fails_only_its_own_request_in_a_batch(
 ) -> None:
     """PostgreSQL refuses NUL in text (a DataError): with the batch it used to take down every
     request waiting on the same commit. Now only that request fails (422), the rest commit."""
-    from service.errors import InvalidInput
-    from service.migrate import upgrade
+    from caldec.service.errors import InvalidInput
+    from caldec.service.migrate import upgrade
 
     upgrade(postgres_url)
     policy_id = _policy(postgres_url)
@@ -183,9 +183,9 @@ def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(
     import sqlite3
     import time
 
-    from service.coordination import Coordination
-    from service.errors import DatabaseUnavailable
-    from service.migrate import upgrade
+    from caldec.service.coordination import Coordination
+    from caldec.service.errors import DatabaseUnavailable
+    from caldec.service.migrate import upgrade
 
     url = f"sqlite:///{tmp_path / 'locked.db'}"
     upgrade(url)

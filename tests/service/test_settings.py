@@ -6,14 +6,14 @@ from pathlib import Path
 
 import pytest
 
-from service.settings import Settings, settings_table
+from caldec.service.settings import Settings, settings_table
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 START, END = "<!-- settings:start -->", "<!-- settings:end -->"
 REGENERATE = (
     "the README's settings table is stale: replace the lines between "
     f"{START} and {END} in README.md with the output of\n"
-    '    .venv/bin/python -c "from service.settings import settings_table; '
+    '    .venv/bin/python -c "from caldec.service.settings import settings_table; '
     'print(settings_table())"'
 )
 

@@ -23,8 +23,8 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, func, select
 
-from models.persistence import decode_state
-from service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
+from caldec.models.persistence import decode_state
+from caldec.service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
 from tests.service.test_durability import ARMS, PROBES, D, _free_port, _replay, _stream
 
 pytestmark = pytest.mark.slow
@@ -46,7 +46,7 @@ def cluster(url: str, port: int, log: Path) -> Iterator[subprocess.Popen[bytes]]
     env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--workers", str(WORKERS)],
+            [sys.executable, "-m", "caldec.service.cli", "serve", "--workers", str(WORKERS)],
             env=env,
             stdout=out,
             stderr=subprocess.STDOUT,

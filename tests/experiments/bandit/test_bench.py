@@ -9,11 +9,11 @@ import pytest
 from rich.console import Console
 from typer.testing import CliRunner
 
-from cli.main import app as cli
-from experiments.bandit.bench import BenchConfig, run_bench, run_one
-from experiments.bandit.policies import INLINE, POLICIES, PolicySpec
-from experiments.bandit.trace import metrics
-from models.datasets.bandit_tasks import load_task, synthetic_linear_task
+from caldec.cli.main import app as cli
+from caldec.experiments.bandit.bench import BenchConfig, run_bench, run_one
+from caldec.experiments.bandit.policies import INLINE, POLICIES, PolicySpec
+from caldec.experiments.bandit.trace import metrics
+from caldec.models.datasets.bandit_tasks import load_task, synthetic_linear_task
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app as cli
+from caldec.cli.main import app as cli
 from tests.service.test_durability import _free_port, server
 
 pytestmark = pytest.mark.slow

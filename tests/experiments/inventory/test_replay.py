@@ -11,12 +11,12 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app as cli
-from models.datasets.favorita import Calendar, load_favorita, load_panel
-from models.datasets.favorita_synth import SynthConfig, write
-from models.inventory.demand_model import DemandModelConfig
-from models.inventory.features import n_features
-from models.inventory.forecaster import save, train_forecaster
+from caldec.cli.main import app as cli
+from caldec.models.datasets.favorita import Calendar, load_favorita, load_panel
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.inventory.demand_model import DemandModelConfig
+from caldec.models.inventory.features import n_features
+from caldec.models.inventory.forecaster import save, train_forecaster
 from tests.service.test_durability import _free_port, server
 
 pytestmark = pytest.mark.slow
@@ -147,7 +147,7 @@ def _runs(out: Path) -> list[dict[str, Any]]:
 
 
 def test_a_run_log_cut_short_by_a_crash_keeps_its_complete_lines(tmp_path: Path) -> None:
-    from experiments.inventory.runlog import ReplayError, RunLog
+    from caldec.experiments.inventory.runlog import ReplayError, RunLog
 
     path = tmp_path / "runs.jsonl"
     row = {"planner": "heuristic", "seed": 0, "items": 2, "parameters": {"shelf_life": 3}}
@@ -167,7 +167,7 @@ def test_a_run_log_cut_short_by_a_crash_keeps_its_complete_lines(tmp_path: Path)
 
 
 def test_arms_that_cannot_run_are_refused_before_anything_runs(tmp_path: Path) -> None:
-    from experiments.inventory.arms import ArmError, check_arms
+    from caldec.experiments.inventory.arms import ArmError, check_arms
 
     with pytest.raises(ArmError, match="unknown planner"):
         check_arms(["calibrated", "clairvoyant"], tmp_path, None)
@@ -182,7 +182,7 @@ def test_arms_that_cannot_run_are_refused_before_anything_runs(tmp_path: Path) -
 
 
 def test_resume_of_a_replay_never_started_starts_it(tmp_path: Path) -> None:
-    from experiments.inventory.runlog import RunLog
+    from caldec.experiments.inventory.runlog import RunLog
 
     log = RunLog(tmp_path / "new" / "out" / "runs.jsonl", resume=True)
     assert log.start("heuristic", 0) == 0  # the folder is made, the attempt marked

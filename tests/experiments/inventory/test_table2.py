@@ -5,13 +5,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.inventory.table2 import run_planner
-from models.datasets.favorita import load_favorita
-from models.datasets.favorita_synth import SynthConfig, write
-from models.inventory.demand_model import DemandModelConfig
-from models.inventory.features import n_features
-from models.inventory.forecaster import load, save, train_forecaster
-from models.inventory.planner import PlannerConfig
+from caldec.experiments.inventory.table2 import run_planner
+from caldec.models.datasets.favorita import load_favorita
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.inventory.demand_model import DemandModelConfig
+from caldec.models.inventory.features import n_features
+from caldec.models.inventory.forecaster import load, save, train_forecaster
+from caldec.models.inventory.planner import PlannerConfig
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from cli.main import app as cli
-from experiments.mbrl.episodes import make_env, uniform_policy
-from models.mbrl.tasks import TASKS
+from caldec.cli.main import app as cli
+from caldec.experiments.mbrl.episodes import make_env, uniform_policy
+from caldec.models.mbrl.tasks import TASKS
 
 pytestmark = pytest.mark.mujoco
 
@@ -93,7 +93,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_matches(
     out = tmp_path / "killed"
     args = [*TINY, "--calibrate", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(
-        [sys.executable, "-m", "cli.main", "mbrl", "run", *args],
+        [sys.executable, "-m", "caldec.cli.main", "mbrl", "run", *args],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     trials = out / "runs" / "InvertedPendulum-v5-calibrated-s0" / "trials.json"

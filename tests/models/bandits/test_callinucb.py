@@ -7,11 +7,16 @@ import numpy as np
 import pytest
 from scipy.stats import kstest, norm
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.bandits.refit import CalibrationLog, RefitConfig, RefitNotPossible, refit_recalibrator
-from models.calibration.metrics import brier_reliability, calibration_error
-from models.errors import ModelInputError
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.refit import (
+    CalibrationLog,
+    RefitConfig,
+    RefitNotPossible,
+    refit_recalibrator,
+)
+from caldec.models.calibration.metrics import brier_reliability, calibration_error
+from caldec.models.errors import ModelInputError
 
 
 def _stream(seed: int, n: int, k: int = 3, d: int = 4, noise: float = 1.0):

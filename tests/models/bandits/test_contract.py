@@ -7,9 +7,9 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.persistence import decode_state, encode_state
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.persistence import decode_state, encode_state
 
 
 def _data(seed: int = 0, n: int = 400, k: int = 3, d: int = 4):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.exploration import (
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.exploration import (
     Exploration,
     choose,
     distribution,
@@ -15,9 +15,9 @@ from models.bandits.exploration import (
     thompson_exact,
     thompson_shares,
 )
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.bandits.serving import ServedPolicy, ServingRules
-from models.errors import ModelInputError
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.errors import ModelInputError
 
 
 def _trained(alpha: float = 1.0, n_arms: int = 3, seed: int = 0) -> LinUCB:
@@ -211,7 +211,7 @@ def test_thompson_draws_widen_where_the_forecast_was_overconfident() -> None:
 
 
 def test_the_played_thompson_draw_is_the_models_own_draw() -> None:
-    from models.bandits.exploration import draw_from
+    from caldec.models.bandits.exploration import draw_from
 
     rng = np.random.default_rng(0)
     model = _callinucb_with(norm.cdf(2.0 * rng.standard_normal(2000)))

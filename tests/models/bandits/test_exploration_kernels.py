@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.exploration import Exploration, choose, eligible_mask, thompson_exact
-from models.bandits.exploration_kernels import softmax_pick
-from models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.exploration import Exploration, choose, eligible_mask, thompson_exact
+from caldec.models.bandits.exploration_kernels import softmax_pick
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
 
 
 def _recalibrated(n_arms: int = 4, seed: int = 0) -> CalLinUCB:
@@ -101,3 +101,45 @@ def test_a_played_arm_whose_exact_probability_underflows_gets_the_monte_carlo_sh
     choice, _ = choose(model, np.ones(1), rule, lambda: forced)  # type: ignore[arg-type, return-value]
     assert choice.arm == 0
     assert choice.probability == pytest.approx(1 / 500)
+
+
+FALLBACK_SCRIPT = """
+import json, sys
+sys.modules["numba"] = None  # as in an install without the `fast` extra: import numba fails
+import numpy as np
+from tests.models.bandits.test_exploration_kernels import decisions
+from caldec.models.bandits import exploration_kernels
+assert not exploration_kernels.COMPILED
+print(json.dumps(decisions()))
+"""
+
+
+def decisions() -> list[list[Any]]:
+    """Thompson and softmax decisions of one recalibrated model for fixed seeds."""
+    model = _recalibrated()
+    x = np.array([0.4, -0.3])
+    out = []
+    for rule in ("thompson", "softmax"):
+        for seed in range(25):
+            choice, _ = choose(model, x, Exploration(rule), np.random.default_rng(seed), None)
+            out.append([rule, choice.arm, [round(float(p), 12) for p in choice.probabilities]])
+    return out
+
+
+def test_without_numba_the_same_kernels_run_as_python_with_the_same_decisions() -> None:
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from caldec.models.bandits import exploration_kernels
+
+    assert exploration_kernels.COMPILED  # here numba is installed (the `fast` extra)
+    root = Path(__file__).resolve().parents[3]
+    result = subprocess.run(
+        [sys.executable, "-c", FALLBACK_SCRIPT], cwd=root, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    plain = json.loads(result.stdout)
+    assert plain == decisions()
+    assert {arm for _, arm, _ in plain} != {plain[0][1]}  # more than one arm was played

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.bandits.features import FeatureSchema, bucket
-from models.errors import ModelInputError
+from caldec.models.bandits.features import FeatureSchema, bucket
+from caldec.models.errors import ModelInputError
 
 SPECS = [
     {"name": "price", "type": "numeric"},

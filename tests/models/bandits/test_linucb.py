@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.errors import ModelInputError
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.errors import ModelInputError
 
 
 def _stream(seed: int, n: int, k: int, d: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -145,7 +145,7 @@ def _state(model: LinUCB) -> dict[str, np.ndarray]:
 
 @pytest.mark.parametrize("cls", ["linucb", "callinucb"])
 def test_an_update_that_would_overflow_is_refused_and_changes_nothing(cls: str) -> None:
-    from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+    from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
 
     def make(**kw: object) -> LinUCB:
         if cls == "linucb":
@@ -183,7 +183,7 @@ def test_scores_that_overflow_are_refused_not_chosen_from() -> None:
 
 @pytest.mark.parametrize("cls", ["linucb", "callinucb"])
 def test_checkpoint_and_restore_put_back_exactly_the_arms_state(cls: str) -> None:
-    from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+    from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
 
     rng = np.random.default_rng(3)
     kw = {"n_arms": 3, "n_features": 4, "refactor_every": 3, "estimate_noise": True}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.bandits.factory import new_model
-from models.bandits.offline import LoggedStream, play_candidate
-from models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.offline import LoggedStream, play_candidate
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
 
 PARAMS = {
     "alpha": 1.0, "ridge": 1.0, "estimate_noise": True, "refactor_every": 256,

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
-from models.bandits.linucb import LinUCB, LinUCBConfig
-from models.bandits.refit import RefitNotPossible
-from models.bandits.serving import ServedPolicy, ServingRules
-from models.calibration.metrics import calibration_error, gaussian_pit
+from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.refit import RefitNotPossible
+from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit
 
 
 def _served(rules: ServingRules, *, k: int = 3, d: int = 4, alpha: float = 1.0) -> ServedPolicy:

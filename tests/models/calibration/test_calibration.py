@@ -6,7 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from models.calibration.metrics import (
+from caldec.models.calibration.metrics import (
     calibration_error,
     empirical_cdf,
     gaussian_calibration_error,
@@ -15,19 +15,19 @@ from models.calibration.metrics import (
     reliability_curve,
     sharpness,
 )
-from models.calibration.probability import (
+from caldec.models.calibration.probability import (
     IsotonicProbabilityCalibrator,
     PlattCalibrator,
     probability_calibrator_from_state,
 )
-from models.calibration.recalibrators import (
+from caldec.models.calibration.recalibrators import (
     IsotonicRecalibrator,
     SigmoidRecalibrator,
     recalibrated_gaussian_quantile,
     recalibrator_from_state,
     sample_recalibrated_gaussian,
 )
-from models.errors import ModelInputError, NotFittedError
+from caldec.models.errors import ModelInputError, NotFittedError
 
 
 def miscalibrated_stream(

@@ -6,15 +6,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.datasets.bandit_tables import DatasetUnavailable, encode, load_table
-from models.datasets.bandit_tasks import (
+from caldec.models.datasets.bandit_tables import DatasetUnavailable, encode, load_table
+from caldec.models.datasets.bandit_tasks import (
     SYNTHETIC,
     classification_task,
     load_task,
     mushroom_task,
     synthetic_linear_task,
 )
-from models.errors import ModelInputError
+from caldec.models.errors import ModelInputError
 
 SHARED = Path(__file__).resolve().parents[4] / "shared" / "data"
 

@@ -7,11 +7,11 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from cli.main import app as cli
-from models.datasets.bandit_tables import DatasetUnavailable
-from models.datasets.favorita import load_favorita
-from models.datasets.favorita_synth import SynthConfig, generate, write
-from models.errors import ModelInputError
+from caldec.cli.main import app as cli
+from caldec.models.datasets.bandit_tables import DatasetUnavailable
+from caldec.models.datasets.favorita import load_favorita
+from caldec.models.datasets.favorita_synth import SynthConfig, generate, write
+from caldec.models.errors import ModelInputError
 
 # A few rows in Kaggle's exact layout: only days with a sale appear; onpromotion is empty early;
 # one return (negative unit_sales).
@@ -121,7 +121,7 @@ def test_cli_writes_synthetic_files(tmp_path: Path) -> None:
 
 
 def test_a_calendar_is_checked_and_selects_its_test_days() -> None:
-    from models.datasets.favorita import PAPER, Calendar
+    from caldec.models.datasets.favorita import PAPER, Calendar
 
     assert (PAPER.train_end, PAPER.test_start) == ("2016-05-31", "2016-06-01")
     mine = Calendar("2015-01-01", "2015-12-31", "2016-01-01", "2016-01-10")
@@ -138,8 +138,13 @@ def test_a_calendar_is_checked_and_selects_its_test_days() -> None:
 
 
 def test_the_true_distribution_is_what_the_files_were_drawn_from(tmp_path) -> None:
-    from models.datasets.favorita import load_favorita
-    from models.datasets.favorita_synth import SynthConfig, true_demand, write, written_config
+    from caldec.models.datasets.favorita import load_favorita
+    from caldec.models.datasets.favorita_synth import (
+        SynthConfig,
+        true_demand,
+        write,
+        written_config,
+    )
 
     config = SynthConfig(n_items=3, n_stores=2, start="2014-01-01", end="2016-08-31", seed=3)
     write(config, tmp_path)

@@ -4,11 +4,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from models.datasets.favorita_synth import SynthConfig, generate
-from models.errors import NotFittedError
-from models.inventory.demand_model import DemandModel, DemandModelConfig
-from models.inventory.features import WARMUP, design, item_scale, n_features, sales_features
-from models.persistence import decode_state, encode_state
+from caldec.models.datasets.favorita_synth import SynthConfig, generate
+from caldec.models.errors import NotFittedError
+from caldec.models.inventory.demand_model import DemandModel, DemandModelConfig
+from caldec.models.inventory.features import WARMUP, design, item_scale, n_features, sales_features
+from caldec.models.persistence import decode_state, encode_state
 
 
 def test_sales_features_are_lags_and_rolling_means() -> None:
@@ -95,7 +95,7 @@ def test_a_well_specified_forecast_keeps_its_spread_and_looks_calibrated() -> No
 def test_a_far_too_narrow_forecast_is_widened_before_it_is_recalibrated() -> None:
     """MC dropout 17 times too narrow (as on the synthetic Favorita files): the PITs saturate,
     and without the variance scale the recalibrated samples could not reach the upper tail."""
-    from models.inventory.planner import demand_samples
+    from caldec.models.inventory.planner import demand_samples
 
     mean, sd, y, true_sd = _known(1 / 17)
     model = DemandModel(DemandModelConfig(n_features=3)).fit_recalibration(mean, sd, y)

@@ -3,8 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.errors import ModelInputError
-from models.inventory.perishable import simulate, step
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import simulate, step
 
 
 def test_one_day_follows_the_paper_order_of_events() -> None:

@@ -3,10 +3,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.calibration.recalibrators import IsotonicRecalibrator
-from models.errors import ModelInputError
-from models.inventory.perishable import simulate
-from models.inventory.planner import (
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import simulate
+from caldec.models.inventory.planner import (
     PlannerConfig,
     demand_samples,
     heuristic_order,
@@ -77,7 +77,7 @@ def test_heuristic_tops_up_to_one_and_a_half_times_expected_demand() -> None:
 
 
 def test_the_forecast_demand_is_the_gaussian_censored_at_zero() -> None:
-    from models.inventory.planner import demand_moments, demand_samples
+    from caldec.models.inventory.planner import demand_moments, demand_samples
 
     loc = np.array([-3.0, -1.0, 0.0, 2.0, 40.0])
     scale = np.array([2.0, 1.0, 1.5, 3.0, 5.0])
@@ -95,7 +95,7 @@ def test_the_forecast_demand_is_the_gaussian_censored_at_zero() -> None:
 
 
 def test_the_heuristic_orders_from_a_negative_gaussian_forecast() -> None:
-    from models.inventory.planner import demand_moments
+    from caldec.models.inventory.planner import demand_moments
 
     mean, _ = demand_moments(np.array([-0.8, -0.5]), np.array([0.6, 0.7]))
     order = heuristic_order(np.zeros(3), mean[:2])

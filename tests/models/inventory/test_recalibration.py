@@ -7,9 +7,9 @@ from datetime import date, timedelta
 import numpy as np
 import pytest
 
-from models.calibration.recalibrators import IsotonicRecalibrator
-from models.calibration.split import in_evaluation_part
-from models.inventory.recalibration import (
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator
+from caldec.models.calibration.split import in_evaluation_part
+from caldec.models.inventory.recalibration import (
     SPLIT_NAME,
     LoggedOrder,
     RecalibrationConfig,

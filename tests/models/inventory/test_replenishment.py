@@ -9,17 +9,17 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from models.errors import ModelInputError
-from models.inventory.perishable import step
-from models.inventory.planner import (
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.perishable import step
+from caldec.models.inventory.planner import (
     ItemToPlan,
     PlannerConfig,
     heuristic_order,
     plan_order,
     plan_orders,
 )
-from models.inventory.replenishment import PAPER_RULES, Replenishment, advance_pipeline
-from models.inventory.rollout import rollout_values, sequence_outcomes
+from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment, advance_pipeline
+from caldec.models.inventory.rollout import rollout_values, sequence_outcomes
 
 
 def _brute_force(q0, pipe, orders, demands, waste_cost, stockout_cost, issuing):

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from models.errors import ModelInputError
-from models.mbrl.dynamics import Dynamics
-from models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
-from models.mbrl.evaluation import calibration_report, k_step_error
-from models.mbrl.mpc import MPCAgent, MPCConfig
-from models.mbrl.recalibration import DimensionwiseRecalibrator
-from models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
-from models.mbrl.transitions import make_transitions
+from caldec.models.errors import ModelInputError
+from caldec.models.mbrl.dynamics import Dynamics
+from caldec.models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
+from caldec.models.mbrl.evaluation import calibration_report, k_step_error
+from caldec.models.mbrl.mpc import MPCAgent, MPCConfig
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.mbrl.training import EnsembleTrainer, TrainingConfig, model_inputs
+from caldec.models.mbrl.transitions import make_transitions
 
 A = np.array([[0.9, 0.2], [-0.1, 0.8]])
 B = np.array([[0.5], [1.0]])
@@ -90,7 +90,7 @@ def test_recalibration_fixes_an_overconfident_model() -> None:
     model = _trained(_linear_system(2000, 0.02, 0))
     cal, test = _linear_system(1000, 0.08, 1), _linear_system(1000, 0.08, 2)
     dyn = Dynamics(model)
-    from models.mbrl.evaluation import transition_pits
+    from caldec.models.mbrl.evaluation import transition_pits
 
     recal = DimensionwiseRecalibrator().fit(transition_pits(dyn, cal))
     report = calibration_report(dyn, recal, test)

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from models.calibration.metrics import calibration_error, gaussian_pit
-from models.errors import ModelInputError, NotFittedError
-from models.mbrl.recalibration import DimensionwiseRecalibrator
-from models.mbrl.transitions import (
+from caldec.models.calibration.metrics import calibration_error, gaussian_pit
+from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.mbrl.recalibration import DimensionwiseRecalibrator
+from caldec.models.mbrl.transitions import (
     concatenate,
     load_transitions,
     make_transitions,

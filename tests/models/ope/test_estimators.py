@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.errors import ModelInputError
-from models.ope.estimators import (
+from caldec.models.errors import ModelInputError
+from caldec.models.ope.estimators import (
     BootstrapConfig,
     LoggedFeedback,
     bootstrap_interval,
@@ -15,7 +15,7 @@ from models.ope.estimators import (
     evaluate_candidate,
     round_terms,
 )
-from models.ope.reward_model import cross_fitted_rewards
+from caldec.models.ope.reward_model import cross_fitted_rewards
 
 
 def _tiny() -> tuple[LoggedFeedback, np.ndarray, np.ndarray]:

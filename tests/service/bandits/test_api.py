@@ -8,7 +8,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
-from service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+from caldec.service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
 
 D = 4
 ARMS = ["a", "b", "c"]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from fastapi.testclient import TestClient
 
-from service.app import create_app
+from caldec.service.app import create_app
 from tests.service.bandits.test_api import assert_error, choose, create, row_counts
 from tests.service.conftest import make_settings
 
@@ -94,7 +94,7 @@ def test_bad_arm_changes_are_clear_errors_that_change_nothing(
 
 
 def test_another_server_process_picks_up_an_arm_change_with_the_version(migrated_url: str) -> None:
-    from service.bandits.jobs import sync_from_database
+    from caldec.service.bandits.jobs import sync_from_database
 
     with (
         TestClient(create_app(make_settings(migrated_url))) as one,

@@ -6,7 +6,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 
-from service.bandits.tables import DecisionRow
+from caldec.service.bandits.tables import DecisionRow
 from tests.service.bandits.test_api import ARMS, assert_error, choose, create, row_counts
 
 

@@ -9,9 +9,9 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from service.app import create_app
-from service.bandits.jobs import sync_from_database
-from service.cli import app as cli
+from caldec.service.app import create_app
+from caldec.service.bandits.jobs import sync_from_database
+from caldec.service.cli import app as cli
 from tests.service.bandits.test_api import ARMS, D, choose, create
 from tests.service.conftest import make_settings
 
@@ -108,8 +108,8 @@ def test_cli_refit_makes_a_version_the_server_picks_up(migrated_url: str) -> Non
 def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
     migrated_url: str, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from models.bandits.callinucb import CalLinUCB
-    from service.bandits.jobs import run_due_work
+    from caldec.models.bandits.callinucb import CalLinUCB
+    from caldec.service.bandits.jobs import run_due_work
 
     with TestClient(create_app(make_settings(migrated_url))) as client:
         create(client, "cal", refit_every_n=5, calibration_fraction=0.5)

@@ -12,8 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
-from cli.main import app
-from models.ope.logs import read_dsjson, read_obp
+from caldec.cli.main import app
+from caldec.models.ope.logs import read_dsjson, read_obp
 from tests.service.bandits.test_api import assert_error, create, row_counts
 
 THETA = np.array([[1.0, 0.0, 0.0, 0.2], [0.0, 1.0, 0.0, -0.2], [0.3, 0.3, 0.3, 0.0]])
@@ -303,9 +303,9 @@ def test_a_job_whose_process_died_is_run_again_by_the_next_server(migrated_url: 
 
     from sqlalchemy import create_engine, update
 
-    from service.app import create_app
-    from service.bandits.tables import EvaluationRow
-    from service.db import utcnow
+    from caldec.service.app import create_app
+    from caldec.service.bandits.tables import EvaluationRow
+    from caldec.service.db import utcnow
     from tests.service.conftest import make_settings
 
     with TestClient(create_app(make_settings(migrated_url))) as first:
@@ -359,8 +359,8 @@ def test_caldec_import_refuses_a_bad_log_and_writes_nothing(
 def test_an_import_reaches_a_running_server_and_survives_its_restart(
     client: TestClient, cli_env: str, tmp_path: Path
 ) -> None:
-    from service.app import create_app
-    from service.bandits.jobs import sync_from_database
+    from caldec.service.app import create_app
+    from caldec.service.bandits.jobs import sync_from_database
     from tests.service.conftest import make_settings
 
     create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)

@@ -10,9 +10,9 @@ import numpy as np
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 
-from service.bandits.rewards import settle_due
-from service.bandits.runtime import load_runtime
-from service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
+from caldec.service.bandits.rewards import settle_due
+from caldec.service.bandits.runtime import load_runtime
+from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
 from tests.service.bandits.test_api import assert_error, choose, create
 
 WINDOW = 0.6

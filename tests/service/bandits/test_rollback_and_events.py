@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.app import create_app
+from caldec.service.app import create_app
 from tests.service.bandits.test_api import ARMS, D, assert_error, choose, create, row_counts
 from tests.service.conftest import make_settings
 

@@ -8,12 +8,12 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 
-from models.datasets.favorita import SalesPanel, load_favorita
-from models.datasets.favorita_synth import SynthConfig, write
-from models.inventory.demand_model import DemandModelConfig
-from models.inventory.features import n_features
-from models.inventory.forecaster import save, train_forecaster
-from service.app import create_app
+from caldec.models.datasets.favorita import SalesPanel, load_favorita
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.inventory.demand_model import DemandModelConfig
+from caldec.models.inventory.features import n_features
+from caldec.models.inventory.forecaster import save, train_forecaster
+from caldec.service.app import create_app
 from tests.service.conftest import make_settings
 
 

@@ -12,9 +12,9 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
-from models.datasets.favorita import PAPER, SalesPanel
-from service.app import create_app
-from service.inventory.tables import DemandModelRow, OrderRow, SalesRow
+from caldec.models.datasets.favorita import PAPER, SalesPanel
+from caldec.service.app import create_app
+from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 from tests.service.conftest import make_settings
 
 

@@ -12,8 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 
-from models.datasets.favorita import SalesPanel
-from service.inventory.tables import OrderRow
+from caldec.models.datasets.favorita import SalesPanel
+from caldec.service.inventory.tables import OrderRow
 from tests.service.inventory.test_api import _count
 
 
@@ -284,8 +284,8 @@ def test_a_vanished_database_is_a_503_for_batches_and_they_go_through_after(
 ) -> None:
     from sqlalchemy import make_url
 
-    from service.app import create_app
-    from service.migrate import upgrade
+    from caldec.service.app import create_app
+    from caldec.service.migrate import upgrade
     from tests.service.conftest import make_settings
     from tests.service.test_database_outage import _set_connections
 

@@ -13,11 +13,11 @@ import torch
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 
-from models.datasets.favorita import PAPER, SalesPanel
-from models.inventory.planner import demand_moments
-from service.inventory.history import with_logged_history
-from service.inventory.schemas import OrderRequest
-from service.inventory.tables import OrderRow
+from caldec.models.datasets.favorita import PAPER, SalesPanel
+from caldec.models.inventory.planner import demand_moments
+from caldec.service.inventory.history import with_logged_history
+from caldec.service.inventory.schemas import OrderRequest
+from caldec.service.inventory.tables import OrderRow
 from tests.service.inventory.test_api import _body, _count
 
 
@@ -143,7 +143,7 @@ def test_a_refit_after_a_new_trained_model_uses_only_that_models_forecasts(
 ) -> None:
     """Another trained model's logged forecasts are of another kind (an older artifact logged
     MC dropout's raw std): they still give later days' demand, never calibration points."""
-    from service.inventory.runtime import load_demand_model, register_artifact
+    from caldec.service.inventory.runtime import load_demand_model, register_artifact
     from tests.service.inventory.test_api import _feed
 
     panel = artifact[1]

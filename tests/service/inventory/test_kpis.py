@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from fastapi.testclient import TestClient
 
-from models.datasets.favorita import SalesPanel
+from caldec.models.datasets.favorita import SalesPanel
 from tests.service.inventory.test_api import _body
 
 

@@ -1,0 +1,303 @@
+// caldec dashboard: plain JavaScript and SVG, no libraries, everything from the API.
+"use strict";
+
+const COLORS = ["#2b6cb0", "#dd6b20", "#2f855a", "#b83280", "#6b46c1", "#c53030", "#319795",
+                "#975a16", "#4a5568", "#d69e2e"];
+const SVG = "http://www.w3.org/2000/svg";
+const state = { policy: null, current: null };
+
+function key() { return sessionStorage.getItem("caldec-key") || ""; }
+
+function status(text) { document.getElementById("status").textContent = text || ""; }
+
+async function api(path, options = {}) {
+  const headers = { "Content-Type": "application/json", ...(options.headers || {}) };
+  if (key()) headers.Authorization = "Bearer " + key();
+  const response = await fetch(path, { ...options, headers });
+  let body = null;
+  try { body = await response.json(); } catch (e) { body = null; }
+  if (response.status === 401) status("this server needs an API key (keys mode): enter one above");
+  if (!response.ok) {
+    const error = new Error((body && body.detail) || response.statusText);
+    error.status = response.status;
+    throw error;
+  }
+  return body;
+}
+
+function el(tag, attrs = {}, text) {
+  const node = document.createElementNS(SVG, tag);
+  for (const [name, value] of Object.entries(attrs)) node.setAttribute(name, value);
+  if (text !== undefined) node.textContent = text;
+  return node;
+}
+
+function fmt(value, digits = 3) {
+  if (value === null || value === undefined) return "–";
+  if (typeof value !== "number") return String(value);
+  return Math.abs(value) >= 1000 ? value.toFixed(0) : Number(value.toPrecision(digits)).toString();
+}
+
+function empty(svg, text) {
+  svg.replaceChildren(el("text", { x: 240, y: 110, "text-anchor": "middle", class: "empty" }, text));
+}
+
+// series: [{name, points: [[x, y], ...]}]; x numeric; labels(x) for the axis
+function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, dots = false } = {}) {
+  const points = series.flatMap((s) => s.points).filter((p) => p[1] !== null);
+  if (!points.length) return empty(svg, "nothing in this range yet");
+  const W = 480, H = 220, L = 48, R = 24, T = 10, B = 40;
+  const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
+  let x0 = Math.min(...xs), x1 = Math.max(...xs);
+  let y0 = yMin ?? Math.min(0, ...ys), y1 = yMax ?? Math.max(...ys);
+  if (x0 === x1) { x0 -= 1; x1 += 1; }
+  if (y0 === y1) { y0 -= 1; y1 += 1; }
+  const sx = (x) => L + ((x - x0) / (x1 - x0)) * (W - L - R);
+  const sy = (y) => H - B - ((y - y0) / (y1 - y0)) * (H - T - B);
+  svg.replaceChildren();
+  svg.append(el("line", { x1: L, y1: H - B, x2: W - R, y2: H - B, class: "axis" }));
+  svg.append(el("line", { x1: L, y1: T, x2: L, y2: H - B, class: "axis" }));
+  for (const y of [y0, (y0 + y1) / 2, y1]) {
+    svg.append(el("text", { x: L - 4, y: sy(y) + 4, "text-anchor": "end" }, fmt(y)));
+  }
+  for (const x of [x0, (x0 + x1) / 2, x1]) {
+    svg.append(el("text", { x: sx(x), y: H - B + 14, "text-anchor": "middle" }, labels(x)));
+  }
+  if (diagonal) {
+    svg.append(el("line", { x1: sx(x0), y1: sy(x0), x2: sx(x1), y2: sy(x1), class: "axis",
+                            "stroke-dasharray": "4 3" }));
+  }
+  series.forEach((s, i) => {
+    const color = s.color || COLORS[i % COLORS.length];
+    const d = s.points.filter((p) => p[1] !== null)
+      .map((p, j) => (j ? "L" : "M") + sx(p[0]).toFixed(1) + " " + sy(p[1]).toFixed(1)).join(" ");
+    if (d) svg.append(el("path", { d, fill: "none", stroke: color, "stroke-width": 2,
+                                   class: "series", "data-name": s.name }));
+    if (dots) for (const p of s.points) if (p[1] !== null) {
+      svg.append(el("circle", { cx: sx(p[0]), cy: sy(p[1]), r: 3, fill: color }));
+    }
+    svg.append(el("rect", { x: L + 8 + i * 110, y: H - 14, width: 10, height: 10, fill: color }));
+    svg.append(el("text", { x: L + 22 + i * 110, y: H - 5 }, s.name));
+  });
+}
+
+function barChart(svg, bars) {  // bars: [{name, value, label}]
+  if (!bars.length || bars.every((b) => !b.value)) return empty(svg, "no decisions in this range");
+  const W = 480, L = 90, top = Math.max(...bars.map((b) => b.value));
+  const h = Math.min(28, 200 / bars.length);
+  svg.replaceChildren();
+  bars.forEach((b, i) => {
+    const y = 10 + i * h;
+    svg.append(el("text", { x: L - 6, y: y + h * 0.65, "text-anchor": "end" }, b.name));
+    svg.append(el("rect", { x: L, y: y + 2, height: h - 4, width: (b.value / top) * (W - L - 70),
+                            fill: COLORS[i % COLORS.length], class: "bar" }));
+    svg.append(el("text", { x: L + 6 + (b.value / top) * (W - L - 70), y: y + h * 0.65 }, b.label));
+  });
+}
+
+function timeLabel(bucketSeconds) {
+  return (t) => {
+    const d = new Date(t);
+    return bucketSeconds >= 86400 ? d.toISOString().slice(5, 10) : d.toISOString().slice(11, 16);
+  };
+}
+
+async function loadPolicies() {
+  const archived = document.getElementById("show-archived").checked;
+  const policies = await api("/policies?limit=1000" + (archived ? "&archived=true" : ""));
+  const body = document.querySelector("#policies tbody");
+  body.replaceChildren();
+  for (const p of policies) {
+    const row = document.createElement("tr");
+    row.className = "policy" + (p.name === state.policy ? " selected" : "");
+    row.dataset.name = p.name;
+    const error = p.calibration ? p.calibration.calibration_error_after : null;
+    for (const value of [p.name, p.algorithm, p.status, p.model_version, p.counts.decisions,
+                         p.counts.rewards, fmt(error)]) {
+      const cell = document.createElement("td");
+      cell.textContent = value;
+      row.append(cell);
+    }
+    row.addEventListener("click", () => selectPolicy(p.name));
+    body.append(row);
+  }
+  if (!state.policy && policies.length) await selectPolicy(policies[0].name);
+  document.body.dataset.policies = String(policies.length);
+}
+
+async function selectPolicy(name) {
+  state.policy = name;
+  document.querySelectorAll("#policies tbody tr").forEach((r) =>
+    r.classList.toggle("selected", r.dataset.name === name));
+  document.getElementById("policy-section").hidden = false;
+  document.getElementById("policy-name").textContent = name;
+  await loadPolicy();
+}
+
+async function loadPolicy() {
+  const name = encodeURIComponent(state.policy);
+  const [span, bucket] = document.getElementById("range").value.split(":");
+  const from = new Date(Date.now() - Number(span) * 1000).toISOString();
+  const [policy, stats, versions, pending] = await Promise.all([
+    api(`/policies/${name}`),
+    api(`/policies/${name}/stats?bucket=${bucket}&from=${encodeURIComponent(from)}`),
+    api(`/policies/${name}/versions?limit=1000`),
+    api(`/policies/${name}/pending`),
+  ]);
+  state.current = policy.model_version;
+  drawStats(stats);
+  drawVersions(versions);
+  drawPending(pending);
+  document.body.dataset.loaded = state.policy;
+}
+
+function drawStats(stats) {
+  const t = (b) => Date.parse(b.start);
+  const labels = timeLabel(stats.bucket_seconds);
+  lineChart(document.getElementById("chart-decisions"), [
+    { name: "decisions", points: stats.buckets.map((b) => [t(b), b.decisions]) },
+    { name: "rewarded", points: stats.buckets.map((b) => [t(b), b.rewarded]) },
+  ], { labels, yMin: 0 });
+  lineChart(document.getElementById("chart-reward"), [
+    { name: "mean reward", points: stats.buckets.map((b) => [t(b), b.reward_mean]) },
+  ], { labels, dots: true });
+  const totals = {};
+  for (const b of stats.buckets) for (const [arm, c] of Object.entries(b.by_arm)) {
+    totals[arm] = (totals[arm] || 0) + c.decisions;
+  }
+  const all = Object.values(totals).reduce((a, b) => a + b, 0);
+  barChart(document.getElementById("chart-arms"), stats.arms.map((arm) => ({
+    name: arm, value: totals[arm] || 0,
+    label: all ? `${(100 * (totals[arm] || 0) / all).toFixed(1)}% (${totals[arm] || 0})` : "",
+  })));
+}
+
+function drawReliability(version) {
+  const svg = document.getElementById("chart-reliability");
+  document.getElementById("reliability-version").textContent = version ? version.version : "–";
+  const r = version && version.metrics.reliability;
+  if (!r) return empty(svg, "no refit with a reliability curve yet");
+  const series = [];
+  if (r.expected) {  // continuous rewards: observed share of PIT values below each level
+    for (const kind of ["raw", "serving", "candidate"]) {
+      series.push({ name: kind === "serving" ? "before" : kind === "candidate" ? "after" : kind,
+                    points: r.expected.map((p, i) => [p, r[kind][i]]) });
+    }
+  } else {  // 0/1 rewards: observed frequency per forecast-probability bin
+    for (const kind of ["raw", "serving", "candidate"]) {
+      series.push({ name: kind === "serving" ? "before" : kind === "candidate" ? "after" : kind,
+                    points: r[kind].forecast.map((p, i) => [p, r[kind].observed[i]]) });
+    }
+  }
+  lineChart(svg, series, { yMin: 0, yMax: 1, diagonal: true, dots: true });
+}
+
+function drawVersions(versions) {
+  const refits = versions.filter((v) => v.metrics && v.metrics.calibration_error_after !== undefined);
+  lineChart(document.getElementById("chart-calibration"), [
+    { name: "before", points: refits.map((v) => [v.version, v.metrics.calibration_error_before]) },
+    { name: "after", points: refits.map((v) => [v.version, v.metrics.calibration_error_after]) },
+  ], { labels: (x) => "v" + Math.round(x), yMin: 0, dots: true });
+  drawReliability(refits.length ? refits[refits.length - 1] : null);
+  const body = document.querySelector("#versions tbody");
+  body.replaceChildren();
+  for (const v of [...versions].reverse()) {
+    const row = document.createElement("tr");
+    row.dataset.version = v.version;
+    const cells = [v.version + (v.version === state.current ? " (serving)" : ""), v.reason,
+                   v.created_at.slice(0, 19).replace("T", " "), v.log_position,
+                   fmt(v.metrics.calibration_error_before), fmt(v.metrics.calibration_error_after)];
+    for (const value of cells) {
+      const cell = document.createElement("td");
+      cell.textContent = value;
+      row.append(cell);
+    }
+    const action = document.createElement("td");
+    if (v.metrics.reliability) {
+      row.classList.add("policy");
+      row.addEventListener("click", () => drawReliability(v));
+    }
+    if (v.version !== state.current) {
+      const button = document.createElement("button");
+      button.className = "rollback";
+      button.type = "button";
+      button.textContent = "Roll back to v" + v.version;
+      button.addEventListener("click", (event) => { event.stopPropagation(); rollback(v.version); });
+      action.append(button);
+    }
+    row.append(action);
+    body.append(row);
+  }
+}
+
+async function rollback(version) {
+  if (!confirm(`Roll ${state.policy} back to version ${version}? (a new version; history is kept)`)) return;
+  try {
+    const policy = await api(`/policies/${encodeURIComponent(state.policy)}/rollback`,
+                             { method: "POST", body: JSON.stringify({ version }) });
+    status(`${state.policy} now serves version ${policy.model_version} (from ${version})`);
+  } catch (error) {
+    status(`rollback refused: ${error.message}`);
+  }
+  await Promise.all([loadPolicies(), loadPolicy()]);
+}
+
+function drawPending(p) {
+  const list = document.getElementById("pending");
+  list.replaceChildren();
+  const rows = p.window_seconds === null
+    ? [["window", "none: every reward is learned when it arrives"]]
+    : [["window", `${p.window_seconds} s`], ["open", p.open], ["overdue", p.overdue],
+       ["oldest open decision", p.oldest_decision_at || "–"], ["next close", p.next_close_at || "–"]];
+  for (const [term, value] of rows) {
+    const dt = document.createElement("dt"); dt.textContent = term;
+    const dd = document.createElement("dd"); dd.textContent = value;
+    list.append(dt, dd);
+  }
+}
+
+async function loadInventory() {
+  const note = document.getElementById("inventory-note");
+  let rows;
+  try {
+    rows = await api("/inventory/kpis?by_day=true");
+  } catch (error) {
+    note.textContent = error.status === 501 ? "The inventory extra is not installed: " + error.message
+                                            : "Inventory KPIs unavailable: " + error.message;
+    return;
+  }
+  note.textContent = rows.length ? "" : "No sales outcomes logged yet.";
+  const planners = [...new Set(rows.map((r) => r.planner))];
+  const t = (r) => Date.parse(r.day);
+  const series = (field) => planners.map((planner) => ({
+    name: planner,
+    points: rows.filter((r) => r.planner === planner).map((r) => [t(r), r[field]]),
+  }));
+  const labels = timeLabel(86400);
+  lineChart(document.getElementById("chart-waste"), series("waste_percent"), { labels, yMin: 0 });
+  lineChart(document.getElementById("chart-stockout"), series("stockout_percent"), { labels, yMin: 0 });
+  lineChart(document.getElementById("chart-inventory-reward"), series("reward"), { labels });
+  document.body.dataset.inventory = String(rows.length);
+}
+
+async function loadAll() {
+  status("");
+  try {
+    await loadPolicies();
+  } catch (error) {
+    if (error.status !== 401) status("cannot load the policies: " + error.message);
+    return;
+  }
+  await loadInventory();
+}
+
+document.getElementById("key-form").addEventListener("submit", (event) => {
+  event.preventDefault();
+  sessionStorage.setItem("caldec-key", document.getElementById("key").value.trim());
+  loadAll();
+});
+document.getElementById("show-archived").addEventListener("change", loadPolicies);
+document.getElementById("range").addEventListener("change", loadPolicy);
+document.getElementById("refresh").addEventListener("click", () => loadAll());
+document.getElementById("key").value = key();
+loadAll();

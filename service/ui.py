@@ -1,0 +1,39 @@
+"""``/ui``: the dashboard, three static files served from the package (no CDN, no build step).
+
+The page and its assets hold no data, so they answer without a key (like a login page); every
+number on it comes from the API, with the key the user types in (kept in the tab's
+``sessionStorage``), so in keys mode the dashboard shows nothing without one.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import APIRouter
+from fastapi.responses import FileResponse, RedirectResponse
+
+from caldec.service.errors import NotFound
+
+ASSETS = Path(__file__).with_name("dashboard")
+TYPES = {"app.js": "text/javascript", "app.css": "text/css"}
+UI_PATHS = frozenset({"/", "/ui", *(f"/ui/assets/{name}" for name in TYPES)})
+NO_STORE = {"Cache-Control": "no-cache"}
+
+router = APIRouter(include_in_schema=False)
+
+
+@router.get("/")
+def root() -> RedirectResponse:
+    return RedirectResponse("/ui", status_code=307)
+
+
+@router.get("/ui")
+def page() -> FileResponse:
+    return FileResponse(ASSETS / "index.html", media_type="text/html", headers=NO_STORE)
+
+
+@router.get("/ui/assets/{name}")
+def asset(name: str) -> FileResponse:
+    if name not in TYPES:
+        raise NotFound(f"no dashboard asset {name!r}")
+    return FileResponse(ASSETS / name, media_type=TYPES[name], headers=NO_STORE)

@@ -71,7 +71,9 @@ function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, do
     const color = s.color || COLORS[i % COLORS.length];
     const d = s.points.filter((p) => p[1] !== null)
       .map((p, j) => (j ? "L" : "M") + sx(p[0]).toFixed(1) + " " + sy(p[1]).toFixed(1)).join(" ");
+    // every other series dashed, so that two equal series both show
     if (d) svg.append(el("path", { d, fill: "none", stroke: color, "stroke-width": 2,
+                                   "stroke-dasharray": i % 2 ? "6 4" : "none",
                                    class: "series", "data-name": s.name }));
     if (dots) for (const p of s.points) if (p[1] !== null) {
       svg.append(el("circle", { cx: sx(p[0]), cy: sy(p[1]), r: 3, fill: color }));
@@ -89,9 +91,9 @@ function barChart(svg, bars) {  // bars: [{name, value, label}]
   bars.forEach((b, i) => {
     const y = 10 + i * h;
     svg.append(el("text", { x: L - 6, y: y + h * 0.65, "text-anchor": "end" }, b.name));
-    svg.append(el("rect", { x: L, y: y + 2, height: h - 4, width: (b.value / top) * (W - L - 70),
+    svg.append(el("rect", { x: L, y: y + 2, height: h - 4, width: (b.value / top) * (W - L - 120),
                             fill: COLORS[i % COLORS.length], class: "bar" }));
-    svg.append(el("text", { x: L + 6 + (b.value / top) * (W - L - 70), y: y + h * 0.65 }, b.label));
+    svg.append(el("text", { x: L + 6 + (b.value / top) * (W - L - 120), y: y + h * 0.65 }, b.label));
   });
 }
 

@@ -20,6 +20,11 @@ import httpx
 import numpy as np
 import pytest
 
+from caldec.models.datasets.favorita import load_favorita
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.inventory.demand_model import DemandModelConfig
+from caldec.models.inventory.features import n_features
+from caldec.models.inventory.forecaster import save, train_forecaster
 from caldec.service.auth.keys import create_key
 from caldec.service.db import make_engine, make_session_factory
 from caldec.service.migrate import upgrade
@@ -105,6 +110,37 @@ def _seed(base: str, headers: dict[str, str] | None = None) -> None:
     assert refit["accepted"] and refit["model_version"] == 2, refit
 
 
+def _demand_model(tmp_path: Path) -> tuple[Path, Any]:
+    """A small trained demand model on seeded Favorita-shaped files (as tests/service/inventory)."""
+    write(SynthConfig(n_items=2, n_stores=1, start="2013-06-01", end="2016-08-31", seed=5),
+          tmp_path / "favorita")  # fmt: skip
+    panel = load_favorita(tmp_path / "favorita", n_items=2)
+    forecaster = train_forecaster(
+        panel, DemandModelConfig(n_features=n_features(), epochs=2, mc_samples=20)
+    )
+    return save(forecaster, tmp_path / "artifacts"), panel
+
+
+INVENTORY_ENV = {"CALDEC_INVENTORY_SHELF_LIFE": "5", "CALDEC_INVENTORY_CANDIDATES": "300",
+                 "CALDEC_INVENTORY_SAMPLES": "40"}  # fmt: skip
+
+
+def _orders(base: str, panel: Any, days: range) -> None:
+    """Both planners order both items each day, and each order gets that day's demand."""
+    with httpx.Client(base_url=base, timeout=60) as client:
+        for day in days:
+            for item in range(2):
+                for planner in ("calibrated", "heuristic"):
+                    event = f"{planner}-{day}-{item}"
+                    body = {"event_id": event, "item": str(panel.items[item]),
+                            "date": str(panel.dates[day].date()), "inventory": [1, 0, 2, 0, 3],
+                            "history": panel.demand[day - 40 : day, item].tolist(),
+                            "planner": planner}  # fmt: skip
+                    assert client.post("/order", json=body).status_code == 200
+                    sold = {"event_id": event, "demand": float(panel.demand[day, item])}
+                    assert client.post("/webhooks/sales", json=sold).status_code == 200
+
+
 def _wait(driver: Any, condition: Callable[[], Any], what: str, timeout: float = 30) -> Any:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -129,9 +165,11 @@ def _screenshot(driver: Any, name: str) -> None:
 
 
 def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: Path) -> None:
-    base, proc, _ = _serve(tmp_path)
+    artifact, panel = _demand_model(tmp_path)
+    base, proc, _ = _serve(tmp_path, CALDEC_INVENTORY_MODEL=str(artifact), **INVENTORY_ENV)
     try:
         _seed(base)
+        _orders(base, panel, range(len(panel.dates) - 12, len(panel.dates) - 2))
         assert httpx.get(f"{base}/", follow_redirects=False).headers["location"] == "/ui"
         browser.get(f"{base}/ui")
         _wait(browser, lambda: browser.execute_script("return document.body.dataset.loaded"),
@@ -153,8 +191,13 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
         assert sum(float(s.split("%")[0]) for s in shares) == pytest.approx(100, abs=0.2)
         assert browser.find_element("id", "reliability-version").text == "2"
         assert "none" in browser.find_element("id", "pending").text  # no reward window
-        # the inventory part answers too (no sales yet)
-        _wait(browser, lambda: browser.find_element("id", "inventory-note").text, "inventory")
+        # the inventory KPIs: one daily series per planner in each chart
+        _wait(browser, lambda: browser.execute_script("return document.body.dataset.inventory"),
+              "the inventory KPIs")  # fmt: skip
+        for chart in ("chart-waste", "chart-stockout", "chart-inventory-reward"):
+            assert _paths(browser, chart) == 2, chart
+        kpis = httpx.get(f"{base}/inventory/kpis?by_day=true").json()
+        assert len(kpis) == 2 * 10  # ten days, two planners
         _screenshot(browser, "policy.png")
 
         rows = browser.find_elements("css selector", "#versions tbody tr")

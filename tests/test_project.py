@@ -147,7 +147,9 @@ def test_no_code_imports_the_folders_by_their_old_top_level_names() -> None:
     tracked = subprocess.run(
         ["git", "ls-files", "*.py"], cwd=ROOT, capture_output=True, text=True, check=True
     ).stdout.split()
-    pattern = re.compile(r"^\s*(from|import) (models|service|experiments|migrations|cli)\b", re.M)
+    pattern = re.compile(
+        r"^\s*(>>> )?(from|import) (models|service|experiments|migrations|cli)\b", re.M
+    )
     old = [name for name in tracked if pattern.search((ROOT / name).read_text())]
     assert old == [], f"import these as caldec.<folder>: {old}"
 

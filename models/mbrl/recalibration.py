@@ -34,7 +34,7 @@ from caldec.models.types import FloatArray
 class DimensionwiseRecalibrator:
     """One recalibrator per output dimension; ``fit(pit (n, D))`` returns ``self``.
 
-    >>> from models.calibration.metrics import gaussian_pit
+    >>> from caldec.models.calibration.metrics import gaussian_pit
     >>> rng = np.random.default_rng(0)
     >>> pit = gaussian_pit(np.zeros((500, 2)), np.full((500, 2), 0.5), rng.normal(size=(500, 2)))
     >>> r = DimensionwiseRecalibrator().fit(pit)   # forecasts twice too sharp

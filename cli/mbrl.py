@@ -44,7 +44,11 @@ def mbrl_run(
     epochs: int | None = typer.Option(None, min=1, help="training epochs per trial"),
     ensemble_size: int | None = typer.Option(None, min=1),
     propagation: str | None = typer.Option(None, help="ds (default) or ts"),
-    recalibrator: str | None = typer.Option(None, help="isotonic (default) or sigmoid"),
+    recalibrator: str | None = typer.Option(
+        None,
+        help="the calibrated agent's: sigmoid-logit, sigmoid or isotonic; comma-separated for "
+        "one calibrated agent each (default: experiments/mbrl/config.py DEFAULT_RECALIBRATOR)",
+    ),
     device: str = typer.Option("cpu", help="cpu, cuda or auto"),
     threads: int = typer.Option(0, min=0, help="torch threads per run (0: torch's default)"),
     ray: bool = typer.Option(False, "--ray", help="one Ray task per run"),
@@ -73,16 +77,17 @@ def mbrl_run(
         "epochs": epochs,
         "ensemble_size": ensemble_size,
         "propagation": propagation,
-        "recalibrator": recalibrator,
         "device": _device(device),
         "threads": threads,
     }
+    kinds: list[str | None] = list(csv_list(recalibrator)) if recalibrator else [None]
     try:
         configs = [
-            make_config(task, variant, s, **overrides)
+            make_config(task, variant, s, recalibrator=kind, **overrides)
             for task in csv_list(env)
             for s in range(seed, seed + seeds)
             for variant in variants
+            for kind in (kinds if variant else kinds[:1])  # one uncalibrated agent
         ]
     except ModelInputError as exc:
         typer.echo(str(exc), err=True)

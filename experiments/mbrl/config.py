@@ -5,11 +5,15 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
+from caldec.models.calibration.recalibrators import RECALIBRATOR_KINDS
 from caldec.models.errors import ModelInputError
 from caldec.models.mbrl.tasks import get_task
 
 # fields renamed since checkpoints were written (old name -> new), read under the new name
 RENAMED = {"cal_fraction": "calibration_fraction"}
+# the calibrated agent's recalibrator unless told otherwise (docs/mbrl/README.md, "Which
+# recalibrator": chosen by held-out calibration and return)
+DEFAULT_RECALIBRATOR = "isotonic"
 
 
 @dataclass(frozen=True)
@@ -29,7 +33,7 @@ class RunConfig:
     epochs: int
     ensemble_size: int = 5
     propagation: str = "ds"
-    recalibrator: str = "isotonic"
+    recalibrator: str = DEFAULT_RECALIBRATOR
     calibration_fraction: float = 0.2  # Algorithm 1's held-out share, re-split every trial [code]
     batch_size: int = 32
     learning_rate: float = 1e-3
@@ -38,12 +42,20 @@ class RunConfig:
 
     @property
     def run_id(self) -> str:
-        variant = "calibrated" if self.calibrate else "uncalibrated"
-        return f"{self.env}-{variant}-s{self.seed}"
+        return f"{self.env}-{self.variant}-s{self.seed}"
+
+    @property
+    def legacy_run_id(self) -> str | None:
+        """Where a calibrated isotonic run lived before runs were named by recalibrator."""
+        if self.calibrate and self.recalibrator == "isotonic":
+            return f"{self.env}-calibrated-s{self.seed}"
+        return None
 
     @property
     def variant(self) -> str:
-        return "calibrated" if self.calibrate else "uncalibrated"
+        """The agent: ``calibrated-<recalibrator>`` or ``uncalibrated`` (which fits the
+        recalibrator only to report what it would have done)."""
+        return f"calibrated-{self.recalibrator}" if self.calibrate else "uncalibrated"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -70,8 +82,8 @@ def make_config(env: str, calibrate: bool, seed: int, **overrides: Any) -> RunCo
         raise ModelInputError("need trials >= 1 and steps_per_trial >= 1")
     if config.propagation not in ("ds", "ts"):
         raise ModelInputError("propagation must be 'ds' or 'ts'")
-    if config.recalibrator not in ("isotonic", "sigmoid"):
-        raise ModelInputError("recalibrator must be 'isotonic' or 'sigmoid'")
+    if config.recalibrator not in RECALIBRATOR_KINDS:
+        raise ModelInputError(f"recalibrator must be one of {', '.join(RECALIBRATOR_KINDS)}")
     if not 0.0 < config.calibration_fraction < 1.0:
         raise ModelInputError("calibration_fraction must lie in (0, 1)")
     return config

@@ -2,7 +2,7 @@
 
 Replay holds out the last ``test_fraction`` of the episodes (at least one) as test
 trajectories, splits the rest 80/20 at random into training and calibration data, fits the
-ensemble, fits isotonic and sigmoid recalibrators per dimension on the calibration data, and
+ensemble, fits the isotonic and both sigmoid recalibrators per dimension on the calibration data, and
 reports on the test trajectories: NLL, calibration error raw and recalibrated (both
 recalibrators), sharpness, reliability curves, and k-step RMSE of the mean prediction.
 """
@@ -179,7 +179,7 @@ def replay(
     dynamics = Dynamics(model, propagation)  # type: ignore[arg-type]
     pits = transition_pits(dynamics, cal)
     reports: dict[str, Any] = {}
-    for kind in ("isotonic", "sigmoid"):
+    for kind in ("isotonic", "sigmoid", "sigmoid-logit"):
         recal = DimensionwiseRecalibrator(kind, seed=seed).fit(pits)  # type: ignore[arg-type]
         reports[kind] = calibration_report(dynamics, recal, test)
     result = {
@@ -192,6 +192,7 @@ def replay(
             "cal_error_raw": reports["isotonic"]["cal_error_raw"],
             "cal_error_isotonic": reports["isotonic"]["cal_error_recal"],
             "cal_error_sigmoid": reports["sigmoid"]["cal_error_recal"],
+            "cal_error_sigmoid_logit": reports["sigmoid-logit"]["cal_error_recal"],
             "k_step_rmse": k_step_error(dynamics, test, ks),
             "final_train_loss": losses[-1],
         },
@@ -227,6 +228,7 @@ def replay(
         f"| calibration error, raw | {m['cal_error_raw']:.4f} |\n"
         f"| calibration error, isotonic | {m['cal_error_isotonic']:.4f} |\n"
         f"| calibration error, sigmoid-on-p | {m['cal_error_sigmoid']:.4f} |\n"
+        f"| calibration error, sigmoid-on-logit(p) | {m['cal_error_sigmoid_logit']:.4f} |\n"
         f"| sharpness (mean variance) | {m['sharpness']:.3g} |\n"
         f"| RMSE of the mean prediction | {k_rows} |\n"
     )
@@ -235,7 +237,7 @@ def replay(
         levels = thresholds()
         ax.plot([0, 1], [0, 1], color="grey", linewidth=0.8)
         ax.plot(levels, reports["isotonic"]["reliability_raw"], marker="o", label="raw")
-        for kind in ("isotonic", "sigmoid"):
+        for kind in ("isotonic", "sigmoid", "sigmoid-logit"):
             ax.plot(
                 levels,
                 reports[kind]["reliability_recal"],

@@ -275,7 +275,11 @@ def run_pets(
     stop_after: int | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) one PETS run under ``out/runs/<run_id>``; returns its result object."""
-    run = PetsRun(config, out / "runs" / config.run_id)
+    run_dir = out / "runs" / config.run_id
+    legacy = config.legacy_run_id
+    if legacy is not None and not run_dir.exists() and (out / "runs" / legacy).exists():
+        run_dir = out / "runs" / legacy  # resume a run made before the rename
+    run = PetsRun(config, run_dir)
     try:
         return run.run(on_trial, on_step, stop_after)
     finally:

@@ -17,7 +17,20 @@ import numpy as np  # noqa: E402
 
 from caldec.models.calibration.metrics import thresholds  # noqa: E402
 
-VARIANTS = ("calibrated", "uncalibrated")
+# the agents in table order: the calibrated ones by recalibrator, then the uncalibrated
+ARMS = ("calibrated-sigmoid-logit", "calibrated-sigmoid", "calibrated-isotonic", "uncalibrated")
+
+
+def arm(result: dict[str, Any]) -> str:
+    """A run's agent; runs made before agents were named by recalibrator say ``calibrated``."""
+    policy = str(result["policy"])
+    if policy == "calibrated":
+        return f"calibrated-{result.get('params', {}).get('recalibrator', 'isotonic')}"
+    return policy
+
+
+def _arms(variants: dict[str, list[dict[str, Any]]]) -> list[str]:
+    return [a for a in ARMS if variants.get(a)] + sorted(set(variants) - set(ARMS))
 
 
 def _mean_se(values: list[float]) -> tuple[float, float]:
@@ -37,7 +50,7 @@ def _fmt(mean: float, se: float, digits: int = 1) -> str:
 def _by_task(results: list[dict[str, Any]]) -> dict[str, dict[str, list[dict[str, Any]]]]:
     grouped: dict[str, dict[str, list[dict[str, Any]]]] = defaultdict(lambda: defaultdict(list))
     for r in results:
-        grouped[r["task"]][r["policy"]].append(r)
+        grouped[r["task"]][arm(r)].append(r)
     return grouped
 
 
@@ -57,7 +70,7 @@ def _curve(runs: list[dict[str, Any]], key: str) -> tuple[np.ndarray[Any, Any], 
 
 def markdown(results: list[dict[str, Any]]) -> str:
     lines = [
-        "# Calibrated PETS: calibrated against uncalibrated",
+        "# Calibrated PETS: calibrated (by recalibrator) against uncalibrated",
         "",
         "Mean ± standard error over seeds. *Final* is the last trial's return, *mean* the mean",
         "return over the model-based trials (1..T), *cal. error* eq. 2 (20 thresholds, averaged",
@@ -69,10 +82,8 @@ def markdown(results: list[dict[str, Any]]) -> str:
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for task, variants in sorted(_by_task(results).items()):
-        for variant in VARIANTS:
-            runs = variants.get(variant, [])
-            if not runs:
-                continue
+        for variant in _arms(variants):
+            runs = variants[variant]
             m = [r["metrics"] for r in runs]
             final = _mean_se([x["final_return"] for x in m])
             mean = _mean_se([x["mean_return_after_random"] for x in m])
@@ -89,42 +100,55 @@ def markdown(results: list[dict[str, Any]]) -> str:
             )
     lines += [
         "",
-        "Paired by seed, calibrated minus uncalibrated (mean ± standard error of the per-seed",
+        "Paired by seed, one agent minus another (mean ± standard error of the per-seed",
         "differences; 'clear' when the mean is more than 2 standard errors from 0):",
         "",
     ]
     for task, variants in sorted(_by_task(results).items()):
-        cal = {r["seed"]: r["metrics"] for r in variants.get("calibrated", [])}
-        unc = {r["seed"]: r["metrics"] for r in variants.get("uncalibrated", [])}
-        seeds = sorted(set(cal) & set(unc))
-        if not seeds:
-            continue
-        for key, label in (
-            ("mean_return_after_random", "mean return"),
-            ("final_return", "final return"),
-        ):
-            diff = [cal[s][key] - unc[s][key] for s in seeds if cal[s][key] is not None]
-            m, se = _mean_se(diff)
-            verdict = "clear" if len(diff) > 1 and abs(m) > 2 * se else "not clear"
-            lines.append(f"- {task}, {label}: {_fmt(m, se)} over {len(diff)} seeds ({verdict})")
+        for first, second in _pairs(_arms(variants)):
+            lines += _paired(task, first, second, variants)
     lines += ["", "Return per trial (mean over seeds):", ""]
     for task, variants in sorted(_by_task(results).items()):
-        for variant in VARIANTS:
-            runs = variants.get(variant, [])
-            if runs:
-                _, mean, _ = _curve(runs, "return")
-                lines.append(f"- {task}, {variant}: " + ", ".join(f"{v:.1f}" for v in mean))
+        for variant in _arms(variants):
+            _, mean, _ = _curve(variants[variant], "return")
+            lines.append(f"- {task}, {variant}: " + ", ".join(f"{v:.1f}" for v in mean))
     return "\n".join(lines) + "\n"
+
+
+def _pairs(arms: list[str]) -> list[tuple[str, str]]:
+    """Every calibrated agent against the uncalibrated one, then the first calibrated agent
+    (the default recalibrator, when it ran) against each other calibrated agent."""
+    calibrated = [a for a in arms if a != "uncalibrated"]
+    pairs = [(a, "uncalibrated") for a in calibrated if "uncalibrated" in arms]
+    return pairs + [(calibrated[0], other) for other in calibrated[1:]]
+
+
+def _paired(task: str, first: str, second: str, variants: dict[str, Any]) -> list[str]:
+    one = {r["seed"]: r["metrics"] for r in variants[first]}
+    two = {r["seed"]: r["metrics"] for r in variants[second]}
+    seeds = sorted(set(one) & set(two))
+    lines = []
+    keys = (("mean_return_after_random", "mean return"), ("final_return", "final return"),
+            ("mean_newest_cal_error_recal", "held-out cal. error"))  # fmt: skip
+    for key, label in keys:
+        diff = [one[s][key] - two[s][key] for s in seeds
+                if one[s][key] is not None and two[s][key] is not None]  # fmt: skip
+        if not diff:
+            continue
+        m, se = _mean_se(diff)
+        verdict = "clear" if len(diff) > 1 and abs(m) > 2 * se else "not clear"
+        digits = 3 if key.endswith("recal") else 1
+        lines.append(f"- {task}, {first} minus {second}, {label}: {_fmt(m, se, digits)} over "
+                     f"{len(diff)} seeds ({verdict})")  # fmt: skip
+    return lines
 
 
 def plot_returns(results: list[dict[str, Any]], path: Path) -> None:
     grouped = _by_task(results)
     fig, axes = plt.subplots(1, len(grouped), figsize=(5 * len(grouped), 3.6), squeeze=False)
     for ax, (task, variants) in zip(axes[0], sorted(grouped.items()), strict=True):
-        for variant in VARIANTS:
-            runs = variants.get(variant, [])
-            if not runs:
-                continue
+        for variant in _arms(variants):
+            runs = variants[variant]
             x, mean, se = _curve(runs, "return")
             ax.plot(x, mean, marker="o", label=f"{variant} (n={len(runs)})")
             ax.fill_between(x, mean - se, mean + se, alpha=0.2)
@@ -140,10 +164,8 @@ def plot_calibration(results: list[dict[str, Any]], path: Path) -> None:
     fig, axes = plt.subplots(2, len(grouped), figsize=(5 * len(grouped), 7), squeeze=False)
     for col, (task, variants) in enumerate(sorted(grouped.items())):
         ax = axes[0][col]
-        for variant in VARIANTS:
-            runs = variants.get(variant, [])
-            if not runs:
-                continue
+        for variant in _arms(variants):
+            runs = variants[variant]
             x, raw, _ = _curve(runs, "newest_cal_error_raw")
             _, rec, _ = _curve(runs, "newest_cal_error_recal")
             ax.plot(x[1:], raw[1:], marker="o", label=f"{variant}: raw")
@@ -154,8 +176,8 @@ def plot_calibration(results: list[dict[str, Any]], path: Path) -> None:
         ax = axes[1][col]
         levels = thresholds()
         ax.plot([0, 1], [0, 1], color="grey", linewidth=0.8)
-        for variant in VARIANTS:
-            runs = variants.get(variant, [])
+        for variant in _arms(variants):
+            runs = variants[variant]
             last = [r["trials"][-1] for r in runs if "newest_reliability_raw" in r["trials"][-1]]
             if not last:
                 continue

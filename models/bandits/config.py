@@ -12,7 +12,7 @@ from typing import Literal
 import numpy as np
 
 from caldec.models.calibration.probability import BinaryCalibratorKind
-from caldec.models.calibration.recalibrators import RecalibratorKind
+from caldec.models.calibration.recalibrators import RECALIBRATOR_KINDS, RecalibratorKind
 from caldec.models.errors import ModelInputError
 
 RewardType = Literal["auto", "continuous", "binary"]
@@ -69,8 +69,9 @@ class CalLinUCBConfig(LinUCBConfig):
     Parameters
     ----------
     recalibrator
-        Continuous rewards: ``"isotonic"`` (Kuleshov et al., 2018) or ``"sigmoid"`` (the MuJoCo
-        code's sigmoid on the raw PIT).
+        Continuous rewards: ``"isotonic"`` (Kuleshov et al., 2018), ``"sigmoid-logit"`` (the
+        paper's MuJoCo sigmoid layer, on ``logit(p)``) or ``"sigmoid"`` (the MuJoCo code's
+        sigmoid on the raw PIT).
     binary_recalibrator
         0/1 rewards: ``"platt"`` (paper section 2.3) or ``"isotonic"``.
     reward_type
@@ -101,8 +102,8 @@ class CalLinUCBConfig(LinUCBConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.recalibrator not in ("isotonic", "sigmoid"):
-            raise ModelInputError("recalibrator must be 'isotonic' or 'sigmoid'")
+        if self.recalibrator not in RECALIBRATOR_KINDS:
+            raise ModelInputError(f"recalibrator must be one of {', '.join(RECALIBRATOR_KINDS)}")
         if self.binary_recalibrator not in ("platt", "isotonic"):
             raise ModelInputError("binary_recalibrator must be 'platt' or 'isotonic'")
         if self.reward_type not in ("auto", "continuous", "binary"):

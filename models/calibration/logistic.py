@@ -23,9 +23,10 @@ def _objective(u: FloatArray, y: FloatArray, c_reg: float, w: float, c: float) -
 
 
 def fit_logistic(
-    u: FloatArray, y: FloatArray, *, regularization: float, tol: float = 1e-10
+    u: FloatArray, y: FloatArray, *, regularization: float, tol: float = 1e-10, soft: bool = False
 ) -> tuple[float, float]:
-    """``(w, c)`` of the penalised logistic fit of 0/1 ``y`` on ``u``.
+    """``(w, c)`` of the penalised logistic fit of 0/1 ``y`` on ``u`` (with ``soft``, targets
+    anywhere in [0, 1]: the cross-entropy to them, as a sigmoid recalibrator is fit).
 
     Forecasts of 20% and 80% that came true 20% and 80% of the time are calibrated: the fit is
     the identity on ``u = logit(p)``.
@@ -36,7 +37,10 @@ def fit_logistic(
     >>> round(w, 3), round(abs(c), 3)
     (1.0, 0.0)
     """
-    if not np.all((y == 0.0) | (y == 1.0)) or np.unique(y).size < 2:
+    if soft:
+        if not np.all((y >= 0.0) & (y <= 1.0)) or np.ptp(y) == 0.0:
+            raise ModelInputError("soft targets must lie in [0, 1] and not all be equal")
+    elif not np.all((y == 0.0) | (y == 1.0)) or np.unique(y).size < 2:
         raise ModelInputError("a logistic fit needs 0/1 outcomes of both kinds")
     w, c = 1.0, 0.0  # the identity of Platt scaling on logit(p)
     value = _objective(u, y, regularization, w, c)

@@ -1,7 +1,10 @@
 """Recalibrators: monotone maps ``R: [0, 1] -> [0, 1]`` that make ``R o F_t`` calibrated.
 
-``IsotonicRecalibrator`` is the paper's method (Kuleshov, Fenner and Ermon, 2018; the paper's
-Algorithm 2); ``SigmoidRecalibrator`` is what the authors' released code does. Platt scaling for
+``IsotonicRecalibrator`` is the method of Kuleshov, Fenner and Ermon (2018; the paper's
+Algorithm 2). For the MuJoCo tasks the paper adds "a final sigmoid recalibration layer" per
+output dimension, trained with a cross-entropy loss (section 6.2.2): ``LogitSigmoidRecalibrator``
+puts it on ``logit(p)``, a family that contains the identity; ``SigmoidRecalibrator`` is what
+the authors' released code does, the sigmoid on the raw ``p``, which cannot represent it. Platt scaling for
 discrete (binary) outcomes (paper section 2.3) is ``models.calibration.probability``. See
 docs/paper-notes.md, section 1.
 """
@@ -15,12 +18,15 @@ from numpy.typing import ArrayLike
 from scipy.special import expit, logit, ndtri
 
 from caldec.models.calibration.isotonic import isotonic_knots
+from caldec.models.calibration.logistic import fit_logistic
 from caldec.models.calibration.metrics import empirical_cdf
 from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.types import FloatArray
 from caldec.models.validation import as_finite_array, check_probabilities
 
-RecalibratorKind = Literal["isotonic", "sigmoid"]
+RecalibratorKind = Literal["isotonic", "sigmoid", "sigmoid-logit"]
+RECALIBRATOR_KINDS: tuple[str, ...] = ("isotonic", "sigmoid", "sigmoid-logit")
+LOGIT_CLIP = 1e-6  # p and q are clipped to [1e-6, 1 - 1e-6] before logit
 
 
 def _probabilities(p: ArrayLike, name: str) -> FloatArray:
@@ -191,12 +197,76 @@ class SigmoidRecalibrator:
         return r
 
 
+class LogitSigmoidRecalibrator:
+    """``R(p) = sigmoid(A * logit(p) + B)``, fit by cross-entropy to ``P_hat(p_t)``: the paper's
+    sigmoid recalibration layer (section 6.2.2) on ``logit(p)``, where ``A = 1, B = 0`` is the
+    identity, so a calibrated forecaster stays as it was (docs/paper-notes.md, section 1).
+
+    [ours] The cross-entropy is minimised exactly, by Newton's method
+    (``models.calibration.logistic``, with the weak slope penalty of Platt scaling), not by
+    the code's 200 epochs of Adam: two parameters, and the optimum is unique.
+
+    >>> r = LogitSigmoidRecalibrator().fit(np.linspace(0.001, 0.999, 999))  # calibrated
+    >>> round(r.a_, 2), round(r.b_, 2)
+    (1.0, 0.0)
+    >>> narrow = LogitSigmoidRecalibrator().fit(np.linspace(0.25, 0.75, 999))  # too wide
+    >>> round(float(narrow.transform([0.7])[0]), 2)  # the empirical CDF there is 0.9
+    0.89
+    """
+
+    def __init__(self, *, regularization: float = 1e4) -> None:
+        self.regularization = regularization
+        self.n_points_ = 0
+
+    def fit(self, pit: ArrayLike) -> LogitSigmoidRecalibrator:
+        """Fit ``A`` and ``B`` on held-out PIT values; returns ``self``."""
+        p = _probabilities(pit, "pit")
+        if p.size < 2:
+            raise ModelInputError("sigmoid recalibration needs at least 2 PIT values")
+        u = logit(np.clip(p, LOGIT_CLIP, 1.0 - LOGIT_CLIP))
+        self.a_, self.b_ = fit_logistic(
+            u, empirical_cdf(p), regularization=self.regularization, soft=True
+        )
+        self.n_points_ = int(p.size)
+        return self
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "a_"):
+            raise NotFittedError("LogitSigmoidRecalibrator is not fitted")
+
+    def transform(self, p: ArrayLike) -> FloatArray:
+        """``R(p) = sigmoid(A logit(p) + B)``."""
+        self._check_fitted()
+        u = logit(np.clip(_probabilities(p, "p"), LOGIT_CLIP, 1.0 - LOGIT_CLIP))
+        return np.asarray(expit(self.a_ * u + self.b_), dtype=np.float64)
+
+    def inverse(self, q: ArrayLike) -> FloatArray:
+        """``R^-1(q) = sigmoid((logit(q) - B) / A)``."""
+        self._check_fitted()
+        levels = np.clip(_probabilities(q, "q"), LOGIT_CLIP, 1.0 - LOGIT_CLIP)
+        slope = self.a_ if self.a_ > 1e-12 else 1e-12  # a non-increasing fit: the flattest map
+        return np.asarray(expit((logit(levels) - self.b_) / slope), dtype=np.float64)
+
+    def to_state(self) -> dict[str, Any]:
+        self._check_fitted()
+        return {"kind": "sigmoid-logit", "a": self.a_, "b": self.b_, "n_points": self.n_points_}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> LogitSigmoidRecalibrator:
+        r = cls()
+        r.a_, r.b_ = float(state["a"]), float(state["b"])
+        r.n_points_ = int(state["n_points"])
+        return r
+
+
 def make_recalibrator(kind: RecalibratorKind, seed: int = 0) -> Recalibrator:
     """A new, unfitted recalibrator of ``kind``."""
     if kind == "isotonic":
         return IsotonicRecalibrator()
     if kind == "sigmoid":
         return SigmoidRecalibrator(seed=seed)
+    if kind == "sigmoid-logit":
+        return LogitSigmoidRecalibrator()
     raise ModelInputError(f"unknown recalibrator kind {kind!r}")
 
 
@@ -207,6 +277,8 @@ def recalibrator_from_state(state: dict[str, Any]) -> Recalibrator:
         return IsotonicRecalibrator.from_state(state)
     if kind == "sigmoid":
         return SigmoidRecalibrator.from_state(state)
+    if kind == "sigmoid-logit":
+        return LogitSigmoidRecalibrator.from_state(state)
     raise ModelInputError(f"unknown recalibrator kind {kind!r}")
 
 

@@ -87,7 +87,7 @@ class PolicyParams(Strict):
     # its forecasts; the serving regression still learns from every reward.
     calibration: Literal["holdout", "prequential"] = "prequential"
     calibration_fraction: FiniteFloat | None = Field(default=None, ge=0.0, le=0.9)
-    recalibrator: Literal["isotonic", "sigmoid"] = "isotonic"
+    recalibrator: Literal["isotonic", "sigmoid", "sigmoid-logit"] = "isotonic"
     # continuous: Gaussian predictive forecast, quantile recalibration. binary: Bernoulli
     # forecast, Platt or isotonic calibration. auto: binary after the first 50 rewards if all
     # were 0 or 1 (LinUCB until then), continuous from the first other value on.

@@ -17,7 +17,9 @@ import torch
 from typer.testing import CliRunner
 
 from caldec.cli.main import app as cli
+from caldec.experiments.mbrl.config import DEFAULT_RECALIBRATOR
 from caldec.experiments.mbrl.episodes import make_env, uniform_policy
+from caldec.experiments.mbrl.report import arm, markdown
 from caldec.models.mbrl.tasks import TASKS
 
 pytestmark = pytest.mark.mujoco
@@ -29,6 +31,7 @@ TINY = [
     "--particles", "5", "--hidden", "16", "--layers", "2", "--epochs", "2", "--threads", "1",
 ]  # fmt: skip
 VOLATILE = {"seconds", "train_seconds", "plan_seconds_per_step"}
+CALIBRATED = f"calibrated-{DEFAULT_RECALIBRATOR}"  # the calibrated agent's name and folder
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -67,7 +70,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_run_writes_both_variants_with_returns_and_calibration(reference: Path) -> None:
     results = _load(reference)
-    assert sorted(r["policy"] for r in results) == ["calibrated", "uncalibrated"]
+    assert sorted(r["policy"] for r in results) == [CALIBRATED, "uncalibrated"]
     for r in results:
         assert r["task"] == "InvertedPendulum-v5" and r["seed"] == 0
         assert len(r["trials"]) == 3 and r["trials"][0]["policy"] == "random"
@@ -78,11 +81,12 @@ def test_run_writes_both_variants_with_returns_and_calibration(reference: Path) 
             assert t["newest_cal_error_raw"] >= 0 and t["newest_cal_error_recal"] >= 0
             assert len(t["newest_reliability_raw"]) == 20
         assert r["params"]["horizon"] == 5 and r["version"]
+        assert r["params"]["recalibrator"] == DEFAULT_RECALIBRATOR  # each run says which
     # same seed, same random trial; the model trials differ by how the agents act
     cal, uncal = sorted(results, key=lambda r: r["policy"])
     assert cal["trials"][0]["return"] == uncal["trials"][0]["return"]
     md = (reference / "results.md").read_text()
-    assert "| InvertedPendulum-v5 | calibrated | 1 | 3 |" in md
+    assert f"| InvertedPendulum-v5 | {CALIBRATED} | 1 | 3 |" in md
     for png in ("returns.png", "calibration.png"):
         assert (reference / png).stat().st_size > 10_000
 
@@ -96,7 +100,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_matches(
         [sys.executable, "-m", "caldec.cli.main", "mbrl", "run", *args],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
-    trials = out / "runs" / "InvertedPendulum-v5-calibrated-s0" / "trials.json"
+    trials = out / "runs" / f"InvertedPendulum-v5-{CALIBRATED}-s0" / "trials.json"
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
         if trials.exists() and len(json.loads(trials.read_text() or "[]")) >= 2:
@@ -108,7 +112,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_and_matches(
     assert len(json.loads(trials.read_text())) == 2  # killed between trial 2 and 3
     _invoke("run", *args)
     resumed = _stable(_load(out))
-    ref = [r for r in _stable(_load(reference)) if r["policy"] == "calibrated"]
+    ref = [r for r in _stable(_load(reference)) if r["policy"] == CALIBRATED]
     assert resumed == ref
 
 
@@ -119,6 +123,51 @@ def test_more_trials_continue_a_finished_run(reference: Path, tmp_path: Path) ->
     assert all(len(r["trials"]) == 2 for r in _load(out))
     _invoke("run", *TINY, "--out", str(out), "--no-progress", "--no-plots")
     assert _stable(_load(out)) == _stable(_load(reference))
+
+
+def test_one_calibrated_agent_per_recalibrator_beside_one_uncalibrated(
+    reference: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "arms"
+    kinds = "sigmoid-logit,sigmoid,isotonic"
+    _invoke("run", *TINY, "--recalibrator", kinds, "--out", str(out), "--no-progress",
+            "--no-plots")  # fmt: skip
+    results = _load(out)
+    assert sorted(r["policy"] for r in results) == [
+        "calibrated-isotonic", "calibrated-sigmoid", "calibrated-sigmoid-logit", "uncalibrated"
+    ]  # fmt: skip
+    for r in results:
+        if r["policy"] != "uncalibrated":
+            assert r["params"]["recalibrator"] == r["policy"].removeprefix("calibrated-")
+    # the agent of the default recalibrator is the reference's, run for run
+    same = [r for r in _stable(results) if r["policy"] == CALIBRATED]
+    assert same == [r for r in _stable(_load(reference)) if r["policy"] == CALIBRATED]
+    md = (out / "results.md").read_text()
+    assert "calibrated-sigmoid-logit minus uncalibrated, mean return" in md
+    assert "calibrated-sigmoid-logit minus calibrated-isotonic, held-out cal. error" in md
+
+
+def test_runs_made_before_agents_were_named_by_recalibrator_still_report_and_resume(
+    reference: Path, tmp_path: Path
+) -> None:
+    old = [dict(r, policy="calibrated") if r["policy"] == CALIBRATED else r
+           for r in _load(reference)]  # fmt: skip
+    if DEFAULT_RECALIBRATOR == "isotonic":
+        assert {arm(r) for r in old} == {"calibrated-isotonic", "uncalibrated"}
+    assert "| InvertedPendulum-v5 | calibrated-" in markdown(old)
+    # an isotonic run in the old folder name is resumed there, not started afresh
+    out = tmp_path / "legacy"
+    two = [a if a != "3" else "2" for a in TINY]
+    _invoke("run", *two, "--calibrate", "--recalibrator", "isotonic", "--out", str(out),
+            "--no-progress", "--no-plots")  # fmt: skip
+    (out / "runs" / "InvertedPendulum-v5-calibrated-isotonic-s0").rename(
+        out / "runs" / "InvertedPendulum-v5-calibrated-s0"
+    )
+    _invoke("run", *TINY, "--calibrate", "--recalibrator", "isotonic", "--out", str(out),
+            "--no-progress", "--no-plots")  # fmt: skip
+    assert not (out / "runs" / "InvertedPendulum-v5-calibrated-isotonic-s0").exists()
+    [result] = _load(out)
+    assert len(result["trials"]) == 3 and result["policy"] == "calibrated-isotonic"
 
 
 def test_a_checkpoint_of_other_settings_is_refused(reference: Path) -> None:
@@ -155,7 +204,7 @@ def test_collect_and_replay(reference: Path, tmp_path: Path) -> None:
     assert np.isfinite(m["nll"]) and all(v > 0 for v in m["k_step_rmse"].values())
     assert (out / "reliability.png").exists() and "isotonic" in (out / "results.md").read_text()
     # the trained agent of a PETS run can collect too
-    run_dir = reference / "runs" / "InvertedPendulum-v5-calibrated-s0"
+    run_dir = reference / "runs" / f"InvertedPendulum-v5-{CALIBRATED}-s0"
     _invoke(
         "collect", "--env", "InvertedPendulum-v5", "--policy", "checkpoint",
         "--checkpoint", str(run_dir), "--episodes", "2", "--steps", "20",

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy.special import ndtri
 from scipy.stats import norm
 
 from caldec.models.calibration.metrics import (
@@ -22,6 +23,7 @@ from caldec.models.calibration.probability import (
 )
 from caldec.models.calibration.recalibrators import (
     IsotonicRecalibrator,
+    LogitSigmoidRecalibrator,
     SigmoidRecalibrator,
     recalibrated_gaussian_quantile,
     recalibrator_from_state,
@@ -78,7 +80,9 @@ def test_metrics_reject_bad_pit(bad: list[float]) -> None:
         calibration_error(bad)
 
 
-@pytest.mark.parametrize("recalibrator", [IsotonicRecalibrator, SigmoidRecalibrator])
+@pytest.mark.parametrize(
+    "recalibrator", [IsotonicRecalibrator, SigmoidRecalibrator, LogitSigmoidRecalibrator]
+)
 def test_recalibration_cuts_held_out_calibration_error_on_a_miscalibrated_stream(
     recalibrator: type,
 ) -> None:
@@ -88,8 +92,10 @@ def test_recalibration_cuts_held_out_calibration_error_on_a_miscalibrated_stream
     raw_pit = gaussian_pit(mu[test], sd[test], y[test])
     raw, recal = calibration_error(raw_pit), calibration_error(r.transform(raw_pit))
     assert raw > 0.5
-    # the authors' sigmoid-on-p cannot fit as closely (docs/paper-notes.md, section 1)
-    limit = raw / 50 if recalibrator is IsotonicRecalibrator else raw / 3
+    # the sigmoids are two-parameter families: the one on logit(p) follows this (probit-shaped)
+    # map closely, the authors' sigmoid-on-p cannot (docs/paper-notes.md, section 1)
+    limits = {IsotonicRecalibrator: 50, LogitSigmoidRecalibrator: 20, SigmoidRecalibrator: 3}
+    limit = raw / limits[recalibrator]
     assert recal < limit, (raw, recal)
 
 
@@ -153,6 +159,20 @@ def test_sigmoid_on_p_cannot_represent_the_identity() -> None:
     np.testing.assert_allclose(iso.transform([0.0, 0.5, 1.0]), [0.0, 0.5, 1.0], atol=0.03)
 
 
+def test_sigmoid_on_logit_p_leaves_a_calibrated_forecaster_as_it_was() -> None:
+    # the paper's sigmoid layer on logit(p) contains the identity (A = 1, B = 0), so uniform
+    # PITs are left about uniform, tails included, where the sigmoid on p moves its ends
+    pit = np.random.default_rng(3).uniform(size=3000)
+    r = LogitSigmoidRecalibrator().fit(pit)
+    assert r.a_ == pytest.approx(1.0, abs=0.05) and r.b_ == pytest.approx(0.0, abs=0.1)
+    np.testing.assert_allclose(r.transform([0.001, 0.5, 0.999]), [0.001, 0.5, 0.999], atol=0.02)
+    grid = np.linspace(0.01, 0.99, 99)
+    np.testing.assert_allclose(r.transform(r.inverse(grid)), grid, atol=1e-9)
+    # and sampling through it keeps a well-specified Gaussian's spread
+    z = ndtri(np.clip(r.inverse(np.random.default_rng(4).uniform(size=20000)), 1e-6, 1 - 1e-6))
+    assert float(np.std(z)) == pytest.approx(1.0, abs=0.05)
+
+
 def test_sigmoid_fit_is_reproducible_per_seed() -> None:
     pit = np.random.default_rng(4).beta(2, 5, size=500)
     a = SigmoidRecalibrator(seed=1).fit(pit).to_state()
@@ -160,7 +180,9 @@ def test_sigmoid_fit_is_reproducible_per_seed() -> None:
     assert a == b
 
 
-@pytest.mark.parametrize("recalibrator", [IsotonicRecalibrator, SigmoidRecalibrator])
+@pytest.mark.parametrize(
+    "recalibrator", [IsotonicRecalibrator, SigmoidRecalibrator, LogitSigmoidRecalibrator]
+)
 def test_recalibrator_state_round_trips(recalibrator: type) -> None:
     pit = np.random.default_rng(5).beta(0.5, 0.5, size=300)
     fitted = recalibrator().fit(pit)

@@ -2,9 +2,9 @@
 
 Replay holds out the last ``test_fraction`` of the episodes (at least one) as test
 trajectories, splits the rest 80/20 at random into training and calibration data, fits the
-ensemble, fits the isotonic and both sigmoid recalibrators per dimension on the calibration data, and
-reports on the test trajectories: NLL, calibration error raw and recalibrated (both
-recalibrators), sharpness, reliability curves, and k-step RMSE of the mean prediction.
+ensemble, fits the isotonic and both sigmoid recalibrators per dimension on the calibration
+data, and reports on the test trajectories: NLL, calibration error raw and recalibrated (each
+recalibrator), sharpness, reliability curves, and k-step RMSE of the mean prediction.
 """
 
 from __future__ import annotations

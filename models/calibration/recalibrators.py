@@ -5,8 +5,8 @@ Algorithm 2). For the MuJoCo tasks the paper adds "a final sigmoid recalibration
 output dimension, trained with a cross-entropy loss (section 6.2.2):
 ``LogitSigmoidRecalibrator`` puts it on ``logit(p)``, a family that contains the identity;
 ``SigmoidRecalibrator`` is what the authors' released code does, the sigmoid on the raw ``p``,
-which cannot represent it. Platt scaling for discrete (binary) outcomes (paper section 2.3) is ``models.calibration.probability``. See
-docs/paper-notes.md, section 1.
+which cannot represent it. Platt scaling for discrete (binary) outcomes (paper section 2.3)
+is ``models.calibration.probability``. See docs/paper-notes.md, section 1.
 """
 
 from __future__ import annotations

@@ -73,6 +73,10 @@ def describe(exc: BaseException, database_url: str) -> str | None:
         return f"HTTP request to {_request_url(exc)} failed: {exc}"
     if isinstance(exc, ServiceError):
         return exc.message
+    if isinstance(exc, ModuleNotFoundError):  # an optional part of the install is missing
+        from caldec.service.extras import missing_extra, needs_extra_message
+
+        return needs_extra_message(exc) if missing_extra(exc) is not None else None
     if isinstance(exc, ArgumentError | NoSuchModuleError):
         return f"CALDEC_DATABASE_URL is not a database URL this install can use: {exc}"
     if isinstance(exc, FileNotFoundError | IsADirectoryError | NotADirectoryError):

@@ -11,7 +11,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 StrictInt = Annotated[int, Field(strict=True)]
 StrictBool = Annotated[bool, Field(strict=True)]
-NAME_PATTERN = r"^[A-Za-z0-9_.:-]+$"  # no NUL, control characters, spaces or slashes
+# no NUL, control characters, spaces or slashes, and not dots alone ("." and ".." are path
+# segments a browser or proxy rewrites: such a policy could not be addressed in a URL)
+NAME_PATTERN = r"^[A-Za-z0-9_.:-]*[A-Za-z0-9_:-][A-Za-z0-9_.:-]*$"
 Name = Annotated[str, Field(min_length=1, max_length=100, pattern=NAME_PATTERN)]
 EventId = Annotated[str, Field(min_length=1, max_length=128, pattern=NAME_PATTERN)]
 

@@ -257,7 +257,7 @@ def settings_table() -> str:
 
     A secret's default is never shown. The README holds this text between its
     ``<!-- settings:start -->`` and ``<!-- settings:end -->`` lines; regenerate it with
-    ``python -c "from service.settings import settings_table; print(settings_table())"``.
+    ``python -c "from caldec.service.settings import settings_table; print(settings_table())"``.
     """
     prefix = str(Settings.model_config.get("env_prefix", ""))
     lines = ["| variable | default | description |", "|---|---|---|"]

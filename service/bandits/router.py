@@ -187,12 +187,16 @@ def get_versions(
     key: ReadKey,
     after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    order: Annotated[Literal["asc", "desc"], Query()] = "asc",
 ) -> list[ModelVersionOut]:
     """A page of a policy's stored model versions with their refit metrics (cursor paging as
-    for ``GET /policies``)."""
+    for ``GET /policies``). ``order=desc``: the newest first, and the next page (``after`` the
+    cursor) holds the versions below it."""
     check_policy(key, _known_name(name))
     size = _page_size(limit, settings)
-    page, cursor = service.list_versions(factory, registry, name, after=after, limit=size)
+    page, cursor = service.list_versions(
+        factory, registry, name, after=after, limit=size, newest_first=order == "desc"
+    )
     _next_link(request, response, cursor, size)
     return page
 

@@ -202,11 +202,14 @@ def list_versions(
     *,
     after: int = 0,
     limit: int = 100,
+    newest_first: bool = False,
 ) -> tuple[list[ModelVersionOut], int | None]:
     runtime = get_runtime(registry, name)
     with session_scope(factory) as session:
         rows, cursor = _page(
-            versions.page(session, runtime.policy_id, after, limit + 1), limit, "version"
+            versions.page(session, runtime.policy_id, after, limit + 1, newest_first),
+            limit,
+            "version",
         )
         out = [
             ModelVersionOut(

@@ -58,14 +58,25 @@ def latest_refit(session: Session, policy_id: int) -> ModelVersionRow | None:
 
 
 def page(
-    session: Session, policy_id: int, after: int = 0, limit: int | None = None
+    session: Session,
+    policy_id: int,
+    after: int = 0,
+    limit: int | None = None,
+    newest_first: bool = False,
 ) -> Sequence[ModelVersionRow]:
-    """A policy's versions above ``after`` in order, without their blobs (cursor paging)."""
+    """A policy's versions above ``after`` in order, without their blobs (cursor paging); with
+    ``newest_first``, those below ``after`` (any, when it is 0) from the newest down."""
+    where = [ModelVersionRow.policy_id == policy_id]
+    if not newest_first:
+        where.append(ModelVersionRow.version > after)
+    elif after > 0:
+        where.append(ModelVersionRow.version < after)
+    column = ModelVersionRow.version
     query = (
         select(ModelVersionRow)
-        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.version > after)
+        .where(*where)
         .options(*_NO_BLOBS)
-        .order_by(ModelVersionRow.version)
+        .order_by(column.desc() if newest_first else column)
     )
     return session.scalars(query if limit is None else query.limit(limit)).all()
 

@@ -10,19 +10,34 @@ function key() { return sessionStorage.getItem("caldec-key") || ""; }
 
 function status(text) { document.getElementById("status").textContent = text || ""; }
 
-async function api(path, options = {}) {
+async function request(path, options = {}) {
   const headers = { "Content-Type": "application/json", ...(options.headers || {}) };
   if (key()) headers.Authorization = "Bearer " + key();
   const response = await fetch(path, { ...options, headers });
   let body = null;
   try { body = await response.json(); } catch (e) { body = null; }
   if (response.status === 401) status("this server needs an API key (keys mode): enter one above");
-  if (!response.ok) {
-    const error = new Error((body && body.detail) || response.statusText);
+  if (!response.ok || body === null) {
+    const error = new Error((body && body.detail) || response.statusText || "not JSON");
     error.status = response.status;
     throw error;
   }
-  return body;
+  return { body, next: response.headers.get("X-Next-Cursor") };
+}
+
+async function api(path, options = {}) { return (await request(path, options)).body; }
+
+// every page of a cursor-paged list (the server's pages hold at most CALDEC_PAGE_LIMIT)
+async function allPages(path, most = 100) {
+  let items = [], after = null;
+  for (let page = 0; page < most; page++) {
+    const sep = path.includes("?") ? "&" : "?";
+    const { body, next } = await request(after ? `${path}${sep}after=${after}` : path);
+    items = items.concat(body);
+    if (!next) break;
+    after = next;
+  }
+  return items;
 }
 
 function el(tag, attrs = {}, text) {
@@ -106,7 +121,7 @@ function timeLabel(bucketSeconds) {
 
 async function loadPolicies() {
   const archived = document.getElementById("show-archived").checked;
-  const policies = await api("/policies?limit=1000" + (archived ? "&archived=true" : ""));
+  const policies = await allPages("/policies?limit=100" + (archived ? "&archived=true" : ""));
   const body = document.querySelector("#policies tbody");
   body.replaceChildren();
   for (const p of policies) {
@@ -133,22 +148,32 @@ async function selectPolicy(name) {
     r.classList.toggle("selected", r.dataset.name === name));
   document.getElementById("policy-section").hidden = false;
   document.getElementById("policy-name").textContent = name;
-  await loadPolicy();
+  await showPolicy();
+}
+
+// one policy that cannot answer (unavailable, a stalled database) says so and leaves the rest
+async function showPolicy() {
+  if (!state.policy) return;
+  try {
+    await loadPolicy();
+  } catch (error) {
+    if (error.status !== 401) status(`cannot load policy ${state.policy}: ${error.message}`);
+  }
 }
 
 async function loadPolicy() {
   const name = encodeURIComponent(state.policy);
   const [span, bucket] = document.getElementById("range").value.split(":");
   const from = new Date(Date.now() - Number(span) * 1000).toISOString();
-  const [policy, stats, versions, pending] = await Promise.all([
+  const [policy, stats, newest, pending] = await Promise.all([
     api(`/policies/${name}`),
     api(`/policies/${name}/stats?bucket=${bucket}&from=${encodeURIComponent(from)}`),
-    api(`/policies/${name}/versions?limit=1000`),
+    request(`/policies/${name}/versions?order=desc&limit=100`),
     api(`/policies/${name}/pending`),
   ]);
   state.current = policy.model_version;
   drawStats(stats);
-  drawVersions(versions);
+  drawVersions([...newest.body].reverse(), newest.next !== null);
   drawPending(pending);
   document.body.dataset.loaded = state.policy;
 }
@@ -194,7 +219,10 @@ function drawReliability(version) {
   lineChart(svg, series, { yMin: 0, yMax: 1, diagonal: true, dots: true });
 }
 
-function drawVersions(versions) {
+function drawVersions(versions, more) {
+  document.getElementById("versions-note").textContent = more
+    ? `the newest ${versions.length} versions (older ones: GET /policies/${state.policy}/versions)`
+    : "";
   const refits = versions.filter((v) => v.metrics && v.metrics.calibration_error_after !== undefined);
   lineChart(document.getElementById("chart-calibration"), [
     { name: "before", points: refits.map((v) => [v.version, v.metrics.calibration_error_before]) },
@@ -241,7 +269,12 @@ async function rollback(version) {
   } catch (error) {
     status(`rollback refused: ${error.message}`);
   }
-  await Promise.all([loadPolicies(), loadPolicy()]);
+  try {
+    await loadPolicies();
+  } catch (error) {
+    if (error.status !== 401) status("cannot load the policies: " + error.message);
+  }
+  await showPolicy();
 }
 
 function drawPending(p) {
@@ -250,7 +283,7 @@ function drawPending(p) {
   const rows = p.window_seconds === null
     ? [["window", "none: every reward is learned when it arrives"]]
     : [["window", `${p.window_seconds} s`], ["open", p.open], ["overdue", p.overdue],
-       ["oldest open decision", p.oldest_decision_at || "–"], ["next close", p.next_close_at || "–"]];
+       ["oldest open decision", p.oldest_open_decision_at || "–"], ["next close", p.next_close_at || "–"]];
   for (const [term, value] of rows) {
     const dt = document.createElement("dt"); dt.textContent = term;
     const dd = document.createElement("dd"); dd.textContent = value;
@@ -288,9 +321,13 @@ async function loadAll() {
     await loadPolicies();
   } catch (error) {
     if (error.status !== 401) status("cannot load the policies: " + error.message);
-    return;
+    if (error.status === 401) return;
   }
-  await loadInventory();
+  try {
+    await loadInventory();
+  } catch (error) {
+    if (error.status !== 401) status("cannot load the inventory KPIs: " + error.message);
+  }
 }
 
 document.getElementById("key-form").addEventListener("submit", (event) => {
@@ -298,8 +335,8 @@ document.getElementById("key-form").addEventListener("submit", (event) => {
   sessionStorage.setItem("caldec-key", document.getElementById("key").value.trim());
   loadAll();
 });
-document.getElementById("show-archived").addEventListener("change", loadPolicies);
-document.getElementById("range").addEventListener("change", loadPolicy);
+document.getElementById("show-archived").addEventListener("change", () => loadAll());
+document.getElementById("range").addEventListener("change", showPolicy);
 document.getElementById("refresh").addEventListener("click", () => loadAll());
 document.getElementById("key").value = key();
 loadAll();

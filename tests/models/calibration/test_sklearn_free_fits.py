@@ -6,12 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.special import logit
-from sklearn.isotonic import IsotonicRegression
-from sklearn.linear_model import LogisticRegression
 
 from caldec.models.calibration.isotonic import isotonic_knots, pool_adjacent_violators
 from caldec.models.calibration.logistic import fit_logistic
 from caldec.models.errors import ModelInputError
+
+# the `bench` extra (make test installs every extra; required there)
+sklearn = pytest.importorskip("sklearn", reason="scikit-learn comes with the bench extra")
+from sklearn.isotonic import IsotonicRegression  # noqa: E402
+from sklearn.linear_model import LogisticRegression  # noqa: E402
 
 
 @pytest.mark.parametrize("seed", range(40))

@@ -128,3 +128,28 @@ def test_a_failed_refit_is_logged_and_leaves_the_serving_model_as_it_was(
         assert _probe(client, "cal") == before
         assert client.get("/policies/cal").json()["model_version"] == 1
         assert [v["reason"] for v in client.get("/policies/cal/versions").json()] == ["initial"]
+
+
+def test_versions_page_newest_first_and_names_of_dots_alone_are_refused(
+    client: TestClient,
+) -> None:
+    create(client, "v")
+    for _ in range(4):  # versions 2..5
+        assert client.post("/policies/v/reset").status_code == 200
+    oldest = client.get("/policies/v/versions?limit=2")
+    assert [v["version"] for v in oldest.json()] == [1, 2]
+    first = client.get("/policies/v/versions?order=desc&limit=2")
+    assert [v["version"] for v in first.json()] == [5, 4]
+    cursor = first.headers["X-Next-Cursor"]
+    assert f"after={cursor}" in first.headers["Link"] and "order=desc" in first.headers["Link"]
+    second = client.get(f"/policies/v/versions?order=desc&limit=2&after={cursor}")
+    assert [v["version"] for v in second.json()] == [3, 2]
+    last = client.get(
+        f"/policies/v/versions?order=desc&limit=2&after={second.headers['X-Next-Cursor']}"
+    )
+    assert [v["version"] for v in last.json()] == [1] and "X-Next-Cursor" not in last.headers
+    # "." and ".." are path segments a browser rewrites: such a policy could not be addressed
+    for name in (".", "..", "..."):
+        body = {"name": name, "algorithm": "linucb", "arms": ["a"], "n_features": 2}
+        assert client.post("/policies", json=body).status_code == 422
+    assert client.post("/policies", json={**body, "name": ".x."}).status_code == 201

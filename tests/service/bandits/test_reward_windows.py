@@ -158,3 +158,40 @@ def test_reward_rules_are_validated(client: TestClient) -> None:
         "reward_window_seconds": -1,
     }), 422)  # fmt: skip
     assert client.get("/policies").json() == []
+
+
+def test_pending_counts_open_and_overdue_windows_and_when_the_oldest_open_one_closes(
+    client: TestClient, migrated_url: str
+) -> None:
+    from datetime import UTC, datetime, timedelta
+
+    from sqlalchemy import update
+
+    create(client, "p", reward_window_seconds=3600.0)
+    create(client, "none")
+    for i in range(5):
+        choose(client, "p", event_id=f"w{i}")
+    choose(client, "none", event_id="n0")
+    # two decisions made two hours ago: their windows closed, the worker has not settled them
+    engine = create_engine(migrated_url)
+    now = datetime.now(UTC)
+    with engine.begin() as conn:
+        conn.execute(update(DecisionRow).where(DecisionRow.event_id.in_(["w0", "w1"]))
+                     .values(created_at=now - timedelta(hours=2)))  # fmt: skip
+        conn.execute(update(DecisionRow).where(DecisionRow.event_id == "w2")
+                     .values(created_at=now - timedelta(minutes=30)))  # fmt: skip
+    engine.dispose()
+    pending = client.get("/policies/p/pending").json()
+    assert pending["window_seconds"] == 3600.0
+    assert (pending["open"], pending["overdue"]) == (3, 2)
+    oldest = datetime.fromisoformat(pending["oldest_open_decision_at"])
+    assert abs((oldest - (now - timedelta(minutes=30))).total_seconds()) < 5  # w2, not w0
+    closes = datetime.fromisoformat(pending["next_close_at"])
+    assert closes - oldest == timedelta(hours=1)
+    assert settle(client) == 2  # the worker settles the overdue ones
+    after = client.get("/policies/p/pending").json()
+    assert (after["open"], after["overdue"]) == (3, 0)
+    none = client.get("/policies/none/pending").json()
+    assert none["window_seconds"] is None and (none["open"], none["overdue"]) == (0, 0)
+    assert none["next_close_at"] is None
+    assert_error(client.get("/policies/nope/pending"), 404, "not_found")

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from caldec.experiments.mbrl.config import DEFAULT_RECALIBRATOR
 from caldec.experiments.mbrl.episodes import make_env
 from caldec.models.mbrl.dynamics import Dynamics
 from caldec.models.mbrl.ensemble import EnsembleConfig, GaussianEnsemble
@@ -43,7 +44,7 @@ def measure(
     recal = None
     if calibrated:
         pit = np.random.default_rng(0).uniform(size=(500, obs.size))
-        recal = DimensionwiseRecalibrator().fit(pit)
+        recal = DimensionwiseRecalibrator(DEFAULT_RECALIBRATOR).fit(pit)  # type: ignore[arg-type]
     agent = MPCAgent(
         Dynamics(model, "ds", recal),
         task.reward,

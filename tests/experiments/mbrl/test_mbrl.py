@@ -248,3 +248,13 @@ def test_reward_functions_match_the_environment(env_id: str) -> None:
         assert np.corrcoef(ours, theirs)[0, 1] > 0.9
     else:
         assert np.allclose(ours, theirs, atol=1e-5)
+
+
+def test_the_gpu_check_says_there_is_no_gpu_and_exits_0_on_a_cpu_machine() -> None:
+    root = Path(__file__).resolve().parents[3]
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "PY": sys.executable}
+    result = subprocess.run(["bash", "bench/gpu_check.sh", "/nonexistent/out"], cwd=root,
+                            env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    assert "no CUDA device here" in result.stdout
+    assert not Path("/nonexistent/out").exists()

@@ -19,7 +19,7 @@ torch thread:
    same epochs, batch size, learning rate and bootstrap), on held-out episodes: the mean
    Gaussian NLL per dimension of the moment-matched prediction of ``next_obs``.
 
-Prints a table and writes bench/out/mbrl_lib_yardstick.json and .md.
+Prints a table and writes ``--out`` .json and .md (default bench/out/mbrl_lib_yardstick).
 """
 
 from __future__ import annotations
@@ -275,6 +275,8 @@ def main() -> None:
     parser.add_argument("--transitions", type=int, default=2000, help="random-policy ones")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--out", type=Path, default=OUT / "mbrl_lib_yardstick",
+                        help="writes OUT.json and OUT.md")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     rows = []
@@ -282,9 +284,9 @@ def main() -> None:
         row = run_task(env_id, args.steps, args.epochs, args.transitions, args.seed)
         rows.append(row)
         print(json.dumps(row, indent=1), flush=True)
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "mbrl_lib_yardstick.json").write_text(json.dumps(rows, indent=1))
-    (OUT / "mbrl_lib_yardstick.md").write_text(markdown(rows))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    args.out.with_suffix(".md").write_text(markdown(rows))
     print(markdown(rows))
 
 

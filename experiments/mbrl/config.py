@@ -13,7 +13,7 @@ from caldec.models.mbrl.tasks import get_task
 RENAMED = {"cal_fraction": "calibration_fraction"}
 # the calibrated agent's recalibrator unless told otherwise (docs/mbrl/README.md, "Which
 # recalibrator": chosen by held-out calibration and return)
-DEFAULT_RECALIBRATOR = "isotonic"
+DEFAULT_RECALIBRATOR = "sigmoid-logit"
 
 
 @dataclass(frozen=True)

@@ -216,6 +216,36 @@ def time_agents(env_id: str, agents: dict[str, Any], steps: int) -> dict[str, fl
     return {name: statistics.median(t) for name, t in times.items()}
 
 
+@torch.no_grad()
+def time_draws(env_id: str, reps: int) -> dict[str, Any]:
+    """The draw alone: ``Dynamics.sample_next`` (the ensemble's DS prediction and the sample) on
+    one planning call's rows (population x particles) with plain normal draws and with
+    recalibrated ones, alternated ``reps`` times; medians."""
+    s = get_task(env_id).settings.__dict__
+    env = make_env(env_id, 1000)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    env.close()
+    model = GaussianEnsemble(EnsembleConfig(obs_dim, act_dim, 5, s["hidden"], s["layers"]))
+    model.eval()
+    recal = DimensionwiseRecalibrator("sigmoid-logit").fit(
+        np.random.default_rng(0).uniform(size=(500, obs_dim))
+    )
+    raw, cal = Dynamics(model, "ds"), Dynamics(model, "ds", recal)
+    rows = s["population"] * s["particles"]
+    obs = torch.randn(rows, obs_dim, generator=torch.Generator().manual_seed(1))
+    act = torch.rand(rows, act_dim, generator=torch.Generator().manual_seed(2)) * 2 - 1
+    gen = torch.Generator().manual_seed(0)
+    times: dict[str, list[float]] = {"raw": [], "calibrated": []}
+    for _ in range(reps + 1):  # the first round warms up
+        for name, dynamics in (("raw", raw), ("calibrated", cal)):
+            t0 = time.perf_counter()
+            dynamics.sample_next(obs, act, gen)
+            times[name].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v[1:]) for k, v in times.items()}
+    return {"task": env_id, "rows": rows, "reps": reps, "seconds_per_call": med,
+            "calibrated_draw_overhead": med["calibrated"] / med["raw"] - 1}  # fmt: skip
+
+
 def run_task(env_id: str, steps: int, epochs: int, transitions: int, seed: int) -> dict[str, Any]:
     s = get_task(env_id).settings.__dict__
     episodes_data = collect(env_id, transitions, 200, seed)
@@ -275,10 +305,18 @@ def main() -> None:
     parser.add_argument("--transitions", type=int, default=2000, help="random-policy ones")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--draws", type=int, default=0,
+                        help="only time the draw (sample_next), N alternated calls")  # fmt: skip
     parser.add_argument("--out", type=Path, default=OUT / "mbrl_lib_yardstick",
                         help="writes OUT.json and OUT.md")  # fmt: skip
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.draws:
+        draws = [time_draws(env_id, args.draws) for env_id in args.tasks.split(",")]
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.with_suffix(".json").write_text(json.dumps(draws, indent=1))
+        print(json.dumps(draws, indent=1))
+        return
     rows = []
     for env_id in args.tasks.split(","):
         row = run_task(env_id, args.steps, args.epochs, args.transitions, args.seed)

@@ -12,7 +12,7 @@ from caldec.models.mbrl.tasks import get_task
 # fields renamed since checkpoints were written (old name -> new), read under the new name
 RENAMED = {"cal_fraction": "calibration_fraction"}
 # the calibrated agent's recalibrator unless told otherwise (docs/mbrl/README.md, "Which
-# recalibrator": chosen by held-out calibration and return)
+# recalibrator": chosen by held-out calibration, not by return)
 DEFAULT_RECALIBRATOR = "sigmoid-logit"
 
 

@@ -256,5 +256,5 @@ def test_the_gpu_check_says_there_is_no_gpu_and_exits_0_on_a_cpu_machine() -> No
     result = subprocess.run(["bash", "bench/gpu_check.sh", "/nonexistent/out"], cwd=root,
                             env=env, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert result.returncode == 0, result.stderr
-    assert "no CUDA device here" in result.stdout
+    assert "no CUDA device here" in result.stdout  # whichever check saw it first
     assert not Path("/nonexistent/out").exists()

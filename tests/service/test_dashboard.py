@@ -10,7 +10,6 @@ tests/service/test_dashboard.py`` writes the committed ones (docs/dashboard/READ
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -256,4 +255,3 @@ def test_the_dashboard_assets_are_in_the_package() -> None:
         assert (ui.ASSETS / name).is_file(), name
     page = (ui.ASSETS / "index.html").read_text()
     assert "http://" not in page and "https://" not in page  # nothing fetched from elsewhere
-    assert shutil.which  # (keeps the import used when the browser tests skip)

@@ -31,23 +31,46 @@ def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[
     return sorted(set(names) - known)
 
 
+def _is_name(value: str) -> bool:
+    """A name the API takes for a store (``service.schemas.Name``)."""
+    import re
+
+    from caldec.service.schemas import NAME_PATTERN
+
+    return len(value) <= 100 and re.fullmatch(NAME_PATTERN, value) is not None
+
+
 @keys_app.command("create")
 def keys_create(
     name: str = typer.Option(..., help="who or what uses the key"),
     scope: list[str] = typer.Option(..., help="admin, decide, feedback or metrics (repeatable)"),
     policy: list[str] | None = typer.Option(None, help="restrict to these policies (repeatable)"),
+    inventory: bool | None = typer.Option(
+        None,
+        "--inventory/--no-inventory",
+        help="the inventory grant (/order, /orders, /webhooks/sales, /inventory/...); default: "
+        "granted unless the key is restricted to policies",
+    ),
+    store: list[str] | None = typer.Option(
+        None, help="restrict inventory access to these stores (repeatable; implies --inventory)"
+    ),
 ) -> None:
     """Create a key and print it once; only its hash is stored."""
     from caldec.service.auth.keys import create_key
     from caldec.service.errors import ServiceError
 
+    bad = [s for s in store or [] if not _is_name(s)]
+    if bad:
+        typer.echo(f"caldec: error: not a store name (1-100 of A-Z a-z 0-9 _ . : -): {bad[0]!r}",
+                   err=True)  # fmt: skip
+        raise typer.Exit(2)
     factory = _factory()
     unknown = _unknown_policies(factory, policy or [])
     if unknown:
         typer.echo(f"caldec: error: unknown policy: {', '.join(unknown)}", err=True)
         raise typer.Exit(2)
     try:
-        key, info = create_key(factory, name, scope, policy or None)
+        key, info = create_key(factory, name, scope, policy or None, inventory, store or None)
     except ServiceError as exc:
         typer.echo(exc.message, err=True)
         raise typer.Exit(2) from exc
@@ -56,7 +79,8 @@ def keys_create(
 
 @keys_app.command("list")
 def keys_list() -> None:
-    """Every key's id, name, scopes, policies and dates (never the key)."""
+    """Every key's id, name, scopes, policies, inventory grant, stores and dates (never the
+    key)."""
     from caldec.service.auth.keys import list_keys
 
     typer.echo(json.dumps(list_keys(_factory()), indent=2))

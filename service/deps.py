@@ -97,6 +97,44 @@ def check_policy(principal: Principal | None, policy: str) -> None:
         raise Forbidden(f"this key may not use policy {policy!r}")
 
 
+NO_INVENTORY = "this key has no inventory access (create one with `caldec keys create --inventory`)"
+
+
+def require_inventory(scope: str | None):  # type: ignore[no-untyped-def]
+    """``require(scope)`` for an inventory route: the key must also hold the inventory grant."""
+    scoped = require(scope)
+
+    async def dependency(request: Request) -> Principal | None:
+        principal: Principal | None = await scoped(request)
+        if principal is not None and not principal.inventory:
+            raise Forbidden(NO_INVENTORY)
+        return principal
+
+    return dependency
+
+
+def check_store(principal: Principal | None, store: str | None) -> None:
+    """403 when the key may not use ``store`` (``None``: a request without a store, which only
+    a key for every store may make). The answer is the same whether the store exists or not."""
+    if principal is None or principal.may_use_store(store):
+        return
+    if not principal.inventory:
+        raise Forbidden(NO_INVENTORY)
+    if store is None:
+        raise Forbidden("this key may use only some stores: name one of them ('store')")
+    raise Forbidden(f"this key may not use store {store!r}")
+
+
+def check_every_store(principal: Principal | None, what: str) -> None:
+    """403 unless the key has inventory access to every store (``what`` needs all of them)."""
+    if principal is None:
+        return
+    if not principal.inventory:
+        raise Forbidden(NO_INVENTORY)
+    if principal.stores is not None:
+        raise Forbidden(f"{what} needs a key with inventory access to every store")
+
+
 async def signed_webhook(request: Request) -> None:
     """With ``CALDEC_WEBHOOK_SECRET`` set, the raw body must carry a valid, fresh signature."""
     settings: Settings = request.app.state.settings
@@ -120,3 +158,8 @@ AdminKey = Annotated[Principal | None, Depends(require("admin"))]
 DecideKey = Annotated[Principal | None, Depends(decide_key)]
 FeedbackKey = Annotated[Principal | None, Depends(require("feedback"))]
 Signed = Annotated[None, Depends(signed_webhook)]
+# inventory routes: the scope, and the inventory grant (``check_store`` then checks the store)
+InventoryReadKey = Annotated[Principal | None, Depends(require_inventory(None))]
+InventoryAdminKey = Annotated[Principal | None, Depends(require_inventory("admin"))]
+InventoryDecideKey = Annotated[Principal | None, Depends(require_inventory("decide"))]
+InventoryFeedbackKey = Annotated[Principal | None, Depends(require_inventory("feedback"))]

@@ -1,41 +1,68 @@
 """``GET /events/{event_id}``: one logged event of either domain, read back (a ``/choose-arm``
 decision with its rewards, or an ``/order`` with its sales outcome). It composes the domains,
-as ``service/app.py`` does; each domain reads its own rows."""
+as ``service/app.py`` does; each domain reads its own rows.
+
+Event ids are unique per policy and per store, not across them: the id is resolved among the
+policies and stores the caller's key may read (``?policy=`` or ``?store=`` narrows it). What a
+key may not read is exactly as unknown as an id nobody used (the same 404); an id that several
+readable policies or stores use is a 409 that asks to name one.
+"""
 
 from __future__ import annotations
 
 import re
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path
+from fastapi import APIRouter, Path, Query
 
-from caldec.service.bandits.events import decision_view
-from caldec.service.deps import ReadKey, SessionFactoryDep
-from caldec.service.errors import NotFound
+from caldec.service.bandits.events import decision_views
+from caldec.service.deps import ReadKey, SessionFactoryDep, SettingsDep
+from caldec.service.errors import Conflict, NotFound
 from caldec.service.inventory.events import order_view
 from caldec.service.schemas import NAME_PATTERN
 
 router = APIRouter()
 _EVENT_ID = re.compile(NAME_PATTERN)
+_RULE = "1-128 of A-Z a-z 0-9 _ . : -"
 
 
 @router.get("/events/{event_id}", tags=["decisions"])
 def get_event(
     event_id: Annotated[str, Path(min_length=1, max_length=200)],
     factory: SessionFactoryDep,
+    settings: SettingsDep,
     key: ReadKey,
+    policy: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
+    store: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
+    messages_after: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    messages_limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
 ) -> dict[str, Any]:
-    """A logged ``/choose-arm`` decision (``kind: decision``) with the reward it learned and
-    every reward message, or an ``/order`` (``kind: order``) with its sales outcome."""
+    """A logged ``/choose-arm`` decision (``kind: decision``) with the reward it learned and a
+    page of its reward messages (the next page: ``?messages_after=<reward_messages_next>``),
+    or an ``/order`` (``kind: order``) with its sales outcome."""
     if len(event_id) > 128 or not _EVENT_ID.fullmatch(event_id):
-        raise NotFound("unknown event (event ids are 1-128 of A-Z a-z 0-9 _ . : -)")
-    view = decision_view(factory, event_id)
-    if view is not None:
-        if key is not None and not key.may_use(view["policy"]):
-            # another policy's event is a 404 exactly like one that does not exist
+        raise NotFound(f"unknown event (event ids are {_RULE})")
+    if policy is not None and store is not None:
+        raise NotFound(f"unknown event {event_id!r} (name a policy or a store, not both)")
+    for name in (policy, store):
+        if name is not None and (len(name) > 100 or not _EVENT_ID.fullmatch(name)):
             raise NotFound(f"unknown event {event_id!r}")
-        return view
-    order = order_view(factory, event_id)
-    if order is None:
+    limit = min(messages_limit or settings.page_limit, settings.page_limit)
+    found: list[dict[str, Any]] = []
+    if store is None:
+        allowed = None if key is None else key.policies
+        found += decision_views(
+            factory, event_id, allowed, policy, messages_after=messages_after, messages_limit=limit
+        )
+    if policy is None:
+        order = order_view(factory, event_id, key, store=store)
+        if order is not None:
+            found.append(order)
+    if not found:
         raise NotFound(f"unknown event {event_id!r}")
-    return order
+    if len(found) > 1:
+        raise Conflict(
+            f"event id {event_id!r} names {len(found)} events this key may read (event ids are "
+            "unique per policy and per store); name one with ?policy= or ?store="
+        )
+    return found[0]

@@ -19,9 +19,19 @@ class Principal:
     name: str
     scopes: frozenset[str]
     policies: frozenset[str] | None  # None: every policy
+    # inventory is its own grant: a key limited to policies has none unless given it
+    inventory: bool = True
+    stores: frozenset[str] | None = None  # None: every store (with ``inventory``)
 
     def may_use(self, policy: str) -> bool:
         return self.policies is None or policy in self.policies
+
+    def may_use_store(self, store: str | None) -> bool:
+        """Inventory access for ``store`` (``None``: an order without a store, which only a
+        key for every store may touch)."""
+        if not self.inventory:
+            return False
+        return self.stores is None or (store is not None and store in self.stores)
 
 
 def remember(scope: Scope, principal: Principal) -> None:

@@ -101,17 +101,26 @@ def choose_arm(
     return Call("POST", "/choose-arm", json=body, idempotent=True)
 
 
-def reward(event_id: str, value: float, reward_id: str | None = None) -> Call:
-    body = without_none(event_id=event_id, reward=value, reward_id=reward_id)
+def reward(
+    event_id: str, value: float, reward_id: str | None = None, policy: str | None = None
+) -> Call:
+    body = without_none(event_id=event_id, reward=value, reward_id=reward_id, policy=policy)
     return Call("POST", "/webhooks/reward", json=body, idempotent=True, signed=True)
 
 
-def rewards(events: list[dict[str, Any]]) -> Call:
-    return Call("POST", "/webhooks/reward", json={"events": events}, idempotent=True, signed=True)
+def rewards(events: list[dict[str, Any]], policy: str | None = None) -> Call:
+    body = without_none(events=events, policy=policy)
+    return Call("POST", "/webhooks/reward", json=body, idempotent=True, signed=True)
 
 
-def event(event_id: str) -> Call:
-    return Call("GET", f"/events/{_name(event_id)}", idempotent=True)
+def event(
+    event_id: str,
+    policy: str | None = None,
+    store: str | None = None,
+    messages_after: int | None = None,
+) -> Call:
+    params = without_none(policy=policy, store=store, messages_after=messages_after)
+    return Call("GET", f"/events/{_name(event_id)}", params=params, idempotent=True)
 
 
 # --------------------------------------------------------------- inventory

@@ -229,15 +229,34 @@ class Client:
         response = self._send(call)
         return decision(response.json(), response.headers.get("X-Caldec-Replayed") == "true")
 
-    def reward(self, event_id: str, reward: float, reward_id: str | None = None) -> RewardAck:
-        return reward_ack(self._json(calls.reward(event_id, reward, reward_id)))
+    def reward(
+        self,
+        event_id: str,
+        reward: float,
+        reward_id: str | None = None,
+        policy: str | None = None,
+    ) -> RewardAck:
+        """One reward; name the ``policy`` when the id may be used by several of the
+        policies the key can use (event ids are unique per policy)."""
+        call = calls.reward(event_id, reward, reward_id, policy)
+        return reward_ack(self._json(call))
 
-    def rewards(self, events: list[dict[str, Any]]) -> RewardAck:
-        """A batch of ``{"event_id", "reward", "reward_id"?}``: all or nothing."""
-        return reward_ack(self._json(calls.rewards(events)))
+    def rewards(self, events: list[dict[str, Any]], policy: str | None = None) -> RewardAck:
+        """A batch of ``{"event_id", "reward", "reward_id"?, "policy"?}``: all or nothing
+        (``policy``: of every event that names none)."""
+        return reward_ack(self._json(calls.rewards(events, policy)))
 
-    def event(self, event_id: str) -> dict[str, Any]:
-        out: dict[str, Any] = self._json(calls.event(event_id))
+    def event(
+        self,
+        event_id: str,
+        policy: str | None = None,
+        store: str | None = None,
+        messages_after: int | None = None,
+    ) -> dict[str, Any]:
+        """A logged event; ``policy`` or ``store`` names it where its id is used by several
+        (a 409 says so); ``messages_after`` pages its reward messages."""
+        call = calls.event(event_id, policy, store, messages_after)
+        out: dict[str, Any] = self._json(call)
         return out
 
     # --------------------------------------------------------------- inventory

@@ -55,6 +55,7 @@ class RewardResult:
     event_id: str
     status: str  # recorded | pending | late | duplicate
     used_for: str | None
+    policy: str | None = None  # the event's policy (event ids are unique per policy)
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,7 @@ def reward_ack(body: dict[str, Any]) -> RewardAck:
         duplicates=int(body["duplicates"]),
         late=int(body.get("late", 0)),
         results=[
-            RewardResult(r["event_id"], r["status"], r.get("used_for"))
+            RewardResult(r["event_id"], r["status"], r.get("used_for"), r.get("policy"))
             for r in body.get("results", [])
         ],
     )

@@ -34,9 +34,21 @@ def _sha256(secret: str) -> str:
 
 
 def create_key(
-    factory: sessionmaker[Session], name: str, scopes: list[str], policies: list[str] | None
+    factory: sessionmaker[Session],
+    name: str,
+    scopes: list[str],
+    policies: list[str] | None,
+    inventory: bool | None = None,
+    stores: list[str] | None = None,
 ) -> tuple[str, dict[str, Any]]:
-    """Store a new key; returns the key itself (shown once) and its description."""
+    """Store a new key; returns the key itself (shown once) and its description.
+
+    Inventory access is its own grant: by default a key has it when it is not limited to
+    policies; ``stores`` limits it to those stores (and implies it)."""
+    if inventory is None:
+        inventory = not policies or bool(stores)
+    if stores and not inventory:
+        raise InvalidInput("stores limit inventory access; they need the inventory grant")
     unknown = sorted(set(scopes) - set(SCOPES))
     if not scopes or unknown:
         raise InvalidInput(f"scopes must be some of {', '.join(SCOPES)}; got {scopes}")
@@ -48,6 +60,8 @@ def create_key(
         name=name,
         scopes=sorted(set(scopes)),
         policies=sorted(set(policies)) if policies else None,
+        inventory=inventory,
+        stores=sorted(set(stores)) if stores else None,
     )
     with session_scope(factory) as session:
         session.add(row)
@@ -61,6 +75,8 @@ def describe(row: ApiKeyRow) -> dict[str, Any]:
         "name": row.name,
         "scopes": row.scopes,
         "policies": row.policies,
+        "inventory": bool(row.inventory),
+        "stores": row.stores,
         "created_at": row.created_at.isoformat() if row.created_at else None,
         "revoked_at": row.revoked_at.isoformat() if row.revoked_at else None,
     }
@@ -128,4 +144,7 @@ class KeyChecker:
             if not hmac.compare_digest(row.secret_sha256, _sha256(secret)):
                 return None
             policies = frozenset(row.policies) if row.policies else None
-            return Principal(row.key_id, row.name, frozenset(row.scopes), policies)
+            stores = frozenset(row.stores) if row.stores else None
+            return Principal(
+                row.key_id, row.name, frozenset(row.scopes), policies, bool(row.inventory), stores
+            )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Integer, String
+from sqlalchemy import JSON, Boolean, DateTime, Integer, String, false
 from sqlalchemy.orm import Mapped, mapped_column
 
 from caldec.service.db import Base, utcnow
@@ -20,5 +20,8 @@ class ApiKeyRow(Base):
     name: Mapped[str] = mapped_column(String(100))
     scopes: Mapped[list[str]] = mapped_column(JSON)
     policies: Mapped[Any] = mapped_column(JSON, nullable=True)  # None: every policy
+    # inventory access is its own grant (migration 0009), limited to ``stores`` when set
+    inventory: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    stores: Mapped[Any] = mapped_column(JSON, nullable=True)  # None: every store
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

@@ -1,10 +1,12 @@
 """A logged decision read back (``GET /events/{event_id}``, ``service/events.py``) with its
 rewards, and the stored answer of a retried ``/choose-arm``.
 
-A retry of ``/choose-arm`` with the same ``event_id`` and the same request (policy, context as
-scored, eligible arms) answers the decision stored the first time, without deciding again or
-logging anything: a client that lost the first answer (a timeout, a dropped connection) can
-retry safely. The same ``event_id`` with another request is still a 409.
+A retry of ``/choose-arm`` with the same ``event_id`` and the same request (policy, context,
+``arms`` or ``excluded_arms`` as sent: its fingerprint, ``request_sha``) answers the decision
+stored the first time, without deciding again or logging anything, whatever changed since (arms
+added or retired, a new model version, an archived policy): a client that lost the first answer
+(a timeout, a dropped connection) can retry safely. The same ``event_id`` with another request
+is still a 409. Event ids are unique per policy: another policy's ids are never consulted.
 """
 
 from __future__ import annotations
@@ -25,15 +27,15 @@ def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[s
     retry would log) asks the same thing; else the 409 the clash was."""
     event_id = row["event_id"]
     with session_scope(factory) as session:
-        query = select(DecisionRow).where(DecisionRow.event_id == event_id)
-        stored = session.scalars(query).first()
+        stored = _stored(session, row["policy_id"], event_id)
         if stored is None:  # the clash was with another process's row that is now gone
             raise Conflict(f"event_id {event_id!r} was already used")
-        same = (
-            stored.policy_id == row["policy_id"]
-            and stored.context == row["context"]
-            and (stored.eligible or None) == (row["eligible"] or None)
-        )
+        if stored.request_sha is not None and row.get("request_sha") is not None:
+            same = stored.request_sha == row["request_sha"]
+        else:  # logged before migration 0009: the request as it was scored
+            same = stored.context == row["context"] and (stored.eligible or None) == (
+                row["eligible"] or None
+            )
         if not same:
             raise Conflict(
                 f"event_id {event_id!r} was already used for another request (its policy, "
@@ -45,6 +47,26 @@ def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[s
                 "(migration 0008) and cannot be answered again"
             )
         return _answer(stored)
+
+
+def replay_of(
+    factory: sessionmaker[Session], policy_id: int, event_id: str, request_sha: str
+) -> dict[str, Any] | None:
+    """The stored answer of a request with this fingerprint under ``event_id`` (a retry that
+    can no longer be decided: the policy archived, its arms retired), else ``None``."""
+    with session_scope(factory) as session:
+        stored = _stored(session, policy_id, event_id)
+        if stored is None or stored.request_sha != request_sha or stored.probability is None:
+            return None
+        return _answer(stored)
+
+
+def _stored(session: Session, policy_id: int, event_id: str) -> DecisionRow | None:
+    return session.scalars(
+        select(DecisionRow).where(
+            DecisionRow.policy_id == policy_id, DecisionRow.event_id == event_id
+        )
+    ).first()
 
 
 def _answer(stored: DecisionRow) -> dict[str, Any]:
@@ -62,27 +84,51 @@ def _answer(stored: DecisionRow) -> dict[str, Any]:
     }
 
 
-def decision_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:
-    """A logged decision with its reward and reward messages (``None`` when unknown)."""
+def decision_views(
+    factory: sessionmaker[Session],
+    event_id: str,
+    allowed: frozenset[str] | None,
+    policy: str | None = None,
+    *,
+    messages_after: int = 0,
+    messages_limit: int = 100,
+) -> list[dict[str, Any]]:
+    """The decisions logged under ``event_id`` in the policies a key may read (``allowed``;
+    ``None``: every policy), or in ``policy`` alone, with their rewards and a page of their
+    reward messages (ids above ``messages_after``)."""
     with session_scope(factory) as session:
-        decision = session.scalars(
-            select(DecisionRow).where(DecisionRow.event_id == event_id)
-        ).first()
-        return None if decision is None else _decision_view(session, decision)
+        query = (
+            select(DecisionRow, PolicyRow.name)
+            .join(PolicyRow, PolicyRow.id == DecisionRow.policy_id)
+            .where(DecisionRow.event_id == event_id)
+            .order_by(DecisionRow.id)
+        )
+        if policy is not None:
+            query = query.where(PolicyRow.name == policy)
+        rows = session.execute(query).all()
+        return [
+            _decision_view(session, decision, name, messages_after, messages_limit)
+            for decision, name in rows
+            if allowed is None or name in allowed
+        ]
 
 
-def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
-    policy = session.get(PolicyRow, decision.policy_id)
+def _decision_view(
+    session: Session, decision: DecisionRow, policy: str, after: int, limit: int
+) -> dict[str, Any]:
     reward = session.scalars(select(RewardRow).where(RewardRow.decision_id == decision.id)).first()
     messages = session.scalars(
         select(RewardMessageRow)
-        .where(RewardMessageRow.decision_id == decision.id)
+        .where(RewardMessageRow.decision_id == decision.id, RewardMessageRow.id > after)
         .order_by(RewardMessageRow.id)
+        .limit(limit + 1)
     ).all()
+    more = len(messages) > limit
+    messages = messages[:limit]
     return {
         "kind": "decision",
         "event_id": decision.event_id,
-        "policy": None if policy is None else policy.name,
+        "policy": policy,
         "created_at": iso_utc(decision.created_at),
         "context": decision.context,
         "eligible": decision.eligible,
@@ -105,5 +151,7 @@ def _decision_view(session: Session, decision: DecisionRow) -> dict[str, Any]:
             }
             for m in messages
         ],
+        # the next page of reward messages: GET again with ?messages_after=<this>
+        "reward_messages_next": messages[-1].id if more else None,
         "settled": decision.settled,
     }

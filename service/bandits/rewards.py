@@ -41,7 +41,13 @@ from caldec.service.bandits.schemas import (
 from caldec.service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
 from caldec.service.coordination import Coordination
 from caldec.service.db import session_scope, utcnow
-from caldec.service.errors import Conflict, InvalidInput, NotFound, RefitUnavailable
+from caldec.service.errors import (
+    Conflict,
+    InvalidInput,
+    NotFound,
+    QuotaExceeded,
+    RefitUnavailable,
+)
 from caldec.service.schemas import as_utc
 
 log = logging.getLogger("caldec.rewards")
@@ -73,23 +79,25 @@ def record_rewards(
     events: list[RewardEvent],
     max_events: int,
     allowed_policies: frozenset[str] | None = None,
+    max_parts: int | None = None,
 ) -> RewardResponse:
     """Log rewards (all or none of a batch); in single mode the model learns them at once.
 
-    With ``allowed_policies`` (a restricted API key), events of other policies give 403 and
-    nothing is written.
+    Event ids are unique per policy: an event names its policy, or its id is resolved among
+    the policies the key may use (``allowed_policies``; every policy in open mode). An id that
+    no such policy uses is a 404, exactly as for an id nobody uses (a restricted key learns
+    nothing of other policies' ids); one used by several is a 409 asking to name the policy.
+    ``max_parts``: the most reward messages (``part`` and ``late``) one event may hold.
     """
     if len(events) > max_events:
         raise InvalidInput(f"at most {max_events} events per request")
-    values: dict[tuple[str, str], float] = {}
-    for item in events:
-        key = (item.event_id, item.reward_id or "")
-        if key in values and values[key] != item.reward:
-            raise Conflict(f"event {item.event_id!r} appears twice with different rewards")
-        values[key] = item.reward
-    ids = list(dict.fromkeys(event_id for event_id, _ in values))
+    ids = list(dict.fromkeys(item.event_id for item in events))
     with session_scope(factory) as session:
-        decisions = repository.decisions_by_event(session, ids)
+        candidates = repository.decisions_by_event(session, ids)
+        names = repository.policy_names(
+            session, {d.policy_id for rows in candidates.values() for d in rows}
+        )
+        decisions, values = _resolve(events, candidates, names, allowed_policies)
         runtimes: dict[int, PolicyRuntime] = {}
         for decision in decisions.values():
             if decision.policy_id not in runtimes:
@@ -97,29 +105,20 @@ def record_rewards(
                 if runtime is None:
                     raise NotFound("the policy of some events is not served by this process")
                 runtimes[decision.policy_id] = runtime
-
-        def visible(event_id: str) -> bool:
-            decision = decisions.get(event_id)
-            return decision is not None and (
-                allowed_policies is None or runtimes[decision.policy_id].name in allowed_policies
-            )
-
-        # an event of a policy the key may not use is as unknown as one that does not exist
-        # (a 403 would tell a restricted key which event ids exist elsewhere)
-        unknown = [e for e in ids if not visible(e)]
-        if unknown:
-            raise NotFound(f"unknown event(s): {', '.join(unknown[:10])}")
-        for (event_id, _), value in values.items():
-            runtime = runtimes[decisions[event_id].policy_id]
+        for (decision_id, _), value in values.items():
+            decision = decisions[decision_id]
+            runtime = runtimes[decision.policy_id]
             reason = runtime.rules.reward_error(value)
             if reason is not None:
-                raise InvalidInput(f"policy {runtime.name!r} {reason} (event {event_id!r})")
+                raise InvalidInput(
+                    f"policy {runtime.name!r} {reason} (event {decision.event_id!r})"
+                )
         with _locked(list(runtimes.values()), coordination, session):
             for decision in decisions.values():  # an arm added by another process, not loaded
                 runtime = runtimes[decision.policy_id]
                 if decision.arm_index >= runtime.model.config.n_arms:
                     reload_into(session, runtime, replay=not coordination.elected)
-            response, learned = _record_locked(session, runtimes, decisions, values)
+            response, learned = _record_locked(session, runtimes, decisions, values, max_parts)
             learned.sort(key=lambda pair: pair[0].id)  # log order (ids from the flush)
             saved = _learn_or_refuse(runtimes, learned)
             try:
@@ -141,10 +140,49 @@ def record_rewards(
             for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
                 _inline_refit(factory, runtime)
         for result in response.results:
-            REWARDS.labels(runtimes[decisions[result.event_id].policy_id].name, result.status).inc()
+            REWARDS.labels(result.policy or "", result.status).inc()
         for reward_row, decision in learned:
             count_learned(runtimes[decision.policy_id].name, decision.arm, reward_row.reward)
         return response
+
+
+def _resolve(
+    events: list[RewardEvent],
+    candidates: dict[str, list[DecisionRow]],
+    names: dict[int, str],
+    allowed: frozenset[str] | None,
+) -> tuple[dict[int, DecisionRow], dict[tuple[int, str], float]]:
+    """Each event's decision among those the key may see, and the rewards by (decision,
+    ``reward_id``). Unknown and invisible ids are one 404 (listing the ids as given);
+    an id that several visible policies use, with no policy named, is a 409."""
+    decisions: dict[int, DecisionRow] = {}
+    values: dict[tuple[int, str], float] = {}
+    unknown: list[str] = []
+    for item in events:
+        visible = [
+            d
+            for d in candidates.get(item.event_id, ())
+            if (allowed is None or names[d.policy_id] in allowed)
+            and (item.policy is None or names[d.policy_id] == item.policy)
+        ]
+        if not visible:
+            if item.event_id not in unknown:
+                unknown.append(item.event_id)
+            continue
+        if len(visible) > 1:
+            raise Conflict(
+                f"event id {item.event_id!r} is used by {len(visible)} of the policies this key "
+                "may use; name the event's policy ('policy' in the body or in each event)"
+            )
+        decision = visible[0]
+        decisions[decision.id] = decision
+        key = (decision.id, item.reward_id or "")
+        if key in values and values[key] != item.reward:
+            raise Conflict(f"event {item.event_id!r} appears twice with different rewards")
+        values[key] = item.reward
+    if unknown:
+        raise NotFound(f"unknown event(s): {', '.join(unknown[:10])}")
+    return decisions, values
 
 
 def _learn_or_refuse(
@@ -173,18 +211,23 @@ def _learn_or_refuse(
 def _record_locked(
     session: Session,
     runtimes: dict[int, PolicyRuntime],
-    decisions: dict[str, DecisionRow],
-    values: dict[tuple[str, str], float],
+    decisions: dict[int, DecisionRow],
+    values: dict[tuple[int, str], float],
+    max_parts: int | None = None,
 ) -> tuple[RewardResponse, list[tuple[RewardRow, DecisionRow]]]:
     decision_ids = [d.id for d in decisions.values()]
     learned_rows = repository.rewards_by_decision(session, decision_ids)
     windowed = any(r.rules.window is not None for r in runtimes.values())
     messages = repository.messages_by_decision(session, decision_ids) if windowed else {}
+    held: dict[int, int] = defaultdict(int)  # messages per event, to bound them
+    for decision_id, _ in messages:
+        held[decision_id] += 1
     now = utcnow()
     results: list[RewardResult] = []
     learned: list[tuple[RewardRow, DecisionRow]] = []
-    for (event_id, key), value in values.items():
-        decision = decisions[event_id]
+    for (decision_id, key), value in values.items():
+        decision = decisions[decision_id]
+        event_id = decision.event_id
         runtime = runtimes[decision.policy_id]
         rules = runtime.rules
         used = _used_for(runtime, decision.is_calibration)
@@ -195,18 +238,30 @@ def _record_locked(
             pass
         elif status == "recorded" and rules.combine == "sum":
             status = "pending"
+            _bound_parts(decision, held, max_parts)
             _add_message(session, messages, decision, key, value, "part")
         elif status == "recorded":
-            row = RewardRow(decision_id=decision.id, policy_id=decision.policy_id, reward=value)
+            # the source is set here, not left to the column default (applied only at the
+            # flush): a second reward of this event in the same batch must see it
+            row = RewardRow(
+                decision_id=decision.id,
+                policy_id=decision.policy_id,
+                reward=value,
+                source="webhook",
+            )
             session.add(row)
             learned_rows[decision.id] = row
             learned.append((row, decision))
         else:
+            _bound_parts(decision, held, max_parts)
             _add_message(session, messages, decision, key, value, "late")
         # a late reward is logged, not learned: it is used for nothing (and says so)
         results.append(
             RewardResult(
-                event_id=event_id, status=status, used_for=None if status == "late" else used
+                event_id=event_id,
+                policy=runtime.name,
+                status=status,
+                used_for=None if status == "late" else used,
             )
         )
     if learned:
@@ -217,6 +272,17 @@ def _record_locked(
         RewardResponse(accepted=new, duplicates=len(results) - new, late=late, results=results),
         learned,
     )
+
+
+def _bound_parts(decision: DecisionRow, held: dict[int, int], max_parts: int | None) -> None:
+    """Count one more message of ``decision``; 409 ``quota_exceeded`` past ``max_parts`` (the
+    batch then writes nothing)."""
+    held[decision.id] += 1
+    if max_parts is not None and held[decision.id] > max_parts:
+        raise QuotaExceeded(
+            f"event {decision.event_id!r} holds {max_parts} reward messages, the most one event "
+            "may hold (CALDEC_MAX_REWARD_PARTS)"
+        )
 
 
 def _classify(

@@ -333,14 +333,21 @@ async def choose_arm(body: ChooseArmRequest, request: Request) -> ChooseArmRespo
                 orjson.dumps(replay.answer), media_type="application/json", headers=_REPLAYED
             )
     runtime = registry.get(body.policy)
-    if runtime is None or not runtime.lock.acquire(blocking=False):
-        # a policy to load, or a model being swapped: wait off the event loop
-        row, answer = await run_in_threadpool(service.decide, registry, body)
-    else:
-        try:  # uncontended: scoring takes tens of microseconds, do it here
-            row, answer = service.decide(registry, body)
-        finally:
-            runtime.lock.release()
+    try:
+        if runtime is None or not runtime.lock.acquire(blocking=False):
+            # a policy to load, or a model being swapped: wait off the event loop
+            row, answer = await run_in_threadpool(service.decide, registry, body)
+        else:
+            try:  # uncontended: scoring takes tens of microseconds, do it here
+                row, answer = service.decide(registry, body)
+            finally:
+                runtime.lock.release()
+    except (Conflict, InvalidInput):
+        # a retry of a logged request answers the stored decision whatever changed since
+        earlier = await run_in_threadpool(service.replay_after_refusal, factory, registry, body)
+        if earlier is None:
+            raise
+        return Response(orjson.dumps(earlier), media_type="application/json", headers=_REPLAYED)
     try:
         await committer.write(row)
     except Conflict:
@@ -375,7 +382,13 @@ def reward_webhook(
     """
     allowed = None if key is None else key.policies
     return rewards.record_rewards(
-        factory, registry, coordination, body.items(), settings.max_batch_events, allowed
+        factory,
+        registry,
+        coordination,
+        body.items(),
+        settings.max_batch_events,
+        allowed,
+        max_parts=settings.max_reward_parts,
     )
 
 

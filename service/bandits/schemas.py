@@ -259,12 +259,17 @@ class RewardEvent(Strict):
     reward: Reward
     # tells several rewards of one event apart (sum policies); a retry repeats it
     reward_id: EventId | None = None
+    # event ids are unique per policy: name it when the id may be used by several of the
+    # policies the key can use (else it is resolved among them; ambiguous is a 409)
+    policy: Name | None = None
 
 
 class RewardRequest(Strict):
     event_id: EventId | None = None
     reward: Reward | None = None
     reward_id: EventId | None = None
+    # the policy of the event (or, with ``events``, of every event that names none)
+    policy: Name | None = None
     events: list[RewardEvent] | None = Field(default=None, min_length=1)
 
     @model_validator(mode="after")
@@ -278,10 +283,22 @@ class RewardRequest(Strict):
 
     def items(self) -> list[RewardEvent]:
         if self.events is not None:
-            return self.events
+            if self.policy is None:
+                return self.events
+            return [
+                e if e.policy is not None else e.model_copy(update={"policy": self.policy})
+                for e in self.events
+            ]
         if self.event_id is None or self.reward is None:  # pragma: no cover - see _one_of
             raise ValueError("'event_id' and 'reward' are both required")
-        return [RewardEvent(event_id=self.event_id, reward=self.reward, reward_id=self.reward_id)]
+        return [
+            RewardEvent(
+                event_id=self.event_id,
+                reward=self.reward,
+                reward_id=self.reward_id,
+                policy=self.policy,
+            )
+        ]
 
 
 RewardStatus = Literal["recorded", "pending", "late", "duplicate"]
@@ -290,6 +307,7 @@ UsedFor = Literal["training", "calibration", "both"]
 
 class RewardResult(BaseModel):
     event_id: str
+    policy: str | None = None  # the policy whose event this was
     # recorded: what the learner learns for this event. pending: kept to be added up when the
     # window closes (sum). late: after the window closed, logged but not learned.
     # duplicate: this reward was already logged (a retry).

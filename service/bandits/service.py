@@ -9,10 +9,12 @@ in-memory state is always a replay of the committed log.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import orjson
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -306,6 +308,31 @@ def _bounded(runtime: PolicyRuntime, x: np.ndarray[Any, Any]) -> np.ndarray[Any,
     return x
 
 
+def request_sha(request: ChooseArmRequest) -> str:
+    """The fingerprint of a ``/choose-arm`` request as sent (its policy is the row's): what a
+    retry must repeat to get the stored decision back."""
+    sent = {
+        "context": request.context,
+        "contexts": request.contexts,
+        "arms": request.arms,
+        "excluded_arms": request.excluded_arms,
+    }
+    return hashlib.sha256(orjson.dumps(sent, option=orjson.OPT_SORT_KEYS)).hexdigest()
+
+
+def replay_after_refusal(
+    factory: sessionmaker[Session], registry: Registry, request: ChooseArmRequest
+) -> dict[str, Any] | None:
+    """A request that cannot be decided now (archived policy, arms retired) may be a retry of
+    one logged before: its stored answer, else ``None`` (the refusal stands)."""
+    if request.event_id is None:
+        return None
+    runtime = registry.get(request.policy)
+    if runtime is None:
+        return None
+    return events.replay_of(factory, runtime.policy_id, request.event_id, request_sha(request))
+
+
 def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any], dict[str, Any]]:
     """Score every arm and pick one: the decision row to log, and the answer (a
     ``ChooseArmResponse`` as a plain dict) to send once the row is durable."""
@@ -355,6 +382,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
         "probability": choice.probability,
         "eligible": names,
         "probabilities": probabilities,
+        "request_sha": None if request.event_id is None else request_sha(request),
     }
     answer = {
         "event_id": event_id,
@@ -370,7 +398,13 @@ def choose_arm(
     factory: sessionmaker[Session], registry: Registry, request: ChooseArmRequest
 ) -> ChooseArmResponse:
     """Decide and log the decision in its own transaction, then answer (no group commit)."""
-    decision, answer = decide(registry, request)
+    try:
+        decision, answer = decide(registry, request)
+    except (Conflict, InvalidInput):
+        replay = replay_after_refusal(factory, registry, request)
+        if replay is None:
+            raise
+        raise Replayed(replay) from None
     try:
         decision_log.write_now(factory, decision)
     except Conflict:

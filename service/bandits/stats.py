@@ -29,8 +29,8 @@ from caldec.service.schemas import as_utc
 router = APIRouter()
 BUCKETS = {"minute": 60, "hour": 3600, "day": 86400}
 MAX_BUCKETS = 2000
-EARLIEST = datetime(1970, 1, 2, tzinfo=UTC)
-LATEST = datetime(2199, 12, 31, tzinfo=UTC)
+EARLIEST = datetime(1970, 1, 1, tzinfo=UTC)  # the bounds the 422 states, both included
+LATEST = datetime(2200, 1, 1, tzinfo=UTC) - timedelta(microseconds=1)
 
 
 def policy_stats(

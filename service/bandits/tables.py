@@ -45,7 +45,8 @@ class DecisionRow(Base):
     __tablename__ = "decisions"
 
     id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
-    event_id: Mapped[str] = mapped_column(String(128), unique=True)
+    # unique per policy (migration 0009): two policies' events never share a namespace
+    event_id: Mapped[str] = mapped_column(String(128), index=True)
     policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
     context: Mapped[Any] = mapped_column(JSON)  # list (shared) or {arm: list}
     arm: Mapped[str] = mapped_column(String(100))
@@ -64,8 +65,13 @@ class DecisionRow(Base):
     # every scored arm's probability, in the order of ``scores`` (the eligible arms, or all
     # the policy's arms at the time): what export and off-policy evaluation read
     probabilities: Mapped[list[float] | None] = mapped_column(JSON, nullable=True, default=None)
+    # the SHA-256 of the request as sent (its context, arms and excluded arms): a retry with
+    # the same event id and fingerprint gets this decision back whatever changed since
+    # (NULL: logged before migration 0009, compared by context and eligible arms instead)
+    request_sha: Mapped[str | None] = mapped_column(String(64), nullable=True, default=None)
 
     __table_args__ = (
+        UniqueConstraint("policy_id", "event_id", name="uq_decisions_policy_event"),
         Index(
             "ix_decisions_unsettled",
             "policy_id",
@@ -129,6 +135,9 @@ class ModelVersionRow(Base):
     refit_mark: Mapped[int] = mapped_column(Integer, default=0)
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # the version (same policy) whose blobs this one serves, when the model state did not
+    # change (an archive, an unarchive, a rollback): ``state`` is then empty here
+    blob_version: Mapped[int | None] = mapped_column(Integer, nullable=True, default=None)
 
 
 class EvaluationRow(Base):

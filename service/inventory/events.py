@@ -9,14 +9,25 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.db import session_scope
+from caldec.service.inventory.access import find_order
 from caldec.service.inventory.tables import OrderRow, SalesRow
+from caldec.service.principal import Principal
 from caldec.service.schemas import iso_utc
 
 
-def order_view(factory: sessionmaker[Session], event_id: str) -> dict[str, Any] | None:
-    """A logged ``/order`` with its outcome (``None`` when unknown)."""
+def order_view(
+    factory: sessionmaker[Session],
+    event_id: str,
+    principal: Principal | None,
+    store: str | None = None,
+) -> dict[str, Any] | None:
+    """A logged ``/order`` with its outcome, of the orders ``principal`` may see (``None`` in
+    open mode: every order); ``None`` when there is none it may see, exactly as for an unknown
+    id. ``store`` names the order's store (``""``: the orders without one); without it an id
+    used by orders of several stores the key may see is a ``Conflict`` (409) that says to name
+    the store (``?store=``)."""
     with session_scope(factory) as session:
-        order = session.scalars(select(OrderRow).where(OrderRow.event_id == event_id)).first()
+        order = find_order(session, event_id, principal, store, "?store=")
         return None if order is None else _order_view(session, order)
 
 

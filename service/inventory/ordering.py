@@ -27,9 +27,10 @@ from caldec.models.inventory.recalibration import is_calibration_order
 from caldec.models.inventory.replenishment import Replenishment
 from caldec.models.types import FloatArray
 from caldec.service.errors import InvalidInput, ServiceError
+from caldec.service.inventory.access import scope_of
 from caldec.service.inventory.history import FALLBACK_DAYS, MIN_HISTORY, logged_histories
 from caldec.service.inventory.runtime import InventoryRuntime
-from caldec.service.inventory.schemas import ItemState, Rules
+from caldec.service.inventory.schemas import MAX_UNITS, ItemState, Rules
 
 log = logging.getLogger("caldec.inventory")
 
@@ -273,7 +274,21 @@ def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str
             expected = expected_of(prepared[k])
             expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})
             decisions[k] = Decision(prepared[k], planner, plan.order, expected)
-    return [d for d in decisions if d is not None]
+    out = [d for d in decisions if d is not None]
+    for d in out:
+        within_bound(d.prepared.entry.item, d.quantity)
+    return out
+
+
+def within_bound(item: str, quantity: float) -> None:
+    """422 for an order above ``MAX_UNITS`` (README, "Hostile input"): a state or history that
+    asks for one is beyond any shop, and such an order is neither logged nor answered."""
+    if quantity > MAX_UNITS:
+        raise InvalidInput(
+            f"item {item!r}: the order would be {quantity:.0f} units, more than the "
+            f"{int(MAX_UNITS):,} units one order may be; check the inventory, pipeline and history "
+            "sent"
+        )
 
 
 def order_row(
@@ -291,6 +306,7 @@ def order_row(
     model = p.fallback is None
     return {
         "event_id": e.event_id,
+        "scope": scope_of(store),  # event ids are unique per scope (service/inventory/access.py)
         "item": e.item,
         "store": store,
         "day": date,

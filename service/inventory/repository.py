@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any
 
@@ -58,13 +58,16 @@ def insert_order(factory: sessionmaker[Session], row: dict[str, Any]) -> None:
 
 
 def insert_orders(factory: sessionmaker[Session], rows: Sequence[dict[str, Any]]) -> None:
-    """Commit a batch of orders in one transaction: all of them, or (an event id taken) none,
-    a 409 that names the taken ids."""
+    """Commit a batch of orders (of one scope) in one transaction: all of them, or (an event id
+    taken in that scope) none, a 409 that names the taken ids."""
     if len(rows) == 1:
         return insert_order(factory, rows[0])
     ids = [row["event_id"] for row in rows]
+    scopes = {row["scope"] for row in rows}
     with session_scope(factory) as session:
-        taken = session.scalars(select(OrderRow.event_id).where(OrderRow.event_id.in_(ids))).all()
+        taken = session.scalars(
+            select(OrderRow.event_id).where(OrderRow.scope.in_(scopes), OrderRow.event_id.in_(ids))
+        ).all()
         if taken:
             raise Conflict(f"event_id(s) already used: {', '.join(sorted(taken)[:10])}")
         try:
@@ -75,8 +78,21 @@ def insert_orders(factory: sessionmaker[Session], rows: Sequence[dict[str, Any]]
             raise Conflict("an event_id of this batch was used concurrently") from exc
 
 
-def order_by_event(session: Session, event_id: str) -> OrderRow | None:
-    return session.scalars(select(OrderRow).where(OrderRow.event_id == event_id)).first()
+def order_in_scope(session: Session, scope: str, event_id: str) -> OrderRow | None:
+    """The order ``event_id`` of one scope (a store, or ``""``)."""
+    return session.scalars(
+        select(OrderRow).where(OrderRow.scope == scope, OrderRow.event_id == event_id)
+    ).first()
+
+
+def orders_by_event(
+    session: Session, event_id: str, scopes: Collection[str] | None, limit: int
+) -> Sequence[OrderRow]:
+    """The orders with id ``event_id`` in ``scopes`` (``None``: any), at most ``limit``."""
+    statement = select(OrderRow).where(OrderRow.event_id == event_id)
+    if scopes is not None:
+        statement = statement.where(OrderRow.scope.in_(sorted(scopes)))
+    return session.scalars(statement.order_by(OrderRow.scope).limit(limit)).all()
 
 
 def outcome_of(session: Session, order_id: int) -> SalesRow | None:
@@ -88,9 +104,12 @@ def add_outcome(session: Session, order_id: int, outcome: dict[str, float]) -> N
     session.add(SalesRow(order_id=order_id, **outcome))
 
 
-def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
-    """The orders with an outcome that ``query`` selects: item, day, planner, quantity, demand,
-    waste, stock-outs and the rules (unit costs) the order was planned under."""
+def kpi_rows(
+    session: Session, query: KpiQuery, scopes: Collection[str] | None = None
+) -> Sequence[Any]:
+    """The orders with an outcome that ``query`` selects (within ``scopes``, ``None``: any):
+    item, day, planner, quantity, demand, waste, stock-outs and the rules (unit costs) the
+    order was planned under."""
     statement = select(
         OrderRow.item,
         OrderRow.day,
@@ -107,6 +126,8 @@ def kpi_rows(session: Session, query: KpiQuery) -> Sequence[Any]:
         statement = statement.where(OrderRow.day <= query.end)
     if query.store is not None:
         statement = statement.where(OrderRow.store == query.store)
+    if scopes is not None:
+        statement = statement.where(OrderRow.scope.in_(sorted(scopes)))
     if query.event_prefix is not None:
         # substr, not LIKE: case-sensitive on SQLite too, and no wildcards to escape
         prefix = query.event_prefix

@@ -7,8 +7,18 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import ValidationError
 
-from caldec.service.deps import AdminKey, DecideKey, FeedbackKey, ReadKey, SessionFactoryDep, Signed
+from caldec.service.deps import (
+    InventoryAdminKey,
+    InventoryDecideKey,
+    InventoryFeedbackKey,
+    InventoryReadKey,
+    SessionFactoryDep,
+    Signed,
+    check_every_store,
+    check_store,
+)
 from caldec.service.errors import InvalidInput
+from caldec.service.inventory.access import visible_scopes
 from caldec.service.inventory.metrics import ORDERS, SALES
 from caldec.service.inventory.runtime import InventoryRuntime
 from caldec.service.inventory.schemas import (
@@ -28,6 +38,8 @@ router = APIRouter(tags=["inventory"])
 # Each handler imports the planner and its demand model (numba, pandas, torch: the `inventory`
 # extra) when first called, so that the bandit service starts without them; a missing extra
 # is a 501 (service/extras.py).
+# Every route needs a key with the inventory grant (403 otherwise), and one limited to some
+# stores may only name those (service/deps.py, service/inventory/access.py).
 
 
 def _runtime(request: Request) -> InventoryRuntime:
@@ -40,9 +52,10 @@ InventoryDep = Annotated[InventoryRuntime, Depends(_runtime)]
 
 @router.post("/order", response_model=OrderResponse)
 def order(
-    body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+    body: OrderRequest, factory: SessionFactoryDep, runtime: InventoryDep, key: InventoryDecideKey
 ) -> OrderResponse:
     """Plan today's order for one item; the decision is logged before the answer."""
+    check_store(key, body.store)
     from caldec.service.inventory import service as planning
 
     response = planning.order(factory, runtime, body)
@@ -52,10 +65,11 @@ def order(
 
 @router.post("/orders", response_model=OrdersResponse)
 def orders(
-    body: OrdersRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+    body: OrdersRequest, factory: SessionFactoryDep, runtime: InventoryDep, key: InventoryDecideKey
 ) -> OrdersResponse:
     """Plan every item of one store-day in one request (one forecast pass, one vectorised
     plan); the orders are logged together, all or none, before the answer."""
+    check_store(key, body.store)
     from caldec.service.inventory import service as planning
 
     response = planning.orders(factory, runtime, body)
@@ -66,10 +80,14 @@ def orders(
 
 @router.post("/orders/evaluate", response_model=EvaluateResponse)
 def evaluate(
-    body: EvaluateRequest, factory: SessionFactoryDep, runtime: InventoryDep, _key: DecideKey
+    body: EvaluateRequest,
+    factory: SessionFactoryDep,
+    runtime: InventoryDep,
+    key: InventoryDecideKey,
 ) -> EvaluateResponse:
     """What-if: the expected waste, stock-outs and cost distribution over the horizon of each
     item's quantity (or the planner's order). Logs nothing."""
+    check_store(key, body.store)
     from caldec.service.inventory import service as planning
 
     return planning.evaluate(factory, runtime, body)
@@ -80,13 +98,16 @@ def sales(
     body: SalesRequest,
     factory: SessionFactoryDep,
     runtime: InventoryDep,
-    _key: FeedbackKey,
+    key: InventoryFeedbackKey,
     _signed: Signed,
 ) -> SalesResponse:
-    """Record the outcome of an order's day (idempotent per event)."""
-    from caldec.service.inventory import service as planning
+    """Record the outcome of an order's day (idempotent per event), of the order in ``store``
+    or, without it, the one with that id among the stores the key may use."""
+    if "store" in body.model_fields_set:  # null names the orders without a store
+        check_store(key, body.store)
+    from caldec.service.inventory.outcomes import record_sales
 
-    response = planning.record_sales(factory, body, runtime)
+    response = record_sales(factory, body, runtime, key)
     SALES.labels(response.status).inc()
     return response
 
@@ -99,7 +120,7 @@ KPI_PARAMETERS = {"from": "start", "to": "end", "store": "store", "event_prefix"
 def kpis(
     request: Request,
     factory: SessionFactoryDep,
-    _key: ReadKey,
+    key: InventoryReadKey,
     by_item: bool = False,
     by_day: bool = False,
     start: Annotated[str | None, Query(alias="from", max_length=10)] = None,
@@ -110,7 +131,8 @@ def kpis(
     """Shipped, waste, stock-outs, their percentages and reward per planner (and item, and day)
     of the outcomes on days ``from..to`` (inclusive, YYYY-MM-DD), of one ``store``, of the
     orders whose event id starts with ``event_prefix`` (case-sensitive; a replay's runs record
-    theirs). An unknown parameter is a 422, not an unfiltered total."""
+    theirs). An unknown parameter is a 422, not an unfiltered total. A key limited to some
+    stores sums only theirs, and naming another store is a 403."""
     from caldec.service.inventory import service as planning
 
     unknown = sorted(set(request.query_params) - set(KPI_PARAMETERS))
@@ -126,12 +148,18 @@ def kpis(
         names = {field: name for name, field in KPI_PARAMETERS.items()}
         where = ".".join(names.get(str(part), str(part)) for part in first["loc"]) or "query"
         raise InvalidInput(f"{where}: {first['msg']}") from exc
-    return planning.kpis(factory, query)
+    if query.store is not None:
+        check_store(key, query.store)
+    return planning.kpis(factory, query, visible_scopes(key))
 
 
 @router.post("/inventory/refit")
-def refit(factory: SessionFactoryDep, runtime: InventoryDep, _key: AdminKey) -> dict[str, Any]:
-    """Refit the demand model's recalibrators on held-out logged outcomes."""
+def refit(
+    factory: SessionFactoryDep, runtime: InventoryDep, key: InventoryAdminKey
+) -> dict[str, Any]:
+    """Refit the demand model's recalibrators on held-out logged outcomes (the model every
+    store shares: an admin key with inventory access to every store)."""
+    check_every_store(key, "the refit of the shared demand model")
     from caldec.service.inventory.refit import refit_demand
 
     return refit_demand(factory, runtime)

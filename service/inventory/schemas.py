@@ -153,7 +153,12 @@ class EvaluateResponse(BaseModel):
 
 
 class SalesRequest(Strict):
+    """A day's outcome of the order ``event_id``; ``store`` names the order's store (event ids
+    are unique per store; ``null``: the order without a store); without it the id is looked up
+    among the stores the caller's key may use."""
+
     event_id: EventId
+    store: Name | None = None
     demand: Units | None = None
     sales: Units | None = None
     waste: Units | None = None

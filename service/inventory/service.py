@@ -1,5 +1,6 @@
 """What the inventory endpoints do: plan orders (one item, a store-day, what-ifs), record a
-day's sales, report KPIs. The planning itself is ``service.inventory.ordering``'s.
+day's sales (``service.inventory.outcomes``), report KPIs. The planning itself is
+``service.inventory.ordering``'s.
 
 As for bandits, an order is committed before its answer and an outcome before its 200. The
 serving demand model is ``service.inventory.runtime``'s; its refit is ``service.inventory.refit``.
@@ -10,19 +11,18 @@ from __future__ import annotations
 import datetime as dt
 import logging
 from collections import defaultdict
+from collections.abc import Collection
 from dataclasses import asdict
 from typing import Any
 
 import numpy as np
-from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.calibration.split import event_seed
 from caldec.models.errors import ModelInputError
-from caldec.models.inventory.perishable import step
 from caldec.models.inventory.whatif import evaluate_order
 from caldec.service.db import new_event_id, session_scope
-from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.errors import InvalidInput
 from caldec.service.inventory import repository
 from caldec.service.inventory.ordering import (
     Decision,
@@ -33,6 +33,7 @@ from caldec.service.inventory.ordering import (
     item_to_plan,
     order_row,
     prepare,
+    within_bound,
 )
 from caldec.service.inventory.runtime import InventoryRuntime
 from caldec.service.inventory.schemas import (
@@ -45,8 +46,6 @@ from caldec.service.inventory.schemas import (
     OrderResponse,
     OrdersRequest,
     OrdersResponse,
-    SalesRequest,
-    SalesResponse,
     WhatIf,
 )
 
@@ -165,6 +164,7 @@ def evaluate(
         decision = planned.get(e.item)
         requested = e.quantity if decision is None else decision.quantity
         quantity = int(e.rules.feasible(float(requested or 0)))
+        within_bound(e.item, quantity)
         planner = request.planner if decision is None else decision.planner
         try:
             result = evaluate_order(item_to_plan(p), float(quantity), config)
@@ -199,54 +199,13 @@ def evaluate(
     return EvaluateResponse(evaluations=out)
 
 
-def record_sales(
-    factory: sessionmaker[Session], request: SalesRequest, runtime: InventoryRuntime | None = None
-) -> SalesResponse:
-    """Log a day's outcome once. [ours] Unreported waste and stock-outs are derived from the
-    logged inventory with expected (proportional) issuing, or FIFO where the order was planned
-    under it; sales alone stand in for demand."""
-    with session_scope(factory) as session:
-        logged_order = repository.order_by_event(session, request.event_id)
-        if logged_order is None:
-            raise NotFound(f"unknown event {request.event_id!r}")
-        demand = float(request.demand if request.demand is not None else request.sales or 0.0)
-        rules = logged_order.parameters or {}
-        fifo = rules.get("issuing") == "fifo"
-        day = step(
-            np.asarray(logged_order.inventory), 0.0, demand,
-            issuing="fifo" if fifo else "proportional",
-        )  # fmt: skip
-        outcome = {
-            "demand": demand,
-            "sales": float(request.sales if request.sales is not None else day.sales),
-            "waste": float(request.waste if request.waste is not None else day.waste),
-            "stockouts": float(
-                request.stockouts if request.stockouts is not None else day.stockouts
-            ),
-        }
-        prior = repository.outcome_of(session, logged_order.id)
-        if prior is not None:
-            logged = {k: getattr(prior, k) for k in outcome}
-            if logged != outcome:
-                raise Conflict(f"event {request.event_id!r} already has outcome {logged}")
-            return SalesResponse(event_id=request.event_id, status="duplicate", **logged)
-        repository.add_outcome(session, logged_order.id, outcome)
-        try:
-            session.commit()
-        except IntegrityError as exc:
-            session.rollback()
-            raise Conflict("this outcome was recorded concurrently") from exc
-    if runtime is not None:
-        with runtime.lock:
-            runtime.outcomes_since_refit += 1
-    return SalesResponse(event_id=request.event_id, status="recorded", **outcome)
-
-
-def kpis(factory: sessionmaker[Session], query: KpiQuery) -> list[KpiRow]:
+def kpis(
+    factory: sessionmaker[Session], query: KpiQuery, scopes: Collection[str] | None = None
+) -> list[KpiRow]:
     """Shipped (units ordered), waste, stock-outs and reward per planner (and item, and day) of
-    the outcomes ``query`` selects."""
+    the outcomes ``query`` selects, of the orders in ``scopes`` (``None``: every order)."""
     with session_scope(factory) as session:
-        rows = repository.kpi_rows(session, query)
+        rows = repository.kpi_rows(session, query, scopes)
     groups: dict[tuple[str | None, Any, str], list[Any]] = defaultdict(list)
     for row in rows:
         item = row.item if query.by_item else None

@@ -15,6 +15,7 @@ from sqlalchemy import (
     Integer,
     LargeBinary,
     String,
+    UniqueConstraint,
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
@@ -41,7 +42,10 @@ class OrderRow(Base):
     __tablename__ = "orders"
 
     id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
-    event_id: Mapped[str] = mapped_column(String(128), unique=True)
+    # unique per scope (migration 0009): the store, or "" for orders without one
+    __table_args__ = (UniqueConstraint("scope", "event_id", name="uq_orders_scope_event"),)
+    event_id: Mapped[str] = mapped_column(String(128), index=True)
+    scope: Mapped[str] = mapped_column(String(100), default="", server_default="")
     item: Mapped[str] = mapped_column(String(100), index=True)
     store: Mapped[str | None] = mapped_column(String(100), nullable=True)
     day: Mapped[date] = mapped_column(Date)

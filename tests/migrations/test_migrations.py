@@ -3,7 +3,7 @@ from __future__ import annotations
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
-from sqlalchemy import create_engine, inspect
+from sqlalchemy import create_engine, insert, inspect
 
 import caldec.service.bandits.tables  # noqa: F401  (registers the tables)
 import caldec.service.inventory.tables  # noqa: F401
@@ -68,7 +68,10 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
     from caldec.models.persistence import encode_state
     from caldec.service.bandits.runtime import load_runtime
     from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
+    from sqlalchemy import text
+
     from caldec.service.bandits.versions import initial_version
+    from caldec.service.db import utcnow
 
     config = alembic_config(database_url)
     command.upgrade(config, "0004")
@@ -88,7 +91,13 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
         session.flush()
         version = initial_version(policy)
         version.recalibrator = encode_state(old_recalibrator)
-        session.add(version)
+        # the row as revision 0004 had it (later columns, such as 0009's blob_version, not yet)
+        columns = ("policy_id", "version", "reason", "state", "recalibrator", "log_position",
+                   "n_calibration", "refit_mark", "metrics", "created_at")  # fmt: skip
+        row = {c: getattr(version, c) for c in columns}
+        row.update(log_position=row["log_position"] or 0, n_calibration=0, refit_mark=0)
+        row.update(metrics=row["metrics"] or {}, created_at=row["created_at"] or utcnow())
+        session.execute(insert(ModelVersionRow.__table__), [row])
         session.commit()
     command.upgrade(config, "head")
     with Session(engine) as session:
@@ -101,5 +110,73 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
     command.downgrade(config, "0004")
     with Session(engine) as session:
         assert "reward_type" not in session.query(PolicyRow).one().params
-        assert session.query(ModelVersionRow).one().recalibrator is None
+        recalibrators = session.execute(text("SELECT recalibrator FROM model_versions")).all()
+        assert [r for (r,) in recalibrators] == [None]
+    engine.dispose()
+
+
+def test_0009_keeps_rows_makes_event_ids_per_policy_and_keeps_old_keys_inventory(
+    database_url: str,
+) -> None:
+    """Rows logged before migration 0009 stay; afterwards a second policy may reuse an event id
+    (but its own policy may not), orders are scoped by store, and a key made before it keeps
+    inventory access exactly when it was not limited to policies."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import IntegrityError
+
+    config = alembic_config(database_url)
+    command.upgrade(config, "0008")
+    engine = create_engine(database_url)
+    now = "2026-12-01 00:00:00"
+    with engine.begin() as conn:
+        for pid, name in ((1, "alpha"), (2, "beta")):
+            conn.execute(
+                text(
+                    "INSERT INTO policies (id, name, algorithm, arms, n_features, params, "
+                    "created_at) VALUES (:id, :name, 'linucb', '[\"a\"]', 1, '{}', :now)"
+                ),
+                {"id": pid, "name": name, "now": now},
+            )
+        conn.execute(
+            text(
+                "INSERT INTO decisions (event_id, policy_id, context, arm, arm_index, scores, "
+                "model_version, is_calibration, created_at) VALUES ('e1', 1, '[0.5]', 'a', 0, "
+                "'[]', 1, false, :now)"
+            ),
+            {"now": now},
+        )
+        conn.execute(
+            text(
+                "INSERT INTO orders (event_id, item, store, day, inventory, planner, forecast, "
+                "order_quantity, expected, is_calibration, created_at) VALUES ('o1', 'milk', "
+                "'s1', '2026-12-01', '[]', 'heuristic', '{}', 3, '{}', false, :now)"
+            ),
+            {"now": now},
+        )
+        for key_id, policies in (("k_all", None), ("k_alpha", '["alpha"]')):
+            conn.execute(
+                text(
+                    "INSERT INTO api_keys (key_id, secret_sha256, name, scopes, policies, "
+                    "created_at) VALUES (:k, 'x', :k, '[\"admin\"]', :p, :now)"
+                ),
+                {"k": key_id, "p": policies, "now": now},
+            )
+    command.upgrade(config, "head")
+    insert = text(
+        "INSERT INTO decisions (event_id, policy_id, context, arm, arm_index, scores, "
+        "model_version, is_calibration, created_at) VALUES ('e1', :pid, '[0.5]', 'a', 0, '[]', "
+        "1, false, :now)"
+    )
+    with engine.begin() as conn:
+        assert conn.scalar(text("SELECT count(*) FROM decisions")) == 1
+        assert conn.scalar(text("SELECT scope FROM orders WHERE event_id = 'o1'")) == "s1"
+        grants = dict(conn.execute(text("SELECT key_id, inventory FROM api_keys")).all())
+        assert {k: bool(v) for k, v in grants.items()} == {"k_all": True, "k_alpha": False}
+        conn.execute(insert, {"pid": 2, "now": now})  # another policy may use the id
+    try:
+        with engine.begin() as conn:
+            conn.execute(insert, {"pid": 1, "now": now})  # its own policy may not
+        raise AssertionError("a policy reused one of its own event ids")
+    except IntegrityError:
+        pass
     engine.dispose()

@@ -20,7 +20,7 @@ from tests.conftest import throwaway_postgres
 from tests.service.bandits.test_api import row_counts
 from tests.service.test_durability import _free_port, start_server
 
-SECRET = "hostile-test-secret"
+SECRET = "hostile-test-secret-at-least-32-bytes-long"  # >= 32 bytes (settings.py)
 DB_TIMEOUT = 1.0
 MAX_POLICIES = 40
 ENV = {

@@ -20,7 +20,7 @@ from caldec.service.signatures import HEADER, sign, verify
 from tests.service.bandits.test_api import ARMS, D, assert_error, row_counts
 from tests.service.conftest import make_settings
 
-SECRET = "whsec-test"
+SECRET = "whsec-test-0123456789abcdef0123456789"  # >= 32 bytes (settings.py)
 
 
 @pytest.fixture

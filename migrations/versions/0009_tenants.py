@@ -1,0 +1,64 @@
+"""tenants: event ids unique per policy (decisions) and per store (orders), the request a
+decision answered (its fingerprint, for safe retries), inventory grants on API keys, and model
+versions that share an earlier version's blobs
+
+Revision ID: 0009
+Revises: 0008
+Create Date: 2026-12-20 16:00:00
+"""
+from __future__ import annotations
+
+from alembic import op
+import sqlalchemy as sa
+
+
+revision = '0009'
+down_revision = '0008'
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table('decisions') as batch:
+        batch.drop_constraint('uq_decisions_event_id', type_='unique')
+        batch.add_column(sa.Column('request_sha', sa.String(length=64), nullable=True))
+        batch.create_unique_constraint('uq_decisions_policy_event', ['policy_id', 'event_id'])
+        batch.create_index('ix_decisions_event_id', ['event_id'], unique=False)
+    with op.batch_alter_table('orders') as batch:
+        batch.drop_constraint('uq_orders_event_id', type_='unique')
+        batch.add_column(
+            sa.Column('scope', sa.String(length=100), nullable=False, server_default='')
+        )
+        batch.create_unique_constraint('uq_orders_scope_event', ['scope', 'event_id'])
+        batch.create_index('ix_orders_event_id', ['event_id'], unique=False)
+    op.execute("UPDATE orders SET scope = store WHERE store IS NOT NULL")
+    with op.batch_alter_table('api_keys') as batch:
+        batch.add_column(
+            sa.Column('inventory', sa.Boolean(), nullable=False, server_default=sa.false())
+        )
+        batch.add_column(sa.Column('stores', sa.JSON(), nullable=True))
+    # a key made before grants existed kept inventory access exactly when it was not limited
+    # to policies; it keeps it
+    op.execute("UPDATE api_keys SET inventory = true WHERE policies IS NULL")
+    op.execute(
+        "UPDATE api_keys SET inventory = true WHERE CAST(policies AS TEXT) = 'null'"
+    )
+    op.add_column('model_versions', sa.Column('blob_version', sa.Integer(), nullable=True))
+
+
+def downgrade() -> None:
+    with op.batch_alter_table('model_versions') as batch:
+        batch.drop_column('blob_version')
+    with op.batch_alter_table('api_keys') as batch:
+        batch.drop_column('stores')
+        batch.drop_column('inventory')
+    with op.batch_alter_table('orders') as batch:
+        batch.drop_index('ix_orders_event_id')
+        batch.drop_constraint('uq_orders_scope_event', type_='unique')
+        batch.drop_column('scope')
+        batch.create_unique_constraint('uq_orders_event_id', ['event_id'])
+    with op.batch_alter_table('decisions') as batch:
+        batch.drop_index('ix_decisions_event_id')
+        batch.drop_constraint('uq_decisions_policy_event', type_='unique')
+        batch.drop_column('request_sha')
+        batch.create_unique_constraint('uq_decisions_event_id', ['event_id'])

@@ -5,8 +5,32 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+# Bounds that keep an operator's setting from opening the door (issue 26): a webhook secret
+# anyone could guess or brute-force, a revoked key cached for good, a signature that never
+# goes stale. (RFC 2104 section 3: an HMAC key shorter than the hash's 32 bytes weakens it.)
+MIN_WEBHOOK_SECRET_BYTES = 32
+MAX_KEY_CACHE_SECONDS = 3600.0
+MAX_WEBHOOK_TOLERANCE_SECONDS = 86_400.0
+
+
+class SettingsError(ValueError):
+    """Settings refused at start-up, in one line that names each ``CALDEC_*`` variable
+    (``caldec`` prints it as ``caldec: error: <line>``, ``cli/failures.py``)."""
+
+
+def _one_line(exc: ValidationError, prefix: str) -> str:
+    parts = []
+    for error in exc.errors():
+        name = str(error["loc"][0]) if error["loc"] else ""
+        field = Settings.model_fields.get(name)
+        message = error["msg"].removeprefix("Value error, ")
+        if field is not None and not _is_secret(field.annotation) and "input" in error:
+            message = f"{message} (got {error['input']!r})"
+        parts.append(f"{prefix}{name.upper()}: {message}" if name else message)
+    return "invalid settings: " + "; ".join(parts)
 
 
 class Settings(BaseSettings):
@@ -45,25 +69,36 @@ class Settings(BaseSettings):
         description="`open`: no API keys needed (local development, the default of `make run`); "
         "`keys`: every endpoint but `/healthz` and `/livez` needs an API key.",
     )
+    # bounded (issue 26): an hour at most, or a revoked key would keep working for good; 0 (no
+    # cache: every request asks the database) is the safest value of all, so it stays allowed
     key_cache_seconds: float = Field(
         default=5.0,
         ge=0.0,
+        le=MAX_KEY_CACHE_SECONDS,
         description="How long a checked API key is cached: a revoked key stops working within "
         "this time.",
     )
     webhook_secret: SecretStr | None = Field(
         default=None,
         description="When set, every webhook must carry a valid `X-Caldec-Signature` "
-        "(HMAC-SHA256 with this secret).",
+        "(HMAC-SHA256 with this secret, at least 32 bytes).",
     )
     webhook_tolerance_seconds: float = Field(
         default=300.0,
-        gt=0.0,
+        ge=1.0,
+        le=MAX_WEBHOOK_TOLERANCE_SECONDS,
         description="Largest age of a webhook signature's timestamp; an older one gets 401.",
     )
 
     max_body_bytes: int = Field(
         default=1_048_576, ge=1024, description="Largest request body; a larger one gets 413."
+    )
+    max_reward_parts: int = Field(
+        default=1000,
+        ge=1,
+        le=1_000_000,
+        description="Reward messages (kept parts and late rewards) one event may hold; past it "
+        "the webhook answers 409 quota_exceeded.",
     )
     max_batch_events: int = Field(
         default=1000, ge=1, description="Most events in one `POST /webhooks/reward` batch."
@@ -228,6 +263,48 @@ class Settings(BaseSettings):
         description="SQLite's `synchronous` pragma (`OFF`, `NORMAL` or `FULL`): `FULL` fsyncs "
         "every commit (durable across power loss, not just `kill -9`).",
     )
+
+    # Quotas per policy and bounded growth (service/bandits/evaluation_jobs.py, versions.py):
+    # unfinished evaluations per policy, an evaluation's time limit, and the budget of every
+    # model-version blob in the database (versions whose model did not change store none).
+    max_evaluations_per_policy: int = Field(
+        default=20,
+        ge=1,
+        le=10_000,
+        description="Most unfinished (queued or running) evaluations per policy; one more is "
+        "409 `quota_exceeded`.",
+    )
+    evaluation_timeout_seconds: float = Field(
+        default=3600.0,
+        gt=0.0,
+        le=7 * 86400.0,
+        description="Longest an evaluation may run; past it, it fails with an error saying it "
+        "timed out.",
+    )
+    max_blob_bytes: int = Field(
+        default=2 * 1024**3,
+        ge=1024**2,
+        description="Budget (2 GiB) of the model versions' stored blobs (states and "
+        "recalibrators) in the database; a version that would exceed it is 409 "
+        "`quota_exceeded` and writes nothing.",
+    )
+
+    def __init__(self, **values: Any) -> None:
+        try:
+            super().__init__(**values)
+        except ValidationError as exc:
+            prefix = str(self.model_config.get("env_prefix", ""))
+            raise SettingsError(_one_line(exc, prefix)) from None
+
+    @field_validator("webhook_secret")
+    @classmethod
+    def _secret_long_enough(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and len(value.get_secret_value().encode()) < MIN_WEBHOOK_SECRET_BYTES:
+            raise ValueError(
+                f"a webhook secret must be at least {MIN_WEBHOOK_SECRET_BYTES} bytes: unset the "
+                "variable to turn signing off, or give a longer secret (`openssl rand -hex 32`)"
+            )
+        return value
 
 
 def _is_secret(annotation: Any) -> bool:

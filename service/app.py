@@ -109,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 snapshot_every=settings.snapshot_every,
                 sync_interval=settings.sync_interval_seconds,
                 publish_keep=settings.publish_keep,
+                max_blob_bytes=settings.max_blob_bytes,
             )
         )  # fmt: skip
         worker.register(InventoryJob(factory, inventory, coordination))
@@ -122,7 +123,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         gc.collect()
         gc.freeze()
         worker.start()
-        evaluations = EvaluationRunner(factory)
+        evaluations = EvaluationRunner(factory, timeout_seconds=settings.evaluation_timeout_seconds)
         app.state.evaluations = evaluations
         evaluations.start()
         try:

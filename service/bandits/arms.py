@@ -7,9 +7,16 @@ serving log position, all under the policy's lock so that no decision or reward 
 Other server processes pick the change up with the version. History is kept: an added arm is
 appended (every logged ``arm_index`` keeps its meaning), and a retired arm keeps its regression
 and learns the rewards still due to it; it is only never chosen again (``eligible_arms``).
+
+Only an added arm changes the model; retiring an arm or bringing a retired one back leaves it
+as it is, so that version writes no blob: it points at the newest version's blobs and stands at
+its log position (``versions.add_unchanged_version``). An added arm's model is stored within
+the database's blob budget (``CALDEC_MAX_BLOB_BYTES``, else 409 ``quota_exceeded``).
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
@@ -28,7 +35,14 @@ from caldec.service.errors import Conflict, InvalidInput, NotFound
 MAX_ARMS = 1000
 
 
-def add_arm(factory: sessionmaker[Session], registry: Registry, name: str, arm: str) -> PolicyOut:
+def add_arm(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    arm: str,
+    *,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
+) -> PolicyOut:
     """Append ``arm`` (a fresh prior), or bring back a retired one."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
@@ -57,7 +71,7 @@ def add_arm(factory: sessionmaker[Session], registry: Registry, name: str, arm: 
                 )
             model = with_new_arm(model)
             arms.append(arm)
-        return _store(session, registry, runtime, policy, model, arms, retired)
+        return _store(session, registry, runtime, policy, model, arms, retired, budget)
 
 
 def retire_arm(
@@ -82,8 +96,8 @@ def _current(session: Session, runtime: PolicyRuntime, name: str) -> PolicyRow:
     """The policy row, with ``runtime`` brought up to the newest stored version first (another
     process may have changed the arms): an arm change is built on the newest model only."""
     lock_policy(session, runtime.policy_id)
-    newest = versions.latest_version(session, runtime.policy_id)
-    if newest is not None and newest.version != runtime.version:
+    newest = versions.latest_number(session, runtime.policy_id)
+    if newest is not None and newest != runtime.version:
         reload_into(session, runtime, replay=True)
     policy = session.get(PolicyRow, runtime.policy_id)
     if policy is None:
@@ -101,20 +115,29 @@ def _store(
     model: LinUCB,
     arms: list[str],
     retired: list[str],
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
+    """Commit the arm change with its version: ``model`` stored within ``budget`` when it is
+    not the serving one, else a version pointing at the newest one's blobs."""
     params = {**policy.params, "retired_arms": retired}
     policy.arms = arms
     policy.params = params
     flag_modified(policy, "arms")
     flag_modified(policy, "params")
-    state, recal = versions.model_blobs(model)
-    number = versions.add_version(
-        session, runtime, "arms", state, recal, runtime.log_position, runtime.n_calibration,
-        runtime.refit_mark, {"arms": arms, "retired_arms": retired},
-    )  # fmt: skip
+    metrics: dict[str, Any] = {"arms": arms, "retired_arms": retired}
+    changed = model is not runtime.model
+    if changed:
+        state, recal = versions.model_blobs(model)
+        number = versions.add_version(
+            session, runtime, "arms", state, recal, runtime.log_position, runtime.n_calibration,
+            runtime.refit_mark, metrics, budget=budget,
+        )  # fmt: skip
+    else:
+        number = versions.add_unchanged_version(session, runtime, "arms", metrics)
     runtime.model = model
     runtime.arms = arms
     runtime.params = params
     runtime.version = number
-    runtime.updates_since_version = 0
+    if changed:
+        runtime.updates_since_version = 0
     return describe_policy(session, registry, policy)

@@ -88,9 +88,19 @@ def evaluate_log(
     log: BanditLog,
     request: EvaluationRequest,
     progress: Callable[[str, int], None] | None = None,
+    check: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Every candidate's estimates on ``log`` (rounds without a propensity are left out, with
-    a note; a log with none is refused)."""
+    a note; a log with none is refused). ``check`` is called between phases and every 1,000
+    rounds a candidate plays: what it raises stops the evaluation (a cancel, a time limit)."""
+
+    def checked(name: str, i: int) -> None:
+        if progress is not None:
+            progress(name, i)
+        if check is not None:
+            check()
+
+    stop = check or (lambda: None)
     start = time.perf_counter()
     usable = log.usable()
     feedback = usable.feedback()
@@ -103,16 +113,23 @@ def evaluate_log(
         n_folds=request.reward_model_folds,
         rng=rng,
     )
+    stop()
     bootstrap = BootstrapConfig(
         n_resamples=request.bootstrap_resamples, level=request.level, seed=request.seed
     )
     results = []
     for spec in request.candidates:
-        step = None if progress is None else (lambda i, name=spec.name: progress(name, i))
+        stop()
+        step = (
+            None
+            if progress is None and check is None
+            else (lambda i, name=spec.name: checked(name, i))
+        )
         try:
             dist = candidate_distribution(spec, usable, step)
         except ModelInputError as exc:
             raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
+        stop()
         evaluated = evaluate_candidate(feedback, dist, q, tuple(request.estimators), bootstrap)
         results.append(
             {

@@ -20,7 +20,7 @@ from caldec.service.bandits.rewards import settle_due
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from caldec.service.coordination import Coordination
 from caldec.service.db import session_scope
-from caldec.service.errors import RefitUnavailable
+from caldec.service.errors import QuotaExceeded, RefitUnavailable
 
 log = logging.getLogger("caldec.bandits.jobs")
 
@@ -39,9 +39,10 @@ def run_due_work(
     registry: Registry,
     snapshot_every: int,
     coordination: Coordination,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> None:
-    """One learner pass: settle windows, refit what is due, snapshot long replays. Failures
-    are logged, not raised."""
+    """One learner pass: settle windows, refit what is due, snapshot long replays (within the
+    blob ``budget``). Failures are logged, not raised."""
     for runtime in registry.all():
         try:
             settle_due(factory, runtime, coordination, apply=True)
@@ -54,6 +55,8 @@ def run_due_work(
             except Exception as exc:
                 if isinstance(exc, RefitUnavailable):
                     log.info("refit of %s skipped: %s", runtime.name, exc.message)
+                elif isinstance(exc, QuotaExceeded):
+                    log.warning("refit of %s not stored: %s", runtime.name, exc.message)
                 else:
                     log.exception("refit of %s failed; serving model unchanged", runtime.name)
                 with runtime.lock:  # wait for the next trigger before trying again
@@ -61,7 +64,9 @@ def run_due_work(
                     runtime.refit_mark = runtime.n_calibration
         if coordination.learns_inline and runtime.updates_since_version >= snapshot_every:
             try:
-                versions.snapshot(factory, runtime)
+                versions.snapshot(factory, runtime, budget=budget)
+            except QuotaExceeded as exc:  # the log still holds every reward: replayed instead
+                log.warning("snapshot of %s skipped: %s", runtime.name, exc.message)
             except Exception:
                 log.exception("snapshot of %s failed", runtime.name)
 
@@ -96,6 +101,7 @@ class BanditJob:
         snapshot_every: int,
         sync_interval: float,
         publish_keep: int = 20,
+        max_blob_bytes: int = versions.DEFAULT_MAX_BLOB_BYTES,
     ) -> None:
         self.factory = factory
         self.registry = registry
@@ -103,6 +109,7 @@ class BanditJob:
         self.snapshot_every = snapshot_every
         self.sync_interval = sync_interval
         self.publish_keep = publish_keep
+        self.max_blob_bytes = max_blob_bytes
         self._last_sync = time.monotonic()
         if coordination.elected:
             registry.replay = False  # a follower until elected
@@ -116,7 +123,10 @@ class BanditJob:
 
     def run(self, learner: bool) -> None:
         if not self.coordination.elected:
-            run_due_work(self.factory, self.registry, self.snapshot_every, self.coordination)
+            run_due_work(
+                self.factory, self.registry, self.snapshot_every, self.coordination,
+                self.max_blob_bytes,
+            )  # fmt: skip
             if time.monotonic() - self._last_sync >= self.sync_interval:
                 sync_from_database(self.factory, self.registry)
                 self._last_sync = time.monotonic()
@@ -127,10 +137,17 @@ class BanditJob:
         for runtime in self.registry.all():
             with runtime.lock, session_scope(self.factory) as session:
                 runtime.apply_logged(session)
-        run_due_work(self.factory, self.registry, self.snapshot_every, self.coordination)
+        run_due_work(
+            self.factory, self.registry, self.snapshot_every, self.coordination,
+            self.max_blob_bytes,
+        )  # fmt: skip
         for runtime in self.registry.all():
             if runtime.updates_since_version > 0:
                 try:
-                    versions.publish(self.factory, runtime, keep=self.publish_keep)
+                    versions.publish(
+                        self.factory, runtime, keep=self.publish_keep, budget=self.max_blob_bytes
+                    )
+                except QuotaExceeded as exc:  # the followers replay nothing: they wait for it
+                    log.warning("publishing a version of %s skipped: %s", runtime.name, exc.message)
                 except Exception:
                     log.exception("publishing a version of %s failed", runtime.name)

@@ -16,6 +16,13 @@ at the serving log position. So:
 * a version whose state blobs were pruned (only the newest ``keep_versions`` keep them, and the
   initial one always does) cannot be a target: 409.
 
+A version whose model is one already stored writes no blob: it points at the version holding
+it (``versions.add_shared_version``). That is every archive and unarchive (the newest
+version's blobs and log position), a rollback when no arm was added since the target (the
+target's blobs), and a reset when the arms are the ones the policy was created with (the
+initial version's). Only a rollback across added arms, or a reset after them, stores a model,
+within the database's blob budget (``CALDEC_MAX_BLOB_BYTES``, else 409 ``quota_exceeded``).
+
 Other server processes pick the change up with the version, as with any new version.
 """
 
@@ -30,7 +37,6 @@ from sqlalchemy.orm.attributes import flag_modified
 from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.factory import new_model
 from caldec.models.bandits.linucb import LinUCB
-from caldec.models.persistence import decode_state
 from caldec.service.bandits import versions
 from caldec.service.bandits.arms import _current
 from caldec.service.bandits.runtime import PolicyRuntime, Registry
@@ -42,39 +48,61 @@ from caldec.service.errors import Conflict, NotFound
 
 
 def rollback(
-    factory: sessionmaker[Session], registry: Registry, name: str, version: int
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    version: int,
+    *,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
     """Serve the model of stored ``version`` again, as a new version."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
-        target = session.scalars(
-            select(ModelVersionRow).where(
-                ModelVersionRow.policy_id == policy.id, ModelVersionRow.version == version
-            )
-        ).first()
+        target = versions.version_row(session, policy.id, version)
         if target is None:
             raise NotFound(f"policy {name!r} has no version {version}")
         if target.version == runtime.version and runtime.updates_since_version == 0:
             raise Conflict(f"policy {name!r} already serves version {version} as stored")
-        if not target.state:
+        holder = versions.blob_holder(session, target)
+        if holder is None or not holder.state:
             raise Conflict(
                 f"version {version} of policy {name!r} no longer holds its model (only the "
-                f"newest {runtime.keep_versions} versions and the initial one keep theirs)"
+                f"newest {runtime.keep_versions} versions, those they point at and the initial "
+                "one keep theirs)"
             )
-        stored = versions.model_from_version(_as_of(policy, target), target)
+        n_arms = versions.stored_arms(holder)
+        stored = versions.model_from_version(_as_of(policy, n_arms), holder)
         model = _with_todays_arms(stored, policy)
         metrics = {"to_version": version}
-        return _store(session, registry, runtime, policy, model, "rollback", metrics)
+        shares = holder.version if n_arms == len(policy.arms) else None
+        return _store(
+            session, registry, runtime, policy, model, "rollback", metrics, shares, budget
+        )
 
 
-def reset(factory: sessionmaker[Session], registry: Registry, name: str) -> PolicyOut:
+def reset(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    *,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
+) -> PolicyOut:
     """Serve a fresh model (the prior of every arm), as a new version."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
         model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
-        return _store(session, registry, runtime, policy, model, "reset", {})
+        initial = session.scalars(
+            select(ModelVersionRow)
+            .where(ModelVersionRow.policy_id == policy.id, ModelVersionRow.reason == "initial")
+            .order_by(ModelVersionRow.version)
+            .limit(1)
+        ).first()
+        shares = None
+        if initial is not None and versions.holds_model(initial, model):
+            shares = initial.version
+        return _store(session, registry, runtime, policy, model, "reset", {}, shares, budget)
 
 
 def archive(
@@ -83,8 +111,9 @@ def archive(
     """Stop (``archived``) or resume serving decisions. An archived policy answers
     ``/choose-arm`` with 409 and is left out of ``GET /policies`` unless asked for; everything
     else stays: its log, its model, rewards for decisions it already made (still learned),
-    export, evaluations, rollback. Stored as a version (reason ``archive`` or ``unarchive``,
-    the model unchanged) so that other processes pick it up."""
+    export, evaluations, rollback. Stored as a version (reason ``archive`` or ``unarchive``)
+    so that other processes pick it up; the model is unchanged, so the version points at the
+    newest one's blobs and stands at its log position (no blob is written)."""
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
@@ -94,31 +123,23 @@ def archive(
         params = {**policy.params, "archived": archived}
         policy.params = params
         flag_modified(policy, "params")
-        state_blob, recal = versions.model_blobs(runtime.model)
-        number = versions.add_version(
-            session, runtime, "archive" if archived else "unarchive", state_blob, recal,
-            runtime.log_position, runtime.n_calibration, runtime.refit_mark,
-            {"archived": archived},
-        )  # fmt: skip
+        number = versions.add_unchanged_version(
+            session, runtime, "archive" if archived else "unarchive", {"archived": archived}
+        )
         runtime.params = params
+        # the serving model (and the rewards it learned since the newest version) is as it was
         runtime.version = number
-        runtime.updates_since_version = 0
         return describe_policy(session, registry, policy)
 
 
-def _as_of(policy: PolicyRow, target: ModelVersionRow) -> PolicyRow:
-    """The policy with the arm count the target version was stored with (its state's shape)."""
-    n_arms = _stored_arms(target)
+def _as_of(policy: PolicyRow, n_arms: int) -> PolicyRow:
+    """The policy with the arm count a version was stored with (its state's shape)."""
     if n_arms == len(policy.arms):
         return policy
     return PolicyRow(
         id=policy.id, name=policy.name, algorithm=policy.algorithm,
         arms=policy.arms[:n_arms], n_features=policy.n_features, params=policy.params,
     )  # fmt: skip
-
-
-def _stored_arms(target: ModelVersionRow) -> int:
-    return int(decode_state(target.state)["theta"].shape[0])
 
 
 def _with_todays_arms(model: LinUCB, policy: PolicyRow) -> LinUCB:
@@ -136,18 +157,29 @@ def _store(
     model: LinUCB,
     reason: str,
     metrics: dict[str, int],
+    shares: int | None,
+    budget: int,
 ) -> PolicyOut:
-    state, recal = versions.model_blobs(model)
+    """Store ``model`` as the new version (``shares``: the version already holding exactly
+    its blobs) and serve it."""
     # every reward logged so far stays unlearned, including those this process (a follower,
     # or a learner between passes) has not applied yet: the version stands at the newest
     logged = session.scalar(
         select(func.max(RewardRow.id)).where(RewardRow.policy_id == runtime.policy_id)
     )
     position = max(runtime.log_position, int(logged or 0))
-    number = versions.add_version(
-        session, runtime, reason, state, recal, position, runtime.n_calibration,
-        runtime.n_calibration, {**metrics, "from_version": runtime.version},
-    )  # fmt: skip
+    metrics = {**metrics, "from_version": runtime.version}
+    if shares is not None:
+        number = versions.add_shared_version(
+            session, runtime, reason, shares, position, runtime.n_calibration,
+            runtime.n_calibration, metrics,
+        )  # fmt: skip
+    else:
+        state, recal = versions.model_blobs(model)
+        number = versions.add_version(
+            session, runtime, reason, state, recal, position, runtime.n_calibration,
+            runtime.n_calibration, metrics, budget=budget,
+        )  # fmt: skip
     runtime.model = model
     runtime.version = number
     runtime.log_position = position

@@ -10,7 +10,7 @@ from pydantic import Field
 from caldec.service.bandits import arms, lifecycle
 from caldec.service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
 from caldec.service.bandits.schemas import ArmCreate, PolicyOut
-from caldec.service.deps import AdminKey, SessionFactoryDep, check_policy
+from caldec.service.deps import AdminKey, SessionFactoryDep, SettingsDep, check_policy
 from caldec.service.errors import NotFound
 from caldec.service.schemas import Strict
 
@@ -29,12 +29,13 @@ def rollback_policy(
     factory: SessionFactoryDep,
     registry: RegistryDep,
     key: AdminKey,
+    settings: SettingsDep,
 ) -> PolicyOut:
     """Serve an earlier stored model version again, as a new version (history is kept). The
     rewards logged since that version stay in the log but are not learned; see the README,
     "Rollback and reset"."""
     check_policy(key, _known_name(name))
-    return lifecycle.rollback(factory, registry, name, body.version)
+    return lifecycle.rollback(factory, registry, name, body.version, budget=settings.max_blob_bytes)
 
 
 @router.post("/policies/{name}/archive", response_model=PolicyOut, tags=["policies"])
@@ -58,11 +59,15 @@ def unarchive_policy(
 
 @router.post("/policies/{name}/reset", response_model=PolicyOut, tags=["policies"])
 def reset_policy(
-    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+    name: PolicyName,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+    settings: SettingsDep,
 ) -> PolicyOut:
     """Serve a fresh model (every arm's prior), as a new version; the log is kept."""
     check_policy(key, _known_name(name))
-    return lifecycle.reset(factory, registry, name)
+    return lifecycle.reset(factory, registry, name, budget=settings.max_blob_bytes)
 
 
 @router.post("/policies/{name}/arms", response_model=PolicyOut, status_code=201, tags=["policies"])
@@ -72,11 +77,12 @@ def add_arm(
     factory: SessionFactoryDep,
     registry: RegistryDep,
     key: AdminKey,
+    settings: SettingsDep,
 ) -> PolicyOut:
     """Add an arm to a live policy (it starts from the prior; the others keep what they
     learned), or bring back a retired one. Stored as a new model version."""
     check_policy(key, _known_name(name))
-    return arms.add_arm(factory, registry, name, body.arm)
+    return arms.add_arm(factory, registry, name, body.arm, budget=settings.max_blob_bytes)
 
 
 @router.delete("/policies/{name}/arms/{arm}", response_model=PolicyOut, tags=["policies"])

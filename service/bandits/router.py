@@ -253,6 +253,7 @@ def create_evaluation(
     body: EvaluationRequest,
     request: Request,
     factory: SessionFactoryDep,
+    settings: SettingsDep,
     key: AdminKey,
     start: Annotated[datetime | None, Query(alias="from")] = None,
     end: Annotated[datetime | None, Query(alias="to")] = None,
@@ -265,7 +266,9 @@ def create_evaluation(
     start, end = _utc(start), _utc(end)
     if start is not None and end is not None and not start < end:
         raise InvalidInput("'from' must be before 'to'")
-    job = evaluation_jobs.create(factory, name, body, start, end)
+    job = evaluation_jobs.create(
+        factory, name, body, start, end, limit=settings.max_evaluations_per_policy
+    )
     request.app.state.evaluations.submit(job["id"])
     return job
 
@@ -286,10 +289,24 @@ def get_evaluation(
     factory: SessionFactoryDep,
     key: ReadKey,
 ) -> dict[str, Any]:
-    """One evaluation: ``queued``, ``running``, ``done`` (with ``result``) or ``failed``
-    (with ``error``)."""
+    """One evaluation: ``queued``, ``running``, ``done`` (with ``result``), ``failed``
+    (with ``error``) or ``cancelled``."""
     check_policy(key, _known_name(name))
     return evaluation_jobs.get(factory, name, job_id)
+
+
+@router.delete("/policies/{name}/evaluations/{job_id}", tags=["policies"])
+def cancel_evaluation(
+    name: PolicyName,
+    job_id: Annotated[int, Path(ge=1, le=2**62)],
+    factory: SessionFactoryDep,
+    key: AdminKey,
+) -> dict[str, Any]:
+    """Cancel a queued or running evaluation: it becomes ``cancelled`` (a running one stops at
+    its next check; a result that comes after is discarded). 404 for an unknown job or another
+    policy's, 409 for a finished one."""
+    check_policy(key, _known_name(name))
+    return evaluation_jobs.cancel(factory, name, job_id)
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])

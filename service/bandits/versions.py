@@ -5,6 +5,15 @@ refit, snapshot, publish) with the pruning of old blobs.
 A version is the regression state, the recalibrators (CalLinUCB) and the log position they
 stand at; the serving model is always the newest version plus the rewards logged after its
 position (``service/bandits/runtime.py``).
+
+Blobs are stored only when the model state changes. A version whose model is the same as an
+earlier one's (an archive, an unarchive, a retired arm, a rollback, a reset to the prior) is a
+row with empty ``state``, no recalibrator and ``blob_version``, the number of the version (same
+policy) that holds the blobs: always a version with blobs of its own, never another pointer.
+Every reader goes through ``blobs_of`` (``model_from_version`` does), and pruning never drops
+the blobs of a version that a kept version points at. All blobs of the database together stay
+within a budget (``CALDEC_MAX_BLOB_BYTES``): a version that would take them past it is refused
+(409 ``quota_exceeded``) and writes nothing.
 """
 
 from __future__ import annotations
@@ -13,9 +22,10 @@ import logging
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import func, select, update
+import numpy as np
+from sqlalchemy import ColumnElement, func, select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, defer, sessionmaker
+from sqlalchemy.orm import Session, defer, object_session, sessionmaker
 
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.factory import new_model
@@ -24,7 +34,7 @@ from caldec.models.persistence import decode_state, encode_state
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
 from caldec.service.coordination import lock_policy
 from caldec.service.db import session_scope
-from caldec.service.errors import Conflict
+from caldec.service.errors import Conflict, QuotaExceeded
 
 if TYPE_CHECKING:
     from caldec.service.bandits.runtime import PolicyRuntime
@@ -32,6 +42,7 @@ if TYPE_CHECKING:
 log = logging.getLogger("caldec.versions")
 
 _NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
+DEFAULT_MAX_BLOB_BYTES = 2 * 1024**3  # CALDEC_MAX_BLOB_BYTES's default
 
 
 class StaleVersion(Conflict):
@@ -142,12 +153,84 @@ def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:
     return encode_state(model.regression_state()), recal
 
 
-def model_from_version(policy: PolicyRow, version: ModelVersionRow) -> LinUCB:
+def blob_holder(session: Session, version: ModelVersionRow) -> ModelVersionRow | None:
+    """The version holding ``version``'s blobs: itself, or the one it points at (``None``
+    if that row is gone)."""
+    if version.blob_version is None:
+        return version
+    return session.scalars(
+        select(ModelVersionRow).where(
+            ModelVersionRow.policy_id == version.policy_id,
+            ModelVersionRow.version == version.blob_version,
+        )
+    ).first()
+
+
+def blobs_of(
+    version: ModelVersionRow, session: Session | None = None
+) -> tuple[bytes, bytes | None]:
+    """``version``'s regression state and recalibrators, following its pointer (empty state:
+    pruned). ``session``: the one to read the pointed-at row with (default: ``version``'s)."""
+    if version.blob_version is None:
+        return version.state, version.recalibrator
+    session = session or object_session(version)
+    if session is None:
+        raise LookupError(f"version {version.version} is detached: its blobs cannot be read")
+    holder = blob_holder(session, version)
+    if holder is None:
+        raise LookupError(
+            f"version {version.version} points at version {version.blob_version}, which is gone"
+        )
+    return holder.state, holder.recalibrator
+
+
+def stored_arms(version: ModelVersionRow, session: Session | None = None) -> int:
+    """How many arms ``version``'s state was stored with."""
+    return int(decode_state(blobs_of(version, session)[0])["theta"].shape[0])
+
+
+def model_from_version(
+    policy: PolicyRow, version: ModelVersionRow, session: Session | None = None
+) -> LinUCB:
+    """The model ``version`` stored (its own blobs or the ones it points at)."""
+    state, recal = blobs_of(version, session)
     model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
-    model.load_state(decode_state(version.state))
-    if isinstance(model, CalLinUCB) and version.recalibrator is not None:
-        model.load_recalibrator_state(decode_state(version.recalibrator))
+    model.load_state(decode_state(state))
+    if isinstance(model, CalLinUCB) and recal is not None:
+        model.load_recalibrator_state(decode_state(recal))
     return model
+
+
+def holds_model(version: ModelVersionRow, model: LinUCB, session: Session | None = None) -> bool:
+    """Whether ``version``'s stored blobs are exactly ``model``'s regression state and
+    recalibrators (compared decoded: the npz bytes carry timestamps)."""
+    state, recal = blobs_of(version, session)
+    if not state:
+        return False
+    mine, my_recal = _as_stored(model)
+    if (recal is None) != (my_recal is None) or not _same(decode_state(state), mine):
+        return False
+    return recal is None or _same(decode_state(recal), my_recal)
+
+
+def _as_stored(model: LinUCB) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """``model``'s regression state and recalibrators (CalLinUCB) as decoded blobs would read."""
+    state = decode_state(encode_state(model.regression_state()))
+    if not isinstance(model, CalLinUCB):
+        return state, None
+    return state, decode_state(encode_state(model.recalibrator_state()))
+
+
+def _same(a: Any, b: Any) -> bool:
+    if isinstance(a, dict) or isinstance(b, dict):
+        return (
+            isinstance(a, dict)
+            and isinstance(b, dict)
+            and a.keys() == b.keys()
+            and all(_same(a[k], b[k]) for k in a)
+        )
+    x, y = np.asarray(a), np.asarray(b)
+    return x.shape == y.shape and x.dtype == y.dtype and bool(np.array_equal(x, y))
 
 
 def initial_version(policy: PolicyRow) -> ModelVersionRow:
@@ -176,34 +259,131 @@ def add_version(
     n_calibration: int,
     refit_mark: int,
     metrics: dict[str, Any],
+    *,
+    budget: int = DEFAULT_MAX_BLOB_BYTES,
 ) -> int:
-    """Commit the policy's next model version; returns its number. Call with the lock held.
+    """Commit the policy's next model version with its own blobs; returns its number. Call
+    with the lock held.
 
     Refused (``StaleVersion``, a 409) when the newest stored version is not the one this
     process serves: a version built on an out-of-date model (another process added an arm or
-    imported a log meanwhile) must never become the newest."""
-    lock_policy(session, runtime.policy_id)
-    newest = latest_version(session, runtime.policy_id)
-    if newest is not None and newest.version != runtime.version:
-        session.rollback()
-        raise StaleVersion(
-            f"policy {runtime.name!r} has version {newest.version} stored and this process "
-            f"serves {runtime.version}; it reloads, try again"
-        )
-    number = (newest.version if newest else 0) + 1
-    session.add(
+    imported a log meanwhile) must never become the newest. Refused (``QuotaExceeded``, a
+    409) when its blobs would take the database's past ``budget`` bytes (counting what the
+    pruning after it frees). Either refusal rolls back the session: nothing is written."""
+    number = _next_number(session, runtime)
+    new = len(state) + len(recalibrator or b"")
+    freed = _prunable_bytes(session, runtime.policy_id, number, runtime.keep_versions)
+    check_blob_budget(
+        session, new, budget, freed=freed, what=f"version {number} of {runtime.name!r}"
+    )
+    return _commit(
+        session, runtime, number,
         ModelVersionRow(
-            policy_id=runtime.policy_id,
-            version=number,
-            reason=reason,
-            state=state,
-            recalibrator=recalibrator,
-            log_position=position,
-            n_calibration=n_calibration,
-            refit_mark=refit_mark,
-            metrics=metrics,
+            policy_id=runtime.policy_id, version=number, reason=reason, state=state,
+            recalibrator=recalibrator, log_position=position, n_calibration=n_calibration,
+            refit_mark=refit_mark, metrics=metrics,
+        ),
+    )  # fmt: skip
+
+
+def add_shared_version(
+    session: Session,
+    runtime: PolicyRuntime,
+    reason: str,
+    shares: int,
+    position: int,
+    n_calibration: int,
+    refit_mark: int,
+    metrics: dict[str, Any],
+) -> int:
+    """Commit the policy's next model version serving the blobs of its version ``shares``
+    (or of the one that points at): no blob is written, so no budget applies. Refused like
+    ``add_version`` when this process's model is stale, or (``Conflict``) when those blobs
+    were pruned. Call with the lock held."""
+    number = _next_number(session, runtime)
+    holder = _holder_with_blobs(session, runtime.policy_id, shares)
+    if holder is None:
+        session.rollback()
+        raise Conflict(f"version {shares} of {runtime.name!r} no longer holds its model")
+    return _commit(
+        session, runtime, number,
+        ModelVersionRow(
+            policy_id=runtime.policy_id, version=number, reason=reason, state=b"",
+            recalibrator=None, log_position=position, n_calibration=n_calibration,
+            refit_mark=refit_mark, metrics=metrics, blob_version=holder,
+        ),
+    )  # fmt: skip
+
+
+def add_unchanged_version(
+    session: Session, runtime: PolicyRuntime, reason: str, metrics: dict[str, Any]
+) -> int:
+    """Commit the policy's next version with the model of the newest one (the one this
+    process serves): its blobs, log position and counters, so that it loads, now or after a
+    restart, as the newest did (plus the rewards logged after that position, as always). For
+    a change of the policy that leaves the model as it is (an archive, a retired arm)."""
+    newest = version_row(session, runtime.policy_id, runtime.version)
+    if newest is None:
+        session.rollback()
+        raise StaleVersion(f"policy {runtime.name!r} has no version {runtime.version} stored")
+    return add_shared_version(
+        session, runtime, reason, newest.version, newest.log_position, newest.n_calibration,
+        newest.refit_mark, metrics,
+    )  # fmt: skip
+
+
+def version_row(session: Session, policy_id: int, number: int) -> ModelVersionRow | None:
+    """One version of the policy, without its blobs (they load if read)."""
+    return session.scalars(
+        select(ModelVersionRow)
+        .where(ModelVersionRow.policy_id == policy_id, ModelVersionRow.version == number)
+        .options(*_NO_BLOBS)
+    ).first()
+
+
+def _holder_with_blobs(session: Session, policy_id: int, number: int) -> int | None:
+    """The number of the version holding version ``number``'s blobs, or ``None`` when there
+    is no such version or its blobs were pruned (read without transferring any blob)."""
+    pointer = session.execute(
+        select(ModelVersionRow.blob_version).where(
+            ModelVersionRow.policy_id == policy_id, ModelVersionRow.version == number
+        )
+    ).first()
+    if pointer is None:
+        return None
+    holder = number if pointer[0] is None else int(pointer[0])
+    size = session.scalar(
+        select(func.length(ModelVersionRow.state)).where(
+            ModelVersionRow.policy_id == policy_id, ModelVersionRow.version == holder
         )
     )
+    return holder if size else None
+
+
+def _next_number(session: Session, runtime: PolicyRuntime) -> int:
+    """The next version's number, under the policy's lock (``StaleVersion`` if this process
+    does not serve the newest)."""
+    lock_policy(session, runtime.policy_id)
+    newest = latest_number(session, runtime.policy_id)
+    if newest is not None and newest != runtime.version:
+        session.rollback()
+        raise StaleVersion(
+            f"policy {runtime.name!r} has version {newest} stored and this process "
+            f"serves {runtime.version}; it reloads, try again"
+        )
+    return (newest or 0) + 1
+
+
+def latest_number(session: Session, policy_id: int) -> int | None:
+    """The newest version's number (without reading any blob)."""
+    number = session.scalar(
+        select(func.max(ModelVersionRow.version)).where(ModelVersionRow.policy_id == policy_id)
+    )
+    return None if number is None else int(number)
+
+
+def _commit(session: Session, runtime: PolicyRuntime, number: int, row: ModelVersionRow) -> int:
+    session.add(row)
     try:
         session.commit()
     except IntegrityError as exc:
@@ -217,44 +397,111 @@ def add_version(
     return number
 
 
+def blob_bytes(session: Session) -> int:
+    """Bytes of every stored blob of the database (states and recalibrators)."""
+    used = session.scalar(
+        select(
+            func.coalesce(func.sum(func.length(ModelVersionRow.state)), 0)
+            + func.coalesce(func.sum(func.length(ModelVersionRow.recalibrator)), 0)
+        )
+    )
+    return int(used or 0)
+
+
+def check_blob_budget(
+    session: Session, new_bytes: int, budget: int, *, freed: int = 0, what: str = "this model"
+) -> None:
+    """Refuse (``QuotaExceeded``, after rolling ``session`` back) a write of ``new_bytes`` of
+    blobs that would take the database's past ``budget`` (``freed``: bytes it drops)."""
+    if new_bytes <= 0:
+        return
+    used = blob_bytes(session)
+    if used - freed + new_bytes > budget:
+        session.rollback()
+        raise QuotaExceeded(
+            f"storing {what} ({new_bytes / 2**20:.1f} MiB) would take the model versions' "
+            f"blobs to {(used - freed + new_bytes) / 2**20:.1f} MiB, over the "
+            f"{budget / 2**20:.0f} MiB of CALDEC_MAX_BLOB_BYTES; delete or reset policies, or "
+            "lower CALDEC_KEEP_VERSIONS"
+        )
+
+
+def _prunable(
+    policy_id: int, newest: int, keep: int, reason: str | None
+) -> list[ColumnElement[bool]]:
+    """Versions whose blobs pruning drops: older than the newest ``keep``, of ``reason`` (or
+    any but the initial one), holding blobs, and pointed at by none of the newest ``keep``."""
+    which = (
+        ModelVersionRow.reason != "initial" if reason is None else ModelVersionRow.reason == reason
+    )
+    pointed = select(ModelVersionRow.blob_version).where(
+        ModelVersionRow.policy_id == policy_id,
+        ModelVersionRow.version > newest - keep,
+        ModelVersionRow.blob_version.is_not(None),
+    )
+    return [
+        ModelVersionRow.policy_id == policy_id,
+        ModelVersionRow.version <= newest - keep,
+        which,
+        ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
+        ModelVersionRow.version.not_in(pointed.scalar_subquery()),
+    ]
+
+
+def _prunable_bytes(session: Session, policy_id: int, newest: int, keep: int) -> int:
+    freed = session.scalar(
+        select(
+            func.coalesce(func.sum(func.length(ModelVersionRow.state)), 0)
+            + func.coalesce(func.sum(func.length(ModelVersionRow.recalibrator)), 0)
+        ).where(*_prunable(policy_id, newest, keep, None))
+    )
+    return int(freed or 0)
+
+
 def prune_blobs(
     session: Session, policy_id: int, newest: int, keep: int, reason: str | None = None
 ) -> None:
     """Drop the state blobs of every version (of ``reason``, or any but the initial one) older
-    than the newest ``keep``; their rows, numbers and metrics stay: start-up only ever loads the
-    newest version and replays the log after it, and the initial version lets anyone replay
-    the whole log."""
-    which = (
-        ModelVersionRow.reason != "initial" if reason is None else ModelVersionRow.reason == reason
-    )
+    than the newest ``keep``, except those one of the newest ``keep`` points at; their rows,
+    numbers and metrics stay: start-up only ever loads the newest version (and the blobs it
+    points at) and replays the log after it, and the initial version lets anyone replay the
+    whole log."""
     session.execute(
         update(ModelVersionRow)
-        .where(
-            ModelVersionRow.policy_id == policy_id,
-            ModelVersionRow.version <= newest - keep,
-            which,
-            ModelVersionRow.recalibrator.is_not(None) | (ModelVersionRow.state != b""),
-        )
+        .where(*_prunable(policy_id, newest, keep, reason))
         .values(state=b"", recalibrator=None)
+        .execution_options(synchronize_session=False)
     )
     session.commit()
 
 
-def snapshot(factory: sessionmaker[Session], runtime: PolicyRuntime) -> int | None:
+def snapshot(
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    *,
+    budget: int = DEFAULT_MAX_BLOB_BYTES,
+) -> int | None:
     """Store the serving model as a new version so start-up replays fewer rewards (``None``
     when another process stored a newer version first: the next sync reloads from it)."""
     try:
-        return _store_serving(factory, runtime, "snapshot", only_if_newest=False)
+        return _store_serving(factory, runtime, "snapshot", only_if_newest=False, budget=budget)
     except StaleVersion:
         return None
 
 
-def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 20) -> int | None:
+def publish(
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    keep: int = 20,
+    *,
+    budget: int = DEFAULT_MAX_BLOB_BYTES,
+) -> int | None:
     """The elected learner's new version for the other workers to load; ``None`` when another
     process stored a newer version first (the learner then reloads from it). The blobs of all
-    but the newest ``keep`` published versions are dropped: their rows (number, log position)
-    stay, and the log replays them from an older full version."""
-    number = _store_serving(factory, runtime, "publish", only_if_newest=True)
+    but the newest ``keep`` published versions are dropped (except those a kept version points
+    at): their rows (number, log position) stay, and the log replays them from an older full
+    version."""
+    number = _store_serving(factory, runtime, "publish", only_if_newest=True, budget=budget)
     if number is not None and keep > 0:
         with session_scope(factory) as session:
             prune_blobs(session, runtime.policy_id, number, keep, reason="publish")
@@ -262,13 +509,18 @@ def publish(factory: sessionmaker[Session], runtime: PolicyRuntime, keep: int = 
 
 
 def _store_serving(
-    factory: sessionmaker[Session], runtime: PolicyRuntime, reason: str, *, only_if_newest: bool
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    reason: str,
+    *,
+    only_if_newest: bool,
+    budget: int,
 ) -> int | None:
     with runtime.lock, session_scope(factory) as session:
         if only_if_newest:
             lock_policy(session, runtime.policy_id)
-            newest = latest_version(session, runtime.policy_id)
-            if newest is not None and newest.version != runtime.version:
+            newest = latest_number(session, runtime.policy_id)
+            if newest is not None and newest != runtime.version:
                 return None
         state, recal = model_blobs(runtime.model)
         number = add_version(
@@ -281,6 +533,7 @@ def _store_serving(
             runtime.n_calibration,
             runtime.refit_mark,
             {},
+            budget=budget,
         )
         runtime.version = number
         runtime.updates_since_version = 0

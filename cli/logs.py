@@ -16,7 +16,8 @@ FORMAT_HELP = "dsjson (Vowpal Wabbit), obp (Open Bandit Pipeline arrays) or obd 
 
 
 def _fail(message: str, code: int = 2) -> typer.Exit:
-    typer.echo(f"error: {message}", err=True)
+    """Exit ``code`` after one line on stderr, as ``cli/failures.py`` writes them."""
+    typer.echo(f"caldec: error: {' '.join(message.split())}", err=True)
     return typer.Exit(code)
 
 
@@ -182,13 +183,17 @@ def import_command(
     event_prefix: str = typer.Option("", help="prefix for the log's event ids"),
 ) -> None:
     """Append a log's rounds to a policy (its propensities kept), creating it if asked; a
-    running server learns them within CALDEC_SYNC_INTERVAL_SECONDS."""
-    from caldec.models.ope.logs import read_log
+    running server learns them within CALDEC_SYNC_INTERVAL_SECONDS. Every round is held to
+    the API's rules and a bad one refuses the whole file (one line naming its line or row);
+    the file is read in chunks, in constant memory."""
+    from caldec.models.ope.logs import open_log
     from caldec.service.bandits.importer import arm_names, import_log
     from caldec.service.bandits.schemas import PolicyCreate
+    from caldec.service.settings import Settings
 
     with _clean_errors():
-        logged = read_log(log, format)
+        logged = open_log(log, format)
+        shape = logged.shape  # one pass over the file: its actions, features and rounds
         body = None
         if create:
             try:
@@ -200,10 +205,19 @@ def import_command(
             body = PolicyCreate(
                 name=policy,
                 algorithm=algorithm,  # type: ignore[arg-type]
-                arms=arm_names(logged),
-                n_features=int(logged.contexts.shape[-1]),
+                arms=arm_names(shape),
+                n_features=shape.n_features,
                 **extra,
             )
+        settings = Settings()
         with _database() as factory:
-            result = import_log(factory, logged, policy, create=body, event_prefix=event_prefix)
+            result = import_log(
+                factory,
+                logged,
+                policy,
+                create=body,
+                event_prefix=event_prefix,
+                max_policies=settings.max_policies,
+                max_model_bytes=settings.max_model_bytes,
+            )
     typer.echo(json.dumps(result.__dict__))

@@ -1,37 +1,53 @@
-"""Logged bandit feedback read from the files other tools write: Vowpal Wabbit's dsjson, Open
-Bandit Pipeline's arrays (``.npz``/``.parquet``, or the JSON lines ``caldec export`` and
-``GET /policies/{name}/log?format=obp`` write), and the Open Bandit Dataset's CSV files
-(``models.ope.obd``).
+"""Logged bandit feedback read from the files other tools write: Vowpal Wabbit's dsjson
+(``models.ope.dsjson``), Open Bandit Pipeline's arrays (``.npz``/``.parquet``, or the JSON lines
+``caldec export`` and ``GET /policies/{name}/log?format=obp`` write: ``models.ope.obp``), and
+the Open Bandit Dataset's CSV files (``models.ope.obd``).
 
-Every reader returns a ``BanditLog``: one row per round, in log order. Missing propensities are
-NaN (``BanditLog.feedback`` refuses them, ``usable`` drops them with a count), never invented.
+Every reader is a ``LogStream``: its ``shape`` (actions, features, rounds: one scan of the file
+in constant memory) and its ``chunks`` (the rounds in log order, a few thousand at a time, each
+checked by ``models.ope.log_checks`` with the line or row of the file named in any refusal).
+``read()`` gathers the chunks into one ``BanditLog`` for off-policy evaluation; ``caldec import``
+consumes the chunks, so its memory does not grow with the file. Missing propensities are NaN
+(``BanditLog.feedback`` refuses them, ``usable`` drops them with a count), never invented.
 """
 
 from __future__ import annotations
 
-import gzip
-import json
-from collections.abc import Iterable, Iterator
+import re
+import zipfile
+import zlib
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from caldec.models.errors import ModelInputError
 from caldec.models.ope.estimators import LoggedFeedback
+from caldec.models.ope.log_checks import first_problem
 from caldec.models.types import FloatArray
 
 LOG_FORMATS = ("dsjson", "obp", "obd")
 MAX_ACTIONS = 100_000
+CHUNK_ROUNDS = 5000
+# what a reader may raise on a truncated or corrupt file: one line naming the file, never a
+# traceback (pyarrow's errors are ValueError and OSError subclasses)
+READ_ERRORS: tuple[type[BaseException], ...] = (
+    TypeError, ValueError, KeyError, IndexError, OverflowError, RecursionError, MemoryError,
+    OSError, EOFError, zipfile.BadZipFile, zlib.error, UnicodeError,
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
 class BanditLog:
     """Rounds of logged feedback. ``contexts`` is ``(n, d)`` (shared) or ``(n, K, d)``;
     ``pscores`` may hold NaN (unknown); ``action_dist`` is the logging policy's whole
-    distribution where the log kept it; ``positions`` are 0-based slots (OBD has 3)."""
+    distribution where the log kept it (a row of NaN: not kept for that round); ``eligible``
+    the action indices each round could choose from (``None``: all), ascending; ``positions``
+    are 0-based slots (OBD has 3)."""
 
     contexts: FloatArray
     actions: NDArray[np.int64]
@@ -91,7 +107,9 @@ class BanditLog:
             notes=[*self.notes, *([note] if note else [])],
         )
 
-    def check(self) -> BanditLog:
+    def check(self, place: Callable[[int], str] | None = None) -> BanditLog:
+        """``self`` when every round passes ``log_checks.first_problem``; else a
+        ``ModelInputError`` naming the first bad round (``place(i)``: its line or row)."""
         n = self.n
         if n == 0:
             raise ModelInputError("the log has no rounds")
@@ -100,285 +118,234 @@ class BanditLog:
             or self.rewards.shape != (n,)
             or self.pscores.shape != (n,)
             or len(self.event_ids) != n
+            or (self.positions is not None and self.positions.shape != (n,))
+            or (self.eligible is not None and len(self.eligible) != n)
         ):
             raise ModelInputError("every round needs a context, an action, a reward and an id")
-        if not np.all(np.isfinite(self.contexts)):
-            raise ModelInputError("contexts must contain only finite values")
-        if not np.all(np.isfinite(self.rewards)):
-            raise ModelInputError("rewards must be finite")
-        if np.any((self.actions < 0) | (self.actions >= self.n_actions)):
-            raise ModelInputError(f"actions must lie in [0, {self.n_actions})")
-        known = np.isfinite(self.pscores)
-        if np.any((self.pscores[known] <= 0) | (self.pscores[known] > 1)):
-            raise ModelInputError("logged propensities must lie in (0, 1]")
+        problem = first_problem(
+            contexts=self.contexts,
+            actions=self.actions,
+            rewards=self.rewards,
+            pscores=self.pscores,
+            n_actions=self.n_actions,
+            positions=self.positions,
+            eligible=self.eligible,
+            action_dist=self.action_dist,
+            event_ids=self.event_ids,
+        )
+        if problem is not None:
+            i, why = problem
+            raise ModelInputError(f"{place(i) if place else f'round {i}'}: {why}")
         return self
 
 
-def _open(path: Path) -> IO[str]:
-    if path.suffix == ".gz":
-        return gzip.open(path, "rt", encoding="utf-8")
-    return path.open(encoding="utf-8")
+@dataclass(frozen=True)
+class LogShape:
+    """What a scan of the whole file tells before any round is used: ``n_features`` columns
+    per context row (per action when ``per_action``), ``n_actions`` actions, ``rounds``."""
+
+    rounds: int
+    n_actions: int
+    n_features: int
+    per_action: bool = False
+    action_names: list[str] | None = None
+    feature_names: list[str] | None = None
 
 
-def _json_lines(path: Path) -> Iterator[tuple[int, dict[str, Any]]]:
-    with _open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
+@dataclass(frozen=True)
+class LogChunk:
+    """Consecutive rounds of a file: ``log`` (checked), the index of its first round in the
+    file, and each round's place there (``unit`` ``line`` or ``row``, ``numbers``)."""
+
+    log: BanditLog
+    start: int
+    numbers: NDArray[np.int64]
+    unit: str
+    source: str
+
+    def place(self, i: int) -> str:
+        return f"{self.source} {self.unit} {int(self.numbers[i])}"
+
+
+class LogStream(ABC):
+    """A log file read in chunks; ``shape`` scans it once (cached)."""
+
+    fmt: str = ""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._shape: LogShape | None = None
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def shape(self) -> LogShape:
+        if self._shape is None:
             try:
-                value = json.loads(line)
-            except json.JSONDecodeError as exc:
-                raise ModelInputError(f"{path.name} line {number}: not JSON ({exc.msg})") from exc
-            if not isinstance(value, dict):
-                raise ModelInputError(f"{path.name} line {number}: not a JSON object")
-            yield number, value
+                shape = self._scan()
+            except ModelInputError:
+                raise
+            except READ_ERRORS as exc:
+                raise self._unreadable(exc, None) from exc
+            if shape.rounds == 0:
+                raise ModelInputError(f"{self.name} holds no rounds")
+            if shape.n_actions > MAX_ACTIONS:
+                raise ModelInputError(
+                    f"{self.name}: {shape.n_actions} actions; at most {MAX_ACTIONS} are supported"
+                )
+            self._shape = shape
+        return self._shape
 
+    def chunks(self, size: int = CHUNK_ROUNDS) -> Iterator[LogChunk]:
+        """The rounds, ``size`` at a time, each chunk checked (the first bad round is a
+        ``ModelInputError`` naming its line or row); a truncated or corrupt file is one too."""
+        shape = self.shape
+        done = 0
+        try:
+            for chunk in self._chunks(shape, size):
+                chunk.log.check(chunk.place)
+                done += chunk.log.n
+                yield chunk
+        except ModelInputError:
+            raise
+        except READ_ERRORS as exc:
+            raise self._unreadable(exc, done) from exc
+        if done != shape.rounds:
+            raise ModelInputError(
+                f"{self.name} changed while it was read ({shape.rounds} rounds, then {done})"
+            )
 
-def _number(value: Any, what: str, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ModelInputError(f"{where}: {what} must be a number")
-    x = float(value)
-    if not np.isfinite(x):
-        raise ModelInputError(f"{where}: {what} must be finite")
-    return x
+    def read(self) -> BanditLog:
+        """Every round as one checked ``BanditLog``."""
+        return concat([chunk.log for chunk in self.chunks()], self.shape)
 
-
-class _Vocabulary:
-    """Feature names to columns, in order of first appearance: numbers keep their value,
-    a string ``v`` of feature ``k`` is the one-hot column ``k=v``."""
-
-    def __init__(self) -> None:
-        self.index: dict[str, int] = {}
-
-    def row(self, features: dict[str, Any], where: str) -> dict[int, float]:
-        out: dict[int, float] = {}
-        for name, value in _flatten(features):
-            if isinstance(value, str):
-                name, value = f"{name}={value}", 1.0
-            x = _number(value, f"feature {name!r}", where)
-            out[self.index.setdefault(name, len(self.index))] = x
-        return out
-
-    def dense(self, rows: list[dict[int, float]]) -> FloatArray:
-        out = np.zeros((len(rows), max(len(self.index), 1)))
-        for i, row in enumerate(rows):
-            for j, x in row.items():
-                out[i, j] = x
-        return out
-
-
-def _flatten(features: dict[str, Any], prefix: str = "") -> Iterable[tuple[str, Any]]:
-    for key, value in features.items():
-        if key.startswith("_"):
-            continue
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            yield from _flatten(value, f"{name}.")
-        elif isinstance(value, list):
-            for i, item in enumerate(value):
-                yield f"{name}[{i}]", item
-        else:
-            yield name, value
-
-
-def read_dsjson(path: Path) -> BanditLog:
-    """A dsjson file (``vw --dsjson``'s CB ADF lines): shared features become the context
-    (numbers as they are, strings one-hot); actions are the ``_label_Action`` ids (1-based),
-    ``K`` the largest id seen; with per-action features (beyond the action's name) the
-    contexts are per action."""
-    shared_vocab, action_vocab = _Vocabulary(), _Vocabulary()
-    shared_rows: list[dict[int, float]] = []
-    action_rows: list[dict[int, dict[int, float]]] = []
-    actions, rewards, pscores, events = [], [], [], []
-    eligible: list[list[int] | None] = []
-    dists: list[dict[int, float] | None] = []
-    names_by_id: dict[int, str] = {}
-    n_actions = 0
-    for number, line in _json_lines(path):
-        where = f"{path.name} line {number}"
-        if "_label_cost" not in line or "_label_Action" not in line:
-            raise ModelInputError(f"{where}: no _label_cost/_label_Action (an unlabelled round)")
-        action_ids = line.get("a") or [line["_label_Action"]]
-        if not all(isinstance(a, int) and a >= 1 for a in action_ids):
-            raise ModelInputError(f"{where}: 'a' must list 1-based action ids")
-        chosen = line["_label_Action"]
-        if not isinstance(chosen, int) or chosen not in action_ids:
-            raise ModelInputError(f"{where}: _label_Action must be one of 'a'")
-        if max(action_ids) > MAX_ACTIONS:
-            raise ModelInputError(f"{where}: action ids above {MAX_ACTIONS} are not supported")
-        n_actions = max(n_actions, *action_ids)
-        cost = _number(line["_label_cost"], "_label_cost", where)
-        prob = line.get("_label_probability")
-        pscores.append(np.nan if prob is None else _number(prob, "_label_probability", where))
-        actions.append(chosen - 1)
-        rewards.append(-cost)
-        events.append(str(line.get("EventId", f"{path.stem}:{number}")))
-        context = line.get("c") or {}
-        if not isinstance(context, dict):
-            raise ModelInputError(f"{where}: 'c' must be an object")
-        shared_rows.append(shared_vocab.row(context, where))
-        multi = context.get("_multi") or []
-        per_action: dict[int, dict[int, float]] = {}
-        for a, features in zip(action_ids, multi, strict=False):
-            if isinstance(features, dict):
-                own = {k: v for k, v in features.items() if k != "arm"}
-                per_action[a - 1] = action_vocab.row(own, where)
-                label = features.get("arm")  # caldec's export names each action here
-                if isinstance(label, dict) and len(label) == 1:
-                    names_by_id.setdefault(a - 1, next(iter(label)))
-        action_rows.append(per_action)
-        eligible.append(sorted(a - 1 for a in action_ids))
-        p = line.get("p")
-        if isinstance(p, list) and len(p) == len(action_ids):
-            pairs = zip(action_ids, p, strict=True)
-            dists.append({a - 1: _number(q, "p", where) for a, q in pairs})
-        else:
-            dists.append(None)
-    if not actions:
-        raise ModelInputError(f"{path.name} holds no rounds")
-    shared = shared_vocab.dense(shared_rows) if shared_vocab.index else None
-    if action_vocab.index:  # per-action contexts: (n, K, d_shared + d_action)
-        d_a = len(action_vocab.index)
-        per = np.zeros((len(actions), n_actions, d_a))
-        for i, row in enumerate(action_rows):
-            for a, feats in row.items():
-                for j, x in feats.items():
-                    per[i, a, j] = x
-        contexts = (
-            per
-            if shared is None
-            else np.concatenate([np.repeat(shared[:, None, :], n_actions, axis=1), per], axis=2)
+    def _unreadable(self, exc: BaseException, done: int | None) -> ModelInputError:
+        where = "" if done is None else f" after {done} rounds"
+        detail = str(exc).splitlines()[0][:200] if str(exc) else ""
+        return ModelInputError(
+            f"{self.name} is not a readable {self.fmt} log{where} ({type(exc).__name__}: {detail})"
         )
-        names = [*(shared_vocab.index if shared is not None else []), *action_vocab.index]
-    else:
-        contexts = shared if shared is not None else np.ones((len(actions), 1))
-        names = list(shared_vocab.index) or ["bias"]
-    dist = None
-    if all(d is not None for d in dists):
-        dist = np.zeros((len(actions), n_actions))
-        for i, d in enumerate(dists):
-            for a, q in (d or {}).items():
-                dist[i, a] = q
-    full = all(len(e or ()) == n_actions for e in eligible)
-    known = [names_by_id.get(a) for a in range(n_actions)]
-    action_names = (
-        [str(a) for a in known] if None not in known and len(set(known)) == len(known) else None
-    )
-    return BanditLog(
-        contexts=contexts,
-        actions=np.array(actions, dtype=np.int64),
-        rewards=np.array(rewards, dtype=np.float64),
-        pscores=np.array(pscores, dtype=np.float64),
-        n_actions=n_actions,
-        event_ids=events,
-        feature_names=names,
-        action_names=action_names,
-        eligible=None if full else eligible,
-        action_dist=dist,
-    ).check()
+
+    @abstractmethod
+    def _scan(self) -> LogShape: ...
+
+    @abstractmethod
+    def _chunks(self, shape: LogShape, size: int) -> Iterator[LogChunk]: ...
 
 
-def _obp_arrays(arrays: dict[str, Any], name: str) -> BanditLog:
-    missing = [k for k in ("action", "reward", "context") if k not in arrays]
-    if missing:
-        raise ModelInputError(f"{name}: OBP feedback needs {', '.join(missing)}")
-    actions = np.asarray(arrays["action"])
-    if not np.issubdtype(actions.dtype, np.integer):
-        raise ModelInputError(f"{name}: 'action' must hold integer indices")
-    n = actions.shape[0]
-    pscore = arrays.get("pscore")
-    pscores = np.full(n, np.nan) if pscore is None else np.asarray(pscore, dtype=np.float64)
-    n_actions = int(arrays["n_actions"]) if "n_actions" in arrays else int(actions.max()) + 1
-    events = arrays.get("event_id")
-    positions = arrays.get("position")
-    dist = arrays.get("action_dist")
-    eligible = arrays.get("eligible")
-    for key in ("reward", "pscore", "position"):
-        if key in arrays and np.asarray(arrays[key]).shape[0] != n:
-            raise ModelInputError(f"{name}: '{key}' has {np.asarray(arrays[key]).shape[0]} rows, "
-                                  f"'action' has {n}")  # fmt: skip
-    context = np.asarray(arrays["context"], dtype=np.float64)
-    if context.shape[0] != n:
-        raise ModelInputError(f"{name}: 'context' has {context.shape[0]} rows, 'action' has {n}")
-    return BanditLog(
-        contexts=context.reshape(n, -1),
-        actions=actions.astype(np.int64),
-        rewards=np.asarray(arrays["reward"], dtype=np.float64),
-        pscores=pscores,
-        n_actions=n_actions,
-        event_ids=[f"{name}:{i}" for i in range(n)] if events is None else [str(e) for e in events],
-        positions=None if positions is None else np.asarray(positions, dtype=np.int64),
-        action_dist=None if dist is None else np.asarray(dist, dtype=np.float64),
+class MemoryStream(LogStream):
+    """A ``BanditLog`` already in memory, as chunks (``round i`` in messages)."""
+
+    fmt = "in-memory"
+
+    def __init__(self, log: BanditLog, source: str = "the log") -> None:
+        super().__init__(Path(source))
+        self.log = log
+        self.source = source
+
+    @property
+    def name(self) -> str:
+        return self.source
+
+    def _scan(self) -> LogShape:
+        log = self.log
+        return LogShape(
+            rounds=log.n,
+            n_actions=log.n_actions,
+            n_features=int(log.contexts.shape[-1]),
+            per_action=log.contexts.ndim == 3,
+            action_names=log.action_names,
+            feature_names=log.feature_names,
+        )
+
+    def _chunks(self, shape: LogShape, size: int) -> Iterator[LogChunk]:
+        for start in range(0, self.log.n, size):
+            rows = np.arange(start, min(start + size, self.log.n))
+            yield LogChunk(self.log.subset(rows), start, rows, "round", self.source)
+
+
+def concat(logs: list[BanditLog], shape: LogShape) -> BanditLog:
+    """Chunks of one file as one ``BanditLog``."""
+    if not logs:
+        raise ModelInputError("the log has no rounds")
+    first = logs[0]
+
+    def joined(name: str) -> Any:
+        parts = [getattr(log, name) for log in logs]
+        if all(p is None for p in parts):
+            return None
+        if name == "action_dist":  # a chunk without it: its rounds' distributions not logged
+            parts = [np.full((g.n, g.n_actions), np.nan) if p is None else p
+                     for g, p in zip(logs, parts, strict=True)]  # fmt: skip
+        elif name == "positions":
+            parts = [np.zeros(g.n, np.int64) if p is None else p
+                     for g, p in zip(logs, parts, strict=True)]  # fmt: skip
+        return np.concatenate(parts)
+
+    eligible = None
+    if any(g.eligible is not None for g in logs):
+        eligible = [e for g in logs for e in (g.eligible or [None] * g.n)]
+
+    return replace(
+        first,
+        contexts=joined("contexts"),
+        actions=joined("actions"),
+        rewards=joined("rewards"),
+        pscores=joined("pscores"),
+        positions=joined("positions"),
+        action_dist=joined("action_dist"),
+        event_ids=[e for log in logs for e in log.event_ids],
         eligible=eligible,
-    ).check()
+        action_names=shape.action_names,
+        feature_names=shape.feature_names,
+    )
 
 
-def read_obp(path: Path) -> BanditLog:
-    """OBP bandit feedback: ``.npz`` (the arrays of ``obp``'s ``bandit_feedback`` dict),
-    ``.parquet`` (one row per round) or JSON lines (one object per round)."""
-    suffix = "".join(path.suffixes[-2:]) if path.suffix == ".gz" else path.suffix
-    if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as data:
-            return _obp_arrays({k: data[k] for k in data.files}, path.name)
-    if suffix == ".parquet":
-        import pyarrow.parquet as pq
-
-        table = pq.read_table(path).to_pydict()
-        return _obp_arrays(_columns(table, path.name), path.name)
-    records: dict[str, list[Any]] = {}
-    for number, line in _json_lines(path):
-        for key in ("action", "reward", "context"):
-            if key not in line:
-                raise ModelInputError(f"{path.name} line {number}: no {key!r}")
-        for key, value in line.items():
-            records.setdefault(key, []).append(value)
-    if not records:
-        raise ModelInputError(f"{path.name} holds no rounds")
-    return _obp_arrays(_columns(records, path.name), path.name)
+def id_stem(label: str) -> str:
+    """``label`` (a file's name or stem) with every character an event id may not hold (the
+    API's rule) replaced by ``_``: the ids of rounds a file names none for start with it."""
+    return _NOT_ID.sub("_", label)[:100].strip(".") or "log"
 
 
-def _columns(table: dict[str, list[Any]], name: str) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, values in table.items():
-        if key == "timestamp":
-            continue
-        if key == "eligible":
-            if any(v is not None for v in values):
-                out[key] = [None if v is None else [int(a) for a in v] for v in values]
-            continue
-        if key == "pscore":
-            out[key] = np.array([np.nan if v is None else v for v in values], dtype=np.float64)
-        elif key == "action_dist":
-            if any(v is None for v in values):
-                continue
-            out[key] = np.array(values, dtype=np.float64)
-        elif key == "event_id":
-            out[key] = [str(v) for v in values]
-        else:
-            try:
-                out[key] = np.array(values)
-            except ValueError as exc:
-                raise ModelInputError(f"{name}: column {key!r} is ragged") from exc
-            if out[key].dtype == object:
-                raise ModelInputError(f"{name}: column {key!r} is not numeric")
-    return out
+def default_event_id(label: str, number: int) -> str:
+    """The id of a round its file names none for: ``<id_stem(label)>:<line or row>``
+    (dsjson: the file's stem, OBP: its name, OBD: its name up to the first dot, as before)."""
+    return f"{id_stem(label)}:{number}"
 
 
-def read_log(path: Path, fmt: str) -> BanditLog:
-    """The log at ``path`` in ``fmt`` (``dsjson``, ``obp`` or ``obd``)."""
+_NOT_ID = re.compile(r"[^A-Za-z0-9_.:-]")
+
+
+def open_log(path: Path, fmt: str) -> LogStream:
+    """The log at ``path`` in ``fmt`` (``dsjson``, ``obp`` or ``obd``), not yet read."""
     if fmt not in LOG_FORMATS:
         raise ModelInputError(f"unknown log format {fmt!r} (one of {', '.join(LOG_FORMATS)})")
     if not path.is_file():
         raise ModelInputError(f"no log file at {path}")
-    from caldec.models.ope.obd import read_obd  # (it imports this module)
+    # (the readers import this module)
+    from caldec.models.ope.dsjson import DsjsonStream
+    from caldec.models.ope.obd import ObdStream
+    from caldec.models.ope.obp import obp_stream
 
-    reader = {"dsjson": read_dsjson, "obp": read_obp, "obd": read_obd}[fmt]
-    try:
-        return reader(path)
-    except ModelInputError:
-        raise
-    except (TypeError, ValueError, KeyError, IndexError, OverflowError, RecursionError,
-            MemoryError, OSError, EOFError) as exc:  # fmt: skip
-        raise ModelInputError(
-            f"{path.name} is not a readable {fmt} log ({type(exc).__name__}: {str(exc)[:200]})"
-        ) from exc
+    if fmt == "dsjson":
+        return DsjsonStream(path)
+    if fmt == "obd":
+        return ObdStream(path)
+    return obp_stream(path)
+
+
+def read_log(path: Path, fmt: str) -> BanditLog:
+    """The whole log at ``path`` in ``fmt``, checked."""
+    return open_log(path, fmt).read()
+
+
+def read_dsjson(path: Path) -> BanditLog:
+    """A dsjson file (``models.ope.dsjson``)."""
+    return read_log(path, "dsjson")
+
+
+def read_obp(path: Path) -> BanditLog:
+    """OBP bandit feedback: ``.npz``, ``.parquet`` or JSON lines (``models.ope.obp``)."""
+    return read_log(path, "obp")

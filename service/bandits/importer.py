@@ -6,40 +6,74 @@ logged action, the *logging* policy's propensity, the importing policy's forecas
 arm at that point) and its reward (``source="import"``). The policy then learns them as it
 learns every logged reward. The import stores a model version that has learned them (at the
 import's last reward), so a running server reloads within ``CALDEC_SYNC_INTERVAL_SECONDS``
-and a restart replays nothing twice; writers of the policy wait while the import runs. So the
-log stays the one source of truth (a restart rebuilds the same model), exported logs keep the
-true propensities, and an off-policy evaluation of the policy's log sees where its rounds came
-from.
+and a restart replays nothing twice. So the log stays the one source of truth (a restart
+rebuilds the same model), exported logs keep the true propensities, and an off-policy
+evaluation of the policy's log sees where its rounds came from.
 
 How a policy learns from actions another policy chose: each arm's ridge regression learns the
 rewards of the rows on which that arm was played (``models/bandits/offline.py`` says why that is
 unbiased for a well-specified model); the forecast logged with each imported row is made by the
 model before it learns that row, so CalLinUCB calibrates on honest prequential points.
 
-Everything is checked before anything is written, and the rows are written in one
-transaction: a bad file or a taken event id writes nothing.
+Every round passes the API's rules (``import_stage.check_chunk``): event ids by the API's name
+rule, unique in the file and unused by the policy; contexts within the policy's
+``feature_bound``; rewards within its reward rules; and ``models.ope.log_checks`` (actions and
+eligible sets in range, propensities that are probabilities, distributions that sum to one). A
+bad round refuses the whole file with one line naming its line or row; nothing is written.
+
+Two passes, in constant memory, all or nothing:
+
+1. *Stage* (``service.bandits.import_stage``; no write lock on the database): the file is
+   read ``CHUNK_ROUNDS`` rounds at a time; each chunk is checked, scored and learned by a copy
+   of the policy's model, and its rows go to a temporary table of this connection (on disk:
+   SQLite's temp store, PostgreSQL's temp buffers), which also finds repeated event ids.
+2. *Write* (one short transaction): under the policy's ordering lock (PostgreSQL's advisory
+   lock, what the reward path takes; SQLite's write lock, taken at once with
+   ``BEGIN IMMEDIATE`` after the ``<file>.writes`` queue that elected workers share), the staged
+   rows are copied into ``decisions`` and ``rewards`` with two ``INSERT ... SELECT`` and the new
+   version is committed with them. Rewards the server logged for this policy during the stage
+   are learned on top (ridge regression's sums do not depend on order); a policy that got a new
+   model version meanwhile other than a checkpoint (a refit, an arm change) is staged again.
+
+With ``--create`` the policy is made by ``service.create_policy`` (its name check and the
+``max_policies`` / ``max_model_bytes`` quotas, the same 409 ``quota_exceeded``) inside the write
+transaction, so a refused import leaves no policy behind; the quotas are also checked before
+the stage, so a refusal comes at once.
 """
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any
 
-import numpy as np
-from sqlalchemy import func, insert, select, update
+from sqlalchemy import func, select
+from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.errors import ModelInputError
-from caldec.models.ope.logs import BanditLog
+from caldec.models.ope.logs import CHUNK_ROUNDS, BanditLog, LogShape, LogStream, MemoryStream
 from caldec.service.bandits import repository, versions
-from caldec.service.bandits.runtime import load_runtime
+from caldec.service.bandits.import_stage import (
+    EVENT_ID,
+    Staged,
+    Staging,
+    connection,
+    copy_staged,
+    stage,
+)
+from caldec.service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from caldec.service.bandits.schemas import PolicyCreate
-from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from caldec.service.coordination import lock_policy
-from caldec.service.db import utcnow
+from caldec.service.bandits.tables import ModelVersionRow, RewardRow
+from caldec.service.coordination import Coordination, lock_policy, sqlite_file
 from caldec.service.errors import Conflict, InvalidInput, NotFound
+
+# versions that only checkpoint the log (the same model as a replay up to their position):
+# one stored during the stage does not make the staged forecasts stale
+CHECKPOINTS = frozenset({"snapshot", "publish"})
+ATTEMPTS = 3
 
 
 @dataclass(frozen=True)
@@ -49,96 +83,177 @@ class ImportResult:
     rounds: int
     skipped_without_propensity: int
     model_version: int
+    write_seconds: float  # how long the write transaction held the policy's writes
 
 
-def arm_names(log: BanditLog) -> list[str]:
-    return list(log.action_names) if log.action_names else [str(a) for a in range(log.n_actions)]
+def arm_names(shape: LogShape | BanditLog) -> list[str]:
+    if shape.action_names:
+        return list(shape.action_names)
+    return [str(a) for a in range(shape.n_actions)]
 
 
 def import_log(
     factory: sessionmaker[Session],
-    log: BanditLog,
+    log: LogStream | BanditLog,
     name: str,
     *,
     create: PolicyCreate | None = None,
     event_prefix: str = "",
+    max_policies: int | None = None,
+    max_model_bytes: int | None = None,
+    chunk_rounds: int = CHUNK_ROUNDS,
+    progress: Callable[[int], None] | None = None,
 ) -> ImportResult:
-    """Append ``log``'s rounds to policy ``name`` (made from ``create`` if given). Rounds
-    without a logged propensity are imported too (they train, but evaluation skips them)."""
-    skipped = int(np.count_nonzero(~np.isfinite(log.pscores)))
-    d = int(log.contexts.shape[-1])
-    with factory() as session:
-        policy = repository.policy_by_name(session, name)
-        created = False
+    """Append ``log``'s rounds to policy ``name`` (made from ``create`` if given, within the
+    quotas). Rounds without a logged propensity are imported too (they train, but evaluation
+    skips them). ``progress(rounds staged)`` after each chunk."""
+    stream = log if isinstance(log, LogStream) else MemoryStream(log)
+    shape = stream.shape
+    if event_prefix and not EVENT_ID.fullmatch(f"{event_prefix}x"):
+        raise InvalidInput("--event-prefix may hold only A-Z a-z 0-9 _ . : -")
+    engine: Engine = factory.kw["bind"]
+    for _ in range(ATTEMPTS):
+        with connection(engine) as conn:
+            staging = Staging(conn)
+            try:
+                with Session(bind=conn, join_transaction_mode="control_fully") as session:
+                    runtime, policy_id = _prepare(
+                        session, name, create, shape, max_policies, max_model_bytes
+                    )
+                    staged = stage(
+                        session, staging, stream, runtime, policy_id, event_prefix,
+                        chunk_rounds, progress,
+                    )  # fmt: skip
+                    written = _write(
+                        engine, session, staging, runtime, create, staged,
+                        max_policies, max_model_bytes,
+                    )  # fmt: skip
+            finally:
+                staging.drop()
+        if written is not None:
+            version, seconds = written
+            return ImportResult(
+                name, create is not None, staged.rounds, staged.skipped, version, seconds
+            )
+    raise Conflict(
+        f"policy {name!r} stored new model versions (a refit or an arm change) while the import "
+        f"was prepared, {ATTEMPTS} times; run the import again"
+    )
+
+
+def _prepare(
+    session: Session,
+    name: str,
+    create: PolicyCreate | None,
+    shape: LogShape,
+    max_policies: int | None,
+    max_model_bytes: int | None,
+) -> tuple[PolicyRuntime, int | None]:
+    """The runtime the rounds are staged with (the policy as served now, or a new one) and
+    the policy's id (``None``: made at the write)."""
+    policy = repository.policy_by_name(session, name)
+    if create is None:
         if policy is None:
-            if create is None:
-                raise NotFound(f"unknown policy {name!r} (pass --create to make it)")
-            policy = PolicyRow(
-                name=create.name,
-                algorithm=create.algorithm,
-                arms=list(create.arms),
-                n_features=create.n_features,
-                params=create.resolved_params(),
-            )
-            session.add(policy)
-            session.flush()
-            session.add(versions.initial_version(policy))
-            session.flush()
-            created = True
-        elif create is not None:
-            raise Conflict(f"policy {name!r} already exists (leave out --create to warm-start it)")
-        else:  # writers of this policy wait until the import commits (its model is built on
-            # every reward logged before it, and the version it stores says so)
-            lock_policy(session, policy.id)
-            session.execute(
-                update(PolicyRow).where(PolicyRow.id == policy.id).values(name=PolicyRow.name)
-            )  # SQLite: take the write lock now, before reading the log
-        if len(policy.arms) != log.n_actions or policy.n_features != d:
-            raise InvalidInput(
-                f"the log has {log.n_actions} actions and {d} features; policy {name!r} has "
-                f"{len(policy.arms)} arms and {policy.n_features} features"
-            )
+            raise NotFound(f"unknown policy {name!r} (pass --create to make it)")
+        _check_shape(name, len(policy.arms), policy.n_features, shape)
         runtime = load_runtime(session, policy)
-        _check_bounds(runtime.rules, log)
-        events = [f"{event_prefix}{e}" for e in log.event_ids]
-        if len(set(events)) != len(events):
-            raise InvalidInput("the log repeats an event id (give --event-prefix per file)")
-        if any(len(e) > 128 for e in events):
-            raise InvalidInput("an event id is longer than 128 characters")
-        taken = session.scalars(
-            select(DecisionRow.event_id).where(DecisionRow.event_id.in_(events[:1000]))
-        ).first()
-        if taken is not None:
-            raise Conflict(f"event_id {taken!r} was already used (give another --event-prefix)")
-        decisions, rewards = _rows(runtime, log, events, policy.id)
+        session.rollback()  # no snapshot of the database is held while staging
+        return runtime, policy.id
+    if policy is not None:
+        raise Conflict(f"policy {name!r} already exists (leave out --create to warm-start it)")
+    _check_shape(name, len(create.arms), create.n_features, shape)
+    runtime = _create(session, create, max_policies, max_model_bytes)
+    session.rollback()  # a trial: the quotas say no now rather than after the stage
+    return runtime, None
+
+
+def _check_shape(name: str, n_arms: int, n_features: int, shape: LogShape) -> None:
+    if n_arms != shape.n_actions or n_features != shape.n_features:
+        raise InvalidInput(
+            f"the log has {shape.n_actions} actions and {shape.n_features} features; policy "
+            f"{name!r} has {n_arms} arms and {n_features} features"
+        )
+
+
+def _create(
+    session: Session,
+    create: PolicyCreate,
+    max_policies: int | None,
+    max_model_bytes: int | None,
+) -> PolicyRuntime:
+    """``create_policy`` (its checks, quotas and messages) inside this session's transaction:
+    its commit only releases a savepoint."""
+    from caldec.service.bandits.service import create_policy
+
+    if session.get_bind().dialect.name == "sqlite":
+        _begin_sqlite(session, "BEGIN")  # else pysqlite's first SAVEPOINT would be the commit
+    inner = sessionmaker(
+        bind=session.connection(), join_transaction_mode="create_savepoint", expire_on_commit=False
+    )
+    registry = Registry()
+    create_policy(
+        inner, registry, create, max_policies=max_policies, max_model_bytes=max_model_bytes
+    )
+    runtime = registry.get(create.name)
+    if runtime is None:  # pragma: no cover - create_policy always serves what it made
+        raise LookupError(f"policy {create.name!r} was not created")
+    return runtime
+
+
+def _begin_sqlite(session: Session, statement: str) -> None:
+    """Open SQLite's transaction now (pysqlite opens one only before its first INSERT,
+    UPDATE or DELETE, and a SAVEPOINT outside one would commit on release)."""
+    conn = session.connection()
+    driver = conn.connection.dbapi_connection
+    if driver is not None and not getattr(driver, "in_transaction", True):
+        conn.exec_driver_sql(statement)
+
+
+def _sqlite_writes(engine: Engine) -> AbstractContextManager[None]:
+    """The ``<file>.writes`` queue that elected workers take before every write (a plain
+    server ignores it and waits on SQLite's lock, which ``BEGIN IMMEDIATE`` takes)."""
+    if sqlite_file(str(engine.url)) is None:
+        return nullcontext()
+    return Coordination(engine, "elected").sqlite_writes()
+
+
+def _write(
+    engine: Engine,
+    session: Session,
+    staging: Staging,
+    runtime: PolicyRuntime,
+    create: PolicyCreate | None,
+    staged: Staged,
+    max_policies: int | None,
+    max_model_bytes: int | None,
+) -> tuple[int, float] | None:
+    """Pass 2: the staged rows into the log and the new version, in one transaction; ``None``
+    when the policy changed under the stage (stage again)."""
+    sqlite = engine.dialect.name == "sqlite"
+    with _sqlite_writes(engine):
+        began = time.monotonic()
+        if sqlite:  # the write lock now (waiting out the busy timeout), not at the first insert
+            _begin_sqlite(session, "BEGIN IMMEDIATE")
+        if create is not None:
+            made = _create(session, create, max_policies, max_model_bytes)
+            runtime.policy_id = made.policy_id
+        else:
+            lock_policy(session, runtime.policy_id)
+            if not _still_current(session, runtime):
+                session.rollback()
+                return None
         try:
-            for start in range(0, len(decisions), 1000):
-                chunk = decisions[start : start + 1000]
-                session.execute(insert(DecisionRow), chunk)
-            rows = session.execute(
-                select(DecisionRow.event_id, DecisionRow.id).where(
-                    DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1
-                )
-            ).all()
-            by_event = dict(rows)
-            ids = [by_event[e] for e in events]
-            for reward, decision_id in zip(rewards, ids, strict=True):
-                reward["decision_id"] = decision_id
-            for start in range(0, len(rewards), 1000):
-                session.execute(insert(RewardRow), rewards[start : start + 1000])
-            session.execute(
-                update(DecisionRow)
-                .where(DecisionRow.policy_id == policy.id, DecisionRow.model_version == -1)
-                .values(model_version=runtime.version)
-            )
-            session.flush()
+            copy_staged(session, staging.table, runtime, staged.forecast_version)
         except IntegrityError as exc:
             session.rollback()
-            raise Conflict("an event id of the log is already in the database") from exc
-        # a version holding the model that learned the import, at the import's last reward:
-        # running servers see a newer version and reload (a restart replays nothing twice)
+            raise Conflict(
+                "an event id of the log was used by the policy while the import was prepared "
+                "(give another --event-prefix)"
+            ) from exc
         runtime.log_position = int(
-            session.scalar(select(func.max(RewardRow.id)).where(RewardRow.policy_id == policy.id))
+            session.scalar(
+                select(func.max(RewardRow.id)).where(RewardRow.policy_id == runtime.policy_id)
+            )
             or 0
         )
         state, recal = versions.model_blobs(runtime.model)
@@ -151,75 +266,35 @@ def import_log(
             runtime.log_position,
             runtime.n_calibration,
             runtime.refit_mark,
-            {"imported": log.n},
-        )  # fmt: skip  (commits the rows and the version together)
-    return ImportResult(name, created, log.n, skipped, version)
+            {"imported": staged.rounds},
+        )  # commits the rows and the version together
+        return version, time.monotonic() - began
 
 
-def _rows(
-    runtime: Any, log: BanditLog, events: list[str], policy_id: int
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    """Decision and reward rows for every round, scored by the model as it learns them in
-    order (the scores are the prequential forecast a refit calibrates on)."""
-    model = runtime.model
-    arms = runtime.arms
-    now = utcnow()
-    decisions, rewards = [], []
-    per_arm = log.contexts.ndim == 3
-    for i in range(log.n):
-        x = log.contexts[i]
-        arm = int(log.actions[i])
-        row = x[arm] if per_arm else x
-        # only the logged arm's forecast is a calibration point: score that one (O(d^2), not
-        # O(K d^2)); every arm's logged probability is kept where the log has them
-        mean, std = model.predict_rows([arm], row[None, :])
-        chosen: dict[str, Any] = {"arm": arms[arm], "mean": float(mean[0]), "std": float(std[0])}
-        if isinstance(model, CalLinUCB):
-            _, fstd = model.forecast_rows([arm], row[None, :])
-            chosen["forecast_std"] = float(fstd[0])
-        score_rows = [chosen]
-        listed = None if log.eligible is None else log.eligible[i]
-        probabilities = None  # the scored (eligible) arms', in the policy's order
-        if log.action_dist is not None:
-            row_dist = log.action_dist[i]
-            probabilities = (row_dist if listed is None else row_dist[sorted(listed)]).tolist()
-        context: Any = {a: x[j].tolist() for j, a in enumerate(arms)} if per_arm else x.tolist()
-        p = float(log.pscores[i])
-        eligible = None if log.eligible is None else log.eligible[i]
-        decisions.append(
-            {
-                "event_id": events[i],
-                "policy_id": policy_id,
-                "context": context,
-                "arm": arms[arm],
-                "arm_index": arm,
-                "scores": score_rows,
-                "model_version": -1,  # marks this import's rows until they are all written
-                "is_calibration": False,
-                "created_at": now,
-                "settled": None if runtime.rules.window is None else True,
-                "probability": p if np.isfinite(p) else None,
-                "eligible": None if eligible is None else [arms[j] for j in eligible],
-                "probabilities": probabilities,
-            }
+def _still_current(session: Session, runtime: PolicyRuntime) -> bool:
+    """Whether the staged rows still fit the policy: no version newer than the staged one but
+    checkpoints; then the rewards logged since the stage began are learned on top."""
+    newest = versions.latest_version(session, runtime.policy_id)
+    if newest is None:
+        return False
+    if newest.version != runtime.version:
+        reasons = set(
+            session.scalars(
+                select(ModelVersionRow.reason).where(
+                    ModelVersionRow.policy_id == runtime.policy_id,
+                    ModelVersionRow.version > runtime.version,
+                )
+            )
         )
-        rewards.append(
-            {"policy_id": policy_id, "reward": float(log.rewards[i]), "source": "import",
-             "created_at": now}
-        )  # fmt: skip
+        if not reasons <= CHECKPOINTS:
+            return False
+        runtime.version = newest.version
+    for row in repository.rewards_after(session, runtime.policy_id, runtime.log_position):
         try:
-            runtime.learn(arm, row, float(log.rewards[i]))
-        except ModelInputError as exc:
-            raise InvalidInput(f"round {i} ({log.event_ids[i]}): {exc}") from exc
-    return decisions, rewards
-
-
-def _check_bounds(rules: Any, log: BanditLog) -> None:
-    """The policy's input bounds, as ``/choose-arm`` and the reward webhook check them."""
-    bound = rules.feature_bound
-    if float(np.abs(log.contexts).max()) > bound:
-        raise InvalidInput(f"context values must lie in [-{bound:g}, {bound:g}] (feature_bound)")
-    for i, r in enumerate(log.rewards):
-        why = rules.reward_error(float(r))
-        if why is not None:
-            raise InvalidInput(f"round {i} ({log.event_ids[i]}): the policy {why}")
+            runtime.apply_reward(
+                row.id, row.arm_index, row.context, row.reward, row.is_calibration, row.source
+            )
+        except ModelInputError as exc:  # as the server does: flagged, skipped, not fatal
+            runtime.log_position = max(runtime.log_position, row.id)
+            repository.quarantine_reward(session, row.id, str(exc))
+    return True

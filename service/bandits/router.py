@@ -140,6 +140,7 @@ def create_policy(
         body,
         max_policies=settings.max_policies,
         max_model_bytes=settings.max_model_bytes,
+        max_blob_bytes=settings.max_blob_bytes,
     )
 
 

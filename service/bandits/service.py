@@ -53,9 +53,11 @@ def create_policy(
     *,
     max_policies: int | None = None,
     max_model_bytes: int | None = None,
+    max_blob_bytes: int | None = None,
 ) -> PolicyOut:
     """Store a new policy with its initial model version and start serving it (409
-    ``quota_exceeded`` past ``max_policies`` or the memory budget ``max_model_bytes``)."""
+    ``quota_exceeded`` past ``max_policies``, the memory budget ``max_model_bytes`` or the
+    blob budget ``max_blob_bytes``)."""
     with session_scope(factory) as session:
         if repository.policy_by_name(session, request.name) is not None:
             raise Conflict(f"policy {request.name!r} already exists")
@@ -84,7 +86,11 @@ def create_policy(
         session.add(policy)
         try:
             session.flush()
-            session.add(versions.initial_version(policy))
+            initial = versions.initial_version(policy)
+            if max_blob_bytes is not None:
+                size = len(initial.state) + len(initial.recalibrator or b"")
+                versions.check_blob_budget(session, size, max_blob_bytes, what="its first model")
+            session.add(initial)
             session.commit()
         except IntegrityError as exc:
             session.rollback()

@@ -474,6 +474,19 @@ def test_the_blob_budget_refuses_a_write_and_writes_nothing(migrated_url: str) -
         assert choose(client, "p", context)["scores"] == scores
 
 
+def test_the_blob_budget_refuses_a_new_policy_and_writes_nothing(migrated_url: str) -> None:
+    settings = make_settings(migrated_url, max_blob_bytes=1024**2)
+    with TestClient(create_app(settings)) as client:
+        small = {"name": "small", "algorithm": "linucb", "arms": ARMS, "n_features": 120}
+        _ok(client.post("/policies", json=small), 201)  # about 690 KB of state
+        rows = row_counts(migrated_url)
+        refused = client.post("/policies", json={**small, "name": "second"})  # 1.4 MB in all
+        assert_error(refused, 409, "quota_exceeded")
+        assert "CALDEC_MAX_BLOB_BYTES" in refused.json()["detail"]
+        assert row_counts(migrated_url) == rows
+        assert client.get("/policies/second").status_code == 404
+
+
 def test_another_process_loads_a_version_that_shares_blobs(migrated_url: str) -> None:
     from caldec.service.bandits.jobs import sync_from_database
 

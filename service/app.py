@@ -16,9 +16,10 @@ from caldec.service import api_docs, health, openapi, ui
 from caldec.service.auth.keys import KeyChecker
 from caldec.service.auth.middleware import Authenticate
 from caldec.service.bandits import decision_log
-from caldec.service.bandits.evaluation_jobs import EvaluationRunner
+from caldec.service.bandits.evaluation_runner import EvaluationRunner
 from caldec.service.bandits.jobs import BanditJob
 from caldec.service.bandits.lifecycle_router import router as lifecycle_router
+from caldec.service.bandits.log_router import router as log_router
 from caldec.service.bandits.pending import router as pending_router
 from caldec.service.bandits.router import bench_router
 from caldec.service.bandits.router import router as bandit_router
@@ -161,6 +162,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(api_docs.router)
     app.include_router(metrics_router)
     app.include_router(bandit_router)
+    app.include_router(log_router)
     app.include_router(lifecycle_router)
     app.include_router(events_router)
     app.include_router(stats_router)

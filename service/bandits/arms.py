@@ -23,7 +23,7 @@ from sqlalchemy.orm.attributes import flag_modified
 
 from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.linucb import LinUCB
-from caldec.service.bandits import versions
+from caldec.service.bandits import blobs, versions
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from caldec.service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
 from caldec.service.bandits.service import describe_policy, get_runtime
@@ -127,7 +127,7 @@ def _store(
     metrics: dict[str, Any] = {"arms": arms, "retired_arms": retired}
     changed = model is not runtime.model
     if changed:
-        state, recal = versions.model_blobs(model)
+        state, recal = blobs.model_blobs(model)
         number = versions.add_version(
             session, runtime, "arms", state, recal, runtime.log_position, runtime.n_calibration,
             runtime.refit_mark, metrics, budget=budget,

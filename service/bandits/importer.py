@@ -55,7 +55,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.errors import ModelInputError
 from caldec.models.ope.logs import CHUNK_ROUNDS, BanditLog, LogShape, LogStream, MemoryStream
-from caldec.service.bandits import repository, versions
+from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.import_stage import (
     EVENT_ID,
     Staged,
@@ -256,7 +256,7 @@ def _write(
             )
             or 0
         )
-        state, recal = versions.model_blobs(runtime.model)
+        state, recal = blobs.model_blobs(runtime.model)
         version = versions.add_version(
             session,
             runtime,

@@ -16,8 +16,8 @@ import time
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.bandits import refit, repository, versions
-from caldec.service.bandits.rewards import settle_due
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
+from caldec.service.bandits.settling import settle_due
 from caldec.service.coordination import Coordination
 from caldec.service.db import session_scope
 from caldec.service.errors import QuotaExceeded, RefitUnavailable

@@ -37,7 +37,7 @@ from sqlalchemy.orm.attributes import flag_modified
 from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.factory import new_model
 from caldec.models.bandits.linucb import LinUCB
-from caldec.service.bandits import versions
+from caldec.service.bandits import blobs, versions
 from caldec.service.bandits.arms import _current
 from caldec.service.bandits.runtime import PolicyRuntime, Registry
 from caldec.service.bandits.schemas import PolicyOut
@@ -64,15 +64,15 @@ def rollback(
             raise NotFound(f"policy {name!r} has no version {version}")
         if target.version == runtime.version and runtime.updates_since_version == 0:
             raise Conflict(f"policy {name!r} already serves version {version} as stored")
-        holder = versions.blob_holder(session, target)
+        holder = blobs.blob_holder(session, target)
         if holder is None or not holder.state:
             raise Conflict(
                 f"version {version} of policy {name!r} no longer holds its model (only the "
                 f"newest {runtime.keep_versions} versions, those they point at and the initial "
                 "one keep theirs)"
             )
-        n_arms = versions.stored_arms(holder)
-        stored = versions.model_from_version(_as_of(policy, n_arms), holder)
+        n_arms = blobs.stored_arms(holder)
+        stored = blobs.model_from_version(_as_of(policy, n_arms), holder)
         model = _with_todays_arms(stored, policy)
         metrics = {"to_version": version}
         shares = holder.version if n_arms == len(policy.arms) else None
@@ -100,7 +100,7 @@ def reset(
             .limit(1)
         ).first()
         shares = None
-        if initial is not None and versions.holds_model(initial, model):
+        if initial is not None and blobs.holds_model(initial, model):
             shares = initial.version
         return _store(session, registry, runtime, policy, model, "reset", {}, shares, budget)
 
@@ -175,7 +175,7 @@ def _store(
             runtime.n_calibration, metrics,
         )  # fmt: skip
     else:
-        state, recal = versions.model_blobs(model)
+        state, recal = blobs.model_blobs(model)
         number = versions.add_version(
             session, runtime, reason, state, recal, position, runtime.n_calibration,
             runtime.n_calibration, metrics, budget=budget,

@@ -23,7 +23,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
-from caldec.service.bandits import repository, versions
+from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import REFIT_SECONDS, REFITS
 from caldec.service.bandits.runtime import PolicyRuntime, load_runtime
 from caldec.service.db import session_scope
@@ -172,7 +172,7 @@ def _store_and_swap(
     n_calibration: int,
 ) -> RefitResult:
     snapshot.set_recalibrators(outcome.recalibrators, outcome.calibrators)
-    state, recal_blob = versions.model_blobs(snapshot)
+    state, recal_blob = blobs.model_blobs(snapshot)
     with runtime.lock, session_scope(factory) as session:
         if snapshot.config.n_arms != runtime.model.config.n_arms:  # an arm came meanwhile
             raise versions.StaleVersion(

@@ -1,4 +1,4 @@
-"""Rewards: the webhook's write path and the settling of reward windows.
+"""Rewards: the webhook's write path (the settling of reward windows: ``settling.py``).
 
 What the learner learns for an event is one row in ``rewards`` (its id is the log position):
 
@@ -51,7 +51,6 @@ from caldec.service.errors import (
 from caldec.service.schemas import as_utc
 
 log = logging.getLogger("caldec.rewards")
-SETTLE_BATCH = 2000
 
 
 def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> UsedFor:
@@ -61,7 +60,7 @@ def _used_for(runtime: PolicyRuntime, is_calibration: bool) -> UsedFor:
 
 
 @contextmanager
-def _locked(
+def reward_locks(
     runtimes: list[PolicyRuntime], coordination: Coordination, session: Session
 ) -> Iterator[None]:
     """The runtime locks (in policy order) and the database ordering lock, until the commit."""
@@ -113,7 +112,7 @@ def record_rewards(
                 raise InvalidInput(
                     f"policy {runtime.name!r} {reason} (event {decision.event_id!r})"
                 )
-        with _locked(list(runtimes.values()), coordination, session):
+        with reward_locks(list(runtimes.values()), coordination, session):
             for decision in decisions.values():  # an arm added by another process, not loaded
                 runtime = runtimes[decision.policy_id]
                 if decision.arm_index >= runtime.model.config.n_arms:
@@ -342,68 +341,3 @@ def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> Non
             log.info("inline refit of %s skipped: %s", runtime.name, exc.message)
         except Exception:  # the rewards are recorded; a failed refit must not fail the request
             log.exception("inline refit of %s failed; serving model unchanged", runtime.name)
-
-
-def settle_due(
-    factory: sessionmaker[Session],
-    runtime: PolicyRuntime,
-    coordination: Coordination,
-    *,
-    apply: bool,
-    now: datetime | None = None,
-) -> int:
-    """Settle the events whose reward window has closed; how many were settled.
-
-    Each gets the sum of its ``part`` rewards (sum mode) or the policy's default reward (when
-    it has one and the event got no reward), then is marked settled. With ``apply`` (the
-    learner) the new rows are applied to the model in log order.
-    """
-    rules = runtime.rules
-    if rules.window is None:
-        return 0
-    settled = 0
-    while True:
-        with session_scope(factory) as session, _locked([runtime], coordination, session):
-            moment = now or utcnow()
-            due = repository.due_to_settle(
-                session, runtime.policy_id, moment - timedelta(seconds=rules.window), SETTLE_BATCH
-            )
-            if not due:
-                return settled
-            ids = [d.id for d in due]
-            learned = repository.rewards_by_decision(session, ids)
-            sums = repository.part_sums(session, ids) if rules.combine == "sum" else {}
-            sources: dict[str, int] = defaultdict(int)
-            values: list[tuple[str, float]] = []
-            for decision in due:
-                if decision.id in learned:
-                    continue
-                if decision.id in sums:
-                    value, source = sums[decision.id], "sum"
-                elif rules.default is not None:
-                    value, source = rules.default, "default"
-                else:
-                    continue
-                session.add(
-                    RewardRow(
-                        decision_id=decision.id,
-                        policy_id=runtime.policy_id,
-                        reward=value,
-                        source=source,
-                        created_at=moment,
-                    )
-                )
-                sources[source] += 1
-                values.append((decision.arm, value))
-            session.flush()
-            repository.mark_settled(session, ids)
-            session.commit()
-            if apply:
-                runtime.apply_logged(session)
-        for source, n in sources.items():
-            REWARDS.labels(runtime.name, source).inc(n)
-        for arm, value in values:
-            count_learned(runtime.name, arm, value)
-        settled += len(due)
-        if len(due) < SETTLE_BATCH:
-            return settled

@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from caldec.models.bandits.features import FeatureSchema
 from caldec.models.bandits.serving import ServedPolicy, ServingRules
 from caldec.models.errors import ModelInputError
-from caldec.service.bandits import repository, versions
+from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import QUARANTINED
 from caldec.service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
 from caldec.service.bandits.tables import PolicyRow
@@ -201,7 +201,7 @@ def load_runtime(session: Session, policy: PolicyRow, *, replay: bool = True) ->
         arms=list(policy.arms),
         n_features=policy.n_features,
         params=dict(policy.params),
-        model=versions.model_from_version(policy, version),
+        model=blobs.model_from_version(policy, version),
         version=version.version,
         log_position=version.log_position,
         n_calibration=version.n_calibration,

@@ -13,14 +13,13 @@ import hashlib
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import orjson
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.models.errors import ModelInputError
-from caldec.service.bandits import decision_log, events, repository, versions
+from caldec.service.bandits import blobs, decision_log, events, repository, versions
 from caldec.service.bandits.metrics import DECISIONS
+from caldec.service.bandits.request_checks import eligible_arms, scored_context
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from caldec.service.bandits.schemas import (
     ChooseArmRequest,
@@ -89,7 +88,7 @@ def create_policy(
             initial = versions.initial_version(policy)
             if max_blob_bytes is not None:
                 size = len(initial.state) + len(initial.recalibrator or b"")
-                versions.check_blob_budget(session, size, max_blob_bytes, what="its first model")
+                blobs.check_blob_budget(session, size, max_blob_bytes, what="its first model")
             session.add(initial)
             session.commit()
         except IntegrityError as exc:
@@ -233,87 +232,6 @@ def list_versions(
         return out, cursor
 
 
-def eligible_arms(runtime: PolicyRuntime, request: ChooseArmRequest) -> list[int] | None:
-    """The indices of the arms this request may choose from (``None``: every arm), after
-    checking the names: ``arms`` (a subset) or ``excluded_arms``, minus retired arms."""
-    index = runtime.arm_index
-    named = request.arms if request.arms is not None else request.excluded_arms
-    if named is not None:
-        unknown = sorted(set(named) - set(index))
-        if unknown:
-            raise InvalidInput(f"unknown arm(s): {', '.join(unknown)}")
-        if len(set(named)) != len(named):
-            raise InvalidInput("an arm is named twice")
-    retired = runtime.retired
-    if request.arms is not None:
-        chosen = [index[a] for a in runtime.arms if a in set(request.arms) and a not in retired]
-    elif request.excluded_arms or retired:
-        excluded = set(request.excluded_arms or ()) | retired
-        chosen = [index[a] for a in runtime.arms if a not in excluded]
-    else:
-        return None
-    if not chosen:
-        raise InvalidInput("no eligible arm is left to choose from (all excluded or retired)")
-    return None if len(chosen) == len(runtime.arms) else chosen
-
-
-def _context(
-    runtime: PolicyRuntime, request: ChooseArmRequest, eligible: list[int] | None
-) -> tuple[Any, np.ndarray[Any, Any]]:
-    """The context as stored (JSON) and as scored (array), after checking its shape; with
-    per-arm contexts only the eligible arms' are needed (the others score as zeros, unused)."""
-    d = runtime.n_features
-    if request.context is not None:
-        vector = _vector(runtime, request.context, "context")
-        if len(vector) != d:
-            raise InvalidInput(f"context has {len(vector)} values, policy expects {d}")
-        return vector, _bounded(runtime, np.asarray(vector, dtype=float))
-    contexts = {
-        arm: _vector(runtime, c, f"contexts[{arm}]") for arm, c in (request.contexts or {}).items()
-    }
-    unknown = sorted(set(contexts) - set(runtime.arms))
-    if unknown:
-        raise InvalidInput(f"unknown arm(s) in contexts: {', '.join(unknown)}")
-    needed = runtime.arms if eligible is None else [runtime.arms[i] for i in eligible]
-    missing = [arm for arm in needed if arm not in contexts]
-    if missing:
-        raise InvalidInput(f"contexts is missing arm(s): {', '.join(missing)}")
-    bad = [arm for arm in contexts if len(contexts[arm]) != d]
-    if bad:
-        raise InvalidInput(f"contexts for {', '.join(bad)} must have {d} values")
-    stored = {arm: list(contexts[arm]) for arm in runtime.arms if arm in contexts}
-    zeros = [0.0] * d
-    matrix = np.array([stored.get(arm, zeros) for arm in runtime.arms], dtype=np.float64)
-    return stored, _bounded(runtime, matrix)
-
-
-def _vector(runtime: PolicyRuntime, context: Any, where: str) -> list[float]:
-    """A context as the vector the model scores (and the log stores): as given, or a JSON
-    object encoded by the policy's feature schema."""
-    if not isinstance(context, dict):
-        return list(context)
-    schema = runtime.features
-    if schema is None:
-        raise InvalidInput(
-            f"{where} is an object, but this policy declares no features (give a list of "
-            f"{runtime.n_features} numbers, or create the policy with 'features')"
-        )
-    try:
-        return [float(v) for v in schema.encode(context)]
-    except ModelInputError as exc:
-        raise InvalidInput(f"{where}: {exc}") from exc
-
-
-def _bounded(runtime: PolicyRuntime, x: np.ndarray[Any, Any]) -> np.ndarray[Any, Any]:
-    """``x`` when every value is within the policy's ``feature_bound``, else 422."""
-    bound = runtime.rules.feature_bound
-    if x.size and (float(x.max()) > bound or float(x.min()) < -bound):
-        raise InvalidInput(
-            f"context values must lie in [-{bound:g}, {bound:g}] (the policy's feature_bound)"
-        )
-    return x
-
-
 def request_sha(request: ChooseArmRequest) -> str:
     """The fingerprint of a ``/choose-arm`` request as sent (its policy is the row's): what a
     retry must repeat to get the stored decision back."""
@@ -352,7 +270,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
                 "unarchive serves it again"
             )
         eligible = eligible_arms(runtime, request)
-        stored, x = _context(runtime, request, eligible)
+        stored, x = scored_context(runtime, request, eligible)
         choice, scores = runtime.choose(x, event_id, eligible)
         version = runtime.version
         arms = runtime.arms

@@ -19,7 +19,8 @@ from fastapi import APIRouter, Query
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.bandits.router import PolicyName, _known_name, _utc
+from caldec.service.bandits.log_router import _utc
+from caldec.service.bandits.router import PolicyName, _known_name
 from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
 from caldec.service.db import session_scope
 from caldec.service.deps import ReadKey, SessionFactoryDep, check_policy

@@ -63,13 +63,12 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
 ) -> None:
     """A CalLinUCB policy stored before migration 0005 (old parameters, a recalibrator fit to the
     posterior of the mean) loads after the upgrade, as LinUCB until its next refit."""
+    from sqlalchemy import text
     from sqlalchemy.orm import Session
 
     from caldec.models.persistence import encode_state
     from caldec.service.bandits.runtime import load_runtime
     from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
-    from sqlalchemy import text
-
     from caldec.service.bandits.versions import initial_version
     from caldec.service.db import utcnow
 

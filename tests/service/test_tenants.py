@@ -167,7 +167,9 @@ def test_an_id_used_by_two_readable_policies_must_be_named(tenants: Tenants) -> 
     assert tenants.admin.get("/events/shared-7?policy=alpha").json()["reward"]["reward"] == 1.0
     assert tenants.admin.get("/events/shared-7?policy=beta").json()["reward"] is None
     # the body's policy applies to every event that names none
-    top = tenants.admin.reward({"policy": "beta", "events": [{"event_id": "shared-7", "reward": 3.0}]})
+    top = tenants.admin.reward(
+        {"policy": "beta", "events": [{"event_id": "shared-7", "reward": 3.0}]}
+    )
     assert top.status_code == 200 and top.json()["results"][0]["policy"] == "beta"
 
 

@@ -19,7 +19,7 @@ from caldec.cli.main import app
 from caldec.models.bandits.factory import CALLINUCB_DEFAULTS, new_model
 from caldec.models.ope.logs import open_log
 from caldec.service.app import create_app
-from caldec.service.bandits import repository, versions
+from caldec.service.bandits import blobs, repository
 from caldec.service.bandits.import_stage import forecast_row
 from caldec.service.bandits.importer import import_log
 from caldec.service.bandits.jobs import sync_from_database
@@ -167,7 +167,7 @@ def test_a_reward_logged_while_the_import_stages_is_learned_by_its_version(
                 ModelVersionRow.policy_id == policy.id, ModelVersionRow.version == 1
             )
         ).one()
-        model = versions.model_from_version(policy, first)
+        model = blobs.model_from_version(policy, first)
         rewards = repository.rewards_after(session, policy.id, 0)
         for row in rewards:
             model.update(row.arm_index, np.asarray(row.context), row.reward)

@@ -10,8 +10,8 @@ import numpy as np
 from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 
-from caldec.service.bandits.rewards import settle_due
 from caldec.service.bandits.runtime import load_runtime
+from caldec.service.bandits.settling import settle_due
 from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
 from tests.service.bandits.test_api import assert_error, choose, create
 

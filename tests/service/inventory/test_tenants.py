@@ -6,31 +6,27 @@ in process on SQLite and PostgreSQL, and against a real ``caldec serve`` on both
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import pandas as pd
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import MetaData, Table, create_engine, func, insert, select, text
+from sqlalchemy import create_engine, func, select
 
 from caldec.models.datasets.favorita import SalesPanel
 from caldec.service.app import create_app
 from caldec.service.auth.keys import create_key
 from caldec.service.db import make_engine, make_session_factory
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
-from caldec.service.migrate import upgrade
 from caldec.service.signatures import HEADER, sign
 from tests.service.bandits.test_api import row_counts
 from tests.service.conftest import make_settings
-from tests.service.live_server import DATABASES, ENV, SECRET, _database
-from tests.service.test_durability import _free_port, start_server
+from tests.service.live_server import SECRET
 
 SCOPES = ["admin", "decide", "feedback"]
 SHOP = {"inventory_shelf_life": 5, "inventory_candidates": 300, "inventory_samples": 40}
@@ -356,123 +352,3 @@ def test_open_mode_is_unchanged(migrated_url: str, artifact: tuple[Path, SalesPa
         assert client.get("/inventory/kpis").status_code == 200
         assert client.get("/events/o-1", params={"store": "s1"}).json()["outcome"] is not None
         assert caller.key == ""
-
-
-# ------------------------------------------------------------------ a real caldec serve
-@pytest.fixture(scope="module", params=DATABASES)
-def live_shop(
-    request: pytest.FixtureRequest,
-    tmp_path_factory: pytest.TempPathFactory,
-    artifact: tuple[Path, SalesPanel],
-) -> Iterator[Shop]:
-    tmp = tmp_path_factory.mktemp(f"tenants-{request.param}")
-    with _database(request, tmp) as url:
-        upgrade(url)
-        keys = make_keys(url)
-        port = _free_port()
-        env = {
-            **ENV,
-            "CALDEC_DATABASE_URL": url,
-            "CALDEC_PORT": str(port),
-            "CALDEC_AUTH": "keys",
-            "CALDEC_KEY_CACHE_SECONDS": "0",
-            "CALDEC_INVENTORY_MODEL": str(artifact[0]),
-            **{f"CALDEC_{name.upper()}": str(value) for name, value in SHOP.items()},
-        }
-        log = tmp / "server.log"
-        proc = start_server(env, port, log, wait=180)
-        base = f"http://127.0.0.1:{port}"
-
-        def post_raw(path: str, raw: bytes, headers: dict[str, str]) -> Any:
-            return httpx.post(base + path, content=raw, headers=headers, timeout=60)
-
-        def get_raw(path: str, params: dict[str, Any], headers: dict[str, str]) -> Any:
-            return httpx.get(base + path, params=params, headers=headers, timeout=60)
-
-        try:
-            yield Shop(url, keys, artifact[1], post_raw, get_raw)
-        finally:
-            proc.terminate()
-            proc.wait(timeout=30)
-        text_ = log.read_text(errors="replace")
-        assert "unhandled error" not in text_ and "Traceback" not in text_, text_[-3000:]
-
-
-@pytest.fixture
-def fresh_live_shop(live_shop: Shop) -> Shop:
-    """The module's server with its inventory rows cleared (each scenario starts empty)."""
-    engine = create_engine(live_shop.url)
-    with engine.begin() as conn:
-        conn.execute(SalesRow.__table__.delete())
-        conn.execute(OrderRow.__table__.delete())
-    engine.dispose()
-    return live_shop
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("scenario", SCENARIOS, ids=lambda s: s.__name__)
-def test_against_a_real_server(fresh_live_shop: Shop, scenario: Any) -> None:
-    scenario(fresh_live_shop)
-
-
-# ------------------------------------------------------------------ migration 0009
-def test_an_old_key_keeps_the_inventory_access_it_had(database_url: str) -> None:
-    """Keys made before grants existed: one for every policy keeps inventory access, one
-    limited to policies has none (it should never have had it)."""
-    upgrade(database_url, "0008")
-    engine = create_engine(database_url)
-    keys = Table("api_keys", MetaData(), autoload_with=engine)  # as revision 0008 made it
-    with engine.begin() as conn:
-        for key_id, policies in (("old-all", None), ("old-alpha", ["alpha"])):
-            conn.execute(
-                insert(keys).values(
-                    key_id=key_id, secret_sha256="0" * 64, name=key_id, scopes=["decide"],
-                    policies=policies, created_at=dt.datetime.now(dt.UTC),
-                )
-            )  # fmt: skip
-    upgrade(database_url)
-    with engine.connect() as conn:
-        rows = dict(conn.execute(text("SELECT key_id, inventory FROM api_keys")).all())
-        stores = set(conn.execute(text("SELECT stores FROM api_keys")).scalars())
-    engine.dispose()
-    assert {k: bool(v) for k, v in rows.items()} == {"old-all": True, "old-alpha": False}
-    assert stores == {None}
-
-
-# ------------------------------------------------------------------ caldec keys
-def test_keys_create_takes_the_inventory_grant_and_stores(
-    migrated_url: str, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    from typer.testing import CliRunner
-
-    from caldec.service.cli import app as cli
-
-    monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
-    with TestClient(create_app(make_settings(migrated_url))) as client:  # --policy needs one
-        policy = {"name": "alpha", "algorithm": "linucb", "arms": ["a", "b"], "n_features": 2}
-        assert client.post("/policies", json=policy).status_code == 201
-    runner = CliRunner()
-
-    def create(*args: str) -> Any:
-        return runner.invoke(cli, ["keys", "create", "--name", "k", "--scope", "decide", *args])
-
-    made = {
-        flags: json.loads(create(*flags).stdout)
-        for flags in [(), ("--no-inventory",), ("--store", "s1", "--store", "s2"),
-                      ("--policy", "alpha"), ("--policy", "alpha", "--inventory")]
-    }  # fmt: skip
-    assert {flags: (k["inventory"], k["stores"]) for flags, k in made.items()} == {
-        (): (True, None),
-        ("--no-inventory",): (False, None),
-        ("--store", "s1", "--store", "s2"): (True, ["s1", "s2"]),
-        ("--policy", "alpha"): (False, None),  # a key limited to policies: no inventory
-        ("--policy", "alpha", "--inventory"): (True, None),
-    }
-    listed = json.loads(runner.invoke(cli, ["keys", "list"]).stdout)
-    assert [(k["inventory"], k["stores"]) for k in listed] == [
-        (k["inventory"], k["stores"]) for k in made.values()
-    ]
-    for bad in (("--store", "s1", "--no-inventory"), ("--store", "not a store")):
-        refused = create(*bad)
-        assert refused.exit_code == 2 and "store" in refused.output, refused.output
-    assert len(json.loads(runner.invoke(cli, ["keys", "list"]).stdout)) == len(made)

@@ -39,7 +39,14 @@ def run_migrations_online() -> None:
         from sqlalchemy import create_engine
 
         engine = create_engine(url, poolclass=pool.NullPool)
+    sqlite = url.startswith("sqlite")
     with engine.connect() as connection:
+        if sqlite:
+            # a batch migration recreates a table (copy, drop, rename): with foreign keys on,
+            # dropping one that other rows refer to fails. They are off while it runs (outside
+            # a transaction, as SQLite requires) and checked once it is done.
+            connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
+            connection.commit()
         context.configure(
             connection=connection,
             target_metadata=target_metadata,
@@ -48,6 +55,14 @@ def run_migrations_online() -> None:
         )
         with context.begin_transaction():
             context.run_migrations()
+        if sqlite:
+            broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+            connection.exec_driver_sql("PRAGMA foreign_keys=ON")
+            connection.commit()
+            if broken:
+                raise RuntimeError(
+                    f"the migration broke {len(broken)} foreign key(s): {broken[:5]}"
+                )
     engine.dispose()
 
 

@@ -33,7 +33,8 @@ def get_event(
     settings: SettingsDep,
     key: ReadKey,
     policy: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
-    store: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
+    # "" names the orders made without a store
+    store: Annotated[str | None, Query(max_length=200)] = None,
     messages_after: Annotated[int, Query(ge=0, le=2**62)] = 0,
     messages_limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
 ) -> dict[str, Any]:
@@ -44,7 +45,7 @@ def get_event(
         raise NotFound(f"unknown event (event ids are {_RULE})")
     if policy is not None and store is not None:
         raise NotFound(f"unknown event {event_id!r} (name a policy or a store, not both)")
-    for name in (policy, store):
+    for name in (policy, store or None):
         if name is not None and (len(name) > 100 or not _EVENT_ID.fullmatch(name)):
             raise NotFound(f"unknown event {event_id!r}")
     limit = min(messages_limit or settings.page_limit, settings.page_limit)

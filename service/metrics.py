@@ -18,7 +18,7 @@ from prometheus_client.registry import Collector
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from caldec.service.principal import principal_of
+from caldec.service.principal import Principal, principal_of
 
 REGISTRY = CollectorRegistry()
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
@@ -71,26 +71,41 @@ def metrics(request: Request) -> Response:
         for collector in DATABASE_COLLECTORS:
             registry.register(collector)
     text = generate_latest(registry)
-    allowed = _allowed_policies(request)
-    if allowed is not None:
-        text = visible_lines(text, allowed)
+    principal = principal_of(request.scope)
+    if principal is not None and _restricted(principal):
+        text = visible_lines(text, principal.policies, inventory=_every_store(principal))
     return Response(text, media_type=CONTENT_TYPE)
 
 
 _POLICY_LABEL = re.compile(rb'policy="((?:[^"\\]|\\.)*)"')
 
 
-def _allowed_policies(request: Request) -> frozenset[str] | None:
-    principal = principal_of(request.scope)
-    return None if principal is None else principal.policies
+# series that count every tenant's traffic together: shown only to keys that see everything
+_SHARED = (b"caldec_request_duration_seconds",)
+_INVENTORY = (b"caldec_orders", b"caldec_sales")
 
 
-def visible_lines(text: bytes, allowed: frozenset[str]) -> bytes:
-    """The exposition without the samples of policies a restricted key may not see."""
+def _every_store(principal: Principal) -> bool:
+    return principal.inventory and principal.stores is None
+
+
+def _restricted(principal: Principal) -> bool:
+    return principal.policies is not None or not _every_store(principal)
+
+
+def visible_lines(text: bytes, allowed: frozenset[str] | None, *, inventory: bool = True) -> bytes:
+    """The exposition as a restricted key may see it: without the samples of policies it may
+    not use (``allowed``; ``None``: every policy), without the inventory's series unless it
+    may use every store, and without the request timings, which count every tenant's
+    requests together."""
+    hidden = _SHARED + (() if inventory else _INVENTORY)
     keep = []
     for line in text.splitlines(keepends=True):
+        name = line[7:] if line.startswith((b"# HELP ", b"# TYPE ")) else line
+        if name.startswith(hidden):
+            continue
         found = _POLICY_LABEL.search(line)
-        if found is None or found.group(1).decode() in allowed:
+        if found is None or allowed is None or found.group(1).decode() in allowed:
             keep.append(line)
     return b"".join(keep)
 

@@ -275,9 +275,16 @@ class AsyncClient:
         return out
 
     async def sales(
-        self, event_id: str, *, demand: float | None = None, sales: float | None = None
+        self,
+        event_id: str,
+        *,
+        demand: float | None = None,
+        sales: float | None = None,
+        store: str | None = None,
     ) -> dict[str, Any]:
-        out: dict[str, Any] = await self._json(calls.sales(event_id, demand, sales))
+        """An order's outcome; ``store`` names the order where its id is used in several
+        stores (order event ids are unique per store)."""
+        out: dict[str, Any] = await self._json(calls.sales(event_id, demand, sales, store))
         return out
 
     async def kpis(self, **params: Any) -> list[dict[str, Any]]:

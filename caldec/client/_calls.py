@@ -138,8 +138,10 @@ def evaluate_orders(body: dict[str, Any]) -> Call:
     return Call("POST", "/orders/evaluate", json=body, idempotent=True)  # logs nothing
 
 
-def sales(event_id: str, demand: float | None, sales: float | None) -> Call:
-    body = without_none(event_id=event_id, demand=demand, sales=sales)
+def sales(
+    event_id: str, demand: float | None, sales: float | None, store: str | None = None
+) -> Call:
+    body = without_none(event_id=event_id, demand=demand, sales=sales, store=store)
     return Call("POST", "/webhooks/sales", json=body, idempotent=True, signed=True)
 
 

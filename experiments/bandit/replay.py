@@ -89,7 +89,8 @@ def replay(
             )
             if answer.status_code == 409:
                 raise ReplayError(
-                    f"event id {event!r} was already used on {url}; pass another --event-prefix"
+                    f"event id {event!r} was already used by policy {name!r} on {url}; pass "
+                    "another --event-prefix"
                 )
             decision = _check(answer, f"choose-arm round {t}")
             arm = index[decision["arm"]]
@@ -97,7 +98,11 @@ def replay(
             _check(
                 client.post(
                     "/webhooks/reward",
-                    json={"event_id": event, "reward": float(task.rewards[t, arm])},
+                    json={
+                        "event_id": event,
+                        "policy": name,
+                        "reward": float(task.rewards[t, arm]),
+                    },
                 ),
                 f"reward round {t}",
             )

@@ -40,13 +40,32 @@ def upgrade() -> None:
     # a key made before grants existed kept inventory access exactly when it was not limited
     # to policies; it keeps it
     op.execute("UPDATE api_keys SET inventory = true WHERE policies IS NULL")
-    op.execute(
-        "UPDATE api_keys SET inventory = true WHERE CAST(policies AS TEXT) = 'null'"
-    )
+    op.execute("UPDATE api_keys SET inventory = true WHERE CAST(policies AS TEXT) = 'null'")
     op.add_column('model_versions', sa.Column('blob_version', sa.Integer(), nullable=True))
 
 
 def downgrade() -> None:
+    bind = op.get_bind()
+    for table, scope in (('decisions', 'policy_id'), ('orders', 'scope')):
+        shared = bind.execute(sa.text(
+            f"SELECT event_id FROM {table} GROUP BY event_id HAVING count(DISTINCT {scope}) > 1 "
+            "LIMIT 1"
+        )).scalar()
+        if shared is not None:
+            raise RuntimeError(
+                f"cannot downgrade below 0009: event id {shared!r} is used in several "
+                f"{'policies' if table == 'decisions' else 'stores'} of table {table}, which "
+                "0008 required to be unique"
+            )
+    # a version that shares another's blobs gets its own copy (0008 knows no pointers)
+    op.execute(
+        "UPDATE model_versions SET "
+        "state = (SELECT h.state FROM model_versions h WHERE h.policy_id = "
+        "model_versions.policy_id AND h.version = model_versions.blob_version), "
+        "recalibrator = (SELECT h.recalibrator FROM model_versions h WHERE h.policy_id = "
+        "model_versions.policy_id AND h.version = model_versions.blob_version) "
+        "WHERE blob_version IS NOT NULL"
+    )
     with op.batch_alter_table('model_versions') as batch:
         batch.drop_column('blob_version')
     with op.batch_alter_table('api_keys') as batch:

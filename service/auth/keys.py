@@ -49,6 +49,9 @@ def create_key(
         inventory = not policies or bool(stores)
     if stores and not inventory:
         raise InvalidInput("stores limit inventory access; they need the inventory grant")
+    # a key for some stores and no named policy is an inventory key: it may use no policy
+    # (an empty list, unlike None, which is every policy)
+    allowed = sorted(set(policies)) if policies else ([] if stores else None)
     unknown = sorted(set(scopes) - set(SCOPES))
     if not scopes or unknown:
         raise InvalidInput(f"scopes must be some of {', '.join(SCOPES)}; got {scopes}")
@@ -59,7 +62,7 @@ def create_key(
         secret_sha256=_sha256(secret),
         name=name,
         scopes=sorted(set(scopes)),
-        policies=sorted(set(policies)) if policies else None,
+        policies=allowed,
         inventory=inventory,
         stores=sorted(set(stores)) if stores else None,
     )
@@ -143,7 +146,7 @@ class KeyChecker:
                 return None
             if not hmac.compare_digest(row.secret_sha256, _sha256(secret)):
                 return None
-            policies = frozenset(row.policies) if row.policies else None
+            policies = None if row.policies is None else frozenset(row.policies)
             stores = frozenset(row.stores) if row.stores else None
             return Principal(
                 row.key_id, row.name, frozenset(row.scopes), policies, bool(row.inventory), stores

@@ -129,9 +129,8 @@ def check_blob_budget(
         session.rollback()
         raise QuotaExceeded(
             f"storing {what} ({new_bytes / 2**20:.1f} MiB) would take the model versions' "
-            f"blobs to {(used - freed + new_bytes) / 2**20:.1f} MiB, over the "
-            f"{budget / 2**20:.0f} MiB of CALDEC_MAX_BLOB_BYTES; delete or reset policies, or "
-            "lower CALDEC_KEEP_VERSIONS"
+            f"blobs of every policy together over the {budget / 2**20:.0f} MiB of "
+            "CALDEC_MAX_BLOB_BYTES; delete or reset policies, or lower CALDEC_KEEP_VERSIONS"
         )
 
 

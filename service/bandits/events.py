@@ -30,6 +30,11 @@ def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[s
         stored = _stored(session, row["policy_id"], event_id)
         if stored is None:  # the clash was with another process's row that is now gone
             raise Conflict(f"event_id {event_id!r} was already used")
+        if stored.request_sha is None and _imported(session, stored):
+            raise Conflict(
+                f"event_id {event_id!r} was imported (logged by another system, not answered "
+                "by this one); give this decision another event id"
+            )
         if stored.request_sha is not None and row.get("request_sha") is not None:
             same = stored.request_sha == row["request_sha"]
         else:  # logged before migration 0009: the request as it was scored
@@ -69,9 +74,23 @@ def _stored(session: Session, policy_id: int, event_id: str) -> DecisionRow | No
     ).first()
 
 
-def _answer(stored: DecisionRow) -> dict[str, Any]:
-    none: list[float | None] = [None] * len(stored.scores)
-    probabilities: list[float | None] = list(stored.probabilities or none)
+def _imported(session: Session, stored: DecisionRow) -> bool:
+    """Whether ``stored`` came from ``caldec import`` (its reward's source says so)."""
+    source = session.scalar(select(RewardRow.source).where(RewardRow.decision_id == stored.id))
+    return source == "import"
+
+
+def _answer(stored: DecisionRow, arms: list[str] | None = None) -> dict[str, Any]:
+    """The decision as ``/choose-arm`` answered it (``arms``: the policy's, to read an imported
+    round's probabilities, which cover every arm that was eligible, not just the scored one)."""
+    probabilities: list[float | None] = [None] * len(stored.scores)
+    named = stored.eligible if stored.eligible is not None else arms
+    if stored.probabilities is not None and len(stored.probabilities) == len(stored.scores):
+        probabilities = list(stored.probabilities)
+    elif stored.probabilities is not None and named is not None:
+        # an imported round: the logged arm's score, every eligible arm's probability
+        by_arm = dict(zip(named, stored.probabilities, strict=False))
+        probabilities = [by_arm.get(str(score.get("arm"))) for score in stored.scores]
     return {
         "event_id": stored.event_id,
         "arm": stored.arm,
@@ -95,10 +114,10 @@ def decision_views(
 ) -> list[dict[str, Any]]:
     """The decisions logged under ``event_id`` in the policies a key may read (``allowed``;
     ``None``: every policy), or in ``policy`` alone, with their rewards and a page of their
-    reward messages (ids above ``messages_after``)."""
+    reward messages (after the first ``messages_after`` of each)."""
     with session_scope(factory) as session:
         query = (
-            select(DecisionRow, PolicyRow.name)
+            select(DecisionRow, PolicyRow.name, PolicyRow.arms)
             .join(PolicyRow, PolicyRow.id == DecisionRow.policy_id)
             .where(DecisionRow.event_id == event_id)
             .order_by(DecisionRow.id)
@@ -107,20 +126,26 @@ def decision_views(
             query = query.where(PolicyRow.name == policy)
         rows = session.execute(query).all()
         return [
-            _decision_view(session, decision, name, messages_after, messages_limit)
-            for decision, name in rows
+            _decision_view(session, decision, name, arms, messages_after, messages_limit)
+            for decision, name, arms in rows
             if allowed is None or name in allowed
         ]
 
 
 def _decision_view(
-    session: Session, decision: DecisionRow, policy: str, after: int, limit: int
+    session: Session,
+    decision: DecisionRow,
+    policy: str,
+    arms: list[str],
+    after: int,
+    limit: int,
 ) -> dict[str, Any]:
     reward = session.scalars(select(RewardRow).where(RewardRow.decision_id == decision.id)).first()
     messages = session.scalars(
         select(RewardMessageRow)
-        .where(RewardMessageRow.decision_id == decision.id, RewardMessageRow.id > after)
+        .where(RewardMessageRow.decision_id == decision.id)
         .order_by(RewardMessageRow.id)
+        .offset(after)  # a position within this event (an id would count other tenants')
         .limit(limit + 1)
     ).all()
     more = len(messages) > limit
@@ -132,7 +157,7 @@ def _decision_view(
         "created_at": iso_utc(decision.created_at),
         "context": decision.context,
         "eligible": decision.eligible,
-        **_answer(decision),
+        **_answer(decision, list(arms)),
         # the reward the model learned (a window's sum once it closed), and every message
         "reward": None
         if reward is None
@@ -152,6 +177,6 @@ def _decision_view(
             for m in messages
         ],
         # the next page of reward messages: GET again with ?messages_after=<this>
-        "reward_messages_next": messages[-1].id if more else None,
+        "reward_messages_next": after + limit if more else None,
         "settled": decision.settled,
     }

@@ -26,11 +26,16 @@ def all_policies(session: Session) -> Sequence[PolicyRow]:
     return session.scalars(select(PolicyRow).order_by(PolicyRow.id)).all()
 
 
-def policy_page(session: Session, after: int, limit: int) -> Sequence[PolicyRow]:
-    """Up to ``limit`` policies with ids above ``after``, by id (cursor paging)."""
-    return session.scalars(
-        select(PolicyRow).where(PolicyRow.id > after).order_by(PolicyRow.id).limit(limit)
-    ).all()
+def policy_page(
+    session: Session, after: int, limit: int, allowed: frozenset[str] | None = None
+) -> Sequence[PolicyRow]:
+    """Up to ``limit`` policies with ids above ``after``, by id (cursor paging), among
+    ``allowed`` (``None``: every policy; filtered here, so that neither the page nor its
+    cursor tells a restricted key of policies it may not see)."""
+    query = select(PolicyRow).where(PolicyRow.id > after)
+    if allowed is not None:
+        query = query.where(PolicyRow.name.in_(sorted(allowed)))
+    return session.scalars(query.order_by(PolicyRow.id).limit(limit)).all()
 
 
 def all_sizes(session: Session) -> Sequence[Any]:

@@ -10,6 +10,7 @@ in-memory state is always a replay of the committed log.
 from __future__ import annotations
 
 import hashlib
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -71,9 +72,9 @@ def create_policy(
             new = model_bytes(len(request.arms), request.n_features)
             if used + new > max_model_bytes:
                 raise QuotaExceeded(
-                    f"this policy's model needs about {new / 2**20:.1f} MiB and the policies "
-                    f"already hold {used / 2**20:.1f} MiB of the {max_model_bytes / 2**20:.0f} "
-                    "MiB that CALDEC_MAX_MODEL_BYTES allows"
+                    f"this policy's model needs about {new / 2**20:.1f} MiB, more than is left "
+                    f"of the {max_model_bytes / 2**20:.0f} MiB that CALDEC_MAX_MODEL_BYTES "
+                    "allows for every policy together"
                 )
         policy = PolicyRow(
             name=request.name,
@@ -185,11 +186,13 @@ def list_policies(
     """A page of policies (ids above ``after``) that the key may see (archived ones only with
     ``archived``), and the cursor of the next page (``None`` on the last)."""
     with session_scope(factory) as session:
-        rows, cursor = _page(repository.policy_page(session, after, limit + 1), limit, "id")
+        rows, cursor = _page(
+            repository.policy_page(session, after, limit + 1, allowed), limit, "id"
+        )
         page = [
             describe_policy(session, registry, p)
             for p in rows
-            if (allowed is None or p.name in allowed) and (archived or not p.params.get("archived"))
+            if archived or not p.params.get("archived")
         ]
         return page, cursor
 
@@ -241,7 +244,11 @@ def request_sha(request: ChooseArmRequest) -> str:
         "arms": request.arms,
         "excluded_arms": request.excluded_arms,
     }
-    return hashlib.sha256(orjson.dumps(sent, option=orjson.OPT_SORT_KEYS)).hexdigest()
+    try:
+        raw = orjson.dumps(sent, option=orjson.OPT_SORT_KEYS)
+    except TypeError:  # an integer past 64 bits in a named context (refused later, or not)
+        raw = json.dumps(sent, sort_keys=True, default=str).encode()
+    return hashlib.sha256(raw).hexdigest()
 
 
 def replay_after_refusal(

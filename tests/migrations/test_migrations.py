@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import pytest
 from alembic import command
 from alembic.autogenerate import compare_metadata
 from alembic.migration import MigrationContext
@@ -152,6 +153,28 @@ def test_0009_keeps_rows_makes_event_ids_per_policy_and_keeps_old_keys_inventory
             ),
             {"now": now},
         )
+        # rows that refer to them: SQLite's table rebuild must keep them (foreign keys)
+        conn.execute(
+            text(
+                "INSERT INTO rewards (decision_id, policy_id, reward, created_at, source) "
+                "VALUES (1, 1, 1.5, :now, 'webhook')"
+            ),
+            {"now": now},
+        )
+        conn.execute(
+            text(
+                "INSERT INTO reward_messages (decision_id, policy_id, reward_key, reward, kind, "
+                "created_at) VALUES (1, 1, 'r1', 0.5, 'late', :now)"
+            ),
+            {"now": now},
+        )
+        conn.execute(
+            text(
+                "INSERT INTO sales_outcomes (order_id, demand, sales, waste, stockouts, "
+                "created_at) VALUES (1, 3, 3, 0, 0, :now)"
+            ),
+            {"now": now},
+        )
         for key_id, policies in (("k_all", None), ("k_alpha", '["alpha"]')):
             conn.execute(
                 text(
@@ -178,4 +201,25 @@ def test_0009_keeps_rows_makes_event_ids_per_policy_and_keeps_old_keys_inventory
         raise AssertionError("a policy reused one of its own event ids")
     except IntegrityError:
         pass
+    with engine.begin() as conn:
+        assert conn.scalar(text("SELECT count(*) FROM rewards")) == 1
+        assert conn.scalar(text("SELECT count(*) FROM reward_messages")) == 1
+        assert conn.scalar(text("SELECT count(*) FROM sales_outcomes")) == 1
+    # downgrading: refused while an id is shared by two policies, then pointers get copies
+    with pytest.raises(RuntimeError, match="several policies"):
+        command.downgrade(config, "0008")
+    version = text(
+        "INSERT INTO model_versions (policy_id, version, reason, state, log_position, "
+        "n_calibration, refit_mark, metrics, created_at, blob_version) VALUES (1, :v, 'x', :s, "
+        "0, 0, 0, '{}', :now, :b)"
+    )
+    with engine.begin() as conn:
+        conn.execute(text("DELETE FROM decisions WHERE policy_id = 2"))
+        conn.execute(version, {"v": 1, "s": b"blob", "now": now, "b": None})
+        conn.execute(version, {"v": 2, "s": b"", "now": now, "b": 1})
+    command.downgrade(config, "0008")
+    with engine.begin() as conn:
+        states = conn.execute(text("SELECT version, state FROM model_versions")).all()
+        assert sorted((v, bytes(s)) for v, s in states) == [(1, b"blob"), (2, b"blob")]
+        assert conn.scalar(text("SELECT count(*) FROM rewards")) == 1
     engine.dispose()

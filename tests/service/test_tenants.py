@@ -73,6 +73,7 @@ class Tenants:
     admin: Caller  # every policy
     alpha: Caller  # limited to policies alpha, alpha-sum and alpha-first
     beta: Caller  # limited to policy beta
+    shop: Caller  # inventory of store s7 only: no policy
 
 
 @pytest.fixture(scope="module", params=DATABASES)
@@ -88,12 +89,14 @@ def tenants(
         admin, _ = create_key(factory, "ops", scopes, None)
         alpha, _ = create_key(factory, "alpha-team", scopes, ["alpha", "alpha-sum", "alpha-first"])
         beta, _ = create_key(factory, "beta-team", scopes, ["beta"])
+        shop, _ = create_key(factory, "shop-7", scopes, None, stores=["s7"])
         engine.dispose()
         port = _free_port()
         live = KeysLive(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
         live.start()
         try:
-            world = Tenants(live, Caller(live, admin), Caller(live, alpha), Caller(live, beta))
+            callers = [Caller(live, key) for key in (admin, alpha, beta, shop)]
+            world = Tenants(live, *callers)
             base = {"algorithm": "linucb", "arms": ["a", "b", "c"], "n_features": 2}
             for name in ("alpha", "beta"):
                 assert world.admin.post("/policies", {"name": name, **base}).status_code == 201
@@ -277,3 +280,43 @@ def test_stats_take_the_bounds_their_message_states(tenants: Tenants) -> None:
         response = tenants.alpha.get(f"/policies/alpha/stats?{bounds}")
         assert response.status_code == 200, response.text
     assert_4xx(tenants.alpha.get("/policies/alpha/stats?from=1969-12-31T00:00:00Z"), 422)
+
+
+def test_a_key_for_one_store_uses_no_policy(tenants: Tenants) -> None:
+    assert tenants.beta.choose("beta", "beta-shop-1").status_code == 200
+    before = row_counts(tenants.live.url)
+    assert_4xx(tenants.shop.choose("beta", "shop-1"), 403)
+    _same_refusal(
+        tenants.shop.choose("beta", "shop-1"), tenants.shop.choose("no-such", "shop-1"),
+        "beta", "no-such",
+    )  # fmt: skip
+    assert_4xx(tenants.shop.reward({"event_id": "beta-shop-1", "reward": 1.0}), 404)
+    assert_4xx(tenants.shop.get("/events/beta-shop-1"), 404)
+    assert tenants.shop.get("/policies").json() == []
+    assert row_counts(tenants.live.url) == before
+
+
+def test_the_policy_list_and_its_cursor_name_only_the_keys_policies(tenants: Tenants) -> None:
+    names = [p["name"] for p in tenants.admin.get("/policies").json()]
+    assert names[0] == "alpha" and "beta" in names
+    page = tenants.beta.get("/policies?limit=1")
+    assert [p["name"] for p in page.json()] == ["beta"]
+    assert "x-next-cursor" not in page.headers  # no other policy behind it
+    walked = tenants.beta.get("/policies?after=0&limit=1000")
+    assert [p["name"] for p in walked.json()] == ["beta"]
+
+
+def test_metrics_show_a_restricted_key_neither_other_tenants_nor_shared_series(
+    tenants: Tenants,
+) -> None:
+    text = tenants.alpha.get("/metrics").text
+    assert 'policy="beta"' not in text and "caldec_orders" not in text
+    assert "caldec_request_duration_seconds" not in text
+    assert 'policy="beta"' in tenants.admin.get("/metrics").text
+
+
+def test_an_oversized_integer_in_a_named_context_is_a_4xx(tenants: Tenants) -> None:
+    before = row_counts(tenants.live.url)
+    body = {"policy": "alpha", "event_id": "big-1", "context": {"x": 10**29}}
+    assert_4xx(tenants.alpha.post("/choose-arm", body))
+    assert row_counts(tenants.live.url) == before

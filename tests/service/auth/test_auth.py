@@ -184,4 +184,10 @@ def test_authentication_comes_before_the_body_and_hides_other_policies(locked) -
     # /metrics for a key restricted to policy a names no other policy
     text = client.get("/metrics", headers=_auth(keys["metrics_a"])).text
     assert 'policy="a"' in text and 'policy="b"' not in text
-    assert 'policy="b"' in client.get("/metrics", headers=_auth(keys["admin"])).text
+    # nor the inventory's series (no inventory grant), nor the timings of every tenant's
+    # requests together
+    assert "caldec_orders" not in text and "caldec_sales" not in text
+    assert "caldec_request_duration_seconds" not in text
+    full = client.get("/metrics", headers=_auth(keys["admin"])).text
+    assert 'policy="b"' in full and "caldec_request_duration_seconds" in full
+    assert "caldec_orders" in full

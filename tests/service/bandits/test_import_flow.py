@@ -88,6 +88,29 @@ def test_a_valid_dsjson_import_is_learned_as_the_api_would(
     assert exported.status_code == 200 and len(exported.text.splitlines()) == 200
 
 
+def test_an_imported_round_reads_back_and_its_id_is_no_retry(
+    client: TestClient, cli_env: str, tmp_path: Path
+) -> None:
+    create(client, algorithm="linucb")
+    lines = dsjson_lines(20, seed=2)
+    assert _import(write_dsjson(tmp_path / "log.jsonl", lines), "dsjson").exit_code == 0
+    first = lines[0]
+    event = client.get(f"/events/{first['EventId']}")
+    assert event.status_code == 200, event.text
+    view = event.json()
+    assert view["arm"] == "abc"[first["_label_Action"] - 1]
+    assert view["reward"]["source"] == "import"
+    # the logged arm's score carries the probability the other system logged for it
+    assert view["scores"][0]["probability"] == pytest.approx(first["_label_probability"])
+    # not an answer of this service: the same id and context decide nothing, 409
+    before = row_counts(cli_env)
+    x = [first["c"]["x"][f"f{j}"] for j in range(4)]
+    again = client.post("/choose-arm", json={"policy": "p", "context": x, "event_id": "ev-0"})
+    assert again.status_code == 409, again.text
+    assert set(again.json()) == {"type", "detail"} and "imported" in again.json()["detail"]
+    assert row_counts(cli_env) == before
+
+
 def test_an_npz_with_unlogged_distributions_and_eligible_sets_imports_and_evaluates(
     client: TestClient, cli_env: str, tmp_path: Path
 ) -> None:

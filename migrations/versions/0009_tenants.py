@@ -22,15 +22,14 @@ def upgrade() -> None:
     with op.batch_alter_table('decisions') as batch:
         batch.drop_constraint('uq_decisions_event_id', type_='unique')
         batch.add_column(sa.Column('request_sha', sa.String(length=64), nullable=True))
-        batch.create_unique_constraint('uq_decisions_policy_event', ['policy_id', 'event_id'])
-        batch.create_index('ix_decisions_event_id', ['event_id'], unique=False)
+        # event_id first: the one index also serves look-ups by the id alone (across policies)
+        batch.create_unique_constraint('uq_decisions_event_policy', ['event_id', 'policy_id'])
     with op.batch_alter_table('orders') as batch:
         batch.drop_constraint('uq_orders_event_id', type_='unique')
         batch.add_column(
             sa.Column('scope', sa.String(length=100), nullable=False, server_default='')
         )
-        batch.create_unique_constraint('uq_orders_scope_event', ['scope', 'event_id'])
-        batch.create_index('ix_orders_event_id', ['event_id'], unique=False)
+        batch.create_unique_constraint('uq_orders_event_scope', ['event_id', 'scope'])
     op.execute("UPDATE orders SET scope = store WHERE store IS NOT NULL")
     with op.batch_alter_table('api_keys') as batch:
         batch.add_column(
@@ -72,12 +71,10 @@ def downgrade() -> None:
         batch.drop_column('stores')
         batch.drop_column('inventory')
     with op.batch_alter_table('orders') as batch:
-        batch.drop_index('ix_orders_event_id')
-        batch.drop_constraint('uq_orders_scope_event', type_='unique')
+        batch.drop_constraint('uq_orders_event_scope', type_='unique')
         batch.drop_column('scope')
         batch.create_unique_constraint('uq_orders_event_id', ['event_id'])
     with op.batch_alter_table('decisions') as batch:
-        batch.drop_index('ix_decisions_event_id')
-        batch.drop_constraint('uq_decisions_policy_event', type_='unique')
+        batch.drop_constraint('uq_decisions_event_policy', type_='unique')
         batch.drop_column('request_sha')
         batch.create_unique_constraint('uq_decisions_event_id', ['event_id'])

@@ -46,7 +46,7 @@ class DecisionRow(Base):
 
     id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
     # unique per policy (migration 0009): two policies' events never share a namespace
-    event_id: Mapped[str] = mapped_column(String(128), index=True)
+    event_id: Mapped[str] = mapped_column(String(128))
     policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
     context: Mapped[Any] = mapped_column(JSON)  # list (shared) or {arm: list}
     arm: Mapped[str] = mapped_column(String(100))
@@ -71,7 +71,8 @@ class DecisionRow(Base):
     request_sha: Mapped[str | None] = mapped_column(String(64), nullable=True, default=None)
 
     __table_args__ = (
-        UniqueConstraint("policy_id", "event_id", name="uq_decisions_policy_event"),
+        # event_id first: the one index also serves look-ups by the id alone (across policies)
+        UniqueConstraint("event_id", "policy_id", name="uq_decisions_event_policy"),
         Index(
             "ix_decisions_unsettled",
             "policy_id",

@@ -43,8 +43,9 @@ class OrderRow(Base):
 
     id: Mapped[int] = mapped_column(BigIntKey, primary_key=True, autoincrement=True)
     # unique per scope (migration 0009): the store, or "" for orders without one
-    __table_args__ = (UniqueConstraint("scope", "event_id", name="uq_orders_scope_event"),)
-    event_id: Mapped[str] = mapped_column(String(128), index=True)
+    # (event_id first: the one index also serves look-ups by the id alone, across stores)
+    __table_args__ = (UniqueConstraint("event_id", "scope", name="uq_orders_event_scope"),)
+    event_id: Mapped[str] = mapped_column(String(128))
     scope: Mapped[str] = mapped_column(String(100), default="", server_default="")
     item: Mapped[str] = mapped_column(String(100), index=True)
     store: Mapped[str | None] = mapped_column(String(100), nullable=True)

@@ -105,24 +105,21 @@ def calibration_rows(
     return rows[::-1]
 
 
-def decisions_by_event(session: Session, event_ids: Sequence[str]) -> dict[str, list[DecisionRow]]:
-    """The decisions logged under each id, in every policy (ids are unique per policy)."""
-    rows = session.scalars(
-        select(DecisionRow).where(DecisionRow.event_id.in_(event_ids)).order_by(DecisionRow.id)
-    ).all()
-    found: dict[str, list[DecisionRow]] = {}
-    for row in rows:
-        found.setdefault(row.event_id, []).append(row)
-    return found
-
-
-def policy_names(session: Session, policy_ids: set[int]) -> dict[int, str]:
-    if not policy_ids:
-        return {}
+def decisions_by_event(
+    session: Session, event_ids: Sequence[str]
+) -> dict[str, list[tuple[DecisionRow, str]]]:
+    """The decisions logged under each id in every policy (ids are unique per policy), each
+    with its policy's name."""
     rows = session.execute(
-        select(PolicyRow.id, PolicyRow.name).where(PolicyRow.id.in_(policy_ids))
+        select(DecisionRow, PolicyRow.name)
+        .join(PolicyRow, PolicyRow.id == DecisionRow.policy_id)
+        .where(DecisionRow.event_id.in_(event_ids))
+        .order_by(DecisionRow.id)
     ).all()
-    return {int(i): str(n) for i, n in rows}
+    found: dict[str, list[tuple[DecisionRow, str]]] = {}
+    for decision, name in rows:
+        found.setdefault(decision.event_id, []).append((decision, name))
+    return found
 
 
 def rewards_by_decision(session: Session, decision_ids: Sequence[int]) -> dict[int, RewardRow]:

@@ -93,10 +93,7 @@ def record_rewards(
     ids = list(dict.fromkeys(item.event_id for item in events))
     with session_scope(factory) as session:
         candidates = repository.decisions_by_event(session, ids)
-        names = repository.policy_names(
-            session, {d.policy_id for rows in candidates.values() for d in rows}
-        )
-        decisions, values = _resolve(events, candidates, names, allowed_policies)
+        decisions, values = _resolve(events, candidates, allowed_policies)
         runtimes: dict[int, PolicyRuntime] = {}
         for decision in decisions.values():
             if decision.policy_id not in runtimes:
@@ -147,8 +144,7 @@ def record_rewards(
 
 def _resolve(
     events: list[RewardEvent],
-    candidates: dict[str, list[DecisionRow]],
-    names: dict[int, str],
+    candidates: dict[str, list[tuple[DecisionRow, str]]],
     allowed: frozenset[str] | None,
 ) -> tuple[dict[int, DecisionRow], dict[tuple[int, str], float]]:
     """Each event's decision among those the key may see, and the rewards by (decision,
@@ -160,9 +156,8 @@ def _resolve(
     for item in events:
         visible = [
             d
-            for d in candidates.get(item.event_id, ())
-            if (allowed is None or names[d.policy_id] in allowed)
-            and (item.policy is None or names[d.policy_id] == item.policy)
+            for d, name in candidates.get(item.event_id, ())
+            if (allowed is None or name in allowed) and item.policy in (None, name)
         ]
         if not visible:
             if item.event_id not in unknown:

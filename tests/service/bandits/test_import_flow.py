@@ -13,9 +13,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
-from typer.testing import CliRunner
 
-from caldec.cli.main import app
 from caldec.models.bandits.factory import CALLINUCB_DEFAULTS, new_model
 from caldec.models.ope.logs import open_log
 from caldec.service.app import create_app
@@ -29,27 +27,14 @@ from caldec.service.errors import InvalidInput
 from tests.service.bandits.test_api import create, row_counts
 from tests.service.bandits.test_import_rules import (
     N,
+    _cli,
+    _import,
     assert_refused,
     dsjson_lines,
     obp_arrays,
     write_dsjson,
 )
 from tests.service.conftest import make_settings
-
-
-@pytest.fixture
-def cli_env(migrated_url: str, monkeypatch: pytest.MonkeyPatch) -> str:
-    monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
-    return migrated_url
-
-
-def _cli(*args: str) -> Any:
-    return CliRunner().invoke(app, list(args), catch_exceptions=False)
-
-
-def _import(path: Path, fmt: str, *extra: str) -> Any:
-    return _cli("import", "--log", str(path), "--format", fmt, "--policy", "p", *extra)
-
 
 # -- valid imports ---------------------------------------------------------------------------
 

@@ -92,12 +92,6 @@ def obp_records(n: int = N) -> list[dict[str, Any]]:
     ]
 
 
-@pytest.fixture
-def cli_env(migrated_url: str, monkeypatch: pytest.MonkeyPatch) -> str:
-    monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
-    return migrated_url
-
-
 def _cli(*args: str) -> Any:
     return CliRunner().invoke(app, list(args), catch_exceptions=False)
 

@@ -94,12 +94,6 @@ def test_an_unknown_policy_has_no_log(client: TestClient) -> None:
     assert_error(client.get("/policies/bad%00name/log"), 404, "not_found")
 
 
-@pytest.fixture
-def cli_env(migrated_url: str, monkeypatch: pytest.MonkeyPatch) -> str:
-    monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
-    return migrated_url
-
-
 def _cli(*args: str) -> Any:
     return CliRunner().invoke(app, list(args), catch_exceptions=False)
 

@@ -7,6 +7,7 @@ import sys
 
 import typer
 
+from caldec.cli import inventory_count  # noqa: F401  (registers import and compare)
 from caldec.cli.bandit import bench_bandit, replay_bandit
 from caldec.cli.data import data_app
 from caldec.cli.inventory import inventory_app, replay_inventory

@@ -63,12 +63,19 @@ class TrueDemand:
     dispersion: float
 
     def sample(
-        self, item_nbr: int, days: np.ndarray, n: int, rng: np.random.Generator
+        self,
+        item_nbr: int,
+        days: np.ndarray,
+        n: int,
+        rng: np.random.Generator,
+        store: int | None = None,
     ) -> np.ndarray:
         """``(n, len(days))`` draws of the item's demand summed over stores (what the panel
-        holds), days given as positions in ``dates``."""
+        holds), or in one ``store`` (its ``store_nbr``), days given as positions in ``dates``."""
         k = int(np.flatnonzero(self.item_nbr == item_nbr)[0])
         mean = self.mean[:, days, k]  # (stores, H)
+        if store is not None:
+            mean = mean[store - 1 : store]
         p = self.dispersion / (self.dispersion + mean)
         draws = rng.negative_binomial(self.dispersion, p, size=(n, *mean.shape))
         return np.asarray(draws.sum(axis=1), dtype=np.float64)

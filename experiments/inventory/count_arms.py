@@ -1,0 +1,148 @@
+"""Like-for-like planners on the count forecaster (``models.inventory.count_forecaster``), in
+process: every arm plays the same store (``experiments.inventory.store``) on the same demand with
+the same issuing draws for a seed, and every forecast arm is given the same forecast mean.
+
+Arms:
+- ``calibrated``: MPC on scenarios from the negative binomial, through the served recalibrators,
+  joint over the days ahead (the Gaussian copula of the measured error correlation);
+- ``calibrated-independent``: the same marginals with the days ahead drawn independently;
+- ``uncalibrated``: MPC on the model's own Poisson, days independent;
+- ``heuristic``: order up to 1.5 x the forecast mean (the paper's baseline, given this forecast);
+- ``heuristic-true-mean`` and ``oracle`` (synthetic files only): the heuristic given the true
+  mean, and MPC given the true distribution.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+from rich.progress import Progress
+
+from caldec.experiments.inventory.store import Store
+from caldec.models import __version__
+from caldec.models.datasets.favorita import Calendar, SalesPanel
+from caldec.models.datasets.favorita_synth import TrueDemand
+from caldec.models.datasets.known_ahead import KnownAhead
+from caldec.models.inventory import count_distribution as nb
+from caldec.models.inventory.count_features import HISTORY
+from caldec.models.inventory.count_forecaster import CountForecaster, panel_rows
+from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
+from caldec.models.inventory.replenishment import Replenishment
+
+FORECAST_ARMS = ("calibrated", "calibrated-independent", "uncalibrated", "heuristic")
+TRUTH_ARMS = ("oracle", "heuristic-true-mean")
+
+
+def test_order_days(panel: SalesPanel, calendar: Calendar) -> np.ndarray[Any, Any]:
+    days = np.flatnonzero(calendar.test_days(panel.dates))
+    return days[days >= HISTORY]
+
+
+class _Truth:
+    """The synthetic files' true demand of the panel's series, by panel day."""
+
+    def __init__(self, truth: TrueDemand, panel: SalesPanel, horizon: int) -> None:
+        self.truth, self.panel, self.horizon = truth, panel, horizon
+        self.where = truth.dates.get_indexer(panel.dates)
+        if np.any(self.where < 0):
+            raise ValueError("the generator's dates do not cover the panel")
+
+    def ahead(self, day: int) -> np.ndarray[Any, Any]:
+        last = self.truth.dates.size - 1
+        return np.asarray(np.minimum(self.where[day] + np.arange(self.horizon), last))
+
+    def mean(self, k: int, day: int) -> np.ndarray[Any, Any]:
+        item = int(np.flatnonzero(self.truth.item_nbr == self.panel.items[k])[0])
+        means = self.truth.mean[:, self.ahead(day), item]
+        if self.panel.stores is not None:
+            return np.asarray(means[self.panel.stores[k] - 1])
+        return np.asarray(means.sum(axis=0))
+
+    def sample(self, k: int, day: int, n: int, rng: np.random.Generator) -> np.ndarray[Any, Any]:
+        store = None if self.panel.stores is None else self.panel.stores[k]
+        return self.truth.sample(int(self.panel.items[k]), self.ahead(day), n, rng, store=store)
+
+
+def run_count_arm(
+    arm: str,
+    seed: int,
+    panel: SalesPanel,
+    known: KnownAhead,
+    model: CountForecaster,
+    rules: Replenishment,
+    calendar: Calendar,
+    config: PlannerConfig | None = None,
+    truth: TrueDemand | None = None,
+    progress: Progress | None = None,
+) -> dict[str, Any]:
+    """One arm's play of the test days for one seed; the row ``results.json`` holds."""
+    config = config or PlannerConfig()
+    if arm not in FORECAST_ARMS + TRUTH_ARMS:
+        raise ValueError(f"unknown arm {arm!r}; known: {', '.join(FORECAST_ARMS + TRUTH_ARMS)}")
+    oracle = _Truth(truth, panel, config.horizon) if truth is not None else None
+    if arm in TRUTH_ARMS and oracle is None:
+        raise ValueError(f"the {arm} arm needs the synthetic files' true demand")
+    days = test_order_days(panel, calendar)
+    n_series = len(panel.items)
+    store = Store(n_series, rules, np.random.default_rng(seed))
+    planner_rng = np.random.default_rng([seed, 7])
+    task = progress.add_task(f"{arm} seed {seed}", total=days.size) if progress else None
+    started = time.perf_counter()
+    for day in days:
+        x, _, _, k, _ = panel_rows(panel, known, model.info, np.array([day]), config.horizon)
+        mu = model.mean(x, k).reshape(n_series, config.horizon)
+        orders = np.zeros(n_series)
+        if arm in ("heuristic", "heuristic-true-mean"):
+            for s in range(n_series):
+                means = mu[s] if arm == "heuristic" or oracle is None else oracle.mean(s, day)
+                orders[s] = heuristic_order(
+                    store.inventory[s], means, config.heuristic_factor, rules, store.pipeline[s]
+                )
+        else:
+            problems = []
+            for s in range(n_series):
+                if arm == "oracle" and oracle is not None:
+                    paths = oracle.sample(s, day, config.n_samples, planner_rng)
+                elif arm == "calibrated-independent":
+                    paths = nb.sample_paths(
+                        mu[s], model.size, config.n_samples, planner_rng, None,
+                        model.recalibrators,
+                    )  # fmt: skip
+                else:
+                    paths = model.paths(mu[s], config.n_samples, planner_rng, arm == "calibrated")
+                problems.append(
+                    ItemToPlan(
+                        store.inventory[s],
+                        paths.mean(axis=0),
+                        paths.std(axis=0),
+                        planner_rng,
+                        None,
+                        rules,
+                        store.pipeline[s],
+                        paths,
+                    )  # fmt: skip
+                )
+            orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
+        store.play(orders, np.round(panel.demand[day]))
+        if progress is not None and task is not None:
+            progress.advance(task)
+    return {
+        "planner": arm,
+        "seed": seed,
+        "items": n_series,
+        "days": int(days.size),
+        "metrics": store.metrics(),
+        "parameters": {
+            "recipe": model.recipe,
+            "rules": asdict(rules),
+            "shelf_life": rules.shelf_life,
+            "calendar": asdict(calendar),
+            "planner": asdict(config),
+            "by": "store" if panel.stores is not None else "item",
+        },
+        "wall_seconds": time.perf_counter() - started,
+        "version": __version__,
+    }

@@ -1,0 +1,146 @@
+"""``caldec inventory compare``: train the count forecaster on a data folder, play the
+like-for-like arms (``experiments.inventory.count_arms``) over seeds, and write the results.
+
+Work stays on disk as it goes: every finished (arm, seed) is appended to ``runs.jsonl``, and a
+rerun with ``resume`` skips those. ``results.json`` (one object per run), ``results.md`` (the
+table, paired comparisons by seed, the forecast's held-out calibration per day ahead) and
+``compare.png`` are written at the end.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROW_KEYS = (
+    ("Shipped", "shipped", 0), ("Wasted", "wasted", 0), ("Stockouts", "stockouts", 0),
+    ("% Waste", "waste_percent", 1), ("% Stockouts", "stockout_percent", 1),
+    ("Reward", "reward", 0),
+)  # fmt: skip
+
+
+def done_runs(path: Path) -> list[dict[str, Any]]:
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def append_run(path: Path, row: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")
+
+
+def _values(rows: list[dict[str, Any]], arm: str, key: str) -> dict[int, float]:
+    return {r["seed"]: float(r["metrics"][key]) for r in rows if r["planner"] == arm}
+
+
+def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -> str:
+    arms = list(dict.fromkeys(r["planner"] for r in rows))
+    seeds = sorted({r["seed"] for r in rows})
+    lines = [
+        f"# {title}",
+        "",
+        f"{rows[0]['items'] if rows else 0} series, {rows[0]['days'] if rows else 0} test days, "
+        f"seeds {', '.join(map(str, seeds))}; mean ± std over seeds, in process "
+        "(`caldec inventory compare`).",
+        "",
+        "| | " + " | ".join(arms) + " |",
+        "|---|" + "---:|" * len(arms),
+    ]
+    for label, key, digits in ROW_KEYS:
+        cells = []
+        for arm in arms:
+            v = np.array(list(_values(rows, arm, key).values()))
+            cells.append(f"{v.mean():,.{digits}f} ± {v.std():,.{digits}f}" if v.size else "-")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "Paired by seed (reward; wins out of seeds):", ""]
+    pairs = [("calibrated", other) for other in arms if other != "calibrated"]
+    for a, b in pairs:
+        va, vb = _values(rows, a, "reward"), _values(rows, b, "reward")
+        common = sorted(set(va) & set(vb))
+        if not common or a not in arms:
+            continue
+        diff = np.array([va[s] - vb[s] for s in common])
+        wins = int(np.sum(diff > 0))
+        lines.append(
+            f"- {a} − {b}: {diff.mean():+,.0f} (calibrated better on {wins} of {len(common)})"
+        )
+    test = forecast.get("test")
+    if test:
+        lines += [
+            "",
+            "Forecast on the test range, per day ahead (0 = the order's day): eq. 2 (0 is "
+            "perfect) of the randomized PIT and the share of demand above the 95% quantile "
+            "(5% if calibrated). Raw: the model's own Poisson; negbin: with the size fit on the "
+            "calibration days; recalibrated: through the served isotonic recalibrators.",
+            "",
+            "| day ahead | eq. 2 raw | eq. 2 negbin | eq. 2 recalibrated | > q95 raw | "
+            "> q95 negbin | > q95 recal. | recalibrator served |",
+            "|---:|---:|---:|---:|---:|---:|---:|:---|",
+        ]
+        served = {d["day_ahead"]: d["served"] for d in forecast.get("recalibrator_check", [])}
+        for h in range(len(test["eq2_raw"])):
+            lines.append(
+                f"| {h} | {test['eq2_raw'][h]:.3f} | {test['eq2_negbin'][h]:.3f} | "
+                f"{test['eq2_recalibrated'][h]:.3f} | {100 * test['above_q95_raw'][h]:.1f}% | "
+                f"{100 * test['above_q95_negbin'][h]:.1f}% | "
+                f"{100 * test['above_q95_recalibrated'][h]:.1f}% | "
+                f"{'yes' if served.get(h) else 'no (identity)'} |"
+            )
+        corr = np.array(forecast.get("error_correlation", [[1.0]]))
+        off = corr[np.triu_indices_from(corr, 1)] if corr.size > 1 else np.array([0.0])
+        lines += [
+            "",
+            f"Mean log score on the test range: negative binomial {test['log_score_negbin']:.3f}, "
+            f"Poisson {test['log_score_poisson']:.3f}. Mean absolute error "
+            f"{test['mae']:,.2f} units, against {test['mae_rolling7']:,.2f} for the 7-day mean. "
+            f"Correlation of forecast errors across days ahead (normal scores, calibration "
+            f"days): {off.min():.2f} to {off.max():.2f}, mean {off.mean():.2f}.",
+        ]
+    return "\n".join(lines) + "\n"
+
+
+def plot(rows: list[dict[str, Any]], forecast: dict[str, Any], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    arms = list(dict.fromkeys(r["planner"] for r in rows))
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
+    means = [np.mean(list(_values(rows, a, "reward").values())) for a in arms]
+    stds = [np.std(list(_values(rows, a, "reward").values())) for a in arms]
+    left.bar(range(len(arms)), means, yerr=stds, color="tab:blue")
+    left.set_xticks(range(len(arms)), arms, rotation=30, ha="right")
+    left.set_ylabel("reward (−waste − stockouts)")
+    test = forecast.get("test")
+    if test:
+        for stage in ("raw", "negbin", "recalibrated"):
+            right.plot(test[f"eq2_{stage}"], marker="o", label=stage)
+        right.set_yscale("log")
+        right.set_xlabel("day ahead")
+        right.set_ylabel("eq. 2 on the test range")
+        right.legend()
+    fig.tight_layout()
+    path = out / "compare.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write(
+    rows: list[dict[str, Any]], forecast: dict[str, Any], out: Path, title: str
+) -> list[Path]:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(rows, indent=1))
+    (out / "forecast.json").write_text(json.dumps(forecast, indent=1))
+    (out / "results.md").write_text(markdown(rows, forecast, title))
+    return [
+        out / "results.json",
+        out / "forecast.json",
+        out / "results.md",
+        plot(rows, forecast, out),
+    ]

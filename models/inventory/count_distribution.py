@@ -1,0 +1,178 @@
+"""Demand on non-negative integers: the negative binomial per day ahead, its randomized PIT,
+its dispersion by maximum likelihood, and joint scenarios over the days ahead (a Gaussian copula).
+
+[ours] The count forecaster (``models.inventory.count_forecaster``) predicts a mean ``mu`` per day
+ahead. Its demand distribution is the negative binomial with that mean and size ``r``
+(variance ``mu + mu^2 / r``; ``r = inf`` is the Poisson). A discrete forecast's PIT ``F(y)`` is
+not uniform even when it is calibrated, so calibration is measured on the *randomized* PIT
+``F(y - 1) + v (F(y) - F(y - 1))``, ``v ~ U(0, 1)``, which is uniform exactly when the forecast is
+calibrated (Czado, Gneiting and Held, 2009). Demands are rounded to whole units first.
+
+A forecast that is off on one day is usually off on the next ones too. ``sample_paths`` keeps the
+measured correlation ``C`` of the normal scores ``Phi^-1(PIT)`` across the days ahead: it draws
+``z ~ N(0, C)``, maps ``u = Phi(z)`` through each day's recalibrator ``R_h^-1`` and then the
+negative binomial's quantile function.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize_scalar
+from scipy.special import gammaln, ndtr, ndtri
+from scipy.stats import nbinom, poisson
+
+from caldec.models.calibration.recalibrators import Recalibrator
+from caldec.models.errors import ModelInputError
+from caldec.models.types import FloatArray
+from caldec.models.validation import as_finite_array
+
+POISSON = np.inf  # the size of a Poisson forecast
+MIN_MEAN = 1e-6  # [ours] a zero mean is a point mass at 0: kept just above it
+
+
+def _mean(mu: ArrayLike) -> FloatArray:
+    m = as_finite_array(mu, "mean")
+    if np.any(m < 0):
+        raise ModelInputError("a demand mean must be non-negative")
+    return np.maximum(m, MIN_MEAN)
+
+
+def cdf(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
+    """``P(D <= y)`` elementwise (``size`` ``inf`` is the Poisson); ``y < 0`` gives 0.
+
+    >>> round(float(cdf(0, 2.0, np.inf)), 4), round(float(cdf(0, 2.0, 1.0)), 4)
+    (0.1353, 0.3333)
+    """
+    m, r = np.broadcast_arrays(_mean(mu), np.asarray(size, dtype=np.float64))
+    k = np.floor(np.asarray(y, dtype=np.float64))
+    k, m, r = np.broadcast_arrays(k, m, r)
+    finite = np.isfinite(r)
+    out = np.where(finite, 0.0, poisson.cdf(k, m))
+    if np.any(finite):
+        rf = np.where(finite, r, 1.0)
+        out = np.where(finite, nbinom.cdf(k, rf, rf / (rf + m)), out)
+    return np.asarray(np.where(k < 0, 0.0, out), dtype=np.float64)
+
+
+def quantile(u: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
+    """The smallest ``y`` with ``P(D <= y) >= u``, elementwise.
+
+    >>> quantile([0.1, 0.5, 0.9], 4.0, np.inf).tolist()
+    [2.0, 4.0, 7.0]
+    """
+    q = np.clip(np.asarray(u, dtype=np.float64), 1e-9, 1 - 1e-9)
+    q, m, r = np.broadcast_arrays(q, _mean(mu), np.asarray(size, dtype=np.float64))
+    finite = np.isfinite(r)
+    out = np.empty(q.shape)
+    if np.any(~finite):
+        out[~finite] = poisson.ppf(q[~finite], m[~finite])
+    if np.any(finite):
+        rf = r[finite]
+        out[finite] = nbinom.ppf(q[finite], rf, rf / (rf + m[finite]))
+    return np.asarray(np.maximum(out, 0.0), dtype=np.float64)
+
+
+def randomized_pit(
+    y: ArrayLike, mu: ArrayLike, size: ArrayLike, rng: np.random.Generator
+) -> FloatArray:
+    """``F(y - 1) + v (F(y) - F(y - 1))`` with ``v`` uniform from ``rng``; ``y`` rounded."""
+    k = np.round(as_finite_array(y, "demand"))
+    upper = cdf(k, mu, size)
+    lower = cdf(k - 1, mu, size)
+    v = rng.uniform(size=upper.shape)
+    return np.asarray(np.clip(lower + v * (upper - lower), 0.0, 1.0), dtype=np.float64)
+
+
+def log_score(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
+    """``-log P(D = y)`` elementwise (lower is better), ``y`` rounded."""
+    k = np.round(as_finite_array(y, "demand"))
+    m, r = np.broadcast_arrays(_mean(mu), np.asarray(size, dtype=np.float64))
+    k, m, r = np.broadcast_arrays(k, m, r)
+    pois = -(k * np.log(m) - m - gammaln(k + 1))
+    rf = np.where(np.isfinite(r), r, 1.0)
+    nb = -(
+        gammaln(k + rf)
+        - gammaln(rf)
+        - gammaln(k + 1)
+        + rf * np.log(rf / (rf + m))
+        + k * np.log(m / (rf + m))
+    )
+    return np.asarray(np.where(np.isfinite(r), nb, pois), dtype=np.float64)
+
+
+def fit_size(y: ArrayLike, mu: ArrayLike, low: float = 1e-2, high: float = 1e6) -> float:
+    """The size ``r`` that maximises the likelihood of demands ``y`` under means ``mu`` (the
+    Poisson's ``inf`` when the data are no more spread than a Poisson)."""
+    k = np.round(as_finite_array(y, "demand", ndim=1))
+    m = _mean(np.asarray(mu, dtype=np.float64).ravel())
+    if k.size == 0 or k.shape != m.shape:
+        raise ModelInputError("demands and means must be non-empty and of one shape")
+
+    def loss(log_r: float) -> float:
+        return float(np.mean(log_score(k, m, np.exp(log_r))))
+
+    best = minimize_scalar(loss, bounds=(np.log(low), np.log(high)), method="bounded")
+    pois = float(np.mean(log_score(k, m, POISSON)))
+    if pois <= float(best.fun) or best.x >= np.log(high) - 1e-3:
+        return float(POISSON)
+    return float(np.exp(best.x))
+
+
+def normal_scores(pit: ArrayLike) -> FloatArray:
+    """``Phi^-1(p)``, clipped to ``[1e-6, 1 - 1e-6]`` first."""
+    return np.asarray(ndtri(np.clip(np.asarray(pit, dtype=np.float64), 1e-6, 1 - 1e-6)))
+
+
+def error_correlation(pit: ArrayLike) -> FloatArray:
+    """The ``(H, H)`` correlation of the normal scores of ``(n, H)`` PIT values (rows: one
+    forecast's days ahead), made positive definite."""
+    p = as_finite_array(pit, "pit", ndim=2)
+    if p.shape[0] < 3:
+        return np.eye(p.shape[1])
+    corr = np.corrcoef(normal_scores(p), rowvar=False)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+    values, vectors = np.linalg.eigh(corr)
+    fixed = vectors @ np.diag(np.maximum(values, 1e-6)) @ vectors.T
+    d = np.sqrt(np.diag(fixed))
+    return np.asarray(fixed / np.outer(d, d), dtype=np.float64)
+
+
+def sample_paths(
+    mu: ArrayLike,
+    size: ArrayLike,
+    n_samples: int,
+    rng: np.random.Generator,
+    correlation: ArrayLike | None = None,
+    recalibrators: Sequence[Recalibrator | None] | None = None,
+) -> FloatArray:
+    """``(S, H)`` whole-unit demand paths over the days ahead: marginally the negative binomial
+    of each day (through its recalibrator when given), jointly the Gaussian copula of
+    ``correlation`` (independent days without it)."""
+    m = _mean(as_finite_array(mu, "mean", ndim=1))
+    r = np.broadcast_to(np.asarray(size, dtype=np.float64), m.shape)
+    z = rng.standard_normal((n_samples, m.size))
+    if correlation is not None:
+        c = as_finite_array(correlation, "correlation", ndim=2)
+        if c.shape != (m.size, m.size):
+            raise ModelInputError(f"correlation must be ({m.size}, {m.size})")
+        z = z @ np.linalg.cholesky(c).T
+    u = ndtr(z)
+    if recalibrators is not None:
+        if len(recalibrators) != m.size:
+            raise ModelInputError("one recalibrator (or None) per day ahead")
+        for h, recal in enumerate(recalibrators):
+            if recal is not None:
+                u[:, h] = recal.inverse(u[:, h])
+    return quantile(u, m[None, :], r[None, :])
+
+
+def moments(mu: ArrayLike, size: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Mean and standard deviation of the negative binomial (before recalibration)."""
+    m = _mean(mu)
+    r = np.asarray(size, dtype=np.float64)
+    var = m + np.where(np.isfinite(r), m * m / np.where(np.isfinite(r), r, 1.0), 0.0)
+    return m, np.sqrt(var)

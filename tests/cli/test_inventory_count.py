@@ -1,0 +1,68 @@
+"""``caldec inventory import`` and ``caldec inventory compare`` as a user runs them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pandas as pd
+from typer.testing import CliRunner
+
+from caldec.cli.main import app
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+
+RETAIL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "retail"
+
+
+def test_import_writes_the_files_and_says_what_it_read(tmp_path: Path) -> None:
+    args = ["inventory", "import", "--csv", str(RETAIL / "cheese_weekly.csv.gz"),
+            "--out", str(tmp_path), "--column", "store=retailer",
+            "--column", "promotion=display"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "weekly file, 5555 rows, 88 store(s) x 1 item(s)" in result.output
+    train = pd.read_csv(tmp_path / "train.csv")
+    assert train["unit_sales"].sum() == pd.read_csv(RETAIL / "cheese_weekly.csv.gz")["units"].sum()
+    assert (tmp_path / "prices.csv").is_file()
+    assert json.loads((tmp_path / "import.json").read_text())["frequency"] == "weekly"
+
+
+def test_import_refuses_a_bad_file_in_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.csv"
+    bad.write_text("week,units\n1,5\n2,-3\n")
+    result = CliRunner().invoke(
+        app, ["inventory", "import", "--csv", str(bad), "--out", str(tmp_path / "o")]
+    )
+    assert result.exit_code == 2
+    assert "line 3: units must not be negative" in result.output
+    assert not (tmp_path / "o").exists()
+    args = ["inventory", "import", "--csv", str(bad), "--out", str(tmp_path), "--column", "x"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 2 and "FIELD=COLUMN" in result.output
+
+
+def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    write(SynthConfig(n_items=3, n_stores=1, start="2014-01-01", end="2015-03-31", seed=5), data)
+    out = tmp_path / "out"
+    args = ["inventory", "compare", "--data", str(data), "--out", str(out), "--items", "3",
+            "--seeds", "2", "--arms", "heuristic,heuristic-true-mean", "--trees", "20",
+            "--train-start", "2014-01-01", "--train-end", "2014-12-31",
+            "--test-start", "2015-01-01", "--test-end", "2015-02-28"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    rows = json.loads((out / "results.json").read_text())
+    assert sorted((r["planner"], r["seed"]) for r in rows) == [
+        ("heuristic", 0),
+        ("heuristic", 1),
+        ("heuristic-true-mean", 0),
+        ("heuristic-true-mean", 1),
+    ]
+    assert "eq. 2 recalibrated" in (out / "results.md").read_text()
+    assert (out / "compare.png").stat().st_size > 1000
+    again = CliRunner().invoke(app, args)
+    assert again.exit_code == 2 and "--resume" in again.output
+    resumed = CliRunner().invoke(app, [*args, "--resume", "--seeds", "3"])
+    assert resumed.exit_code == 0, resumed.output
+    assert len(json.loads((out / "results.json").read_text())) == 6
+    assert len(list(out.glob("demand-v*.npz"))) == 1  # the resumed run kept its forecaster

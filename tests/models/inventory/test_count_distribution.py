@@ -1,0 +1,79 @@
+"""The negative binomial demand distribution: a well-specified forecast looks calibrated, a
+Poisson one of over-dispersed data does not, and the copula keeps the correlation it is given."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import nbinom, spearmanr
+
+from caldec.models.calibration.metrics import calibration_error
+from caldec.models.inventory import count_distribution as nb
+
+
+def _draws(mu: np.ndarray, r: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return rng.negative_binomial(r, r / (r + mu)).astype(np.float64)
+
+
+def test_true_negative_binomial_has_uniform_randomized_pit() -> None:
+    mu = np.random.default_rng(1).lognormal(1.0, 1.0, 20_000)
+    y = _draws(mu, 3.0)
+    pit = nb.randomized_pit(y, mu, 3.0, np.random.default_rng(2))
+    assert calibration_error(pit) < 0.002
+    assert abs(np.mean(pit > 0.95) - 0.05) < 0.006
+
+
+def test_poisson_forecast_of_overdispersed_demand_is_miscalibrated() -> None:
+    mu = np.full(20_000, 20.0)
+    y = _draws(mu, 2.0)
+    pit = nb.randomized_pit(y, mu, nb.POISSON, np.random.default_rng(2))
+    assert calibration_error(pit) > 0.2
+    assert np.mean(pit > 0.95) > 0.2  # far more demand above its 95% quantile than 5%
+
+
+def test_fit_size_recovers_the_dispersion_and_says_poisson_for_poisson_data() -> None:
+    mu = np.random.default_rng(3).lognormal(1.5, 0.8, 30_000)
+    assert nb.fit_size(_draws(mu, 3.0), mu) == pytest.approx(3.0, rel=0.1)
+    poisson = np.random.default_rng(4).poisson(mu).astype(np.float64)
+    assert nb.fit_size(poisson, mu) > 100  # inf, or so large it is a Poisson
+
+
+def test_quantile_inverts_the_cdf() -> None:
+    u = np.linspace(0.001, 0.999, 101)
+    for mu, r in ((0.3, 1.0), (4.0, 2.5), (800.0, 5.0), (12.0, np.inf)):
+        q = nb.quantile(u, mu, r)
+        assert np.all(nb.cdf(q, mu, r) >= u - 1e-12)
+        assert np.all(nb.cdf(q - 1, mu, r) < u)
+
+
+def test_log_score_is_the_negative_log_pmf() -> None:
+    y, mu, r = np.array([0.0, 3.0, 40.0]), np.array([2.0, 2.0, 30.0]), 1.7
+    expected = -nbinom.logpmf(y, r, r / (r + mu))
+    np.testing.assert_allclose(nb.log_score(y, mu, r), expected, rtol=1e-10)
+
+
+def test_copula_paths_keep_the_correlation_and_the_marginals() -> None:
+    corr = np.array([[1.0, 0.7, 0.5], [0.7, 1.0, 0.7], [0.5, 0.7, 1.0]])
+    mu = np.array([30.0, 40.0, 50.0])
+    paths = nb.sample_paths(mu, 4.0, 40_000, np.random.default_rng(5), corr)
+    rho = spearmanr(paths).statistic
+    assert rho[0, 1] == pytest.approx(0.68, abs=0.04)  # a Spearman rho a little under Pearson's
+    np.testing.assert_allclose(paths.mean(axis=0), mu, rtol=0.02)
+    np.testing.assert_allclose(paths.var(axis=0), mu + mu**2 / 4.0, rtol=0.05)
+    independent = nb.sample_paths(mu, 4.0, 40_000, np.random.default_rng(5))
+    assert abs(spearmanr(independent).statistic[0, 1]) < 0.03
+
+
+def test_error_correlation_recovers_a_known_correlation() -> None:
+    rng = np.random.default_rng(6)
+    z = rng.multivariate_normal([0, 0], [[1, 0.6], [0.6, 1]], size=20_000)
+    from scipy.special import ndtr
+
+    assert nb.error_correlation(ndtr(z))[0, 1] == pytest.approx(0.6, abs=0.02)
+
+
+def test_same_seed_same_paths() -> None:
+    a = nb.sample_paths([5.0, 6.0], 2.0, 50, np.random.default_rng(9), np.eye(2))
+    b = nb.sample_paths([5.0, 6.0], 2.0, 50, np.random.default_rng(9), np.eye(2))
+    np.testing.assert_array_equal(a, b)

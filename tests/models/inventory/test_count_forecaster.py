@@ -1,0 +1,85 @@
+"""The count forecaster on synthetic files whose true demand is a negative binomial by store:
+it must look calibrated on the test months, use the promotions it is told about, round-trip
+through its artifact, and the planner given the true distribution must beat the heuristic given
+the true mean."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from caldec.experiments.inventory.count_arms import run_count_arm
+from caldec.models.datasets.favorita import Calendar, load_panel
+from caldec.models.datasets.favorita_synth import SynthConfig, true_demand, write
+from caldec.models.datasets.known_ahead import load_known_ahead
+from caldec.models.inventory import count_forecaster as cf
+from caldec.models.inventory.count_features import NAMES
+from caldec.models.inventory.planner import PlannerConfig
+from caldec.models.inventory.replenishment import PAPER_RULES
+
+CALENDAR = Calendar("2014-04-01", "2015-08-31", "2015-09-01", "2015-10-15")
+SHORT = Calendar("2014-04-01", "2015-08-31", "2015-09-01", "2015-09-28")  # 4 weeks of play
+SYNTH = SynthConfig(n_items=8, n_stores=2, start="2014-01-01", end="2015-10-31", seed=3)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    folder = tmp_path_factory.mktemp("synth")
+    write(SYNTH, folder)
+    panel = load_panel(folder, n_items=8, calendar=CALENDAR, by_store=True)
+    known = load_known_ahead(folder, panel)
+    model = cf.train_count_forecaster(panel, known, cf.CountModelConfig(n_trees=150), CALENDAR)
+    return {"folder": folder, "panel": panel, "known": known, "model": model}
+
+
+def test_well_specified_demand_looks_calibrated_on_the_test_months(trained: dict[str, Any]) -> None:
+    test = trained["model"].metrics["test"]
+    assert max(test["eq2_negbin"]) <= 0.05
+    assert max(test["eq2_recalibrated"]) <= 0.05
+    assert min(test["eq2_raw"]) > 0.05  # the Poisson of NB(3) demand is not calibrated
+    assert test["log_score_negbin"] < test["log_score_poisson"]
+    size = [s for s in trained["model"].metrics["negbin_size"] if s is not None]
+    assert len(size) == 5 and all(1.0 < s < 6.0 for s in size)  # the files' shape is 3
+
+
+def test_a_promotion_raises_the_forecast(trained: dict[str, Any]) -> None:
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    day = np.flatnonzero(CALENDAR.test_days(panel.dates))[:10]
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, day, 5)
+    promo = NAMES.index("promo")
+    on, off = x.copy(), x.copy()
+    on[:, promo], off[:, promo] = 1.0, 0.0
+    ratio = model.mean(on, k).sum() / model.mean(off, k).sum()
+    assert ratio > 1.2  # the files lift sales 1.3-2x on promotion
+
+
+def test_artifact_round_trip_forecasts_the_same(trained: dict[str, Any], tmp_path: Path) -> None:
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    loaded = cf.load(cf.save(model, tmp_path))
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, np.array([500, 501]), 5)
+    np.testing.assert_array_equal(loaded.mean(x, k), model.mean(x, k))
+    mu = model.mean(x, k)[:5]
+    a = model.paths(mu, 40, np.random.default_rng(1))
+    b = loaded.paths(mu, 40, np.random.default_rng(1))
+    np.testing.assert_array_equal(a, b)
+    assert loaded.metrics["recipe"] == cf.RECIPE
+
+
+def test_planner_given_the_true_distribution_beats_the_heuristic(trained: dict[str, Any]) -> None:
+    config = PlannerConfig()  # the paper's 5,000 sequences x 300 samples
+    truth = true_demand(SYNTH)
+    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT, config)
+    oracle = run_count_arm("oracle", 0, *args, truth=truth)
+    heuristic = run_count_arm("heuristic-true-mean", 0, *args, truth=truth)
+    assert oracle["metrics"]["reward"] > heuristic["metrics"]["reward"]
+
+
+def test_a_seed_reproduces_a_calibrated_run(trained: dict[str, Any]) -> None:
+    config = PlannerConfig(n_candidates=300, n_samples=50)
+    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT, config)
+    first = run_count_arm("calibrated", 0, *args)
+    assert run_count_arm("calibrated", 0, *args)["metrics"] == first["metrics"]
+    assert run_count_arm("calibrated", 1, *args)["metrics"] != first["metrics"]

@@ -65,6 +65,11 @@ def inventory_train(
     by: str = typer.Option(
         "item", help="item: one series per item, summed over stores; store: one per store and item"
     ),
+    recipe: str = typer.Option(
+        "paper",
+        help="paper: the MC-dropout network on the paper's features; count-gbm: LightGBM on "
+        "promotions, prices and holidays with a negative binomial (docs/table2/count)",
+    ),
     train_start: str = TRAIN_START,
     train_end: str = TRAIN_END,
     test_start: str = TEST_START,
@@ -84,7 +89,23 @@ def inventory_train(
     if by not in ("item", "store"):
         typer.echo(f"--by must be item or store, not {by!r}", err=True)
         raise typer.Exit(2)
+    if recipe not in ("paper", "count-gbm"):
+        typer.echo(f"--recipe must be paper or count-gbm, not {recipe!r}", err=True)
+        raise typer.Exit(2)
     panel = load_panel(data, n_items=items, calendar=calendar, by_store=by == "store")
+    if recipe == "count-gbm":
+        from caldec.models.datasets.known_ahead import load_known_ahead
+        from caldec.models.inventory import count_artifact
+        from caldec.models.inventory.count_forecaster import (
+            CountModelConfig,
+            train_count_forecaster,
+        )
+
+        known = load_known_ahead(data, panel)
+        count = train_count_forecaster(panel, known, CountModelConfig(seed=seed), calendar)
+        path = count_artifact.save(count, out)
+        typer.echo(json.dumps({"artifact": str(path), **count.metrics}, indent=2))
+        return
     config = DemandModelConfig(n_features=n_features(), epochs=epochs, seed=seed)
     with Progress() as progress:
         bar = progress.add_task("training demand model", total=epochs)

@@ -100,6 +100,7 @@ def inventory_compare(
     from caldec.models.datasets.favorita import load_panel
     from caldec.models.datasets.favorita_synth import true_demand, written_config
     from caldec.models.datasets.known_ahead import load_known_ahead
+    from caldec.models.inventory import count_artifact
     from caldec.models.inventory import count_forecaster as cf
     from caldec.models.inventory.replenishment import PAPER_RULES
 
@@ -126,12 +127,12 @@ def inventory_compare(
     known = load_known_ahead(data, panel)
     artifacts = sorted(out.glob("demand-v*.npz"))
     if resume and artifacts:
-        model = cf.load(artifacts[-1])
+        model = count_artifact.load(artifacts[-1])
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
         config = cf.CountModelConfig(n_trees=trees, seed=seed)
         model = cf.train_count_forecaster(panel, known, config, calendar)
-        typer.echo(f"wrote {cf.save(model, out)}")
+        typer.echo(f"wrote {count_artifact.save(model, out)}")
     truth = true_demand(synth) if synth is not None else None
     rows = done_runs(log)
     done = {(r["planner"], r["seed"]) for r in rows}

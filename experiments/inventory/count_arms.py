@@ -6,6 +6,10 @@ Arms:
 - ``calibrated``: MPC on scenarios from the negative binomial, through the served recalibrators,
   joint over the days ahead (the Gaussian copula of the measured error correlation);
 - ``calibrated-independent``: the same marginals with the days ahead drawn independently;
+- ``calibrated-refit``: ``calibrated`` whose recalibrators are refit every ``REFIT_EVERY`` days
+  on the outcomes of the last ``WINDOW`` days the store has seen (what a server receives through
+  ``/webhooks/sales``), each served only if it beats the identity on the newest quarter of them
+  (``count_forecaster.guarded_recalibrators``), Algorithm 1 iterated;
 - ``uncalibrated``: MPC on the model's own Poisson, days independent;
 - ``heuristic``: order up to 1.5 x the forecast mean (the paper's baseline, given this forecast);
 - ``heuristic-true-mean`` and ``oracle`` (synthetic files only): the heuristic given the true
@@ -23,16 +27,24 @@ from rich.progress import Progress
 
 from caldec.experiments.inventory.store import Store
 from caldec.models import __version__
+from caldec.models.calibration.metrics import calibration_error
 from caldec.models.datasets.favorita import Calendar, SalesPanel
 from caldec.models.datasets.favorita_synth import TrueDemand
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import HISTORY
-from caldec.models.inventory.count_forecaster import CountForecaster, panel_rows
+from caldec.models.inventory.count_forecaster import (
+    CountForecaster,
+    guarded_recalibrators,
+    panel_rows,
+)
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
 from caldec.models.inventory.replenishment import Replenishment
 
-FORECAST_ARMS = ("calibrated", "calibrated-independent", "uncalibrated", "heuristic")
+FORECAST_ARMS = (
+    "calibrated", "calibrated-refit", "calibrated-independent", "uncalibrated", "heuristic",
+)  # fmt: skip
+REFIT_EVERY, WINDOW = 7, 56  # [ours] days
 TRUTH_ARMS = ("oracle", "heuristic-true-mean")
 
 
@@ -86,14 +98,27 @@ def run_count_arm(
     if arm in TRUTH_ARMS and oracle is None:
         raise ValueError(f"the {arm} arm needs the synthetic files' true demand")
     days = test_order_days(panel, calendar)
-    n_series = len(panel.items)
+    n_series, horizon = len(panel.items), config.horizon
     store = Store(n_series, rules, np.random.default_rng(seed))
     planner_rng = np.random.default_rng([seed, 7])
+    pit_rng = np.random.default_rng([seed, 11])
     task = progress.add_task(f"{arm} seed {seed}", total=days.size) if progress else None
     started = time.perf_counter()
-    for day in days:
-        x, _, _, k, _ = panel_rows(panel, known, model.info, np.array([day]), config.horizon)
-        mu = model.mean(x, k).reshape(n_series, config.horizon)
+    x, y, _, k, _ = panel_rows(panel, known, model.info, days, horizon)
+    mu_all, size_all = model.forecast(x, k)  # (days * series, H): features need no shelf state
+    mu_all = mu_all.reshape(days.size, n_series, horizon)
+    size_all = size_all.reshape(days.size, n_series, horizon)
+    target = (y * model.info.scale[k]).reshape(days.size, n_series, horizon)
+    served = list(model.recalibrators)
+    recal_pits: list[np.ndarray[Any, Any]] = []
+    refits = []
+    for j, day in enumerate(days):
+        if arm == "calibrated-refit" and j and j % REFIT_EVERY == 0:
+            fresh = _refit(model, mu_all, size_all, target, j, horizon, pit_rng)
+            if fresh is not None:
+                served = fresh[0]
+                refits.append({"day": str(panel.dates[day].date()), "per_day_ahead": fresh[1]})
+        mu, size = mu_all[j], size_all[j]
         orders = np.zeros(n_series)
         if arm in ("heuristic", "heuristic-true-mean"):
             for s in range(n_series):
@@ -106,13 +131,13 @@ def run_count_arm(
             for s in range(n_series):
                 if arm == "oracle" and oracle is not None:
                     paths = oracle.sample(s, day, config.n_samples, planner_rng)
-                elif arm == "calibrated-independent":
-                    paths = nb.sample_paths(
-                        mu[s], model.size, config.n_samples, planner_rng, None,
-                        model.recalibrators,
-                    )  # fmt: skip
+                elif arm == "uncalibrated":
+                    paths = nb.sample_paths(mu[s], nb.POISSON, config.n_samples, planner_rng)
                 else:
-                    paths = model.paths(mu[s], config.n_samples, planner_rng, arm == "calibrated")
+                    corr = None if arm == "calibrated-independent" else model.correlation
+                    paths = nb.sample_paths(
+                        mu[s], size[s], config.n_samples, planner_rng, corr, served
+                    )
                 problems.append(
                     ItemToPlan(
                         store.inventory[s],
@@ -126,9 +151,20 @@ def run_count_arm(
                     )  # fmt: skip
                 )
             orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
+        if arm.startswith("calibrated") and np.all(np.isfinite(target[j])):
+            p = model.pit(target[j], mu, size, pit_rng, "negbin")
+            recal_pits.append(_through(p, served))
         store.play(orders, np.round(panel.demand[day]))
         if progress is not None and task is not None:
             progress.advance(task)
+    extra: dict[str, Any] = {}
+    if recal_pits:
+        pits = np.concatenate(recal_pits)
+        extra["forecast"] = {
+            "eq2": [calibration_error(pits[:, h]) for h in range(horizon)],
+            "above_q95": [float(np.mean(pits[:, h] > 0.95)) for h in range(horizon)],
+            "refits": refits,
+        }
     return {
         "planner": arm,
         "seed": seed,
@@ -145,4 +181,40 @@ def run_count_arm(
         },
         "wall_seconds": time.perf_counter() - started,
         "version": __version__,
+        **extra,
     }
+
+
+def _through(pit: np.ndarray[Any, Any], recalibrators: list[Any]) -> np.ndarray[Any, Any]:
+    out = pit.copy()
+    for h, recal in enumerate(recalibrators):
+        if recal is not None:
+            out[:, h] = recal.transform(out[:, h])
+    return out
+
+
+def _refit(
+    model: CountForecaster,
+    mu: np.ndarray[Any, Any],
+    size: np.ndarray[Any, Any],
+    target: np.ndarray[Any, Any],
+    today: int,
+    horizon: int,
+    rng: np.random.Generator,
+) -> tuple[list[Any], list[dict[str, Any]]] | None:
+    """The recalibrators refit on the forecasts of the last ``WINDOW`` order days whose every day
+    ahead has been seen by ``today`` (positions in the test days); ``None`` (keep the serving
+    ones) while fewer than 4 such days exist."""
+    last = today - horizon  # its targets end the day before today
+    first = max(0, last - WINDOW + 1)
+    if last - first < 3:
+        return None
+    span = slice(first, last + 1)
+    n_series = mu.shape[1]
+    pit = model.pit(
+        target[span].reshape(-1, horizon), mu[span].reshape(-1, horizon),
+        size[span].reshape(-1, horizon), rng, "negbin",
+    )  # fmt: skip
+    days = np.repeat(np.arange(first, last + 1), n_series)
+    served, report = guarded_recalibrators(pit, days, model.config.check_fraction)
+    return served, report

@@ -37,6 +37,10 @@ def _values(rows: list[dict[str, Any]], arm: str, key: str) -> dict[int, float]:
     return {r["seed"]: float(r["metrics"][key]) for r in rows if r["planner"] == arm}
 
 
+def _horizon(rows: list[dict[str, Any]]) -> int:
+    return int(rows[0]["parameters"]["planner"]["horizon"]) if rows else 0
+
+
 def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -> str:
     arms = list(dict.fromkeys(r["planner"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
@@ -68,6 +72,19 @@ def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -
         lines.append(
             f"- {a} − {b}: {diff.mean():+,.0f} (calibrated better on {wins} of {len(common)})"
         )
+    served = [a for a in arms if any("forecast" in r for r in rows if r["planner"] == a)]
+    if served:
+        lines += [
+            "",
+            "The forecast each calibrated arm planned with, scored on the test days it was used "
+            "(eq. 2 per day ahead, mean over seeds):",
+            "",
+            "| arm | " + " | ".join(f"day {h}" for h in range(_horizon(rows))) + " |",
+            "|---|" + "---:|" * _horizon(rows),
+        ]
+        for arm in served:
+            eq2 = np.mean([r["forecast"]["eq2"] for r in rows if r["planner"] == arm], axis=0)
+            lines.append(f"| {arm} | " + " | ".join(f"{v:.3f}" for v in eq2) + " |")
     test = forecast.get("test")
     if test:
         lines += [

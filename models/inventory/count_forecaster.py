@@ -19,24 +19,22 @@ on), in order:
 
 from __future__ import annotations
 
-import json
+import warnings
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.optimize import minimize_scalar
 
-from caldec.models import __version__
 from caldec.models.calibration.metrics import calibration_error
-from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
 from caldec.models.inventory.features import item_scale
-from caldec.models.persistence import decode_state, encode_state
 from caldec.models.types import FloatArray
 
 RECIPE = "count-gbm"
@@ -59,13 +57,17 @@ class CountModelConfig:
 
 @dataclass
 class CountForecaster:
+    """The fitted forecaster. ``spread`` predicts each row's expected squared (scaled) error;
+    ``variance_factor[h]`` scales it to the negative binomial's variance on day ahead ``h``."""
+
     config: CountModelConfig
     booster: Any
+    spread: Any
     info: SeriesInfo
     items: list[int]
     stores: list[int] | None
     holidays: frozenset[str]
-    size: FloatArray  # negative binomial size per day ahead (inf: Poisson)
+    variance_factor: FloatArray
     recalibrators: list[IsotonicRecalibrator | None]
     correlation: FloatArray
     metrics: dict[str, Any] = field(default_factory=dict)
@@ -84,33 +86,63 @@ class CountForecaster:
             for k, (s, i) in enumerate(zip(self.stores, self.items, strict=True))
         }
 
-    def mean(self, x: FloatArray, series: np.ndarray[Any, Any]) -> FloatArray:
-        """Unscaled forecast means of rows ``x`` of ``series`` (one per row)."""
+    def _check(self) -> None:
         if self.booster is None:
             raise NotFittedError("the count forecaster is not fitted")
+
+    def mean(self, x: FloatArray, series: np.ndarray[Any, Any]) -> FloatArray:
+        """Unscaled forecast means of rows ``x`` of ``series`` (one per row)."""
+        self._check()
         scaled = np.asarray(self.booster.predict(x, num_threads=1), dtype=np.float64)
         return np.asarray(np.maximum(scaled * self.info.scale[series], 0.0), dtype=np.float64)
 
+    def excess(self, x: FloatArray, series: np.ndarray[Any, Any], mu: FloatArray) -> FloatArray:
+        """Each row's predicted variance beyond the Poisson's, before ``variance_factor``."""
+        self._check()
+        v = np.asarray(self.spread.predict(x, num_threads=1), dtype=np.float64)
+        return np.asarray(np.maximum(v * self.info.scale[series] ** 2 - mu, 0.0))
+
+    def forecast(
+        self, x: FloatArray, series: np.ndarray[Any, Any]
+    ) -> tuple[FloatArray, FloatArray]:
+        """``(mean, size)`` per forecast and day ahead, each ``(n, H)``, of rows ``x`` laid out
+        forecast by forecast (``count_features.rows``' order)."""
+        h = self.config.horizon
+        mu = self.mean(x, series)
+        extra = self.excess(x, series, mu).reshape(-1, h) * self.variance_factor[None, :]
+        return mu.reshape(-1, h), _size(mu.reshape(-1, h), extra)
+
     def paths(
-        self, mu: FloatArray, n_samples: int, rng: np.random.Generator, calibrated: bool = True
+        self,
+        mu: FloatArray,
+        size: FloatArray,
+        n_samples: int,
+        rng: np.random.Generator,
+        calibrated: bool = True,
     ) -> FloatArray:
-        """``(S, H)`` demand scenarios for one series' means ``mu`` ``(H,)``."""
+        """``(S, H)`` demand scenarios for one forecast's ``mu`` and ``size`` ``(H,)``."""
         if not calibrated:
             return nb.sample_paths(mu, nb.POISSON, n_samples, rng)
-        return nb.sample_paths(mu, self.size, n_samples, rng, self.correlation, self.recalibrators)
+        return nb.sample_paths(mu, size, n_samples, rng, self.correlation, self.recalibrators)
 
     def pit(
-        self, y: FloatArray, mu: FloatArray, rng: np.random.Generator, stage: str
+        self, y: FloatArray, mu: FloatArray, size: FloatArray, rng: np.random.Generator, stage: str
     ) -> FloatArray:
         """Randomized PITs ``(n, H)`` at ``stage``: ``raw`` (Poisson), ``negbin`` or
         ``recalibrated`` (the negative binomial through the served recalibrators)."""
-        size = np.full(mu.shape[1], nb.POISSON) if stage == "raw" else self.size
-        p = nb.randomized_pit(y, mu, size[None, :], rng)
+        p = nb.randomized_pit(y, mu, nb.POISSON if stage == "raw" else size, rng)
         if stage == "recalibrated":
             for h, recal in enumerate(self.recalibrators):
                 if recal is not None:
                     p[:, h] = recal.transform(p[:, h])
         return p
+
+
+def _size(mu: FloatArray, extra: FloatArray) -> FloatArray:
+    """The negative binomial size with variance ``mu + extra`` (``inf``: no extra variance)."""
+    with np.errstate(divide="ignore"):
+        size = np.where(extra > 1e-9 * np.maximum(mu, 1e-9), mu * mu / extra, nb.POISSON)
+    return np.asarray(np.maximum(size, 1e-3), dtype=np.float64)
 
 
 def panel_rows(
@@ -136,7 +168,8 @@ def series_info(
     item_codes = {i: k for k, i in enumerate(sorted(set(panel.items)))}
     price_ref = np.full(len(panel.items), np.nan)
     if known.price is not None:
-        with np.errstate(all="ignore"):
+        with np.errstate(all="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a series without any price
             price_ref = np.nanmedian(np.where(train_days[:, None], known.price, np.nan), axis=0)
     return SeriesInfo(
         item_scale(panel.demand[train_days]),
@@ -146,37 +179,9 @@ def series_info(
     )
 
 
-def _by_forecast(values: FloatArray, horizon: int) -> FloatArray:
-    return values.reshape(-1, horizon)
-
-
-def train_count_forecaster(
-    panel: SalesPanel,
-    known: KnownAhead,
-    config: CountModelConfig = CountModelConfig(),
-    calendar: Calendar = PAPER,
-) -> CountForecaster:
-    import lightgbm as lgb
-
-    dates, horizon = panel.dates, config.horizon
-    train_days = np.asarray(
-        (dates >= pd.Timestamp(calendar.train_start)) & (dates <= pd.Timestamp(calendar.train_end))
-    )
-    if train_days.sum() < HISTORY + 2 * horizon + 10:
-        raise ModelInputError("too few training days for the count forecaster")
-    info = series_info(panel, known, train_days)
-    idx = np.flatnonzero(train_days)
-    first = max(int(idx[0]), HISTORY)
-    last = int(idx[-1]) - horizon + 1  # every target inside the training range
-    cut = int(idx[int(len(idx) * (1 - config.calibration_fraction))])
-    fit_days = np.arange(first, cut - horizon + 1)
-    cal_days = np.arange(cut, last + 1)
-    x, y, _, _, _ = panel_rows(panel, known, info, fit_days, horizon)
-    data = lgb.Dataset(
-        x, y, feature_name=list(NAMES), categorical_feature=list(CATEGORICAL), free_raw_data=True
-    )
-    params = {
-        "objective": "poisson",
+def _params(config: CountModelConfig, objective: str) -> dict[str, Any]:
+    return {
+        "objective": objective,
         "learning_rate": config.learning_rate,
         "num_leaves": config.num_leaves,
         "min_data_in_leaf": config.min_data_in_leaf,
@@ -189,32 +194,80 @@ def train_count_forecaster(
         "num_threads": config.threads,
         "verbose": -1,
     }
-    booster = lgb.train(params, data, num_boost_round=config.n_trees)
+
+
+def _train(x: FloatArray, y: FloatArray, config: CountModelConfig, objective: str) -> Any:
+    import lightgbm as lgb
+
+    data = lgb.Dataset(
+        x, y, feature_name=list(NAMES), categorical_feature=list(CATEGORICAL), free_raw_data=True
+    )
+    return lgb.train(_params(config, objective), data, num_boost_round=config.n_trees)
+
+
+def _spread_model(
+    x: FloatArray, y: FloatArray, t: np.ndarray[Any, Any], config: CountModelConfig
+) -> Any:
+    """[ours] The expected squared scaled error of each row, learnt out of sample: a mean model
+    trained on the older half of the fit days predicts the newer half, and a second model
+    (Tweedie objective) learns those squared errors from the same features."""
+    days = np.unique(t)
+    mid = days[days.size // 2]
+    older = t < mid - config.horizon  # its targets end before the newer half starts
+    newer = t >= mid
+    first = _train(x[older], y[older], config, "poisson")
+    error = (y[newer] - np.asarray(first.predict(x[newer], num_threads=config.threads))) ** 2
+    return _train(x[newer], error, config, "tweedie")
+
+
+def _fit_factor(y: FloatArray, mu: FloatArray, extra: FloatArray) -> float:
+    """The factor on ``extra`` that maximises the negative binomial likelihood of ``y``."""
+
+    def loss(log_c: float) -> float:
+        return float(np.mean(nb.log_score(y, mu, _size(mu, np.exp(log_c) * extra))))
+
+    best = minimize_scalar(loss, bounds=(np.log(1e-4), np.log(1e4)), method="bounded")
+    return float(np.exp(best.x))
+
+
+def train_count_forecaster(
+    panel: SalesPanel,
+    known: KnownAhead,
+    config: CountModelConfig = CountModelConfig(),
+    calendar: Calendar = PAPER,
+) -> CountForecaster:
+    dates, horizon = panel.dates, config.horizon
+    train_days = np.asarray(
+        (dates >= pd.Timestamp(calendar.train_start)) & (dates <= pd.Timestamp(calendar.train_end))
+    )
+    if train_days.sum() < HISTORY + 4 * horizon + 20:
+        raise ModelInputError("too few training days for the count forecaster")
+    info = series_info(panel, known, train_days)
+    idx = np.flatnonzero(train_days)
+    first = max(int(idx[0]), HISTORY)
+    last = int(idx[-1]) - horizon + 1  # every target inside the training range
+    cut = int(idx[int(len(idx) * (1 - config.calibration_fraction))])
+    fit_days = np.arange(first, cut - horizon + 1)
+    cal_days = np.arange(cut, last + 1)
+    x, y, t, _, _ = panel_rows(panel, known, info, fit_days, horizon)
     model = CountForecaster(
-        config, booster, info, list(panel.items),
-        list(panel.stores) if panel.stores is not None else None, known.holidays,
-        np.full(horizon, nb.POISSON), [None] * horizon, np.eye(horizon),
+        config, _train(x, y, config, "poisson"), _spread_model(x, y, t, config), info,
+        list(panel.items), list(panel.stores) if panel.stores is not None else None,
+        known.holidays, np.ones(horizon), [None] * horizon, np.eye(horizon),
     )  # fmt: skip
-    cx, cy, ct, _, _ = panel_rows(panel, known, info, cal_days, horizon)
-    k_series = np.tile(np.arange(len(panel.items)), cal_days.size)
-    mu = _by_forecast(model.mean(cx, np.repeat(k_series, horizon)), horizon)
-    target = _by_forecast(cy * info.scale[np.repeat(k_series, horizon)], horizon)
-    model.size = np.array([nb.fit_size(target[:, h], mu[:, h]) for h in range(horizon)])
+    cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
+    mu = _by_forecast(model.mean(cx, ck), horizon)
+    extra = _by_forecast(model.excess(cx, ck, mu.ravel()), horizon)
+    target = _by_forecast(cy * info.scale[ck], horizon)
+    model.variance_factor = np.array(
+        [_fit_factor(target[:, h], mu[:, h], extra[:, h]) for h in range(horizon)]
+    )
+    size = _size(mu, extra * model.variance_factor[None, :])
     rng = np.random.default_rng([config.seed, 1])
-    pit = model.pit(target, mu, rng, "negbin")
+    pit = model.pit(target, mu, size, rng, "negbin")
     days_of = _by_forecast(ct, horizon)[:, 0]
-    check = days_of >= cal_days[int(cal_days.size * (1 - config.check_fraction))]
-    per_day = []
-    for h in range(horizon):
-        candidate = IsotonicRecalibrator().fit(pit[~check, h])
-        identity = calibration_error(pit[check, h])
-        recal = calibration_error(candidate.transform(pit[check, h]))
-        served = recal < identity
-        model.recalibrators[h] = candidate if served else None
-        per_day.append(
-            {"day_ahead": h, "identity": identity, "candidate": recal, "served": bool(served)}
-        )
-    model.correlation = nb.error_correlation(model.pit(target, mu, rng, "recalibrated"))
+    model.recalibrators, per_day = guarded_recalibrators(pit, days_of, config.check_fraction)
+    model.correlation = nb.error_correlation(model.pit(target, mu, size, rng, "recalibrated"))
     model.metrics = {
         "recipe": RECIPE,
         "by": "store" if panel.stores is not None else "item",
@@ -222,7 +275,8 @@ def train_count_forecaster(
         "n_train_rows": int(x.shape[0]),
         "n_calibration_forecasts": int(mu.shape[0]),
         "calibration_start": str(dates[cut].date()),
-        "negbin_size": [None if not np.isfinite(r) else float(r) for r in model.size],
+        "variance_factor": model.variance_factor.tolist(),
+        "median_negbin_size": [float(np.median(size[:, h])) for h in range(horizon)],
         "recalibrator_check": per_day,
         "error_correlation": model.correlation.tolist(),
         "features": list(NAMES),
@@ -234,6 +288,38 @@ def train_count_forecaster(
     return model
 
 
+def guarded_recalibrators(
+    pit: FloatArray, days: np.ndarray[Any, Any], check_fraction: float
+) -> tuple[list[IsotonicRecalibrator | None], list[dict[str, Any]]]:
+    """Per day ahead, an isotonic recalibrator fit on the PITs ``(n, H)`` of the older forecasts
+    (by order day ``days``), served only if its eq. 2 on the newest ``check_fraction`` of the
+    days beats the identity's (``None``: the forecast is served as it is)."""
+    order = np.unique(days)
+    if order.size < 2:
+        raise ModelInputError("a guarded recalibrator needs forecasts of at least 2 days")
+    newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
+    out: list[IsotonicRecalibrator | None] = []
+    report = []
+    for h in range(pit.shape[1]):
+        older, check = pit[~newest, h], pit[newest, h]
+        if older.size < 20 or check.size < 10:
+            out.append(None)
+            report.append({"day_ahead": h, "served": False, "reason": "too few points"})
+            continue
+        candidate = IsotonicRecalibrator().fit(older)
+        identity = calibration_error(check)
+        error = calibration_error(candidate.transform(check))
+        out.append(candidate if error < identity else None)
+        report.append(
+            {"day_ahead": h, "identity": identity, "candidate": error, "served": error < identity}
+        )
+    return out, report
+
+
+def _by_forecast(values: FloatArray, horizon: int) -> FloatArray:
+    return values.reshape(-1, horizon)
+
+
 def evaluate(
     model: CountForecaster, panel: SalesPanel, known: KnownAhead, order_days: np.ndarray[Any, Any]
 ) -> dict[str, Any]:
@@ -241,92 +327,18 @@ def evaluate(
     recalibrated forecasts, the share of demand above the 95% quantile, the mean log score."""
     horizon = model.config.horizon
     x, y, _, k, _ = panel_rows(panel, known, model.info, order_days, horizon)
-    series = k
-    mu = _by_forecast(model.mean(x, series), horizon)
-    target = _by_forecast(y * model.info.scale[series], horizon)
+    mu, size = model.forecast(x, k)
+    target = _by_forecast(y * model.info.scale[k], horizon)
     rng = np.random.default_rng([model.config.seed, 2])
     out: dict[str, Any] = {"n": int(mu.shape[0])}
     for stage in ("raw", "negbin", "recalibrated"):
-        pit = model.pit(target, mu, rng, stage)
+        pit = model.pit(target, mu, size, rng, stage)
         out[f"eq2_{stage}"] = [calibration_error(pit[:, h]) for h in range(horizon)]
         out[f"above_q95_{stage}"] = [float(np.mean(pit[:, h] > 0.95)) for h in range(horizon)]
-    size = model.size[None, :]
+        out[f"below_q05_{stage}"] = [float(np.mean(pit[:, h] < 0.05)) for h in range(horizon)]
     out["log_score_negbin"] = float(np.mean(nb.log_score(target, mu, size)))
     out["log_score_poisson"] = float(np.mean(nb.log_score(target, mu, nb.POISSON)))
     out["mae"] = float(np.mean(np.abs(target - mu)))
-    rolling = x[:, NAMES.index("mean7")].reshape(-1, horizon) * model.info.scale[series].reshape(
-        -1, horizon
-    )
+    rolling = _by_forecast(x[:, NAMES.index("mean7")] * model.info.scale[k], horizon)
     out["mae_rolling7"] = float(np.mean(np.abs(target - rolling)))
     return out
-
-
-def to_bytes(model: CountForecaster) -> bytes:
-    state: dict[str, Any] = {
-        "recipe": np.array(model.recipe),
-        "booster": np.frombuffer(model.booster.model_to_string().encode(), dtype=np.uint8),
-        "scale": model.info.scale,
-        "store_code": model.info.store_code,
-        "item_code": model.info.item_code,
-        "price_ref": model.info.price_ref,
-        "items": np.array(model.items),
-        "holidays": np.array(sorted(model.holidays), dtype=str),
-        "size": model.size,
-        "correlation": model.correlation,
-        "recalibrators": {
-            str(h): r.to_state() for h, r in enumerate(model.recalibrators) if r is not None
-        },
-    }
-    if model.stores is not None:
-        state["stores"] = np.array(model.stores)
-    return encode_state(state)
-
-
-def from_bytes(
-    blob: bytes, config: CountModelConfig, metrics: dict[str, Any] | None = None
-) -> CountForecaster:
-    import lightgbm as lgb
-
-    state = decode_state(blob)
-    booster = lgb.Booster(model_str=np.asarray(state["booster"], dtype=np.uint8).tobytes().decode())
-    recal: list[IsotonicRecalibrator | None] = [None] * config.horizon
-    for key, value in dict(state.get("recalibrators", {})).items():
-        r = recalibrator_from_state(value)
-        if isinstance(r, IsotonicRecalibrator):
-            recal[int(key)] = r
-    stores = state.get("stores")
-    info = SeriesInfo(
-        np.asarray(state["scale"], dtype=np.float64),
-        np.asarray(state["store_code"], dtype=np.int64),
-        np.asarray(state["item_code"], dtype=np.int64),
-        np.asarray(state["price_ref"], dtype=np.float64),
-    )
-    return CountForecaster(
-        config, booster, info, [int(i) for i in np.asarray(state["items"])],
-        None if stores is None else [int(s) for s in np.asarray(stores)],
-        frozenset(str(d) for d in np.asarray(state["holidays"])),
-        np.asarray(state["size"], dtype=np.float64), recal,
-        np.asarray(state["correlation"], dtype=np.float64), metrics or {},
-    )  # fmt: skip
-
-
-def save(model: CountForecaster, folder: Path) -> Path:
-    """``demand-vN.npz`` and ``demand-vN.json`` (``"recipe": "count-gbm"``), next free ``N``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
-    path = folder / f"demand-v{max(taken, default=0) + 1}.npz"
-    path.write_bytes(to_bytes(model))
-    meta = {
-        "version": int(path.stem.split("-v")[1]),
-        "recipe": RECIPE,
-        "config": asdict(model.config),
-        "metrics": model.metrics,
-        "caldec": __version__,
-    }
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
-    return path
-
-
-def load(path: Path) -> CountForecaster:
-    meta = json.loads(path.with_suffix(".json").read_text())
-    return from_bytes(path.read_bytes(), CountModelConfig(**meta["config"]), meta["metrics"])

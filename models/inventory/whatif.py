@@ -46,7 +46,11 @@ def evaluate_order(
     if not np.isfinite(quantity) or quantity < 0:
         raise ModelInputError("the quantity must be finite and non-negative")
     rules = item.rules
-    demands = demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
+    demands = (
+        item.samples
+        if item.samples is not None
+        else demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
+    )
     candidates = draw_candidates(item, demands, config)
     candidates[:, 0] = quantity
     values = rollout_values(

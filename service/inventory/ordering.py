@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -69,6 +69,7 @@ class Entry:
     event_id: str
     rules: Replenishment
     quantity: int | None = None  # a what-if's quantity
+    known: ItemState | None = None  # what the request knows ahead (count-gbm models read it)
 
 
 @dataclass
@@ -84,6 +85,9 @@ class Prepared:
     recal: list[Any]
     fallback: str | None = None
     logged_scale: FloatArray | None = None  # the std logged for the refit (default: scale)
+    # a count-gbm model's: its demand scenarios from the item's generator, and its forecast
+    sampler: Callable[[np.random.Generator, int], FloatArray] | None = None
+    logged: dict[str, Any] | None = None
 
 
 @dataclass
@@ -138,10 +142,11 @@ def entry_of(
         event_id,
         rules,
         quantity,
+        state,
     )
 
 
-def _serving(runtime: InventoryRuntime, date: dt.date) -> tuple[DemandForecaster, int]:
+def _serving(runtime: InventoryRuntime, date: dt.date) -> tuple[Any, int]:
     forecaster, version = runtime.serving(
         "no demand model is loaded: train one with `caldec inventory train` "
         "and set CALDEC_INVENTORY_MODEL"
@@ -195,6 +200,13 @@ def prepare(
                     "the heuristic it falls back to needs them)"
                 )  # fmt: skip
             )
+    if not isinstance(forecaster, DemandForecaster):  # a count-gbm model
+        from caldec.service.inventory.count_ordering import count_prepared
+
+        prepared = count_prepared(
+            forecaster, entries, histories, index, date, store, calibrated, forecast_seed
+        )
+        return prepared, version
     horizon = forecaster.model.config.horizon
     known = [k for k, e in enumerate(entries) if e.item in index]
     out: list[Prepared | None] = [None] * len(entries)
@@ -222,17 +234,28 @@ def prepare(
         base = scale if calibrated else scale * vs
         for j, k in enumerate(known):
             out[k] = Prepared(entries[k], loc[j], scale[j], mean[j], std[j], recal, None, base[j])
+    return fill_fallbacks(out, entries, histories, horizon, store if by_store else None), version
+
+
+def fill_fallbacks(
+    out: list[Prepared | None],
+    entries: Sequence[Entry],
+    histories: Sequence[Sequence[float]],
+    horizon: int,
+    store: str | None,
+) -> list[Prepared]:
+    """The entries the demand model does not know: the heuristic on their recent mean."""
     for k, entry in enumerate(entries):
         if out[k] is None:
             recent = np.asarray(histories[k][-FALLBACK_DAYS:], dtype=np.float64)
             m, s = np.full(horizon, recent.mean()), np.full(horizon, recent.std())
-            where = f" in store {store!r}" if by_store else ""
+            where = f" in store {store!r}" if store is not None else ""
             reason = (
                 f"the demand model does not know item {entry.item!r}{where}: ordered by the "
                 f"1.5 x E[D] heuristic with E[D] the mean of its last {FALLBACK_DAYS} days"
             )
             out[k] = Prepared(entry, m, s, m, s, [None] * horizon, reason)
-    return [p for p in out if p is not None], version
+    return [p for p in out if p is not None]
 
 
 def expected_of(p: Prepared) -> dict[str, Any]:
@@ -244,14 +267,18 @@ def expected_of(p: Prepared) -> dict[str, Any]:
     }
     if p.fallback is not None:
         expected["fallback"] = p.fallback
+    if p.logged is not None and "size" in p.logged:
+        expected["demand_size"] = p.logged["size"]
     return expected
 
 
-def item_to_plan(p: Prepared) -> ItemToPlan:
-    """The planner's problem for ``p``, with the generator its event id seeds."""
+def item_to_plan(p: Prepared, n_samples: int = 300) -> ItemToPlan:
+    """The planner's problem for ``p``, with the generator its event id seeds (a count-gbm
+    model's scenarios are drawn from it first, as the Gaussian's samples are)."""
     e = p.entry
     rng = np.random.default_rng(event_seed("order", e.event_id))
-    return ItemToPlan(e.inventory, p.loc, p.scale, rng, p.recal, e.rules, e.pipeline)
+    samples = p.sampler(rng, n_samples) if p.sampler is not None else None
+    return ItemToPlan(e.inventory, p.loc, p.scale, rng, p.recal, e.rules, e.pipeline, samples)
 
 
 def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str) -> list[Decision]:
@@ -269,7 +296,8 @@ def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str
             mpc.append(k)
     if mpc:
         with _internal([prepared[k].entry.item for k in mpc], f"the {planner} planner"):
-            plans = plan_orders([item_to_plan(prepared[k]) for k in mpc], runtime.planner_config)
+            config = runtime.planner_config
+            plans = plan_orders([item_to_plan(prepared[k], config.n_samples) for k in mpc], config)
         for k, plan in zip(mpc, plans, strict=True):
             expected = expected_of(prepared[k])
             expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})
@@ -316,7 +344,9 @@ def order_row(
         "batch_id": batch_id,
         "planner": d.planner,
         "model_version": version if model else None,
-        "forecast": {
+        "forecast": p.logged
+        if p.logged is not None
+        else {
             "mean": p.loc.tolist(),
             "std": (p.scale if p.logged_scale is None else p.logged_scale).tolist(),
         },

@@ -5,11 +5,12 @@ recalibrators (``models.inventory.recalibration``), and store and serve an accep
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.models.inventory.forecaster import from_bytes, to_bytes
+from caldec.models.inventory.forecaster import DemandForecaster, from_bytes, to_bytes
 from caldec.models.inventory.recalibration import (
     LoggedOrder,
     RecalibrationConfig,
@@ -39,9 +40,13 @@ def _logged_orders(factory: sessionmaker[Session], version: int) -> list[LoggedO
             store=r.store,
             day=r.day,
             mean=r.forecast["mean"],
-            std=r.forecast["std"],
+            # a count-gbm order (another lineage) is no calibration point, only a later demand
+            std=r.forecast.get("std", r.forecast["mean"]),
             is_calibration=bool(
-                r.is_calibration and r.model_version is not None and r.model_version >= start
+                r.is_calibration
+                and "std" in r.forecast
+                and r.model_version is not None
+                and r.model_version >= start
             ),
             demand=r.demand,
         )
@@ -66,6 +71,8 @@ def refit_demand(
         runtime.outcomes_since_refit = 0
     if forecaster is None or version is None:
         raise NoDemandModel("no demand model is loaded")
+    if not isinstance(forecaster, DemandForecaster):
+        return _refit_count(factory, runtime, forecaster, version)
     config = RecalibrationConfig(min_points=min_points, eval_fraction=eval_fraction)
     try:
         outcome = refit_recalibrators(
@@ -81,6 +88,40 @@ def refit_demand(
         stored = dict(outcome.metrics)
         if "calendar" in forecaster.metrics:  # a refit keeps the model's calendar
             stored["calendar"] = forecaster.metrics["calendar"]
+        number = repository.add_version(session, "refit", fresh, stored)
+        runtime.forecaster, runtime.version = fresh, number
+    return {"model_version": number, **outcome.metrics}
+
+
+def _refit_count(
+    factory: sessionmaker[Session], runtime: InventoryRuntime, model: Any, version: int
+) -> dict[str, Any]:
+    """A count-gbm model's refit (``models.inventory.count_refit``): every logged outcome of its
+    lineage, on a rolling window."""
+    from caldec.models.inventory.count_refit import LoggedCount, refit_count_recalibrators
+
+    with session_scope(factory) as session:
+        rows = repository.forecasts_with_demand(session)
+        start = repository.lineage_start(session, version)
+    orders = [
+        LoggedCount(r.event_id, r.item, r.store, r.day, r.forecast["mean"], r.forecast["size"],
+                    r.demand)
+        for r in rows
+        if r.model_version is not None and r.model_version >= start
+        and r.forecast.get("family") == "negbin"
+    ]  # fmt: skip
+    try:
+        outcome = refit_count_recalibrators(orders, model.recalibrators)
+    except RecalibrationNotPossible as exc:
+        raise Conflict(str(exc)) from exc
+    if not outcome.accepted:
+        return {"model_version": version, **outcome.metrics}
+    fresh = replace(model, recalibrators=outcome.recalibrators)
+    with runtime.lock, session_scope(factory) as session:
+        stored = dict(outcome.metrics)
+        if "calendar" in model.metrics:
+            stored["calendar"] = model.metrics["calendar"]
+        fresh.metrics = stored
         number = repository.add_version(session, "refit", fresh, stored)
         runtime.forecaster, runtime.version = fresh, number
     return {"model_version": number, **outcome.metrics}

@@ -17,6 +17,7 @@ from caldec.service.inventory.schemas import KpiQuery
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 
 if TYPE_CHECKING:
+    from caldec.models.inventory.count_forecaster import CountForecaster
     from caldec.models.inventory.forecaster import DemandForecaster
 
 
@@ -33,19 +34,28 @@ def newest_version(session: Session) -> DemandModelRow | None:
 
 
 def add_version(
-    session: Session, reason: str, forecaster: DemandForecaster, metrics: dict[str, Any]
+    session: Session,
+    reason: str,
+    forecaster: DemandForecaster | CountForecaster,
+    metrics: dict[str, Any],
 ) -> int:
-    """Commit ``forecaster`` as the next demand-model version; returns its number."""
-    from caldec.models.inventory.forecaster import to_bytes  # the planner's modules
+    """Commit ``forecaster`` as the next demand-model version; returns its number. A count-gbm
+    model's configuration names its recipe (``runtime.forecaster_from_row``)."""
+    from caldec.models.inventory.count_forecaster import CountForecaster
 
+    if isinstance(forecaster, CountForecaster):
+        from caldec.models.inventory.count_artifact import to_bytes as count_to_bytes
+
+        artifact = count_to_bytes(forecaster)
+        config = {**asdict(forecaster.config), "recipe": forecaster.recipe}
+    else:
+        from caldec.models.inventory.forecaster import to_bytes  # the planner's modules
+
+        artifact, config = to_bytes(forecaster), asdict(forecaster.model.config)
     number = (newest_version_number(session) or 0) + 1
     session.add(
         DemandModelRow(
-            version=number,
-            reason=reason,
-            artifact=to_bytes(forecaster),
-            config=asdict(forecaster.model.config),
-            metrics=metrics,
+            version=number, reason=reason, artifact=artifact, config=config, metrics=metrics
         )
     )
     session.commit()

@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -20,8 +20,13 @@ from caldec.service.inventory import repository
 from caldec.service.settings import Settings
 
 if TYPE_CHECKING:  # the planner's modules load with the first demand model (README, "Install")
+    from caldec.models.inventory.count_forecaster import CountForecaster
     from caldec.models.inventory.forecaster import DemandForecaster
     from caldec.models.inventory.planner import PlannerConfig
+
+    Forecaster = DemandForecaster | CountForecaster
+
+COUNT_RECIPE = "count-gbm"  # models.inventory.count_forecaster.RECIPE
 
 
 class NoDemandModel(ServiceError):
@@ -34,7 +39,7 @@ class InventoryRuntime:
     """The serving demand model; ``lock`` guards swapping it."""
 
     settings: Settings
-    forecaster: DemandForecaster | None = None
+    forecaster: Forecaster | None = None
     version: int | None = None
     outcomes_since_refit: int = 0  # [ours] counted in memory: a restart starts the count afresh
     logged_at_last_refit: int = 0  # elected learner: the logged count when it last tried
@@ -50,7 +55,7 @@ class InventoryRuntime:
             optimizer=self.settings.inventory_optimizer,
         )
 
-    def serving(self, missing: str) -> tuple[DemandForecaster, int]:
+    def serving(self, missing: str) -> tuple[Forecaster, int]:
         """The serving forecaster and its version; ``NoDemandModel(missing)`` when none."""
         with self.lock:
             forecaster, version = self.forecaster, self.version
@@ -61,9 +66,19 @@ class InventoryRuntime:
 
 def register_artifact(factory: sessionmaker[Session], path: Path) -> int:
     """Store a trained artifact as the next demand-model version; returns its number."""
-    from caldec.models.inventory.forecaster import load
+    import json
 
-    forecaster = load(path)
+    meta = path.with_suffix(".json")
+    recipe = json.loads(meta.read_text()).get("recipe") if meta.is_file() else None
+    forecaster: Forecaster
+    if recipe == COUNT_RECIPE:
+        from caldec.models.inventory.count_artifact import load as load_count
+
+        forecaster = load_count(path)
+    else:
+        from caldec.models.inventory.forecaster import load
+
+        forecaster = load(path)
     with session_scope(factory) as session:
         return repository.add_version(session, "trained", forecaster, forecaster.metrics)
 
@@ -77,12 +92,26 @@ def load_demand_model(factory: sessionmaker[Session], runtime: InventoryRuntime)
         return load_demand_model(factory, runtime)
     if row is None:
         return
+    forecaster = forecaster_from_row(row.artifact, row.config, row.metrics)
+    with runtime.lock:
+        runtime.forecaster, runtime.version = forecaster, row.version
+
+
+def forecaster_from_row(
+    artifact: bytes, config: dict[str, Any], metrics: dict[str, Any]
+) -> Forecaster:
+    """A stored version's forecaster, of the recipe its configuration names (the paper's MC
+    dropout when it names none)."""
+    settings = {k: v for k, v in config.items() if k != "recipe"}
+    if config.get("recipe") == COUNT_RECIPE:
+        from caldec.models.inventory.count_artifact import from_bytes as count_from_bytes
+        from caldec.models.inventory.count_forecaster import CountModelConfig
+
+        return count_from_bytes(artifact, CountModelConfig(**settings), metrics)
     from caldec.models.inventory.demand_model import DemandModelConfig  # torch, only with a model
     from caldec.models.inventory.forecaster import from_bytes
 
-    forecaster = from_bytes(row.artifact, DemandModelConfig(**row.config), row.metrics)
-    with runtime.lock:
-        runtime.forecaster, runtime.version = forecaster, row.version
+    return from_bytes(artifact, DemandModelConfig(**settings), metrics)
 
 
 def sync_version(factory: sessionmaker[Session], runtime: InventoryRuntime) -> None:

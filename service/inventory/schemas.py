@@ -14,6 +14,8 @@ from caldec.service.schemas import NAME_PATTERN, EventId, Name, Strict
 MAX_UNITS = 1e9
 Units = Annotated[float, Field(strict=True, ge=0.0, le=MAX_UNITS, allow_inf_nan=False)]
 EARLIEST, LATEST = dt.date(1900, 1, 1), dt.date(2199, 12, 31)
+Share = Annotated[float, Field(strict=True, ge=0.0, le=1.0, allow_inf_nan=False)]
+Price = Annotated[float, Field(strict=True, gt=0.0, le=1e9, allow_inf_nan=False)]
 
 
 def _iso_text(value: Any) -> Any:
@@ -55,6 +57,11 @@ class ItemState(Strict):
     pipeline: list[Units] = Field(default_factory=list, max_length=30)
     history: list[Units] | None = Field(default=None, max_length=400)
     parameters: Rules | None = None
+    # known ahead, read by count-gbm demand models (the paper's recipe does not use them): the
+    # share of each day ahead on promotion, of the days before, and the prices ahead
+    promotion: list[Share] | None = Field(default=None, max_length=30)
+    promotion_history: list[Share] | None = Field(default=None, max_length=400)
+    price: list[Price] | None = Field(default=None, max_length=30)
 
 
 class OrderRequest(ItemState):

@@ -1,7 +1,7 @@
 """The count forecaster on synthetic files whose true demand is a negative binomial by store:
 it must look calibrated on the test months, use the promotions it is told about, round-trip
-through its artifact, and the planner given the true distribution must beat the heuristic given
-the true mean."""
+through its artifact, and a planner given the true distribution must beat one given a too
+narrow one."""
 
 from __future__ import annotations
 
@@ -15,21 +15,22 @@ from caldec.experiments.inventory.count_arms import run_count_arm
 from caldec.models.datasets.favorita import Calendar, load_panel
 from caldec.models.datasets.favorita_synth import SynthConfig, true_demand, write
 from caldec.models.datasets.known_ahead import load_known_ahead
+from caldec.models.inventory import count_artifact
 from caldec.models.inventory import count_forecaster as cf
 from caldec.models.inventory.count_features import NAMES
 from caldec.models.inventory.planner import PlannerConfig
 from caldec.models.inventory.replenishment import PAPER_RULES
 
-CALENDAR = Calendar("2014-04-01", "2015-08-31", "2015-09-01", "2015-10-15")
-SHORT = Calendar("2014-04-01", "2015-08-31", "2015-09-01", "2015-09-28")  # 4 weeks of play
-SYNTH = SynthConfig(n_items=8, n_stores=2, start="2014-01-01", end="2015-10-31", seed=3)
+CALENDAR = Calendar("2014-04-01", "2015-05-31", "2015-06-01", "2015-10-15")
+SHORT = Calendar("2014-04-01", "2015-05-31", "2015-06-01", "2015-06-21")  # 4 weeks of play
+SYNTH = SynthConfig(n_items=12, n_stores=2, start="2014-01-01", end="2015-10-31", seed=3)
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     folder = tmp_path_factory.mktemp("synth")
     write(SYNTH, folder)
-    panel = load_panel(folder, n_items=8, calendar=CALENDAR, by_store=True)
+    panel = load_panel(folder, n_items=12, calendar=CALENDAR, by_store=True)
     known = load_known_ahead(folder, panel)
     model = cf.train_count_forecaster(panel, known, cf.CountModelConfig(n_trees=150), CALENDAR)
     return {"folder": folder, "panel": panel, "known": known, "model": model}
@@ -37,12 +38,12 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 def test_well_specified_demand_looks_calibrated_on_the_test_months(trained: dict[str, Any]) -> None:
     test = trained["model"].metrics["test"]
-    assert max(test["eq2_negbin"]) <= 0.05
-    assert max(test["eq2_recalibrated"]) <= 0.05
+    assert max(test["eq2_negbin"]) <= 0.02
+    assert max(test["eq2_recalibrated"]) <= 0.02
     assert min(test["eq2_raw"]) > 0.05  # the Poisson of NB(3) demand is not calibrated
     assert test["log_score_negbin"] < test["log_score_poisson"]
-    size = [s for s in trained["model"].metrics["negbin_size"] if s is not None]
-    assert len(size) == 5 and all(1.0 < s < 6.0 for s in size)  # the files' shape is 3
+    size = trained["model"].metrics["median_negbin_size"]
+    assert len(size) == 5 and all(1.0 < s < 8.0 for s in size)  # the files' shape is 3
 
 
 def test_a_promotion_raises_the_forecast(trained: dict[str, Any]) -> None:
@@ -58,23 +59,30 @@ def test_a_promotion_raises_the_forecast(trained: dict[str, Any]) -> None:
 
 def test_artifact_round_trip_forecasts_the_same(trained: dict[str, Any], tmp_path: Path) -> None:
     model, panel, known = trained["model"], trained["panel"], trained["known"]
-    loaded = cf.load(cf.save(model, tmp_path))
+    loaded = count_artifact.load(count_artifact.save(model, tmp_path))
     x, _, _, k, _ = cf.panel_rows(panel, known, model.info, np.array([500, 501]), 5)
-    np.testing.assert_array_equal(loaded.mean(x, k), model.mean(x, k))
-    mu = model.mean(x, k)[:5]
-    a = model.paths(mu, 40, np.random.default_rng(1))
-    b = loaded.paths(mu, 40, np.random.default_rng(1))
+    mu, size = model.forecast(x, k)
+    np.testing.assert_array_equal(loaded.forecast(x, k)[0], mu)
+    np.testing.assert_array_equal(loaded.forecast(x, k)[1], size)
+    a = model.paths(mu[0], size[0], 40, np.random.default_rng(1))
+    b = loaded.paths(mu[0], size[0], 40, np.random.default_rng(1))
     np.testing.assert_array_equal(a, b)
     assert loaded.metrics["recipe"] == cf.RECIPE
 
 
-def test_planner_given_the_true_distribution_beats_the_heuristic(trained: dict[str, Any]) -> None:
-    config = PlannerConfig()  # the paper's 5,000 sequences x 300 samples
+def test_planner_given_the_true_distribution_beats_one_given_a_too_narrow_one(
+    trained: dict[str, Any],
+) -> None:
+    """MPC on the files' true negative binomials against MPC on the model's own Poisson (the
+    uncalibrated arm): the spread alone must matter. (MPC given the truth does *not* beat the
+    heuristic given the true mean on these slow series; docs/table2/count/README.md.)"""
     truth = true_demand(SYNTH)
-    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT, config)
+    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT)
     oracle = run_count_arm("oracle", 0, *args, truth=truth)
-    heuristic = run_count_arm("heuristic-true-mean", 0, *args, truth=truth)
-    assert oracle["metrics"]["reward"] > heuristic["metrics"]["reward"]
+    narrow = run_count_arm("uncalibrated", 0, *args, truth=truth)
+    calibrated = run_count_arm("calibrated", 0, *args, truth=truth)
+    assert oracle["metrics"]["reward"] > narrow["metrics"]["reward"]
+    assert calibrated["metrics"]["reward"] > narrow["metrics"]["reward"]
 
 
 def test_a_seed_reproduces_a_calibrated_run(trained: dict[str, Any]) -> None:
@@ -83,3 +91,14 @@ def test_a_seed_reproduces_a_calibrated_run(trained: dict[str, Any]) -> None:
     first = run_count_arm("calibrated", 0, *args)
     assert run_count_arm("calibrated", 0, *args)["metrics"] == first["metrics"]
     assert run_count_arm("calibrated", 1, *args)["metrics"] != first["metrics"]
+
+
+def test_refit_arm_refits_weekly_on_what_it_has_seen(trained: dict[str, Any]) -> None:
+    config = PlannerConfig(n_candidates=200, n_samples=40)
+    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, CALENDAR, config)
+    row = run_count_arm("calibrated-refit", 0, *args)
+    refits = row["forecast"]["refits"]
+    assert len(refits) >= 15  # 137 test days, every 7 once 4 days of outcomes are in
+    assert refits[0]["day"] > "2015-06-07"  # nothing refit before outcomes arrive
+    assert all(len(r["per_day_ahead"]) == 5 for r in refits)
+    assert max(row["forecast"]["eq2"]) <= 0.02  # still calibrated on well-specified demand

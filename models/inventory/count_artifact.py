@@ -1,0 +1,98 @@
+"""The count forecaster's artifact: ``demand-vN.npz`` (both LightGBM models as text, the series,
+the variance factors, recalibrators and copula) beside ``demand-vN.json`` (``"recipe":
+"count-gbm"``, the configuration and the metrics). No pickles."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from caldec.models import __version__
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
+from caldec.models.inventory.count_features import SeriesInfo
+from caldec.models.inventory.count_forecaster import RECIPE, CountForecaster, CountModelConfig
+from caldec.models.persistence import decode_state, encode_state
+
+
+def _text(booster: Any) -> np.ndarray[Any, Any]:
+    return np.frombuffer(booster.model_to_string().encode(), dtype=np.uint8)
+
+
+def _booster(blob: Any) -> Any:
+    import lightgbm as lgb
+
+    return lgb.Booster(model_str=np.asarray(blob, dtype=np.uint8).tobytes().decode())
+
+
+def to_bytes(model: CountForecaster) -> bytes:
+    state: dict[str, Any] = {
+        "recipe": np.array(model.recipe),
+        "booster": _text(model.booster),
+        "spread": _text(model.spread),
+        "scale": model.info.scale,
+        "store_code": model.info.store_code,
+        "item_code": model.info.item_code,
+        "price_ref": model.info.price_ref,
+        "items": np.array(model.items),
+        "holidays": np.array(sorted(model.holidays), dtype=str),
+        "variance_factor": model.variance_factor,
+        "correlation": model.correlation,
+        "recalibrators": {
+            str(h): r.to_state() for h, r in enumerate(model.recalibrators) if r is not None
+        },
+    }
+    if model.stores is not None:
+        state["stores"] = np.array(model.stores)
+    return encode_state(state)
+
+
+def from_bytes(
+    blob: bytes, config: CountModelConfig, metrics: dict[str, Any] | None = None
+) -> CountForecaster:
+    state = decode_state(blob)
+    recal: list[IsotonicRecalibrator | None] = [None] * config.horizon
+    for key, value in dict(state.get("recalibrators", {})).items():
+        r = recalibrator_from_state(value)
+        if isinstance(r, IsotonicRecalibrator):
+            recal[int(key)] = r
+    stores = state.get("stores")
+    info = SeriesInfo(
+        np.asarray(state["scale"], dtype=np.float64),
+        np.asarray(state["store_code"], dtype=np.int64),
+        np.asarray(state["item_code"], dtype=np.int64),
+        np.asarray(state["price_ref"], dtype=np.float64),
+    )
+    return CountForecaster(
+        config, _booster(state["booster"]), _booster(state["spread"]), info,
+        [int(i) for i in np.asarray(state["items"])],
+        None if stores is None else [int(s) for s in np.asarray(stores)],
+        frozenset(str(d) for d in np.asarray(state["holidays"])),
+        np.asarray(state["variance_factor"], dtype=np.float64), recal,
+        np.asarray(state["correlation"], dtype=np.float64), metrics or {},
+    )  # fmt: skip
+
+
+def save(model: CountForecaster, folder: Path) -> Path:
+    """``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
+    folder.mkdir(parents=True, exist_ok=True)
+    taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
+    path = folder / f"demand-v{max(taken, default=0) + 1}.npz"
+    path.write_bytes(to_bytes(model))
+    meta = {
+        "version": int(path.stem.split("-v")[1]),
+        "recipe": RECIPE,
+        "config": asdict(model.config),
+        "metrics": model.metrics,
+        "caldec": __version__,
+    }
+    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
+    return path
+
+
+def load(path: Path) -> CountForecaster:
+    meta = json.loads(path.with_suffix(".json").read_text())
+    return from_bytes(path.read_bytes(), CountModelConfig(**meta["config"]), meta["metrics"])

@@ -1,0 +1,93 @@
+"""Forecasts of a count-gbm demand model (``models.inventory.count_forecaster``) for an order
+request: its negative binomial per day ahead from each item's history and what the request knows
+ahead (``promotion``, ``promotion_history``, ``price``), the scenarios the planner plays, and the
+forecast logged for the refit."""
+
+from __future__ import annotations
+
+import datetime as dt
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from caldec.models.inventory import count_distribution as nb
+from caldec.models.inventory.count_features import HISTORY
+from caldec.models.inventory.count_forecaster import CountForecaster
+from caldec.models.inventory.count_serving import KnownAheadInputs, count_forecast
+from caldec.service.errors import InvalidInput
+
+if TYPE_CHECKING:
+    from caldec.service.inventory.ordering import Entry, Prepared
+
+
+def _known(entries: Sequence[Entry], horizon: int) -> KnownAheadInputs:
+    """The request's known-ahead values per entry (no promotion when not sent; a promotion
+    history shorter than 28 days counts the days before it as none)."""
+    ahead = np.zeros((len(entries), horizon))
+    recent = np.zeros((len(entries), HISTORY))
+    price = np.full((len(entries), horizon), np.nan)
+    for k, e in enumerate(entries):
+        state = e.known
+        if state is None:
+            continue
+        for name, values in (("promotion", state.promotion), ("price", state.price)):
+            if values is not None and len(values) != horizon:
+                raise InvalidInput(
+                    f"item {e.item!r}: {name} must list the {horizon} days ahead, the order's "
+                    "day first"
+                )
+        if state.promotion is not None:
+            ahead[k] = state.promotion
+        if state.price is not None:
+            price[k] = state.price
+        if state.promotion_history:
+            tail = np.asarray(state.promotion_history[-HISTORY:], dtype=np.float64)
+            recent[k, HISTORY - tail.size :] = tail
+    return KnownAheadInputs(ahead, recent, price if np.isfinite(price).any() else None)
+
+
+def _jsonable(size: np.ndarray[Any, Any]) -> list[float | None]:
+    """Sizes for JSON: ``None`` is the Poisson's infinite size."""
+    return [float(v) if np.isfinite(v) else None for v in size]
+
+
+def count_prepared(
+    model: CountForecaster,
+    entries: Sequence[Entry],
+    histories: Sequence[Sequence[float]],
+    index: dict[str, int],
+    date: dt.date,
+    store: str | None,
+    calibrated: bool,
+    forecast_seed: int,
+) -> list[Prepared]:
+    """Every entry's forecast; an item the model does not know falls back to the heuristic."""
+    from caldec.service.inventory.ordering import Prepared, fill_fallbacks
+
+    horizon = model.config.horizon
+    known = [k for k, e in enumerate(entries) if e.item in index]
+    out: list[Prepared | None] = [None] * len(entries)
+    if known:
+        series = np.array([index[entries[k].item] for k in known])
+        past = np.stack([np.asarray(histories[k][-HISTORY:], dtype=np.float64) for k in known])
+        ahead = _known([entries[k] for k in known], horizon)
+        mu, size = count_forecast(model, series, past, pd.Timestamp(date), ahead)
+        recal = list(model.recalibrators) if calibrated else [None] * horizon
+        for j, k in enumerate(known):
+            m, r = mu[j], size[j] if calibrated else np.full(horizon, nb.POISSON)
+            mean, std = nb.moments(m, r)
+
+            def sampler(
+                rng: np.random.Generator, n: int, m: Any = m, r: Any = size[j]
+            ) -> np.ndarray[Any, Any]:
+                return model.paths(m, r, n, rng, calibrated)
+
+            out[k] = Prepared(
+                entries[k], m, std, mean, std, recal, None, None, sampler,
+                {"family": "negbin", "mean": m.tolist(), "size": _jsonable(size[j])},
+            )  # fmt: skip
+    by_store = model.stores is not None
+    del forecast_seed  # the scenarios are seeded by each item's event id (item_to_plan)
+    return fill_fallbacks(out, entries, histories, horizon, store if by_store else None)

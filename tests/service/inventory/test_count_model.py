@@ -1,0 +1,132 @@
+"""A count-gbm demand model (``caldec inventory train --recipe count-gbm``) served by /order and
+/orders: promotions sent for the horizon move the forecast, the forecast is a negative binomial,
+and the refit follows the outcomes the server is sent."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, func, select
+
+from caldec.models.datasets.favorita import PAPER, SalesPanel, load_panel
+from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.datasets.known_ahead import load_known_ahead
+from caldec.models.inventory import count_artifact
+from caldec.models.inventory.count_forecaster import CountModelConfig, train_count_forecaster
+from caldec.service.app import create_app
+from caldec.service.inventory.tables import OrderRow
+from tests.service.conftest import make_settings
+
+
+@pytest.fixture(scope="module")
+def count_artifact_path(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SalesPanel]:
+    data = tmp_path_factory.mktemp("favorita")
+    write(SynthConfig(n_items=3, n_stores=2, start="2013-06-01", end="2016-08-31", seed=5), data)
+    panel = load_panel(data, n_items=3, by_store=True)
+    known = load_known_ahead(data, panel)
+    model = train_count_forecaster(panel, known, CountModelConfig(n_trees=60), PAPER)
+    return count_artifact.save(model, tmp_path_factory.mktemp("artifacts")), panel
+
+
+@pytest.fixture
+def shop(migrated_url: str, count_artifact_path: tuple[Path, SalesPanel]) -> Iterator[TestClient]:
+    settings = make_settings(
+        migrated_url,
+        inventory_model=count_artifact_path[0],
+        inventory_candidates=300,
+        inventory_samples=40,
+    )
+    with TestClient(create_app(settings)) as client:
+        yield client
+
+
+def _batch(
+    panel: SalesPanel, day: str, store: int, tag: str = "", **item_extra: Any
+) -> dict[str, Any]:
+    at = int(np.flatnonzero(panel.dates == pd.Timestamp(day))[0])
+    series = [k for k, s in enumerate(panel.stores or []) if s == store]
+    return {
+        "date": day,
+        "store": str(store),
+        "event_id": f"b-{store}-{day}{tag}",
+        "items": [
+            {
+                "item": str(panel.items[k]),
+                "inventory": [0, 0, 0],
+                "history": panel.demand[at - 28 : at, k].tolist(),
+                **item_extra,
+            }
+            for k in series
+        ],
+    }
+
+
+def test_orders_from_a_count_model_follow_the_promotions_sent(shop: TestClient, count_artifact_path) -> None:  # fmt: skip
+    panel = count_artifact_path[1]
+    plain = shop.post("/orders", json=_batch(panel, "2016-06-10", 1, promotion=[0.0] * 5))
+    assert plain.status_code == 200, plain.text
+    promoted = shop.post("/orders", json=_batch(panel, "2016-06-10", 1, "p", promotion=[1.0] * 5))
+    assert promoted.status_code == 200, promoted.text
+    for a, b in zip(plain.json()["orders"], promoted.json()["orders"], strict=True):
+        assert a["model_version"] == 1 and a["planner"] == "calibrated"
+        assert "demand_size" in a["expected"]
+        assert np.mean(b["expected"]["demand_mean"]) > 1.1 * np.mean(a["expected"]["demand_mean"])
+
+
+def test_the_uncalibrated_planner_gets_the_models_own_poisson(shop: TestClient, count_artifact_path) -> None:  # fmt: skip
+    panel = count_artifact_path[1]
+    body = {**_batch(panel, "2016-06-11", 2), "planner": "uncalibrated"}
+    out = shop.post("/orders", json=body)
+    assert out.status_code == 200, out.text
+    for order in out.json()["orders"]:
+        mean, std = np.array(order["expected"]["demand_mean"]), order["expected"]["demand_std"]
+        np.testing.assert_allclose(std, np.sqrt(mean), rtol=1e-9)
+    what_if = shop.post("/orders/evaluate", json=_batch(panel, "2016-06-11", 2, "w"))
+    assert what_if.status_code == 200, what_if.text
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [({"promotion": [0.0] * 4}, "promotion must list the 5 days ahead"),
+     ({"promotion": [1.5] * 5}, "less than or equal to 1"),
+     ({"price": [0.0] * 5}, "greater than 0")],
+)  # fmt: skip
+def test_bad_known_ahead_values_are_a_422_that_logs_nothing(shop: TestClient, migrated_url: str, count_artifact_path, extra, message) -> None:  # fmt: skip
+    panel = count_artifact_path[1]
+    out = shop.post("/orders", json=_batch(panel, "2016-06-12", 1, **extra))
+    assert out.status_code == 422 and message in out.json()["detail"]
+    engine = create_engine(migrated_url)
+    with engine.connect() as conn:
+        assert conn.scalar(select(func.count()).select_from(OrderRow)) == 0
+    engine.dispose()
+
+
+def test_the_refit_follows_the_outcomes_it_is_sent(shop: TestClient, count_artifact_path) -> None:
+    panel = count_artifact_path[1]
+    days = pd.date_range("2016-06-01", "2016-06-30")
+    for day in days:
+        out = shop.post("/orders", json=_batch(panel, str(day.date()), 1))
+        assert out.status_code == 200, out.text
+        at = int(np.flatnonzero(panel.dates == day)[0])
+        for order, k in zip(out.json()["orders"], [0, 2, 4], strict=True):
+            sale = {
+                "event_id": order["event_id"],
+                "store": "1",
+                "demand": float(panel.demand[at, k]),
+            }
+            assert shop.post("/webhooks/sales", json=sale).status_code == 200
+    refit = shop.post("/inventory/refit")
+    assert refit.status_code == 200, refit.text
+    body = refit.json()
+    assert body["rule"].startswith("rolling window")
+    assert len(body["per_day_ahead"]) == 5
+    for day_ahead in body["per_day_ahead"]:
+        assert {"raw", "serving", "candidate", "served"} <= set(day_ahead)
+    # accepted only when no worse than what was served, on the newest days
+    assert body["accepted"] == (body["calibration_error_after"] <= body["calibration_error_before"])

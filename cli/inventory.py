@@ -181,8 +181,11 @@ def replay_inventory(
     except ArmError as exc:
         typer.echo(str(exc), err=True)
         raise typer.Exit(2) from exc
+    from caldec.models.datasets.known_ahead import load_known_ahead
+
     console = Console()
     panel = load_panel(data, n_items=items, calendar=calendar)
+    known = load_known_ahead(data, panel)
     rows = []
     running = False
     runs = None
@@ -207,7 +210,7 @@ def replay_inventory(
                     row = run_arm(
                         name, seed, attempt, panel=panel, data=data, url=url, rules=rules,
                         run=run, concurrency=concurrency, calendar=calendar, model=model,
-                        refit_every=refit_every, progress=progress,
+                        refit_every=refit_every, progress=progress, known=known,
                     )  # fmt: skip
                     runs.finish(row)
                     rows.append(row)
@@ -222,7 +225,13 @@ def replay_inventory(
         raise typer.Exit(1) from exc
     recalibrators = None
     if model is not None:
-        from caldec.models.inventory.forecaster import load
+        meta = model.with_suffix(".json")
+        if meta.is_file() and json.loads(meta.read_text()).get("recipe") == "count-gbm":
+            from caldec.models.inventory import count_artifact
 
-        recalibrators = list(load(model).model.recalibrators_)
+            recalibrators = list(count_artifact.load(model).recalibrators)
+        else:
+            from caldec.models.inventory.forecaster import load
+
+            recalibrators = list(load(model).model.recalibrators_)
     write(rows, panel, out, console, recalibrators)

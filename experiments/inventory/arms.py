@@ -11,6 +11,7 @@ from rich.progress import Progress
 
 from caldec.experiments.inventory.replay import replay_planner
 from caldec.models.datasets.favorita import Calendar, SalesPanel
+from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory.replenishment import Replenishment
 
 HTTP_ARMS = ("calibrated", "uncalibrated", "heuristic")
@@ -37,7 +38,14 @@ def check_arms(names: list[str], data: Path, model: Path | None) -> None:
     if "calibrated-refit" in names and model is None:
         raise ArmError("the calibrated-refit arm needs --model (the artifact to start from)")
     if model is not None and model.with_suffix(".json").is_file():
-        metrics = json.loads(model.with_suffix(".json").read_text()).get("metrics", {})
+        meta = json.loads(model.with_suffix(".json").read_text())
+        if meta.get("recipe") == "count-gbm" and "calibrated-refit" in names:
+            raise ArmError(
+                "the calibrated-refit arm replays the paper's MC-dropout model; for a count-gbm "
+                "model run `caldec inventory compare` (its calibrated-refit arm), or refit the "
+                "server with POST /inventory/refit"
+            )
+        metrics = meta.get("metrics", {})
         if metrics.get("by") == "store":
             raise ArmError(
                 f"{model} forecasts per store (trained with --by store); the replay plays each "
@@ -60,11 +68,13 @@ def run_arm(
     model: Path | None,
     refit_every: int,
     progress: Progress | None = None,
+    known: KnownAhead | None = None,
 ) -> dict[str, Any]:
     if name in HTTP_ARMS:
         return replay_planner(
-            url, panel, name, seed, rules, run, concurrency, progress, attempt, calendar
-        )
+            url, panel, name, seed, rules, run, concurrency, progress, attempt, calendar,
+            known=known,
+        )  # fmt: skip
     if name == "oracle":
         from caldec.experiments.inventory.oracle import oracle_run
         from caldec.models.datasets.favorita_synth import true_demand, written_config

@@ -25,6 +25,7 @@ from caldec.experiments.inventory.runlog import ReplayError
 from caldec.experiments.inventory.store import Store
 from caldec.models import __version__
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
 
 HISTORY_DAYS = 40
@@ -72,8 +73,11 @@ def replay_planner(
     attempt: int = 0,
     calendar: Calendar = PAPER,
     refit_every: int = 0,
+    known: KnownAhead | None = None,
 ) -> dict[str, Any]:
-    """One planner and seed over the test period; a failure names the day and the items."""
+    """One planner and seed over the test period; a failure names the day and the items. With
+    ``known``, each item also sends what is known ahead: its promotions on the horizon's days and
+    the 28 before, and its prices (a count-gbm model reads them; the paper's ignores them)."""
     prefix = f"{run}-{planner}-s{seed}-a{attempt}"
     where = f"{planner} seed {seed}"
     days = np.flatnonzero(calendar.test_days(panel.dates))
@@ -81,7 +85,7 @@ def replay_planner(
     n_items = len(names)
     store = Store(n_items, rules, np.random.default_rng(seed))
     trace = store.trace
-    trace.update({"loc": [], "scale": []})
+    trace.update({"loc": [], "scale": [], "size": []})
     task = progress.add_task(f"{planner} seed {seed}", total=days.size) if progress else None
     started = time.perf_counter()
     latencies: list[float] = []
@@ -108,6 +112,7 @@ def replay_planner(
                         "pipeline": store.pipeline[i].tolist(),
                         "history": panel.demand[day - HISTORY_DAYS : day, i].tolist(),
                         "event_id": f"{prefix}-{names[i]}-{date}",
+                        **_known_ahead(known, day, i),
                     }
                     for i in range(n_items)
                 ],
@@ -142,6 +147,8 @@ def replay_planner(
             # calibration report and the band of orders.png
             trace["loc"].append([a["expected"]["demand_loc"] for a in placed])
             trace["scale"].append([a["expected"]["demand_scale"] for a in placed])
+            if all("demand_size" in a["expected"] for a in placed):  # a count-gbm model's
+                trace["size"].append([a["expected"]["demand_size"] for a in placed])
             if progress is not None and task is not None:
                 progress.advance(task)
     seconds = time.perf_counter() - started
@@ -170,6 +177,25 @@ def replay_planner(
         "version": __version__,
         "trace": trace,
     }
+
+
+HORIZON = 5  # the days ahead a request's promotions and prices cover (the planner's horizon)
+
+
+def _known_ahead(known: KnownAhead | None, day: int, i: int) -> dict[str, Any]:
+    """Item ``i``'s known-ahead fields of an order on panel day ``day`` (days past the panel's
+    end repeat its last day)."""
+    if known is None:
+        return {}
+    last = known.promo.shape[0] - 1
+    ahead = np.minimum(day + np.arange(HORIZON), last)
+    out: dict[str, Any] = {
+        "promotion": known.promo[ahead, i].tolist(),
+        "promotion_history": known.promo[max(day - HISTORY_DAYS, 0) : day, i].tolist(),
+    }
+    if known.price is not None and np.all(np.isfinite(known.price[ahead, i])):
+        out["price"] = known.price[ahead, i].tolist()
+    return out
 
 
 def _refit(client: httpx.Client, where: str) -> dict[str, Any]:

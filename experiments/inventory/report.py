@@ -12,6 +12,7 @@ from rich.console import Console
 
 from caldec.models.calibration.metrics import calibration_error, gaussian_pit, reliability_curve
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
+from caldec.models.inventory.count_distribution import randomized_pit
 
 PLANNERS = ("calibrated", "uncalibrated", "heuristic", "oracle", "calibrated-refit")
 
@@ -78,12 +79,20 @@ def _pits(
     run = min(runs, key=lambda r: r["seed"])
     days = np.flatnonzero(run_calendar(rows).test_days(panel.dates))
     loc, scale = np.array(run["trace"]["loc"]), np.array(run["trace"]["scale"])  # (T, I, H)
+    sizes = run["trace"].get("size") or None  # a count-gbm model's negative binomials
+    size = None
+    if sizes is not None:
+        size = np.array([[[np.inf if v is None else v for v in i] for i in d] for d in sizes])
+    rng = np.random.default_rng(0)
     pits, months = [], []
     for h in range(loc.shape[2]):
         target = days + h
         inside = target < panel.dates.size
         y = np.round(panel.demand[target[inside]])  # (T', I)
-        pits.append(gaussian_pit(loc[inside, :, h], scale[inside, :, h], y).ravel())
+        if size is None:
+            pits.append(gaussian_pit(loc[inside, :, h], scale[inside, :, h], y).ravel())
+        else:  # the randomized PIT of the negative binomial with mean loc
+            pits.append(randomized_pit(y, loc[inside, :, h], size[inside, :, h], rng).ravel())
         month = panel.dates[target[inside]].month.to_numpy()
         months.append(np.repeat(month, y.shape[1]))
     return pits, months

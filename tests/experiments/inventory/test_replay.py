@@ -187,3 +187,46 @@ def test_resume_of_a_replay_never_started_starts_it(tmp_path: Path) -> None:
     log = RunLog(tmp_path / "new" / "out" / "runs.jsonl", resume=True)
     assert log.start("heuristic", 0) == 0  # the folder is made, the attempt marked
     assert (tmp_path / "new" / "out" / "runs.jsonl").read_text().count("started") == 1
+
+
+def test_replay_of_a_count_model_sends_what_is_known_ahead(
+    migrated_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A count-gbm model through a real server: the replay sends each item's promotions, the
+    server plans on negative binomial scenarios, and the report scores their randomized PIT."""
+    from caldec.models.datasets.known_ahead import load_known_ahead
+    from caldec.models.inventory import count_artifact
+    from caldec.models.inventory.count_forecaster import CountModelConfig, train_count_forecaster
+
+    data = tmp_path / "favorita"
+    write(SynthConfig(n_items=2, n_stores=2, start="2013-06-01", end="2016-08-31", seed=4), data)
+    calendar = Calendar(test_end="2016-06-30")
+    panel = load_panel(data, n_items=2, calendar=calendar)
+    model = train_count_forecaster(
+        panel, load_known_ahead(data, panel), CountModelConfig(n_trees=40), calendar
+    )
+    artifact = count_artifact.save(model, tmp_path / "art")
+    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
+    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
+    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+    port = _free_port()
+    out = tmp_path / "out"
+    args = ["replay", "inventory", "--data", str(data), "--url", f"http://127.0.0.1:{port}",
+            "--items", "2", "--seeds", "1", "--planner", "calibrated,uncalibrated",
+            "--model", str(artifact), "--test-end", "2016-06-30", "--out", str(out)]  # fmt: skip
+    with server(migrated_url, port, tmp_path / "server.log", scheduler=0.0):
+        result = CliRunner().invoke(cli, args, env=dict(os.environ))
+        refused = CliRunner().invoke(
+            cli, [*args[:-2], "--planner", "calibrated-refit", "--out", str(tmp_path / "o2")]
+        )
+    assert result.exit_code == 0, result.output
+    rows = json.loads((out / "results.json").read_text())
+    assert [r["planner"] for r in rows] == ["calibrated", "uncalibrated"]
+    assert all(r["days"] == 30 and r["metrics"]["shipped"] > 0 for r in rows)
+    logged = [json.loads(line) for line in (out / "runs.jsonl").read_text().splitlines()]
+    traces = [r["trace"] for r in logged if "trace" in r]
+    assert len(traces[0]["size"]) == 30  # negative binomial sizes came back
+    calibration = json.loads((out / "calibration.json").read_text())
+    assert [c["n"] for c in calibration] == [60, 58, 56, 54, 52]  # 2 items, 30 days, in range
+    assert all(c["raw"] < 0.3 for c in calibration)  # 60 points: eq. 2's noise alone is ~0.05
+    assert refused.exit_code == 2 and "caldec inventory compare" in refused.output

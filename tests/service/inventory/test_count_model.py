@@ -67,7 +67,9 @@ def _batch(
     }
 
 
-def test_orders_from_a_count_model_follow_the_promotions_sent(shop: TestClient, count_artifact_path) -> None:  # fmt: skip
+def test_orders_from_a_count_model_follow_the_promotions_sent(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
     panel = count_artifact_path[1]
     plain = shop.post("/orders", json=_batch(panel, "2016-06-10", 1, promotion=[0.0] * 5))
     assert plain.status_code == 200, plain.text
@@ -79,7 +81,9 @@ def test_orders_from_a_count_model_follow_the_promotions_sent(shop: TestClient, 
         assert np.mean(b["expected"]["demand_mean"]) > 1.1 * np.mean(a["expected"]["demand_mean"])
 
 
-def test_the_uncalibrated_planner_gets_the_models_own_poisson(shop: TestClient, count_artifact_path) -> None:  # fmt: skip
+def test_the_uncalibrated_planner_gets_the_models_own_poisson(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
     panel = count_artifact_path[1]
     body = {**_batch(panel, "2016-06-11", 2), "planner": "uncalibrated"}
     out = shop.post("/orders", json=body)
@@ -97,7 +101,13 @@ def test_the_uncalibrated_planner_gets_the_models_own_poisson(shop: TestClient, 
      ({"promotion": [1.5] * 5}, "less than or equal to 1"),
      ({"price": [0.0] * 5}, "greater than 0")],
 )  # fmt: skip
-def test_bad_known_ahead_values_are_a_422_that_logs_nothing(shop: TestClient, migrated_url: str, count_artifact_path, extra, message) -> None:  # fmt: skip
+def test_bad_known_ahead_values_are_a_422_that_logs_nothing(
+    shop: TestClient,
+    migrated_url: str,
+    count_artifact_path: tuple[Path, SalesPanel],
+    extra: dict[str, Any],
+    message: str,
+) -> None:
     panel = count_artifact_path[1]
     out = shop.post("/orders", json=_batch(panel, "2016-06-12", 1, **extra))
     assert out.status_code == 422 and message in out.json()["detail"]
@@ -107,7 +117,9 @@ def test_bad_known_ahead_values_are_a_422_that_logs_nothing(shop: TestClient, mi
     engine.dispose()
 
 
-def test_the_refit_follows_the_outcomes_it_is_sent(shop: TestClient, count_artifact_path) -> None:
+def test_the_refit_follows_the_outcomes_it_is_sent(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
     panel = count_artifact_path[1]
     days = pd.date_range("2016-06-01", "2016-06-30")
     for day in days:

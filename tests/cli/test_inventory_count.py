@@ -66,3 +66,19 @@ def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
     assert resumed.exit_code == 0, resumed.output
     assert len(json.loads((out / "results.json").read_text())) == 6
     assert len(list(out.glob("demand-v*.npz"))) == 1  # the resumed run kept its forecaster
+
+
+def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    write(SynthConfig(n_items=2, n_stores=2, start="2014-01-01", end="2015-03-31", seed=6), data)
+    args = ["inventory", "train", "--recipe", "count-gbm", "--data", str(data), "--items", "2",
+            "--by", "store", "--out", str(tmp_path / "art"), "--train-start", "2014-01-01",
+            "--train-end", "2014-12-31", "--test-start", "2015-01-01",
+            "--test-end", "2015-03-01"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    meta = json.loads((tmp_path / "art" / "demand-v1.json").read_text())
+    assert meta["recipe"] == "count-gbm" and meta["metrics"]["by"] == "store"
+    assert len(meta["metrics"]["test"]["eq2_recalibrated"]) == 5
+    bad = CliRunner().invoke(app, [*args[:2], "--recipe", "magic", *args[4:]])
+    assert bad.exit_code == 2 and "--recipe must be paper or count-gbm" in bad.output

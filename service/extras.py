@@ -20,6 +20,7 @@ EXTRA_OF = {
     "numba": "inventory",
     "llvmlite": "inventory",
     "matplotlib": "inventory",
+    "lightgbm": "inventory",
     "pyarrow": "bench",
     "sklearn": "bench",
     "gymnasium": "mbrl",

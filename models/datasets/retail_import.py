@@ -84,6 +84,22 @@ def _numbers(frame: pd.DataFrame, column: str, what: str) -> np.ndarray[Any, Any
     return np.asarray(values)
 
 
+def _shares(values: pd.Series, column: str) -> np.ndarray[Any, Any]:
+    """Promotion shares: true/false (or yes/no, 1/0, empty: 0) or a number in 0..1."""
+    text = values.astype(str).str.strip().str.lower()
+    words = {"true": 1.0, "yes": 1.0, "false": 0.0, "no": 0.0, "": 0.0, "nan": 0.0}
+    out = text.map(words).to_numpy(dtype=np.float64, na_value=np.nan)
+    numbers = pd.to_numeric(text, errors="coerce").to_numpy(dtype=np.float64)
+    out = np.where(np.isnan(out), numbers, out)
+    bad = ~np.isfinite(out) | (out < 0) | (out > 1)
+    if bad.any():
+        row = int(np.flatnonzero(bad)[0]) + 2
+        raise ModelInputError(
+            f"line {row}: {column!r} must be a share of the period in 0..1 or true/false"
+        )
+    return np.asarray(out, dtype=np.float64)
+
+
 def _period_start(frame: pd.DataFrame, spec: ImportSpec) -> tuple[pd.Series, bool]:
     """Each row's first day and whether the file is weekly."""
     if spec.column("date") in frame:
@@ -93,11 +109,10 @@ def _period_start(frame: pd.DataFrame, spec: ImportSpec) -> tuple[pd.Series, boo
         raw = frame[spec.column("week")]
         number = pd.to_numeric(raw, errors="coerce")
         if number.notna().all():
-            if np.any(number < 1) or np.any(number != np.round(number)):
-                row = int(
-                    np.flatnonzero(((number < 1) | (number != np.round(number))).to_numpy())[0]
-                )
-                raise ModelInputError(f"line {row + 2}: a week number must be a whole number >= 1")
+            bad = ((number < 1) | (number != np.round(number)) | (number > 20_000)).to_numpy()
+            if bad.any():
+                row = int(np.flatnonzero(bad)[0]) + 2
+                raise ModelInputError(f"line {row}: a week number must be a whole number 1..20000")
             days = pd.Timestamp(spec.start) + pd.to_timedelta(7 * (number - 1), unit="D")
         else:
             days = pd.to_datetime(raw.astype(str), format="%Y-%m-%d", errors="coerce")
@@ -110,6 +125,10 @@ def _period_start(frame: pd.DataFrame, spec: ImportSpec) -> tuple[pd.Series, boo
     if days.isna().any():
         row = int(np.flatnonzero(days.isna().to_numpy())[0]) + 2
         raise ModelInputError(f"line {row}: the date or week cannot be read")
+    outside = (days < pd.Timestamp("1900-01-01")) | (days > pd.Timestamp("2199-12-31"))
+    if outside.any():
+        row = int(np.flatnonzero(outside.to_numpy())[0]) + 2
+        raise ModelInputError(f"line {row}: the date must fall in 1900..2199")
     return days, weekly
 
 
@@ -117,6 +136,8 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
     """The Favorita-shaped tables (``train``, ``items``, ``prices`` or ``None``) and the import's
     summary; raises ``ModelInputError`` naming the first bad line."""
     _check_spec(spec)
+    if frame.empty:
+        raise ModelInputError("the file has no rows")
     if spec.column("units") not in frame:
         raise ModelInputError(f"the file needs a {spec.column('units')!r} column")
     start, weekly = _period_start(frame, spec)
@@ -127,14 +148,19 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
         raise ModelInputError(f"line {row}: units must not be negative")
     promo = np.zeros(len(frame))
     if spec.column("promotion") in frame:
-        from caldec.models.datasets.known_ahead import _promotion
-
-        promo = _promotion(frame[spec.column("promotion")])
+        promo = _shares(frame[spec.column("promotion")], spec.column("promotion"))
     price = None
     if spec.column("price") in frame:
         price = _numbers(frame, spec.column("price"), "price")
+        if np.any(price <= 0):
+            row = int(np.flatnonzero(price <= 0)[0]) + 2
+            raise ModelInputError(f"line {row}: a price must be above 0")
     elif spec.column("log_price") in frame:
-        price = np.exp(np.clip(_numbers(frame, spec.column("log_price"), "log price"), -50, 50))
+        logs = _numbers(frame, spec.column("log_price"), "log price")
+        if np.any(np.abs(logs) > 50):
+            row = int(np.flatnonzero(np.abs(logs) > 50)[0]) + 2
+            raise ModelInputError(f"line {row}: a log price must be within -50..50")
+        price = np.exp(logs)
     table = pd.DataFrame(
         {"start": start, "store": store, "item": item, "units": np.round(units), "promo": promo}
     )
@@ -153,6 +179,13 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
     step = 7 if weekly else 1
     gaps: dict[str, list[str]] = {}
     for (s, i), group in table.groupby(["store", "item"], sort=True):
+        apart = group["start"].diff().dt.days.dropna()
+        if weekly and bool(((apart % 7) != 0).any()):
+            where = int(group.index[1:][((apart % 7) != 0).to_numpy()][0])
+            raise ModelInputError(
+                f"store {s!r}, item {i!r}: weeks must start 7 days apart (a week starting on "
+                f"{group['start'][where].date()} overlaps another)"
+            )
         expected = pd.date_range(group["start"].min(), group["start"].max(), freq=f"{step}D")
         missing = expected.difference(pd.DatetimeIndex(group["start"]))
         if missing.size:

@@ -1,5 +1,5 @@
-"""Demand on non-negative integers: the negative binomial per day ahead, its randomized PIT,
-its dispersion by maximum likelihood, and joint scenarios over the days ahead (a Gaussian copula).
+"""Demand on non-negative integers: the negative binomial per day ahead, its randomized PIT and
+log score, and joint scenarios over the days ahead (a Gaussian copula).
 
 [ours] The count forecaster (``models.inventory.count_forecaster``) predicts a mean ``mu`` per day
 ahead. Its demand distribution is the negative binomial with that mean and size ``r``
@@ -20,7 +20,6 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import minimize_scalar
 from scipy.special import gammaln, ndtr, ndtri
 from scipy.stats import nbinom, poisson
 
@@ -101,24 +100,6 @@ def log_score(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
         + k * np.log(m / (rf + m))
     )
     return np.asarray(np.where(np.isfinite(r), nb, pois), dtype=np.float64)
-
-
-def fit_size(y: ArrayLike, mu: ArrayLike, low: float = 1e-2, high: float = 1e6) -> float:
-    """The size ``r`` that maximises the likelihood of demands ``y`` under means ``mu`` (the
-    Poisson's ``inf`` when the data are no more spread than a Poisson)."""
-    k = np.round(as_finite_array(y, "demand", ndim=1))
-    m = _mean(np.asarray(mu, dtype=np.float64).ravel())
-    if k.size == 0 or k.shape != m.shape:
-        raise ModelInputError("demands and means must be non-empty and of one shape")
-
-    def loss(log_r: float) -> float:
-        return float(np.mean(log_score(k, m, np.exp(log_r))))
-
-    best = minimize_scalar(loss, bounds=(np.log(low), np.log(high)), method="bounded")
-    pois = float(np.mean(log_score(k, m, POISSON)))
-    if pois <= float(best.fun) or best.x >= np.log(high) - 1e-3:
-        return float(POISSON)
-    return float(np.exp(best.x))
 
 
 def normal_scores(pit: ArrayLike) -> FloatArray:

@@ -6,8 +6,10 @@ copula across the days ahead.
 ahead (``models.inventory.count_features``), trained on the first 80% of the training days on
 the Poisson deviance of the scaled demand. On the last 20% (the calibration days, never trained
 on), in order:
-1. the negative binomial size ``r_h`` of each day ahead, by maximum likelihood
-   (``count_distribution.fit_size``; the Poisson when the data are not over-dispersed);
+1. the negative binomial's variance: a second LightGBM model predicts each forecast's squared
+   error (learnt out of sample on the fit days, ``_spread_model``), and a factor per day ahead
+   scales it to the likelihood's maximum on the calibration days (``_fit_factor``); a forecast
+   with no variance beyond the Poisson's is a Poisson;
 2. an isotonic recalibrator per day ahead (the paper's Algorithm 1), fit on the randomized PITs
    of the older 75% of those days and *served only if it beats the identity* (eq. 2 on the
    newest 25%); otherwise the negative binomial is served as it is;
@@ -136,6 +138,10 @@ class CountForecaster:
                 if recal is not None:
                     p[:, h] = recal.transform(p[:, h])
         return p
+
+
+def _finite(value: float) -> float | None:
+    return value if np.isfinite(value) else None
 
 
 def _size(mu: FloatArray, extra: FloatArray) -> FloatArray:
@@ -276,7 +282,9 @@ def train_count_forecaster(
         "n_calibration_forecasts": int(mu.shape[0]),
         "calibration_start": str(dates[cut].date()),
         "variance_factor": model.variance_factor.tolist(),
-        "median_negbin_size": [float(np.median(size[:, h])) for h in range(horizon)],
+        "median_negbin_size": [  # None: most forecasts are a Poisson
+            _finite(float(np.median(size[:, h]))) for h in range(horizon)
+        ],
         "recalibrator_check": per_day,
         "error_correlation": model.correlation.tolist(),
         "features": list(NAMES),

@@ -64,26 +64,42 @@ def _error(recal: IsotonicRecalibrator | None, pit: np.ndarray[Any, Any]) -> flo
     return calibration_error(recal.transform(pit) if recal is not None else pit)
 
 
+MIN_CHECK = 20  # [ours] newest points a day ahead needs before its recalibrator is judged
+
+
 def refit_count_recalibrators(
     orders: Sequence[LoggedCount],
     serving: Sequence[IsotonicRecalibrator | None],
     window_days: int = 56,
     check_fraction: float = 0.25,
 ) -> RecalibrationOutcome:
-    """Candidate recalibrators from the newest ``window_days`` of ``orders`` and the verdict;
-    ``RecalibrationNotPossible`` with fewer than 4 order days of complete outcomes."""
+    """Candidate recalibrators from the newest ``window_days`` of ``orders`` and the verdict.
+
+    ``RecalibrationNotPossible`` while the window holds fewer than 4 order days with complete
+    outcomes, or fewer than ``MIN_CHECK`` newest points. A day ahead whose candidate could not
+    be fit keeps the serving recalibrator; the set is accepted only when it changes something
+    and is no worse than the serving one on the newest days."""
     horizon = len(serving)
     pit, days = count_points(orders, horizon)
-    if np.unique(days).size < 4:
-        raise RecalibrationNotPossible(
-            f"no refit yet: fewer than 4 order days whose {horizon} days ahead all have sales "
-            "logged"
-        )
-    keep = days > days.max() - window_days
-    pit, days = pit[keep], days[keep]
-    candidate, report = guarded_recalibrators(pit, days, check_fraction)
+    if days.size:
+        keep = days > days.max() - window_days
+        pit, days = pit[keep], days[keep]
     order = np.unique(days)
+    if order.size < 4:
+        raise RecalibrationNotPossible(
+            f"no refit yet: fewer than 4 order days in the last {window_days} whose "
+            f"{horizon} days ahead all have sales logged"
+        )
     newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
+    if newest.sum() < MIN_CHECK or (~newest).sum() < MIN_CHECK:
+        raise RecalibrationNotPossible(
+            f"no refit yet: {int((~newest).sum())} older and {int(newest.sum())} newest points "
+            f"with complete outcomes; each part needs {MIN_CHECK}"
+        )
+    fresh, report = guarded_recalibrators(pit, days, check_fraction)
+    candidate = [
+        serving[h] if report[h].get("reason") else fresh[h] for h in range(horizon)
+    ]  # too few points to fit: the serving one stays
     per_day = []
     for h in range(horizon):
         check = pit[newest, h]
@@ -95,12 +111,13 @@ def refit_count_recalibrators(
                 "raw": calibration_error(check),
                 "serving": _error(serving[h], check),
                 "candidate": _error(candidate[h], check),
-                "served": bool(report[h].get("served", False)),
+                "served": candidate[h] is not None,
             }
         )
     before = float(np.mean([d["serving"] for d in per_day]))
     after = float(np.mean([d["candidate"] for d in per_day]))
-    accepted = after <= before
+    changed = any(c is not s for c, s in zip(candidate, serving, strict=True))
+    accepted = changed and after <= before
     metrics: dict[str, Any] = {
         "per_day_ahead": per_day,
         "calibration_error_before": before,
@@ -109,4 +126,6 @@ def refit_count_recalibrators(
         "window_days": window_days,
         "rule": "rolling window; each recalibrator served only if it beats the identity",
     }
+    if not changed:
+        metrics["reason"] = "nothing to change: every day ahead kept its serving recalibrator"
     return RecalibrationOutcome(accepted, candidate, metrics)

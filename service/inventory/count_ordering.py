@@ -67,6 +67,7 @@ def count_prepared(
     from caldec.service.inventory.ordering import Prepared, fill_fallbacks
 
     horizon = model.config.horizon
+    _known(entries, horizon)  # every item's known-ahead values are checked, known to it or not
     known = [k for k, e in enumerate(entries) if e.item in index]
     out: list[Prepared | None] = [None] * len(entries)
     if known:
@@ -84,9 +85,12 @@ def count_prepared(
             ) -> np.ndarray[Any, Any]:
                 return model.paths(m, r, n, rng, calibrated)
 
+            # logged: the model's negative binomial (the refit's PITs), whichever planner ordered;
+            # answered: the distribution this planner planned on (a Poisson's size is null)
+            logged = {"family": "negbin", "mean": m.tolist(), "size": _jsonable(size[j])}
             out[k] = Prepared(
-                entries[k], m, std, mean, std, recal, None, None, sampler,
-                {"family": "negbin", "mean": m.tolist(), "size": _jsonable(size[j])},
+                entries[k], m, std, mean, std, recal, None, None, sampler, logged,
+                _jsonable(r),
             )  # fmt: skip
     by_store = model.stores is not None
     del forecast_seed  # the scenarios are seeded by each item's event id (item_to_plan)

@@ -88,6 +88,7 @@ class Prepared:
     # a count-gbm model's: its demand scenarios from the item's generator, and its forecast
     sampler: Callable[[np.random.Generator, int], FloatArray] | None = None
     logged: dict[str, Any] | None = None
+    planned_size: list[float | None] | None = None  # the negative binomial planned on
 
 
 @dataclass
@@ -267,8 +268,8 @@ def expected_of(p: Prepared) -> dict[str, Any]:
     }
     if p.fallback is not None:
         expected["fallback"] = p.fallback
-    if p.logged is not None and "size" in p.logged:
-        expected["demand_size"] = p.logged["size"]
+    if p.planned_size is not None:
+        expected["demand_size"] = p.planned_size
     return expected
 
 

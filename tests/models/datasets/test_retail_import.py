@@ -75,6 +75,14 @@ def test_promotions_and_prices_read_back_by_day(tmp_path: Path) -> None:
     np.testing.assert_allclose(known.price[:, 0], 2.0 + 0.1 * np.asarray(week))
 
 
+def test_weeks_given_as_dates_must_not_overlap() -> None:
+    frame = pd.DataFrame(
+        {"week": ["2020-01-06", "2020-01-08"], "store": "a", "item": "b", "units": [7, 7]}
+    )
+    with pytest.raises(ModelInputError, match="7 days apart"):
+        import_sales(frame, ImportSpec())
+
+
 def test_missing_weeks_are_listed() -> None:
     frame = _weekly()
     frame = frame[~((frame["wk"] == 4) & (frame["shop"] == "north") & (frame["sku"] == "a"))]
@@ -94,6 +102,14 @@ def test_missing_weeks_are_listed() -> None:
         (lambda f: pd.concat([f, f.iloc[[0]]], ignore_index=True), "a second row"),
         (lambda f: f.assign(wk=f["wk"].astype(object).where(f.index != 0, "soon")), "line 2"),
         (lambda f: f.drop(columns=["qty"]), "'qty' column"),
+        (lambda f: f.assign(cost=f["cost"].where(f.index != 5, 0.0)), "line 7: a price must"),
+        (
+            lambda f: f.assign(promo=f["promo"].astype(object).where(f.index != 2, "maybe")),
+            "line 4",
+        ),
+        (lambda f: f.assign(promo=f["promo"].where(f.index != 2, 50.0)), "line 4"),
+        (lambda f: f.assign(wk=f["wk"].astype(object).where(f.index != 1, "1e308")), "line 3"),
+        (lambda f: f.iloc[0:0], "no rows"),
     ],
 )
 def test_bad_lines_are_named(change, message: str) -> None:  # type: ignore[no-untyped-def]

@@ -32,13 +32,6 @@ def test_poisson_forecast_of_overdispersed_demand_is_miscalibrated() -> None:
     assert np.mean(pit > 0.95) > 0.2  # far more demand above its 95% quantile than 5%
 
 
-def test_fit_size_recovers_the_dispersion_and_says_poisson_for_poisson_data() -> None:
-    mu = np.random.default_rng(3).lognormal(1.5, 0.8, 30_000)
-    assert nb.fit_size(_draws(mu, 3.0), mu) == pytest.approx(3.0, rel=0.1)
-    poisson = np.random.default_rng(4).poisson(mu).astype(np.float64)
-    assert nb.fit_size(poisson, mu) > 100  # inf, or so large it is a Poisson
-
-
 def test_quantile_inverts_the_cdf() -> None:
     u = np.linspace(0.001, 0.999, 101)
     for mu, r in ((0.3, 1.0), (4.0, 2.5), (800.0, 5.0), (12.0, np.inf)):

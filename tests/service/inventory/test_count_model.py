@@ -79,6 +79,8 @@ def test_orders_from_a_count_model_follow_the_promotions_sent(
         assert a["model_version"] == 1 and a["planner"] == "calibrated"
         assert "demand_size" in a["expected"]
         assert np.mean(b["expected"]["demand_mean"]) > 1.1 * np.mean(a["expected"]["demand_mean"])
+    quantities = [sum(o["order_quantity"] for o in r.json()["orders"]) for r in (plain, promoted)]
+    assert quantities[1] > quantities[0]  # a promotion sent ahead is ordered for
 
 
 def test_the_uncalibrated_planner_gets_the_models_own_poisson(
@@ -91,6 +93,7 @@ def test_the_uncalibrated_planner_gets_the_models_own_poisson(
     for order in out.json()["orders"]:
         mean, std = np.array(order["expected"]["demand_mean"]), order["expected"]["demand_std"]
         np.testing.assert_allclose(std, np.sqrt(mean), rtol=1e-9)
+        assert order["expected"]["demand_size"] == [None] * 5  # the Poisson planned on
     what_if = shop.post("/orders/evaluate", json=_batch(panel, "2016-06-11", 2, "w"))
     assert what_if.status_code == 200, what_if.text
 
@@ -140,5 +143,30 @@ def test_the_refit_follows_the_outcomes_it_is_sent(
     assert len(body["per_day_ahead"]) == 5
     for day_ahead in body["per_day_ahead"]:
         assert {"raw", "serving", "candidate", "served"} <= set(day_ahead)
-    # accepted only when no worse than what was served, on the newest days
-    assert body["accepted"] == (body["calibration_error_after"] <= body["calibration_error_before"])
+        assert day_ahead["n_eval"] >= 20
+    served = shop.get("/healthz").json()
+    if body["accepted"]:  # a new version is stored and served
+        assert body["model_version"] == 2
+        later = shop.post("/orders", json=_batch(panel, "2016-07-02", 1))
+        assert {o["model_version"] for o in later.json()["orders"]} == {2}
+    else:
+        assert body["model_version"] == 1
+    assert served is not None
+
+
+def test_a_refit_without_enough_outcomes_is_a_409(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
+    panel = count_artifact_path[1]
+    for day in pd.date_range("2016-06-01", "2016-06-07"):
+        out = shop.post("/orders", json=_batch(panel, str(day.date()), 2))
+        at = int(np.flatnonzero(panel.dates == day)[0])
+        for order, k in zip(out.json()["orders"], [1, 3, 5], strict=True):
+            sale = {
+                "event_id": order["event_id"],
+                "store": "2",
+                "demand": float(panel.demand[at, k]),
+            }
+            assert shop.post("/webhooks/sales", json=sale).status_code == 200
+    refit = shop.post("/inventory/refit")
+    assert refit.status_code == 409 and "no refit yet" in refit.json()["detail"]

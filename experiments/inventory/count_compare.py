@@ -91,8 +91,8 @@ def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -
             "",
             "Forecast on the test range, per day ahead (0 = the order's day): eq. 2 (0 is "
             "perfect) of the randomized PIT and the share of demand above the 95% quantile "
-            "(5% if calibrated). Raw: the model's own Poisson; negbin: with the size fit on the "
-            "calibration days; recalibrated: through the served isotonic recalibrators.",
+            "(5% if calibrated). Raw: the model's own Poisson; negbin: with its variance fit on "
+            "the calibration days; recalibrated: through the served isotonic recalibrators.",
             "",
             "| day ahead | eq. 2 raw | eq. 2 negbin | eq. 2 recalibrated | > q95 raw | "
             "> q95 negbin | > q95 recal. | recalibrator served |",

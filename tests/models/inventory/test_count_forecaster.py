@@ -77,7 +77,8 @@ def test_planner_given_the_true_distribution_beats_one_given_a_too_narrow_one(
     uncalibrated arm): the spread alone must matter. (MPC given the truth does *not* beat the
     heuristic given the true mean on these slow series; docs/table2/count/README.md.)"""
     truth = true_demand(SYNTH)
-    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT)
+    config = PlannerConfig(n_candidates=1500, n_samples=150)
+    args = (trained["panel"], trained["known"], trained["model"], PAPER_RULES, SHORT, config)
     oracle = run_count_arm("oracle", 0, *args, truth=truth)
     narrow = run_count_arm("uncalibrated", 0, *args, truth=truth)
     calibrated = run_count_arm("calibrated", 0, *args, truth=truth)

@@ -122,6 +122,41 @@ def error_correlation(pit: ArrayLike) -> FloatArray:
     return np.asarray(fixed / np.outer(d, d), dtype=np.float64)
 
 
+def copula_uniforms(
+    n_samples: int, horizon: int, rng: np.random.Generator, correlation: ArrayLike | None = None
+) -> FloatArray:
+    """``(S, H)`` uniforms, jointly the Gaussian copula of ``correlation`` (independent days
+    without it): ``Phi(z)``, ``z ~ N(0, C)``."""
+    z = rng.standard_normal((n_samples, horizon))
+    if correlation is not None:
+        c = as_finite_array(correlation, "correlation", ndim=2)
+        if c.shape != (horizon, horizon):
+            raise ModelInputError(f"correlation must be ({horizon}, {horizon})")
+        z = z @ np.linalg.cholesky(c).T
+    return np.asarray(ndtr(z), dtype=np.float64)
+
+
+def recalibrated_quantiles(
+    u: FloatArray,
+    mu: ArrayLike,
+    size: ArrayLike,
+    recalibrators: Sequence[Recalibrator | None] | None = None,
+) -> FloatArray:
+    """Whole-unit demands ``F_h^-1(R_h^-1(u))`` of uniforms ``u`` ``(..., S, H)`` under means
+    and sizes ``(..., H)`` (many forecasts at once: one call per day ahead)."""
+    u = np.array(u, dtype=np.float64)
+    m = _mean(as_finite_array(mu, "mean"))
+    r = np.broadcast_to(np.asarray(size, dtype=np.float64), m.shape)
+    horizon = u.shape[-1]
+    if recalibrators is not None:
+        if len(recalibrators) != horizon:
+            raise ModelInputError("one recalibrator (or None) per day ahead")
+        for h, recal in enumerate(recalibrators):
+            if recal is not None:
+                u[..., h] = recal.inverse(u[..., h].ravel()).reshape(u[..., h].shape)
+    return quantile(u, m[..., None, :], r[..., None, :])
+
+
 def sample_paths(
     mu: ArrayLike,
     size: ArrayLike,
@@ -134,21 +169,8 @@ def sample_paths(
     of each day (through its recalibrator when given), jointly the Gaussian copula of
     ``correlation`` (independent days without it)."""
     m = _mean(as_finite_array(mu, "mean", ndim=1))
-    r = np.broadcast_to(np.asarray(size, dtype=np.float64), m.shape)
-    z = rng.standard_normal((n_samples, m.size))
-    if correlation is not None:
-        c = as_finite_array(correlation, "correlation", ndim=2)
-        if c.shape != (m.size, m.size):
-            raise ModelInputError(f"correlation must be ({m.size}, {m.size})")
-        z = z @ np.linalg.cholesky(c).T
-    u = ndtr(z)
-    if recalibrators is not None:
-        if len(recalibrators) != m.size:
-            raise ModelInputError("one recalibrator (or None) per day ahead")
-        for h, recal in enumerate(recalibrators):
-            if recal is not None:
-                u[:, h] = recal.inverse(u[:, h])
-    return quantile(u, m[None, :], r[None, :])
+    u = copula_uniforms(n_samples, m.size, rng, correlation)
+    return recalibrated_quantiles(u, m, size, recalibrators)
 
 
 def moments(mu: ArrayLike, size: ArrayLike) -> tuple[FloatArray, FloatArray]:

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
+from caldec.models.calibration.split import event_seed
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import HISTORY
 from caldec.models.inventory.count_forecaster import CountForecaster
@@ -61,9 +62,11 @@ def count_prepared(
     date: dt.date,
     store: str | None,
     calibrated: bool,
-    forecast_seed: int,
+    n_samples: int,
 ) -> list[Prepared]:
-    """Every entry's forecast; an item the model does not know falls back to the heuristic."""
+    """Every entry's forecast and scenarios; an item the model does not know falls back to the
+    heuristic. Each item's scenarios come from a generator its event id seeds (apart from the
+    planner's), all items' quantiles in one call per day ahead."""
     from caldec.service.inventory.ordering import Prepared, fill_fallbacks
 
     horizon = model.config.horizon
@@ -75,23 +78,29 @@ def count_prepared(
         past = np.stack([np.asarray(histories[k][-HISTORY:], dtype=np.float64) for k in known])
         ahead = _known([entries[k] for k in known], horizon)
         mu, size = count_forecast(model, series, past, pd.Timestamp(date), ahead)
+        planned = size if calibrated else np.full(size.shape, nb.POISSON)
+        correlation = model.correlation if calibrated else None
+        uniforms = np.stack(
+            [
+                nb.copula_uniforms(
+                    n_samples,
+                    horizon,
+                    np.random.default_rng(event_seed("demand", entries[k].event_id)),
+                    correlation,
+                )  # fmt: skip
+                for k in known
+            ]
+        )
         recal = list(model.recalibrators) if calibrated else [None] * horizon
+        samples = nb.recalibrated_quantiles(uniforms, mu, planned, recal)
         for j, k in enumerate(known):
-            m, r = mu[j], size[j] if calibrated else np.full(horizon, nb.POISSON)
-            mean, std = nb.moments(m, r)
-
-            def sampler(
-                rng: np.random.Generator, n: int, m: Any = m, r: Any = size[j]
-            ) -> np.ndarray[Any, Any]:
-                return model.paths(m, r, n, rng, calibrated)
-
+            mean, std = nb.moments(mu[j], planned[j])
             # logged: the model's negative binomial (the refit's PITs), whichever planner ordered;
             # answered: the distribution this planner planned on (a Poisson's size is null)
-            logged = {"family": "negbin", "mean": m.tolist(), "size": _jsonable(size[j])}
+            logged = {"family": "negbin", "mean": mu[j].tolist(), "size": _jsonable(size[j])}
             out[k] = Prepared(
-                entries[k], m, std, mean, std, recal, None, None, sampler, logged,
-                _jsonable(r),
+                entries[k], mu[j], std, mean, std, recal, None, None, samples[j], logged,
+                _jsonable(planned[j]),
             )  # fmt: skip
     by_store = model.stores is not None
-    del forecast_seed  # the scenarios are seeded by each item's event id (item_to_plan)
     return fill_fallbacks(out, entries, histories, horizon, store if by_store else None)

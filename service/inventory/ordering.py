@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -85,8 +85,8 @@ class Prepared:
     recal: list[Any]
     fallback: str | None = None
     logged_scale: FloatArray | None = None  # the std logged for the refit (default: scale)
-    # a count-gbm model's: its demand scenarios from the item's generator, and its forecast
-    sampler: Callable[[np.random.Generator, int], FloatArray] | None = None
+    # a count-gbm model's: its demand scenarios (S, H), and the forecast logged for the refit
+    samples: FloatArray | None = None
     logged: dict[str, Any] | None = None
     planned_size: list[float | None] | None = None  # the negative binomial planned on
 
@@ -204,8 +204,9 @@ def prepare(
     if not isinstance(forecaster, DemandForecaster):  # a count-gbm model
         from caldec.service.inventory.count_ordering import count_prepared
 
+        n_samples = runtime.planner_config.n_samples
         prepared = count_prepared(
-            forecaster, entries, histories, index, date, store, calibrated, forecast_seed
+            forecaster, entries, histories, index, date, store, calibrated, n_samples
         )
         return prepared, version
     horizon = forecaster.model.config.horizon
@@ -273,13 +274,12 @@ def expected_of(p: Prepared) -> dict[str, Any]:
     return expected
 
 
-def item_to_plan(p: Prepared, n_samples: int = 300) -> ItemToPlan:
+def item_to_plan(p: Prepared) -> ItemToPlan:
     """The planner's problem for ``p``, with the generator its event id seeds (a count-gbm
-    model's scenarios are drawn from it first, as the Gaussian's samples are)."""
+    model's scenarios come drawn, from a generator of their own: ``count_ordering``)."""
     e = p.entry
     rng = np.random.default_rng(event_seed("order", e.event_id))
-    samples = p.sampler(rng, n_samples) if p.sampler is not None else None
-    return ItemToPlan(e.inventory, p.loc, p.scale, rng, p.recal, e.rules, e.pipeline, samples)
+    return ItemToPlan(e.inventory, p.loc, p.scale, rng, p.recal, e.rules, e.pipeline, p.samples)
 
 
 def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str) -> list[Decision]:
@@ -297,8 +297,7 @@ def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str
             mpc.append(k)
     if mpc:
         with _internal([prepared[k].entry.item for k in mpc], f"the {planner} planner"):
-            config = runtime.planner_config
-            plans = plan_orders([item_to_plan(prepared[k], config.n_samples) for k in mpc], config)
+            plans = plan_orders([item_to_plan(prepared[k]) for k in mpc], runtime.planner_config)
         for k, plan in zip(mpc, plans, strict=True):
             expected = expected_of(prepared[k])
             expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})

@@ -167,7 +167,7 @@ def evaluate(
         within_bound(e.item, quantity)
         planner = request.planner if decision is None else decision.planner
         try:
-            result = evaluate_order(item_to_plan(p, config.n_samples), float(quantity), config)
+            result = evaluate_order(item_to_plan(p), float(quantity), config)
         except ModelInputError as exc:
             log.exception("the what-if of item %s failed: %s", e.item, exc)
             raise PlanningFailed(

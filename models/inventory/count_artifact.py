@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
-from caldec.models import __version__
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
 from caldec.models.inventory.count_features import SeriesInfo
 from caldec.models.inventory.count_forecaster import RECIPE, CountForecaster, CountModelConfig
+from caldec.models.inventory.forecaster import write_artifact
 from caldec.models.persistence import decode_state, encode_state
 
 
@@ -78,19 +78,8 @@ def from_bytes(
 
 def save(model: CountForecaster, folder: Path) -> Path:
     """``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
-    folder.mkdir(parents=True, exist_ok=True)
-    taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
-    path = folder / f"demand-v{max(taken, default=0) + 1}.npz"
-    path.write_bytes(to_bytes(model))
-    meta = {
-        "version": int(path.stem.split("-v")[1]),
-        "recipe": RECIPE,
-        "config": asdict(model.config),
-        "metrics": model.metrics,
-        "caldec": __version__,
-    }
-    path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
-    return path
+    meta = {"recipe": RECIPE, "config": asdict(model.config), "metrics": model.metrics}
+    return write_artifact(folder, to_bytes(model), meta)
 
 
 def load(path: Path) -> CountForecaster:

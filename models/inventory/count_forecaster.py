@@ -37,6 +37,7 @@ from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
 from caldec.models.inventory.features import item_scale
+from caldec.models.inventory.forecaster import calendar_of, series_index_of
 from caldec.models.types import FloatArray
 
 RECIPE = "count-gbm"
@@ -77,16 +78,10 @@ class CountForecaster:
 
     @property
     def calendar(self) -> Calendar:
-        stored = self.metrics.get("calendar")
-        return Calendar(**stored) if isinstance(stored, dict) else PAPER
+        return calendar_of(self.metrics)
 
     def series_index(self) -> dict[tuple[str | None, str], int]:
-        if self.stores is None:
-            return {(None, str(i)): k for k, i in enumerate(self.items)}
-        return {
-            (str(s), str(i)): k
-            for k, (s, i) in enumerate(zip(self.stores, self.items, strict=True))
-        }
+        return series_index_of(self.items, self.stores)
 
     def _check(self) -> None:
         if self.booster is None:

@@ -26,6 +26,21 @@ if TYPE_CHECKING:  # torch loads only when a demand model is trained or read (st
     from caldec.models.inventory.demand_model import DemandModel, DemandModelConfig
 
 
+def series_index_of(
+    items: list[int], stores: list[int] | None
+) -> dict[tuple[str | None, str], int]:
+    """``(store, item)`` (``store`` ``None`` for series summed over stores) -> series."""
+    if stores is None:
+        return {(None, str(i)): k for k, i in enumerate(items)}
+    return {(str(s), str(i)): k for k, (s, i) in enumerate(zip(stores, items, strict=True))}
+
+
+def calendar_of(metrics: dict[str, Any]) -> Calendar:
+    """The calendar an artifact's metrics store (the paper's when they store none)."""
+    stored = metrics.get("calendar")
+    return Calendar(**stored) if isinstance(stored, dict) else PAPER
+
+
 @dataclass
 class DemandForecaster:
     """A trained model with the series it knows and their scales: one per item (summed over
@@ -39,19 +54,13 @@ class DemandForecaster:
 
     def series_index(self) -> dict[tuple[str | None, str], int]:
         """``(store, item)`` (``store`` ``None`` when forecasting per item) -> series."""
-        if self.stores is None:
-            return {(None, str(i)): k for k, i in enumerate(self.items)}
-        return {
-            (str(s), str(i)): k
-            for k, (s, i) in enumerate(zip(self.stores, self.items, strict=True))
-        }
+        return series_index_of(self.items, self.stores)
 
     @property
     def calendar(self) -> Calendar:
         """The ranges it was trained and tested on (the paper's for artifacts made before
         they were stored)."""
-        stored = self.metrics.get("calendar")
-        return Calendar(**stored) if isinstance(stored, dict) else PAPER
+        return calendar_of(self.metrics)
 
     def forecast(
         self,
@@ -162,21 +171,23 @@ def from_bytes(
     )
 
 
-def save(forecaster: DemandForecaster, folder: Path) -> Path:
-    """Write ``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
+def write_artifact(folder: Path, blob: bytes, meta: dict[str, Any]) -> Path:
+    """Write ``demand-vN.npz`` (``blob``) and ``demand-vN.json`` (``meta`` with the version and
+    caldec's) with the next free ``N`` in ``folder``; returns the npz. Every recipe's ``save``."""
     folder.mkdir(parents=True, exist_ok=True)
     taken = [int(p.stem.split("-v")[1]) for p in folder.glob("demand-v*.npz")]
     version = max(taken, default=0) + 1
     path = folder / f"demand-v{version}.npz"
-    path.write_bytes(to_bytes(forecaster))
-    meta = {
-        "version": version,
-        "config": asdict(forecaster.model.config),
-        "metrics": forecaster.metrics,
-        "caldec": __version__,
-    }
+    path.write_bytes(blob)
+    meta = {"version": version, **meta, "caldec": __version__}
     path.with_suffix(".json").write_text(json.dumps(meta, indent=2))
     return path
+
+
+def save(forecaster: DemandForecaster, folder: Path) -> Path:
+    """Write ``demand-vN.npz`` and ``demand-vN.json`` with the next free ``N``; returns the npz."""
+    meta = {"config": asdict(forecaster.model.config), "metrics": forecaster.metrics}
+    return write_artifact(folder, to_bytes(forecaster), meta)
 
 
 def load(path: Path) -> DemandForecaster:

@@ -70,13 +70,15 @@ def count_prepared(
     from caldec.service.inventory.ordering import Prepared, fill_fallbacks
 
     horizon = model.config.horizon
-    _known(entries, horizon)  # every item's known-ahead values are checked, known to it or not
+    given = _known(entries, horizon)  # every item's values are checked, known to it or not
     known = [k for k, e in enumerate(entries) if e.item in index]
     out: list[Prepared | None] = [None] * len(entries)
     if known:
         series = np.array([index[entries[k].item] for k in known])
         past = np.stack([np.asarray(histories[k][-HISTORY:], dtype=np.float64) for k in known])
-        ahead = _known([entries[k] for k in known], horizon)
+        rows = np.array(known)
+        prices = given.price_ahead[rows] if given.price_ahead is not None else None
+        ahead = KnownAheadInputs(given.promo_ahead[rows], given.promo_recent[rows], prices)
         mu, size = count_forecast(model, series, past, pd.Timestamp(date), ahead)
         planned = size if calibrated else np.full(size.shape, nb.POISSON)
         correlation = model.correlation if calibrated else None

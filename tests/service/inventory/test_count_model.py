@@ -120,22 +120,26 @@ def test_bad_known_ahead_values_are_a_422_that_logs_nothing(
     engine.dispose()
 
 
+def _order_and_report(
+    shop: TestClient, panel: SalesPanel, first: str, last: str, store: int
+) -> None:
+    """One store's orders for each day, each answered by its day's demand on the sales webhook."""
+    columns = [k for k, s in enumerate(panel.stores or []) if s == store]
+    for day in pd.date_range(first, last):
+        out = shop.post("/orders", json=_batch(panel, str(day.date()), store))
+        assert out.status_code == 200, out.text
+        at = int(np.flatnonzero(panel.dates == day)[0])
+        for order, k in zip(out.json()["orders"], columns, strict=True):
+            demand = float(panel.demand[at, k])
+            sale = {"event_id": order["event_id"], "store": str(store), "demand": demand}
+            assert shop.post("/webhooks/sales", json=sale).status_code == 200
+
+
 def test_the_refit_follows_the_outcomes_it_is_sent(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
 ) -> None:
     panel = count_artifact_path[1]
-    days = pd.date_range("2016-06-01", "2016-06-30")
-    for day in days:
-        out = shop.post("/orders", json=_batch(panel, str(day.date()), 1))
-        assert out.status_code == 200, out.text
-        at = int(np.flatnonzero(panel.dates == day)[0])
-        for order, k in zip(out.json()["orders"], [0, 2, 4], strict=True):
-            sale = {
-                "event_id": order["event_id"],
-                "store": "1",
-                "demand": float(panel.demand[at, k]),
-            }
-            assert shop.post("/webhooks/sales", json=sale).status_code == 200
+    _order_and_report(shop, panel, "2016-06-01", "2016-06-30", 1)
     refit = shop.post("/inventory/refit")
     assert refit.status_code == 200, refit.text
     body = refit.json()
@@ -157,16 +161,6 @@ def test_the_refit_follows_the_outcomes_it_is_sent(
 def test_a_refit_without_enough_outcomes_is_a_409(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
 ) -> None:
-    panel = count_artifact_path[1]
-    for day in pd.date_range("2016-06-01", "2016-06-07"):
-        out = shop.post("/orders", json=_batch(panel, str(day.date()), 2))
-        at = int(np.flatnonzero(panel.dates == day)[0])
-        for order, k in zip(out.json()["orders"], [1, 3, 5], strict=True):
-            sale = {
-                "event_id": order["event_id"],
-                "store": "2",
-                "demand": float(panel.demand[at, k]),
-            }
-            assert shop.post("/webhooks/sales", json=sale).status_code == 200
+    _order_and_report(shop, count_artifact_path[1], "2016-06-01", "2016-06-07", 2)
     refit = shop.post("/inventory/refit")
     assert refit.status_code == 409 and "no refit yet" in refit.json()["detail"]

@@ -86,6 +86,11 @@ def inventory_compare(
     seed: int = typer.Option(0, help="the forecaster's seed"),
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
+    optimizer: str = typer.Option(
+        "random_shooting",
+        help="the MPC arms' search: random_shooting (the paper's), cem, or policy "
+        "(closed-loop order-up-to rules)",
+    ),
     train_start: str = TRAIN_START,
     train_end: str = TRAIN_END,
     test_start: str = TEST_START,
@@ -102,6 +107,7 @@ def inventory_compare(
     from caldec.models.datasets.known_ahead import load_known_ahead
     from caldec.models.inventory import count_artifact
     from caldec.models.inventory import count_forecaster as cf
+    from caldec.models.inventory.planner import PlannerConfig
     from caldec.models.inventory.replenishment import PAPER_RULES
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
@@ -118,6 +124,12 @@ def inventory_compare(
     if by not in ("store", "item"):
         typer.echo(f"--by must be store or item, not {by!r}", err=True)
         raise typer.Exit(2)
+    if optimizer not in ("random_shooting", "cem", "policy"):
+        typer.echo(
+            f"--optimizer must be random_shooting, cem or policy, not {optimizer!r}", err=True
+        )
+        raise typer.Exit(2)
+    planner = PlannerConfig(optimizer=optimizer)  # type: ignore[arg-type]
     out.mkdir(parents=True, exist_ok=True)
     log = out / "runs.jsonl"
     if log.exists() and not resume:
@@ -135,6 +147,9 @@ def inventory_compare(
         typer.echo(f"wrote {count_artifact.save(model, out)}")
     truth = true_demand(synth) if synth is not None else None
     rows = done_runs(log)
+    if any(r["parameters"]["planner"].get("optimizer") != optimizer for r in rows):
+        typer.echo(f"{log} holds runs of another --optimizer: choose another --out", err=True)
+        raise typer.Exit(2)
     done = {(r["planner"], r["seed"]) for r in rows}
     with Progress() as progress:
         for s in range(seeds):
@@ -143,7 +158,7 @@ def inventory_compare(
                     continue
                 try:
                     row = run_count_arm(
-                        arm, s, panel, known, model, PAPER_RULES, calendar,
+                        arm, s, panel, known, model, PAPER_RULES, calendar, planner,
                         truth=truth, progress=progress,
                     )  # fmt: skip
                 except Exception as exc:

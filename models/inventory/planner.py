@@ -22,6 +22,12 @@ from scipy.stats import norm
 from caldec.models.calibration.recalibrators import Recalibrator
 from caldec.models.errors import ModelInputError
 from caldec.models.inventory.perishable import step
+from caldec.models.inventory.policy_search import (
+    FACTORS,
+    MAX_FIRST_ORDERS,
+    policy_path,
+    policy_values,
+)
 from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
 from caldec.models.inventory.rollout import rollout_values
 from caldec.models.planning import cem
@@ -32,14 +38,16 @@ from caldec.models.validation import as_finite_array
 @dataclass(frozen=True)
 class PlannerConfig:
     """The paper's random shooting by default; ``optimizer="cem"`` refines a Gaussian over
-    order sequences instead (``models.planning.cem``), scoring ``cem_population`` per round."""
+    order sequences instead (``models.planning.cem``), scoring ``cem_population`` per round;
+    ``optimizer="policy"`` searches closed-loop order-up-to rules (``models.inventory.
+    policy_search``), which ignores ``n_candidates``."""
 
     n_candidates: int = 5000
     horizon: int = 5
     n_samples: int = 300
     max_order_factor: float = 3.0
     heuristic_factor: float = 1.5
-    optimizer: Literal["random_shooting", "cem"] = "random_shooting"
+    optimizer: Literal["random_shooting", "cem", "policy"] = "random_shooting"
     cem_population: int = 500
     cem_elites: int = 50
     cem_iterations: int = 5
@@ -183,6 +191,8 @@ def plan_orders(
     ]
     if config.optimizer == "cem":
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
+    if config.optimizer == "policy":
+        return _plan_policy(items, demands, config)
     candidates = [draw_candidates(i, d, config) for i, d in zip(items, demands, strict=True)]
     groups: dict[tuple[int, int, str], list[int]] = {}
     for k, item in enumerate(items):
@@ -203,6 +213,56 @@ def plan_orders(
             best = int(np.argmax(values[row]))
             sequence = candidates[k][best]
             plans[k] = OrderPlan(int(sequence[0]), sequence, float(values[row, best]))
+    return [p for p in plans if p is not None]
+
+
+def _plan_policy(
+    items: Sequence[ItemToPlan], demands: list[FloatArray], config: PlannerConfig
+) -> list[OrderPlan]:
+    """[ours] Stage 1: the best order-up-to factor on ``FACTORS``; stage 2: the best first
+    order with that rule as the continuation (``models.inventory.policy_search``)."""
+    plans: list[OrderPlan | None] = [None] * len(items)
+    groups: dict[tuple[int, int, str], list[int]] = {}
+    for k, item in enumerate(items):
+        key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
+        groups.setdefault(key, []).append(k)
+    for (_, _, issuing), members in groups.items():
+        its = [items[k] for k in members]
+        ds = np.stack([demands[k] for k in members])
+        means = ds.mean(axis=1)
+        common = (
+            np.stack([i.inventory for i in its]),
+            np.stack([i.pipeline for i in its]).reshape(len(its), -1),
+            means,
+            ds,
+        )
+        per_item = (
+            np.array([i.rules.waste_cost for i in its]),
+            np.array([i.rules.stockout_cost for i in its]),
+            np.array([i.rules.case_pack for i in its], dtype=np.float64),
+            np.array([i.rules.smallest_order for i in its], dtype=np.float64),
+        )
+        grid = np.broadcast_to(FACTORS, (len(its), FACTORS.size))
+        stage1 = policy_values(*common, grid, np.full(grid.shape, -1.0), *per_item, issuing)
+        factor = FACTORS[np.argmax(stage1, axis=1)]
+        firsts = []
+        for i, d in zip(its, ds, strict=True):
+            n = i.rules.n_levels(order_range(i, d, config))
+            pick = np.unique(np.linspace(0, n - 1, min(n, MAX_FIRST_ORDERS)).round())
+            firsts.append(i.rules.level(pick))
+        width = max(f.size for f in firsts)
+        first = np.stack([np.pad(f, (0, width - f.size), mode="edge") for f in firsts])
+        stage2 = policy_values(
+            *common, np.repeat(factor[:, None], width, axis=1), first, *per_item, issuing
+        )
+        for row, k in enumerate(members):
+            best = int(np.argmax(stage2[row]))
+            a0 = float(first[row, best])
+            sequence = policy_path(
+                its[row].inventory, its[row].pipeline, means[row], float(factor[row]), a0,
+                its[row].rules.feasible, issuing,
+            )  # fmt: skip
+            plans[k] = OrderPlan(int(a0), sequence, float(stage2[row, best]))
     return [p for p in plans if p is not None]
 
 

@@ -1,0 +1,80 @@
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import poisson
+
+from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
+from caldec.models.inventory.policy_search import policy_path, policy_values
+from caldec.models.inventory.replenishment import Replenishment
+from caldec.models.inventory.rollout import rollout_values
+
+POLICY = PlannerConfig(optimizer="policy", n_samples=2000)
+
+
+def _values(rules: Replenishment, on_hand, pipeline, means, demands, factors, first):  # type: ignore[no-untyped-def]
+    ones = np.ones(1)
+    return policy_values(
+        np.asarray([on_hand], float), np.asarray([pipeline], float).reshape(1, -1),
+        np.asarray([means], float), np.asarray([demands], float),
+        np.asarray([factors], float), np.asarray([first], float),
+        ones * rules.waste_cost, ones * rules.stockout_cost, ones * rules.case_pack,
+        ones * rules.smallest_order, rules.rollout_issuing,
+    )[0]  # fmt: skip
+
+
+@pytest.mark.parametrize("lead_time", [1, 2])
+def test_on_certain_demand_the_rule_costs_what_its_order_sequence_costs(lead_time: int) -> None:
+    rules = Replenishment(lead_time=lead_time, case_pack=4, min_order=6)
+    on_hand, pipeline = [3.0, 0.0, 7.0], [5.0] * rules.pipeline_length
+    means = np.array([9.0, 12.0, 6.0, 10.0, 8.0])
+    for factor, first in [(1.5, -1.0), (0.7, 20.0), (2.5, 0.0)]:
+        value = _values(rules, on_hand, pipeline, means, means[None], [factor], [first])[0]
+        rule = float(heuristic_order(on_hand, means, factor, rules, pipeline))
+        a0 = first if first >= 0 else rule
+        orders = policy_path(
+            np.asarray(on_hand), np.asarray(pipeline), means, factor, a0, rules.feasible,
+            rules.rollout_issuing,
+        )  # fmt: skip
+        assert np.all(orders == rules.feasible(orders))
+        expected = rollout_values(
+            np.asarray([on_hand]), np.asarray([pipeline]).reshape(1, -1), orders[None, None],
+            means[None, None],
+        )[0, 0]  # fmt: skip
+        assert value == pytest.approx(expected, abs=1e-4)
+
+
+def test_with_a_one_day_shelf_life_the_first_order_is_the_newsvendor_quantile() -> None:
+    # every unit lives one day: each order is a newsvendor, whose best order is the demand's
+    # stockout / (stockout + waste) quantile, whatever the rule does afterwards
+    rules = Replenishment(shelf_life=1, waste_cost=1.0, stockout_cost=3.0)
+    rng = np.random.default_rng(0)
+    for mean in (4.0, 20.0, 80.0):
+        demands = rng.poisson(mean, size=(4000, 5)).astype(float)
+        item = ItemToPlan(np.zeros(1), np.full(5, mean), np.sqrt(np.full(5, mean)), rng,
+                          rules=rules, samples=demands)  # fmt: skip
+        plan = plan_orders([item], POLICY)[0]
+        assert abs(plan.order - poisson.ppf(0.75, mean)) <= 1
+
+
+def test_the_search_never_scores_below_the_paper_heuristic_on_its_own_scenarios() -> None:
+    rules = Replenishment()
+    rng = np.random.default_rng(3)
+    demands = rng.negative_binomial(3, 3 / (3 + 15.0), size=(500, 5)).astype(float)
+    item = ItemToPlan(np.array([2.0, 0.0, 4.0]), np.full(5, 15.0), np.full(5, 9.0), rng,
+                      rules=rules, samples=demands)  # fmt: skip
+    plan = plan_orders([item], PlannerConfig(optimizer="policy", n_samples=500))[0]
+    heuristic = _values(rules, item.inventory, [], demands.mean(0), demands, [1.5], [-1.0])[0]
+    assert plan.expected_reward >= heuristic
+    assert plan.sequence.shape == (5,) and plan.sequence[0] == plan.order
+
+
+def test_a_seed_reproduces_the_policy_plan_and_items_do_not_depend_on_each_other() -> None:
+    def item(seed: int, mean: float) -> ItemToPlan:
+        return ItemToPlan(np.zeros(3), np.full(5, mean), np.full(5, mean**0.5),
+                          np.random.default_rng(seed))  # fmt: skip
+
+    config = PlannerConfig(optimizer="policy", n_samples=200)
+    alone = plan_orders([item(1, 30.0)], config)[0]
+    together = plan_orders([item(1, 30.0), item(2, 5.0)], config)[0]
+    assert alone.order == together.order and alone.expected_reward == together.expected_reward

@@ -13,7 +13,12 @@ import numpy as np
 
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
 from caldec.models.inventory.count_features import SeriesInfo
-from caldec.models.inventory.count_forecaster import RECIPE, CountForecaster, CountModelConfig
+from caldec.models.inventory.count_forecaster import (
+    RECIPE,
+    CountForecaster,
+    CountModelConfig,
+    config_from,
+)
 from caldec.models.inventory.forecaster import write_artifact
 from caldec.models.persistence import decode_state, encode_state
 
@@ -84,4 +89,4 @@ def save(model: CountForecaster, folder: Path) -> Path:
 
 def load(path: Path) -> CountForecaster:
     meta = json.loads(path.with_suffix(".json").read_text())
-    return from_bytes(path.read_bytes(), CountModelConfig(**meta["config"]), meta["metrics"])
+    return from_bytes(path.read_bytes(), config_from(meta["config"]), meta["metrics"])

@@ -4,7 +4,10 @@ copula across the days ahead.
 
 [ours] The recipe behind most top M5 entries: one LightGBM model over every series and day
 ahead (``models.inventory.count_features``), trained on the first 80% of the training days on
-the Poisson deviance of the scaled demand. On the last 20% (the calibration days, never trained
+the Poisson deviance of the demand relative to each row's 28-day level (``model_inputs``:
+trees cannot extrapolate, so a series that grows past its training range is forecast as a
+multiple of where it is now), with the day of year as a feature only when the training days
+span two years. On the last 20% (the calibration days, never trained
 on), in order:
 1. the negative binomial's variance: a second LightGBM model predicts each forecast's squared
    error (learnt out of sample on the fit days, ``_spread_model``), and a factor per day ahead
@@ -22,7 +25,7 @@ on), in order:
 from __future__ import annotations
 
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -56,6 +59,38 @@ class CountModelConfig:
     )
     seed: int = 0
     threads: int = 2
+    relative: bool = True  # [ours] sales and targets relative to the row's 28-day level
+    # [ours] the day of year as a feature: None decides at training, True when the training days
+    # span two years (each day of the year seen twice), else False: trees cannot extrapolate a
+    # yearly cycle into months they have never seen
+    yearly: bool | None = None
+
+
+def config_from(stored: dict[str, Any]) -> CountModelConfig:
+    """The configuration an artifact stored; artifacts from before ``relative`` lack it."""
+    return CountModelConfig(**{"relative": False, "yearly": True, **stored})
+
+
+LEVEL_FLOOR = 0.25  # [ours] the smallest level (in series scales) a row is divided by
+SALES = [NAMES.index(n) for n in NAMES[:8]]  # the lags and means that move with the level
+YEARLY = [NAMES.index("doy_sin"), NAMES.index("doy_cos")]
+YEARLY_SPAN = 730  # days of training a yearly feature needs
+
+
+def model_inputs(x: FloatArray, config: CountModelConfig) -> tuple[FloatArray, FloatArray]:
+    """``(inputs, level)`` of feature rows ``x``: with ``relative``, the sales columns divided by
+    the row's level (its 28-day mean, at least ``LEVEL_FLOOR``) and the log level appended, so
+    that trees, which cannot extrapolate, forecast a series that grows past its training range
+    as a multiple of where it is now (else a level of 1); without ``yearly``, the day of year
+    missing."""
+    out = x.copy()
+    if config.yearly is False:
+        out[:, YEARLY] = np.nan
+    if not config.relative:
+        return out, np.ones(x.shape[0])
+    level = np.maximum(x[:, NAMES.index("mean28")], LEVEL_FLOOR)
+    out[:, SALES] = x[:, SALES] / level[:, None]
+    return np.column_stack([out, np.log(level)]), level
 
 
 @dataclass
@@ -90,14 +125,17 @@ class CountForecaster:
     def mean(self, x: FloatArray, series: np.ndarray[Any, Any]) -> FloatArray:
         """Unscaled forecast means of rows ``x`` of ``series`` (one per row)."""
         self._check()
-        scaled = np.asarray(self.booster.predict(x, num_threads=1), dtype=np.float64)
+        inputs, level = model_inputs(x, self.config)
+        scaled = np.asarray(self.booster.predict(inputs, num_threads=1), dtype=np.float64)
+        scaled = scaled * level
         return np.asarray(np.maximum(scaled * self.info.scale[series], 0.0), dtype=np.float64)
 
     def excess(self, x: FloatArray, series: np.ndarray[Any, Any], mu: FloatArray) -> FloatArray:
         """Each row's predicted variance beyond the Poisson's, before ``variance_factor``."""
         self._check()
-        v = np.asarray(self.spread.predict(x, num_threads=1), dtype=np.float64)
-        return np.asarray(np.maximum(v * self.info.scale[series] ** 2 - mu, 0.0))
+        inputs, level = model_inputs(x, self.config)
+        v = np.asarray(self.spread.predict(inputs, num_threads=1), dtype=np.float64)
+        return np.asarray(np.maximum(v * (self.info.scale[series] * level) ** 2 - mu, 0.0))
 
     def forecast(
         self, x: FloatArray, series: np.ndarray[Any, Any]
@@ -200,8 +238,9 @@ def _params(config: CountModelConfig, objective: str) -> dict[str, Any]:
 def _train(x: FloatArray, y: FloatArray, config: CountModelConfig, objective: str) -> Any:
     import lightgbm as lgb
 
+    names = list(NAMES) + ["log_level"] * (x.shape[1] - len(NAMES))
     data = lgb.Dataset(
-        x, y, feature_name=list(NAMES), categorical_feature=list(CATEGORICAL), free_raw_data=True
+        x, y, feature_name=names, categorical_feature=list(CATEGORICAL), free_raw_data=True
     )
     return lgb.train(_params(config, objective), data, num_boost_round=config.n_trees)
 
@@ -250,7 +289,12 @@ def train_count_forecaster(
     cut = int(idx[int(len(idx) * (1 - config.calibration_fraction))])
     fit_days = np.arange(first, cut - horizon + 1)
     cal_days = np.arange(cut, last + 1)
+    if config.yearly is None:
+        span = (dates[idx[-1]] - dates[idx[0]]).days
+        config = replace(config, yearly=bool(span >= YEARLY_SPAN))
     x, y, t, _, _ = panel_rows(panel, known, info, fit_days, horizon)
+    x, level = model_inputs(x, config)
+    y = y / level
     model = CountForecaster(
         config, _train(x, y, config, "poisson"), _spread_model(x, y, t, config), info,
         list(panel.items), list(panel.stores) if panel.stores is not None else None,
@@ -282,7 +326,8 @@ def train_count_forecaster(
         ],
         "recalibrator_check": per_day,
         "error_correlation": model.correlation.tolist(),
-        "features": list(NAMES),
+        "features": [n for k, n in enumerate(NAMES) if config.yearly or k not in YEARLY]
+        + ["log_level"] * config.relative,
     }
     test_days = np.flatnonzero(calendar.test_days(dates))
     test_days = test_days[(test_days >= HISTORY) & (test_days + horizon <= dates.size)]

@@ -49,10 +49,14 @@ class InventoryRuntime:
     def planner_config(self) -> PlannerConfig:
         from caldec.models.inventory.planner import PlannerConfig
 
+        optimizer = self.settings.inventory_optimizer
+        if optimizer == "auto":
+            recipe = getattr(self.forecaster, "recipe", None)
+            optimizer = "policy" if recipe == COUNT_RECIPE else "random_shooting"
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,
-            optimizer=self.settings.inventory_optimizer,
+            optimizer=optimizer,
         )
 
     def serving(self, missing: str) -> tuple[Forecaster, int]:
@@ -105,9 +109,9 @@ def forecaster_from_row(
     settings = {k: v for k, v in config.items() if k != "recipe"}
     if config.get("recipe") == COUNT_RECIPE:
         from caldec.models.inventory.count_artifact import from_bytes as count_from_bytes
-        from caldec.models.inventory.count_forecaster import CountModelConfig
+        from caldec.models.inventory.count_forecaster import config_from
 
-        return count_from_bytes(artifact, CountModelConfig(**settings), metrics)
+        return count_from_bytes(artifact, config_from(settings), metrics)
     from caldec.models.inventory.demand_model import DemandModelConfig  # torch, only with a model
     from caldec.models.inventory.forecaster import from_bytes
 

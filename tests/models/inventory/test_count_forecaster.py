@@ -103,3 +103,27 @@ def test_refit_arm_refits_weekly_on_what_it_has_seen(trained: dict[str, Any]) ->
     assert refits[0]["day"] > "2015-06-07"  # nothing refit before outcomes arrive
     assert all(len(r["per_day_ahead"]) == 5 for r in refits)
     assert max(row["forecast"]["eq2"]) <= 0.02  # still calibrated on well-specified demand
+
+
+def test_a_series_ten_times_its_training_level_is_forecast_near_ten_times(
+    trained: dict[str, Any],
+) -> None:
+    # trees cannot extrapolate: the forecast is a multiple of the series' recent level
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    day = np.flatnonzero(CALENDAR.test_days(panel.dates))[:10]
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, day, 5)
+    grown = x.copy()
+    grown[:, cf.SALES] *= 10.0
+    ratio = model.mean(grown, k).sum() / model.mean(x, k).sum()
+    assert 7.0 < ratio < 13.0
+
+
+def test_fourteen_months_of_training_leave_the_day_of_year_out(trained: dict[str, Any]) -> None:
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    assert model.config.yearly is False and "doy_sin" not in model.metrics["features"]
+    day = np.flatnonzero(CALENDAR.test_days(panel.dates))[:5]
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, day, 5)
+    moved = x.copy()
+    moved[:, cf.YEARLY] = [0.3, -0.9]
+    np.testing.assert_array_equal(model.mean(moved, k), model.mean(x, k))
+    assert cf.config_from({"horizon": 5}).yearly is True  # artifacts from before the rule

@@ -96,7 +96,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 raise
             log.warning("the stored demand model is not served: %s", needs_extra_message(exc))
         if inventory.forecaster is not None:  # compile the planner now, not on the first order
-            from caldec.models.inventory.rollout import warm_up
+            from caldec.models.inventory.policy_search import warm_up
 
             threading.Thread(target=warm_up, name="caldec-planner-warm-up", daemon=True).start()
         threading.Thread(  # and the exact Thompson probability, not on the first decision

@@ -61,8 +61,8 @@ class CountModelConfig:
     threads: int = 2
     relative: bool = True  # [ours] sales and targets relative to the row's 28-day level
     # [ours] the day of year as a feature: None decides at training, True when the training days
-    # span two years (each day of the year seen twice), else False: trees cannot extrapolate a
-    # yearly cycle into months they have never seen
+    # span two years (730 days, first and last included), else False: trees cannot extrapolate
+    # a yearly cycle into months they have never seen
     yearly: bool | None = None
 
 
@@ -290,7 +290,7 @@ def train_count_forecaster(
     fit_days = np.arange(first, cut - horizon + 1)
     cal_days = np.arange(cut, last + 1)
     if config.yearly is None:
-        span = (dates[idx[-1]] - dates[idx[0]]).days
+        span = (dates[idx[-1]] - dates[idx[0]]).days + 1
         config = replace(config, yearly=bool(span >= YEARLY_SPAN))
     x, y, t, _, _ = panel_rows(panel, known, info, fit_days, horizon)
     x, level = model_inputs(x, config)

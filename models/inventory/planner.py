@@ -216,11 +216,44 @@ def plan_orders(
     return [p for p in plans if p is not None]
 
 
+Four = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def _policy_inputs(items: Sequence[ItemToPlan], demands: FloatArray) -> tuple[Four, Four]:
+    """The per-item arrays ``policy_values`` takes for items of one shelf life, lead time and
+    issuing, whose demand paths ``demands`` are ``(B, S, H)``."""
+    common = (
+        np.stack([i.inventory for i in items]),
+        np.stack([i.pipeline for i in items]).reshape(len(items), -1),
+        demands.mean(axis=1),
+        demands,
+    )
+
+    def per(name: str) -> FloatArray:
+        return np.array([getattr(i.rules, name) for i in items], dtype=np.float64)
+
+    costs = (per("waste_cost"), per("stockout_cost"), per("case_pack"), per("smallest_order"))
+    return common, costs
+
+
+def rule_factors(items: Sequence[ItemToPlan], demands: FloatArray) -> FloatArray:
+    """Stage 1 of the policy search: each item's best order-up-to factor on ``FACTORS`` for
+    items that share their shelf life, lead time and issuing (``demands`` ``(B, S, H)``)."""
+    common, per_item = _policy_inputs(items, demands)
+    grid = np.broadcast_to(FACTORS, (len(items), FACTORS.size))
+    values = policy_values(
+        *common, grid, np.full(grid.shape, -1.0), *per_item, items[0].rules.rollout_issuing
+    )
+    return np.asarray(FACTORS[np.argmax(values, axis=1)], dtype=np.float64)
+
+
 def _plan_policy(
     items: Sequence[ItemToPlan], demands: list[FloatArray], config: PlannerConfig
 ) -> list[OrderPlan]:
-    """[ours] Stage 1: the best order-up-to factor on ``FACTORS``; stage 2: the best first
-    order with that rule as the continuation (``models.inventory.policy_search``)."""
+    """[ours] Stage 1: the best order-up-to factor (``rule_factors``); stage 2: the best first
+    order with that rule as the continuation, among the rule's own first order and up to
+    ``MAX_FIRST_ORDERS`` feasible orders spread over the range (``models.inventory.
+    policy_search``)."""
     plans: list[OrderPlan | None] = [None] * len(items)
     groups: dict[tuple[int, int, str], list[int]] = {}
     for k, item in enumerate(items):
@@ -229,27 +262,15 @@ def _plan_policy(
     for (_, _, issuing), members in groups.items():
         its = [items[k] for k in members]
         ds = np.stack([demands[k] for k in members])
-        means = ds.mean(axis=1)
-        common = (
-            np.stack([i.inventory for i in its]),
-            np.stack([i.pipeline for i in its]).reshape(len(its), -1),
-            means,
-            ds,
-        )
-        per_item = (
-            np.array([i.rules.waste_cost for i in its]),
-            np.array([i.rules.stockout_cost for i in its]),
-            np.array([i.rules.case_pack for i in its], dtype=np.float64),
-            np.array([i.rules.smallest_order for i in its], dtype=np.float64),
-        )
-        grid = np.broadcast_to(FACTORS, (len(its), FACTORS.size))
-        stage1 = policy_values(*common, grid, np.full(grid.shape, -1.0), *per_item, issuing)
-        factor = FACTORS[np.argmax(stage1, axis=1)]
+        common, per_item = _policy_inputs(its, ds)
+        means = common[2]
+        factor = rule_factors(its, ds)
         firsts = []
-        for i, d in zip(its, ds, strict=True):
+        for i, d, m, f in zip(its, ds, means, factor, strict=True):
             n = i.rules.n_levels(order_range(i, d, config))
             pick = np.unique(np.linspace(0, n - 1, min(n, MAX_FIRST_ORDERS)).round())
-            firsts.append(i.rules.level(pick))
+            own = heuristic_order(i.inventory, m, float(f), i.rules, i.pipeline)
+            firsts.append(np.unique(np.append(i.rules.level(pick), own)))
         width = max(f.size for f in firsts)
         first = np.stack([np.pad(f, (0, width - f.size), mode="edge") for f in firsts])
         stage2 = policy_values(

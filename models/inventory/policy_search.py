@@ -39,6 +39,8 @@ def _feasible(raw: Any, case_pack: Any, smallest: Any) -> Any:
     return np.float32(max(packs, smallest))
 
 
+# numba's cache checks this file only: an edit to rollout._day (inlined here) needs this file
+# touched too; tests/models/inventory/test_policy_search.py compares the two kernels
 @njit(parallel=True, fastmath=True, cache=True)
 def _policy_kernel(
     on_hand: Any,  # (B, L)
@@ -147,6 +149,18 @@ def policy_values(
     return out.astype(np.float64)
 
 
+def warm_up() -> None:
+    """Compile (or load the cached compilation of) both planner kernels now."""
+    from caldec.models.inventory.rollout import warm_up as rollout_warm_up
+
+    rollout_warm_up()
+    one = np.ones(1)
+    policy_values(
+        np.zeros((1, 2)), np.zeros((1, 0)), np.ones((1, 2)), np.ones((1, 2, 2)), one[:, None],
+        -one[:, None], one, one, one, one, "proportional",
+    )  # fmt: skip
+
+
 def policy_path(
     on_hand: FloatArray,
     pipeline: FloatArray,
@@ -176,3 +190,39 @@ def policy_path(
         queue.append(order)
         q = step(q, queue.pop(0), means[h], issuing=issuing).inventory  # type: ignore[arg-type]
     return np.asarray(orders, dtype=np.float64)
+
+
+def policy_outcomes(
+    on_hand: FloatArray,
+    pipeline: FloatArray,
+    demands: FloatArray,
+    factor: float,
+    first: float,
+    feasible: Any,
+    issuing: str,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """``(waste, stockouts, orders)``, each ``(S, H)``: the rule played on every demand path
+    of ``demands`` ``(S, H)`` as the kernel plays it, in float64 (a what-if's distribution)."""
+    n_samples, horizon = demands.shape
+    means = demands.mean(axis=0)
+    ahead = np.concatenate([means, np.repeat(means[-1:], len(pipeline) + 1)])
+    q = np.tile(np.asarray(on_hand, dtype=np.float64), (n_samples, 1))
+    queue = [np.full(n_samples, float(v)) for v in pipeline]
+    waste, stockouts, orders = [], [], []
+    for h in range(horizon):
+        if h == 0:
+            order = np.full(n_samples, float(first))
+        else:
+            guess = q
+            for j, arriving in enumerate([*queue, np.zeros(n_samples)]):
+                guess = step(guess, arriving, ahead[h + j], issuing=issuing).inventory  # type: ignore[arg-type]
+            left = guess[:, :-1].sum(axis=1)
+            raw = np.rint(np.maximum(factor * ahead[h + len(queue) + 1] - left, 0.0))
+            order = np.asarray(feasible(raw), dtype=np.float64)
+        orders.append(order)
+        queue.append(order)
+        out = step(q, queue.pop(0), demands[:, h], issuing=issuing)  # type: ignore[arg-type]
+        q = out.inventory
+        waste.append(out.waste)
+        stockouts.append(out.stockouts)
+    return np.stack(waste, -1), np.stack(stockouts, -1), np.stack(orders, -1)

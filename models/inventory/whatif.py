@@ -4,7 +4,10 @@
 of the item's forecast, with the later days of the horizon ordered by the best continuation the
 planner finds (its candidates with their first order set to ``quantity``). The samples and the
 candidates come from the item's own generator in the planner's order, so the what-if of the
-planner's own order (same event id) replays its plan.
+planner's own order (same event id) replays its plan. With ``optimizer="policy"`` the later
+days follow the order-up-to rule the policy search picks on the same samples
+(``planner.rule_factors``), played closed-loop on each sample; the sequence shown is the rule's
+orders on the mean path.
 """
 
 from __future__ import annotations
@@ -20,7 +23,9 @@ from caldec.models.inventory.planner import (
     check_item,
     demand_samples,
     draw_candidates,
+    rule_factors,
 )
+from caldec.models.inventory.policy_search import policy_outcomes, policy_path
 from caldec.models.inventory.rollout import rollout_values, sequence_outcomes
 from caldec.models.types import FloatArray
 
@@ -51,6 +56,20 @@ def evaluate_order(
         if item.samples is not None
         else demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
     )
+    if config.optimizer == "policy":
+        factor = float(rule_factors([item], demands[None])[0])
+        waste, stockouts, _ = policy_outcomes(
+            item.inventory, item.pipeline, demands, factor, quantity, rules.feasible,
+            rules.rollout_issuing,
+        )  # fmt: skip
+        sequence = policy_path(
+            item.inventory, item.pipeline, demands.mean(axis=0), factor, quantity,
+            rules.feasible, rules.rollout_issuing,
+        )  # fmt: skip
+        cost = rules.cost(waste, stockouts).sum(axis=1)
+        return Evaluation(
+            float(quantity), sequence, waste.mean(axis=0), stockouts.mean(axis=0), cost
+        )
     candidates = draw_candidates(item, demands, config)
     candidates[:, 0] = quantity
     values = rollout_values(

@@ -51,7 +51,8 @@ class InventoryRuntime:
 
         optimizer = self.settings.inventory_optimizer
         if optimizer == "auto":
-            recipe = getattr(self.forecaster, "recipe", None)
+            with self.lock:
+                recipe = getattr(self.forecaster, "recipe", None)
             optimizer = "policy" if recipe == COUNT_RECIPE else "random_shooting"
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,

@@ -121,6 +121,8 @@ def test_a_series_ten_times_its_training_level_is_forecast_near_ten_times(
 def test_fourteen_months_of_training_leave_the_day_of_year_out(trained: dict[str, Any]) -> None:
     model, panel, known = trained["model"], trained["panel"], trained["known"]
     assert model.config.yearly is False and "doy_sin" not in model.metrics["features"]
+    unused = model.booster.feature_importance()[cf.YEARLY]
+    assert unused.tolist() == [0, 0]  # trained without it, not only blanked when serving
     day = np.flatnonzero(CALENDAR.test_days(panel.dates))[:5]
     x, _, _, k, _ = cf.panel_rows(panel, known, model.info, day, 5)
     moved = x.copy()

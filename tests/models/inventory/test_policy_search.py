@@ -8,6 +8,7 @@ from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic
 from caldec.models.inventory.policy_search import policy_path, policy_values
 from caldec.models.inventory.replenishment import Replenishment
 from caldec.models.inventory.rollout import rollout_values
+from caldec.models.inventory.whatif import evaluate_order
 
 POLICY = PlannerConfig(optimizer="policy", n_samples=2000)
 
@@ -23,9 +24,11 @@ def _values(rules: Replenishment, on_hand, pipeline, means, demands, factors, fi
     )[0]  # fmt: skip
 
 
-@pytest.mark.parametrize("lead_time", [1, 2])
-def test_on_certain_demand_the_rule_costs_what_its_order_sequence_costs(lead_time: int) -> None:
-    rules = Replenishment(lead_time=lead_time, case_pack=4, min_order=6)
+@pytest.mark.parametrize(("lead_time", "issuing"), [(1, "random"), (2, "random"), (3, "fifo")])
+def test_on_certain_demand_the_rule_costs_what_its_order_sequence_costs(
+    lead_time: int, issuing: str
+) -> None:
+    rules = Replenishment(lead_time=lead_time, case_pack=4, min_order=6, issuing=issuing)  # type: ignore[arg-type]
     on_hand, pipeline = [3.0, 0.0, 7.0], [5.0] * rules.pipeline_length
     means = np.array([9.0, 12.0, 6.0, 10.0, 8.0])
     for factor, first in [(1.5, -1.0), (0.7, 20.0), (2.5, 0.0)]:
@@ -39,7 +42,7 @@ def test_on_certain_demand_the_rule_costs_what_its_order_sequence_costs(lead_tim
         assert np.all(orders == rules.feasible(orders))
         expected = rollout_values(
             np.asarray([on_hand]), np.asarray([pipeline]).reshape(1, -1), orders[None, None],
-            means[None, None],
+            means[None, None], issuing=rules.rollout_issuing,
         )[0, 0]  # fmt: skip
         assert value == pytest.approx(expected, abs=1e-4)
 
@@ -78,3 +81,27 @@ def test_a_seed_reproduces_the_policy_plan_and_items_do_not_depend_on_each_other
     alone = plan_orders([item(1, 30.0)], config)[0]
     together = plan_orders([item(1, 30.0), item(2, 5.0)], config)[0]
     assert alone.order == together.order and alone.expected_reward == together.expected_reward
+
+
+def test_the_plan_is_never_worse_than_the_best_rule_when_the_first_orders_are_thinned() -> None:
+    # more feasible first orders than MAX_FIRST_ORDERS: the rule's own first order (1,000 here,
+    # off the thinned grid) is still a candidate
+    rules = Replenishment(shelf_life=1)
+    demands = np.tile([1000.0, 1000.0, 1500.0, 1000.0, 1000.0], (50, 1))
+    item = ItemToPlan(np.array([1000.0]), demands[0], np.zeros(5), np.random.default_rng(0),
+                      rules=rules, samples=demands)  # fmt: skip
+    plan = plan_orders([item], PlannerConfig(optimizer="policy", n_samples=50))[0]
+    assert plan.order == 1000 and plan.expected_reward == pytest.approx(0.0, abs=1e-3)
+
+
+def test_the_what_if_of_the_policy_plan_replays_it() -> None:
+    config = PlannerConfig(optimizer="policy", n_samples=300)
+
+    def item() -> ItemToPlan:
+        return ItemToPlan(np.array([3.0, 0.0, 6.0]), np.full(5, 14.0), np.full(5, 6.0),
+                          np.random.default_rng(9), rules=Replenishment(case_pack=2))  # fmt: skip
+
+    plan = plan_orders([item()], config)[0]
+    what_if = evaluate_order(item(), float(plan.order), config)
+    np.testing.assert_array_equal(what_if.sequence, plan.sequence)
+    assert -what_if.cost.mean() == pytest.approx(plan.expected_reward, rel=1e-4)

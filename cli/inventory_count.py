@@ -87,7 +87,7 @@ def inventory_compare(
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
     optimizer: str = typer.Option(
-        "policy",
+        "random_shooting",
         help="the MPC arms' search: random_shooting (the paper's), cem, or policy "
         "(closed-loop order-up-to rules)",
     ),

@@ -49,15 +49,10 @@ class InventoryRuntime:
     def planner_config(self) -> PlannerConfig:
         from caldec.models.inventory.planner import PlannerConfig
 
-        optimizer = self.settings.inventory_optimizer
-        if optimizer == "auto":
-            with self.lock:
-                recipe = getattr(self.forecaster, "recipe", None)
-            optimizer = "policy" if recipe == COUNT_RECIPE else "random_shooting"
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,
-            optimizer=optimizer,
+            optimizer=self.settings.inventory_optimizer,
         )
 
     def serving(self, missing: str) -> tuple[Forecaster, int]:

@@ -83,21 +83,23 @@ def test_orders_from_a_count_model_follow_the_promotions_sent(
     assert quantities[1] > quantities[0]  # a promotion sent ahead is ordered for
 
 
-def test_a_count_model_plans_with_the_policy_search_and_the_paper_setting_overrides_it(
+def test_the_policy_search_is_opt_in_and_its_orders_log_the_rules_sequence(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:
-    assert shop.app.state.inventory.planner_config.optimizer == "policy"  # type: ignore[attr-defined]
+    assert shop.app.state.inventory.planner_config.optimizer == "random_shooting"  # type: ignore[attr-defined]
     panel = count_artifact_path[1]
-    out = shop.post("/orders", json=_batch(panel, "2016-06-12", 1))
-    assert out.status_code == 200, out.text
-    for order in out.json()["orders"]:
-        sequence = order["expected"]["sequence"]
-        assert len(sequence) == 5 and sequence[0] == order["order_quantity"]
     settings = make_settings(
-        migrated_url, inventory_model=count_artifact_path[0], inventory_optimizer="random_shooting"
+        migrated_url, inventory_model=count_artifact_path[0], inventory_optimizer="policy"
     )
-    with TestClient(create_app(settings)) as paper:
-        assert paper.app.state.inventory.planner_config.optimizer == "random_shooting"  # type: ignore[attr-defined]
+    with TestClient(create_app(settings)) as policy:
+        assert policy.app.state.inventory.planner_config.optimizer == "policy"  # type: ignore[attr-defined]
+        out = policy.post("/orders", json=_batch(panel, "2016-06-12", 1))
+        assert out.status_code == 200, out.text
+        for order in out.json()["orders"]:
+            sequence = order["expected"]["sequence"]
+            assert len(sequence) == 5 and sequence[0] == order["order_quantity"]
+        what_if = policy.post("/orders/evaluate", json=_batch(panel, "2016-06-12", 1, "w"))
+        assert what_if.status_code == 200, what_if.text
 
 
 def test_the_uncalibrated_planner_gets_the_models_own_poisson(

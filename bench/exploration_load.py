@@ -35,8 +35,8 @@ from load import ARMS, FEATURES, Server, _bodies, _loadgen  # noqa: E402
 from caldec.models import __version__  # noqa: E402
 from caldec.models.bandits.callinucb import CalLinUCB  # noqa: E402
 from caldec.models.bandits.exploration import warm_up  # noqa: E402
-from caldec.models.bandits.factory import new_model  # noqa: E402
-from caldec.models.bandits.serving import ServedPolicy, ServingRules  # noqa: E402
+from caldec.models.bandits.policy import PolicyConfig  # noqa: E402
+from caldec.models.bandits.serving import ServedPolicy  # noqa: E402
 from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()
@@ -73,8 +73,9 @@ def in_process(seed: int, n: int = 3000) -> dict[str, float]:
     for rule in RULES:
         params = {"alpha": 1.0, "ridge": 1.0, "estimate_noise": True, "refactor_every": 256,
                   "exploration": rule, "temperature": 0.05}  # fmt: skip
+        config = PolicyConfig.from_stored("callinucb", params)
         policy = ServedPolicy(
-            model=new_model("callinucb", ARMS, FEATURES, params), serving=ServingRules.of(params)
+            model=config.new_model(ARMS, FEATURES), serving=config.serving_rules()
         )
         x = rng.normal(size=(n, FEATURES))
         arms, pit = np.arange(600) % ARMS, np.empty(600)

@@ -35,9 +35,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from caldec.models import __version__  # noqa: E402
-from caldec.models.bandits.factory import new_model  # noqa: E402
 from caldec.models.bandits.offline import LoggedStream, play_candidate  # noqa: E402
-from caldec.models.bandits.serving import ServingRules  # noqa: E402
+from caldec.models.bandits.policy import PolicyConfig  # noqa: E402
 from caldec.models.ope.estimators import (  # noqa: E402
     ESTIMATORS,
     BootstrapConfig,
@@ -108,7 +107,8 @@ def bench_candidate(n: int, seed: int) -> dict[str, Any]:
               "exploration": "epsilon"}  # fmt: skip
     stream = LoggedStream(log["x"], log["actions"], log["rewards"], [f"e{i}" for i in range(n)])
     start = time.perf_counter()
-    play_candidate(new_model("linucb", K, D, params), ServingRules.of(params), stream)
+    config = PolicyConfig.from_stored("linucb", params)
+    play_candidate(config.new_model(K, D), config.serving_rules(), stream)
     seconds = time.perf_counter() - start
     return {"rounds": n, "seconds": seconds, "rounds_per_second": n / seconds}
 

@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CONTRACTS = (
     "floors: cli > experiments > migrations > service > models",
+    "experiments/ drive the models and the HTTP client, never the server's modules",
     "models/ is pure",
     "the service's domains are independent",
     "the service's shared pieces know no domain",
@@ -48,6 +49,7 @@ def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
         ("models/leak.py", "import sqlalchemy\n", "models/ is pure"),
         ("service/leak.py", "import caldec.experiments.bandit.bench\n", "floors"),
         ("experiments/leak.py", "import caldec.cli.main\n", "floors"),
+        ("experiments/leak.py", "import caldec.service.bandits.schemas\n", "never the server"),
         (
             "service/inventory/leak.py",
             "import caldec.service.bandits.tables\n",

@@ -1,13 +1,13 @@
 """caldec's own policies in process, exactly as the server runs them.
 
-The loop drives the same ``models.bandits.serving.ServedPolicy`` as the server's runtime, with
-the same parameter defaults (``PolicyCreate``): its tie-breaks, what each reward trains and
-calibrates, the calibration log of a refit and its acceptance are the server's by construction.
-What this module keeps is the window of logged calibration points (the server's decision log)
-and the refit trigger: exactly at every ``refit_every_n``-th calibration reward, as the
-server's ``refit_mode="inline"`` (every bench policy's mode; in process no time passes for the
-background mode's ``refit_every_seconds``). A sequential HTTP replay of the same stream with
-the same event ids therefore makes the same decisions.
+The loop drives the same ``models.bandits.serving.ServedPolicy`` as the server's runtime, built
+from the same configuration (``models.bandits.policy.PolicyConfig``): its tie-breaks, what each
+reward trains and calibrates, the calibration log of a refit and its acceptance are the
+server's by construction. What this module keeps is the window of logged calibration points
+(the server's decision log) and the refit trigger: exactly at every ``refit_every_n``-th
+calibration reward, as the server's ``refit_mode="inline"`` (every bench policy's mode; in
+process no time passes for the background mode's ``refit_every_seconds``). A sequential HTTP
+replay of the same stream with the same event ids therefore makes the same decisions.
 
 Event ids are ``{prefix}:{round}``. The benchmark's prefix is the dataset and seed, not the
 policy, so every policy of a seed sees the same event ids, splits and tie-breaks: differences
@@ -21,21 +21,21 @@ from typing import Any
 
 import numpy as np
 
-from caldec.experiments.bandit.policies import PolicySpec, caldec_policy_body
+from caldec.experiments.bandit.policies import PolicySpec
 from caldec.experiments.bandit.trace import Trace, event_id
 from caldec.models.bandits.callinucb import CalLinUCB
-from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.bandits.refit import RefitNotPossible, RefitOutcome
-from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.serving import ServedPolicy
 from caldec.models.bandits.window import CalibrationWindow
 from caldec.models.calibration.metrics import bernoulli_pit, gaussian_pit
 from caldec.models.datasets.bandit_tasks import BanditTask
-from caldec.service.bandits.schemas import PolicyCreate
 
 
-def resolved_params(spec: PolicySpec, task: BanditTask, name: str, seed: int) -> dict[str, Any]:
-    body = caldec_policy_body(spec, name, task.arms, task.n_features, seed)
-    return PolicyCreate(**body).resolved_params()
+def policy_config(spec: PolicySpec, seed: int) -> PolicyConfig:
+    """The configuration ``POST /policies`` makes of the spec's parameters (the same
+    defaults and checks: ``PolicyConfig``)."""
+    return PolicyConfig(**{**spec.params, "seed": seed})
 
 
 def run_caldec(
@@ -47,11 +47,10 @@ def run_caldec(
     event_prefix: str | None = None,
 ) -> Trace:
     """Play ``task`` with ``spec``; event ids are ``{event_prefix or name}:{t}``."""
-    algorithm = str(spec.params["algorithm"])
-    params = resolved_params(spec, task, name, seed)
+    config = policy_config(spec, seed)
+    config.check_shape(len(task.arms), task.n_features)
     policy = ServedPolicy(
-        model=new_model(algorithm, len(task.arms), task.n_features, params),
-        serving=ServingRules.of(params),
+        model=config.new_model(len(task.arms), task.n_features), serving=config.serving_rules()
     )
     model = policy.model
     calibrated = isinstance(model, CalLinUCB)

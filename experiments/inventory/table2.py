@@ -75,7 +75,7 @@ def run_planner(
     )
     for n, day in enumerate(days):
         if refit_every and n and n % refit_every == 0:
-            refits.append(_refit(forecaster, logged))
+            refits.append(_refit(forecaster, logged, panel.dates[day].date()))
         loc, scale, recal = forecaster.forecast(
             x[day - 1, :n_items],
             np.arange(n_items),
@@ -143,13 +143,18 @@ def _logged(
     return out
 
 
-def _refit(forecaster: DemandForecaster, logged: list[LoggedOrder]) -> dict[str, Any]:
+def _refit(
+    forecaster: DemandForecaster, logged: list[LoggedOrder], today: dt.date
+) -> dict[str, Any]:
+    """Refit on the orders logged before ``today`` (what the store has seen), as the server's
+    refit does; the record says which orders those were."""
     serving = list(forecaster.model.recalibrators_)
+    seen = {"day": str(today), "orders": len(logged), "newest": str(max(o.day for o in logged))}
     try:
         outcome = refit_recalibrators(logged, serving, RecalibrationConfig())
     except RecalibrationNotPossible as exc:
-        return {"accepted": False, "detail": str(exc)}
+        return {**seen, "accepted": False, "detail": str(exc)}
     if outcome.accepted:
         forecaster.model.recalibrators_ = list(outcome.recalibrators)
     keep = ("accepted", "calibration_error_before", "calibration_error_after")
-    return {k: outcome.metrics[k] for k in keep}
+    return {**seen, **{k: outcome.metrics[k] for k in keep}}

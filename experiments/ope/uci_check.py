@@ -31,11 +31,12 @@ from caldec.experiments.bandit.caldec_runner import run_caldec
 from caldec.experiments.bandit.policies import PolicySpec
 from caldec.experiments.bandit.replay import replay
 from caldec.models import __version__
+from caldec.models.bandits.offline import candidate_distribution
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.datasets.bandit_tasks import BanditTask
 from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
 from caldec.models.ope.logs import read_obp
 from caldec.models.ope.reward_model import cross_fitted_rewards
-from caldec.service.bandits.evaluation import CandidateSpec, candidate_distribution
 
 LOGGING = {"algorithm": "callinucb", "alpha": 1.0, "exploration": "epsilon", "epsilon": 0.1}
 CANDIDATES: dict[str, dict[str, Any]] = {
@@ -116,10 +117,10 @@ def check_dataset(
     for label, params in CANDIDATES.items():
         start = time.perf_counter()
         slug = "".join(c if c.isalnum() or c in "._-" else "-" for c in label)
-        cand = CandidateSpec(name=slug, **_inline(params))
-        dist = candidate_distribution(cand, log)
+        uniform = params["algorithm"] == "uniform"
+        dist = candidate_distribution(None if uniform else PolicyConfig(**_inline(params)), log)
         target = float(np.mean(np.sum(dist * task.rewards, axis=1)))
-        if params["algorithm"] == "uniform":
+        if uniform:
             on_policy = float(task.rewards.mean())
         else:
             trace = run_caldec(

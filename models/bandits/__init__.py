@@ -1,1 +1,1 @@
-"""Contextual-bandit policies: LinUCB, CalLinUCB, their factory, serving rules and refit."""
+"""Contextual-bandit policies: LinUCB, CalLinUCB, their configuration, serving and refit."""

@@ -27,10 +27,12 @@ from numpy.typing import ArrayLike
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.exploration import distribution, eligible_mask
 from caldec.models.bandits.linucb import LinUCB
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.bandits.refit import RefitNotPossible
 from caldec.models.bandits.serving import ServedPolicy, ServingRules
 from caldec.models.bandits.window import CalibrationWindow
 from caldec.models.errors import ModelInputError
+from caldec.models.ope.logs import BanditLog
 from caldec.models.types import FloatArray
 
 
@@ -115,3 +117,23 @@ def frozen_distribution(
         rng = serving.explorer(event_ids[i])() if thompson else None
         out[i] = distribution(model, x[i], serving.exploration, rng=rng)
     return out
+
+
+def candidate_distribution(
+    config: PolicyConfig | None, log: BanditLog, progress: Callable[[int], None] | None = None
+) -> np.ndarray:
+    """A candidate's ``(n, K)`` action distribution along ``log``: a fresh policy of
+    ``config`` played along it, or (``None``) every eligible arm equally likely."""
+    k = log.n_actions
+    if config is None:
+        if log.eligible is None:
+            return np.full((log.n, k), 1.0 / k)
+        out = np.zeros((log.n, k))
+        for i, arms in enumerate(log.eligible):
+            idx = list(range(k)) if arms is None else arms
+            out[i, idx] = 1.0 / len(idx)
+        return out
+    d = int(log.contexts.shape[-1])
+    config.check_shape(k, d)
+    stream = LoggedStream(log.contexts, log.actions, log.rewards, log.event_ids, log.eligible)
+    return play_candidate(config.new_model(k, d), config.serving_rules(), stream, progress)

@@ -18,9 +18,8 @@ replay of a stream and the in-process run of it make the same decisions:
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -41,8 +40,8 @@ from caldec.models.types import FloatArray
 
 @dataclass(frozen=True)
 class ServingRules:
-    """The parameters of a policy that say how it learns and recalibrates (the policy's
-    stored parameters hold them; ``of`` reads them, with the defaults for older policies)."""
+    """The parameters of a policy that say how it learns and recalibrates (built from the
+    policy's configuration: ``models.bandits.policy.PolicyConfig.serving_rules``)."""
 
     calibration: str = "prequential"  # or "holdout" (Algorithm 1's fresh D_cal per refit)
     calibration_fraction: float = 0.0  # holdout: the share of the window drawn as D_cal
@@ -53,32 +52,6 @@ class ServingRules:
     refit_mode: str = "background"  # or "inline": the N-th reward's request refits
     seed: int = 0
     exploration: Exploration = Exploration()
-
-    @classmethod
-    def of(cls, params: Mapping[str, Any]) -> ServingRules:
-        defaults = cls()
-        return cls(
-            calibration=str(params.get("calibration", defaults.calibration)),
-            calibration_fraction=float(
-                params.get("calibration_fraction", defaults.calibration_fraction)
-            ),
-            calibration_window=int(params.get("calibration_window", defaults.calibration_window)),
-            calibration_eval_fraction=float(
-                params.get("calibration_eval_fraction", defaults.calibration_eval_fraction)
-            ),
-            refit_every_n=int(params.get("refit_every_n", defaults.refit_every_n)),
-            refit_every_seconds=float(
-                params.get("refit_every_seconds", defaults.refit_every_seconds)
-            ),
-            refit_mode=str(params.get("refit_mode", defaults.refit_mode)),
-            seed=int(params.get("seed", defaults.seed)),
-            exploration=Exploration(
-                kind=params.get("exploration", "ucb"),
-                epsilon=float(params.get("epsilon", 0.1)),
-                temperature=float(params.get("temperature", 1.0)),
-                draws=int(params.get("thompson_draws", 1000)),
-            ),
-        )
 
     @property
     def prequential(self) -> bool:

@@ -23,9 +23,10 @@ from sqlalchemy.orm.attributes import flag_modified
 
 from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.linucb import LinUCB
+from caldec.models.errors import ModelInputError
 from caldec.service.bandits import blobs, versions
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
-from caldec.service.bandits.schemas import MAX_MATRIX_ENTRIES, MAX_THOMPSON_CELLS, PolicyOut
+from caldec.service.bandits.schemas import PolicyOut
 from caldec.service.bandits.service import describe_policy, get_runtime
 from caldec.service.bandits.tables import PolicyRow
 from caldec.service.coordination import lock_policy
@@ -47,7 +48,8 @@ def add_arm(
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
-        retired = list(policy.params.get("retired_arms", []))
+        config = policy.config
+        retired = list(config.retired_arms or ())
         model = runtime.model
         arms = list(policy.arms)
         if arm in arms:
@@ -57,18 +59,10 @@ def add_arm(
         else:
             if len(arms) + 1 > MAX_ARMS:
                 raise InvalidInput(f"a policy has at most {MAX_ARMS} arms")
-            if (len(arms) + 1) * policy.n_features**2 > MAX_MATRIX_ENTRIES:
-                raise InvalidInput(
-                    f"arms * n_features^2 must stay at most {MAX_MATRIX_ENTRIES} (memory bound)"
-                )
-            params = policy.params
-            if (
-                params.get("exploration") == "thompson"
-                and (len(arms) + 1) * int(params.get("thompson_draws", 1000)) > MAX_THOMPSON_CELLS
-            ):
-                raise InvalidInput(
-                    f"arms * thompson_draws must stay at most {MAX_THOMPSON_CELLS} (memory bound)"
-                )
+            try:
+                config.check_shape(len(arms) + 1, policy.n_features)
+            except ModelInputError as exc:
+                raise InvalidInput(str(exc)) from None
             model = with_new_arm(model)
             arms.append(arm)
         return _store(session, registry, runtime, policy, model, arms, retired, budget)
@@ -83,7 +77,7 @@ def retire_arm(
         policy = _current(session, runtime, name)
         if arm not in policy.arms:
             raise NotFound(f"policy {name!r} has no arm {arm!r}")
-        retired = list(policy.params.get("retired_arms", []))
+        retired = list(policy.config.retired_arms or ())
         if arm in retired:
             raise Conflict(f"arm {arm!r} of policy {name!r} is already retired")
         if len(retired) + 1 >= len(policy.arms):
@@ -119,9 +113,9 @@ def _store(
 ) -> PolicyOut:
     """Commit the arm change with its version: ``model`` stored within ``budget`` when it is
     not the serving one, else a version pointing at the newest one's blobs."""
-    params = {**policy.params, "retired_arms": retired}
+    config = policy.config.replace(retired_arms=tuple(retired))
     policy.arms = arms
-    policy.params = params
+    policy.config = config
     flag_modified(policy, "arms")
     flag_modified(policy, "params")
     metrics: dict[str, Any] = {"arms": arms, "retired_arms": retired}
@@ -134,10 +128,8 @@ def _store(
         )  # fmt: skip
     else:
         number = versions.add_unchanged_version(session, runtime, "arms", metrics)
-    runtime.model = model
-    runtime.arms = arms
-    runtime.params = params
-    runtime.version = number
-    if changed:
-        runtime.updates_since_version = 0
+    runtime.adopt_version(
+        number, model=model, arms=arms, config=config,
+        updates_since_version=0 if changed else None,
+    )  # fmt: skip
     return describe_policy(session, registry, policy)

@@ -13,7 +13,6 @@ from sqlalchemy import ColumnElement, func, select, update
 from sqlalchemy.orm import Session, object_session
 
 from caldec.models.bandits.callinucb import CalLinUCB
-from caldec.models.bandits.factory import new_model
 from caldec.models.bandits.linucb import LinUCB
 from caldec.models.persistence import decode_state, encode_state
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
@@ -67,7 +66,7 @@ def model_from_version(
 ) -> LinUCB:
     """The model ``version`` stored (its own blobs or the ones it points at)."""
     state, recal = blobs_of(version, session)
-    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    model = policy.config.new_model(len(policy.arms), policy.n_features)
     model.load_state(decode_state(state))
     if isinstance(model, CalLinUCB) and recal is not None:
         model.load_recalibrator_state(decode_state(recal))

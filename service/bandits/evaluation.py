@@ -18,14 +18,13 @@ from typing import Any, Literal, cast
 import numpy as np
 from pydantic import Field
 
-from caldec.models.bandits.factory import new_model
-from caldec.models.bandits.offline import LoggedStream, play_candidate
-from caldec.models.bandits.serving import ServingRules
+from caldec.models.bandits.offline import candidate_distribution
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.errors import ModelInputError
 from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
 from caldec.models.ope.logs import BanditLog
 from caldec.models.ope.reward_model import cross_fitted_rewards
-from caldec.service.bandits.schemas import MAX_THOMPSON_CELLS, PolicyParams
+from caldec.service.bandits.schemas import PolicyParams
 from caldec.service.schemas import FiniteFloat, Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
@@ -38,9 +37,10 @@ class CandidateSpec(PolicyParams):
     name: Name
     algorithm: Literal["linucb", "callinucb", "uniform"]
 
-    def resolved_params(self) -> dict[str, Any]:
-        """The same defaults as ``PolicyCreate.resolved_params``."""
-        return self.params_for(self.algorithm, exclude={"name", "algorithm"})
+    def policy_config(self) -> PolicyConfig | None:
+        """The candidate's configuration, with ``POST /policies``'s defaults (``None``:
+        uniform)."""
+        return None if self.algorithm == "uniform" else self.config(self.algorithm)
 
 
 EstimatorName = Literal["dm", "ips", "snips", "dr"]
@@ -57,31 +57,6 @@ class EvaluationRequest(Strict):
     level: FiniteFloat = Field(default=0.95, ge=0.5, lt=1.0)
     seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
     reward_model_folds: StrictInt = Field(default=2, ge=2, le=10)
-
-
-def candidate_distribution(
-    spec: CandidateSpec, log: BanditLog, progress: Callable[[int], None] | None = None
-) -> np.ndarray:
-    """The candidate's ``(n, K)`` action distribution along the log."""
-    k = log.n_actions
-    if spec.algorithm == "uniform":
-        if log.eligible is None:
-            return np.full((log.n, k), 1.0 / k)
-        out = np.zeros((log.n, k))
-        for i, arms in enumerate(log.eligible):
-            idx = list(range(k)) if arms is None else arms
-            out[i, idx] = 1.0 / len(idx)
-        return out
-    params = spec.resolved_params()
-    if spec.exploration == "thompson" and k * spec.thompson_draws > MAX_THOMPSON_CELLS:
-        raise ModelInputError(
-            f"{k} actions x thompson_draws {spec.thompson_draws} is over {MAX_THOMPSON_CELLS} "
-            "draws per round: lower thompson_draws"
-        )
-    d = int(log.contexts.shape[-1])
-    model = new_model(spec.algorithm, k, d, params)
-    stream = LoggedStream(log.contexts, log.actions, log.rewards, log.event_ids, log.eligible)
-    return play_candidate(model, ServingRules.of(params), stream, progress)
 
 
 def evaluate_log(
@@ -126,7 +101,7 @@ def evaluate_log(
             else (lambda i, name=spec.name: checked(name, i))
         )
         try:
-            dist = candidate_distribution(spec, usable, step)
+            dist = candidate_distribution(spec.policy_config(), usable, step)
         except ModelInputError as exc:
             raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
         stop()
@@ -135,7 +110,7 @@ def evaluate_log(
             {
                 "name": spec.name,
                 "algorithm": spec.algorithm,
-                "params": spec.resolved_params(),
+                "params": _stored(spec.policy_config()),
                 **evaluated,
             }
         )
@@ -153,6 +128,10 @@ def evaluate_log(
             }
         ),
     )
+
+
+def _stored(config: PolicyConfig | None) -> dict[str, Any]:
+    return {} if config is None else config.to_stored()
 
 
 def finite_json(value: Any) -> Any:

@@ -107,7 +107,7 @@ def policy_shape(factory: sessionmaker[Session], name: str) -> PolicyShape:
         row: PolicyRow | None = repository.policy_by_name(session, name)
         if row is None:
             raise NotFound(f"unknown policy {name!r}")
-        specs = row.params.get("features")
+        specs = row.config.features
         columns = FeatureSchema.of(specs).columns() if specs else None
         return PolicyShape(row.name, row.id, list(row.arms), row.n_features, columns)
 

@@ -288,7 +288,7 @@ def _still_current(session: Session, runtime: PolicyRuntime) -> bool:
         )
         if not reasons <= CHECKPOINTS:
             return False
-        runtime.version = newest.version
+        runtime.adopt_version(newest.version)
     for row in repository.rewards_after(session, runtime.policy_id, runtime.log_position):
         try:
             runtime.apply_reward(

@@ -28,14 +28,11 @@ Other server processes pick the change up with the version, as with any new vers
 
 from __future__ import annotations
 
-import time
-
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
 
 from caldec.models.bandits.arms import with_new_arm
-from caldec.models.bandits.factory import new_model
 from caldec.models.bandits.linucb import LinUCB
 from caldec.service.bandits import blobs, versions
 from caldec.service.bandits.arms import _current
@@ -92,7 +89,7 @@ def reset(
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
-        model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+        model = policy.config.new_model(len(policy.arms), policy.n_features)
         initial = session.scalars(
             select(ModelVersionRow)
             .where(ModelVersionRow.policy_id == policy.id, ModelVersionRow.reason == "initial")
@@ -117,18 +114,17 @@ def archive(
     runtime = get_runtime(registry, name)
     with runtime.lock, session_scope(factory) as session:
         policy = _current(session, runtime, name)
-        if bool(policy.params.get("archived", False)) == archived:
+        config = policy.config
+        if bool(config.archived) == archived:
             state = "archived" if archived else "not archived"
             raise Conflict(f"policy {name!r} is already {state}")
-        params = {**policy.params, "archived": archived}
-        policy.params = params
+        policy.config = config = config.replace(archived=archived)
         flag_modified(policy, "params")
         number = versions.add_unchanged_version(
             session, runtime, "archive" if archived else "unarchive", {"archived": archived}
         )
-        runtime.params = params
         # the serving model (and the rewards it learned since the newest version) is as it was
-        runtime.version = number
+        runtime.adopt_version(number, config=config)
         return describe_policy(session, registry, policy)
 
 
@@ -180,12 +176,10 @@ def _store(
             session, runtime, reason, state, recal, position, runtime.n_calibration,
             runtime.n_calibration, metrics, budget=budget,
         )  # fmt: skip
-    runtime.model = model
-    runtime.version = number
-    runtime.log_position = position
     # the next refit waits for refit_every_n fresh points (or refit_every_seconds from now),
     # and uses only rewards after this position (versions.learning_floor)
-    runtime.refit_mark = runtime.n_calibration
-    runtime.last_refit_at = time.monotonic()
-    runtime.updates_since_version = 0
+    runtime.adopt_version(
+        number, model=model, log_position=position, refit_mark=runtime.n_calibration,
+        updates_since_version=0, refitted=True,
+    )  # fmt: skip
     return describe_policy(session, registry, policy)

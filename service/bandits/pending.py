@@ -35,7 +35,7 @@ def get_pending(name: PolicyName, factory: SessionFactoryDep, key: ReadKey) -> d
         policy = session.scalars(select(PolicyRow).where(PolicyRow.name == name)).first()
         if policy is None:
             raise NotFound(f"unknown policy {name!r}")
-        window = (policy.params or {}).get("reward_window_seconds")
+        window = policy.config.reward_window_seconds
         dialect = session.get_bind().dialect.name
         # the form of the partial index ix_decisions_unsettled, so the query uses it
         unsettled = text(UNSETTLED.get(dialect, UNSETTLED["postgresql"]))

@@ -189,9 +189,7 @@ def _store_and_swap(
             n_calibration,
             metrics,
         )
-        runtime.adopt(outcome)
-        runtime.version = number
-        runtime.refit_mark = n_calibration
-        runtime.last_refit_at = time.monotonic()
+        runtime.adopt(outcome)  # the refit's recalibrators, into the serving model
+        runtime.adopt_version(number, refit_mark=n_calibration, refitted=True)
     log.info("refit %s -> version %d: %s", runtime.name, number, metrics)
     return RefitResult(True, number, metrics)

@@ -19,11 +19,12 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.bandits.features import FeatureSchema
-from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.linucb import LinUCB
+from caldec.models.bandits.policy import PolicyConfig, RewardRules
+from caldec.models.bandits.serving import ServedPolicy
 from caldec.models.errors import ModelInputError
 from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import QUARANTINED
-from caldec.service.bandits.schemas import DEFAULT_FEATURE_BOUND, MAX_REWARD
 from caldec.service.bandits.tables import PolicyRow
 from caldec.service.errors import PolicyUnavailable
 
@@ -41,7 +42,7 @@ class PolicyRuntime(ServedPolicy):
     algorithm: str
     arms: list[str]
     n_features: int
-    params: dict[str, Any]  # as stored and shown; parsed once into ``serving`` and ``rules``
+    config: PolicyConfig  # its parameters; ``serving`` and ``rules`` are built from them
     version: int = 1
     last_refit_at: float = field(default_factory=time.monotonic)
     lock: threading.RLock = field(default_factory=threading.RLock)
@@ -52,6 +53,41 @@ class PolicyRuntime(ServedPolicy):
     last_refit: Any = None
     last_refit_data: tuple[int, int] = (-1, -1)  # (log position, version) after the last refit
 
+    def adopt_version(
+        self,
+        number: int,
+        *,
+        model: LinUCB | None = None,
+        arms: list[str] | None = None,
+        config: PolicyConfig | None = None,
+        log_position: int | None = None,
+        n_calibration: int | None = None,
+        refit_mark: int | None = None,
+        updates_since_version: int | None = None,
+        refitted: bool = False,
+    ) -> None:
+        """Serve version ``number``: the one way every caller (a refit, a snapshot, a rollback
+        or reset, an arm change, an archive, a reload) moves the runtime to a new version.
+        What is not given stays; ``refitted`` starts the refit clock again. Call with ``lock``
+        held."""
+        self.version = number
+        if model is not None:
+            self.model = model
+        if arms is not None:
+            self.arms = arms
+        if config is not None:
+            self.config = config
+        if log_position is not None:
+            self.log_position = log_position
+        if n_calibration is not None:
+            self.n_calibration = n_calibration
+        if refit_mark is not None:
+            self.refit_mark = refit_mark
+        if updates_since_version is not None:
+            self.updates_since_version = updates_since_version
+        if refitted:
+            self.last_refit_at = time.monotonic()
+
     @property
     def arm_index(self) -> dict[str, int]:
         return {arm: i for i, arm in enumerate(self.arms)}
@@ -59,18 +95,18 @@ class PolicyRuntime(ServedPolicy):
     @property
     def retired(self) -> frozenset[str]:
         """Arms retired from the live policy: kept in its history, never chosen again."""
-        return frozenset(self.params.get("retired_arms", ()))
+        return frozenset(self.config.retired_arms or ())
 
     @cached_property
     def features(self) -> FeatureSchema | None:
         """The declared named features (``None``: contexts are vectors only)."""
-        specs = self.params.get("features")
+        specs = self.config.features
         return FeatureSchema.of(specs) if specs else None
 
     @cached_property
     def rules(self) -> RewardRules:
-        """Parsed once: ``params`` never change after a policy is created (hot path)."""
-        return RewardRules.of(self.params)
+        """Built once: the reward rules never change after a policy is created (hot path)."""
+        return self.config.reward_rules()
 
     def context_matrix(self, context: Any) -> np.ndarray[Any, np.dtype[np.float64]]:
         """A stored decision context as the ``(d,)`` or ``(K, d)`` array the model scores."""
@@ -144,63 +180,20 @@ class PolicyRuntime(ServedPolicy):
         self.model.restore(model)
 
 
-@dataclass(frozen=True)
-class RewardRules:
-    """A policy's reward semantics (see the README, "Reward windows").
-
-    ``window``: seconds after a decision within which its reward is learned (``None``: no
-    window, every reward is learned whenever it arrives). ``default``: the reward learned for an
-    event that got none within the window (``None``: nothing is learned). ``combine``:
-    ``earliest`` (the first reward counts; a different later value is refused) or ``sum`` (the
-    rewards that arrive within the window are added up when it closes).
-    """
-
-    window: float | None = None
-    default: float | None = None
-    combine: str = "earliest"
-    # the input bounds (policies stored before they existed get the defaults)
-    low: float = -MAX_REWARD
-    high: float = MAX_REWARD
-    binary: bool = False
-    feature_bound: float = DEFAULT_FEATURE_BOUND
-
-    @classmethod
-    def of(cls, params: dict[str, Any]) -> RewardRules:
-        window = params.get("reward_window_seconds")
-        default = params.get("default_reward")
-        low, high = params.get("reward_range") or (-MAX_REWARD, MAX_REWARD)
-        return cls(
-            window=None if window is None else float(window),
-            default=None if default is None else float(default),
-            combine=str(params.get("multiple_rewards", "earliest")),
-            low=float(low),
-            high=float(high),
-            binary=params.get("reward_type") == "binary",
-            feature_bound=float(params.get("feature_bound", DEFAULT_FEATURE_BOUND)),
-        )
-
-    def reward_error(self, value: float) -> str | None:
-        """Why ``value`` may not be this policy's reward, or ``None``."""
-        if self.binary and value not in (0.0, 1.0):
-            return f"takes 0/1 rewards (reward_type 'binary'), got {value!r}"
-        if not self.low <= value <= self.high:
-            return f"takes rewards in reward_range [{self.low}, {self.high}], got {value!r}"
-        return None
-
-
 def load_runtime(session: Session, policy: PolicyRow, *, replay: bool = True) -> PolicyRuntime:
     """Rebuild a policy from its latest version plus (``replay``) the rewards logged after it."""
     version = versions.latest_version(session, policy.id)
     if version is None:
         raise LookupError(f"policy {policy.name!r} has no stored model version")
+    config = policy.config
     runtime = PolicyRuntime(
-        serving=ServingRules.of(policy.params),
+        serving=config.serving_rules(),
         policy_id=policy.id,
         name=policy.name,
         algorithm=policy.algorithm,
         arms=list(policy.arms),
         n_features=policy.n_features,
-        params=dict(policy.params),
+        config=config,
         model=blobs.model_from_version(policy, version),
         version=version.version,
         log_position=version.log_position,
@@ -223,14 +216,16 @@ def reload_into(session: Session, runtime: PolicyRuntime, *, replay: bool = True
         if policy is None:
             return
         fresh = load_runtime(session, policy, replay=replay)
-        runtime.arms = fresh.arms  # an arm added or retired elsewhere comes with a version
-        runtime.params = fresh.params
-        runtime.model = fresh.model
-        runtime.version = fresh.version
-        runtime.log_position = fresh.log_position
-        runtime.n_calibration = fresh.n_calibration
-        runtime.refit_mark = fresh.refit_mark
-        runtime.updates_since_version = fresh.updates_since_version
+        runtime.adopt_version(
+            fresh.version,
+            model=fresh.model,
+            arms=fresh.arms,  # an arm added or retired elsewhere comes with a version
+            config=fresh.config,
+            log_position=fresh.log_position,
+            n_calibration=fresh.n_calibration,
+            refit_mark=fresh.refit_mark,
+            updates_since_version=fresh.updates_since_version,
+        )
 
 
 class Registry:

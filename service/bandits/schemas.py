@@ -6,6 +6,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, model_validator
 
+from caldec.models.bandits.policy import (
+    MAX_FEATURE_BOUND,
+    MAX_REWARD,
+    Calibration,
+    MultipleRewards,
+    PolicyConfig,
+    RefitMode,
+)
 from caldec.service.schemas import (
     EventId,
     FiniteFloat,
@@ -16,19 +24,9 @@ from caldec.service.schemas import (
     UtcDatetime,
 )
 
-# [ours] a reward's square must stay finite (the noise estimate sums r^2): +-1e12 is far beyond
-# any reward in practice and keeps every sum exact enough
-MAX_REWARD = 1e12
 Reward = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
-# [ours] the largest |context value| a policy may set as its feature_bound: with |x| <= 1e30 and
-# d <= 2000 one update adds at most 2e63 to an arm's mass, far below models.bandits.linucb.SAFE_MASS
-MAX_FEATURE_BOUND = 1e30
-DEFAULT_FEATURE_BOUND = 1e9
 ArmName = Name  # arms are names too (they reach the database and the logs)
-
-MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
-# thompson: draws * K floats per decision (40 MB of float64 at most)
-MAX_THOMPSON_CELLS = 5_000_000
+_D = PolicyConfig()  # every default of a policy's parameters is PolicyConfig's
 
 
 # a category's text: no NUL or control characters (they reach the stored parameters)
@@ -72,43 +70,45 @@ class FeatureSpec(Strict):
 class PolicyParams(Strict):
     """Parameters of a policy; omitted ones take the documented defaults."""
 
-    alpha: FiniteFloat = Field(default=1.0, ge=0.0, le=100.0)
-    ridge: FiniteFloat = Field(default=1.0, ge=1e-6, le=1e6)
+    alpha: FiniteFloat = Field(default=_D.alpha, ge=0.0, le=100.0)
+    ridge: FiniteFloat = Field(default=_D.ridge, ge=1e-6, le=1e6)
     # scale the bound by each arm's residual noise estimate (default: CalLinUCB yes, LinUCB no)
     estimate_noise: StrictBool | None = None
-    refactor_every: StrictInt = Field(default=256, ge=1, le=100_000)
+    refactor_every: StrictInt = Field(default=_D.refactor_every, ge=1, le=100_000)
     # Input bounds, checked before anything is written: every context value must satisfy
     # |x| <= feature_bound, every reward must lie in reward_range (422 otherwise).
-    feature_bound: FiniteFloat = Field(default=DEFAULT_FEATURE_BOUND, gt=0.0, le=MAX_FEATURE_BOUND)
-    reward_range: tuple[Reward, Reward] = (-MAX_REWARD, MAX_REWARD)
+    feature_bound: FiniteFloat = Field(default=_D.feature_bound, gt=0.0, le=MAX_FEATURE_BOUND)
+    reward_range: tuple[Reward, Reward] = _D.reward_range
     # prequential: every reward trains the policy and is a calibration point, judged by the
     # forecast logged with its decision. holdout (Algorithm 1): each refit takes a fresh random
     # calibration_fraction of the window back out of a copy of the regression and calibrates on
     # its forecasts; the serving regression still learns from every reward.
-    calibration: Literal["holdout", "prequential"] = "prequential"
+    calibration: Calibration = _D.calibration
     calibration_fraction: FiniteFloat | None = Field(default=None, ge=0.0, le=0.9)
-    recalibrator: Literal["isotonic", "sigmoid", "sigmoid-logit"] = "isotonic"
+    recalibrator: Literal["isotonic", "sigmoid", "sigmoid-logit"] = _D.recalibrator
     # continuous: Gaussian predictive forecast, quantile recalibration. binary: Bernoulli
     # forecast, Platt or isotonic calibration. auto: binary after the first 50 rewards if all
     # were 0 or 1 (LinUCB until then), continuous from the first other value on.
-    reward_type: Literal["auto", "continuous", "binary"] = "continuous"
-    binary_recalibrator: Literal["platt", "isotonic"] = "platt"
+    reward_type: Literal["auto", "continuous", "binary"] = _D.reward_type
+    binary_recalibrator: Literal["platt", "isotonic"] = _D.binary_recalibrator
     # how CalLinUCB's score is made from the recalibrated forecast (models/bandits/callinucb.py)
-    score: Literal["scaled", "quantile", "mean"] = "quantile"
-    per_arm: StrictBool = False
-    min_calibration_points: StrictInt = Field(default=30, ge=2, le=1_000_000)
-    quantile_clip: FiniteFloat = Field(default=1e-4, gt=0.0, lt=0.5)
-    refit_every_n: StrictInt = Field(default=50, ge=1, le=10_000_000)
-    refit_every_seconds: FiniteFloat = Field(default=300.0, gt=0.0)
+    score: Literal["scaled", "quantile", "mean"] = _D.score
+    per_arm: StrictBool = _D.per_arm
+    min_calibration_points: StrictInt = Field(default=_D.min_calibration_points, ge=2, le=1_000_000)
+    quantile_clip: FiniteFloat = Field(default=_D.quantile_clip, gt=0.0, lt=0.5)
+    refit_every_n: StrictInt = Field(default=_D.refit_every_n, ge=1, le=10_000_000)
+    refit_every_seconds: FiniteFloat = Field(default=_D.refit_every_seconds, gt=0.0)
     # background: the server's worker refits (after N rewards or T seconds). inline: the reward
     # request that brings the N-th new calibration reward refits before it answers, so a
     # sequential replay is deterministic (no T trigger).
-    refit_mode: Literal["background", "inline"] = "background"
-    calibration_eval_fraction: FiniteFloat = Field(default=0.25, gt=0.0, lt=1.0)
+    refit_mode: RefitMode = _D.refit_mode
+    calibration_eval_fraction: FiniteFloat = Field(
+        default=_D.calibration_eval_fraction, gt=0.0, lt=1.0
+    )
     # [ours] the newest rewards a refit calibrates on: recent enough that their forecasts come
     # from a model like the serving one (older prequential forecasts are stale)
-    calibration_window: StrictInt = Field(default=1_000, ge=10, le=1_000_000)
-    seed: StrictInt = Field(default=0, ge=0, le=2**31 - 1)
+    calibration_window: StrictInt = Field(default=_D.calibration_window, ge=10, le=1_000_000)
+    seed: StrictInt = Field(default=_D.seed, ge=0, le=2**31 - 1)
     # Reward semantics (README, "Reward windows"). No window: every reward is learned whenever
     # it arrives. With a window, an event's reward counts only if it arrives within this many
     # seconds of the decision; later ones are logged, not learned.
@@ -116,48 +116,33 @@ class PolicyParams(Strict):
     # learned for an event with no reward when its window closes (None: nothing is learned)
     default_reward: Reward | None = None
     # several rewards for one event: the earliest counts, or (with a window) their sum
-    multiple_rewards: Literal["earliest", "sum"] = "earliest"
+    multiple_rewards: MultipleRewards = _D.multiple_rewards
     # How a decision is drawn from the scores (models/bandits/exploration.py); every decision
     # logs and returns the probability of its arm. ucb: the top bound (ties shared). epsilon:
     # a uniformly random eligible arm with probability epsilon. softmax: exp(ucb / temperature).
     # thompson: the top draw from each arm's (recalibrated) posterior, its probability a
     # Monte-Carlo estimate over thompson_draws draws seeded by the event.
-    exploration: Literal["ucb", "epsilon", "softmax", "thompson"] = "ucb"
-    epsilon: FiniteFloat = Field(default=0.1, ge=0.0, le=1.0)
-    temperature: FiniteFloat = Field(default=1.0, gt=0.0, le=1e12)
-    thompson_draws: StrictInt = Field(default=1000, ge=10, le=100_000)
+    exploration: Literal["ucb", "epsilon", "softmax", "thompson"] = _D.exploration
+    epsilon: FiniteFloat = Field(default=_D.epsilon, ge=0.0, le=1.0)
+    temperature: FiniteFloat = Field(default=_D.temperature, gt=0.0, le=1e12)
+    thompson_draws: StrictInt = Field(default=_D.thompson_draws, ge=10, le=100_000)
     # named features: contexts may then be JSON objects {feature: value}, encoded in this order
     # into n_features columns (which must equal the schema's width)
     features: list[FeatureSpec] | None = Field(default=None, min_length=1, max_length=1000)
 
-    def params_for(self, algorithm: str, exclude: set[str]) -> dict[str, Any]:
-        """These parameters with the algorithm's defaults filled in (``resolved_params``)."""
-        params = self.model_dump(exclude=exclude)
-        calibrated = algorithm == "callinucb"
-        if params["calibration_fraction"] is None:
-            params["calibration_fraction"] = 0.2 if calibrated else 0.0
-        if params["estimate_noise"] is None:
-            params["estimate_noise"] = calibrated
-        return params
+    def config(self, algorithm: str) -> PolicyConfig:
+        """These parameters as the policy's configuration, its algorithm's defaults filled in
+        (``ModelInputError`` where they break a rule: the reward rules, the model's bounds)."""
+        given = self.model_dump(exclude=_NOT_PARAMETERS)
+        return PolicyConfig(algorithm=algorithm, **given)  # type: ignore[arg-type]
 
     @model_validator(mode="after")
-    def _reward_rules(self) -> PolicyParams:
-        if self.reward_window_seconds is None and self.default_reward is not None:
-            raise ValueError("default_reward needs reward_window_seconds (when would it apply?)")
-        if self.reward_type == "binary" and self.default_reward not in (None, 0.0, 1.0):
-            raise ValueError("a binary policy's default_reward must be 0 or 1")
-        if self.reward_type == "binary" and self.multiple_rewards == "sum":
-            raise ValueError("a binary policy cannot add rewards up (a sum of 0/1 is not 0/1)")
-        low, high = self.reward_range
-        if not low < high:
-            raise ValueError("reward_range must be [low, high] with low < high")
-        if self.default_reward is not None and not low <= self.default_reward <= high:
-            raise ValueError("default_reward must lie in reward_range")
-        if self.reward_type == "binary" and not (low <= 0.0 and high >= 1.0):
-            raise ValueError("a binary policy's reward_range must contain 0 and 1")
-        if self.reward_window_seconds is None and self.multiple_rewards == "sum":
-            raise ValueError("multiple_rewards='sum' needs reward_window_seconds (when to add up)")
+    def _rules(self) -> PolicyParams:
+        self.config("linucb")  # the rules that do not depend on the algorithm
         return self
+
+
+_NOT_PARAMETERS = {"name", "algorithm", "arms", "n_features"}
 
 
 class PolicyCreate(PolicyParams):
@@ -179,27 +164,8 @@ class PolicyCreate(PolicyParams):
                 raise ValueError(
                     f"the features encode to {width} columns, so n_features must be {width}"
                 )
-        if self.exploration == "thompson" and (
-            len(self.arms) * self.thompson_draws > MAX_THOMPSON_CELLS
-        ):
-            raise ValueError(
-                f"len(arms) * thompson_draws must be at most {MAX_THOMPSON_CELLS} (the draws of "
-                "one decision are held in memory): lower thompson_draws"
-            )
-        if len(self.arms) * self.n_features**2 > MAX_MATRIX_ENTRIES:
-            raise ValueError(
-                f"len(arms) * n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"
-            )
+        self.config(self.algorithm).check_shape(len(self.arms), self.n_features)
         return self
-
-    def resolved_params(self) -> dict[str, Any]:
-        """All parameters with defaults filled in: what is stored and served.
-
-        [ours] ``calibration_fraction`` is the share of the window a holdout refit draws as
-        D_cal: 0.2 for CalLinUCB, 0 for LinUCB (which never refits). No reward is withheld
-        from the regression.
-        """
-        return self.params_for(self.algorithm, exclude={"name", "algorithm", "arms", "n_features"})
 
 
 class ArmScore(BaseModel):

@@ -81,7 +81,7 @@ def create_policy(
             algorithm=request.algorithm,
             arms=list(request.arms),
             n_features=request.n_features,
-            params=request.resolved_params(),
+            params=request.config(request.algorithm).to_stored(),
         )
         session.add(policy)
         try:
@@ -150,7 +150,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
             "unavailable"
             if runtime is None
             else "archived"
-            if policy.params.get("archived")
+            if policy.config.archived
             else "serving"
         ),
         unavailable_reason=registry.unavailable.get(policy.name) if runtime is None else None,
@@ -190,9 +190,7 @@ def list_policies(
             repository.policy_page(session, after, limit + 1, allowed), limit, "id"
         )
         page = [
-            describe_policy(session, registry, p)
-            for p in rows
-            if archived or not p.params.get("archived")
+            describe_policy(session, registry, p) for p in rows if archived or not p.config.archived
         ]
         return page, cursor
 
@@ -271,7 +269,7 @@ def decide(registry: Registry, request: ChooseArmRequest) -> tuple[dict[str, Any
     event_id = request.event_id or new_event_id()
 
     with runtime.lock:  # the arms, the model and the version read together (arms can change)
-        if runtime.params.get("archived"):
+        if runtime.config.archived:
             raise Conflict(
                 f"policy {request.policy!r} is archived; POST /policies/{request.policy}/"
                 "unarchive serves it again"

@@ -20,6 +20,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.service.db import Base, BigIntKey, utcnow
 
 # The partial index's condition, as each dialect spells it; queries use the same text so that
@@ -35,8 +36,17 @@ class PolicyRow(Base):
     algorithm: Mapped[str] = mapped_column(String(20))
     arms: Mapped[list[str]] = mapped_column(JSON)
     n_features: Mapped[int] = mapped_column(Integer)
-    params: Mapped[dict[str, Any]] = mapped_column(JSON)
+    params: Mapped[dict[str, Any]] = mapped_column(JSON)  # PolicyConfig.to_stored()
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    @property
+    def config(self) -> PolicyConfig:
+        """The stored parameters, read the one way (``PolicyConfig.from_stored``)."""
+        return PolicyConfig.from_stored(self.algorithm, self.params)
+
+    @config.setter
+    def config(self, config: PolicyConfig) -> None:
+        self.params = config.to_stored()
 
 
 class DecisionRow(Base):

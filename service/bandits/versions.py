@@ -19,27 +19,43 @@ within a budget (``CALDEC_MAX_BLOB_BYTES``): a version that would take them past
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer, sessionmaker
 
-from caldec.models.bandits.factory import new_model
+from caldec.models.bandits.linucb import LinUCB
 from caldec.service.bandits.blobs import check_blob_budget, model_blobs, prunable_bytes, prune_blobs
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
 from caldec.service.coordination import lock_policy
 from caldec.service.db import session_scope
 from caldec.service.errors import Conflict
 
-if TYPE_CHECKING:
-    from caldec.service.bandits.runtime import PolicyRuntime
-
 log = logging.getLogger("caldec.versions")
 
 _NO_BLOBS = (defer(ModelVersionRow.state), defer(ModelVersionRow.recalibrator))
 DEFAULT_MAX_BLOB_BYTES = 2 * 1024**3  # CALDEC_MAX_BLOB_BYTES's default
+
+
+class PolicyRuntime(Protocol):
+    """What versioning reads of a served policy (``runtime.PolicyRuntime``; typed here so that
+    this module, which the runtime imports, does not import it back)."""
+
+    policy_id: int
+    name: str
+    version: int
+    keep_versions: int
+    model: LinUCB
+    log_position: int
+    n_calibration: int
+    refit_mark: int
+    lock: threading.RLock
+
+    def adopt_version(self, number: int, *, updates_since_version: int | None = None) -> None:
+        """Serve version ``number``."""
 
 
 class StaleVersion(Conflict):
@@ -145,7 +161,7 @@ def newest_version_by_name(session: Session) -> list[tuple[str, int]]:
 
 
 def initial_version(policy: PolicyRow) -> ModelVersionRow:
-    model = new_model(policy.algorithm, len(policy.arms), policy.n_features, policy.params)
+    model = policy.config.new_model(len(policy.arms), policy.n_features)
     state, recal = model_blobs(model)
     return ModelVersionRow(
         policy_id=policy.id,
@@ -368,6 +384,5 @@ def _store_serving(
             {},
             budget=budget,
         )
-        runtime.version = number
-        runtime.updates_since_version = 0
+        runtime.adopt_version(number, updates_since_version=0)
         return number

@@ -67,6 +67,11 @@ def test_callinucb_on_a_well_specified_stream_is_calibrated_and_explores_like_li
     assert trace.n_refits >= 3
     assert m["calibration_error_raw"] < 0.05 and m["calibration_error_recalibrated"] < 0.05
     assert abs(m["effective_z_mean"] - 1.0) < tolerance
+    # and it explores as LinUCB with the same noise model does: the same arm on nearly every
+    # round (the same event ids, so the same tie-breaks), and about the same regret
+    linucb = run_one(task, POLICIES["linucb-noise-a1"], 0, "syn-lin", prefix="syn-s0")
+    assert np.mean(trace.chosen == linucb.chosen) > 0.95
+    assert m["regret"] == pytest.approx(metrics(task, linucb)["regret"], rel=0.1)
 
 
 def test_on_0_1_rewards_the_recalibrator_narrows_the_too_wide_unit_noise_prior(task) -> None:

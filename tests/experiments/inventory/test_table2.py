@@ -65,5 +65,9 @@ def test_the_refitting_arm_refits_on_what_it_has_seen(trained) -> None:
     r = run_planner(panel, forecaster, "calibrated", seed=0, items=6, config=quick, refit_every=30)
     refits = r["parameters"]["refits"]
     assert r["planner"] == "calibrated-refit" and len(refits) == 3  # days 30, 60 and 90
-    assert all("accepted" in f for f in refits)
+    # each refit saw every order of the test days before it (6 items a day) and none of its own
+    assert [f["orders"] for f in refits] == [30 * 6, 60 * 6, 90 * 6]
+    assert all(f["newest"] < f["day"] for f in refits)
+    days = sorted({f["day"] for f in refits})
+    assert len(days) == 3 and all("accepted" in f for f in refits)
     assert forecaster.model.recalibrators_ == before  # the caller's forecaster is untouched

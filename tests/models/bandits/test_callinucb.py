@@ -194,8 +194,11 @@ def test_platt_and_isotonic_lower_the_held_out_brier_calibration_of_binary_rewar
     assert recal < 0.5 * raw
 
 
-def test_binary_scores_use_the_calibrated_probability() -> None:
-    config = CalLinUCBConfig(n_arms=2, n_features=1, reward_type="binary", alpha=0.0)
+@pytest.mark.parametrize("alpha", [0.0, 0.1])
+def test_binary_scores_use_the_calibrated_probability(alpha: float) -> None:
+    """The expected reward is g(mu) and the bound g(mu + alpha s) (``score="quantile"``): the
+    calibration map applied to the mean and to the mean's upper quantile."""
+    config = CalLinUCBConfig(n_arms=2, n_features=1, reward_type="binary", alpha=alpha)
     policy = CalLinUCB(config)
     p = np.tile([0.2, 0.4, 0.6, 0.8], 100)
     y = (np.random.default_rng(7).uniform(size=p.size) < np.clip(2 * p - 0.5, 0, 1)).astype(float)
@@ -207,6 +210,12 @@ def test_binary_scores_use_the_calibrated_probability() -> None:
         scores.expected, policy.calibrated_probability([0, 1], [0.8, 0.6]), atol=1e-12
     )
     assert scores.expected[0] > 0.9 and scores.expected[1] > 0.6
+    # untrained arms (A = I): the mean's std is 1 for x = 1, so the bound is g(mu + alpha)
+    np.testing.assert_allclose(scores.std, [1.0, 1.0])
+    bound = policy.calibrated_probability([0, 1], [0.8 + alpha, 0.6 + alpha])
+    np.testing.assert_allclose(scores.ucb, bound, atol=1e-12)
+    if alpha > 0:
+        assert np.all(scores.ucb > scores.expected)  # the map rises: exploration widens it
 
 
 def test_auto_reward_type_waits_then_picks_binary_and_a_non_binary_reward_ends_it() -> None:

@@ -16,7 +16,8 @@ from caldec.models.bandits.exploration import (
     thompson_shares,
 )
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
-from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.policy import PolicyConfig
+from caldec.models.bandits.serving import ServedPolicy
 from caldec.models.errors import ModelInputError
 
 
@@ -167,7 +168,7 @@ def test_an_ineligible_arm_is_never_chosen_and_has_probability_zero(kind: str) -
 def test_a_seed_reproduces_the_decision_and_its_probability() -> None:
     policy = ServedPolicy(
         model=_trained(),
-        serving=ServingRules.of({"exploration": "thompson", "thompson_draws": 200}),
+        serving=PolicyConfig(exploration="thompson", thompson_draws=200).serving_rules(),
     )
     a, _ = policy.choose(np.array([0.1, 0.2]), "event-7")
     b, _ = policy.choose(np.array([0.1, 0.2]), "event-7")

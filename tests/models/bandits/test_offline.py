@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from caldec.models.bandits.factory import new_model
 from caldec.models.bandits.offline import LoggedStream, play_candidate
-from caldec.models.bandits.serving import ServedPolicy, ServingRules
+from caldec.models.bandits.policy import PolicyConfig
+from caldec.models.bandits.serving import ServedPolicy
 
 PARAMS = {
     "alpha": 1.0, "ridge": 1.0, "estimate_noise": True, "refactor_every": 256,
@@ -20,8 +20,8 @@ def _log(
 ) -> tuple[LoggedStream, np.ndarray]:
     rng = np.random.default_rng(0)
     theta = np.array([[1.0, 0.0, 0.2], [0.0, 1.0, -0.2], [0.5, 0.5, 0.0]])
-    params = {**PARAMS, **exploration}
-    policy = ServedPolicy(model=new_model(algorithm, 3, 3, params), serving=ServingRules.of(params))
+    config = PolicyConfig(algorithm=algorithm, **{**PARAMS, **exploration})  # type: ignore[arg-type]
+    policy = ServedPolicy(model=config.new_model(3, 3), serving=config.serving_rules())
     xs, arms, rewards, probs, events = [], [], [], [], []
     for t in range(n):
         x = rng.normal(size=3)
@@ -46,15 +46,25 @@ def test_the_logging_policy_replayed_on_its_own_log_gives_back_its_logged_probab
     exploration: dict[str, object],
 ) -> None:
     stream, logged = _log(exploration, "linucb")
-    params = {**PARAMS, **exploration}
-    dist = play_candidate(new_model("linucb", 3, 3, params), ServingRules.of(params), stream)
+    config = PolicyConfig(**{**PARAMS, **exploration})  # type: ignore[arg-type]
+    dist = play_candidate(config.new_model(3, 3), config.serving_rules(), stream)
     assert np.allclose(dist[np.arange(len(logged)), stream.actions], logged, rtol=0, atol=1e-12)
     assert np.allclose(dist.sum(axis=1), 1.0)
 
 
 def test_a_callinucb_candidate_recalibrates_along_the_log() -> None:
+    # the log's noise is 0.3, and without the noise estimate the forecast assumes 1: far too
+    # wide, so the PIT values pile up near 0.5 and the recalibrator fit along the log (on the
+    # forecasts the candidate made before learning each logged reward) must map 0.05 and 0.95
+    # far inwards of themselves, and keep the median
     stream, _ = _log({"exploration": "epsilon"}, "linucb")
-    params = {**PARAMS, "exploration": "epsilon", "min_calibration_points": 30}
-    model = new_model("callinucb", 3, 3, params)
-    play_candidate(model, ServingRules.of(params), stream)
+    params = {**PARAMS, "exploration": "epsilon", "estimate_noise": False}
+    config = PolicyConfig(algorithm="callinucb", min_calibration_points=30, **params)  # type: ignore[arg-type]
+    model = config.new_model(3, 3)
+    play_candidate(model, config.serving_rules(), stream)
     assert model.is_recalibrated()  # type: ignore[attr-defined]
+    low, mid, high = model.recalibrated_pit([0, 0, 0], [0.05, 0.5, 0.95])  # type: ignore[attr-defined]
+    assert low < 0.01 and high > 0.99
+    assert mid == pytest.approx(0.5, abs=0.1)
+    fresh = config.new_model(3, 3)
+    assert fresh.recalibrated_pit([0], [0.05])[0] == 0.05  # type: ignore[attr-defined]

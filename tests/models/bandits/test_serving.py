@@ -7,6 +7,7 @@ import pytest
 
 from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.bandits.refit import RefitNotPossible
 from caldec.models.bandits.serving import ServedPolicy, ServingRules
 from caldec.models.calibration.metrics import calibration_error, gaussian_pit
@@ -29,7 +30,7 @@ def test_rules_read_stored_parameters_and_give_older_policies_the_defaults() -> 
         "refit_mode": "inline",
         "seed": 11,
     }
-    rules = ServingRules.of(stored)
+    rules = PolicyConfig.from_stored("callinucb", stored).serving_rules()
     assert (rules.calibration, rules.calibration_fraction, rules.calibration_window) == (
         "holdout", 0.3, 500,
     )  # fmt: skip
@@ -37,7 +38,8 @@ def test_rules_read_stored_parameters_and_give_older_policies_the_defaults() -> 
         7, 12.5, "inline", 11,
     )  # fmt: skip
     assert rules.refit_config.eval_fraction == 0.4 and not rules.prequential
-    assert ServingRules.of({}) == ServingRules()  # a policy stored before the parameters
+    # a policy stored before the parameters
+    assert PolicyConfig.from_stored("callinucb", {}).serving_rules() == ServingRules()
     assert rules.holdout_salt(42) == "11:42"  # a new partition per refit, fixed per replay
 
 

@@ -41,11 +41,15 @@ def test_mpc_orders_what_steady_demand_needs_and_nothing_when_stock_would_spoil(
 
 def test_cem_plans_as_well_as_random_shooting_with_fewer_evaluations() -> None:
     args = ([0, 0, 0], [10.0] * 5, [0.5] * 5)
-    cem_plan = plan_order(
-        *args,
-        np.random.default_rng(1),
-        PlannerConfig(optimizer="cem", n_samples=100, cem_population=200),
-    )
+    shooting = PlannerConfig(n_candidates=5000, n_samples=100)
+    cem = PlannerConfig(optimizer="cem", n_samples=100, cem_population=200, cem_iterations=5)
+    assert cem.cem_population * cem.cem_iterations < shooting.n_candidates / 4
+    rs_plan = plan_order(*args, np.random.default_rng(1), shooting)
+    cem_plan = plan_order(*args, np.random.default_rng(1), cem)
+    # both sequences judged on the same fresh scenarios, none of which either planner saw
+    demands = demand_samples(args[1], args[2], 20_000, np.random.default_rng(99))
+    rs_value, cem_value = rollout_value(args[0], [rs_plan.sequence, cem_plan.sequence], demands)
+    assert cem_value >= rs_value - 0.02 * abs(rs_value) - 0.05
     assert 9 <= cem_plan.order <= 12
 
 

@@ -14,7 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
-from caldec.models.bandits.factory import CALLINUCB_DEFAULTS, new_model
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.ope.logs import open_log
 from caldec.service.app import create_app
 from caldec.service.bandits import blobs, repository
@@ -61,7 +61,7 @@ def test_a_valid_dsjson_import_is_learned_as_the_api_would(
     state = client.app.state  # type: ignore[attr-defined]
     sync_from_database(state.session_factory, state.registry)
     # the policy's model is the batch of the file's rounds learned in order
-    model = new_model("linucb", 3, 4, policy["params"])
+    model = PolicyConfig.from_stored("linucb", policy["params"]).new_model(3, 4)
     for line in lines:
         x = [line["c"]["x"][f"f{j}"] for j in range(4)]
         model.update(line["_label_Action"] - 1, x, -line["_label_cost"])
@@ -261,7 +261,7 @@ def test_create_respects_the_model_size_quota_with_the_apis_message(
 def test_the_import_forecast_is_the_models_predict_rows(
     algorithm: str, estimate_noise: bool
 ) -> None:
-    model = new_model(algorithm, 3, 4, {**CALLINUCB_DEFAULTS, "estimate_noise": estimate_noise})
+    model = PolicyConfig(algorithm=algorithm, estimate_noise=estimate_noise).new_model(3, 4)  # type: ignore[arg-type]
     rng = np.random.default_rng(0)
     for _ in range(50):
         arm = int(rng.integers(3))

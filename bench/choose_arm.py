@@ -109,7 +109,7 @@ def _start(url: str, port: int, log: Path) -> subprocess.Popen[bytes]:
     }
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "caldec.service.cli", "serve"],
+            [sys.executable, "-m", "caldec.cli.serve", "serve"],
             cwd=ROOT,
             env=env,
             stdout=out,

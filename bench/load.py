@@ -77,7 +77,7 @@ class Server:
         env.pop("PROMETHEUS_MULTIPROC_DIR", None)
         with log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "caldec.service.cli", "serve", "--workers", str(workers)],
+                [sys.executable, "-m", "caldec.cli.serve", "serve", "--workers", str(workers)],
                 cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
             )  # fmt: skip
         self.memory: list[dict[str, float]] = []

@@ -159,7 +159,7 @@ def make_database(path: Path, n: int, seed: int) -> str:
 def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
     """One export in this (fresh) process: seconds and the process's peak memory."""
     from caldec.service.bandits import export
-    from caldec.service.db import make_engine, make_session_factory
+    from caldec.service.core.db import make_engine, make_session_factory
 
     engine = make_engine(url)
     factory = make_session_factory(engine)

@@ -91,7 +91,7 @@ def main() -> None:
             "CALDEC_LOG_LEVEL": "warning",
         }
         proc = subprocess.Popen(
-            [sys.executable, "-m", "caldec.service.cli", "serve"], cwd=ROOT, env=env
+            [sys.executable, "-m", "caldec.cli.serve", "serve"], cwd=ROOT, env=env
         )
         base = f"http://127.0.0.1:{port}"
         try:

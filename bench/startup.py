@@ -40,7 +40,7 @@ def serve_once(url: str) -> float:
            "CALDEC_LOG_LEVEL": "warning"}  # fmt: skip
     start = time.perf_counter()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "caldec.service.cli", "serve"], cwd=ROOT, env=env,
+        [sys.executable, "-m", "caldec.cli.serve", "serve"], cwd=ROOT, env=env,
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
     try:
@@ -76,7 +76,7 @@ def main() -> None:
         url = f"sqlite:///{Path(tmp) / 'caldec.db'}"
         env = {**os.environ, "CALDEC_DATABASE_URL": url}
         for command in ("migrate", "seed"):
-            subprocess.run([sys.executable, "-m", "caldec.service.cli", command], cwd=ROOT, env=env,
+            subprocess.run([sys.executable, "-m", "caldec.cli.serve", command], cwd=ROOT, env=env,
                            check=True, capture_output=True)  # fmt: skip
         starts = [serve_once(url) for _ in range(args.runs)]
     imports = [import_once() for _ in range(args.runs)]

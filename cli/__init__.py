@@ -1,3 +1,3 @@
 """The ``caldec`` command line: the top floor, above ``experiments/``, ``service/`` and
-``models/``. It extends the service's own commands (``service/cli.py``) with the paper's
+``models/``. It extends the service's own commands (``cli/serve.py``) with the paper's
 experiments, replays and benchmarks."""

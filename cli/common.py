@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from caldec.service.settings import Settings
+import typer
+
+from caldec.service.core.settings import Settings
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session, sessionmaker
 
 
 def csv_list(value: str) -> list[str]:
@@ -15,3 +23,26 @@ def csv_list(value: str) -> list[str]:
 def search_dirs(extra: list[Path] | None) -> list[Path]:
     """``--data-dir`` folders, then ``CALDEC_DATA_DIR``."""
     return [*(extra or []), Settings().data_dir]
+
+
+def fail(message: str, code: int = 2) -> typer.Exit:
+    """Exit ``code`` after one line on stderr, as ``cli/failures.py`` writes them."""
+    typer.echo(f"caldec: error: {' '.join(message.split())}", err=True)
+    return typer.Exit(code)
+
+
+@contextmanager
+def database() -> Iterator[sessionmaker[Session]]:
+    """The one session factory of every command: on ``CALDEC_DATABASE_URL``, disposed after
+    the command; a database that does not answer is a one-line error, not a traceback."""
+    from caldec.service.core.db import database_answers, make_engine, make_session_factory
+
+    settings = Settings()
+    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+    try:
+        if not database_answers(engine):
+            where = engine.url.render_as_string()
+            raise fail(f"cannot use the database at {where}: it does not answer", 1)
+        yield make_session_factory(engine)
+    finally:
+        engine.dispose()

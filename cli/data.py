@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from caldec.service.settings import Settings
+from caldec.service.core.settings import Settings
 
 data_app = typer.Typer(help="Datasets: fetch the public UCI sources.", no_args_is_help=True)
 

@@ -29,7 +29,7 @@ from sqlalchemy.exc import (
 )
 
 from caldec.models.errors import ModelError
-from caldec.service.errors import ServiceError
+from caldec.service.core.errors import ServiceError
 
 # SQLite's "no such table", PostgreSQL's 42P01 "relation ... does not exist"
 MISSING_TABLE = ("no such table", "undefinedtable")
@@ -74,7 +74,7 @@ def describe(exc: BaseException, database_url: str) -> str | None:
     if isinstance(exc, ServiceError):
         return exc.message
     if isinstance(exc, ModuleNotFoundError):  # an optional part of the install is missing
-        from caldec.service.extras import missing_extra, needs_extra_message
+        from caldec.service.core.extras import missing_extra, needs_extra_message
 
         return needs_extra_message(exc) if missing_extra(exc) is not None else None
     if isinstance(exc, ArgumentError | NoSuchModuleError):

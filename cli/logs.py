@@ -12,30 +12,9 @@ from typing import Any
 
 import typer
 
+from caldec.cli.common import database, fail
+
 FORMAT_HELP = "dsjson (Vowpal Wabbit), obp (Open Bandit Pipeline arrays) or obd (OBD's CSV)"
-
-
-def _fail(message: str, code: int = 2) -> typer.Exit:
-    """Exit ``code`` after one line on stderr, as ``cli/failures.py`` writes them."""
-    typer.echo(f"caldec: error: {' '.join(message.split())}", err=True)
-    return typer.Exit(code)
-
-
-@contextmanager
-def _database() -> Iterator[Any]:
-    """A session factory on ``CALDEC_DATABASE_URL``; a database that does not answer is a
-    one-line error, not a traceback."""
-    from caldec.service.db import database_answers, make_engine, make_session_factory
-    from caldec.service.settings import Settings
-
-    settings = Settings()
-    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
-    try:
-        if not database_answers(engine):
-            raise _fail(f"the database at {engine.url.render_as_string()} does not answer", 1)
-        yield make_session_factory(engine)
-    finally:
-        engine.dispose()
 
 
 @contextmanager
@@ -44,22 +23,22 @@ def _clean_errors() -> Iterator[None]:
     from sqlalchemy.exc import DBAPIError
 
     from caldec.models.errors import ModelInputError
-    from caldec.service.errors import ServiceError
+    from caldec.service.core.errors import ServiceError
 
     try:
         yield
     except ModelInputError as exc:
-        raise _fail(str(exc)) from exc
+        raise fail(str(exc)) from exc
     except ServiceError as exc:
-        raise _fail(exc.message) from exc
+        raise fail(exc.message) from exc
     except DBAPIError as exc:
         first = str(exc.orig).splitlines()[0] if exc.orig is not None else type(exc).__name__
-        raise _fail(f"database error: {first} (is it migrated? caldec migrate)", 1) from exc
+        raise fail(f"database error: {first} (is it migrated? caldec migrate)", 1) from exc
     except ValidationError as exc:
         problems = "; ".join(
             f"{'.'.join(str(p) for p in e['loc']) or 'value'}: {e['msg']}" for e in exc.errors()
         )
-        raise _fail(problems) from exc
+        raise fail(problems) from exc
 
 
 def _time(value: str | None, what: str) -> datetime | None:
@@ -68,7 +47,7 @@ def _time(value: str | None, what: str) -> datetime | None:
     try:
         moment = datetime.fromisoformat(value)
     except ValueError as exc:
-        raise _fail(f"--{what} must be an ISO date or time, got {value!r}") from exc
+        raise fail(f"--{what} must be an ISO date or time, got {value!r}") from exc
     return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
@@ -85,12 +64,12 @@ def export_command(
     since, until = _time(start, "from"), _time(end, "to")
     suffix = out.suffix.lower()
     if format not in export.FORMATS:
-        raise _fail(f"unknown log format {format!r} (one of {', '.join(export.FORMATS)})")
+        raise fail(f"unknown log format {format!r} (one of {', '.join(export.FORMATS)})")
     if suffix in (".npz", ".parquet") and format != "obp":
-        raise _fail(f"{suffix} files hold OBP arrays: use --format obp")
+        raise fail(f"{suffix} files hold OBP arrays: use --format obp")
     if suffix not in (".jsonl", ".json", ".npz", ".parquet"):
-        raise _fail("--out must end in .jsonl, .json, .npz or .parquet")
-    with _clean_errors(), _database() as factory:
+        raise fail("--out must end in .jsonl, .json, .npz or .parquet")
+    with _clean_errors(), database() as factory:
         shape = export.policy_shape(factory, policy)
         out.parent.mkdir(parents=True, exist_ok=True)
         if suffix == ".npz":
@@ -112,7 +91,7 @@ def _candidates(value: str) -> list[dict[str, Any]]:
     try:
         parsed = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise _fail(f"--candidates must be JSON or a JSON file ({exc.msg})") from exc
+        raise fail(f"--candidates must be JSON or a JSON file ({exc.msg})") from exc
     return parsed if isinstance(parsed, list) else [parsed]
 
 
@@ -139,7 +118,7 @@ def ope_command(
     from caldec.service.bandits.evaluation import EvaluationRequest, evaluate_log
 
     if (log is None) == (policy is None):
-        raise _fail("give exactly one of --log FILE or --policy NAME")
+        raise fail("give exactly one of --log FILE or --policy NAME")
     with _clean_errors():
         request = EvaluationRequest(
             candidates=_candidates(candidates),  # type: ignore[arg-type]
@@ -153,7 +132,7 @@ def ope_command(
         else:
             from caldec.service.bandits import export
 
-            with _database() as factory:
+            with database() as factory:
                 shape = export.policy_shape(factory, str(policy))
                 logged = export.bandit_log(factory, shape, _time(start, "from"), _time(end, "to"))
             source = f"policy {policy}"
@@ -189,7 +168,7 @@ def import_command(
     from caldec.models.ope.logs import open_log
     from caldec.service.bandits.importer import arm_names, import_log
     from caldec.service.bandits.schemas import PolicyCreate
-    from caldec.service.settings import Settings
+    from caldec.service.core.settings import Settings
 
     with _clean_errors():
         logged = open_log(log, format)
@@ -199,9 +178,9 @@ def import_command(
             try:
                 extra = json.loads(params)
             except json.JSONDecodeError as exc:
-                raise _fail(f"--params must be a JSON object ({exc.msg})") from exc
+                raise fail(f"--params must be a JSON object ({exc.msg})") from exc
             if not isinstance(extra, dict):
-                raise _fail("--params must be a JSON object")
+                raise fail("--params must be a JSON object")
             body = PolicyCreate(
                 name=policy,
                 algorithm=algorithm,  # type: ignore[arg-type]
@@ -210,7 +189,7 @@ def import_command(
                 **extra,
             )
         settings = Settings()
-        with _database() as factory:
+        with database() as factory:
             result = import_log(
                 factory,
                 logged,

@@ -14,8 +14,8 @@ from caldec.cli.inventory import inventory_app, replay_inventory
 from caldec.cli.logs import export_command, import_command, ope_command
 from caldec.cli.mbrl import mbrl_app
 from caldec.cli.ope_checks import ope_obd, ope_uci
-from caldec.service.cli import app as service_app
-from caldec.service.settings import Settings
+from caldec.cli.serve import app as service_app
+from caldec.service.core.settings import Settings
 
 app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
 app.registered_commands += service_app.registered_commands

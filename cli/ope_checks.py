@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
@@ -22,31 +21,14 @@ def ope_uci(
 ) -> None:
     """Log a UCI stream with epsilon-greedy CalLinUCB through the API, then estimate other
     policies' values from that log and compare with their true values."""
-    from caldec.experiments.bandit.bench import make_task
-    from caldec.experiments.bandit.replay import ReplayError
-    from caldec.experiments.ope.uci_check import CheckConfig, check_dataset, write
-    from caldec.models.datasets.bandit_tables import load_table
+    from caldec.experiments.ope.uci_check import CheckConfig, CheckFailed, run_checks
 
     config = CheckConfig(url=url, out=out, seed=seed, resamples=resamples)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "results.json"
-    results = json.loads(path.read_text()) if resume and path.exists() else []
-    done = {r["dataset"] for r in results}
-    for name in csv_list(datasets):
-        if name in done:
-            continue
-        try:
-            table = load_table(name, search_dirs(data_dir), None)
-            task = make_task(name, table, seed, horizon)
-            results.append(check_dataset(task, config))
-        except (ReplayError, OSError, ValueError) as exc:
-            typer.echo(f"error: {name}: {exc}", err=True)
-            raise typer.Exit(1) from exc
-        write(results, out)  # after every set: a failure keeps the finished ones
-    for done_log in (out / "logs").glob("*"):  # large, and made again by the command
-        done_log.unlink()
-    if (out / "logs").exists():
-        (out / "logs").rmdir()
+    try:
+        run_checks(csv_list(datasets), config, search_dirs(data_dir), horizon, resume)
+    except CheckFailed as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from exc
     typer.echo((out / "results.md").read_text())
 
 

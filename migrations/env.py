@@ -9,8 +9,8 @@ from sqlalchemy import pool
 import caldec.service.auth.tables  # noqa: F401  (registers the tables on the metadata)
 import caldec.service.bandits.tables  # noqa: F401
 import caldec.service.inventory.tables  # noqa: F401
-from caldec.service.db import Base, make_engine
-from caldec.service.settings import Settings
+from caldec.service.core.db import Base, make_engine
+from caldec.service.core.settings import Settings
 
 config = context.config
 target_metadata = Base.metadata

@@ -12,7 +12,6 @@ from fastapi import FastAPI
 
 from caldec.models import __version__
 from caldec.models.bandits.exploration import warm_up as thompson_warm_up
-from caldec.service import api_docs, health, openapi, ui
 from caldec.service.auth.keys import KeyChecker
 from caldec.service.auth.middleware import Authenticate
 from caldec.service.bandits import decision_log
@@ -25,22 +24,23 @@ from caldec.service.bandits.router import bench_router
 from caldec.service.bandits.router import router as bandit_router
 from caldec.service.bandits.runtime import Registry
 from caldec.service.bandits.stats import router as stats_router
-from caldec.service.body_limit import BodySizeLimit
-from caldec.service.connections import quiet_accept_errors
-from caldec.service.coordination import Coordination
-from caldec.service.db import make_engine, make_session_factory, session_scope
-from caldec.service.errors import install_error_handlers
+from caldec.service.core import api_docs, health, openapi, ui
+from caldec.service.core.body_limit import BodySizeLimit
+from caldec.service.core.connections import quiet_accept_errors
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.db import make_engine, make_session_factory, session_scope
+from caldec.service.core.errors import install_error_handlers
+from caldec.service.core.extras import install_extra_handler, missing_extra, needs_extra_message
+from caldec.service.core.json_body import JSONBodies
+from caldec.service.core.logs import configure_logging
+from caldec.service.core.metrics import RequestTimer
+from caldec.service.core.metrics import router as metrics_router
+from caldec.service.core.settings import Settings
+from caldec.service.core.worker import Worker
 from caldec.service.events import router as events_router
-from caldec.service.extras import install_extra_handler, missing_extra, needs_extra_message
 from caldec.service.inventory.jobs import InventoryJob
 from caldec.service.inventory.router import router as inventory_router
 from caldec.service.inventory.runtime import InventoryRuntime, load_demand_model
-from caldec.service.json_body import JSONBodies
-from caldec.service.logs import configure_logging
-from caldec.service.metrics import RequestTimer
-from caldec.service.metrics import router as metrics_router
-from caldec.service.settings import Settings
-from caldec.service.worker import Worker
 
 log = logging.getLogger("caldec")
 
@@ -143,7 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=__version__,
         description="Contextual bandits with calibrated confidence bounds (CalLinUCB).",
         lifespan=lifespan,
-        docs_url=None,  # served by service/api_docs.py, without a CDN
+        docs_url=None,  # served by service/core/api_docs.py, without a CDN
         redoc_url=None,
     )
     app.state.settings = settings

@@ -16,10 +16,10 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Query
 
 from caldec.service.bandits.events import decision_views
-from caldec.service.deps import ReadKey, SessionFactoryDep, SettingsDep
-from caldec.service.errors import Conflict, NotFound
+from caldec.service.core.deps import ReadKey, SessionFactoryDep, SettingsDep
+from caldec.service.core.errors import Conflict, NotFound
+from caldec.service.core.schemas import NAME_PATTERN
 from caldec.service.inventory.events import order_view
-from caldec.service.schemas import NAME_PATTERN
 
 router = APIRouter()
 _EVENT_ID = re.compile(NAME_PATTERN)

@@ -55,13 +55,17 @@ def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
             "import caldec.service.bandits.tables\n",
             "domains are independent",
         ),
-        ("service/db_leak.py", "", "shared pieces know no domain"),
+        ("service/core/db_leak.py", "", "shared pieces know no domain"),
         (
             "models/inventory/leak.py",
             "import caldec.models.bandits.linucb\n",
             "domains are independent",
         ),
-        ("caldec/client/leak.py", "import caldec.service.signatures\n", "caldec.client is light"),
+        (
+            "caldec/client/leak.py",
+            "import caldec.service.core.signatures\n",
+            "caldec.client is light",
+        ),
     ],
 )
 def test_the_import_rules_would_catch_a_violation(
@@ -71,8 +75,8 @@ def test_the_import_rules_would_catch_a_violation(
     for package in ("caldec", "models", "service", "experiments", "cli", "migrations"):
         shutil.copytree(ROOT / package, tmp_path / package, symlinks=True)
     shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    if leak == "service/db_leak.py":  # a shared piece reaching into a domain
-        db = tmp_path / "service" / "db.py"
+    if leak == "service/core/db_leak.py":  # a shared piece reaching into a domain
+        db = tmp_path / "service" / "core" / "db.py"
         db.write_text(
             db.read_text() + "\n\ndef _leak() -> None:\n    import caldec.service.bandits\n"
         )

@@ -148,7 +148,7 @@ def error_for(status: int, body: Any) -> CaldecError:
 
 def sign(secret: str, body: bytes, timestamp: int | None = None) -> str:
     """``X-Caldec-Signature`` for ``body``: ``t=<unix seconds>,v1=<hex HMAC-SHA256 of
-    "<t>.<body>">`` (the server's ``service/signatures.py``)."""
+    "<t>.<body>">`` (the server's ``service/core/signatures.py``)."""
     t = int(time.time()) if timestamp is None else int(timestamp)
     digest = hmac.new(secret.encode(), f"{t}.".encode() + body, hashlib.sha256).hexdigest()
     return f"t={t},v1={digest}"

@@ -4,7 +4,7 @@
    (``experiments.bandit.replay``: every round ``/choose-arm`` then ``/webhooks/reward``), and
    its log comes back through ``GET /policies/{name}/log?format=obp``.
 2. Each candidate (LinUCB at several alphas, greedy, softmax, the logging policy itself,
-   uniform) is played along that log (``service.bandits.evaluation``: it learns the logged
+   uniform) is played along that log (``models.bandits.offline``: it learns the logged
    rewards) and valued by DM, IPS, SNIPS and DR with bootstrap intervals.
 3. A classification stream knows every arm's reward at every round, so two truths exist:
    * ``on_policy``: the candidate run on-policy on the same rows (it learns from its own
@@ -233,3 +233,39 @@ def write(results: list[dict[str, Any]], out: Path) -> None:
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text(markdown(results))
     plot(results, out / "uci.png")
+
+
+class CheckFailed(RuntimeError):
+    """One set's check failed (the message names the set); the finished sets are written."""
+
+
+def run_checks(
+    datasets: list[str], config: CheckConfig, dirs: list[Path], horizon: int, resume: bool
+) -> list[dict[str, Any]]:
+    """Check each set in turn (``check_dataset``), writing ``config.out`` after every set so a
+    failure keeps the finished ones; ``resume`` keeps the sets already in its results.json.
+    The exported logs are removed at the end (large, and made again by a rerun)."""
+    from caldec.experiments.bandit.bench import make_task
+    from caldec.experiments.bandit.replay import ReplayError
+    from caldec.models.datasets.bandit_tables import load_table
+
+    out = config.out
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "results.json"
+    results: list[dict[str, Any]] = json.loads(path.read_text()) if resume and path.exists() else []
+    done = {r["dataset"] for r in results}
+    for name in datasets:
+        if name in done:
+            continue
+        try:
+            task = make_task(name, load_table(name, dirs, None), config.seed, horizon)
+            results.append(check_dataset(task, config))
+        except (ReplayError, OSError, ValueError) as exc:
+            raise CheckFailed(f"{name}: {exc}") from exc
+        write(results, out)
+    logs = out / "logs"
+    for done_log in logs.glob("*"):
+        done_log.unlink()
+    if logs.exists():
+        logs.rmdir()
+    return results

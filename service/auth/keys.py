@@ -21,9 +21,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.auth.tables import ApiKeyRow
-from caldec.service.db import session_scope, utcnow
-from caldec.service.errors import InvalidInput, NotFound
-from caldec.service.principal import Principal
+from caldec.service.core.db import session_scope, utcnow
+from caldec.service.core.errors import InvalidInput, NotFound
+from caldec.service.core.principal import Principal
 
 SCOPES = ("admin", "decide", "feedback", "metrics")
 PREFIX = "cdk"

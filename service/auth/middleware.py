@@ -3,10 +3,10 @@ before its body is read or validated, so a caller without a key learns nothing f
 (not even which bodies it would accept).
 
 Only ``/livez`` and ``/healthz`` (probes of load balancers) and the dashboard's static page
-(``/ui``, which holds no data: service/ui.py) answer without a key. ``/metrics``
+(``/ui``, which holds no data: service/core/ui.py) answer without a key. ``/metrics``
 and the API docs (``/docs``, ``/redoc``, ``/openapi.json``) need a key with the ``metrics`` or
 the ``admin`` scope. The key found is left in the request's state for the endpoints'
-scope checks (``service.deps``), which then do not look it up again.
+scope checks (``service.core.deps``), which then do not look it up again.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from caldec.service.api_docs import ASSET_PATHS
 from caldec.service.auth.keys import KeyChecker
-from caldec.service.principal import remember
-from caldec.service.ui import UI_PATHS
+from caldec.service.core.api_docs import ASSET_PATHS
+from caldec.service.core.principal import remember
+from caldec.service.core.ui import UI_PATHS
 
 PUBLIC = frozenset({"/livez", "/healthz", *UI_PATHS})  # the dashboard's data needs a key
 OPERATOR = frozenset(

@@ -8,7 +8,7 @@ from typing import Any
 from sqlalchemy import JSON, Boolean, DateTime, Integer, String, false
 from sqlalchemy.orm import Mapped, mapped_column
 
-from caldec.service.db import Base, utcnow
+from caldec.service.core.db import Base, utcnow
 
 
 class ApiKeyRow(Base):

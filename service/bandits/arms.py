@@ -29,9 +29,9 @@ from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from caldec.service.bandits.schemas import PolicyOut
 from caldec.service.bandits.service import describe_policy, get_runtime
 from caldec.service.bandits.tables import PolicyRow
-from caldec.service.coordination import lock_policy
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.core.coordination import lock_policy
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict, InvalidInput, NotFound
 
 MAX_ARMS = 1000
 

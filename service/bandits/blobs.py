@@ -16,7 +16,7 @@ from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.linucb import LinUCB
 from caldec.models.persistence import decode_state, encode_state
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
-from caldec.service.errors import QuotaExceeded
+from caldec.service.core.errors import QuotaExceeded
 
 
 def model_blobs(model: LinUCB) -> tuple[bytes, bytes | None]:

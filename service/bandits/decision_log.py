@@ -1,6 +1,6 @@
 """The decision log: every decision is durable before its answer is sent.
 
-Decisions are batched by a group committer (``service/group_commit.py``): ``inline`` on the
+Decisions are batched by a group committer (``service/core/group_commit.py``): ``inline`` on the
 event loop, ``thread`` in a writer thread, or ``off`` (one transaction per decision in the
 thread pool, ``write_now``). A reused event id is a 409 for that request only.
 """
@@ -13,16 +13,16 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.bandits.tables import DecisionRow
-from caldec.service.coordination import Coordination
-from caldec.service.db import insert_event_row
-from caldec.service.errors import Conflict
-from caldec.service.group_commit import GroupCommitter
-from caldec.service.settings import Settings
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.db import insert_event_row
+from caldec.service.core.errors import Conflict
+from caldec.service.core.group_commit import GroupCommitter
+from caldec.service.core.settings import Settings
 
 
 def decision_log_mode(setting: str, dialect: str) -> str:
     """``auto``: on SQLite ``inline`` (group commit on the event loop, which never waits for a
-    lock: a locked database puts the batch back, see ``service/group_commit.py``); on
+    lock: a locked database puts the batch back, see ``service/core/group_commit.py``); on
     PostgreSQL ``thread`` (a commit waits on the network, and a stalled server must not stall
     the loop). docs/load and issue 12's stall measurements chose these."""
     if setting != "auto":

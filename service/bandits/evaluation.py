@@ -25,7 +25,7 @@ from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
 from caldec.models.ope.logs import BanditLog
 from caldec.models.ope.reward_model import cross_fitted_rewards
 from caldec.service.bandits.schemas import PolicyParams
-from caldec.service.schemas import FiniteFloat, Name, Strict, StrictInt
+from caldec.service.core.schemas import FiniteFloat, Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
 

@@ -32,10 +32,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.bandits.evaluation import EvaluationRequest
 from caldec.service.bandits.tables import EvaluationRow, PolicyRow
-from caldec.service.coordination import lock_policy
-from caldec.service.db import utcnow
-from caldec.service.errors import Conflict, NotFound, QuotaExceeded
-from caldec.service.schemas import iso_utc
+from caldec.service.core.coordination import lock_policy
+from caldec.service.core.db import utcnow
+from caldec.service.core.errors import Conflict, NotFound, QuotaExceeded
+from caldec.service.core.schemas import iso_utc
 
 log = logging.getLogger("caldec.bandits.evaluations")
 

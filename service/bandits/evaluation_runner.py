@@ -19,8 +19,8 @@ from caldec.models.errors import ModelInputError
 from caldec.service.bandits import export
 from caldec.service.bandits.evaluation import EvaluationRequest, evaluate_log
 from caldec.service.bandits.tables import EvaluationRow, PolicyRow
-from caldec.service.db import utcnow
-from caldec.service.errors import ServiceError
+from caldec.service.core.db import utcnow
+from caldec.service.core.errors import ServiceError
 
 log = logging.getLogger("caldec.bandits.evaluations")
 

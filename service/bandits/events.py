@@ -17,9 +17,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardMessageRow, RewardRow
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict
-from caldec.service.schemas import iso_utc
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict
+from caldec.service.core.schemas import iso_utc
 
 
 def stored_answer(factory: sessionmaker[Session], row: dict[str, Any]) -> dict[str, Any]:

@@ -37,7 +37,7 @@ from caldec.models.bandits.features import FeatureSchema
 from caldec.models.ope.logs import BanditLog
 from caldec.service.bandits import repository
 from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from caldec.service.errors import InvalidInput, NotFound
+from caldec.service.core.errors import InvalidInput, NotFound
 
 FORMATS = ("dsjson", "obp")
 PAGE = 2000

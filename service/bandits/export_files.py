@@ -19,7 +19,7 @@ from numpy.lib import format as npy
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.service.bandits import export
-from caldec.service.errors import InvalidInput
+from caldec.service.core.errors import InvalidInput
 
 BLOCK = 5000
 

@@ -4,7 +4,7 @@ table of the import's own connection; and the ``INSERT ... SELECT`` of pass 2 th
 staged rounds into the log.
 
 The checks (``check_chunk``, ``check_ids``) are the API's: event ids by its name rule
-(``service.schemas.NAME_PATTERN``, 1 to 128 characters), once in the file and unused by the
+(``service.core.schemas.NAME_PATTERN``, 1 to 128 characters), once in the file and unused by the
 policy; contexts within the policy's ``feature_bound``; rewards within its reward rules
 (``RewardRules.reward_error``). ``models.ope.log_checks`` has already checked the rest of each
 chunk (indices, probabilities, eligible sets) as the reader produced it.
@@ -48,9 +48,9 @@ from caldec.models.ope.logs import LogChunk, LogStream
 from caldec.models.types import FloatArray
 from caldec.service.bandits.runtime import PolicyRuntime
 from caldec.service.bandits.tables import DecisionRow, RewardRow
-from caldec.service.db import utcnow
-from caldec.service.errors import Conflict, InvalidInput
-from caldec.service.schemas import NAME_PATTERN
+from caldec.service.core.db import utcnow
+from caldec.service.core.errors import Conflict, InvalidInput
+from caldec.service.core.schemas import NAME_PATTERN
 
 EVENT_ID = re.compile(NAME_PATTERN)
 MAX_EVENT_ID = 128

@@ -67,8 +67,8 @@ from caldec.service.bandits.import_stage import (
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, load_runtime
 from caldec.service.bandits.schemas import PolicyCreate
 from caldec.service.bandits.tables import ModelVersionRow, RewardRow
-from caldec.service.coordination import Coordination, lock_policy, sqlite_file
-from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.core.coordination import Coordination, lock_policy, sqlite_file
+from caldec.service.core.errors import Conflict, InvalidInput, NotFound
 
 # versions that only checkpoint the log (the same model as a replay up to their position):
 # one stored during the stage does not make the staged forecasts stale

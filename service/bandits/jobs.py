@@ -1,4 +1,4 @@
-"""The bandit domain's background job (``service/worker.py`` runs it).
+"""The bandit domain's background job (``service/core/worker.py`` runs it).
 
 Single mode: settle closed reward windows, refit what is due, snapshot long replays, and pick
 up versions made by other processes (``caldec refit``) every ``CALDEC_SYNC_INTERVAL_SECONDS``.
@@ -18,9 +18,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from caldec.service.bandits import refit, repository, versions
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from caldec.service.bandits.settling import settle_due
-from caldec.service.coordination import Coordination
-from caldec.service.db import session_scope
-from caldec.service.errors import QuotaExceeded, RefitUnavailable
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import QuotaExceeded, RefitUnavailable
 
 log = logging.getLogger("caldec.bandits.jobs")
 

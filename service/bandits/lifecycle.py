@@ -40,8 +40,8 @@ from caldec.service.bandits.runtime import PolicyRuntime, Registry
 from caldec.service.bandits.schemas import PolicyOut
 from caldec.service.bandits.service import describe_policy, get_runtime
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict, NotFound
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict, NotFound
 
 
 def rollback(

@@ -10,9 +10,9 @@ from pydantic import Field
 from caldec.service.bandits import arms, lifecycle
 from caldec.service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
 from caldec.service.bandits.schemas import ArmCreate, PolicyOut
-from caldec.service.deps import AdminKey, SessionFactoryDep, SettingsDep, check_policy
-from caldec.service.errors import NotFound
-from caldec.service.schemas import Strict
+from caldec.service.core.deps import AdminKey, SessionFactoryDep, SettingsDep, check_policy
+from caldec.service.core.errors import NotFound
+from caldec.service.core.schemas import Strict
 
 router = APIRouter()
 

@@ -14,8 +14,8 @@ from fastapi.responses import StreamingResponse
 from caldec.service.bandits import evaluation_jobs, export
 from caldec.service.bandits.evaluation import EvaluationRequest
 from caldec.service.bandits.router import PolicyName, _known_name
-from caldec.service.deps import AdminKey, ReadKey, SessionFactoryDep, SettingsDep, check_policy
-from caldec.service.errors import InvalidInput
+from caldec.service.core.deps import AdminKey, ReadKey, SessionFactoryDep, SettingsDep, check_policy
+from caldec.service.core.errors import InvalidInput
 
 router = APIRouter()
 

@@ -12,7 +12,7 @@ from prometheus_client import Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
 from caldec.service.bandits import versions
-from caldec.service.metrics import REGISTRY, DatabaseCollector, register_database_collector
+from caldec.service.core.metrics import REGISTRY, DatabaseCollector, register_database_collector
 
 DECISIONS = Counter(
     "caldec_decisions", "Decisions served and logged, by policy and chosen arm.",

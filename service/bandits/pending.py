@@ -15,10 +15,10 @@ from sqlalchemy import func, select, text
 
 from caldec.service.bandits.router import PolicyName, _known_name
 from caldec.service.bandits.tables import UNSETTLED, DecisionRow, PolicyRow
-from caldec.service.db import session_scope
-from caldec.service.deps import ReadKey, SessionFactoryDep, check_policy
-from caldec.service.errors import NotFound
-from caldec.service.schemas import as_utc, iso_utc
+from caldec.service.core.db import session_scope
+from caldec.service.core.deps import ReadKey, SessionFactoryDep, check_policy
+from caldec.service.core.errors import NotFound
+from caldec.service.core.schemas import as_utc, iso_utc
 
 router = APIRouter()
 

@@ -26,8 +26,8 @@ from caldec.models.bandits.refit import CalibrationLog, RefitNotPossible, RefitO
 from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import REFIT_SECONDS, REFITS
 from caldec.service.bandits.runtime import PolicyRuntime, load_runtime
-from caldec.service.db import session_scope
-from caldec.service.errors import NotFound, RefitUnavailable
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import NotFound, RefitUnavailable
 
 log = logging.getLogger("caldec.refit")
 

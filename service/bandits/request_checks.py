@@ -12,7 +12,7 @@ import numpy as np
 from caldec.models.errors import ModelInputError
 from caldec.service.bandits.runtime import PolicyRuntime
 from caldec.service.bandits.schemas import ChooseArmRequest
-from caldec.service.errors import InvalidInput
+from caldec.service.core.errors import InvalidInput
 
 
 def eligible_arms(runtime: PolicyRuntime, request: ChooseArmRequest) -> list[int] | None:

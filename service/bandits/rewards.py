@@ -39,16 +39,16 @@ from caldec.service.bandits.schemas import (
     UsedFor,
 )
 from caldec.service.bandits.tables import DecisionRow, RewardMessageRow, RewardRow
-from caldec.service.coordination import Coordination
-from caldec.service.db import session_scope, utcnow
-from caldec.service.errors import (
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.db import session_scope, utcnow
+from caldec.service.core.errors import (
     Conflict,
     InvalidInput,
     NotFound,
     QuotaExceeded,
     RefitUnavailable,
 )
-from caldec.service.schemas import as_utc
+from caldec.service.core.schemas import as_utc
 
 log = logging.getLogger("caldec.rewards")
 

@@ -23,7 +23,7 @@ from caldec.service.bandits.schemas import (
     RewardRequest,
     RewardResponse,
 )
-from caldec.service.deps import (
+from caldec.service.core.deps import (
     AdminKey,
     CoordinationDep,
     FeedbackKey,
@@ -34,10 +34,10 @@ from caldec.service.deps import (
     check_policy,
     decide_key,
 )
-from caldec.service.errors import Conflict, InvalidInput, NotFound
-from caldec.service.group_commit import GroupCommitter
-from caldec.service.schemas import NAME_PATTERN
-from caldec.service.settings import Settings
+from caldec.service.core.errors import Conflict, InvalidInput, NotFound
+from caldec.service.core.group_commit import GroupCommitter
+from caldec.service.core.schemas import NAME_PATTERN
+from caldec.service.core.settings import Settings
 
 router = APIRouter()
 bench_router = APIRouter(tags=["bench"])

@@ -26,7 +26,7 @@ from caldec.models.errors import ModelInputError
 from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import QUARANTINED
 from caldec.service.bandits.tables import PolicyRow
-from caldec.service.errors import PolicyUnavailable
+from caldec.service.core.errors import PolicyUnavailable
 
 log = logging.getLogger("caldec.runtime")
 

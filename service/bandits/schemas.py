@@ -14,7 +14,7 @@ from caldec.models.bandits.policy import (
     PolicyConfig,
     RefitMode,
 )
-from caldec.service.schemas import (
+from caldec.service.core.schemas import (
     EventId,
     FiniteFloat,
     Name,

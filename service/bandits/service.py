@@ -31,8 +31,8 @@ from caldec.service.bandits.schemas import (
     PolicyOut,
 )
 from caldec.service.bandits.tables import PolicyRow
-from caldec.service.db import new_event_id, session_scope, utcnow
-from caldec.service.errors import (
+from caldec.service.core.db import new_event_id, session_scope, utcnow
+from caldec.service.core.errors import (
     Conflict,
     InvalidInput,
     NotFound,

@@ -14,8 +14,8 @@ from caldec.service.bandits.metrics import REWARDS, count_learned
 from caldec.service.bandits.rewards import reward_locks
 from caldec.service.bandits.runtime import PolicyRuntime
 from caldec.service.bandits.tables import RewardRow
-from caldec.service.coordination import Coordination
-from caldec.service.db import session_scope, utcnow
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.db import session_scope, utcnow
 
 SETTLE_BATCH = 2000
 

@@ -22,10 +22,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from caldec.service.bandits.log_router import _utc
 from caldec.service.bandits.router import PolicyName, _known_name
 from caldec.service.bandits.tables import DecisionRow, PolicyRow, RewardRow
-from caldec.service.db import session_scope
-from caldec.service.deps import ReadKey, SessionFactoryDep, check_policy
-from caldec.service.errors import InvalidInput, NotFound
-from caldec.service.schemas import as_utc
+from caldec.service.core.db import session_scope
+from caldec.service.core.deps import ReadKey, SessionFactoryDep, check_policy
+from caldec.service.core.errors import InvalidInput, NotFound
+from caldec.service.core.schemas import as_utc
 
 router = APIRouter()
 BUCKETS = {"minute": 60, "hour": 3600, "day": 86400}

@@ -21,7 +21,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import Mapped, mapped_column
 
 from caldec.models.bandits.policy import PolicyConfig
-from caldec.service.db import Base, BigIntKey, utcnow
+from caldec.service.core.db import Base, BigIntKey, utcnow
 
 # The partial index's condition, as each dialect spells it; queries use the same text so that
 # the planner can prove the index applies.

@@ -30,9 +30,9 @@ from sqlalchemy.orm import Session, defer, sessionmaker
 from caldec.models.bandits.linucb import LinUCB
 from caldec.service.bandits.blobs import check_blob_budget, model_blobs, prunable_bytes, prune_blobs
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
-from caldec.service.coordination import lock_policy
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict
+from caldec.service.core.coordination import lock_policy
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict
 
 log = logging.getLogger("caldec.versions")
 

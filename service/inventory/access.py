@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session
 
-from caldec.service.errors import Conflict
+from caldec.service.core.errors import Conflict
+from caldec.service.core.principal import Principal
 from caldec.service.inventory import repository
 from caldec.service.inventory.tables import OrderRow
-from caldec.service.principal import Principal
 
 NO_STORE = ""  # the scope of orders without a store
 

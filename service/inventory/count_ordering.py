@@ -17,7 +17,7 @@ from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import HISTORY
 from caldec.models.inventory.count_forecaster import CountForecaster
 from caldec.models.inventory.count_serving import KnownAheadInputs, count_forecast
-from caldec.service.errors import InvalidInput
+from caldec.service.core.errors import InvalidInput
 
 if TYPE_CHECKING:
     from caldec.service.inventory.ordering import Entry, Prepared

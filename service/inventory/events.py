@@ -8,11 +8,11 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.db import session_scope
+from caldec.service.core.db import session_scope
+from caldec.service.core.principal import Principal
+from caldec.service.core.schemas import iso_utc
 from caldec.service.inventory.access import find_order
 from caldec.service.inventory.tables import OrderRow, SalesRow
-from caldec.service.principal import Principal
-from caldec.service.schemas import iso_utc
 
 
 def order_view(

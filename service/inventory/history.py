@@ -8,8 +8,8 @@ from collections.abc import Sequence
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.db import session_scope
-from caldec.service.errors import InvalidInput
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import InvalidInput
 from caldec.service.inventory import repository
 from caldec.service.inventory.schemas import OrderRequest
 

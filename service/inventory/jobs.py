@@ -1,4 +1,4 @@
-"""The inventory domain's background job (``service/worker.py`` runs it): refit the demand
+"""The inventory domain's background job (``service/core/worker.py`` runs it): refit the demand
 model's recalibrators when enough sales outcomes arrived (single mode, or the elected learner,
 which counts the outcomes every worker logged); a follower loads the version the learner made.
 """
@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.coordination import Coordination
+from caldec.service.core.coordination import Coordination
 from caldec.service.inventory.runtime import InventoryRuntime, sync_version
 
 

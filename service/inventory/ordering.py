@@ -26,7 +26,7 @@ from caldec.models.inventory.planner import ItemToPlan, demand_moments, heuristi
 from caldec.models.inventory.recalibration import is_calibration_order
 from caldec.models.inventory.replenishment import Replenishment
 from caldec.models.types import FloatArray
-from caldec.service.errors import InvalidInput, ServiceError
+from caldec.service.core.errors import InvalidInput, ServiceError
 from caldec.service.inventory.access import scope_of
 from caldec.service.inventory.history import FALLBACK_DAYS, MIN_HISTORY, logged_histories
 from caldec.service.inventory.runtime import InventoryRuntime

@@ -23,14 +23,14 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.inventory.perishable import step
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict, InvalidInput, NotFound
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict, InvalidInput, NotFound
+from caldec.service.core.principal import Principal
 from caldec.service.inventory import repository
 from caldec.service.inventory.access import find_order
 from caldec.service.inventory.runtime import InventoryRuntime
 from caldec.service.inventory.schemas import SalesRequest, SalesResponse
 from caldec.service.inventory.tables import OrderRow
-from caldec.service.principal import Principal
 
 REL_TOL = 1e-9  # [ours] rounding slack of the comparisons, relative to the values compared
 

@@ -17,8 +17,8 @@ from caldec.models.inventory.recalibration import (
     RecalibrationNotPossible,
     refit_recalibrators,
 )
-from caldec.service.db import session_scope
-from caldec.service.errors import Conflict
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import Conflict
 from caldec.service.inventory import repository
 from caldec.service.inventory.runtime import InventoryRuntime, NoDemandModel, sync_version
 

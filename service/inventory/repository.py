@@ -11,8 +11,8 @@ from sqlalchemy import func, insert, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.db import insert_event_row, session_scope
-from caldec.service.errors import Conflict
+from caldec.service.core.db import insert_event_row, session_scope
+from caldec.service.core.errors import Conflict
 from caldec.service.inventory.schemas import KpiQuery
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query, Request
 from pydantic import ValidationError
 
-from caldec.service.deps import (
+from caldec.service.core.deps import (
     InventoryAdminKey,
     InventoryDecideKey,
     InventoryFeedbackKey,
@@ -17,7 +17,7 @@ from caldec.service.deps import (
     check_every_store,
     check_store,
 )
-from caldec.service.errors import InvalidInput
+from caldec.service.core.errors import InvalidInput
 from caldec.service.inventory.access import visible_scopes
 from caldec.service.inventory.metrics import ORDERS, SALES
 from caldec.service.inventory.runtime import InventoryRuntime
@@ -37,9 +37,9 @@ from caldec.service.inventory.schemas import (
 router = APIRouter(tags=["inventory"])
 # Each handler imports the planner and its demand model (numba, pandas, torch: the `inventory`
 # extra) when first called, so that the bandit service starts without them; a missing extra
-# is a 501 (service/extras.py).
+# is a 501 (service/core/extras.py).
 # Every route needs a key with the inventory grant (403 otherwise), and one limited to some
-# stores may only name those (service/deps.py, service/inventory/access.py).
+# stores may only name those (service/core/deps.py, service/inventory/access.py).
 
 
 def _runtime(request: Request) -> InventoryRuntime:

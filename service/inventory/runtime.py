@@ -14,10 +14,10 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.service.db import session_scope
-from caldec.service.errors import ServiceError
+from caldec.service.core.db import session_scope
+from caldec.service.core.errors import ServiceError
+from caldec.service.core.settings import Settings
 from caldec.service.inventory import repository
-from caldec.service.settings import Settings
 
 if TYPE_CHECKING:  # the planner's modules load with the first demand model (README, "Install")
     from caldec.models.inventory.count_forecaster import CountForecaster

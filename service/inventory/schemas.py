@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, Field, model_validator
 
-from caldec.service.schemas import NAME_PATTERN, EventId, Name, Strict
+from caldec.service.core.schemas import NAME_PATTERN, EventId, Name, Strict
 
 # [ours] a billion units of one item in one store-day is beyond any shop; the bound keeps every
 # sum the KPIs take finite (a sales webhook of 1e308 made them null)

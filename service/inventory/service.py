@@ -21,8 +21,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from caldec.models.calibration.split import event_seed
 from caldec.models.errors import ModelInputError
 from caldec.models.inventory.whatif import evaluate_order
-from caldec.service.db import new_event_id, session_scope
-from caldec.service.errors import InvalidInput
+from caldec.service.core.db import new_event_id, session_scope
+from caldec.service.core.errors import InvalidInput
 from caldec.service.inventory import repository
 from caldec.service.inventory.ordering import (
     Decision,

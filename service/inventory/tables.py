@@ -19,7 +19,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column
 
-from caldec.service.db import Base, BigIntKey, utcnow
+from caldec.service.core.db import Base, BigIntKey, utcnow
 
 
 class DemandModelRow(Base):

@@ -6,7 +6,7 @@ from typer.main import get_command
 from typer.testing import CliRunner
 
 from caldec.cli.main import app
-from caldec.service.cli import app as service_app
+from caldec.cli.serve import app as service_app
 
 SERVICE_COMMANDS = {"serve", "migrate", "seed", "refit", "keys"}
 EXPERIMENT_COMMANDS = {"bench", "replay", "inventory", "mbrl", "data"}

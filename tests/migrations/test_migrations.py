@@ -8,7 +8,7 @@ from sqlalchemy import create_engine, insert, inspect
 
 import caldec.service.bandits.tables  # noqa: F401  (registers the tables)
 import caldec.service.inventory.tables  # noqa: F401
-from caldec.service.db import Base
+from caldec.service.core.db import Base
 from caldec.service.migrate import alembic_config, upgrade
 
 TABLES = {
@@ -71,7 +71,7 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
     from caldec.service.bandits.runtime import load_runtime
     from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
     from caldec.service.bandits.versions import initial_version
-    from caldec.service.db import utcnow
+    from caldec.service.core.db import utcnow
 
     config = alembic_config(database_url)
     command.upgrade(config, "0004")

@@ -6,7 +6,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from caldec.service.app import create_app
-from caldec.service.settings import Settings
+from caldec.service.core.settings import Settings
 
 
 def make_settings(url: str, **overrides: object) -> Settings:

@@ -14,8 +14,8 @@ from typing import Any
 import httpx
 import pytest
 
+from caldec.service.core.signatures import HEADER, sign
 from caldec.service.migrate import upgrade
-from caldec.service.signatures import HEADER, sign
 from tests.conftest import throwaway_postgres
 from tests.service.bandits.test_api import row_counts
 from tests.service.test_durability import _free_port, start_server

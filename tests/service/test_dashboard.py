@@ -25,7 +25,7 @@ from caldec.models.inventory.demand_model import DemandModelConfig
 from caldec.models.inventory.features import n_features
 from caldec.models.inventory.forecaster import save, train_forecaster
 from caldec.service.auth.keys import create_key
-from caldec.service.db import make_engine, make_session_factory
+from caldec.service.core.db import make_engine, make_session_factory
 from caldec.service.migrate import upgrade
 from tests.service.test_durability import _free_port, start_server
 
@@ -249,7 +249,7 @@ def test_in_keys_mode_the_dashboard_shows_nothing_until_a_key_is_entered(
 
 
 def test_the_dashboard_assets_are_in_the_package() -> None:
-    from caldec.service import ui
+    from caldec.service.core import ui
 
     for name in ("index.html", *ui.TYPES):
         assert (ui.ASSETS / name).is_file(), name

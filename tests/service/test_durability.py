@@ -41,7 +41,7 @@ def start_server(env: dict[str, str], port: int, log: Path, wait: float = 60) ->
     """``caldec serve`` with ``env`` (on top of the environment), once ``/healthz`` answers."""
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "caldec.service.cli", "serve"],
+            [sys.executable, "-m", "caldec.cli.serve", "serve"],
             env={**os.environ, **env},
             stdout=out,
             stderr=subprocess.STDOUT,

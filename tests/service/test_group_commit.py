@@ -10,9 +10,9 @@ import pytest
 from sqlalchemy import create_engine, func, select
 
 from caldec.service.bandits.tables import DecisionRow, PolicyRow
-from caldec.service.db import make_engine, utcnow
-from caldec.service.errors import Conflict
-from caldec.service.group_commit import GroupCommitter
+from caldec.service.core.db import make_engine, utcnow
+from caldec.service.core.errors import Conflict
+from caldec.service.core.group_commit import GroupCommitter
 
 
 def _row(event_id: str, policy_id: int) -> dict[str, Any]:
@@ -137,7 +137,7 @@ def test_a_row_the_database_refuses_fails_only_its_own_request_in_a_batch(
 ) -> None:
     """PostgreSQL refuses NUL in text (a DataError): with the batch it used to take down every
     request waiting on the same commit. Now only that request fails (422), the rest commit."""
-    from caldec.service.errors import InvalidInput
+    from caldec.service.core.errors import InvalidInput
     from caldec.service.migrate import upgrade
 
     upgrade(postgres_url)
@@ -183,8 +183,8 @@ def test_a_locked_sqlite_never_blocks_the_event_loop_and_fails_in_time(
     import sqlite3
     import time
 
-    from caldec.service.coordination import Coordination
-    from caldec.service.errors import DatabaseUnavailable
+    from caldec.service.core.coordination import Coordination
+    from caldec.service.core.errors import DatabaseUnavailable
     from caldec.service.migrate import upgrade
 
     url = f"sqlite:///{tmp_path / 'locked.db'}"

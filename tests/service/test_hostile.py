@@ -26,7 +26,7 @@ from sqlalchemy import create_engine, insert, make_url, select, text, update
 
 from caldec.models.persistence import encode_state
 from caldec.service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
-from caldec.service.signatures import HEADER, sign
+from caldec.service.core.signatures import HEADER, sign
 from tests.service.bandits.test_api import row_counts
 from tests.service.live_server import (
     DATABASES,
@@ -394,6 +394,6 @@ def test_poisoned_rows_are_quarantined_and_the_server_restarts_and_serves(live: 
 
 
 def _now() -> Any:
-    from caldec.service.db import utcnow
+    from caldec.service.core.db import utcnow
 
     return utcnow()

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import create_engine, text
 
-from caldec.service.logs import JsonFormatter
+from caldec.service.core.logs import JsonFormatter
 from tests.service.bandits.test_api import create
 from tests.service.bandits.test_refit_api import _miscalibrated_stream
 

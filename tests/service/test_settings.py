@@ -9,14 +9,14 @@ from pathlib import Path
 
 import pytest
 
-from caldec.service.settings import Settings, SettingsError, settings_table
+from caldec.service.core.settings import Settings, SettingsError, settings_table
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 START, END = "<!-- settings:start -->", "<!-- settings:end -->"
 REGENERATE = (
     "the README's settings table is stale: replace the lines between "
     f"{START} and {END} in README.md with the output of\n"
-    '    .venv/bin/python -c "from caldec.service.settings import settings_table; '
+    '    .venv/bin/python -c "from caldec.service.core.settings import settings_table; '
     'print(settings_table())"'
 )
 

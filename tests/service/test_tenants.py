@@ -18,9 +18,9 @@ from sqlalchemy import create_engine, func, select
 
 from caldec.service.auth.keys import create_key
 from caldec.service.bandits.tables import RewardMessageRow
-from caldec.service.db import make_engine, make_session_factory
+from caldec.service.core.db import make_engine, make_session_factory
+from caldec.service.core.signatures import HEADER, sign
 from caldec.service.migrate import upgrade
-from caldec.service.signatures import HEADER, sign
 from tests.service.bandits.test_api import row_counts
 from tests.service.live_server import DATABASES, ENV, SECRET, Live, _database, assert_4xx
 from tests.service.test_durability import _free_port, start_server

@@ -46,7 +46,7 @@ def cluster(url: str, port: int, log: Path) -> Iterator[subprocess.Popen[bytes]]
     env.pop("PROMETHEUS_MULTIPROC_DIR", None)
     with log.open("ab") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "caldec.service.cli", "serve", "--workers", str(WORKERS)],
+            [sys.executable, "-m", "caldec.cli.serve", "serve", "--workers", str(WORKERS)],
             env=env,
             stdout=out,
             stderr=subprocess.STDOUT,

@@ -11,12 +11,12 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select
 from typer.testing import CliRunner
 
+from caldec.cli.serve import app as cli
 from caldec.service.app import create_app
 from caldec.service.auth.keys import create_key, revoke_key
 from caldec.service.auth.tables import ApiKeyRow
-from caldec.service.cli import app as cli
-from caldec.service.db import make_engine, make_session_factory
-from caldec.service.signatures import HEADER, sign, verify
+from caldec.service.core.db import make_engine, make_session_factory
+from caldec.service.core.signatures import HEADER, sign, verify
 from tests.service.bandits.test_api import ARMS, D, assert_error, row_counts
 from tests.service.conftest import make_settings
 

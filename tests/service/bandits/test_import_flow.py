@@ -22,8 +22,8 @@ from caldec.service.bandits.import_stage import forecast_row
 from caldec.service.bandits.importer import import_log
 from caldec.service.bandits.jobs import sync_from_database
 from caldec.service.bandits.tables import ModelVersionRow
-from caldec.service.db import make_engine, make_session_factory
-from caldec.service.errors import InvalidInput
+from caldec.service.core.db import make_engine, make_session_factory
+from caldec.service.core.errors import InvalidInput
 from tests.service.bandits.test_api import create, row_counts
 from tests.service.bandits.test_import_rules import (
     N,

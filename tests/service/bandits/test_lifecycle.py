@@ -9,9 +9,9 @@ import pytest
 from fastapi.testclient import TestClient
 from typer.testing import CliRunner
 
+from caldec.cli.serve import app as cli
 from caldec.service.app import create_app
 from caldec.service.bandits.jobs import sync_from_database
-from caldec.service.cli import app as cli
 from tests.service.bandits.test_api import ARMS, D, choose, create
 from tests.service.conftest import make_settings
 

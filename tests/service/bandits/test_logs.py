@@ -299,7 +299,7 @@ def test_a_job_whose_process_died_is_run_again_by_the_next_server(migrated_url: 
 
     from caldec.service.app import create_app
     from caldec.service.bandits.tables import EvaluationRow
-    from caldec.service.db import utcnow
+    from caldec.service.core.db import utcnow
     from tests.service.conftest import make_settings
 
     with TestClient(create_app(make_settings(migrated_url))) as first:

@@ -18,7 +18,7 @@ from caldec.service.app import create_app
 from caldec.service.bandits import blobs, evaluation_jobs, evaluation_runner
 from caldec.service.bandits.evaluation_runner import EvaluationRunner
 from caldec.service.bandits.tables import EvaluationRow, ModelVersionRow, PolicyRow
-from caldec.service.db import utcnow
+from caldec.service.core.db import utcnow
 from tests.service.bandits.test_api import D, assert_error, choose, create
 from tests.service.bandits.test_logs import CANDIDATES, _play
 from tests.service.conftest import make_settings

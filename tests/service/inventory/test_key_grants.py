@@ -46,7 +46,7 @@ def test_keys_create_takes_the_inventory_grant_and_stores(
 ) -> None:
     from typer.testing import CliRunner
 
-    from caldec.service.cli import app as cli
+    from caldec.cli.serve import app as cli
 
     monkeypatch.setenv("CALDEC_DATABASE_URL", migrated_url)
     with TestClient(create_app(make_settings(migrated_url))) as client:  # --policy needs one

@@ -21,9 +21,9 @@ from sqlalchemy import create_engine, func, select
 from caldec.models.datasets.favorita import SalesPanel
 from caldec.service.app import create_app
 from caldec.service.auth.keys import create_key
-from caldec.service.db import make_engine, make_session_factory
+from caldec.service.core.db import make_engine, make_session_factory
+from caldec.service.core.signatures import HEADER, sign
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
-from caldec.service.signatures import HEADER, sign
 from tests.service.bandits.test_api import row_counts
 from tests.service.conftest import make_settings
 from tests.service.live_server import SECRET

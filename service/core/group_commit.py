@@ -26,7 +26,7 @@ SQLAlchemy bind processor (the stored text is what the ORM writes and reads), wh
 SQLAlchemy's per-statement work: a third of a small batch's cost.
 
 A unique-key clash in a batch is retried row by row, so only the clashing request fails (409);
-a database error fails every request of that batch (503, see ``service.errors``).
+a database error fails every request of that batch (503, see ``service.core.errors``).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from sqlalchemy import insert
 from sqlalchemy.engine import Connection, Engine
 from sqlalchemy.exc import DataError, DBAPIError, IntegrityError
 
-from caldec.service.errors import DatabaseUnavailable, InvalidInput
+from caldec.service.core.errors import DatabaseUnavailable, InvalidInput
 
 log = logging.getLogger("caldec.group_commit")
 _BUSY = object()  # SQLite was locked and nothing was written (inline mode retries)

@@ -128,7 +128,7 @@ def insert_event_row(
 ) -> None:
     """Commit ``row`` with a Core insert (the hot path skips the ORM's unit of work, about half
     the cost); a taken ``event_id`` is a 409 and writes nothing."""
-    from caldec.service.errors import Conflict
+    from caldec.service.core.errors import Conflict
 
     with session_scope(factory) as session:
         try:

@@ -1,6 +1,6 @@
 """Who is calling: the API key a request was authenticated with, as every layer sees it.
 
-``service.auth`` finds and checks keys; the endpoints' scope checks (``service.deps``) and the
+``service.auth`` finds and checks keys; the endpoints' scope checks (``service.core.deps``) and the
 metrics filter read the result from the request scope, so none of them imports ``service.auth``.
 """
 

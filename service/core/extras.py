@@ -9,7 +9,7 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
-from caldec.service.errors import error_body
+from caldec.service.core.errors import error_body
 
 log = logging.getLogger("caldec")
 

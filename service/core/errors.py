@@ -12,7 +12,7 @@ from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from caldec.models.errors import ModelInputError
-from caldec.service.metrics import DB_TIMEOUTS
+from caldec.service.core.metrics import DB_TIMEOUTS
 
 log = logging.getLogger("caldec")
 RETRY_AFTER_SECONDS = 1
@@ -52,14 +52,14 @@ class QuotaExceeded(ServiceError):
 
 
 class PayloadTooLarge(ServiceError):
-    """A request body over ``CALDEC_MAX_BODY_BYTES`` (``service.body_limit`` answers it)."""
+    """A request body over ``CALDEC_MAX_BODY_BYTES`` (``service.core.body_limit`` answers it)."""
 
     status_code = 413
     type = "payload_too_large"
 
 
 class RequestTimeout(ServiceError):
-    """A body not received within ``CALDEC_BODY_TIMEOUT_SECONDS`` (``service.body_limit``)."""
+    """A body not received within ``CALDEC_BODY_TIMEOUT_SECONDS`` (``service.core.body_limit``)."""
 
     status_code = 408
     type = "request_timeout"

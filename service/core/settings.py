@@ -144,7 +144,7 @@ class Settings(BaseSettings):
         description="Most items per page of `GET /policies` and `GET /policies/{name}/versions`.",
     )
 
-    # Connections (service/connections.py): at most max_connections open per process (the
+    # Connections (service/core/connections.py): at most max_connections open per process (the
     # oldest idle one is closed to make room for a new one); a request's headers must arrive
     # within header_timeout_seconds and its body within body_timeout_seconds (408 otherwise).
     max_connections: int = Field(
@@ -181,7 +181,7 @@ class Settings(BaseSettings):
         description="Training rewards between stored snapshots of a policy's model.",
     )
 
-    # Several processes on one database (service/coordination.py): single (one process learns
+    # Several processes on one database (service/core/coordination.py): single (one process learns
     # inline) or elected (one learner under a lock, the others load its published versions;
     # `caldec serve --workers N` sets it). publish_keep: published versions that keep blobs.
     coordination: Literal["single", "elected"] = Field(
@@ -194,7 +194,7 @@ class Settings(BaseSettings):
         ge=1,
         description="Published versions (elected mode) that keep their state blobs.",
     )
-    # How /choose-arm logs its decisions (service/group_commit.py): group commit on the event
+    # How /choose-arm logs its decisions (service/core/group_commit.py): group commit on the event
     # loop (inline) or in a writer thread; auto picks inline on SQLite and thread on PostgreSQL
     # (service.bandits.decision_log.decision_log_mode); off: one transaction per decision in
     # the thread pool.
@@ -335,8 +335,8 @@ def settings_table() -> str:
     """The README's configuration table: one row per ``Settings`` field, in declaration order.
 
     A secret's default is never shown. The README holds this text between its
-    ``<!-- settings:start -->`` and ``<!-- settings:end -->`` lines; regenerate it with
-    ``python -c "from caldec.service.settings import settings_table; print(settings_table())"``.
+    ``<!-- settings:start -->`` and ``<!-- settings:end -->`` lines; regenerate it with ``python
+    -c "from caldec.service.core.settings import settings_table; print(settings_table())"``.
     """
     prefix = str(Settings.model_config.get("env_prefix", ""))
     lines = ["| variable | default | description |", "|---|---|---|"]

@@ -8,7 +8,7 @@ import json
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from caldec.service.errors import PayloadTooLarge, RequestTimeout, ServiceError, error_body
+from caldec.service.core.errors import PayloadTooLarge, RequestTimeout, ServiceError, error_body
 
 
 class _TooLarge(Exception):
@@ -53,7 +53,8 @@ class BodySizeLimit:
 
     async def _reject(self, send: Send, slow: bool = False) -> None:
         # Rendered here, before any handler exists to catch it, but from the same error classes
-        # (type and status) and the same ``{"type", "detail"}`` body as service.errors' handler.
+        # (type and status) and the same ``{"type", "detail"}`` body as the handler of
+        # service.core.errors.
         error: ServiceError = (
             RequestTimeout(f"request body not received within {self.timeout:g} s")
             if slow

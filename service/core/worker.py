@@ -4,7 +4,7 @@ registers (``service/bandits/jobs.py``, ``service/inventory/jobs.py``).
 Single mode (one process): every pass runs every job as the learner.
 
 Elected mode (``caldec serve --workers N``): each pass first settles this process's role: a
-process that does not hold the learner lock (``service.coordination``) tries to take it, and a
+process that does not hold the learner lock (``service.core.coordination``) tries to take it, and a
 learner that lost it steps down. Jobs hear of a change (``role_changed``) before they run, and
 every pass runs them with ``learner`` saying whether this process holds the lock. A logged
 reward therefore reaches every worker's decisions within two passes
@@ -19,7 +19,7 @@ import logging
 import threading
 from typing import Protocol
 
-from caldec.service.coordination import Coordination
+from caldec.service.core.coordination import Coordination
 
 log = logging.getLogger("caldec.worker")
 

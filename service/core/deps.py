@@ -13,11 +13,11 @@ from fastapi import Depends, Request
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
-from caldec.service.coordination import Coordination
-from caldec.service.errors import Forbidden, Unauthorized
-from caldec.service.principal import Principal, principal_of
-from caldec.service.settings import Settings
-from caldec.service.signatures import HEADER, verify
+from caldec.service.core.coordination import Coordination
+from caldec.service.core.errors import Forbidden, Unauthorized
+from caldec.service.core.principal import Principal, principal_of
+from caldec.service.core.settings import Settings
+from caldec.service.core.signatures import HEADER, verify
 
 
 class KeyLookup(Protocol):

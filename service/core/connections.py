@@ -46,7 +46,7 @@ class GuardedH11Protocol(H11Protocol):
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         if not GuardedH11Protocol._configured:  # a spawned worker: read the settings once
-            from caldec.service.settings import Settings
+            from caldec.service.core.settings import Settings
 
             settings = Settings()
             GuardedH11Protocol.configure(settings.max_connections, settings.header_timeout_seconds)

@@ -7,14 +7,9 @@ import json
 import typer
 from sqlalchemy.orm import Session, sessionmaker
 
+from caldec.cli.common import database
+
 keys_app = typer.Typer(help="API keys (stored hashed) with scopes.", no_args_is_help=True)
-
-
-def _factory() -> sessionmaker[Session]:
-    from caldec.service.db import make_engine, make_session_factory
-    from caldec.service.settings import Settings
-
-    return make_session_factory(make_engine(Settings().database_url))
 
 
 def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[str]:
@@ -22,7 +17,7 @@ def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[
     from sqlalchemy import select
 
     from caldec.service.bandits.tables import PolicyRow
-    from caldec.service.db import session_scope
+    from caldec.service.core.db import session_scope
 
     if not names:
         return []
@@ -32,10 +27,10 @@ def _unknown_policies(factory: sessionmaker[Session], names: list[str]) -> list[
 
 
 def _is_name(value: str) -> bool:
-    """A name the API takes for a store (``service.schemas.Name``)."""
+    """A name the API takes for a store (``service.core.schemas.Name``)."""
     import re
 
-    from caldec.service.schemas import NAME_PATTERN
+    from caldec.service.core.schemas import NAME_PATTERN
 
     return len(value) <= 100 and re.fullmatch(NAME_PATTERN, value) is not None
 
@@ -57,23 +52,23 @@ def keys_create(
 ) -> None:
     """Create a key and print it once; only its hash is stored."""
     from caldec.service.auth.keys import create_key
-    from caldec.service.errors import ServiceError
+    from caldec.service.core.errors import ServiceError
 
     bad = [s for s in store or [] if not _is_name(s)]
     if bad:
         typer.echo(f"caldec: error: not a store name (1-100 of A-Z a-z 0-9 _ . : -): {bad[0]!r}",
                    err=True)  # fmt: skip
         raise typer.Exit(2)
-    factory = _factory()
-    unknown = _unknown_policies(factory, policy or [])
-    if unknown:
-        typer.echo(f"caldec: error: unknown policy: {', '.join(unknown)}", err=True)
-        raise typer.Exit(2)
-    try:
-        key, info = create_key(factory, name, scope, policy or None, inventory, store or None)
-    except ServiceError as exc:
-        typer.echo(exc.message, err=True)
-        raise typer.Exit(2) from exc
+    with database() as factory:
+        unknown = _unknown_policies(factory, policy or [])
+        if unknown:
+            typer.echo(f"caldec: error: unknown policy: {', '.join(unknown)}", err=True)
+            raise typer.Exit(2)
+        try:
+            key, info = create_key(factory, name, scope, policy or None, inventory, store or None)
+        except ServiceError as exc:
+            typer.echo(exc.message, err=True)
+            raise typer.Exit(2) from exc
     typer.echo(json.dumps({"key": key, **info}, indent=2))
 
 
@@ -83,18 +78,20 @@ def keys_list() -> None:
     key)."""
     from caldec.service.auth.keys import list_keys
 
-    typer.echo(json.dumps(list_keys(_factory()), indent=2))
+    with database() as factory:
+        typer.echo(json.dumps(list_keys(factory), indent=2))
 
 
 @keys_app.command("revoke")
 def keys_revoke(key_id: str = typer.Argument(..., help="the key id (cdk_<id>_...)")) -> None:
     """Revoke a key; servers stop accepting it within CALDEC_KEY_CACHE_SECONDS."""
     from caldec.service.auth.keys import revoke_key
-    from caldec.service.errors import ServiceError
+    from caldec.service.core.errors import ServiceError
 
-    try:
-        info = revoke_key(_factory(), key_id)
-    except ServiceError as exc:
-        typer.echo(exc.message, err=True)
-        raise typer.Exit(2) from exc
+    with database() as factory:
+        try:
+            info = revoke_key(factory, key_id)
+        except ServiceError as exc:
+            typer.echo(exc.message, err=True)
+            raise typer.Exit(2) from exc
     typer.echo(json.dumps(info, indent=2))

@@ -7,8 +7,8 @@ import os
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
-from caldec.service.db import database_answers
-from caldec.service.worker import Worker
+from caldec.service.core.db import database_answers
+from caldec.service.core.worker import Worker
 
 router = APIRouter(tags=["health"])
 

@@ -10,8 +10,9 @@ import json
 import typer
 import uvicorn
 
-from caldec.service.cli_keys import keys_app
-from caldec.service.settings import Settings
+from caldec.cli.common import database
+from caldec.cli.keys import keys_app
+from caldec.service.core.settings import Settings
 
 app = typer.Typer(help="caldec: decisions with calibrated uncertainty.", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")
@@ -30,13 +31,10 @@ def migrate() -> None:
 @app.command()
 def seed() -> None:
     """Create the demo policies (demo-linucb, demo-callinucb) if they are missing."""
-    from caldec.service.db import make_engine, make_session_factory
-    from caldec.service.seed import seed_demo
+    from caldec.service.bandits.demo import seed_demo
 
-    settings = Settings()
-    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
-    created = seed_demo(make_session_factory(engine))
-    engine.dispose()
+    with database() as factory:
+        created = seed_demo(factory)
     typer.echo(f"demo policies created: {', '.join(created) or 'none (already there)'}")
 
 
@@ -58,15 +56,15 @@ def serve(
     import tempfile
 
     from caldec.service.app import create_app
-    from caldec.service.connections import uvicorn_options
-    from caldec.service.coordination import sqlite_file
+    from caldec.service.core.connections import uvicorn_options
+    from caldec.service.core.coordination import sqlite_file
 
     settings = Settings()
     options = {
         "host": host or settings.host,
         "port": port or settings.port,
         "log_level": settings.log_level,
-        "log_config": None,  # uvicorn logs through caldec's handler (service/logs.py)
+        "log_config": None,  # uvicorn logs through caldec's handler (service/core/logs.py)
         **uvicorn_options(settings),  # connection cap and header deadline (connections.py)
     }
     if workers == 1:
@@ -96,21 +94,17 @@ def refit_command(policy: str = typer.Option(..., "--policy", help="policy name"
     A running server picks the new version up within CALDEC_SYNC_INTERVAL_SECONDS.
     """
     from caldec.service.bandits.refit import refit_named
-    from caldec.service.db import make_engine, make_session_factory
-    from caldec.service.errors import NotFound, ServiceError
+    from caldec.service.core.errors import NotFound, ServiceError
 
-    settings = Settings()
-    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
-    try:
-        result = refit_named(make_session_factory(engine), policy)
-    except NotFound as exc:
-        typer.echo(exc.message, err=True)
-        raise typer.Exit(2) from exc
-    except ServiceError as exc:
-        typer.echo(f"refit not possible: {exc.message}", err=True)
-        raise typer.Exit(1) from exc
-    finally:
-        engine.dispose()
+    with database() as factory:
+        try:
+            result = refit_named(factory, policy)
+        except NotFound as exc:
+            typer.echo(exc.message, err=True)
+            raise typer.Exit(2) from exc
+        except ServiceError as exc:
+            typer.echo(f"refit not possible: {exc.message}", err=True)
+            raise typer.Exit(1) from exc
     summary = {"policy": policy, "accepted": result.accepted, "model_version": result.model_version}
     typer.echo(json.dumps({**summary, "metrics": result.metrics}, indent=2))
 

@@ -12,9 +12,9 @@ from pathlib import Path
 from fastapi import APIRouter
 from fastapi.responses import FileResponse, RedirectResponse
 
-from caldec.service.errors import NotFound
+from caldec.service.core.errors import NotFound
 
-ASSETS = Path(__file__).with_name("dashboard")
+ASSETS = Path(__file__).parents[1] / "dashboard"  # service/dashboard
 TYPES = {"app.js": "text/javascript", "app.css": "text/css"}
 UI_PATHS = frozenset({"/", "/ui", *(f"/ui/assets/{name}" for name in TYPES)})
 NO_STORE = {"Cache-Control": "no-cache"}

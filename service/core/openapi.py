@@ -33,7 +33,7 @@ DESCRIPTIONS = {
     "501": "This install lacks the extra the route needs (pip install 'caldec[inventory]')",
     "503": "The database or the policy cannot answer now (see Retry-After)",
 }
-# the routes whose modules come with an extra (service/extras.py)
+# the routes whose modules come with an extra (service/core/extras.py)
 EXTRA_PATHS = ("/order", "/orders", "/orders/evaluate", "/webhooks/sales", "/inventory/")
 OPEN_PATHS = frozenset({"/healthz", "/livez"})
 KEYED: list[dict[str, list[str]]] = [{"bearer": []}, {"apiKey": []}, {}]

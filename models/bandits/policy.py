@@ -21,14 +21,12 @@ from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
 from caldec.models.bandits.config import RewardType, ScoreForm
 from caldec.models.bandits.exploration import Exploration, ExplorationKind
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
-from caldec.models.bandits.serving import ServingRules
+from caldec.models.bandits.serving import Calibration, RefitMode, ServingRules
 from caldec.models.calibration.probability import BinaryCalibratorKind
 from caldec.models.calibration.recalibrators import RecalibratorKind
 from caldec.models.errors import ModelInputError
 
 Algorithm = Literal["linucb", "callinucb"]
-Calibration = Literal["holdout", "prequential"]
-RefitMode = Literal["background", "inline"]
 MultipleRewards = Literal["earliest", "sum"]
 ALGORITHMS: tuple[str, ...] = get_args(Algorithm)
 
@@ -43,10 +41,20 @@ MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
 # thompson: draws * K floats per decision (40 MB of float64 at most)
 MAX_THOMPSON_CELLS = 5_000_000
 
+# Each default is written once, where the piece it configures lives: the model's in
+# models/bandits/config.py, the serving and exploration rules' in serving.py and
+# exploration.py; a policy's own (the input bounds, the reward rules, the algorithm-dependent
+# ones) here.
+_MODEL: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(CalLinUCBConfig)}
+_SERVING = ServingRules()
+
 # [ours] what a policy stored before these parameters existed is read with (new policies get
 # the algorithm's defaults instead: ``PolicyConfig.__post_init__``); migration 0005 wrote the
 # rest into the stored parameters
-_STORED_BEFORE: dict[str, Any] = {"estimate_noise": False, "calibration_fraction": 0.0}
+_STORED_BEFORE: dict[str, Any] = {
+    "estimate_noise": _MODEL["estimate_noise"],
+    "calibration_fraction": _SERVING.calibration_fraction,
+}
 # the lifecycle's state, stored beside the parameters once it has been set
 _STATE = ("archived", "retired_arms")
 
@@ -61,40 +69,38 @@ class PolicyConfig:
 
     algorithm: Algorithm = "linucb"
     # the model (models.bandits.config)
-    alpha: float = 1.0
-    ridge: float = 1.0
+    alpha: float = _MODEL["alpha"]
+    ridge: float = _MODEL["ridge"]
     estimate_noise: bool | None = None
-    refactor_every: int = 256
-    recalibrator: RecalibratorKind = "isotonic"
-    reward_type: RewardType = "continuous"
-    binary_recalibrator: BinaryCalibratorKind = "platt"
-    score: ScoreForm = "quantile"
-    per_arm: bool = False
-    min_calibration_points: int = 30
-    quantile_clip: float = 1e-4
-    seed: int = 0
+    refactor_every: int = _MODEL["refactor_every"]
+    recalibrator: RecalibratorKind = _MODEL["recalibrator"]
+    reward_type: RewardType = _MODEL["reward_type"]
+    binary_recalibrator: BinaryCalibratorKind = _MODEL["binary_recalibrator"]
+    score: ScoreForm = _MODEL["score"]
+    per_arm: bool = _MODEL["per_arm"]
+    min_calibration_points: int = _MODEL["min_calibration_points"]
+    quantile_clip: float = _MODEL["quantile_clip"]
+    seed: int = _SERVING.seed
     # the input bounds
     feature_bound: float = DEFAULT_FEATURE_BOUND
     reward_range: tuple[float, float] = (-MAX_REWARD, MAX_REWARD)
     # how it learns and recalibrates (models.bandits.serving)
-    calibration: Calibration = "prequential"
+    calibration: Calibration = _SERVING.calibration
     calibration_fraction: float | None = None
-    refit_every_n: int = 50
-    refit_every_seconds: float = 300.0
-    refit_mode: RefitMode = "background"
-    calibration_eval_fraction: float = 0.25
-    # [ours] the newest rewards a refit calibrates on: recent enough that their forecasts come
-    # from a model like the serving one (older prequential forecasts are stale)
-    calibration_window: int = 1_000
+    refit_every_n: int = _SERVING.refit_every_n
+    refit_every_seconds: float = _SERVING.refit_every_seconds
+    refit_mode: RefitMode = _SERVING.refit_mode
+    calibration_eval_fraction: float = _SERVING.calibration_eval_fraction
+    calibration_window: int = _SERVING.calibration_window
     # the reward rules (``RewardRules``)
     reward_window_seconds: float | None = None
     default_reward: float | None = None
     multiple_rewards: MultipleRewards = "earliest"
     # how a decision is drawn from the scores (models.bandits.exploration)
-    exploration: ExplorationKind = "ucb"
-    epsilon: float = 0.1
-    temperature: float = 1.0
-    thompson_draws: int = 1000
+    exploration: ExplorationKind = _SERVING.exploration.kind
+    epsilon: float = _SERVING.exploration.epsilon
+    temperature: float = _SERVING.exploration.temperature
+    thompson_draws: int = _SERVING.exploration.draws
     # named features, as stored: [{"name", "type", "vocabulary", "buckets"}, ...]
     features: tuple[Mapping[str, Any], ...] | None = None
     # the lifecycle's state (``None``: never set, and not written)

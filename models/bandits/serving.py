@@ -20,6 +20,7 @@ from __future__ import annotations
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,19 +38,24 @@ from caldec.models.bandits.refit import (
 from caldec.models.calibration.split import tie_break_seed
 from caldec.models.types import FloatArray
 
+Calibration = Literal["holdout", "prequential"]
+RefitMode = Literal["background", "inline"]
+
 
 @dataclass(frozen=True)
 class ServingRules:
     """The parameters of a policy that say how it learns and recalibrates (built from the
     policy's configuration: ``models.bandits.policy.PolicyConfig.serving_rules``)."""
 
-    calibration: str = "prequential"  # or "holdout" (Algorithm 1's fresh D_cal per refit)
+    calibration: Calibration = "prequential"  # or "holdout" (Algorithm 1's fresh D_cal per refit)
     calibration_fraction: float = 0.0  # holdout: the share of the window drawn as D_cal
-    calibration_window: int = 1_000  # the newest calibration points a refit uses
+    # [ours] the newest calibration points a refit uses: recent enough that their forecasts
+    # come from a model like the serving one (older prequential forecasts are stale)
+    calibration_window: int = 1_000
     calibration_eval_fraction: float = 0.25  # of those, kept out of the fit to measure it
     refit_every_n: int = 50
     refit_every_seconds: float = 300.0
-    refit_mode: str = "background"  # or "inline": the N-th reward's request refits
+    refit_mode: RefitMode = "background"  # or "inline": the N-th reward's request refits
     seed: int = 0
     exploration: Exploration = Exploration()
 

@@ -9,11 +9,10 @@ from pydantic import BaseModel, Field, model_validator
 from caldec.models.bandits.policy import (
     MAX_FEATURE_BOUND,
     MAX_REWARD,
-    Calibration,
     MultipleRewards,
     PolicyConfig,
-    RefitMode,
 )
+from caldec.models.bandits.serving import Calibration, RefitMode
 from caldec.service.core.schemas import (
     EventId,
     FiniteFloat,

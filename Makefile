@@ -20,8 +20,8 @@ run: $(STAMP)
 	$(BIN)/caldec serve
 
 lint: $(STAMP)
-	$(BIN)/ruff check caldec/client caldec/__init__.py models service tests bench migrations experiments cli
-	$(BIN)/ruff format --check caldec/client caldec/__init__.py models service tests bench migrations experiments cli
+	$(BIN)/ruff check caldec/client caldec/__init__.py caldec/_version.py models service tests bench migrations experiments cli
+	$(BIN)/ruff format --check caldec/client caldec/__init__.py caldec/_version.py models service tests bench migrations experiments cli
 	$(BIN)/mypy
 
 test: $(STAMP) lint

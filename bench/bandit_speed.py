@@ -25,8 +25,8 @@ from rich.table import Table
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from caldec.experiments.bandit.peers import vw_example  # noqa: E402
-from caldec.models import __version__  # noqa: E402
+from caldec import __version__  # noqa: E402
+from caldec.experiments.bandits.peers import vw_example  # noqa: E402
 from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
 

@@ -39,7 +39,7 @@ from sqlalchemy.engine import make_url
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from caldec.models import __version__  # noqa: E402
+from caldec import __version__  # noqa: E402
 from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig  # noqa: E402
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
 from caldec.service.migrate import upgrade  # noqa: E402

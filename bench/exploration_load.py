@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from load import ARMS, FEATURES, Server, _bodies, _loadgen  # noqa: E402
 
-from caldec.models import __version__  # noqa: E402
+from caldec import __version__  # noqa: E402
 from caldec.models.bandits.callinucb import CalLinUCB  # noqa: E402
 from caldec.models.bandits.exploration import warm_up  # noqa: E402
 from caldec.models.bandits.policy import PolicyConfig  # noqa: E402

@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from choose_arm import _free_port, _scratch_postgres  # noqa: E402
 from load_report import mean_max, plots, table, verdicts  # noqa: E402
 
-from caldec.models import __version__  # noqa: E402
+from caldec import __version__  # noqa: E402
 from caldec.service.migrate import upgrade  # noqa: E402
 
 console = Console()

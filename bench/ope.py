@@ -34,7 +34,7 @@ from rich.console import Console
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from caldec.models import __version__  # noqa: E402
+from caldec import __version__  # noqa: E402
 from caldec.models.bandits.offline import LoggedStream, play_candidate  # noqa: E402
 from caldec.models.bandits.policy import PolicyConfig  # noqa: E402
 from caldec.models.ope.estimators import (  # noqa: E402

@@ -36,8 +36,8 @@ from rich.console import Console
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from caldec import __version__  # noqa: E402
 from caldec.experiments.inventory.replay import HISTORY_DAYS, progress_bar, replay_planner  # noqa: E402
-from caldec.models import __version__  # noqa: E402
 from caldec.models.datasets.favorita import TEST_START, load_favorita  # noqa: E402
 from caldec.models.inventory.replenishment import PAPER_RULES  # noqa: E402
 from caldec.service.migrate import upgrade  # noqa: E402

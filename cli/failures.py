@@ -95,7 +95,7 @@ def _first_line(value: object) -> str:
 def _named_failure(exc: BaseException) -> bool:
     """The experiments' own expected failures (imported only once something failed)."""
     try:
-        from caldec.experiments.bandit.replay import ReplayError
+        from caldec.experiments.bandits.replay import ReplayError
         from caldec.experiments.inventory.arms import ArmError
         from caldec.experiments.inventory.runlog import ReplayError as InventoryReplayError
     except ImportError:  # a light install without the experiments: not one of theirs

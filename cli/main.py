@@ -8,7 +8,7 @@ import sys
 import typer
 
 from caldec.cli import inventory_count  # noqa: F401  (registers import and compare)
-from caldec.cli.bandit import bench_bandit, replay_bandit
+from caldec.cli.bandits import bench_bandit, replay_bandit
 from caldec.cli.data import data_app
 from caldec.cli.inventory import inventory_app, replay_inventory
 from caldec.cli.logs import export_command, import_command, ope_command

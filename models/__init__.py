@@ -3,5 +3,3 @@
 Nothing here imports the web or database layers (``service/``); an import-linter
 contract in ``pyproject.toml`` enforces it.
 """
-
-__version__ = "0.1.0"

@@ -1,5 +1,5 @@
 """caldec's web and data layer: FastAPI routers, SQLAlchemy tables, the background worker."""
 
-from caldec.models import __version__
+from caldec import __version__
 
 __all__ = ["__version__"]

@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from caldec.models import __version__
+from caldec import __version__
 from caldec.service.auth import startup as auth
 from caldec.service.auth.middleware import Authenticate
 from caldec.service.bandits import startup as bandits

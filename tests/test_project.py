@@ -47,7 +47,7 @@ def test_the_floors_and_the_domains_hold_in_the_import_graph() -> None:
     ("leak", "code", "contract"),
     [
         ("models/leak.py", "import sqlalchemy\n", "models/ is pure"),
-        ("service/leak.py", "import caldec.experiments.bandit.bench\n", "floors"),
+        ("service/leak.py", "import caldec.experiments.bandits.bench\n", "floors"),
         ("experiments/leak.py", "import caldec.cli.main\n", "floors"),
         ("experiments/leak.py", "import caldec.service.bandits.schemas\n", "never the server"),
         (

@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
+from caldec import __version__
 from caldec.experiments.inventory.store import Store
-from caldec.models import __version__
 from caldec.models.calibration.metrics import calibration_error
 from caldec.models.datasets.favorita import Calendar, SalesPanel
 from caldec.models.datasets.favorita_synth import TrueDemand

@@ -16,8 +16,8 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
+from caldec import __version__
 from caldec.experiments.inventory.store import Store
-from caldec.models import __version__
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.favorita_synth import TrueDemand
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders

@@ -21,9 +21,9 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+from caldec import __version__
 from caldec.experiments.inventory.runlog import ReplayError
 from caldec.experiments.inventory.store import Store
-from caldec.models import __version__
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment

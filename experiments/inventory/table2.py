@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
+from caldec import __version__
 from caldec.experiments.inventory.store import Store
-from caldec.models import __version__
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.inventory.features import design
 from caldec.models.inventory.forecaster import DemandForecaster
@@ -34,8 +34,8 @@ from caldec.models.inventory.planner import (
 )
 from caldec.models.inventory.recalibration import (
     LoggedOrder,
-    RecalibrationConfig,
-    RecalibrationNotPossible,
+    RefitConfig,
+    RefitNotPossible,
     is_calibration_order,
     refit_recalibrators,
 )
@@ -151,8 +151,8 @@ def _refit(
     serving = list(forecaster.model.recalibrators_)
     seen = {"day": str(today), "orders": len(logged), "newest": str(max(o.day for o in logged))}
     try:
-        outcome = refit_recalibrators(logged, serving, RecalibrationConfig())
-    except RecalibrationNotPossible as exc:
+        outcome = refit_recalibrators(logged, serving, RefitConfig())
+    except RefitNotPossible as exc:
         return {**seen, "accepted": False, "detail": str(exc)}
     if outcome.accepted:
         forecaster.model.recalibrators_ = list(outcome.recalibrators)

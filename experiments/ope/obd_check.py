@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from caldec.models import __version__
+from caldec import __version__
 from caldec.models.ope.estimators import BootstrapConfig, bootstrap_interval, evaluate_candidate
 from caldec.models.ope.logs import BanditLog
 from caldec.models.ope.obd import read_obd

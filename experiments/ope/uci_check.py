@@ -1,7 +1,7 @@
 """docs/ope's UCI check: can the estimators tell other policies' values from a real log?
 
 1. An epsilon-greedy CalLinUCB policy plays a UCI classification stream through the HTTP API
-   (``experiments.bandit.replay``: every round ``/choose-arm`` then ``/webhooks/reward``), and
+   (``experiments.bandits.replay``: every round ``/choose-arm`` then ``/webhooks/reward``), and
    its log comes back through ``GET /policies/{name}/log?format=obp``.
 2. Each candidate (LinUCB at several alphas, greedy, softmax, the logging policy itself,
    uniform) is played along that log (``models.bandits.offline``: it learns the logged
@@ -27,10 +27,10 @@ import httpx
 import numpy as np
 from rich.console import Console
 
-from caldec.experiments.bandit.caldec_runner import run_caldec
-from caldec.experiments.bandit.policies import PolicySpec
-from caldec.experiments.bandit.replay import replay
-from caldec.models import __version__
+from caldec import __version__
+from caldec.experiments.bandits.caldec_runner import run_caldec
+from caldec.experiments.bandits.policies import PolicySpec
+from caldec.experiments.bandits.replay import replay
 from caldec.models.bandits.offline import candidate_distribution
 from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.datasets.bandit_tasks import BanditTask
@@ -245,8 +245,8 @@ def run_checks(
     """Check each set in turn (``check_dataset``), writing ``config.out`` after every set so a
     failure keeps the finished ones; ``resume`` keeps the sets already in its results.json.
     The exported logs are removed at the end (large, and made again by a rerun)."""
-    from caldec.experiments.bandit.bench import make_task
-    from caldec.experiments.bandit.replay import ReplayError
+    from caldec.experiments.bandits.bench import make_task
+    from caldec.experiments.bandits.replay import ReplayError
     from caldec.models.datasets.bandit_tables import load_table
 
     out = config.out

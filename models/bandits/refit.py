@@ -42,8 +42,9 @@ from caldec.models.calibration.metrics import (
 )
 from caldec.models.calibration.probability import ProbabilityCalibrator
 from caldec.models.calibration.recalibrators import Recalibrator
-from caldec.models.calibration.split import hash_fraction, in_evaluation_part
+from caldec.models.calibration.split import in_evaluation_part
 from caldec.models.errors import ModelError, ModelInputError
+from caldec.models.events import hash_fraction
 from caldec.models.types import FloatArray
 
 

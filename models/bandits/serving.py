@@ -2,11 +2,11 @@
 (``ServingRules``) and the small driver that follows them (``ServedPolicy``).
 
 The server's runtime (``service/bandits/runtime.py``) and the in-process benchmark runner
-(``experiments/bandit/caldec_runner.py``) both drive a ``ServedPolicy``, so a sequential HTTP
+(``experiments/bandits/caldec_runner.py``) both drive a ``ServedPolicy``, so a sequential HTTP
 replay of a stream and the in-process run of it make the same decisions:
 
 * a decision breaks ties with a generator seeded by the event id and the policy's seed
-  (``models.calibration.split.tie_break_seed``), the same in every process and on every replay;
+  (``models.events.tie_break_seed``), the same in every process and on every replay;
 * every reward trains the regression; for a CalLinUCB policy every observed reward is also a
   calibration point (prequential: the forecast logged with its decision; holdout: a candidate
   for each refit's fresh ``D_cal``, see ``models/bandits/refit.py``);
@@ -35,7 +35,7 @@ from caldec.models.bandits.refit import (
     holdout_log,
     refit_recalibrator,
 )
-from caldec.models.calibration.split import tie_break_seed
+from caldec.models.events import tie_break_seed
 from caldec.models.types import FloatArray
 
 Calibration = Literal["holdout", "prequential"]

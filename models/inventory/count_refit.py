@@ -22,10 +22,10 @@ import numpy as np
 
 from caldec.models.calibration.metrics import calibration_error
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator
-from caldec.models.calibration.split import event_seed
+from caldec.models.events import event_seed
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_forecaster import guarded_recalibrators
-from caldec.models.inventory.recalibration import RecalibrationNotPossible, RecalibrationOutcome
+from caldec.models.inventory.recalibration import RefitNotPossible, RefitOutcome
 
 
 @dataclass(frozen=True)
@@ -72,10 +72,10 @@ def refit_count_recalibrators(
     serving: Sequence[IsotonicRecalibrator | None],
     window_days: int = 56,
     check_fraction: float = 0.25,
-) -> RecalibrationOutcome:
+) -> RefitOutcome:
     """Candidate recalibrators from the newest ``window_days`` of ``orders`` and the verdict.
 
-    ``RecalibrationNotPossible`` while the window holds fewer than 4 order days with complete
+    ``RefitNotPossible`` while the window holds fewer than 4 order days with complete
     outcomes, or fewer than ``MIN_CHECK`` newest points. A day ahead whose candidate could not
     be fit keeps the serving recalibrator; the set is accepted only when it changes something
     and is no worse than the serving one on the newest days."""
@@ -86,13 +86,13 @@ def refit_count_recalibrators(
         pit, days = pit[keep], days[keep]
     order = np.unique(days)
     if order.size < 4:
-        raise RecalibrationNotPossible(
+        raise RefitNotPossible(
             f"no refit yet: fewer than 4 order days in the last {window_days} whose "
             f"{horizon} days ahead all have sales logged"
         )
     newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
     if newest.sum() < MIN_CHECK or (~newest).sum() < MIN_CHECK:
-        raise RecalibrationNotPossible(
+        raise RefitNotPossible(
             f"no refit yet: {int((~newest).sum())} older and {int(newest.sum())} newest points "
             f"with complete outcomes; each part needs {MIN_CHECK}"
         )
@@ -128,4 +128,4 @@ def refit_count_recalibrators(
     }
     if not changed:
         metrics["reason"] = "nothing to change: every day ahead kept its serving recalibrator"
-    return RecalibrationOutcome(accepted, candidate, metrics)
+    return RefitOutcome(accepted, candidate, metrics)

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from caldec.models import __version__
+from caldec import __version__
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.inventory.features import design, item_scale, n_features
 from caldec.models.persistence import decode_state, encode_state

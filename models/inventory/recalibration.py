@@ -35,12 +35,12 @@ from caldec.models.types import FloatArray
 SPLIT_NAME = "inventory"  # the split key of every inventory order's event id
 
 
-class RecalibrationNotPossible(ModelError):
+class RefitNotPossible(ModelError):
     """No day ahead has held-out evaluation points with later demand logged."""
 
 
 @dataclass(frozen=True)
-class RecalibrationConfig:
+class RefitConfig:
     min_points: int = 20  # fit points a day ahead needs for a fresh recalibrator
     eval_fraction: float = 0.25  # share of the calibration points kept out of the fit
     tolerance: float = 0.0  # [ours] today's rule: accepted when no worse than the serving one
@@ -62,7 +62,7 @@ class LoggedOrder:
 
 
 @dataclass(frozen=True)
-class RecalibrationOutcome:
+class RefitOutcome:
     """The candidate recalibrators (the serving one where a day ahead kept it) and the refit's
     metrics: ``per_day_ahead`` errors, the mean ``calibration_error_before`` (serving) and
     ``calibration_error_after`` (candidate), and ``accepted``."""
@@ -127,12 +127,12 @@ def _error(recalibrator: IsotonicRecalibrator | None, pit: FloatArray) -> float:
 def refit_recalibrators(
     orders: Sequence[LoggedOrder],
     serving: Sequence[IsotonicRecalibrator | None],
-    config: RecalibrationConfig = RecalibrationConfig(),
-) -> RecalibrationOutcome:
+    config: RefitConfig = RefitConfig(),
+) -> RefitOutcome:
     """Fit candidate per-day-ahead recalibrators on ``orders`` and judge them against
     ``serving`` (one per day ahead, ``None`` for the raw forecast); ``serving`` is not changed.
 
-    Raises ``RecalibrationNotPossible`` when no day ahead has 2 evaluation points.
+    Raises ``RefitNotPossible`` when no day ahead has 2 evaluation points.
     """
     horizon = len(serving)
     points = pit_points(orders, horizon)
@@ -154,7 +154,7 @@ def refit_recalibrators(
                 }
             )
     if not per_day:
-        raise RecalibrationNotPossible("no held-out outcomes with later demand logged yet")
+        raise RefitNotPossible("no held-out outcomes with later demand logged yet")
     before = float(np.mean([d["serving"] for d in per_day]))
     after = float(np.mean([d["candidate"] for d in per_day]))
     accepted = accept(after, before, config.tolerance)
@@ -164,4 +164,4 @@ def refit_recalibrators(
         "calibration_error_after": after,
         "accepted": accepted,
     }
-    return RecalibrationOutcome(accepted, candidate, metrics)
+    return RefitOutcome(accepted, candidate, metrics)

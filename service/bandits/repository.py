@@ -1,4 +1,5 @@
-"""Database access of the bandit domain: every query the service makes lives here."""
+"""Database access of the bandit domain: the queries several modules share. A query only one
+flow needs sits beside that flow (export, settling, versions, lifecycle, stats, ...)."""
 
 from __future__ import annotations
 

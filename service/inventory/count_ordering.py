@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from caldec.models.calibration.split import event_seed
+from caldec.models.events import event_seed
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import HISTORY
 from caldec.models.inventory.count_forecaster import CountForecaster

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from caldec.models.calibration.split import event_seed
 from caldec.models.errors import ModelInputError
+from caldec.models.events import event_seed
 from caldec.models.inventory.features import features_before
 from caldec.models.inventory.forecaster import DemandForecaster
 from caldec.models.inventory.planner import ItemToPlan, demand_moments, heuristic_order, plan_orders

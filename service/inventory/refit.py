@@ -13,8 +13,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from caldec.models.inventory.forecaster import DemandForecaster, from_bytes, to_bytes
 from caldec.models.inventory.recalibration import (
     LoggedOrder,
-    RecalibrationConfig,
-    RecalibrationNotPossible,
+    RefitConfig,
+    RefitNotPossible,
     refit_recalibrators,
 )
 from caldec.service.core.db import session_scope
@@ -73,12 +73,12 @@ def refit_demand(
         raise NoDemandModel("no demand model is loaded")
     if not isinstance(forecaster, DemandForecaster):
         return _refit_count(factory, runtime, forecaster, version)
-    config = RecalibrationConfig(min_points=min_points, eval_fraction=eval_fraction)
+    config = RefitConfig(min_points=min_points, eval_fraction=eval_fraction)
     try:
         outcome = refit_recalibrators(
             _logged_orders(factory, version), forecaster.model.recalibrators_, config
         )
-    except RecalibrationNotPossible as exc:
+    except RefitNotPossible as exc:
         raise Conflict(str(exc)) from exc
     if not outcome.accepted:
         return {"model_version": version, **outcome.metrics}
@@ -112,7 +112,7 @@ def _refit_count(
     ]  # fmt: skip
     try:
         outcome = refit_count_recalibrators(orders, model.recalibrators)
-    except RecalibrationNotPossible as exc:
+    except RefitNotPossible as exc:
         raise Conflict(str(exc)) from exc
     if not outcome.accepted:
         return {"model_version": version, **outcome.metrics}

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.models.calibration.split import event_seed
 from caldec.models.errors import ModelInputError
+from caldec.models.events import event_seed
 from caldec.models.inventory.whatif import evaluate_order
 from caldec.service.core.db import new_event_id, session_scope
 from caldec.service.core.errors import InvalidInput

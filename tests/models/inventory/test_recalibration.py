@@ -12,8 +12,8 @@ from caldec.models.calibration.split import in_evaluation_part
 from caldec.models.inventory.recalibration import (
     SPLIT_NAME,
     LoggedOrder,
-    RecalibrationConfig,
-    RecalibrationNotPossible,
+    RefitConfig,
+    RefitNotPossible,
     pit_points,
     refit_recalibrators,
     split_points,
@@ -80,7 +80,7 @@ def test_a_candidate_worse_than_the_serving_set_is_refused() -> None:
 def test_too_few_fit_points_keep_the_serving_recalibrator() -> None:
     orders = _orders(40, std_scale=0.2)
     serving = [IsotonicRecalibrator().fit(np.linspace(0.0, 1.0, 11)), None, None]
-    outcome = refit_recalibrators(orders, serving, RecalibrationConfig(min_points=1000))
+    outcome = refit_recalibrators(orders, serving, RefitConfig(min_points=1000))
     assert outcome.recalibrators == serving  # the very objects: nothing was refit
     days = outcome.metrics["per_day_ahead"]
     assert all(d["n_fit"] < 1000 and d["candidate"] == d["serving"] for d in days)
@@ -92,7 +92,7 @@ def test_no_evaluation_points_is_not_possible() -> None:
         LoggedOrder(o.event_id, o.item, o.store, o.day, o.mean, o.std, False, o.demand)
         for o in _orders(100, std_scale=1.0)
     ]
-    with pytest.raises(RecalibrationNotPossible, match="no held-out outcomes"):
+    with pytest.raises(RefitNotPossible, match="no held-out outcomes"):
         refit_recalibrators(orders, [None] * HORIZON)
 
 

@@ -26,8 +26,8 @@ def bench_bandit(
     resume: bool = typer.Option(False, help="keep the runs already in OUT/runs.jsonl"),
 ) -> None:
     """Table 1 in process: datasets x policies x seeds -> results.json, results.md, plots."""
-    from caldec.experiments.bandit.bench import BenchConfig, run_bench
-    from caldec.experiments.bandit.policies import DEFAULT_POLICIES
+    from caldec.experiments.bandits.bench import BenchConfig, run_bench
+    from caldec.experiments.bandits.policies import DEFAULT_POLICIES
 
     names = list(DEFAULT_POLICIES) if policies == "all" else csv_list(policies)
     config = BenchConfig(
@@ -61,9 +61,9 @@ def replay_bandit(
     label: str | None = typer.Option(None),
 ) -> None:
     """Replay a bandit stream through the live API and compare with the in-process run."""
-    from caldec.experiments.bandit.bench import make_task, run_name
-    from caldec.experiments.bandit.policies import resolve
-    from caldec.experiments.bandit.replay import ReplayError, replay
+    from caldec.experiments.bandits.bench import make_task, run_name
+    from caldec.experiments.bandits.policies import resolve
+    from caldec.experiments.bandits.replay import ReplayError, replay
     from caldec.models.datasets.bandit_tables import load_table
     from caldec.models.datasets.bandit_tasks import SYNTHETIC
 

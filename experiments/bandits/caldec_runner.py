@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from caldec.experiments.bandit.policies import PolicySpec
-from caldec.experiments.bandit.trace import Trace, event_id
+from caldec.experiments.bandits.policies import PolicySpec
+from caldec.experiments.bandits.trace import Trace, event_id
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.bandits.refit import RefitNotPossible, RefitOutcome

@@ -10,9 +10,9 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from caldec.cli.main import app as cli
-from caldec.experiments.bandit.bench import BenchConfig, run_bench, run_one
-from caldec.experiments.bandit.policies import INLINE, POLICIES, PolicySpec
-from caldec.experiments.bandit.trace import metrics
+from caldec.experiments.bandits.bench import BenchConfig, run_bench, run_one
+from caldec.experiments.bandits.policies import INLINE, POLICIES, PolicySpec
+from caldec.experiments.bandits.trace import metrics
 from caldec.models.datasets.bandit_tasks import load_task, synthetic_linear_task
 
 

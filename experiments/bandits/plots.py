@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.stats import norm  # noqa: E402
 
-from caldec.experiments.bandit.policies import (  # noqa: E402
+from caldec.experiments.bandits.policies import (  # noqa: E402
     BEST_LINUCB,
     REFERENCE_CALLINUCB,
     REFERENCE_LINUCB,

@@ -19,10 +19,10 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from caldec.experiments.bandit.caldec_runner import run_caldec
-from caldec.experiments.bandit.policies import PolicySpec, caldec_policy_body
-from caldec.experiments.bandit.trace import Trace, event_id, metrics
-from caldec.models import __version__
+from caldec import __version__
+from caldec.experiments.bandits.caldec_runner import run_caldec
+from caldec.experiments.bandits.policies import PolicySpec, caldec_policy_body
+from caldec.experiments.bandits.trace import Trace, event_id, metrics
 from caldec.models.datasets.bandit_tasks import BanditTask
 
 

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from caldec.experiments.bandit.policies import PolicySpec
-from caldec.experiments.bandit.trace import Trace
+from caldec.experiments.bandits.policies import PolicySpec
+from caldec.experiments.bandits.trace import Trace
 from caldec.models.datasets.bandit_tasks import BanditTask
 
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from caldec.experiments.bandit.policies import (
+from caldec.experiments.bandits.policies import (
     ABLATIONS,
     ALPHAS,
     BEST_CALLINUCB,

@@ -22,18 +22,18 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from caldec.experiments.bandit import plots, report
-from caldec.experiments.bandit.caldec_runner import run_caldec
-from caldec.experiments.bandit.peers import run_peer
-from caldec.experiments.bandit.policies import (
+from caldec import __version__
+from caldec.experiments.bandits import plots, report
+from caldec.experiments.bandits.caldec_runner import run_caldec
+from caldec.experiments.bandits.peers import run_peer
+from caldec.experiments.bandits.policies import (
     ALPHAS,
     BEST_CALLINUCB,
     BEST_LINUCB,
     PolicySpec,
     resolve,
 )
-from caldec.experiments.bandit.trace import Trace, metrics, regret_curve
-from caldec.models import __version__
+from caldec.experiments.bandits.trace import Trace, metrics, regret_curve
 from caldec.models.datasets.bandit_tables import LabelledTable, load_table
 from caldec.models.datasets.bandit_tasks import (
     SYNTHETIC,

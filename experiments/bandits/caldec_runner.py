@@ -35,7 +35,7 @@ from caldec.models.datasets.bandit_tasks import BanditTask
 def policy_config(spec: PolicySpec, seed: int) -> PolicyConfig:
     """The configuration ``POST /policies`` makes of the spec's parameters (the same
     defaults and checks: ``PolicyConfig``)."""
-    return PolicyConfig(**{**spec.params, "seed": seed})
+    return PolicyConfig(**{"seed": seed, **spec.params})  # as caldec_policy_body: the spec wins
 
 
 def run_caldec(

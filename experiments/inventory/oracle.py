@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 from rich.progress import Progress
 
-from caldec import __version__
-from caldec.experiments.inventory.store import Store
+from caldec.experiments.inventory.store import Store, run_result
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.favorita_synth import TrueDemand
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders
@@ -66,20 +65,5 @@ def oracle_run(
         store.play(orders, np.round(panel.demand[day]))
         if progress is not None and task is not None:
             progress.advance(task)
-    return {
-        "planner": "oracle",
-        "seed": seed,
-        "items": n_items,
-        "days": int(days.size),
-        "metrics": store.metrics(),
-        "parameters": {
-            "rules": asdict(rules),
-            "shelf_life": rules.shelf_life,
-            "calendar": asdict(calendar),
-            "refit_every": 0,
-            "planner": asdict(config),
-        },
-        "wall_seconds": time.perf_counter() - started,
-        "version": __version__,
-        "trace": store.trace,
-    }
+    parameters = {"refit_every": 0, "planner": asdict(config)}
+    return run_result("oracle", seed, n_items, int(days.size), store, calendar, started, parameters)

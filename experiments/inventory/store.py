@@ -3,10 +3,13 @@ each day played on the exact simulator with the historical sales as demand, and 
 
 from __future__ import annotations
 
+import time
+from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 
+from caldec import __version__
 from caldec.models.inventory.perishable import DayOutcome, step
 from caldec.models.inventory.replenishment import Replenishment
 
@@ -48,3 +51,34 @@ class Store:
             "waste_percent": 100 * t["wasted"] / max(t["shipped"], 1.0),
             "stockout_percent": 100 * t["stockouts"] / max(t["demand"], 1.0),
         }
+
+
+def run_result(
+    planner: str,
+    seed: int,
+    n_items: int,
+    n_days: int,
+    store: Store,
+    calendar: Any,
+    started: float,
+    parameters: dict[str, Any],
+) -> dict[str, Any]:
+    """One in-process run's record: what was played, the store's metrics and trace, the
+    rules, the calendar and ``parameters`` (the run's own), its wall time and version."""
+    rules = store.rules
+    return {
+        "planner": planner,
+        "seed": seed,
+        "items": n_items,
+        "days": n_days,
+        "metrics": store.metrics(),
+        "parameters": {
+            "rules": asdict(rules),
+            "shelf_life": rules.shelf_life,
+            "calendar": asdict(calendar),
+            **parameters,
+        },
+        "wall_seconds": time.perf_counter() - started,
+        "version": __version__,
+        "trace": store.trace,
+    }

@@ -14,14 +14,12 @@ from __future__ import annotations
 import copy
 import datetime as dt
 import time
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
 from rich.progress import Progress
 
-from caldec import __version__
-from caldec.experiments.inventory.store import Store
+from caldec.experiments.inventory.store import Store, run_result
 from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.inventory.features import design
 from caldec.models.inventory.forecaster import DemandForecaster
@@ -102,24 +100,8 @@ def run_planner(
             logged.extend(_logged(panel, n_items, date, loc, scale, demand, seed))
         if progress is not None and task is not None:
             progress.advance(task)
-    return {
-        "planner": name,
-        "seed": seed,
-        "items": n_items,
-        "days": int(days.size),
-        "metrics": store.metrics(),
-        "parameters": {
-            "rules": asdict(rules),
-            "shelf_life": rules.shelf_life,
-            "calendar": asdict(calendar),
-            "refit_every": refit_every,
-            "refits": refits,
-            "in_process": True,
-        },
-        "wall_seconds": time.perf_counter() - started,
-        "version": __version__,
-        "trace": store.trace,
-    }
+    parameters = {"refit_every": refit_every, "refits": refits, "in_process": True}
+    return run_result(name, seed, n_items, int(days.size), store, calendar, started, parameters)
 
 
 def _logged(

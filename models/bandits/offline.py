@@ -134,6 +134,6 @@ def candidate_distribution(
             out[i, idx] = 1.0 / len(idx)
         return out
     d = int(log.contexts.shape[-1])
-    config.check_shape(k, d)
+    config.check_draws(k)
     stream = LoggedStream(log.contexts, log.actions, log.rewards, log.event_ids, log.eligible)
     return play_candidate(config.new_model(k, d), config.serving_rules(), stream, progress)

@@ -55,6 +55,29 @@ _STORED_BEFORE: dict[str, Any] = {
     "estimate_noise": _MODEL["estimate_noise"],
     "calibration_fraction": _SERVING.calibration_fraction,
 }
+# The bounds of each numeric parameter, as pydantic's Field takes them: the HTTP schema reads
+# them from here and PolicyConfig checks them, so every way in (HTTP, the in-process runs, the
+# offline evaluation) refuses the same values.
+BOUNDS: dict[str, dict[str, Any]] = {
+    "alpha": {"ge": 0.0, "le": 100.0},
+    "ridge": {"ge": 1e-6, "le": 1e6},
+    "refactor_every": {"ge": 1, "le": 100_000},
+    "min_calibration_points": {"ge": 2, "le": 1_000_000},
+    "quantile_clip": {"gt": 0.0, "lt": 0.5},
+    "seed": {"ge": 0, "le": 2**31 - 1},
+    "feature_bound": {"gt": 0.0, "le": MAX_FEATURE_BOUND},
+    "calibration_fraction": {"ge": 0.0, "le": 0.9},
+    "refit_every_n": {"ge": 1, "le": 10_000_000},
+    "refit_every_seconds": {"gt": 0.0},
+    "calibration_eval_fraction": {"gt": 0.0, "lt": 1.0},
+    "calibration_window": {"ge": 10, "le": 1_000_000},
+    "reward_window_seconds": {"gt": 0.0, "le": 30 * 86400.0},
+    "epsilon": {"ge": 0.0, "le": 1.0},
+    "temperature": {"gt": 0.0, "le": 1e12},
+    "thompson_draws": {"ge": 10, "le": 100_000},
+}
+_OPS = {"ge": (float.__ge__, ">="), "gt": (float.__gt__, ">"), "le": (float.__le__, "<="),
+        "lt": (float.__lt__, "<")}  # fmt: skip
 # the lifecycle's state, stored beside the parameters once it has been set
 _STATE = ("archived", "retired_arms")
 
@@ -108,24 +131,28 @@ class PolicyConfig:
     retired_arms: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        self._resolve()
         if self.algorithm not in ALGORITHMS:
             raise ModelInputError(f"algorithm must be one of {', '.join(ALGORITHMS)}")
+        self._check_bounds()
+        self._check_reward_rules()
+        self.model_config(1, 1)  # the model's and the exploration rule's own checks
+        self.exploration_rule()
+
+    def _resolve(self) -> None:
+        """The algorithm's defaults where ``None`` was given, sequences as tuples."""
         calibrated = self.algorithm == "callinucb"
         if self.estimate_noise is None:
             object.__setattr__(self, "estimate_noise", calibrated)
         if self.calibration_fraction is None:
             object.__setattr__(self, "calibration_fraction", 0.2 if calibrated else 0.0)
-        object.__setattr__(self, "reward_range", tuple(float(v) for v in self.reward_range))
+        object.__setattr__(self, "reward_range", tuple(self.reward_range))
         if self.retired_arms is not None:
             object.__setattr__(self, "retired_arms", tuple(self.retired_arms))
         if self.features is not None:
             object.__setattr__(self, "features", tuple(dict(f) for f in self.features))
-        self._check_choices()
-        self._check_reward_rules()
-        self.model_config(1, 1)  # the model's and the exploration rule's own checks
-        self.exploration_rule()
 
-    def _check_choices(self) -> None:
+    def _check_bounds(self) -> None:
         choices = {
             "calibration": get_args(Calibration),
             "refit_mode": get_args(RefitMode),
@@ -134,23 +161,22 @@ class PolicyConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ModelInputError(f"{name} must be one of {', '.join(allowed)}")
-        fraction = float(self.calibration_fraction or 0.0)
-        if not 0.0 <= fraction <= 0.9:
-            raise ModelInputError("calibration_fraction must be in [0, 0.9]")
-        if not 0.0 < self.calibration_eval_fraction < 1.0:
-            raise ModelInputError("calibration_eval_fraction must be in (0, 1)")
-        if self.refit_every_n < 1 or self.calibration_window < 1:
-            raise ModelInputError("refit_every_n and calibration_window must be at least 1")
-        if not (math.isfinite(self.refit_every_seconds) and self.refit_every_seconds > 0):
-            raise ModelInputError("refit_every_seconds must be finite and positive")
-        if not (math.isfinite(self.feature_bound) and 0 < self.feature_bound <= MAX_FEATURE_BOUND):
-            raise ModelInputError(f"feature_bound must be in (0, {MAX_FEATURE_BOUND:g}]")
+        for name, bounds in BOUNDS.items():
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ModelInputError(f"{name} must be a number")
+            if not math.isfinite(value):
+                raise ModelInputError(f"{name} must be finite")
+            for op, bound in bounds.items():
+                holds, sign = _OPS[op]
+                if not holds(float(value), float(bound)):
+                    raise ModelInputError(f"{name} must be {sign} {bound:g}")
 
     def _check_reward_rules(self) -> None:
         binary = self.reward_type == "binary"
         window, default = self.reward_window_seconds, self.default_reward
-        if window is not None and not (math.isfinite(window) and window > 0):
-            raise ModelInputError("reward_window_seconds must be finite and positive")
         if window is None and default is not None:
             raise ModelInputError(
                 "default_reward needs reward_window_seconds (when would it apply?)"
@@ -159,7 +185,9 @@ class PolicyConfig:
             raise ModelInputError("a binary policy's default_reward must be 0 or 1")
         if binary and self.multiple_rewards == "sum":
             raise ModelInputError("a binary policy cannot add rewards up (a sum of 0/1 is not 0/1)")
-        low, high = self.reward_range
+        if len(self.reward_range) != 2:
+            raise ModelInputError("reward_range must be [low, high] with low < high")
+        low, high = (float(v) for v in self.reward_range)
         if not (math.isfinite(low) and math.isfinite(high) and low < high):
             raise ModelInputError("reward_range must be [low, high] with low < high")
         if default is not None and not low <= default <= high:
@@ -173,29 +201,36 @@ class PolicyConfig:
 
     def check_shape(self, n_arms: int, n_features: int) -> None:
         """The memory bounds of a policy with ``n_arms`` arms of ``n_features`` features."""
+        self.check_draws(n_arms)
+        if n_arms * n_features**2 > MAX_MATRIX_ENTRIES:
+            raise ModelInputError(
+                f"arms x n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"
+            )
+
+    def check_draws(self, n_arms: int) -> None:
+        """Thompson's memory bound: the draws of one decision over ``n_arms`` arms."""
         if self.exploration == "thompson" and n_arms * self.thompson_draws > MAX_THOMPSON_CELLS:
             raise ModelInputError(
                 f"arms x thompson_draws must be at most {MAX_THOMPSON_CELLS} (the draws of "
                 f"one decision are held in memory; here {n_arms} x {self.thompson_draws}): "
                 "lower thompson_draws"
             )
-        if n_arms * n_features**2 > MAX_MATRIX_ENTRIES:
-            raise ModelInputError(
-                f"arms x n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"
-            )
 
     # -- the stored form ---------------------------------------------------------------------
 
     @classmethod
     def from_stored(cls, algorithm: str, stored: Mapping[str, Any]) -> PolicyConfig:
-        """A stored policy's configuration: the keys it has, the defaults for the ones a policy
-        stored before them lacks, and no other key (one a newer version wrote is ignored)."""
-        known = {f.name for f in dataclasses.fields(cls)} - {"algorithm"}
-        given = {**_STORED_BEFORE, **{k: v for k, v in stored.items() if k in known}}
-        for key in ("reward_range", "features", "retired_arms"):
-            if isinstance(given.get(key), list):
-                given[key] = tuple(given[key])
-        return cls(algorithm=algorithm, **given)  # type: ignore[arg-type]
+        """A stored policy's configuration, as it was stored: the keys it has (a null as the
+        key missing), the defaults for the ones a policy stored before them lacks, and no other
+        key (one a newer version wrote is ignored). Not checked against today's rules: a policy
+        the rules of its day accepted keeps serving (its model still checks itself)."""
+        given = {**_STORED_BEFORE, **{k: v for k, v in stored.items() if v is not None}}
+        config = object.__new__(cls)
+        for f in dataclasses.fields(cls):
+            value = algorithm if f.name == "algorithm" else given.get(f.name, f.default)
+            object.__setattr__(config, f.name, value)
+        config._resolve()
+        return config
 
     def to_stored(self) -> dict[str, Any]:
         """The stored form (JSON): every parameter, and the lifecycle's state once set."""
@@ -268,10 +303,11 @@ class PolicyConfig:
         )
 
     def reward_rules(self) -> RewardRules:
-        low, high = self.reward_range
+        low, high = (float(v) for v in self.reward_range)
+        window, default = self.reward_window_seconds, self.default_reward
         return RewardRules(
-            window=self.reward_window_seconds,
-            default=self.default_reward,
+            window=None if window is None else float(window),
+            default=None if default is None else float(default),
             combine=self.multiple_rewards,
             low=low,
             high=high,

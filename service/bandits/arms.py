@@ -113,9 +113,9 @@ def _store(
 ) -> PolicyOut:
     """Commit the arm change with its version: ``model`` stored within ``budget`` when it is
     not the serving one, else a version pointing at the newest one's blobs."""
-    config = policy.config.replace(retired_arms=tuple(retired))
     policy.arms = arms
-    policy.config = config
+    policy.params = {**policy.params, "retired_arms": retired}  # nothing else rewritten
+    config = policy.config
     flag_modified(policy, "arms")
     flag_modified(policy, "params")
     metrics: dict[str, Any] = {"arms": arms, "retired_arms": retired}

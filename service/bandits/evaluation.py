@@ -42,6 +42,12 @@ class CandidateSpec(PolicyParams):
         uniform)."""
         return None if self.algorithm == "uniform" else self.config(self.algorithm)
 
+    def stored_params(self) -> dict[str, Any]:
+        """Every parameter, defaults filled in, as a policy would store them (``uniform`` uses
+        none: its parameters as given, with LinUCB's algorithm-dependent defaults)."""
+        algorithm = "linucb" if self.algorithm == "uniform" else self.algorithm
+        return self.config(algorithm).to_stored()
+
 
 EstimatorName = Literal["dm", "ips", "snips", "dr"]
 
@@ -110,7 +116,7 @@ def evaluate_log(
             {
                 "name": spec.name,
                 "algorithm": spec.algorithm,
-                "params": _stored(spec.policy_config()),
+                "params": spec.stored_params(),
                 **evaluated,
             }
         )
@@ -128,10 +134,6 @@ def evaluate_log(
             }
         ),
     )
-
-
-def _stored(config: PolicyConfig | None) -> dict[str, Any]:
-    return {} if config is None else config.to_stored()
 
 
 def finite_json(value: Any) -> Any:

@@ -118,8 +118,10 @@ def archive(
         if bool(config.archived) == archived:
             state = "archived" if archived else "not archived"
             raise Conflict(f"policy {name!r} is already {state}")
-        policy.config = config = config.replace(archived=archived)
+        # the stored parameters as they are, the flag set (nothing else rewritten)
+        policy.params = {**policy.params, "archived": archived}
         flag_modified(policy, "params")
+        config = policy.config
         number = versions.add_unchanged_version(
             session, runtime, "archive" if archived else "unarchive", {"archived": archived}
         )

@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, model_validator
 
 from caldec.models.bandits.policy import (
-    MAX_FEATURE_BOUND,
+    BOUNDS,
     MAX_REWARD,
     MultipleRewards,
     PolicyConfig,
@@ -26,6 +26,14 @@ from caldec.service.core.schemas import (
 Reward = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-MAX_REWARD, le=MAX_REWARD)]
 ArmName = Name  # arms are names too (they reach the database and the logs)
 _D = PolicyConfig()  # every default of a policy's parameters is PolicyConfig's
+_UNSET = object()
+
+
+def _param(name: str, default: Any = _UNSET) -> Any:
+    """A parameter's field: its default (PolicyConfig's unless given) and its bounds
+    (``models.bandits.policy.BOUNDS``, which PolicyConfig checks as well)."""
+    value = getattr(_D, name) if default is _UNSET else default
+    return Field(default=value, **BOUNDS[name])
 
 
 # a category's text: no NUL or control characters (they reach the stored parameters)
@@ -69,21 +77,21 @@ class FeatureSpec(Strict):
 class PolicyParams(Strict):
     """Parameters of a policy; omitted ones take the documented defaults."""
 
-    alpha: FiniteFloat = Field(default=_D.alpha, ge=0.0, le=100.0)
-    ridge: FiniteFloat = Field(default=_D.ridge, ge=1e-6, le=1e6)
+    alpha: FiniteFloat = _param("alpha")
+    ridge: FiniteFloat = _param("ridge")
     # scale the bound by each arm's residual noise estimate (default: CalLinUCB yes, LinUCB no)
     estimate_noise: StrictBool | None = None
-    refactor_every: StrictInt = Field(default=_D.refactor_every, ge=1, le=100_000)
+    refactor_every: StrictInt = _param("refactor_every")
     # Input bounds, checked before anything is written: every context value must satisfy
     # |x| <= feature_bound, every reward must lie in reward_range (422 otherwise).
-    feature_bound: FiniteFloat = Field(default=_D.feature_bound, gt=0.0, le=MAX_FEATURE_BOUND)
+    feature_bound: FiniteFloat = _param("feature_bound")
     reward_range: tuple[Reward, Reward] = _D.reward_range
     # prequential: every reward trains the policy and is a calibration point, judged by the
     # forecast logged with its decision. holdout (Algorithm 1): each refit takes a fresh random
     # calibration_fraction of the window back out of a copy of the regression and calibrates on
     # its forecasts; the serving regression still learns from every reward.
     calibration: Calibration = _D.calibration
-    calibration_fraction: FiniteFloat | None = Field(default=None, ge=0.0, le=0.9)
+    calibration_fraction: FiniteFloat | None = _param("calibration_fraction", None)
     recalibrator: Literal["isotonic", "sigmoid", "sigmoid-logit"] = _D.recalibrator
     # continuous: Gaussian predictive forecast, quantile recalibration. binary: Bernoulli
     # forecast, Platt or isotonic calibration. auto: binary after the first 50 rewards if all
@@ -93,25 +101,23 @@ class PolicyParams(Strict):
     # how CalLinUCB's score is made from the recalibrated forecast (models/bandits/callinucb.py)
     score: Literal["scaled", "quantile", "mean"] = _D.score
     per_arm: StrictBool = _D.per_arm
-    min_calibration_points: StrictInt = Field(default=_D.min_calibration_points, ge=2, le=1_000_000)
-    quantile_clip: FiniteFloat = Field(default=_D.quantile_clip, gt=0.0, lt=0.5)
-    refit_every_n: StrictInt = Field(default=_D.refit_every_n, ge=1, le=10_000_000)
-    refit_every_seconds: FiniteFloat = Field(default=_D.refit_every_seconds, gt=0.0)
+    min_calibration_points: StrictInt = _param("min_calibration_points")
+    quantile_clip: FiniteFloat = _param("quantile_clip")
+    refit_every_n: StrictInt = _param("refit_every_n")
+    refit_every_seconds: FiniteFloat = _param("refit_every_seconds")
     # background: the server's worker refits (after N rewards or T seconds). inline: the reward
     # request that brings the N-th new calibration reward refits before it answers, so a
     # sequential replay is deterministic (no T trigger).
     refit_mode: RefitMode = _D.refit_mode
-    calibration_eval_fraction: FiniteFloat = Field(
-        default=_D.calibration_eval_fraction, gt=0.0, lt=1.0
-    )
+    calibration_eval_fraction: FiniteFloat = _param("calibration_eval_fraction")
     # [ours] the newest rewards a refit calibrates on: recent enough that their forecasts come
     # from a model like the serving one (older prequential forecasts are stale)
-    calibration_window: StrictInt = Field(default=_D.calibration_window, ge=10, le=1_000_000)
-    seed: StrictInt = Field(default=_D.seed, ge=0, le=2**31 - 1)
+    calibration_window: StrictInt = _param("calibration_window")
+    seed: StrictInt = _param("seed")
     # Reward semantics (README, "Reward windows"). No window: every reward is learned whenever
     # it arrives. With a window, an event's reward counts only if it arrives within this many
     # seconds of the decision; later ones are logged, not learned.
-    reward_window_seconds: FiniteFloat | None = Field(default=None, gt=0.0, le=30 * 86400.0)
+    reward_window_seconds: FiniteFloat | None = _param("reward_window_seconds", None)
     # learned for an event with no reward when its window closes (None: nothing is learned)
     default_reward: Reward | None = None
     # several rewards for one event: the earliest counts, or (with a window) their sum
@@ -122,9 +128,9 @@ class PolicyParams(Strict):
     # thompson: the top draw from each arm's (recalibrated) posterior, its probability a
     # Monte-Carlo estimate over thompson_draws draws seeded by the event.
     exploration: Literal["ucb", "epsilon", "softmax", "thompson"] = _D.exploration
-    epsilon: FiniteFloat = Field(default=_D.epsilon, ge=0.0, le=1.0)
-    temperature: FiniteFloat = Field(default=_D.temperature, gt=0.0, le=1e12)
-    thompson_draws: StrictInt = Field(default=_D.thompson_draws, ge=10, le=100_000)
+    epsilon: FiniteFloat = _param("epsilon")
+    temperature: FiniteFloat = _param("temperature")
+    thompson_draws: StrictInt = _param("thompson_draws")
     # named features: contexts may then be JSON objects {feature: value}, encoded in this order
     # into n_features columns (which must equal the schema's width)
     features: list[FeatureSpec] | None = Field(default=None, min_length=1, max_length=1000)

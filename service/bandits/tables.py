@@ -44,10 +44,6 @@ class PolicyRow(Base):
         """The stored parameters, read the one way (``PolicyConfig.from_stored``)."""
         return PolicyConfig.from_stored(self.algorithm, self.params)
 
-    @config.setter
-    def config(self, config: PolicyConfig) -> None:
-        self.params = config.to_stored()
-
 
 class DecisionRow(Base):
     """One ``/choose-arm`` answer, written before the answer is sent."""

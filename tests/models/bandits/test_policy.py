@@ -8,7 +8,7 @@ import pytest
 
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.linucb import LinUCB
-from caldec.models.bandits.policy import MAX_THOMPSON_CELLS, PolicyConfig
+from caldec.models.bandits.policy import BOUNDS, MAX_THOMPSON_CELLS, PolicyConfig
 from caldec.models.errors import ModelInputError
 
 FEATURES = (
@@ -88,3 +88,24 @@ def test_the_memory_bounds_refuse_one_arm_or_draw_too_many() -> None:
         config.check_shape(MAX_THOMPSON_CELLS // 1000 + 1, 10)
     with pytest.raises(ModelInputError, match="n_features"):
         PolicyConfig().check_shape(1000, 64)
+
+
+def test_a_stored_policy_loads_as_stored_even_where_todays_rules_refuse_it() -> None:
+    # an older schema let an unbounded default reward through; a null is a missing key
+    stored = {"reward_window_seconds": 60.0, "default_reward": 2e12, "reward_range": None}
+    with pytest.raises(ModelInputError, match="must lie in reward_range"):
+        PolicyConfig(reward_window_seconds=60.0, default_reward=2e12)
+    old = PolicyConfig.from_stored("linucb", stored)
+    assert old.default_reward == 2e12 and old.reward_range == PolicyConfig().reward_range
+    assert old.reward_rules().default == 2e12
+
+
+@pytest.mark.parametrize("name", sorted(BOUNDS))
+def test_every_bound_refuses_the_value_just_past_it(name: str) -> None:
+    for op, bound in BOUNDS[name].items():
+        past = {"ge": bound - 1e-3 * max(1, abs(bound)), "gt": bound,
+                "le": bound + 1e-3 * max(1, abs(bound)), "lt": bound}[op]  # fmt: skip
+        if isinstance(bound, int) and not isinstance(bound, bool):
+            past = {"ge": bound - 1, "le": bound + 1}.get(op, past)
+        with pytest.raises(ModelInputError, match=name):
+            PolicyConfig(**{name: past})

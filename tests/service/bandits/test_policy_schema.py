@@ -7,7 +7,7 @@ from typing import Any
 
 import pytest
 
-from caldec.models.bandits.policy import PolicyConfig
+from caldec.models.bandits.policy import BOUNDS, PolicyConfig
 from caldec.service.bandits.schemas import PolicyCreate, PolicyParams
 
 ARMS = [f"a{i}" for i in range(1000)]
@@ -49,3 +49,12 @@ def test_the_schema_refuses_what_the_configuration_refuses(given: dict[str, Any]
     config = {k: v for k, v in body.items() if k not in ("name", "arms", "n_features")}
     with pytest.raises(ValueError):
         PolicyConfig(**config).check_shape(len(body["arms"]), int(body["n_features"]))
+
+
+def test_the_schema_bounds_are_the_configurations() -> None:
+    fields = PolicyParams.model_fields
+    for name, bounds in BOUNDS.items():
+        found = {
+            op: getattr(m, op) for m in fields[name].metadata for op in bounds if hasattr(m, op)
+        }
+        assert found == bounds, name

@@ -154,11 +154,50 @@ def done_check(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | None = None) -> str:
+    """Table 1's page: the reward tables, the tuning check, the paired comparisons, the
+    calibration, the effective z and the timings."""
     policies = _policies(results)
-    seeds = len({r["seed"] for r in results})
     grid = {f"linucb-a{a:g}" for a in ALPHAS} | {f"callinucb-a{a:g}" for a in ALPHAS}
     main = [p for p in policies if p not in grid or p in (REFERENCE_LINUCB, REFERENCE_CALLINUCB)]
     lines = [
+        *_header(results, config),
+        "## Cumulative reward",
+        "",
+        *_table(results, "cumulative_reward", main),
+        "",
+        *_tuning_check(results),
+        *_comparisons(results, policies),
+        "## The alpha grids (cumulative reward)",
+        "",
+        *_table(results, "cumulative_reward", [p for p in policies if p in grid]),
+        "",
+        "## Regret against the oracle (expected reward)",
+        "",
+        *_table(results, "regret", main),
+        "",
+        "## Fraction of optimal choices",
+        "",
+        *_table(results, "optimal_fraction", main, digits=3),
+        "",
+        *_calibration(results, policies),
+        "## Wall time per 1,000 decisions (ms, select + update and bookkeeping, in process)",
+        "",
+        *_table(
+            results,
+            "ms_per_1000_decisions",
+            [p for p in policies if p not in (BEST_LINUCB, BEST_CALLINUCB)],
+        ),
+        "",
+    ]
+    plots = [w for w in (written or []) if w.endswith(".png")]
+    if plots:
+        lines += ["Plots: " + ", ".join(f"`{p}`" for p in plots) + ".", ""]
+    return "\n".join(lines)
+
+
+def _header(results: list[dict[str, Any]], config: Any) -> list[str]:
+    seeds = len({r["seed"] for r in results})
+    return [
         "# Table 1: contextual bandits, LinUCB vs CalLinUCB vs peers",
         "",
         f"caldec {results[0]['version'] if results else '?'}; {seeds} seeds; horizon "
@@ -170,10 +209,11 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
         "of the Gaussian predictive forecast, one isotonic recalibrator, the `quantile` score, "
         "a refit every 50 rewards); the other `callinucb-*` rows are ablations at alpha 1.",
         "",
-        "## Cumulative reward",
-        "",
-        *_table(results, "cumulative_reward", main),
-        "",
+    ]
+
+
+def _tuning_check(results: list[dict[str, Any]]) -> list[str]:
+    lines = [
         "## Does CalLinUCB(alpha 1) replace tuning alpha?",
         "",
         "`callinucb-a1` against `linucb-a1` (paired difference over seeds, with its standard "
@@ -189,8 +229,12 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
             f"{100 * row['gap_to_best_alpha']:+.1f}% | "
             f"{'yes' if row['within_3_percent_of_best'] else 'no'} |"
         )
-    lines += [
-        "",
+    return [*lines, ""]
+
+
+def _comparisons(results: list[dict[str, Any]], policies: list[str]) -> list[str]:
+    datasets = _datasets(results)
+    return [
         "## CalLinUCB(alpha) against LinUCB(alpha), paired, and best against best",
         "",
         "`better` or `worse` when the mean paired difference is more than two standard errors "
@@ -203,9 +247,9 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
         ),
         "",
         "Best alpha in hindsight, LinUCB: "
-        + ", ".join(f"{d} {_best_alpha(results, d)}" for d in _datasets(results))
+        + ", ".join(f"{d} {_best_alpha(results, d)}" for d in datasets)
         + "; CalLinUCB: "
-        + ", ".join(f"{d} {_best_alpha(results, d, BEST_CALLINUCB)}" for d in _datasets(results))
+        + ", ".join(f"{d} {_best_alpha(results, d, BEST_CALLINUCB)}" for d in datasets)
         + ".",
         "",
         "## Ablations against the shipped CalLinUCB (alpha 1, paired)",
@@ -216,18 +260,11 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
             + [("linucb-noise-a1", REFERENCE_CALLINUCB)],
         ),
         "",
-        "## The alpha grids (cumulative reward)",
-        "",
-        *_table(results, "cumulative_reward", [p for p in policies if p in grid]),
-        "",
-        "## Regret against the oracle (expected reward)",
-        "",
-        *_table(results, "regret", main),
-        "",
-        "## Fraction of optimal choices",
-        "",
-        *_table(results, "optimal_fraction", main, digits=3),
-        "",
+    ]
+
+
+def _calibration(results: list[dict[str, Any]], policies: list[str]) -> list[str]:
+    lines = [
         "## Calibration error (eq. 2, 20 thresholds) of the predictive forecast, second half",
         "",
         "PIT of each observed reward under the forecast that chose its arm, made before the "
@@ -244,7 +281,8 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
             cells.append(_cell(_values(results, dataset, p, "calibration_error_raw"), 4))
             cells.append(_cell(_values(results, dataset, p, "calibration_error_recalibrated"), 4))
         lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
-    lines += [
+    return [
+        *lines,
         "",
         "## Effective z of CalLinUCB after its last refit, at each alpha",
         "",
@@ -258,16 +296,4 @@ def markdown(results: list[dict[str, Any]], config: Any, written: list[str] | No
             digits=2,
         ),
         "",
-        "## Wall time per 1,000 decisions (ms, select + update and bookkeeping, in process)",
-        "",
-        *_table(
-            results,
-            "ms_per_1000_decisions",
-            [p for p in policies if p not in (BEST_LINUCB, BEST_CALLINUCB)],
-        ),
-        "",
     ]
-    plots = [w for w in (written or []) if w.endswith(".png")]
-    if plots:
-        lines += ["Plots: " + ", ".join(f"`{p}`" for p in plots) + ".", ""]
-    return "\n".join(lines)

@@ -42,6 +42,8 @@ def _horizon(rows: list[dict[str, Any]]) -> int:
 
 
 def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -> str:
+    """The comparison's page: each arm's totals, the paired differences, the calibration of
+    the forecast each arm planned with, and the artifact's own test metrics."""
     arms = list(dict.fromkeys(r["planner"] for r in rows))
     seeds = sorted({r["seed"] for r in rows})
     lines = [
@@ -60,9 +62,16 @@ def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -
             v = np.array(list(_values(rows, arm, key).values()))
             cells.append(f"{v.mean():,.{digits}f} ± {v.std():,.{digits}f}" if v.size else "-")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "Paired by seed (reward; wins out of seeds):", ""]
-    pairs = [("calibrated", other) for other in arms if other != "calibrated"]
-    for a, b in pairs:
+    lines += ["", "Paired by seed (reward; wins out of seeds):", "", *_paired(rows, arms)]
+    lines += _served_forecasts(rows, arms)
+    if forecast.get("test"):
+        lines += _forecast_test(forecast)
+    return "\n".join(lines) + "\n"
+
+
+def _paired(rows: list[dict[str, Any]], arms: list[str]) -> list[str]:
+    lines = []
+    for a, b in [("calibrated", other) for other in arms if other != "calibrated"]:
         va, vb = _values(rows, a, "reward"), _values(rows, b, "reward")
         common = sorted(set(va) & set(vb))
         if not common or a not in arms:
@@ -72,52 +81,60 @@ def markdown(rows: list[dict[str, Any]], forecast: dict[str, Any], title: str) -
         lines.append(
             f"- {a} − {b}: {diff.mean():+,.0f} (calibrated better on {wins} of {len(common)})"
         )
+    return lines
+
+
+def _served_forecasts(rows: list[dict[str, Any]], arms: list[str]) -> list[str]:
     served = [a for a in arms if any("forecast" in r for r in rows if r["planner"] == a)]
-    if served:
-        lines += [
-            "",
-            "The forecast each calibrated arm planned with, scored on the test days it was used "
-            "(eq. 2 per day ahead, mean over seeds):",
-            "",
-            "| arm | " + " | ".join(f"day {h}" for h in range(_horizon(rows))) + " |",
-            "|---|" + "---:|" * _horizon(rows),
-        ]
-        for arm in served:
-            eq2 = np.mean([r["forecast"]["eq2"] for r in rows if r["planner"] == arm], axis=0)
-            lines.append(f"| {arm} | " + " | ".join(f"{v:.3f}" for v in eq2) + " |")
-    test = forecast.get("test")
-    if test:
-        lines += [
-            "",
-            "Forecast on the test range, per day ahead (0 = the order's day): eq. 2 (0 is "
-            "perfect) of the randomized PIT and the share of demand above the 95% quantile "
-            "(5% if calibrated). Raw: the model's own Poisson; negbin: with its variance fit on "
-            "the calibration days; recalibrated: through the served isotonic recalibrators.",
-            "",
-            "| day ahead | eq. 2 raw | eq. 2 negbin | eq. 2 recalibrated | > q95 raw | "
-            "> q95 negbin | > q95 recal. | recalibrator served |",
-            "|---:|---:|---:|---:|---:|---:|---:|:---|",
-        ]
-        served = {d["day_ahead"]: d["served"] for d in forecast.get("recalibrator_check", [])}
-        for h in range(len(test["eq2_raw"])):
-            lines.append(
-                f"| {h} | {test['eq2_raw'][h]:.3f} | {test['eq2_negbin'][h]:.3f} | "
-                f"{test['eq2_recalibrated'][h]:.3f} | {100 * test['above_q95_raw'][h]:.1f}% | "
-                f"{100 * test['above_q95_negbin'][h]:.1f}% | "
-                f"{100 * test['above_q95_recalibrated'][h]:.1f}% | "
-                f"{'yes' if served.get(h) else 'no (identity)'} |"
-            )
-        corr = np.array(forecast.get("error_correlation", [[1.0]]))
-        off = corr[np.triu_indices_from(corr, 1)] if corr.size > 1 else np.array([0.0])
-        lines += [
-            "",
-            f"Mean log score on the test range: negative binomial {test['log_score_negbin']:.3f}, "
-            f"Poisson {test['log_score_poisson']:.3f}. Mean absolute error "
-            f"{test['mae']:,.2f} units, against {test['mae_rolling7']:,.2f} for the 7-day mean. "
-            f"Correlation of forecast errors across days ahead (normal scores, calibration "
-            f"days): {off.min():.2f} to {off.max():.2f}, mean {off.mean():.2f}.",
-        ]
-    return "\n".join(lines) + "\n"
+    if not served:
+        return []
+    lines = [
+        "",
+        "The forecast each calibrated arm planned with, scored on the test days it was used "
+        "(eq. 2 per day ahead, mean over seeds):",
+        "",
+        "| arm | " + " | ".join(f"day {h}" for h in range(_horizon(rows))) + " |",
+        "|---|" + "---:|" * _horizon(rows),
+    ]
+    for arm in served:
+        eq2 = np.mean([r["forecast"]["eq2"] for r in rows if r["planner"] == arm], axis=0)
+        lines.append(f"| {arm} | " + " | ".join(f"{v:.3f}" for v in eq2) + " |")
+    return lines
+
+
+def _forecast_test(forecast: dict[str, Any]) -> list[str]:
+    test = forecast["test"]
+    lines = [
+        "",
+        "Forecast on the test range, per day ahead (0 = the order's day): eq. 2 (0 is "
+        "perfect) of the randomized PIT and the share of demand above the 95% quantile "
+        "(5% if calibrated). Raw: the model's own Poisson; negbin: with its variance fit on "
+        "the calibration days; recalibrated: through the served isotonic recalibrators.",
+        "",
+        "| day ahead | eq. 2 raw | eq. 2 negbin | eq. 2 recalibrated | > q95 raw | "
+        "> q95 negbin | > q95 recal. | recalibrator served |",
+        "|---:|---:|---:|---:|---:|---:|---:|:---|",
+    ]
+    served = {d["day_ahead"]: d["served"] for d in forecast.get("recalibrator_check", [])}
+    for h in range(len(test["eq2_raw"])):
+        lines.append(
+            f"| {h} | {test['eq2_raw'][h]:.3f} | {test['eq2_negbin'][h]:.3f} | "
+            f"{test['eq2_recalibrated'][h]:.3f} | {100 * test['above_q95_raw'][h]:.1f}% | "
+            f"{100 * test['above_q95_negbin'][h]:.1f}% | "
+            f"{100 * test['above_q95_recalibrated'][h]:.1f}% | "
+            f"{'yes' if served.get(h) else 'no (identity)'} |"
+        )
+    corr = np.array(forecast.get("error_correlation", [[1.0]]))
+    off = corr[np.triu_indices_from(corr, 1)] if corr.size > 1 else np.array([0.0])
+    return [
+        *lines,
+        "",
+        f"Mean log score on the test range: negative binomial {test['log_score_negbin']:.3f}, "
+        f"Poisson {test['log_score_poisson']:.3f}. Mean absolute error "
+        f"{test['mae']:,.2f} units, against {test['mae_rolling7']:,.2f} for the 7-day mean. "
+        f"Correlation of forecast errors across days ahead (normal scores, calibration "
+        f"days): {off.min():.2f} to {off.max():.2f}, mean {off.mean():.2f}.",
+    ]
 
 
 def plot(rows: list[dict[str, Any]], forecast: dict[str, Any], out: Path) -> Path:

@@ -95,54 +95,21 @@ def true_demand(config: SynthConfig) -> TrueDemand:
 def _generate(
     config: SynthConfig,
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame, TrueDemand]:
+    """Every file's table and the true demand, from one generator seeded by ``config.seed``
+    (drawn in a fixed order: the items, the demand's shape, each store's days, the classes)."""
     rng = np.random.default_rng(config.seed)
     dates = pd.date_range(config.start, config.end, freq="D")
-    n_days, n_items, n_stores = dates.size, config.n_items, config.n_stores
+    n_items = config.n_items
     item_nbr = np.sort(rng.choice(np.arange(100_000, 2_200_000), n_items, replace=False))
     families = rng.choice(FAMILIES, n_items)
-    level = rng.lognormal(mean=1.0, sigma=1.2, size=n_items)  # some items sell < 1 a day
-    store_size = rng.lognormal(mean=0.0, sigma=0.4, size=n_stores)
-    t = np.arange(n_days) / 365.25
-    trend = 1.0 + 0.05 * t
-    dow = dates.day_of_week.to_numpy()
-    weekly_shape = np.array([0.9, 0.85, 0.85, 0.9, 1.05, 1.3, 1.25])
-    weekly_amp = rng.uniform(0.5, 1.5, n_items)
-    weekly = 1.0 + weekly_amp[None, :] * (weekly_shape[dow][:, None] - 1.0)
-    phase = rng.uniform(0, 2 * np.pi, n_items)
-    yearly = 1.0 + rng.uniform(0.05, 0.3, n_items)[None, :] * np.sin(
-        2 * np.pi * dates.day_of_year.to_numpy()[:, None] / 365.25 + phase[None, :]
-    )
-    payday_days = (dates.day == 15) | dates.is_month_end
-    after_payday = (dates.day == 16) | (dates.day == 1)
-    payday = np.where(payday_days, 1.2, np.where(after_payday, 1.1, 1.0))
     holiday, closed = _holiday_factor(dates)
-    base = level[None, :] * trend[:, None] * weekly * yearly * (payday * holiday)[:, None]
-    rows = []
-    means = []
-    promo_known = dates >= pd.Timestamp("2014-04-01")
-    for s in range(n_stores):
-        promo = rng.uniform(size=(n_days, n_items)) < config.promo_rate
-        lift = np.where(promo, rng.uniform(1.3, 2.0, size=(n_days, n_items)), 1.0)
-        mean = base * store_size[s] * lift
-        means.append(np.where(closed[:, None], 0.0, mean))
-        p = config.dispersion / (config.dispersion + mean)
-        sales = rng.negative_binomial(config.dispersion, p).astype(np.float64)
-        sales[closed, :] = 0.0
-        returns = rng.uniform(size=sales.shape) < config.return_rate
-        sales[returns] = -rng.integers(1, 4, size=int(returns.sum())).astype(np.float64)
-        day_idx, item_idx = np.nonzero(sales)
-        frame = pd.DataFrame(
-            {
-                "date": dates[day_idx].strftime("%Y-%m-%d"),
-                "store_nbr": s + 1,
-                "item_nbr": item_nbr[item_idx],
-                "unit_sales": sales[day_idx, item_idx],
-                "onpromotion": pd.Series(promo[day_idx, item_idx], dtype=object).where(
-                    promo_known[day_idx], None
-                ),
-            }
-        )
+    base, store_size = _base_demand(dates, holiday, n_items, config.n_stores, rng)
+    rows, means = [], []
+    for s in range(config.n_stores):
+        frame, mean = _store_sales(config, dates, item_nbr, base * store_size[s], closed, rng)
+        frame.insert(1, "store_nbr", s + 1)
         rows.append(frame)
+        means.append(mean)
     train = pd.concat(rows, ignore_index=True).sort_values(
         ["date", "store_nbr", "item_nbr"], kind="stable"
     )
@@ -155,8 +122,77 @@ def _generate(
             "perishable": [int(f in PERISHABLE_FAMILIES) for f in families],
         }
     )
+    truth = TrueDemand(dates, item_nbr, np.stack(means), config.dispersion)
+    return train, items, _holidays_table(dates, holiday, closed), truth
+
+
+def _base_demand(
+    dates: pd.DatetimeIndex,
+    holiday: np.ndarray,
+    n_items: int,
+    n_stores: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each day's mean demand per item before stores and promotions ``(days, items)``, and
+    each store's size: level x trend x weekly x yearly x payday x holiday."""
+    level = rng.lognormal(mean=1.0, sigma=1.2, size=n_items)  # some items sell < 1 a day
+    store_size = rng.lognormal(mean=0.0, sigma=0.4, size=n_stores)
+    t = np.arange(dates.size) / 365.25
+    trend = 1.0 + 0.05 * t
+    dow = dates.day_of_week.to_numpy()
+    weekly_shape = np.array([0.9, 0.85, 0.85, 0.9, 1.05, 1.3, 1.25])
+    weekly_amp = rng.uniform(0.5, 1.5, n_items)
+    weekly = 1.0 + weekly_amp[None, :] * (weekly_shape[dow][:, None] - 1.0)
+    phase = rng.uniform(0, 2 * np.pi, n_items)
+    yearly = 1.0 + rng.uniform(0.05, 0.3, n_items)[None, :] * np.sin(
+        2 * np.pi * dates.day_of_year.to_numpy()[:, None] / 365.25 + phase[None, :]
+    )
+    payday_days = (dates.day == 15) | dates.is_month_end
+    after_payday = (dates.day == 16) | (dates.day == 1)
+    payday = np.where(payday_days, 1.2, np.where(after_payday, 1.1, 1.0))
+    days = (payday * holiday)[:, None]
+    return level[None, :] * trend[:, None] * weekly * yearly * days, store_size
+
+
+def _store_sales(
+    config: SynthConfig,
+    dates: pd.DatetimeIndex,
+    item_nbr: np.ndarray,
+    base: np.ndarray,
+    closed: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """One store's sales rows (promotions, negative binomial demand, returns; ``onpromotion``
+    unknown before April 2014, as in Favorita) and its true mean demand."""
+    n_days, n_items = base.shape
+    promo = rng.uniform(size=(n_days, n_items)) < config.promo_rate
+    lift = np.where(promo, rng.uniform(1.3, 2.0, size=(n_days, n_items)), 1.0)
+    mean = base * lift
+    p = config.dispersion / (config.dispersion + mean)
+    sales = rng.negative_binomial(config.dispersion, p).astype(np.float64)
+    sales[closed, :] = 0.0
+    returns = rng.uniform(size=sales.shape) < config.return_rate
+    sales[returns] = -rng.integers(1, 4, size=int(returns.sum())).astype(np.float64)
+    day_idx, item_idx = np.nonzero(sales)
+    promo_known = dates >= pd.Timestamp("2014-04-01")
+    frame = pd.DataFrame(
+        {
+            "date": dates[day_idx].strftime("%Y-%m-%d"),
+            "item_nbr": item_nbr[item_idx],
+            "unit_sales": sales[day_idx, item_idx],
+            "onpromotion": pd.Series(promo[day_idx, item_idx], dtype=object).where(
+                promo_known[day_idx], None
+            ),
+        }
+    )
+    return frame, np.where(closed[:, None], 0.0, mean)
+
+
+def _holidays_table(
+    dates: pd.DatetimeIndex, holiday: np.ndarray, closed: np.ndarray
+) -> pd.DataFrame:
     md = dates.strftime("%m-%d")
-    holidays = pd.DataFrame(
+    return pd.DataFrame(
         {
             "date": dates[holiday != 1.0].strftime("%Y-%m-%d").tolist()
             + dates[closed].strftime("%Y-%m-%d").tolist(),
@@ -168,8 +204,6 @@ def _generate(
             "transferred": False,
         }
     )
-    truth = TrueDemand(dates, item_nbr, np.stack(means), config.dispersion)
-    return train, items, holidays, truth
 
 
 SYNTH_FILE = "synth.json"  # the generator's configuration, beside the files it wrote

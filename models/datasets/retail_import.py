@@ -141,6 +141,37 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
     if spec.column("units") not in frame:
         raise ModelInputError(f"the file needs a {spec.column('units')!r} column")
     start, weekly = _period_start(frame, spec)
+    table = _checked_table(frame, spec, start)
+    stores = {s: k + 1 for k, s in enumerate(sorted(table["store"].unique()))}
+    items = {s: k + 1 for k, s in enumerate(sorted(table["item"].unique()))}
+    table["store_nbr"], table["item_nbr"] = table["store"].map(stores), table["item"].map(items)
+    table = table.sort_values(["store_nbr", "item_nbr", "start"], kind="stable").reset_index(
+        drop=True
+    )
+    gaps = _gaps(table, weekly)
+    if weekly:
+        table = _spread_weeks(table, spec)
+    summary = {
+        "frequency": "weekly" if weekly else "daily",
+        "rows": int(len(frame)),
+        "first_day": str(table["start"].min().date()),
+        "last_day": str(table["start"].max().date()),
+        "stores": {str(v): k for k, v in stores.items()},
+        "items": {str(v): k for k, v in items.items()},
+        "gaps": gaps,
+        "spec": {
+            **asdict(spec),
+            "columns": dict(spec.columns),
+            "day_weights": list(spec.day_weights),
+        },
+    }
+    return {**_favorita_tables(table, list(items.values()), spec), "summary": summary}
+
+
+def _checked_table(frame: pd.DataFrame, spec: ImportSpec, start: pd.Series) -> pd.DataFrame:
+    """One row per input line: period start, store, item, units, promotion share and (when
+    the file has one) price, each checked; a second row for a store, item and period is
+    refused."""
     store, item = _labels(frame, spec, "store"), _labels(frame, spec, "item")
     units = _numbers(frame, spec.column("units"), "number of units")
     if np.any(units < 0):
@@ -170,12 +201,11 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
     if twice.any():
         row = int(np.flatnonzero(twice.to_numpy())[0]) + 2
         raise ModelInputError(f"line {row}: a second row for the same store, item and period")
-    stores = {s: k + 1 for k, s in enumerate(sorted(table["store"].unique()))}
-    items = {s: k + 1 for k, s in enumerate(sorted(table["item"].unique()))}
-    table["store_nbr"], table["item_nbr"] = table["store"].map(stores), table["item"].map(items)
-    table = table.sort_values(["store_nbr", "item_nbr", "start"], kind="stable").reset_index(
-        drop=True
-    )
+    return table
+
+
+def _gaps(table: pd.DataFrame, weekly: bool) -> dict[str, list[str]]:
+    """Each series' missing periods (weeks must also start 7 days apart)."""
     step = 7 if weekly else 1
     gaps: dict[str, list[str]] = {}
     for (s, i), group in table.groupby(["store", "item"], sort=True):
@@ -190,18 +220,28 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
         missing = expected.difference(pd.DatetimeIndex(group["start"]))
         if missing.size:
             gaps[f"{s} / {i}"] = [str(d.date()) for d in missing]
-    if weekly:
-        rng = np.random.default_rng(spec.seed)
-        weights = np.asarray(spec.day_weights, dtype=np.float64)
-        split = rng.multinomial(table["units"].to_numpy().astype(np.int64), weights / weights.sum())
-        days = np.repeat(table.index.to_numpy(), 7)
-        daily = table.loc[days].reset_index(drop=True)
-        offset = np.tile(np.arange(7), len(table))
-        # week numbers start on ``start`` whatever its weekday: day k of the week is start + k
-        daily["start"] = daily["start"] + pd.to_timedelta(offset, unit="D")
-        weekday = daily["start"].dt.day_of_week.to_numpy()
-        daily["units"] = _by_weekday(split, table, weekday)
-        table = daily
+    return gaps
+
+
+def _spread_weeks(table: pd.DataFrame, spec: ImportSpec) -> pd.DataFrame:
+    """Each week's units spread over its 7 days by the seeded multinomial (``day_weights``)."""
+    rng = np.random.default_rng(spec.seed)
+    weights = np.asarray(spec.day_weights, dtype=np.float64)
+    split = rng.multinomial(table["units"].to_numpy().astype(np.int64), weights / weights.sum())
+    days = np.repeat(table.index.to_numpy(), 7)
+    daily = table.loc[days].reset_index(drop=True)
+    offset = np.tile(np.arange(7), len(table))
+    # week numbers start on ``start`` whatever its weekday: day k of the week is start + k
+    daily["start"] = daily["start"] + pd.to_timedelta(offset, unit="D")
+    weekday = daily["start"].dt.day_of_week.to_numpy()
+    daily["units"] = _by_weekday(split, table, weekday)
+    return daily
+
+
+def _favorita_tables(
+    table: pd.DataFrame, item_numbers: list[int], spec: ImportSpec
+) -> dict[str, pd.DataFrame | None]:
+    """``train`` (the days with sales), ``items`` and ``prices`` (``None`` without prices)."""
     train = pd.DataFrame(
         {
             "date": table["start"].dt.strftime("%Y-%m-%d"),
@@ -217,14 +257,14 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
     train.insert(0, "id", np.arange(len(train)))
     item_table = pd.DataFrame(
         {
-            "item_nbr": list(items.values()),
+            "item_nbr": item_numbers,
             "family": "IMPORTED",
             "class": 0,
             "perishable": int(spec.perishable),
         }
     )
     prices = None
-    if price is not None:
+    if "price" in table:
         prices = pd.DataFrame(
             {
                 "date": table["start"].dt.strftime("%Y-%m-%d"),
@@ -233,21 +273,7 @@ def import_sales(frame: pd.DataFrame, spec: ImportSpec) -> dict[str, Any]:
                 "price": table["price"].astype(float),
             }
         )
-    summary = {
-        "frequency": "weekly" if weekly else "daily",
-        "rows": int(len(frame)),
-        "first_day": str(table["start"].min().date()),
-        "last_day": str(table["start"].max().date()),
-        "stores": {str(v): k for k, v in stores.items()},
-        "items": {str(v): k for k, v in items.items()},
-        "gaps": gaps,
-        "spec": {
-            **asdict(spec),
-            "columns": dict(spec.columns),
-            "day_weights": list(spec.day_weights),
-        },
-    }
-    return {"train": train, "items": item_table, "prices": prices, "summary": summary}
+    return {"train": train, "items": item_table, "prices": prices}
 
 
 def _by_weekday(

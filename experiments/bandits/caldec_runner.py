@@ -52,17 +52,13 @@ def run_caldec(
     policy = ServedPolicy(
         model=config.new_model(len(task.arms), task.n_features), serving=config.serving_rules()
     )
-    model = policy.model
-    calibrated = isinstance(model, CalLinUCB)
     prefix = event_prefix or name
     n, k = task.n_rounds, len(task.arms)
     chosen = np.empty(n, dtype=np.int64)
     chosen_mean, chosen_fstd = np.empty(n), np.empty(n)
-    swaps: list[tuple[int, RefitOutcome]] = []
+    swaps: list[tuple[int, RefitOutcome]] = []  # (rounds played, the refit swapped in then)
     recorded = {key: np.empty((n, k)) for key in ("mean", "expected", "std", "z")}
     window = CalibrationWindow()
-    z_trace: list[tuple[int, list[float]]] = []
-    refits = 0
     start = time.perf_counter()
     for t in range(n):
         x = task.contexts[t]
@@ -73,40 +69,48 @@ def run_caldec(
         chosen_mean[t] = s.mean[arm]
         chosen_fstd[t] = s.forecast_std[arm] if s.forecast_std is not None else 1.0
         if record_scores:
-            _record(recorded, t, s, model.config.alpha)
+            _record(recorded, t, s, policy.model.config.alpha)
         policy.learn(arm, x, reward)
         if not policy.recalibrates:
             continue
         window.add(event, arm, x, reward, s.mean[arm], chosen_fstd[t])
-        if not policy.refit_count_reached():
-            continue
-        policy.refit_mark = policy.n_calibration
-        try:
-            assert isinstance(model, CalLinUCB)
-            outcome = policy.fit_candidate(model, window.log(policy))
-        except RefitNotPossible:
-            continue
-        if outcome.accepted:
-            policy.adopt(outcome)
+        outcome = _refit_if_due(policy, window)
+        if outcome is not None:
             swaps.append((t + 1, outcome))
-            refits += 1
-            z_trace.append((t + 1, [float(z) for z in outcome.metrics["exploration_z"]]))
-    seconds = time.perf_counter() - start
-    rewards = task.rewards[np.arange(n), chosen]
-    trace = Trace(chosen=chosen, seconds=seconds, n_refits=refits)
-    if calibrated and isinstance(model, CalLinUCB):
+    trace = Trace(chosen=chosen, seconds=time.perf_counter() - start, n_refits=len(swaps))
+    model = policy.model
+    if isinstance(model, CalLinUCB):
         kind = model.reward_type()
         trace.reward_type = kind
+        rewards = task.rewards[np.arange(n), chosen]
         trace.pit_raw, trace.pit_recal = _pits(
             model, kind, chosen, chosen_mean, chosen_fstd, rewards, swaps, seed
         )
-        trace.z_trace = z_trace
+        trace.z_trace = [(t, [float(z) for z in o.metrics["exploration_z"]]) for t, o in swaps]
     if record_scores:
         trace.scores_mean = recorded["mean"]
         trace.scores_expected = recorded["expected"]
         trace.scores_std = recorded["std"]
         trace.scores_z = recorded["z"]
     return trace
+
+
+def _refit_if_due(policy: ServedPolicy, window: CalibrationWindow) -> RefitOutcome | None:
+    """At every ``refit_every_n``-th calibration reward, as the server's inline mode: fit a
+    candidate on the window's log and swap it in when accepted (the accepted outcome)."""
+    if not policy.refit_count_reached():
+        return None
+    policy.refit_mark = policy.n_calibration
+    model = policy.model
+    assert isinstance(model, CalLinUCB)
+    try:
+        outcome = policy.fit_candidate(model, window.log(policy))
+    except RefitNotPossible:
+        return None
+    if not outcome.accepted:
+        return None
+    policy.adopt(outcome)
+    return outcome
 
 
 def _record(recorded: dict[str, Any], t: int, s: Any, alpha: float) -> None:

@@ -74,13 +74,6 @@ def evaluate_log(
     """Every candidate's estimates on ``log`` (rounds without a propensity are left out, with
     a note; a log with none is refused). ``check`` is called between phases and every 1,000
     rounds a candidate plays: what it raises stops the evaluation (a cancel, a time limit)."""
-
-    def checked(name: str, i: int) -> None:
-        if progress is not None:
-            progress(name, i)
-        if check is not None:
-            check()
-
     stop = check or (lambda: None)
     start = time.perf_counter()
     usable = log.usable()
@@ -101,23 +94,15 @@ def evaluate_log(
     results = []
     for spec in request.candidates:
         stop()
-        step = (
-            None
-            if progress is None and check is None
-            else (lambda i, name=spec.name: checked(name, i))
-        )
-        try:
-            dist = candidate_distribution(spec.policy_config(), usable, step)
-        except ModelInputError as exc:
-            raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
+        played = _played(spec, usable, progress, check)
         stop()
-        evaluated = evaluate_candidate(feedback, dist, q, tuple(request.estimators), bootstrap)
+        estimates = evaluate_candidate(feedback, played, q, tuple(request.estimators), bootstrap)
         results.append(
             {
                 "name": spec.name,
                 "algorithm": spec.algorithm,
                 "params": spec.stored_params(),
-                **evaluated,
+                **estimates,
             }
         )
     return cast(
@@ -134,6 +119,27 @@ def evaluate_log(
             }
         ),
     )
+
+
+def _played(
+    spec: CandidateSpec,
+    usable: BanditLog,
+    progress: Callable[[str, int], None] | None,
+    check: Callable[[], None] | None,
+) -> np.ndarray:
+    """The candidate's action distribution along the log, reporting every 1,000 rounds."""
+
+    def step(i: int) -> None:
+        if progress is not None:
+            progress(spec.name, i)
+        if check is not None:
+            check()
+
+    watched = None if progress is None and check is None else step
+    try:
+        return candidate_distribution(spec.policy_config(), usable, watched)
+    except ModelInputError as exc:
+        raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
 
 
 def finite_json(value: Any) -> Any:

@@ -158,8 +158,8 @@ def replay_inventory(
     """
     from rich.console import Console
 
-    from caldec.experiments.inventory.arms import ArmError, check_arms, run_arm
-    from caldec.experiments.inventory.replay import progress_bar
+    from caldec.experiments.inventory.arms import ArmError, check_arms
+    from caldec.experiments.inventory.replays import replay_arms, served_recalibrators
     from caldec.experiments.inventory.report import write
     from caldec.experiments.inventory.runlog import ReplayError, RunLog
     from caldec.models.datasets.favorita import load_panel
@@ -186,35 +186,17 @@ def replay_inventory(
     console = Console()
     panel = load_panel(data, n_items=items, calendar=calendar)
     known = load_known_ahead(data, panel)
-    rows = []
-    running = False
-    runs = None
+    running, runs = False, None
     try:
         runs = RunLog(out / "runs.jsonl", resume=resume)
-        runs.check(len(panel.items), asdict(rules), calendar)
+        runs.check(len(panel.items), asdict(rules), calendar)  # the log is this replay's
         running = True
-        planned = [(name, seed) for seed in range(first_seed, first_seed + seeds) for name in arms]
-        kept = sum(1 for key in planned if key in runs.done)
-        with progress_bar(console) as progress:
-            # a resumed replay's overall bar starts at the runs kept on disk
-            overall = progress.add_task(
-                f"replay ({kept} runs kept)", total=len(planned), completed=kept
-            )
-            for seed in range(first_seed, first_seed + seeds):
-                for name in arms:
-                    if (name, seed) in runs.done:
-                        console.print(f"{name} seed {seed}: kept from {runs.path}")
-                        rows.append(runs.done[(name, seed)])
-                        continue
-                    attempt = runs.start(name, seed)
-                    row = run_arm(
-                        name, seed, attempt, panel=panel, data=data, url=url, rules=rules,
-                        run=run, concurrency=concurrency, calendar=calendar, model=model,
-                        refit_every=refit_every, progress=progress, known=known,
-                    )  # fmt: skip
-                    runs.finish(row)
-                    rows.append(row)
-                    progress.advance(overall)
+        rows = replay_arms(
+            arms, range(first_seed, first_seed + seeds), runs, panel=panel, rules=rules,
+            calendar=calendar, console=console, data=data, url=url, run=run,
+            concurrency=concurrency, model=model, refit_every=refit_every,
+            known=known,
+        )  # fmt: skip
     except (ReplayError, ArmError) as exc:
         typer.echo(f"replay failed: {exc}", err=True)
         if running and runs is not None and runs.done:
@@ -223,15 +205,4 @@ def replay_inventory(
                 err=True,
             )
         raise typer.Exit(1) from exc
-    recalibrators = None
-    if model is not None:
-        meta = model.with_suffix(".json")
-        if meta.is_file() and json.loads(meta.read_text()).get("recipe") == "count-gbm":
-            from caldec.models.inventory import count_artifact
-
-            recalibrators = list(count_artifact.load(model).recalibrators)
-        else:
-            from caldec.models.inventory.forecaster import load
-
-            recalibrators = list(load(model).model.recalibrators_)
-    write(rows, panel, out, console, recalibrators)
+    write(rows, panel, out, console, served_recalibrators(model))

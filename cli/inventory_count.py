@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -101,7 +102,13 @@ def inventory_compare(
     from rich.progress import Progress
 
     from caldec.experiments.inventory.count_arms import FORECAST_ARMS, TRUTH_ARMS, run_count_arm
-    from caldec.experiments.inventory.count_compare import append_run, done_runs, write
+    from caldec.experiments.inventory.count_compare import (
+        ArmFailed,
+        done_runs,
+        mean_rewards,
+        run_arms,
+        write,
+    )
     from caldec.models.datasets.favorita import load_panel
     from caldec.models.datasets.favorita_synth import true_demand, written_config
     from caldec.models.datasets.known_ahead import load_known_ahead
@@ -150,32 +157,18 @@ def inventory_compare(
     if any(r["parameters"]["planner"].get("optimizer") != optimizer for r in rows):
         typer.echo(f"{log} holds runs of another --optimizer: choose another --out", err=True)
         raise typer.Exit(2)
-    done = {(r["planner"], r["seed"]) for r in rows}
-    with Progress() as progress:
-        for s in range(seeds):
-            for arm in names:
-                if (arm, s) in done:
-                    continue
-                try:
-                    row = run_count_arm(
-                        arm, s, panel, known, model, PAPER_RULES, calendar, planner,
-                        truth=truth, progress=progress,
-                    )  # fmt: skip
-                except Exception as exc:
-                    typer.echo(f"arm {arm} seed {s} failed: {exc}", err=True)
-                    raise typer.Exit(1) from exc
-                append_run(log, row)
-                rows.append(row)
+
+    def play(arm: str, s: int, progress: Progress) -> dict[str, Any]:
+        return run_count_arm(
+            arm, s, panel, known, model, PAPER_RULES, calendar, planner,
+            truth=truth, progress=progress,
+        )  # fmt: skip
+
+    try:
+        run_arms(names, seeds, rows, log, play)
+    except ArmFailed as exc:
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(1) from exc
     for path in write(rows, model.metrics, out, title):
         typer.echo(f"wrote {path}")
-    typer.echo(
-        json.dumps(
-            {
-                a: float(
-                    sum(r["metrics"]["reward"] for r in rows if r["planner"] == a)
-                    / max(1, sum(r["planner"] == a for r in rows))
-                )
-                for a in names
-            }
-        )
-    )
+    typer.echo(json.dumps(mean_rewards(rows, names)))

@@ -10,10 +10,12 @@ table, paired comparisons by seed, the forecast's held-out calibration per day a
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.progress import Progress
 
 ROW_KEYS = (
     ("Shipped", "shipped", 0), ("Wasted", "wasted", 0), ("Stockouts", "stockouts", 0),
@@ -178,3 +180,41 @@ def write(
         out / "results.md",
         plot(rows, forecast, out),
     ]
+
+
+class ArmFailed(RuntimeError):
+    """One arm and seed failed (the message names them); the finished runs are in the log."""
+
+
+def run_arms(
+    names: list[str],
+    seeds: int,
+    rows: list[dict[str, Any]],
+    log: Path,
+    play: Callable[[str, int, Progress], dict[str, Any]],
+) -> None:
+    """Every (arm, seed) not in ``rows`` yet, seed by seed: ``play`` runs one, and its row is
+    appended to ``log`` and ``rows`` at once (so ``--resume`` keeps it)."""
+    done = {(r["planner"], r["seed"]) for r in rows}
+    with Progress() as progress:
+        for s in range(seeds):
+            for arm in names:
+                if (arm, s) in done:
+                    continue
+                try:
+                    row = play(arm, s, progress)
+                except Exception as exc:
+                    raise ArmFailed(f"arm {arm} seed {s} failed: {exc}") from exc
+                append_run(log, row)
+                rows.append(row)
+
+
+def mean_rewards(rows: list[dict[str, Any]], names: list[str]) -> dict[str, float]:
+    """Each arm's reward, the mean over its seeds."""
+    return {
+        a: float(
+            sum(r["metrics"]["reward"] for r in rows if r["planner"] == a)
+            / max(1, sum(r["planner"] == a for r in rows))
+        )
+        for a in names
+    }

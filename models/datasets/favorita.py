@@ -126,9 +126,30 @@ def load_favorita(
         train = gz
     if n_items < 1:
         raise ModelInputError("n_items must be at least 1")
+    top, stores, sold = _top_sellers(train, n_items, start, rank_end, store, by_store)
+    # by store: each top item in every store that sold it on the ranking days, item-major
+    series = (
+        [(s, i) for i in top for s in stores if (s, i) in sold] if stores else [(0, i) for i in top]
+    )
+    dates = pd.date_range(start, end, freq="D")
+    demand, returns = _daily_sales(train, store, (start, end), dates, top, series, bool(stores))
+    perishable = np.zeros(len(series), dtype=bool)
+    if items_file.is_file():
+        info = pd.read_csv(items_file).set_index("item_nbr")
+        perishable = np.array([bool(info["perishable"].get(i, 0)) for _, i in series])
+    items = [i for _, i in series]
+    by = [s for s, _ in series] if stores else None
+    return SalesPanel(dates, items, demand, returns, perishable, by)
+
+
+def _top_sellers(
+    train: Path, n_items: int, start: str, rank_end: str, store: int | None, by_store: bool
+) -> tuple[list[int], list[int] | None, set[tuple[int, int]]]:
+    """The ``n_items`` items that sold most on ``start..rank_end``, the stores seen (by
+    store) and the (store, item) pairs that sold on those days."""
     totals: pd.Series = pd.Series(dtype="float64")
     seen_stores: set[int] = set()
-    sold: set[tuple[int, int]] = set()  # (store, item) pairs with sales on the ranking days
+    sold: set[tuple[int, int]] = set()
     for chunk in _chunks(train, store, start, rank_end):
         positive = chunk[chunk["unit_sales"] > 0]
         totals = totals.add(positive.groupby("item_nbr")["unit_sales"].sum(), fill_value=0.0)
@@ -141,22 +162,29 @@ def load_favorita(
     if totals.empty:
         raise ModelInputError(f"no sales between {start} and {rank_end}")
     top = [int(i) for i in totals.sort_values(ascending=False, kind="stable").index[:n_items]]
-    stores = sorted(seen_stores) if by_store else None
-    # by store: each top item in every store that sold it on the ranking days, item-major
-    series = (
-        [(s, i) for i in top for s in stores if (s, i) in sold] if stores else [(0, i) for i in top]
-    )
-    dates = pd.date_range(start, end, freq="D")
+    return top, sorted(seen_stores) if by_store else None, sold
+
+
+def _daily_sales(
+    train: Path,
+    store: int | None,
+    days: tuple[str, str],
+    dates: pd.DatetimeIndex,
+    top: list[int],
+    series: list[tuple[int, int]],
+    by_store: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each series' daily units sold and returned ``(days, series)``."""
     item_at = {item: j for j, item in enumerate(top)}
     column = {s * 10_000_000 + i: k for k, (s, i) in enumerate(series)}  # item_nbr < 1e7
     demand = np.zeros((dates.size, len(series)))
     returns = np.zeros((dates.size, len(series)))
-    for chunk in _chunks(train, store, start, end):
+    for chunk in _chunks(train, store, *days):
         chunk = chunk[chunk["item_nbr"].isin(top)]
         if chunk.empty:
             continue
         rows = dates.get_indexer(pd.to_datetime(chunk["date"]))
-        if stores:
+        if by_store:
             key = chunk["store_nbr"].astype(np.int64) * 10_000_000 + chunk["item_nbr"]
             found = key.map(column)
             keep = found.notna().to_numpy()  # a pair that sold nothing on the ranking days
@@ -166,13 +194,7 @@ def load_favorita(
         sales = chunk["unit_sales"].to_numpy()
         np.add.at(demand, (rows, cols), np.where(sales > 0, sales, 0.0))
         np.add.at(returns, (rows, cols), np.where(sales < 0, -sales, 0.0))
-    perishable = np.zeros(len(series), dtype=bool)
-    if items_file.is_file():
-        info = pd.read_csv(items_file).set_index("item_nbr")
-        perishable = np.array([bool(info["perishable"].get(i, 0)) for _, i in series])
-    items = [i for _, i in series]
-    by = [s for s, _ in series] if stores else None
-    return SalesPanel(dates, items, demand, returns, perishable, by)
+    return demand, returns
 
 
 def load_panel(

@@ -300,6 +300,34 @@ def train_count_forecaster(
         list(panel.items), list(panel.stores) if panel.stores is not None else None,
         known.holidays, np.ones(horizon), [None] * horizon, np.eye(horizon),
     )  # fmt: skip
+    mu, size, per_day = _calibrate(model, panel, known, cal_days)
+    model.metrics = {
+        "recipe": RECIPE,
+        "by": "store" if panel.stores is not None else "item",
+        "calendar": asdict(calendar),
+        "n_train_rows": int(x.shape[0]),
+        "n_calibration_forecasts": int(mu.shape[0]),
+        "calibration_start": str(dates[cut].date()),
+        "variance_factor": model.variance_factor.tolist(),
+        "median_negbin_size": [_finite(float(np.median(s))) for s in size.T],  # None: Poisson
+        "recalibrator_check": per_day,
+        "error_correlation": model.correlation.tolist(),
+        "features": [n for k, n in enumerate(NAMES) if config.yearly or k not in YEARLY]
+        + ["log_level"] * config.relative,
+    }
+    test_days = np.flatnonzero(calendar.test_days(dates))
+    test_days = test_days[(test_days >= HISTORY) & (test_days + horizon <= dates.size)]
+    if test_days.size:
+        model.metrics["test"] = evaluate(model, panel, known, test_days)
+    return model
+
+
+def _calibrate(
+    model: CountForecaster, panel: SalesPanel, known: KnownAhead, cal_days: np.ndarray[Any, Any]
+) -> tuple[FloatArray, FloatArray, list[dict[str, Any]]]:
+    """Fit the variance factors, guarded recalibrators and copula on the calibration days (in
+    place); their means, sizes and the guard's checks."""
+    config, info, horizon = model.config, model.info, model.config.horizon
     cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
     mu = _by_forecast(model.mean(cx, ck), horizon)
     extra = _by_forecast(model.excess(cx, ck, mu.ravel()), horizon)
@@ -313,27 +341,7 @@ def train_count_forecaster(
     days_of = _by_forecast(ct, horizon)[:, 0]
     model.recalibrators, per_day = guarded_recalibrators(pit, days_of, config.check_fraction)
     model.correlation = nb.error_correlation(model.pit(target, mu, size, rng, "recalibrated"))
-    model.metrics = {
-        "recipe": RECIPE,
-        "by": "store" if panel.stores is not None else "item",
-        "calendar": asdict(calendar),
-        "n_train_rows": int(x.shape[0]),
-        "n_calibration_forecasts": int(mu.shape[0]),
-        "calibration_start": str(dates[cut].date()),
-        "variance_factor": model.variance_factor.tolist(),
-        "median_negbin_size": [  # None: most forecasts are a Poisson
-            _finite(float(np.median(size[:, h]))) for h in range(horizon)
-        ],
-        "recalibrator_check": per_day,
-        "error_correlation": model.correlation.tolist(),
-        "features": [n for k, n in enumerate(NAMES) if config.yearly or k not in YEARLY]
-        + ["log_level"] * config.relative,
-    }
-    test_days = np.flatnonzero(calendar.test_days(dates))
-    test_days = test_days[(test_days >= HISTORY) & (test_days + horizon <= dates.size)]
-    if test_days.size:
-        model.metrics["test"] = evaluate(model, panel, known, test_days)
-    return model
+    return mu, size, per_day
 
 
 def guarded_recalibrators(

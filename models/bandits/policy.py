@@ -247,9 +247,6 @@ class PolicyConfig:
             stored["retired_arms"] = list(self.retired_arms)
         return stored
 
-    def replace(self, **changes: Any) -> PolicyConfig:
-        return dataclasses.replace(self, **changes)
-
     # -- what it builds ----------------------------------------------------------------------
 
     def model_config(self, n_arms: int, n_features: int) -> LinUCBConfig:

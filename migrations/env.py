@@ -20,16 +20,17 @@ def _url() -> str:
     return config.get_main_option("sqlalchemy.url") or Settings().database_url
 
 
-def run_migrations_offline() -> None:
+def _run(**where: object) -> None:
+    """Runs the migrations against a URL (offline, as SQL) or a connection."""
     context.configure(
-        url=_url(),
-        target_metadata=target_metadata,
-        literal_binds=True,
-        render_as_batch=True,
-        compare_type=True,
+        target_metadata=target_metadata, render_as_batch=True, compare_type=True, **where
     )
     with context.begin_transaction():
         context.run_migrations()
+
+
+def run_migrations_offline() -> None:
+    _run(url=_url(), literal_binds=True)
 
 
 def run_migrations_online() -> None:
@@ -47,14 +48,7 @@ def run_migrations_online() -> None:
             # a transaction, as SQLite requires) and checked once it is done.
             connection.exec_driver_sql("PRAGMA foreign_keys=OFF")
             connection.commit()
-        context.configure(
-            connection=connection,
-            target_metadata=target_metadata,
-            render_as_batch=True,
-            compare_type=True,
-        )
-        with context.begin_transaction():
-            context.run_migrations()
+        _run(connection=connection)
         if sqlite:
             broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
             connection.exec_driver_sql("PRAGMA foreign_keys=ON")

@@ -1,9 +1,4 @@
-"""initial schema: policies, decisions, rewards, model versions
-
-Revision ID: 0001
-Revises: 
-Create Date: 2026-12-14 04:58:39.495070
-"""
+"""initial schema: policies, decisions, rewards, model versions"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0001'
 down_revision = None
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -1,9 +1,4 @@
-"""api keys
-
-Revision ID: 0003
-Revises: 0002
-Create Date: 2026-12-15 00:22:26.420491
-"""
+"""api keys"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0003'
 down_revision = '0002'
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

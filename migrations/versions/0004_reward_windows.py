@@ -1,9 +1,4 @@
-"""reward windows: settled decisions, reward sources, reward messages, publish versions
-
-Revision ID: 0004
-Revises: 0003
-Create Date: 2026-12-15 02:30:00
-"""
+"""reward windows: settled decisions, reward sources, reward messages, publish versions"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0004'
 down_revision = '0003'
-branch_labels = None
-depends_on = None
 
 BigIntKey = sa.BigInteger().with_variant(sa.Integer(), "sqlite")
 

@@ -9,10 +9,6 @@ loader ignores them, and the policy is LinUCB until its next refit. Events they 
 the regression stay withheld (decisions.is_calibration), so replaying their log rebuilds the
 same regression. Downgrading drops the recalibrators of CalLinUCB versions (the older code
 cannot read the new layout): those policies are LinUCB until their next refit there.
-
-Revision ID: 0005
-Revises: 0004
-Create Date: 2026-12-16 15:30:00
 """
 
 from __future__ import annotations
@@ -25,8 +21,6 @@ import sqlalchemy as sa
 
 revision = "0005"
 down_revision = "0004"
-branch_labels = None
-depends_on = None
 
 NEW_PARAMS = {"reward_type": "continuous", "binary_recalibrator": "platt", "score": "quantile"}
 

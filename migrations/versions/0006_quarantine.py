@@ -1,9 +1,4 @@
-"""quarantined rewards: a logged reward the model could not learn is kept, flagged and skipped
-
-Revision ID: 0006
-Revises: 0005
-Create Date: 2026-12-16 18:00:00
-"""
+"""quarantined rewards: a logged reward the model could not learn is kept, flagged and skipped"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0006'
 down_revision = '0005'
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -1,9 +1,4 @@
-"""replenishment rules: an order's pipeline, the rules it was planned under and its batch
-
-Revision ID: 0007
-Revises: 0006
-Create Date: 2026-12-17 02:30:00
-"""
+"""replenishment rules: an order's pipeline, the rules it was planned under and its batch"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0007'
 down_revision = '0006'
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -1,9 +1,4 @@
-"""propensities: each decision's probability and eligible arms; offline evaluations
-
-Revision ID: 0008
-Revises: 0007
-Create Date: 2026-12-17 06:00:00
-"""
+"""propensities: each decision's probability and eligible arms; offline evaluations"""
 from __future__ import annotations
 
 from alembic import op
@@ -12,8 +7,6 @@ import sqlalchemy as sa
 
 revision = '0008'
 down_revision = '0007'
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

@@ -1,10 +1,6 @@
 """tenants: event ids unique per policy (decisions) and per store (orders), the request a
 decision answered (its fingerprint, for safe retries), inventory grants on API keys, and model
 versions that share an earlier version's blobs
-
-Revision ID: 0009
-Revises: 0008
-Create Date: 2026-12-20 16:00:00
 """
 from __future__ import annotations
 
@@ -14,8 +10,6 @@ import sqlalchemy as sa
 
 revision = '0009'
 down_revision = '0008'
-branch_labels = None
-depends_on = None
 
 
 def upgrade() -> None:

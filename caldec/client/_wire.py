@@ -1,4 +1,4 @@
-"""What the sync and async clients share: the request of each endpoint (``Call``), the typed
+"""What the sync and async clients share: a request (``Call``), the typed
 answers, the errors, webhook signing and the retry rule. Nothing here does I/O."""
 
 from __future__ import annotations

@@ -16,7 +16,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Path, Query
 
 from caldec.service.bandits.events import decision_views
-from caldec.service.core.deps import ReadKey, SessionFactoryDep, SettingsDep
+from caldec.service.core.deps import Cursor, PageLimit, ReadKey, SessionFactoryDep, SettingsDep
 from caldec.service.core.errors import Conflict, NotFound
 from caldec.service.core.schemas import NAME_PATTERN
 from caldec.service.inventory.events import order_view
@@ -35,8 +35,8 @@ def get_event(
     policy: Annotated[str | None, Query(min_length=1, max_length=200)] = None,
     # "" names the orders made without a store
     store: Annotated[str | None, Query(max_length=200)] = None,
-    messages_after: Annotated[int, Query(ge=0, le=2**62)] = 0,
-    messages_limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    messages_after: Cursor = 0,
+    messages_limit: PageLimit = None,
 ) -> dict[str, Any]:
     """A logged ``/choose-arm`` decision (``kind: decision``) with the reward it learned and a
     page of its reward messages (the next page: ``?messages_after=<reward_messages_next>``),

@@ -160,17 +160,18 @@ class IsotonicProbabilityCalibrator:
 
 def make_probability_calibrator(kind: BinaryCalibratorKind) -> ProbabilityCalibrator:
     """A new, unfitted binary-outcome calibrator of ``kind``."""
-    if kind == "platt":
-        return PlattCalibrator()
-    if kind == "isotonic":
-        return IsotonicProbabilityCalibrator()
-    raise ModelInputError(f"unknown binary calibrator kind {kind!r}")
+    stored_kind = {"platt": "platt", "isotonic": "isotonic-binary"}.get(kind)
+    if stored_kind is None:
+        raise ModelInputError(f"unknown binary calibrator kind {kind!r}")
+    return _kind(stored_kind)()
 
 
 def probability_calibrator_from_state(state: dict[str, Any]) -> ProbabilityCalibrator:
-    kind = str(state["kind"])
-    if kind == "platt":
-        return PlattCalibrator.from_state(state)
-    if kind == "isotonic-binary":
-        return IsotonicProbabilityCalibrator.from_state(state)
-    raise ModelInputError(f"unknown binary calibrator kind {kind!r}")
+    return _kind(str(state["kind"])).from_state(state)
+
+
+def _kind(stored_kind: str) -> type[PlattCalibrator | IsotonicProbabilityCalibrator]:
+    by_kind = {"platt": PlattCalibrator, "isotonic-binary": IsotonicProbabilityCalibrator}
+    if stored_kind not in by_kind:
+        raise ModelInputError(f"unknown binary calibrator kind {stored_kind!r}")
+    return by_kind[stored_kind]

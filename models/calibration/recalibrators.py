@@ -259,27 +259,27 @@ class LogitSigmoidRecalibrator:
         return r
 
 
+_BY_KIND: dict[str, type[IsotonicRecalibrator | SigmoidRecalibrator | LogitSigmoidRecalibrator]] = {
+    "isotonic": IsotonicRecalibrator,
+    "sigmoid": SigmoidRecalibrator,
+    "sigmoid-logit": LogitSigmoidRecalibrator,
+}
+
+
+def _kind(kind: str) -> type[IsotonicRecalibrator | SigmoidRecalibrator | LogitSigmoidRecalibrator]:
+    if kind not in _BY_KIND:
+        raise ModelInputError(f"unknown recalibrator kind {kind!r}")
+    return _BY_KIND[kind]
+
+
 def make_recalibrator(kind: RecalibratorKind, seed: int = 0) -> Recalibrator:
     """A new, unfitted recalibrator of ``kind``."""
-    if kind == "isotonic":
-        return IsotonicRecalibrator()
-    if kind == "sigmoid":
-        return SigmoidRecalibrator(seed=seed)
-    if kind == "sigmoid-logit":
-        return LogitSigmoidRecalibrator()
-    raise ModelInputError(f"unknown recalibrator kind {kind!r}")
+    return SigmoidRecalibrator(seed=seed) if kind == "sigmoid" else _kind(kind)()
 
 
 def recalibrator_from_state(state: dict[str, Any]) -> Recalibrator:
     """Rebuild a fitted recalibrator from its ``to_state`` dict."""
-    kind = str(state["kind"])
-    if kind == "isotonic":
-        return IsotonicRecalibrator.from_state(state)
-    if kind == "sigmoid":
-        return SigmoidRecalibrator.from_state(state)
-    if kind == "sigmoid-logit":
-        return LogitSigmoidRecalibrator.from_state(state)
-    raise ModelInputError(f"unknown recalibrator kind {kind!r}")
+    return _kind(str(state["kind"])).from_state(state)
 
 
 def recalibrated_gaussian_quantile(

@@ -16,6 +16,8 @@ the database's blob budget (``CALDEC_MAX_BLOB_BYTES``, else 409 ``quota_exceeded
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 from sqlalchemy.orm import Session, sessionmaker
@@ -45,9 +47,7 @@ def add_arm(
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
     """Append ``arm`` (a fresh prior), or bring back a retired one."""
-    runtime = get_runtime(registry, name)
-    with runtime.lock, session_scope(factory) as session:
-        policy = _current(session, runtime, name)
+    with changing(factory, registry, name) as (session, runtime, policy):
         config = policy.config
         retired = list(config.retired_arms or ())
         model = runtime.model
@@ -72,9 +72,7 @@ def retire_arm(
     factory: sessionmaker[Session], registry: Registry, name: str, arm: str
 ) -> PolicyOut:
     """Never choose ``arm`` again (its history and pending rewards are kept)."""
-    runtime = get_runtime(registry, name)
-    with runtime.lock, session_scope(factory) as session:
-        policy = _current(session, runtime, name)
+    with changing(factory, registry, name) as (session, runtime, policy):
         if arm not in policy.arms:
             raise NotFound(f"policy {name!r} has no arm {arm!r}")
         retired = list(policy.config.retired_arms or ())
@@ -84,6 +82,17 @@ def retire_arm(
             raise Conflict("the policy's last active arm cannot be retired")
         retired.append(arm)
         return _store(session, registry, runtime, policy, runtime.model, list(policy.arms), retired)
+
+
+@contextmanager
+def changing(
+    factory: sessionmaker[Session], registry: Registry, name: str
+) -> Iterator[tuple[Session, PolicyRuntime, PolicyRow]]:
+    """One transaction under the policy's lock: the session, the runtime brought up to the
+    newest stored version, and the policy row (a change is built on the newest model only)."""
+    runtime = get_runtime(registry, name)
+    with runtime.lock, session_scope(factory) as session:
+        yield session, runtime, _current(session, runtime, name)
 
 
 def _current(session: Session, runtime: PolicyRuntime, name: str) -> PolicyRow:

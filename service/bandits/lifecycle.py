@@ -35,12 +35,11 @@ from sqlalchemy.orm.attributes import flag_modified
 from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.linucb import LinUCB
 from caldec.service.bandits import blobs, versions
-from caldec.service.bandits.arms import _current
+from caldec.service.bandits.arms import changing
 from caldec.service.bandits.runtime import PolicyRuntime, Registry
 from caldec.service.bandits.schemas import PolicyOut
-from caldec.service.bandits.service import describe_policy, get_runtime
+from caldec.service.bandits.service import describe_policy
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow, RewardRow
-from caldec.service.core.db import session_scope
 from caldec.service.core.errors import Conflict, NotFound
 
 
@@ -53,9 +52,7 @@ def rollback(
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
     """Serve the model of stored ``version`` again, as a new version."""
-    runtime = get_runtime(registry, name)
-    with runtime.lock, session_scope(factory) as session:
-        policy = _current(session, runtime, name)
+    with changing(factory, registry, name) as (session, runtime, policy):
         target = versions.version_row(session, policy.id, version)
         if target is None:
             raise NotFound(f"policy {name!r} has no version {version}")
@@ -86,9 +83,7 @@ def reset(
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
     """Serve a fresh model (the prior of every arm), as a new version."""
-    runtime = get_runtime(registry, name)
-    with runtime.lock, session_scope(factory) as session:
-        policy = _current(session, runtime, name)
+    with changing(factory, registry, name) as (session, runtime, policy):
         model = policy.config.new_model(len(policy.arms), policy.n_features)
         initial = session.scalars(
             select(ModelVersionRow)
@@ -111,9 +106,7 @@ def archive(
     export, evaluations, rollback. Stored as a version (reason ``archive`` or ``unarchive``)
     so that other processes pick it up; the model is unchanged, so the version points at the
     newest one's blobs and stands at its log position (no blob is written)."""
-    runtime = get_runtime(registry, name)
-    with runtime.lock, session_scope(factory) as session:
-        policy = _current(session, runtime, name)
+    with changing(factory, registry, name) as (session, runtime, policy):
         config = policy.config
         if bool(config.archived) == archived:
             state = "archived" if archived else "not archived"

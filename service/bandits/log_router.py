@@ -8,13 +8,20 @@ from datetime import UTC, datetime
 from itertools import chain
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Path, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 
 from caldec.service.bandits import evaluation_jobs, export
 from caldec.service.bandits.evaluation import EvaluationRequest
 from caldec.service.bandits.router import PolicyName, _known_name
-from caldec.service.core.deps import AdminKey, ReadKey, SessionFactoryDep, SettingsDep, check_policy
+from caldec.service.core.deps import (
+    AdminKey,
+    ReadKey,
+    RowId,
+    SessionFactoryDep,
+    SettingsDep,
+    check_policy,
+)
 from caldec.service.core.errors import InvalidInput
 
 router = APIRouter()
@@ -104,7 +111,7 @@ def list_evaluations(
 @router.get("/policies/{name}/evaluations/{job_id}", tags=["policies"])
 def get_evaluation(
     name: PolicyName,
-    job_id: Annotated[int, Path(ge=1, le=2**62)],
+    job_id: RowId,
     factory: SessionFactoryDep,
     key: ReadKey,
 ) -> dict[str, Any]:
@@ -117,7 +124,7 @@ def get_evaluation(
 @router.delete("/policies/{name}/evaluations/{job_id}", tags=["policies"])
 def cancel_evaluation(
     name: PolicyName,
-    job_id: Annotated[int, Path(ge=1, le=2**62)],
+    job_id: RowId,
     factory: SessionFactoryDep,
     key: AdminKey,
 ) -> dict[str, Any]:

@@ -26,7 +26,9 @@ from caldec.service.bandits.schemas import (
 from caldec.service.core.deps import (
     AdminKey,
     CoordinationDep,
+    Cursor,
     FeedbackKey,
+    PageLimit,
     ReadKey,
     SessionFactoryDep,
     SettingsDep,
@@ -147,8 +149,8 @@ def list_policies(
     registry: RegistryDep,
     settings: SettingsDep,
     key: ReadKey,
-    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
-    limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    after: Cursor = 0,
+    limit: PageLimit = None,
     archived: Annotated[bool, Query()] = False,
 ) -> list[PolicyOut]:
     """A page of the policies (that the key may use; archived ones too with ``archived=true``),
@@ -181,8 +183,8 @@ def get_versions(
     registry: RegistryDep,
     settings: SettingsDep,
     key: ReadKey,
-    after: Annotated[int, Query(ge=0, le=2**62)] = 0,
-    limit: Annotated[int | None, Query(ge=1, le=10_000)] = None,
+    after: Cursor = 0,
+    limit: PageLimit = None,
     order: Annotated[Literal["asc", "desc"], Query()] = "asc",
 ) -> list[ModelVersionOut]:
     """A page of a policy's stored model versions with their refit metrics (cursor paging as

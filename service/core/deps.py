@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Protocol
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Query, Request
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
@@ -47,6 +47,11 @@ async def _coordination(request: Request) -> Coordination:
 SessionFactoryDep = Annotated[sessionmaker[Session], Depends(_factory)]
 SettingsDep = Annotated[Settings, Depends(_settings)]
 CoordinationDep = Annotated[Coordination, Depends(_coordination)]
+
+# paging: the cursor a page starts after, and the most rows it may hold; a stored row's id
+Cursor = Annotated[int, Query(ge=0, le=2**62)]
+PageLimit = Annotated[int | None, Query(ge=1, le=10_000)]
+RowId = Annotated[int, Path(ge=1, le=2**62)]
 
 
 def _presented_key(request: Request) -> str | None:

@@ -21,24 +21,14 @@ from caldec.client import (
     NotFound,
     Unauthorized,
 )
-from caldec.service.migrate import upgrade
-from tests.service.live_server import SECRET, Live
+from tests.service.live_server import SECRET, Live, serve_on
 from tests.service.test_durability import _free_port
 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
     tmp = tmp_path_factory.mktemp("client")
-    url = f"sqlite:///{tmp / 'client.db'}"
-    upgrade(url)
-    port = _free_port()
-    server = Live(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
-    server.start()
-    try:
-        yield server
-    finally:
-        server.stop()
-    assert "unhandled error" not in server.log_text()
+    yield from serve_on(f"sqlite:///{tmp / 'client.db'}", tmp)
 
 
 def test_the_client_drives_a_policy_from_creation_to_rollback(live: Live) -> None:

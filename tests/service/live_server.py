@@ -114,15 +114,21 @@ def serve_live(
     database, a server on it, and a check that its log has no unhandled error."""
     tmp = tmp_path_factory.mktemp(f"hostile-{request.param}")
     with _database(request, tmp) as url:
-        upgrade(url)
-        port = _free_port()
-        server = Live(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
-        server.start()
-        try:
-            yield server
-        finally:
-            server.stop()
-        assert "unhandled error" not in server.log_text(), server.log_text()[-3000:]
+        yield from serve_on(url, tmp)
+
+
+def serve_on(url: str, tmp: Path) -> Iterator[Live]:
+    """A server on the database at ``url`` (migrated here) while the caller holds it, and a
+    check that its log has no unhandled error."""
+    upgrade(url)
+    port = _free_port()
+    server = Live(url, f"http://127.0.0.1:{port}", port, tmp / "server.log")
+    server.start()
+    try:
+        yield server
+    finally:
+        server.stop()
+    assert "unhandled error" not in server.log_text(), server.log_text()[-3000:]
 
 
 @contextmanager

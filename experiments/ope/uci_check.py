@@ -82,10 +82,9 @@ def _fetch_log(url: str, name: str, path: Path) -> None:
             handle.write(chunk)
 
 
-def check_dataset(
-    task: BanditTask, config: CheckConfig, console: Console | None = None
-) -> dict[str, Any]:
-    console = console or Console()
+def _logged(task: BanditTask, config: CheckConfig, console: Console) -> tuple[Path, dict[str, Any]]:
+    """The logging policy's log of ``task`` replayed over HTTP and exported as OBP lines, and
+    what the replay measured; a log replayed before a failed run is reused."""
     log_path = config.out / "logs" / f"{task.name}-s{config.seed}.jsonl"
     meta_path = log_path.with_suffix(".json")
     if log_path.exists() and meta_path.exists():  # replayed before this run failed: reuse it
@@ -103,6 +102,14 @@ def check_dataset(
             "matches_in_process": replayed["matches_in_process"],
         }
         meta_path.write_text(json.dumps(meta))
+    return log_path, meta
+
+
+def check_dataset(
+    task: BanditTask, config: CheckConfig, console: Console | None = None
+) -> dict[str, Any]:
+    console = console or Console()
+    log_path, meta = _logged(task, config, console)
     name = meta["name"]
     log = read_obp(log_path)
     if log.n != task.n_rounds:

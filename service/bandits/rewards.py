@@ -94,21 +94,7 @@ def record_rewards(
     with session_scope(factory) as session:
         candidates = repository.decisions_by_event(session, ids)
         decisions, values = _resolve(events, candidates, allowed_policies)
-        runtimes: dict[int, PolicyRuntime] = {}
-        for decision in decisions.values():
-            if decision.policy_id not in runtimes:
-                runtime = registry.by_id(session, decision.policy_id)
-                if runtime is None:
-                    raise NotFound("the policy of some events is not served by this process")
-                runtimes[decision.policy_id] = runtime
-        for (decision_id, _), value in values.items():
-            decision = decisions[decision_id]
-            runtime = runtimes[decision.policy_id]
-            reason = runtime.rules.reward_error(value)
-            if reason is not None:
-                raise InvalidInput(
-                    f"policy {runtime.name!r} {reason} (event {decision.event_id!r})"
-                )
+        runtimes = _runtimes_of(session, registry, decisions, values)
         with reward_locks(list(runtimes.values()), coordination, session):
             for decision in decisions.values():  # an arm added by another process, not loaded
                 runtime = runtimes[decision.policy_id]
@@ -140,6 +126,30 @@ def record_rewards(
         for reward_row, decision in learned:
             count_learned(runtimes[decision.policy_id].name, decision.arm, reward_row.reward)
         return response
+
+
+def _runtimes_of(
+    session: Session,
+    registry: Registry,
+    decisions: dict[int, DecisionRow],
+    values: dict[tuple[int, str], float],
+) -> dict[int, PolicyRuntime]:
+    """The runtime of each decision's policy, by policy id, once every reward is checked
+    against its policy's reward rules (a 422 naming the event otherwise)."""
+    runtimes: dict[int, PolicyRuntime] = {}
+    for decision in decisions.values():
+        if decision.policy_id not in runtimes:
+            runtime = registry.by_id(session, decision.policy_id)
+            if runtime is None:
+                raise NotFound("the policy of some events is not served by this process")
+            runtimes[decision.policy_id] = runtime
+    for (decision_id, _), value in values.items():
+        decision = decisions[decision_id]
+        runtime = runtimes[decision.policy_id]
+        reason = runtime.rules.reward_error(value)
+        if reason is not None:
+            raise InvalidInput(f"policy {runtime.name!r} {reason} (event {decision.event_id!r})")
+    return runtimes
 
 
 def _resolve(
@@ -221,10 +231,8 @@ def _record_locked(
     learned: list[tuple[RewardRow, DecisionRow]] = []
     for (decision_id, key), value in values.items():
         decision = decisions[decision_id]
-        event_id = decision.event_id
         runtime = runtimes[decision.policy_id]
         rules = runtime.rules
-        used = _used_for(runtime, decision.is_calibration)
         status: RewardStatus = _classify(
             decision, rules.window, learned_rows, messages, key, value, now
         )
@@ -250,12 +258,10 @@ def _record_locked(
             _bound_parts(decision, held, max_parts)
             _add_message(session, messages, decision, key, value, "late")
         # a late reward is logged, not learned: it is used for nothing (and says so)
+        used_for = None if status == "late" else _used_for(runtime, decision.is_calibration)
         results.append(
             RewardResult(
-                event_id=event_id,
-                policy=runtime.name,
-                status=status,
-                used_for=None if status == "late" else used,
+                event_id=decision.event_id, policy=runtime.name, status=status, used_for=used_for
             )
         )
     if learned:

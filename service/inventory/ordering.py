@@ -185,22 +185,7 @@ def prepare(
         for e in entries
         if (key := (store if by_store else None, e.item)) in series
     }
-    needs = [MIN_HISTORY if e.item in index else FALLBACK_DAYS for e in entries]
-    wanted = [(e.item, n) for e, n in zip(entries, needs, strict=True) if e.history is None]
-    filled = logged_histories(factory, wanted, store, date)
-    histories = [e.history if e.history is not None else filled[e.item] for e in entries]
-    for entry, history, needed in zip(entries, histories, needs, strict=True):
-        if len(history) < needed:
-            raise InvalidInput(
-                f"item {entry.item!r}: history must hold at least {needed} days of the item's "
-                "sales, oldest first"
-                + (
-                    ""
-                    if entry.item in index
-                    else " (the demand model does not know the item; "
-                    "the heuristic it falls back to needs them)"
-                )  # fmt: skip
-            )
+    histories = _histories(factory, entries, index, store, date)
     if not isinstance(forecaster, DemandForecaster):  # a count-gbm model
         from caldec.service.inventory.count_ordering import count_prepared
 
@@ -237,6 +222,33 @@ def prepare(
         for j, k in enumerate(known):
             out[k] = Prepared(entries[k], loc[j], scale[j], mean[j], std[j], recal, None, base[j])
     return fill_fallbacks(out, entries, histories, horizon, store if by_store else None), version
+
+
+def _histories(
+    factory: Any, entries: Sequence[Entry], index: dict[str, int], store: str | None, date: dt.date
+) -> list[Sequence[float]]:
+    """Each entry's sales history: the one it came with, else the logged one; 422 where one
+    is shorter than the forecast (or, for an item the model does not know, the heuristic)
+    needs."""
+    needs = [MIN_HISTORY if e.item in index else FALLBACK_DAYS for e in entries]
+    wanted = [(e.item, n) for e, n in zip(entries, needs, strict=True) if e.history is None]
+    filled = logged_histories(factory, wanted, store, date)
+    histories: list[Sequence[float]] = [
+        e.history if e.history is not None else filled[e.item] for e in entries
+    ]
+    for entry, history, needed in zip(entries, histories, needs, strict=True):
+        if len(history) < needed:
+            raise InvalidInput(
+                f"item {entry.item!r}: history must hold at least {needed} days of the item's "
+                "sales, oldest first"
+                + (
+                    ""
+                    if entry.item in index
+                    else " (the demand model does not know the item; "
+                    "the heuristic it falls back to needs them)"
+                )  # fmt: skip
+            )
+    return histories
 
 
 def fill_fallbacks(

@@ -45,6 +45,15 @@ def _grid(n: int) -> tuple[Any, list[Any]]:
     return fig, flat[:n]
 
 
+def _save(fig: Any, legend_axes: Any, path: Path) -> str:
+    """Writes the figure (its legend on ``legend_axes``) and returns the file's name."""
+    legend_axes.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
+
+
 def regret_curves(results: list[dict[str, Any]], out: Path) -> str:
     datasets = list(dict.fromkeys(r["dataset"] for r in results))
     fig, axes = _grid(len(datasets))
@@ -69,11 +78,7 @@ def regret_curves(results: list[dict[str, Any]], out: Path) -> str:
         ax.set_title(dataset)
         ax.set_xlabel("round")
         ax.set_ylabel("cumulative regret")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "regret_curves.png", dpi=110)
-    plt.close(fig)
-    return "regret_curves.png"
+    return _save(fig, axes[0], out / "regret_curves.png")
 
 
 def reliability(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | None:
@@ -92,11 +97,7 @@ def reliability(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | No
         ax.set_title(f"{dataset}: {CALIBRATED}, seed 0 ({kind})", fontsize=9)
         ax.set_xlabel("expected quantile p")
         ax.set_ylabel("observed frequency")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "reliability.png", dpi=110)
-    plt.close(fig)
-    return "reliability.png"
+    return _save(fig, axes[0], out / "reliability.png")
 
 
 def effective_z(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | None:
@@ -125,11 +126,7 @@ def effective_z(figure_traces: dict[str, dict[str, Any]], out: Path) -> str | No
         ax.set_xlabel("round of the refit")
         ax.set_ylabel("effective z (alpha = 1)")
         ax.set_yscale("log")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "effective_z.png", dpi=110)
-    plt.close(fig)
-    return "effective_z.png"
+    return _save(fig, axes[0], out / "effective_z.png")
 
 
 def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25) -> str | None:
@@ -185,11 +182,7 @@ def figure4(figure_traces: dict[str, dict[str, Any]], out: Path, cases: int = 25
         ax.set_title(f"{dataset}: {title}")
         ax.set_xlabel("case (round where only CalLinUCB chose the optimal arm)")
     axes[0].set_ylabel("reward")
-    axes[0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "figure4.png", dpi=110)
-    plt.close(fig)
-    return "figure4.png"
+    return _save(fig, axes[0], out / "figure4.png")
 
 
 def write_all(

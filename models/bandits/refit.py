@@ -53,6 +53,9 @@ class RefitNotPossible(ModelError):
     type that ``auto`` has not decided yet."""
 
 
+Mask = NDArray[np.bool_]  # one flag per calibration point
+
+
 @dataclass(frozen=True)
 class RefitConfig:
     eval_fraction: float = 0.25
@@ -135,13 +138,12 @@ def refit_recalibrator(
         raise RefitNotPossible("the calibration rewards do not yet cover both fit and eval parts")
     candidate = CalLinUCB(model.config)
     candidate.n_nonbinary_ = model.n_nonbinary_
-    fit, ev = ~is_eval, is_eval
     try:
         if kind == "binary":
-            metrics = _binary(model, candidate, log, fit, ev, config)
+            metrics = _binary(model, candidate, log, is_eval, config)
             tolerance = config.accept_tolerance_binary
         else:
-            metrics = _continuous(model, candidate, log, fit, ev, config)
+            metrics = _continuous(model, candidate, log, is_eval, config)
             tolerance = config.accept_tolerance
     except (ModelInputError, np.linalg.LinAlgError) as exc:  # e.g. a non-0/1 reward in binary
         raise RefitNotPossible(f"the calibration points cannot be fit: {exc}") from exc
@@ -151,22 +153,22 @@ def refit_recalibrator(
     metrics.update(
         {
             "reward_type": kind,
-            "n_fit": int(fit.sum()),
-            "n_eval": int(ev.sum()),
+            "n_fit": int((~is_eval).sum()),
+            "n_eval": int(is_eval.sum()),
             # the summary pair every refit answers with (the inventory refit's too): before is
             # the serving recalibrator's held-out error, after the one serving from now on
             "calibration_error_before": metrics["calibration_error_serving"],
             "calibration_error_after": metrics[
                 "calibration_error_candidate" if accepted else "calibration_error_serving"
             ],
-            "sharpness": _sharpness(kind, log, ev),
+            "sharpness": _sharpness(kind, log, is_eval),
             "accepted": bool(accepted),
         }
     )
     return RefitOutcome(bool(accepted), candidate.recalibrators_, candidate.calibrators_, metrics)
 
 
-def _sharpness(kind: str, log: CalibrationLog, ev: NDArray[np.bool_]) -> float:
+def _sharpness(kind: str, log: CalibrationLog, ev: Mask) -> float:
     """Mean predictive variance of the evaluation points' forecasts (Bernoulli for 0/1)."""
     if kind == "binary":
         p = np.clip(log.mean[ev], 0.0, 1.0)
@@ -175,13 +177,11 @@ def _sharpness(kind: str, log: CalibrationLog, ev: NDArray[np.bool_]) -> float:
 
 
 def _continuous(
-    model: CalLinUCB,
-    candidate: CalLinUCB,
-    log: CalibrationLog,
-    fit: NDArray[np.bool_],
-    ev: NDArray[np.bool_],
-    config: RefitConfig,
+    model: CalLinUCB, candidate: CalLinUCB, log: CalibrationLog, ev: Mask, config: RefitConfig
 ) -> dict[str, Any]:
+    """Fits ``candidate``'s recalibrators on the fit part (not ``ev``); both models' metrics
+    on the evaluation part (``ev``)."""
+    fit = ~ev
     pit = gaussian_pit(log.mean, log.forecast_std, log.rewards)
     candidate.fit_recalibration(log.arms[fit], pit[fit])
     arms, p, m = log.arms[ev], pit[ev], config.n_thresholds
@@ -214,13 +214,11 @@ def _binned(prob: NDArray[np.float64], y: NDArray[np.float64], bins: int) -> dic
 
 
 def _binary(
-    model: CalLinUCB,
-    candidate: CalLinUCB,
-    log: CalibrationLog,
-    fit: NDArray[np.bool_],
-    ev: NDArray[np.bool_],
-    config: RefitConfig,
+    model: CalLinUCB, candidate: CalLinUCB, log: CalibrationLog, ev: Mask, config: RefitConfig
 ) -> dict[str, Any]:
+    """Fits ``candidate``'s recalibrators on the fit part (not ``ev``); both models' metrics
+    on the evaluation part (``ev``)."""
+    fit = ~ev
     prob = np.clip(log.mean, 0.0, 1.0)
     candidate.fit_binary_calibration(log.arms[fit], prob[fit], log.rewards[fit])
     if not candidate.calibrators_:

@@ -19,8 +19,8 @@ from caldec.models.inventory.count_forecaster import (
     CountModelConfig,
     config_from,
 )
-from caldec.models.inventory.forecaster import write_artifact
-from caldec.models.persistence import decode_state, encode_state
+from caldec.models.inventory.forecaster import decode_series, encode_series, write_artifact
+from caldec.models.persistence import decode_state
 
 
 def _text(booster: Any) -> np.ndarray[Any, Any]:
@@ -42,7 +42,6 @@ def to_bytes(model: CountForecaster) -> bytes:
         "store_code": model.info.store_code,
         "item_code": model.info.item_code,
         "price_ref": model.info.price_ref,
-        "items": np.array(model.items),
         "holidays": np.array(sorted(model.holidays), dtype=str),
         "variance_factor": model.variance_factor,
         "correlation": model.correlation,
@@ -50,9 +49,7 @@ def to_bytes(model: CountForecaster) -> bytes:
             str(h): r.to_state() for h, r in enumerate(model.recalibrators) if r is not None
         },
     }
-    if model.stores is not None:
-        state["stores"] = np.array(model.stores)
-    return encode_state(state)
+    return encode_series(state, model.items, model.stores)
 
 
 def from_bytes(
@@ -64,7 +61,7 @@ def from_bytes(
         r = recalibrator_from_state(value)
         if isinstance(r, IsotonicRecalibrator):
             recal[int(key)] = r
-    stores = state.get("stores")
+    items, stores = decode_series(state)
     info = SeriesInfo(
         np.asarray(state["scale"], dtype=np.float64),
         np.asarray(state["store_code"], dtype=np.int64),
@@ -73,8 +70,7 @@ def from_bytes(
     )
     return CountForecaster(
         config, _booster(state["booster"]), _booster(state["spread"]), info,
-        [int(i) for i in np.asarray(state["items"])],
-        None if stores is None else [int(s) for s in np.asarray(stores)],
+        items, stores,
         frozenset(str(d) for d in np.asarray(state["holidays"])),
         np.asarray(state["variance_factor"], dtype=np.float64), recal,
         np.asarray(state["correlation"], dtype=np.float64), metrics or {},

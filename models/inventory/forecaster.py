@@ -146,12 +146,9 @@ def to_bytes(forecaster: DemandForecaster) -> bytes:
     """The forecaster's weights, items, scales and recalibrators as npz bytes."""
     state: dict[str, Any] = {
         "model": forecaster.model.to_state(),
-        "items": np.array(forecaster.items),
         "scale": forecaster.scale,
     }
-    if forecaster.stores is not None:
-        state["stores"] = np.array(forecaster.stores)
-    return encode_state(state)
+    return encode_series(state, forecaster.items, forecaster.stores)
 
 
 def from_bytes(
@@ -161,14 +158,25 @@ def from_bytes(
 
     state = decode_state(blob)
     model = DemandModel.from_state(config, state["model"])
+    items, stores = decode_series(state)
+    scale = np.asarray(state["scale"], dtype=np.float64)
+    return DemandForecaster(model, items, scale, metrics or {}, stores)
+
+
+def encode_series(state: dict[str, Any], items: list[int], stores: list[int] | None) -> bytes:
+    """A forecaster's ``state`` with its series (items, and stores when by store) as bytes,
+    every recipe's layout."""
+    state = {**state, "items": np.array(items)}
+    if stores is not None:
+        state["stores"] = np.array(stores)
+    return encode_state(state)
+
+
+def decode_series(state: dict[str, Any]) -> tuple[list[int], list[int] | None]:
+    """The series ``encode_series`` stored: the items, and the stores (None: summed)."""
     stores = state.get("stores")
-    return DemandForecaster(
-        model,
-        [int(i) for i in np.asarray(state["items"])],
-        np.asarray(state["scale"], dtype=np.float64),
-        metrics or {},
-        None if stores is None else [int(s) for s in np.asarray(stores)],
-    )
+    items = [int(i) for i in np.asarray(state["items"])]
+    return items, None if stores is None else [int(s) for s in np.asarray(stores)]
 
 
 def write_artifact(folder: Path, blob: bytes, meta: dict[str, Any]) -> Path:

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from caldec.models.inventory.perishable import step
-from caldec.models.inventory.rollout import _KERNEL_LOCK, _day
+from caldec.models.inventory.rollout import _KERNEL_LOCK, _day, _mean
 from caldec.models.types import FloatArray
 
 FACTORS = np.round(np.arange(0.0, 4.0001, 0.05), 2)  # stage 1's grid of k
@@ -102,10 +102,7 @@ def _policy_kernel(
             for j in range(lag):
                 for s in range(n_samples):
                     pipe[j, s] = pipe[j + 1, s]
-        total = np.float32(0.0)
-        for s in range(n_samples):
-            total += acc[s]
-        out[b, c] = -total / n_samples
+        out[b, c] = -_mean(acc, n_samples)
 
 
 def policy_values(

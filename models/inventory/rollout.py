@@ -70,6 +70,15 @@ def _day(ages: Any, acc: Any, demand: Any, waste_cost: Any, stockout_cost: Any, 
                 ages[age, s] = ages[age + 1, s] * scratch[s]
 
 
+@njit(fastmath=True, cache=True, inline="always")
+def _mean(acc: Any, n_samples: int) -> Any:  # pragma: no cover - compiled
+    """The mean of a scenario's costs over its samples (float32, as the kernels sum)."""
+    total = np.float32(0.0)
+    for s in range(n_samples):
+        total += acc[s]
+    return total / n_samples
+
+
 @njit(parallel=True, fastmath=True, cache=True)
 def _kernel(
     on_hand: Any,  # (B, L)
@@ -125,10 +134,7 @@ def _kernel(
                         for s in range(n_samples):
                             ages[n_ages - 1, s] = arriving
                         _day(ages, acc, demands[b, d], waste_cost[b], stockout_cost[b], fifo)
-                    total = np.float32(0.0)
-                    for s in range(n_samples):
-                        total += acc[s]
-                    out[b, c] = -total / n_samples
+                    out[b, c] = -_mean(acc, n_samples)
 
 
 def rollout_values(

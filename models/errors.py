@@ -11,3 +11,9 @@ class ModelInputError(ModelError, ValueError):
 
 class NotFittedError(ModelError):
     """A fitted attribute was read before ``fit`` was called."""
+
+
+def check_fitted(model: object, attribute: str) -> None:
+    """Raise ``NotFittedError`` naming ``model``'s class until ``fit`` has set ``attribute``."""
+    if not hasattr(model, attribute):
+        raise NotFittedError(f"{type(model).__name__} is not fitted")

@@ -17,7 +17,7 @@ from scipy.special import expit, logit
 
 from caldec.models.calibration.isotonic import isotonic_knots
 from caldec.models.calibration.logistic import fit_logistic
-from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.errors import ModelInputError, check_fitted
 from caldec.models.types import FloatArray
 from caldec.models.validation import as_finite_array, check_probabilities
 
@@ -88,14 +88,12 @@ class PlattCalibrator:
 
     def transform(self, prob: ArrayLike) -> FloatArray:
         """``g(p)``."""
-        if not hasattr(self, "w_"):
-            raise NotFittedError("PlattCalibrator is not fitted")
+        check_fitted(self, "w_")
         p = np.clip(np.asarray(prob, dtype=np.float64), LOGIT_CLIP, 1.0 - LOGIT_CLIP)
         return np.asarray(expit(self.w_ * logit(p) + self.c_), dtype=np.float64)
 
     def to_state(self) -> dict[str, Any]:
-        if not hasattr(self, "w_"):
-            raise NotFittedError("PlattCalibrator is not fitted")
+        check_fitted(self, "w_")
         return {
             "kind": "platt",
             "w": self.w_,
@@ -133,13 +131,11 @@ class IsotonicProbabilityCalibrator:
         return self
 
     def transform(self, prob: ArrayLike) -> FloatArray:
-        if not hasattr(self, "knots_x_"):
-            raise NotFittedError("IsotonicProbabilityCalibrator is not fitted")
+        check_fitted(self, "knots_x_")
         return np.interp(np.asarray(prob, dtype=np.float64), self.knots_x_, self.knots_y_)
 
     def to_state(self) -> dict[str, Any]:
-        if not hasattr(self, "knots_x_"):
-            raise NotFittedError("IsotonicProbabilityCalibrator is not fitted")
+        check_fitted(self, "knots_x_")
         return {
             "kind": "isotonic-binary",
             "knots_x": self.knots_x_.copy(),

@@ -20,7 +20,7 @@ from scipy.special import expit, logit, ndtri
 from caldec.models.calibration.isotonic import isotonic_knots
 from caldec.models.calibration.logistic import fit_logistic
 from caldec.models.calibration.metrics import empirical_cdf
-from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.errors import ModelInputError, check_fitted
 from caldec.models.types import FloatArray
 from caldec.models.validation import as_finite_array, check_probabilities
 
@@ -79,8 +79,7 @@ class IsotonicRecalibrator:
         return self
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "knots_x_"):
-            raise NotFittedError("IsotonicRecalibrator is not fitted")
+        check_fitted(self, "knots_x_")
 
     def transform(self, p: ArrayLike) -> FloatArray:
         """``R(p)``."""
@@ -170,8 +169,7 @@ class SigmoidRecalibrator:
         return self
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "a_"):
-            raise NotFittedError("SigmoidRecalibrator is not fitted")
+        check_fitted(self, "a_")
 
     def transform(self, p: ArrayLike) -> FloatArray:
         """``R(p) = sigmoid(A p + B)``."""
@@ -231,8 +229,7 @@ class LogitSigmoidRecalibrator:
         return self
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "a_"):
-            raise NotFittedError("LogitSigmoidRecalibrator is not fitted")
+        check_fitted(self, "a_")
 
     def transform(self, p: ArrayLike) -> FloatArray:
         """``R(p) = sigmoid(A logit(p) + B)``."""

@@ -27,7 +27,7 @@ from caldec.models.calibration.recalibrators import (
     make_recalibrator,
     recalibrator_from_state,
 )
-from caldec.models.errors import ModelInputError, NotFittedError
+from caldec.models.errors import ModelInputError, check_fitted
 from caldec.models.types import FloatArray
 
 
@@ -76,8 +76,7 @@ class DimensionwiseRecalibrator:
         self._table_cache = {}
 
     def _check_fitted(self) -> None:
-        if not hasattr(self, "recalibrators_"):
-            raise NotFittedError("DimensionwiseRecalibrator is not fitted")
+        check_fitted(self, "recalibrators_")
 
     @property
     def n_dims(self) -> int:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import KW_ONLY, dataclass, field
 
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -87,32 +88,25 @@ def sync_from_database(factory: sessionmaker[Session], registry: Registry) -> No
             log.debug("picked up version %d of %s", runtime.version, runtime.name)
 
 
+@dataclass(eq=False)  # a job is itself, not its settings
 class BanditJob:
     """The bandit policies' share of each background pass."""
 
-    name = "bandits"
+    name = "bandits"  # not a field: unannotated
 
-    def __init__(
-        self,
-        factory: sessionmaker[Session],
-        registry: Registry,
-        coordination: Coordination,
-        *,
-        snapshot_every: int,
-        sync_interval: float,
-        publish_keep: int = 20,
-        max_blob_bytes: int = versions.DEFAULT_MAX_BLOB_BYTES,
-    ) -> None:
-        self.factory = factory
-        self.registry = registry
-        self.coordination = coordination
-        self.snapshot_every = snapshot_every
-        self.sync_interval = sync_interval
-        self.publish_keep = publish_keep
-        self.max_blob_bytes = max_blob_bytes
-        self._last_sync = time.monotonic()
-        if coordination.elected:
-            registry.replay = False  # a follower until elected
+    factory: sessionmaker[Session]
+    registry: Registry
+    coordination: Coordination
+    _: KW_ONLY
+    snapshot_every: int
+    sync_interval: float
+    publish_keep: int = 20
+    max_blob_bytes: int = versions.DEFAULT_MAX_BLOB_BYTES
+    _last_sync: float = field(init=False, default_factory=time.monotonic)
+
+    def __post_init__(self) -> None:
+        if self.coordination.elected:
+            self.registry.replay = False  # a follower until elected
 
     def role_changed(self, learner: bool) -> None:
         """Become learner (replay the log onto the newest versions) or follower (serve them)."""

@@ -71,20 +71,14 @@ class PolicyRuntime(ServedPolicy):
         What is not given stays; ``refitted`` starts the refit clock again. Call with ``lock``
         held."""
         self.version = number
-        if model is not None:
-            self.model = model
-        if arms is not None:
-            self.arms = arms
-        if config is not None:
-            self.config = config
-        if log_position is not None:
-            self.log_position = log_position
-        if n_calibration is not None:
-            self.n_calibration = n_calibration
-        if refit_mark is not None:
-            self.refit_mark = refit_mark
-        if updates_since_version is not None:
-            self.updates_since_version = updates_since_version
+        given = {
+            "model": model, "arms": arms, "config": config, "log_position": log_position,
+            "n_calibration": n_calibration, "refit_mark": refit_mark,
+            "updates_since_version": updates_since_version,
+        }  # fmt: skip
+        for name, value in given.items():
+            if value is not None:
+                setattr(self, name, value)
         if refitted:
             self.last_refit_at = time.monotonic()
 

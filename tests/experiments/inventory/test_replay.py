@@ -22,6 +22,13 @@ from tests.service.test_durability import _free_port, server
 pytestmark = pytest.mark.slow
 
 
+def _serve_small(monkeypatch: pytest.MonkeyPatch, artifact: Path) -> None:
+    """The server to start serves ``artifact`` with a small planner (fast, not exact)."""
+    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
+    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
+    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+
+
 def test_replay_walks_the_test_period_and_writes_table_2(
     migrated_url: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -34,9 +41,7 @@ def test_replay_walks_the_test_period_and_writes_table_2(
         ),
         tmp_path / "art",
     )
-    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
-    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
-    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+    _serve_small(monkeypatch, artifact)
     port = _free_port()
     out = tmp_path / "out"
     with server(migrated_url, port, tmp_path / "server.log", scheduler=0.0):
@@ -103,9 +108,7 @@ def test_a_failed_replay_keeps_its_finished_runs_and_resumes(
         ),
         tmp_path / "art",
     )
-    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
-    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
-    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+    _serve_small(monkeypatch, artifact)
     port = _free_port()
     out = tmp_path / "out"
 
@@ -206,9 +209,7 @@ def test_replay_of_a_count_model_sends_what_is_known_ahead(
         panel, load_known_ahead(data, panel), CountModelConfig(n_trees=40), calendar
     )
     artifact = count_artifact.save(model, tmp_path / "art")
-    monkeypatch.setenv("CALDEC_INVENTORY_MODEL", str(artifact))
-    monkeypatch.setenv("CALDEC_INVENTORY_CANDIDATES", "200")
-    monkeypatch.setenv("CALDEC_INVENTORY_SAMPLES", "20")
+    _serve_small(monkeypatch, artifact)
     port = _free_port()
     out = tmp_path / "out"
     args = ["replay", "inventory", "--data", str(data), "--url", f"http://127.0.0.1:{port}",

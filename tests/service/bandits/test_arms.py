@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+
 from fastapi.testclient import TestClient
 
 from caldec.service.app import create_app
@@ -111,16 +114,24 @@ def test_another_server_process_picks_up_an_arm_change_with_the_version(migrated
             assert out["arm"] != "a" and [s["arm"] for s in out["scores"]] == ["b", "c", "d"]
 
 
-def test_two_processes_adding_arms_build_on_each_others_versions(migrated_url: str) -> None:
-    """Process two has not seen process one's arm when it adds its own: it reloads first, so
-    the stored model always has one regression per listed arm (a restart loads it)."""
+@contextmanager
+def _two_processes_one_added_d(url: str) -> Iterator[tuple[TestClient, TestClient]]:
+    """Two servers on one database: both have served policy ``p``, then one added arm ``d``
+    (two has not reloaded since)."""
     with (
-        TestClient(create_app(make_settings(migrated_url))) as one,
-        TestClient(create_app(make_settings(migrated_url))) as two,
+        TestClient(create_app(make_settings(url))) as one,
+        TestClient(create_app(make_settings(url))) as two,
     ):
         create(one)
         choose(two, event_id="warm")
         assert one.post("/policies/p/arms", json={"arm": "d"}).status_code == 201
+        yield one, two
+
+
+def test_two_processes_adding_arms_build_on_each_others_versions(migrated_url: str) -> None:
+    """Process two has not seen process one's arm when it adds its own: it reloads first, so
+    the stored model always has one regression per listed arm (a restart loads it)."""
+    with _two_processes_one_added_d(migrated_url) as (one, two):
         response = two.post("/policies/p/arms", json={"arm": "e"})
         assert response.status_code == 201, response.text
         assert response.json()["arms"] == ["a", "b", "c", "d", "e"]
@@ -134,13 +145,7 @@ def test_two_processes_adding_arms_build_on_each_others_versions(migrated_url: s
 def test_a_reward_for_an_arm_this_process_has_not_loaded_yet_is_learned(
     migrated_url: str,
 ) -> None:
-    with (
-        TestClient(create_app(make_settings(migrated_url))) as one,
-        TestClient(create_app(make_settings(migrated_url))) as two,
-    ):
-        create(one)
-        choose(two, event_id="warm")
-        assert one.post("/policies/p/arms", json={"arm": "d"}).status_code == 201
+    with _two_processes_one_added_d(migrated_url) as (one, two):
         out = choose(one, event_id="new-arm", arms=["d"])
         response = two.post("/webhooks/reward", json={"event_id": out["event_id"], "reward": 1.0})
         assert response.status_code == 200, response.text

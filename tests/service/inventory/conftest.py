@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
@@ -14,6 +15,7 @@ from caldec.models.inventory.demand_model import DemandModelConfig
 from caldec.models.inventory.features import n_features
 from caldec.models.inventory.forecaster import save, train_forecaster
 from caldec.service.app import create_app
+from caldec.service.core.settings import Settings
 from tests.service.conftest import make_settings
 
 
@@ -28,15 +30,17 @@ def artifact(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, SalesPanel
     return save(forecaster, tmp_path_factory.mktemp("artifacts")), panel
 
 
+def shop_settings(url: str, model: Path, **overrides: Any) -> Settings:
+    """A server on ``url`` that orders with ``model`` and a small planner (300 candidates,
+    40 demand samples: fast, not exact)."""
+    small = {"inventory_candidates": 300, "inventory_samples": 40}
+    return make_settings(url, inventory_model=model, **{**small, **overrides})
+
+
 @pytest.fixture
 def shop(migrated_url: str, artifact: tuple[Path, SalesPanel]) -> Iterator[TestClient]:
-    settings = make_settings(
-        migrated_url,
-        inventory_model=artifact[0],
-        inventory_shelf_life=5,
-        inventory_candidates=300,
-        inventory_samples=40,
-        inventory_calibration_fraction=0.5,
+    settings = shop_settings(
+        migrated_url, artifact[0], inventory_shelf_life=5, inventory_calibration_fraction=0.5
     )
     with TestClient(create_app(settings)) as client:
         yield client

@@ -16,6 +16,7 @@ from caldec.models.datasets.favorita import PAPER, SalesPanel
 from caldec.service.app import create_app
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
 from tests.service.conftest import make_settings
+from tests.service.inventory.conftest import shop_settings
 
 
 def _body(panel: SalesPanel, item: int, day: int, **extra: Any) -> dict[str, Any]:
@@ -173,9 +174,9 @@ def test_the_server_worker_refits_the_demand_model_after_n_outcomes(
     import time
 
     panel = artifact[1]
-    settings = make_settings(
+    settings = shop_settings(
         migrated_url,
-        inventory_model=artifact[0],
+        artifact[0],
         inventory_shelf_life=5,
         inventory_calibration_fraction=0.5,
         inventory_refit_every_n=150,

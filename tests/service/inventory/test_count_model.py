@@ -22,6 +22,7 @@ from caldec.models.inventory.count_forecaster import CountModelConfig, train_cou
 from caldec.service.app import create_app
 from caldec.service.inventory.tables import OrderRow
 from tests.service.conftest import make_settings
+from tests.service.inventory.conftest import shop_settings
 
 
 @pytest.fixture(scope="module")
@@ -36,12 +37,7 @@ def count_artifact_path(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path,
 
 @pytest.fixture
 def shop(migrated_url: str, count_artifact_path: tuple[Path, SalesPanel]) -> Iterator[TestClient]:
-    settings = make_settings(
-        migrated_url,
-        inventory_model=count_artifact_path[0],
-        inventory_candidates=300,
-        inventory_samples=40,
-    )
+    settings = shop_settings(migrated_url, count_artifact_path[0])
     with TestClient(create_app(settings)) as client:
         yield client
 

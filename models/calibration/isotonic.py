@@ -8,8 +8,11 @@ alone took 2.3 s of it (bench/startup.py).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
+from caldec.models.errors import check_fitted
 from caldec.models.types import FloatArray
 
 
@@ -60,3 +63,22 @@ def isotonic_knots(
     if unique_x.size > 2:
         keep[1:-1] = (fitted[1:-1] != fitted[:-2]) | (fitted[1:-1] != fitted[2:])
     return unique_x[keep].astype(np.float64), fitted[keep].astype(np.float64)
+
+
+class Knots:
+    """What an isotonic fit stores: its knots (``knots_x_``, ``knots_y_``) and how many
+    points it saw (``n_points_``)."""
+
+    knots_x_: FloatArray
+    knots_y_: FloatArray
+    n_points_: int
+
+    def knots_state(self) -> dict[str, Any]:
+        check_fitted(self, "knots_x_")
+        x, y = self.knots_x_.copy(), self.knots_y_.copy()
+        return {"knots_x": x, "knots_y": y, "n_points": self.n_points_}
+
+    def read_knots(self, state: dict[str, Any]) -> None:
+        self.knots_x_ = np.asarray(state["knots_x"], dtype=np.float64)
+        self.knots_y_ = np.asarray(state["knots_y"], dtype=np.float64)
+        self.n_points_ = int(state["n_points"])

@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit, logit
 
-from caldec.models.calibration.isotonic import isotonic_knots
+from caldec.models.calibration.isotonic import Knots, isotonic_knots
 from caldec.models.calibration.logistic import fit_logistic
 from caldec.models.errors import ModelInputError, check_fitted
 from caldec.models.types import FloatArray
@@ -111,7 +111,7 @@ class PlattCalibrator:
         return g
 
 
-class IsotonicProbabilityCalibrator:
+class IsotonicProbabilityCalibrator(Knots):
     """Isotonic regression of ``y`` on ``p`` (Zadrozny and Elkan, 2002), piecewise linear
     through its knots and constant beyond them.
 
@@ -135,21 +135,12 @@ class IsotonicProbabilityCalibrator:
         return np.interp(np.asarray(prob, dtype=np.float64), self.knots_x_, self.knots_y_)
 
     def to_state(self) -> dict[str, Any]:
-        check_fitted(self, "knots_x_")
-        return {
-            "kind": "isotonic-binary",
-            "knots_x": self.knots_x_.copy(),
-            "knots_y": self.knots_y_.copy(),
-            "n_points": self.n_points_,
-            "noise": self.noise_,
-        }
+        return {"kind": "isotonic-binary", **self.knots_state(), "noise": self.noise_}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> IsotonicProbabilityCalibrator:
         g = cls()
-        g.knots_x_ = np.asarray(state["knots_x"], dtype=np.float64)
-        g.knots_y_ = np.asarray(state["knots_y"], dtype=np.float64)
-        g.n_points_ = int(state["n_points"])
+        g.read_knots(state)
         g.noise_ = float(state["noise"])
         return g
 

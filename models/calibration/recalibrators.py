@@ -11,13 +11,13 @@ is ``models.calibration.probability``. See docs/paper-notes.md, section 1.
 
 from __future__ import annotations
 
-from typing import Any, Literal, Protocol
+from typing import Any, ClassVar, Literal, Protocol, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.special import expit, logit, ndtri
 
-from caldec.models.calibration.isotonic import isotonic_knots
+from caldec.models.calibration.isotonic import Knots, isotonic_knots
 from caldec.models.calibration.logistic import fit_logistic
 from caldec.models.calibration.metrics import empirical_cdf
 from caldec.models.errors import ModelInputError, check_fitted
@@ -31,6 +31,15 @@ LOGIT_CLIP = 1e-6  # p and q are clipped to [1e-6, 1 - 1e-6] before logit
 
 def _probabilities(p: ArrayLike, name: str) -> FloatArray:
     return check_probabilities(as_finite_array(p, name, ndim=1), name)
+
+
+def _fit_points(pit: ArrayLike, what: str) -> tuple[FloatArray, FloatArray]:
+    """The held-out PIT values and their empirical CDF, what every recalibrator fits to (at
+    least 2 of them)."""
+    p = _probabilities(pit, "pit")
+    if p.size < 2:
+        raise ModelInputError(f"{what} recalibration needs at least 2 PIT values")
+    return p, empirical_cdf(p)
 
 
 class Recalibrator(Protocol):
@@ -47,7 +56,7 @@ class Recalibrator(Protocol):
     def to_state(self) -> dict[str, Any]: ...
 
 
-class IsotonicRecalibrator:
+class IsotonicRecalibrator(Knots):
     """Isotonic regression of ``P_hat(p_t)`` on ``p_t`` (Kuleshov et al., 2018, Algorithm 1).
 
     The fitted map is piecewise linear through the isotonic knots, anchored at ``R(0) = 0`` and
@@ -64,10 +73,7 @@ class IsotonicRecalibrator:
 
     def fit(self, pit: ArrayLike) -> IsotonicRecalibrator:
         """Fit on held-out PIT values; returns ``self``."""
-        p = _probabilities(pit, "pit")
-        if p.size < 2:
-            raise ModelInputError("isotonic recalibration needs at least 2 PIT values")
-        target = empirical_cdf(p)
+        p, target = _fit_points(pit, "isotonic")
         x, y = isotonic_knots(p, target, y_min=0.0, y_max=1.0)
         if x[0] > 0.0:
             x, y = np.concatenate([[0.0], x]), np.concatenate([[0.0], y])
@@ -100,30 +106,48 @@ class IsotonicRecalibrator:
         return np.where(levels <= y[0], x[0], out)
 
     def to_state(self) -> dict[str, Any]:
-        self._check_fitted()
-        return {
-            "kind": "isotonic",
-            "knots_x": self.knots_x_.copy(),
-            "knots_y": self.knots_y_.copy(),
-            "n_points": self.n_points_,
-        }
+        return {"kind": "isotonic", **self.knots_state()}
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> IsotonicRecalibrator:
         r = cls()
-        r.knots_x_ = np.asarray(state["knots_x"], dtype=np.float64)
-        r.knots_y_ = np.asarray(state["knots_y"], dtype=np.float64)
+        r.read_knots(state)
+        return r
+
+
+class _SigmoidOfTwo:
+    """What the two sigmoid recalibrators share: the fitted ``A`` and ``B`` (``a_``, ``b_``)
+    and their stored form."""
+
+    kind: ClassVar[str]
+    a_: float
+    b_: float
+    n_points_: int
+
+    def _check_fitted(self) -> None:
+        check_fitted(self, "a_")
+
+    def to_state(self) -> dict[str, Any]:
+        self._check_fitted()
+        return {"kind": self.kind, "a": self.a_, "b": self.b_, "n_points": self.n_points_}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> Self:
+        r = cls()
+        r.a_, r.b_ = float(state["a"]), float(state["b"])
         r.n_points_ = int(state["n_points"])
         return r
 
 
-class SigmoidRecalibrator:
+class SigmoidRecalibrator(_SigmoidOfTwo):
     """``R(p) = sigmoid(A * p + B)``, fit by cross-entropy to ``P_hat(p_t)`` (the authors' code).
 
     Adam with learning rate 5e-2, 200 epochs, batch 32, applied to the raw ``p`` (not
     ``logit(p)``), as in the released code. It cannot represent the identity: even a calibrated
     forecaster gets ``R(0) ~ 0.07`` and ``R(1) ~ 0.93`` (docs/paper-notes.md, section 1).
     """
+
+    kind = "sigmoid"
 
     def __init__(
         self,
@@ -141,10 +165,7 @@ class SigmoidRecalibrator:
 
     def fit(self, pit: ArrayLike) -> SigmoidRecalibrator:
         """Fit ``A`` and ``B`` with Adam on the binary cross-entropy; returns ``self``."""
-        p = _probabilities(pit, "pit")
-        if p.size < 2:
-            raise ModelInputError("sigmoid recalibration needs at least 2 PIT values")
-        target = empirical_cdf(p)
+        p, target = _fit_points(pit, "sigmoid")
         rng = np.random.default_rng(self.seed)
         params = np.array([1.0, 0.0])  # A, B [ours: the code's initial values are not given]
         m = np.zeros(2)
@@ -168,9 +189,6 @@ class SigmoidRecalibrator:
         self.n_points_ = int(p.size)
         return self
 
-    def _check_fitted(self) -> None:
-        check_fitted(self, "a_")
-
     def transform(self, p: ArrayLike) -> FloatArray:
         """``R(p) = sigmoid(A p + B)``."""
         self._check_fitted()
@@ -183,19 +201,8 @@ class SigmoidRecalibrator:
         slope = self.a_ if abs(self.a_) > 1e-12 else 1e-12
         return np.asarray(np.clip((logit(levels) - self.b_) / slope, 0.0, 1.0), dtype=np.float64)
 
-    def to_state(self) -> dict[str, Any]:
-        self._check_fitted()
-        return {"kind": "sigmoid", "a": self.a_, "b": self.b_, "n_points": self.n_points_}
 
-    @classmethod
-    def from_state(cls, state: dict[str, Any]) -> SigmoidRecalibrator:
-        r = cls()
-        r.a_, r.b_ = float(state["a"]), float(state["b"])
-        r.n_points_ = int(state["n_points"])
-        return r
-
-
-class LogitSigmoidRecalibrator:
+class LogitSigmoidRecalibrator(_SigmoidOfTwo):
     """``R(p) = sigmoid(A * logit(p) + B)``, fit by cross-entropy to ``P_hat(p_t)``: the paper's
     sigmoid recalibration layer (section 6.2.2) on ``logit(p)``, where ``A = 1, B = 0`` is the
     identity, so a calibrated forecaster stays as it was (docs/paper-notes.md, section 1).
@@ -212,24 +219,19 @@ class LogitSigmoidRecalibrator:
     0.89
     """
 
+    kind = "sigmoid-logit"
+
     def __init__(self, *, regularization: float = 1e4) -> None:
         self.regularization = regularization
         self.n_points_ = 0
 
     def fit(self, pit: ArrayLike) -> LogitSigmoidRecalibrator:
         """Fit ``A`` and ``B`` on held-out PIT values; returns ``self``."""
-        p = _probabilities(pit, "pit")
-        if p.size < 2:
-            raise ModelInputError("sigmoid recalibration needs at least 2 PIT values")
+        p, target = _fit_points(pit, "sigmoid")
         u = logit(np.clip(p, LOGIT_CLIP, 1.0 - LOGIT_CLIP))
-        self.a_, self.b_ = fit_logistic(
-            u, empirical_cdf(p), regularization=self.regularization, soft=True
-        )
+        self.a_, self.b_ = fit_logistic(u, target, regularization=self.regularization, soft=True)
         self.n_points_ = int(p.size)
         return self
-
-    def _check_fitted(self) -> None:
-        check_fitted(self, "a_")
 
     def transform(self, p: ArrayLike) -> FloatArray:
         """``R(p) = sigmoid(A logit(p) + B)``."""
@@ -243,17 +245,6 @@ class LogitSigmoidRecalibrator:
         levels = np.clip(_probabilities(q, "q"), LOGIT_CLIP, 1.0 - LOGIT_CLIP)
         slope = self.a_ if self.a_ > 1e-12 else 1e-12  # a non-increasing fit: the flattest map
         return np.asarray(expit((logit(levels) - self.b_) / slope), dtype=np.float64)
-
-    def to_state(self) -> dict[str, Any]:
-        self._check_fitted()
-        return {"kind": "sigmoid-logit", "a": self.a_, "b": self.b_, "n_points": self.n_points_}
-
-    @classmethod
-    def from_state(cls, state: dict[str, Any]) -> LogitSigmoidRecalibrator:
-        r = cls()
-        r.a_, r.b_ = float(state["a"]), float(state["b"])
-        r.n_points_ = int(state["n_points"])
-        return r
 
 
 _BY_KIND: dict[str, type[IsotonicRecalibrator | SigmoidRecalibrator | LogitSigmoidRecalibrator]] = {

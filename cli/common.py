@@ -32,6 +32,18 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 @contextmanager
+def service_errors(code: int = 2) -> Iterator[None]:
+    """A refused service call (``ServiceError``) is its message on stderr and exit ``code``."""
+    from caldec.service.core.errors import ServiceError
+
+    try:
+        yield
+    except ServiceError as exc:
+        typer.echo(exc.message, err=True)
+        raise typer.Exit(code) from exc
+
+
+@contextmanager
 def database() -> Iterator[sessionmaker[Session]]:
     """The one session factory of every command: on ``CALDEC_DATABASE_URL``, disposed after
     the command; a database that does not answer is a one-line error, not a traceback."""

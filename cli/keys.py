@@ -7,7 +7,7 @@ import json
 import typer
 from sqlalchemy.orm import Session, sessionmaker
 
-from caldec.cli.common import database
+from caldec.cli.common import database, service_errors
 
 keys_app = typer.Typer(help="API keys (stored hashed) with scopes.", no_args_is_help=True)
 
@@ -52,7 +52,6 @@ def keys_create(
 ) -> None:
     """Create a key and print it once; only its hash is stored."""
     from caldec.service.auth.keys import create_key
-    from caldec.service.core.errors import ServiceError
 
     bad = [s for s in store or [] if not _is_name(s)]
     if bad:
@@ -64,11 +63,8 @@ def keys_create(
         if unknown:
             typer.echo(f"caldec: error: unknown policy: {', '.join(unknown)}", err=True)
             raise typer.Exit(2)
-        try:
+        with service_errors():
             key, info = create_key(factory, name, scope, policy or None, inventory, store or None)
-        except ServiceError as exc:
-            typer.echo(exc.message, err=True)
-            raise typer.Exit(2) from exc
     typer.echo(json.dumps({"key": key, **info}, indent=2))
 
 
@@ -86,12 +82,7 @@ def keys_list() -> None:
 def keys_revoke(key_id: str = typer.Argument(..., help="the key id (cdk_<id>_...)")) -> None:
     """Revoke a key; servers stop accepting it within CALDEC_KEY_CACHE_SECONDS."""
     from caldec.service.auth.keys import revoke_key
-    from caldec.service.core.errors import ServiceError
 
-    with database() as factory:
-        try:
-            info = revoke_key(factory, key_id)
-        except ServiceError as exc:
-            typer.echo(exc.message, err=True)
-            raise typer.Exit(2) from exc
+    with database() as factory, service_errors():
+        info = revoke_key(factory, key_id)
     typer.echo(json.dumps(info, indent=2))

@@ -26,9 +26,8 @@ from caldec.service.bandits.schemas import (
 from caldec.service.core.deps import (
     AdminKey,
     CoordinationDep,
-    Cursor,
     FeedbackKey,
-    PageLimit,
+    PageDep,
     ReadKey,
     SessionFactoryDep,
     SettingsDep,
@@ -39,7 +38,6 @@ from caldec.service.core.deps import (
 from caldec.service.core.errors import Conflict, InvalidInput, NotFound
 from caldec.service.core.group_commit import GroupCommitter
 from caldec.service.core.schemas import NAME_PATTERN
-from caldec.service.core.settings import Settings
 
 router = APIRouter()
 bench_router = APIRouter(tags=["bench"])
@@ -64,18 +62,6 @@ def _known_name(name: str) -> str:
     if len(name) > 100 or not _NAME.fullmatch(name):
         raise NotFound("unknown policy (names are 1-100 of A-Z a-z 0-9 _ . : -)")
     return name
-
-
-def _page_size(limit: int | None, settings: Settings) -> int:
-    return min(limit or settings.page_limit, settings.page_limit)
-
-
-def _next_link(request: Request, response: Response, cursor: int | None, limit: int) -> None:
-    """Cursor paging: the next page's ``after`` in ``X-Next-Cursor`` and a ``Link`` header."""
-    if cursor is not None:
-        response.headers["X-Next-Cursor"] = str(cursor)
-        url = request.url.include_query_params(after=cursor, limit=limit)
-        response.headers["Link"] = f'<{url}>; rel="next"'
 
 
 # OpenAPI links: what a client (and the stateful fuzz test) does next with a response
@@ -143,26 +129,21 @@ def create_policy(
 
 @router.get("/policies", response_model=list[PolicyOut], tags=["policies"])
 def list_policies(
-    request: Request,
-    response: Response,
+    page: PageDep,
     factory: SessionFactoryDep,
     registry: RegistryDep,
-    settings: SettingsDep,
     key: ReadKey,
-    after: Cursor = 0,
-    limit: PageLimit = None,
     archived: Annotated[bool, Query()] = False,
 ) -> list[PolicyOut]:
     """A page of the policies (that the key may use; archived ones too with ``archived=true``),
     by creation; the next page's cursor is in ``X-Next-Cursor`` (and ``Link``) while there are
     more (a page may hold fewer than ``limit``)."""
-    size = _page_size(limit, settings)
     allowed = None if key is None else key.policies
-    page, cursor = service.list_policies(
-        factory, registry, after=after, limit=size, allowed=allowed, archived=archived
+    policies, cursor = service.list_policies(
+        factory, registry, after=page.after, limit=page.size, allowed=allowed, archived=archived
     )
-    _next_link(request, response, cursor, size)
-    return page
+    page.follow(cursor)
+    return policies
 
 
 @router.get("/policies/{name}", response_model=PolicyOut, tags=["policies"])
@@ -177,26 +158,21 @@ def get_policy(
 @router.get("/policies/{name}/versions", response_model=list[ModelVersionOut], tags=["policies"])
 def get_versions(
     name: PolicyName,
-    request: Request,
-    response: Response,
+    page: PageDep,
     factory: SessionFactoryDep,
     registry: RegistryDep,
-    settings: SettingsDep,
     key: ReadKey,
-    after: Cursor = 0,
-    limit: PageLimit = None,
     order: Annotated[Literal["asc", "desc"], Query()] = "asc",
 ) -> list[ModelVersionOut]:
     """A page of a policy's stored model versions with their refit metrics (cursor paging as
     for ``GET /policies``). ``order=desc``: the newest first, and the next page (``after`` the
     cursor) holds the versions below it."""
     check_policy(key, _known_name(name))
-    size = _page_size(limit, settings)
-    page, cursor = service.list_versions(
-        factory, registry, name, after=after, limit=size, newest_first=order == "desc"
+    versions, cursor = service.list_versions(
+        factory, registry, name, after=page.after, limit=page.size, newest_first=order == "desc"
     )
-    _next_link(request, response, cursor, size)
-    return page
+    page.follow(cursor)
+    return versions
 
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])

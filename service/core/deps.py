@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Protocol
 
-from fastapi import Depends, Path, Query, Request
+from fastapi import Depends, Path, Query, Request, Response
 from sqlalchemy.orm import Session, sessionmaker
 from starlette.concurrency import run_in_threadpool
 
@@ -52,6 +52,34 @@ CoordinationDep = Annotated[Coordination, Depends(_coordination)]
 Cursor = Annotated[int, Query(ge=0, le=2**62)]
 PageLimit = Annotated[int | None, Query(ge=1, le=10_000)]
 RowId = Annotated[int, Path(ge=1, le=2**62)]
+
+
+class Page:
+    """A listing's page as asked (``after`` a cursor, at most ``limit`` rows, never more than
+    ``CALDEC_PAGE_LIMIT``); ``follow`` tells the client where the next one starts."""
+
+    def __init__(
+        self,
+        request: Request,
+        response: Response,
+        settings: SettingsDep,
+        after: Cursor = 0,
+        limit: PageLimit = None,
+    ) -> None:
+        self._request, self._response = request, response
+        self.after = after
+        self.size = min(limit or settings.page_limit, settings.page_limit)
+
+    def follow(self, cursor: int | None) -> None:
+        """The next page's ``after`` in ``X-Next-Cursor`` and a ``Link`` header (none when
+        this page was the last)."""
+        if cursor is not None:
+            self._response.headers["X-Next-Cursor"] = str(cursor)
+            url = self._request.url.include_query_params(after=cursor, limit=self.size)
+            self._response.headers["Link"] = f'<{url}>; rel="next"'
+
+
+PageDep = Annotated[Page, Depends()]
 
 
 def _presented_key(request: Request) -> str | None:

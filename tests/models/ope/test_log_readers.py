@@ -34,7 +34,8 @@ def _arrays(n: int = N, seed: int = 0) -> dict[str, Any]:
     }
 
 
-def _records(arrays: dict[str, Any]) -> list[dict[str, Any]]:
+def records_of(arrays: dict[str, Any]) -> list[dict[str, Any]]:
+    """OBP bandit-feedback arrays as the JSON lines ``caldec import`` reads, one per round."""
     n = len(arrays["action"])
     return [
         {
@@ -57,7 +58,7 @@ def files(tmp_path: Path) -> dict[str, Path]:
     arrays = _arrays()
     np.savez(tmp_path / "log.npz", **arrays)
     np.savez_compressed(tmp_path / "zipped.npz", **arrays)
-    records = _records(arrays)
+    records = records_of(arrays)
     (tmp_path / "log.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
     pq.write_table(pa.Table.from_pylist(records), tmp_path / "log.parquet")
     return {p.name: p for p in tmp_path.iterdir()}

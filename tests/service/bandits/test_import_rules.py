@@ -18,6 +18,7 @@ from typer.testing import CliRunner
 
 from caldec.cli.main import app
 from caldec.models.ope.logs import open_log
+from tests.models.ope.test_log_readers import records_of
 from tests.service.bandits.test_api import create, row_counts
 
 THETA = np.array([[1.0, 0.0, 0.0, 0.2], [0.0, 1.0, 0.0, -0.2], [0.3, 0.3, 0.3, 0.0]])
@@ -77,19 +78,7 @@ def obp_arrays(n: int = N, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def obp_records(n: int = N) -> list[dict[str, Any]]:
-    arrays = obp_arrays(n)
-    return [
-        {
-            "event_id": str(arrays["event_id"][i]),
-            "action": int(arrays["action"][i]),
-            "reward": float(arrays["reward"][i]),
-            "pscore": float(arrays["pscore"][i]),
-            "context": arrays["context"][i].tolist(),
-            "action_dist": arrays["action_dist"][i].tolist(),
-            "eligible": None,
-        }
-        for i in range(n)
-    ]
+    return [{**record, "eligible": None} for record in records_of(obp_arrays(n))]
 
 
 def _cli(*args: str) -> Any:

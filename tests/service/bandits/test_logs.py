@@ -188,13 +188,18 @@ def test_caldec_ope_refuses_a_log_without_propensities(tmp_path: Path) -> None:
         assert result.exit_code == 2 and "Traceback" not in result.output
 
 
+def _epsilon_log(client: TestClient, n: int, path: Path) -> Path:
+    """An epsilon-greedy LinUCB policy ``p`` played ``n`` rounds, its log exported to ``path``."""
+    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
+    _play(client, n)
+    assert _cli("export", "--policy", "p", "--out", str(path)).exit_code == 0
+    return path
+
+
 def test_caldec_import_warm_starts_a_policy_with_the_logs_propensities(
     client: TestClient, cli_env: str, tmp_path: Path
 ) -> None:
-    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
-    _play(client, 100)
-    log = tmp_path / "log.jsonl"
-    assert _cli("export", "--policy", "p", "--out", str(log)).exit_code == 0
+    log = _epsilon_log(client, 100, tmp_path / "log.jsonl")
     before = row_counts(cli_env)
     result = _cli(
         "import",
@@ -357,10 +362,7 @@ def test_an_import_reaches_a_running_server_and_survives_its_restart(
     from caldec.service.bandits.jobs import sync_from_database
     from tests.service.conftest import make_settings
 
-    create(client, algorithm="linucb", exploration="epsilon", epsilon=0.3)
-    _play(client, 60)
-    log = tmp_path / "log.jsonl"
-    assert _cli("export", "--policy", "p", "--out", str(log)).exit_code == 0
+    log = _epsilon_log(client, 60, tmp_path / "log.jsonl")
     create(client, "q", algorithm="linucb")
     choose_q = client.post("/choose-arm", json={"policy": "q", "context": [0.1, 0.2, 0.3, 0.4]})
     assert choose_q.status_code == 200

@@ -48,13 +48,6 @@ MAX_THOMPSON_CELLS = 5_000_000
 _MODEL: dict[str, Any] = {f.name: f.default for f in dataclasses.fields(CalLinUCBConfig)}
 _SERVING = ServingRules()
 
-# [ours] what a policy stored before these parameters existed is read with (new policies get
-# the algorithm's defaults instead: ``PolicyConfig.__post_init__``); migration 0005 wrote the
-# rest into the stored parameters
-_STORED_BEFORE: dict[str, Any] = {
-    "estimate_noise": _MODEL["estimate_noise"],
-    "calibration_fraction": _SERVING.calibration_fraction,
-}
 # The bounds of each numeric parameter, as pydantic's Field takes them: the HTTP schema reads
 # them from here and PolicyConfig checks them, so every way in (HTTP, the in-process runs, the
 # offline evaluation) refuses the same values.
@@ -221,10 +214,11 @@ class PolicyConfig:
     @classmethod
     def from_stored(cls, algorithm: str, stored: Mapping[str, Any]) -> PolicyConfig:
         """A stored policy's configuration, as it was stored: the keys it has (a null as the
-        key missing), the defaults for the ones a policy stored before them lacks, and no other
-        key (one a newer version wrote is ignored). Not checked against today's rules: a policy
+        key missing: the algorithm's default), and no other key (one a newer version wrote is
+        ignored). Every stored policy names its parameters (migrations 0005 and 0010 wrote in
+        those it was stored before). Not checked against today's rules: a policy
         the rules of its day accepted keeps serving (its model still checks itself)."""
-        given = {**_STORED_BEFORE, **{k: v for k, v in stored.items() if v is not None}}
+        given = {k: v for k, v in stored.items() if v is not None}
         config = object.__new__(cls)
         for f in dataclasses.fields(cls):
             value = algorithm if f.name == "algorithm" else given.get(f.name, f.default)

@@ -115,6 +115,42 @@ def test_0005_gives_stored_callinucb_policies_the_new_parameters_and_drops_old_r
     engine.dispose()
 
 
+def test_0010_writes_in_the_parameters_an_older_policy_was_read_with(database_url: str) -> None:
+    """A policy stored before ``estimate_noise`` and ``calibration_fraction`` (or with nulls
+    there) was served with False and 0.0: after the upgrade it names them, and reads as it was
+    served; a policy that named them keeps its values, through a downgrade too."""
+    from sqlalchemy.orm import Session
+
+    from caldec.service.bandits.tables import PolicyRow
+
+    config = alembic_config(database_url)
+    command.upgrade(config, "0009")
+    rows = {
+        "bare": ("callinucb", {"alpha": 2.0}),
+        "nulls": ("linucb", {"estimate_noise": None, "calibration_fraction": None}),
+        "named": ("callinucb", {"estimate_noise": True, "calibration_fraction": 0.3}),
+    }
+    engine = create_engine(database_url)
+    with Session(engine) as session:
+        for name, (algorithm, params) in rows.items():
+            session.add(PolicyRow(
+                name=name, algorithm=algorithm, arms=["a", "b"], n_features=2, params=params
+            ))  # fmt: skip
+        session.commit()
+    command.upgrade(config, "head")
+    expected = {"bare": (False, 0.0), "nulls": (False, 0.0), "named": (True, 0.3)}
+    for revision in ("head", "0009"):  # the downgrade leaves the written values
+        if revision != "head":
+            command.downgrade(config, revision)
+        with Session(engine) as session:
+            for policy in session.query(PolicyRow):
+                stored = (policy.params["estimate_noise"], policy.params["calibration_fraction"])
+                read = (policy.config.estimate_noise, policy.config.calibration_fraction)
+                assert stored == read == expected[policy.name], policy.name
+                assert policy.name != "bare" or policy.params["alpha"] == 2.0  # the rest stays
+    engine.dispose()
+
+
 def test_0009_keeps_rows_makes_event_ids_per_policy_and_keeps_old_keys_inventory(
     database_url: str,
 ) -> None:

@@ -21,10 +21,13 @@ def test_a_new_policy_gets_its_algorithms_defaults_and_a_stored_one_what_it_had(
     assert (PolicyConfig(algorithm="callinucb").estimate_noise, PolicyConfig(
         algorithm="callinucb").calibration_fraction) == (True, 0.2)  # fmt: skip
     assert (PolicyConfig().estimate_noise, PolicyConfig().calibration_fraction) == (False, 0.0)
-    # a CalLinUCB policy stored before these parameters existed was served without either
-    old = PolicyConfig.from_stored("callinucb", {"alpha": 2.0})
+    stored = {"alpha": 2.0, "estimate_noise": False, "calibration_fraction": 0.0}
+    old = PolicyConfig.from_stored("callinucb", stored)
     assert (old.alpha, old.estimate_noise, old.calibration_fraction) == (2.0, False, 0.0)
+    # a key it lacks (or a null) is the algorithm's default, as for a new policy
     assert old.min_calibration_points == 30 and old.thompson_draws == 1000
+    bare = PolicyConfig.from_stored("callinucb", {"estimate_noise": None})
+    assert bare == PolicyConfig(algorithm="callinucb")
 
 
 def test_the_stored_form_round_trips_and_ignores_keys_it_does_not_know() -> None:

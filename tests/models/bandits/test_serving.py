@@ -38,8 +38,9 @@ def test_rules_read_stored_parameters_and_give_older_policies_the_defaults() -> 
         7, 12.5, "inline", 11,
     )  # fmt: skip
     assert rules.refit_config.eval_fraction == 0.4 and not rules.prequential
-    # a policy stored before the parameters
-    assert PolicyConfig.from_stored("callinucb", {}).serving_rules() == ServingRules()
+    # a parameter it does not name is the algorithm's default
+    default = PolicyConfig.from_stored("callinucb", {}).serving_rules()
+    assert default == PolicyConfig(algorithm="callinucb").serving_rules()
     assert rules.holdout_salt(42) == "11:42"  # a new partition per refit, fixed per replay
 
 

@@ -8,7 +8,7 @@ or ``next_obs[i] != obs[i + 1]``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -129,15 +129,8 @@ def save_transitions(transitions: Transitions, path: Path) -> None:
     """Write the ``.npz`` layout described in the module docstring."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("wb") as fh:
-        np.savez_compressed(
-            fh,
-            obs=transitions.obs,
-            act=transitions.act,
-            next_obs=transitions.next_obs,
-            rew=transitions.rew,
-            done=transitions.done,
-            episode=transitions.episode,
-        )
+        arrays = {f.name: getattr(transitions, f.name) for f in fields(transitions)}
+        np.savez_compressed(fh, **arrays)
 
 
 def load_transitions(path: Path) -> Transitions:

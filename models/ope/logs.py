@@ -41,6 +41,13 @@ READ_ERRORS: tuple[type[BaseException], ...] = (
 )  # fmt: skip
 
 
+# the log's fields that log_checks.first_problem reads (all but the names)
+_CHECKED = (
+    "contexts", "actions", "rewards", "pscores", "n_actions", "positions", "eligible",
+    "action_dist", "event_ids",
+)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class BanditLog:
     """Rounds of logged feedback. ``contexts`` is ``(n, d)`` (shared) or ``(n, K, d)``;
@@ -122,17 +129,7 @@ class BanditLog:
             or (self.eligible is not None and len(self.eligible) != n)
         ):
             raise ModelInputError("every round needs a context, an action, a reward and an id")
-        problem = first_problem(
-            contexts=self.contexts,
-            actions=self.actions,
-            rewards=self.rewards,
-            pscores=self.pscores,
-            n_actions=self.n_actions,
-            positions=self.positions,
-            eligible=self.eligible,
-            action_dist=self.action_dist,
-            event_ids=self.event_ids,
-        )
+        problem = first_problem(**{name: getattr(self, name) for name in _CHECKED})
         if problem is not None:
             i, why = problem
             raise ModelInputError(f"{place(i) if place else f'round {i}'}: {why}")

@@ -219,17 +219,7 @@ def list_versions(
             limit,
             "version",
         )
-        out = [
-            ModelVersionOut(
-                version=v.version,
-                reason=v.reason,
-                log_position=v.log_position,
-                n_calibration=v.n_calibration,
-                metrics=v.metrics,
-                created_at=v.created_at,
-            )
-            for v in rows
-        ]
+        out = [ModelVersionOut.model_validate(v, from_attributes=True) for v in rows]
         return out, cursor
 
 

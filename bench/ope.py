@@ -168,9 +168,9 @@ def export_child(url: str, kind: str, limit: int, out: Path) -> dict[str, Any]:
     start = time.perf_counter()
     count = 0
     if kind == "npz":
-        from caldec.service.bandits.export_files import write_npz
+        from caldec.service.bandits.export_files import LogRange, write_npz
 
-        count = write_npz(factory, shape, out)
+        count = write_npz(LogRange(factory, shape), out)
     else:
         with out.open("wb") as handle:
             for line in export.lines(factory, shape, kind, None, None):

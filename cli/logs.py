@@ -72,10 +72,11 @@ def export_command(
     with _clean_errors(), database() as factory:
         shape = export.policy_shape(factory, policy)
         out.parent.mkdir(parents=True, exist_ok=True)
+        logged = export_files.LogRange(factory, shape, since, until)
         if suffix == ".npz":
-            n = export_files.write_npz(factory, shape, out, since, until)
+            n = export_files.write_npz(logged, out)
         elif suffix == ".parquet":
-            n = export_files.write_parquet(factory, shape, out, since, until)
+            n = export_files.write_parquet(logged, out)
         else:
             n = 0
             with out.open("wb") as handle:

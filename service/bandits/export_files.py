@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import tempfile
 import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import IO, Any
@@ -24,14 +26,25 @@ from caldec.service.core.errors import InvalidInput
 BLOCK = 5000
 
 
-def _records(
-    factory: sessionmaker[Session],
-    shape: export.PolicyShape,
-    since: datetime | None,
-    until: datetime | None,
-) -> Any:
-    for round_ in export.rounds(factory, shape.policy_id, since, until, shape.page_rows):
-        yield export.obp_record(round_, shape)
+@dataclass(frozen=True)
+class LogRange:
+    """A policy's rewarded rounds logged between ``since`` and ``until`` (None: open), read
+    page by page as OBP records."""
+
+    factory: sessionmaker[Session]
+    shape: export.PolicyShape
+    since: datetime | None = None
+    until: datetime | None = None
+
+    def records(self) -> Iterator[dict[str, Any]]:
+        rounds = export.rounds(
+            self.factory, self.shape.policy_id, self.since, self.until, self.shape.page_rows
+        )
+        for round_ in rounds:
+            yield export.obp_record(round_, self.shape)
+
+    def count(self) -> int:
+        return export.count_rounds(self.factory, self.shape.policy_id, self.since, self.until)
 
 
 class _NpyStream:
@@ -63,18 +76,12 @@ class _NpyStream:
         self.handle.close()
 
 
-def write_npz(
-    factory: sessionmaker[Session],
-    shape: export.PolicyShape,
-    out: Path,
-    since: datetime | None = None,
-    until: datetime | None = None,
-) -> int:
+def write_npz(log: LogRange, out: Path) -> int:
     """OBP's bandit-feedback arrays as ``.npz``; the number of rounds written."""
-    n = export.count_rounds(factory, shape.policy_id, since, until)
+    n = log.count()
     if n == 0:
-        raise InvalidInput(f"policy {shape.name!r} has no rewarded rounds in this range")
-    k = len(shape.arms)
+        raise InvalidInput(f"policy {log.shape.name!r} has no rewarded rounds in this range")
+    k = len(log.shape.arms)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
         folder = Path(tmp)
         streams: dict[str, _NpyStream] = {}
@@ -100,7 +107,7 @@ def write_npz(
             )
             batch.clear()
 
-        for record in _records(factory, shape, since, until):
+        for record in log.records():
             if taken == n:
                 break  # rounds logged since the count: the next export has them
             batch.append(record)
@@ -121,13 +128,7 @@ def write_npz(
     return n
 
 
-def write_parquet(
-    factory: sessionmaker[Session],
-    shape: export.PolicyShape,
-    out: Path,
-    since: datetime | None = None,
-    until: datetime | None = None,
-) -> int:
+def write_parquet(log: LogRange, out: Path) -> int:
     """OBP's fields as a ``.parquet`` table, one row per round, in row groups of ``BLOCK``."""
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -148,7 +149,7 @@ def write_parquet(
     n = 0
     batch: list[dict[str, Any]] = []
     with pq.ParquetWriter(out, schema) as writer:
-        for record in _records(factory, shape, since, until):
+        for record in log.records():
             batch.append(record)
             if len(batch) == BLOCK:
                 writer.write_table(pa.Table.from_pylist(batch, schema=schema))
@@ -159,5 +160,5 @@ def write_parquet(
             n += len(batch)
     if n == 0:
         out.unlink(missing_ok=True)
-        raise InvalidInput(f"policy {shape.name!r} has no rewarded rounds in this range")
+        raise InvalidInput(f"policy {log.shape.name!r} has no rewarded rounds in this range")
     return n

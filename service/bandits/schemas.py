@@ -262,14 +262,8 @@ class RewardRequest(Strict):
             ]
         if self.event_id is None or self.reward is None:  # pragma: no cover - see _one_of
             raise ValueError("'event_id' and 'reward' are both required")
-        return [
-            RewardEvent(
-                event_id=self.event_id,
-                reward=self.reward,
-                reward_id=self.reward_id,
-                policy=self.policy,
-            )
-        ]
+        # a single event: the request's own fields of one
+        return [RewardEvent.model_validate(self.model_dump(include=set(RewardEvent.model_fields)))]
 
 
 RewardStatus = Literal["recorded", "pending", "late", "duplicate"]

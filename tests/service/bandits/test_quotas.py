@@ -126,6 +126,18 @@ def _probe(client: TestClient, policy: str = "p") -> list[dict[str, float]]:
     ]
 
 
+def _refit_accepted(
+    client: TestClient, policy: str
+) -> tuple[list[dict[str, float]], list[dict[str, float]]]:
+    """A new CalLinUCB policy that assumes unit noise, fed 0.1: its refit's recalibrator is
+    accepted (version 2). Its scores on ``PROBE`` before and after the refit."""
+    create(client, policy, refit_every_n=10**6, estimate_noise=False)
+    prior = _probe(client, policy)
+    _feed(client, policy, 120, seed=0, noise=0.1)
+    assert _ok(client.post(f"/policies/{policy}/refit"))["model_version"] == 2
+    return prior, _probe(client, policy)
+
+
 def _without(probe: list[dict[str, float]], arm: str) -> list[dict[str, float]]:
     return [s for s in probe if s["arm"] != arm]
 

@@ -3,37 +3,13 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from caldec.service.app import create_app
 from tests.service.bandits.test_api import ARMS, D, assert_error, choose, create, row_counts
+from tests.service.bandits.test_quotas import PROBE, _feed, _probe, _refit_accepted
 from tests.service.conftest import make_settings
-
-PROBE = [0.3, -0.2, 0.5, 1.0]
-
-
-def _feed(client: TestClient, policy: str, n: int, seed: int, noise: float = 0.5) -> None:
-    rng = np.random.default_rng(seed)
-    theta = rng.normal(size=(8, D))  # room for arms added on the way ("d", ...)
-    for i in range(n):
-        x = rng.normal(size=D)
-        out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{seed}-{i}")
-        reward = float(x @ theta["abcdefgh".index(out["arm"])] + noise * rng.normal())
-        assert (
-            client.post(
-                "/webhooks/reward", json={"event_id": out["event_id"], "reward": reward}
-            ).status_code
-            == 200
-        )
-
-
-def _probe(client: TestClient, policy: str) -> list[dict[str, float]]:
-    return [
-        {k: v for k, v in s.items() if k != "probability"}
-        for s in choose(client, policy, PROBE)["scores"]
-    ]
 
 
 @pytest.mark.parametrize("decision_log", ["auto", "off"])
@@ -84,12 +60,7 @@ def test_rollback_serves_the_stored_version_again_and_survives_a_restart(
 ) -> None:
     settings = make_settings(migrated_url)
     with TestClient(create_app(settings)) as client:
-        # unit noise assumed, 0.1 observed: the refit's recalibrator is accepted (version 2)
-        create(client, "cal", refit_every_n=10**6, estimate_noise=False)
-        prior = _probe(client, "cal")
-        _feed(client, "cal", 120, seed=0, noise=0.1)
-        assert client.post("/policies/cal/refit").json()["model_version"] == 2
-        refit = _probe(client, "cal")  # version 2: no reward after its position yet
+        prior, refit = _refit_accepted(client, "cal")  # version 2: no reward after it yet
         _feed(client, "cal", 60, seed=1)
         assert _probe(client, "cal") != refit
         back = client.post("/policies/cal/rollback", json={"version": 2})

@@ -17,6 +17,7 @@ from tests.service.bandits.test_quotas import (
     _feed,
     _ok,
     _probe,
+    _refit_accepted,
     _versions,
     _without,
 )
@@ -69,12 +70,7 @@ def test_a_restart_serves_the_same_model_after_archive_rollback_and_reset_chains
 ) -> None:
     settings = make_settings(migrated_url)
     with TestClient(create_app(settings)) as client:
-        # unit noise assumed, 0.1 observed: the refit's recalibrator is accepted (version 2)
-        create(client, "p", refit_every_n=10**6, estimate_noise=False)
-        prior = _probe(client)
-        _feed(client, "p", 120, seed=0, noise=0.1)
-        assert _ok(client.post("/policies/p/refit"))["model_version"] == 2
-        refit = _probe(client)
+        prior, refit = _refit_accepted(client, "p")
         _feed(client, "p", 30, seed=1)
         _ok(client.post("/policies/p/archive"))  # v3 -> v2's blobs, at v2's position
         _ok(client.post("/policies/p/unarchive"))  # v4

@@ -14,7 +14,6 @@ from typing import Any
 
 import httpx
 import pytest
-from sqlalchemy import create_engine, func, select
 
 from caldec.service.auth.keys import create_key
 from caldec.service.bandits.tables import RewardMessageRow
@@ -22,6 +21,7 @@ from caldec.service.core.db import make_engine, make_session_factory
 from caldec.service.core.signatures import HEADER, sign
 from caldec.service.migrate import upgrade
 from tests.service.bandits.test_api import row_counts
+from tests.service.conftest import count_rows
 from tests.service.live_server import DATABASES, ENV, SECRET, Live, _database, assert_4xx
 from tests.service.test_durability import _free_port, start_server
 
@@ -240,11 +240,7 @@ def test_a_retried_decision_is_answered_after_arms_versions_and_archive_change(
 
 
 def _messages(url: str) -> int:
-    engine = create_engine(url)
-    with engine.connect() as conn:
-        n = int(conn.scalar(select(func.count()).select_from(RewardMessageRow)) or 0)
-    engine.dispose()
-    return n
+    return count_rows(url, RewardMessageRow)
 
 
 def test_reward_parts_per_event_are_bounded_and_the_event_pages_them(tenants: Tenants) -> None:

@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, func, select
 
 from caldec.service.bandits.tables import DecisionRow, ModelVersionRow, PolicyRow, RewardRow
+from tests.service.conftest import fetch_all
 
 D = 4
 ARMS = ["a", "b", "c"]
@@ -83,17 +84,8 @@ def test_choose_arm_logs_the_decision_with_its_scores(
         assert s["ucb"] == pytest.approx(s["mean"] + 1.0 * s["std"])
     per_arm = choose(client, contexts={a: [float(i), 0, 0, 1] for i, a in enumerate(ARMS)})
     assert per_arm["event_id"] != "evt-1"
-    engine = create_engine(migrated_url)
-    with engine.connect() as conn:
-        rows = conn.execute(
-            select(
-                DecisionRow.event_id,
-                DecisionRow.arm,
-                DecisionRow.scores,
-                DecisionRow.probabilities,
-            )
-        ).all()
-    engine.dispose()
+    columns = (DecisionRow.event_id, DecisionRow.arm, DecisionRow.scores, DecisionRow.probabilities)
+    rows = fetch_all(migrated_url, select(*columns))
     assert {r.event_id for r in rows} == {"evt-1", per_arm["event_id"]}
     logged = next(r for r in rows if r.event_id == "evt-1")
     shown = [{k: v for k, v in s.items() if k != "probability"} for s in out["scores"]]

@@ -21,7 +21,7 @@ from caldec.service.bandits.tables import EvaluationRow, ModelVersionRow, Policy
 from caldec.service.core.db import utcnow
 from tests.service.bandits.test_api import D, assert_error, choose, create
 from tests.service.bandits.test_logs import CANDIDATES, _play
-from tests.service.conftest import make_settings
+from tests.service.conftest import fetch_all, make_settings
 
 PROBE = [0.3, -0.2, 0.5, 1.0]
 JOBS = "/policies/{name}/evaluations"
@@ -88,21 +88,19 @@ def _blob_bytes(url: str) -> int:
 
 def _versions(url: str, policy: str = "p") -> list[tuple[int, str, int, bool, int | None]]:
     """``(version, reason, bytes of state, has recalibrator, blob_version)`` in order."""
-    engine = create_engine(url)
-    with engine.connect() as conn:
-        rows = conn.execute(
-            select(
-                ModelVersionRow.version,
-                ModelVersionRow.reason,
-                func.length(ModelVersionRow.state),
-                ModelVersionRow.recalibrator.is_not(None),
-                ModelVersionRow.blob_version,
-            )
-            .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
-            .where(PolicyRow.name == policy)
-            .order_by(ModelVersionRow.version)
-        ).all()
-    engine.dispose()
+    rows = fetch_all(
+        url,
+        select(
+            ModelVersionRow.version,
+            ModelVersionRow.reason,
+            func.length(ModelVersionRow.state),
+            ModelVersionRow.recalibrator.is_not(None),
+            ModelVersionRow.blob_version,
+        )
+        .join(PolicyRow, PolicyRow.id == ModelVersionRow.policy_id)
+        .where(PolicyRow.name == policy)
+        .order_by(ModelVersionRow.version),
+    )
     return [(int(v), str(r), int(n or 0), bool(c), b) for v, r, n, c, b in rows]
 
 

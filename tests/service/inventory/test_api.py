@@ -10,12 +10,12 @@ import numpy as np
 import pandas as pd
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, func, select
+from sqlalchemy import create_engine, select
 
 from caldec.models.datasets.favorita import PAPER, SalesPanel
 from caldec.service.app import create_app
 from caldec.service.inventory.tables import DemandModelRow, OrderRow, SalesRow
-from tests.service.conftest import make_settings
+from tests.service.conftest import count_rows, make_settings
 from tests.service.inventory.conftest import shop_settings
 
 
@@ -41,14 +41,6 @@ def _feed(shop: TestClient, panel: SalesPanel, days: range, prefix: str) -> None
                 "/webhooks/sales",
                 json={"event_id": out["event_id"], "demand": float(panel.demand[day, item])},
             )
-
-
-def _count(url: str, table: Any) -> int:
-    engine = create_engine(url)
-    with engine.connect() as conn:
-        n = int(conn.scalar(select(func.count()).select_from(table)) or 0)
-    engine.dispose()
-    return n
 
 
 def test_order_without_a_demand_model_is_a_clear_409(migrated_url: str) -> None:
@@ -78,7 +70,7 @@ def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
         assert body["order_quantity"] >= 0 and body["model_version"] == 1
         assert len(body["expected"]["demand_mean"]) == 5
         body_of[planner] = body["order_quantity"]
-    assert _count(migrated_url, OrderRow) == 3
+    assert count_rows(migrated_url, OrderRow) == 3
     first = shop.post("/webhooks/sales", json={"event_id": "o-calibrated", "demand": 4})
     assert first.status_code == 200 and first.json()["status"] == "recorded"
     # 6 units in stock, 4 sold at random across ages: 1/3 of the unit expiring today is left
@@ -95,7 +87,7 @@ def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
     assert event["outcome"]["demand"] == 4 and event["outcome"]["waste"] == pytest.approx(1 / 3)
     assert shop.get("/events/o-heuristic").json()["outcome"] is None
     assert shop.post("/webhooks/sales", json={"event_id": "o-heuristic"}).status_code == 422
-    assert _count(migrated_url, SalesRow) == 1
+    assert count_rows(migrated_url, SalesRow) == 1
     kpis = shop.get("/inventory/kpis").json()
     assert len(kpis) == 1 and kpis[0]["planner"] == "calibrated" and kpis[0]["days"] == 1
     assert kpis[0]["shipped"] == _order_quantity(migrated_url, "o-calibrated")
@@ -139,7 +131,7 @@ def test_bad_orders_are_4xx_and_write_nothing(
         headers={"content-type": "application/json"},
     )
     assert 400 <= response.status_code < 500 and set(response.json()) == {"type", "detail"}
-    assert _count(migrated_url, OrderRow) == 0
+    assert count_rows(migrated_url, OrderRow) == 0
 
 
 def test_refit_on_held_out_outcomes_lowers_their_calibration_error(

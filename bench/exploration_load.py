@@ -72,7 +72,8 @@ def in_process(seed: int, n: int = 3000) -> dict[str, float]:
     out = {}
     for rule in RULES:
         params = {"alpha": 1.0, "ridge": 1.0, "estimate_noise": True, "refactor_every": 256,
-                  "exploration": rule, "temperature": 0.05}  # fmt: skip
+                  "calibration_fraction": 0.0, "exploration": rule,
+                  "temperature": 0.05}  # fmt: skip
         config = PolicyConfig.from_stored("callinucb", params)
         policy = ServedPolicy(
             model=config.new_model(ARMS, FEATURES), serving=config.serving_rules()

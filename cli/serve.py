@@ -10,7 +10,7 @@ import json
 import typer
 import uvicorn
 
-from caldec.cli.common import database
+from caldec.cli.common import database, fail
 from caldec.cli.keys import keys_app
 from caldec.service.core.settings import Settings
 
@@ -60,6 +60,7 @@ def serve(
     from caldec.service.core.coordination import sqlite_file
 
     settings = Settings()
+    _require_schema(settings)
     options = {
         "host": host or settings.host,
         "port": port or settings.port,
@@ -85,6 +86,25 @@ def serve(
     finally:
         if made is not None:
             shutil.rmtree(made, ignore_errors=True)
+
+
+def _require_schema(settings: Settings) -> None:
+    """One line and exit 1, before any server starts, when the database cannot be served."""
+    from caldec.service.core.db import make_engine
+    from caldec.service.migrate import schema_problem
+
+    engine = make_engine(settings.database_url, sqlite_synchronous=settings.sqlite_synchronous)
+    try:
+        problem = schema_problem(engine)
+    except Exception as exc:  # noqa: BLE001  (any driver's "cannot connect")
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        problem = f"cannot use the database at {engine.url.render_as_string()}: {first}"
+        if engine.dialect.name == "postgresql":
+            problem += " (a database must exist before `caldec migrate`: createdb NAME)"
+    finally:
+        engine.dispose()
+    if problem is not None:
+        raise fail(problem, 1)
 
 
 @app.command("refit")

@@ -28,6 +28,7 @@ from caldec.service.core.startup import DomainStart, Shared
 from caldec.service.core.worker import Worker
 from caldec.service.events import router as events_router
 from caldec.service.inventory import startup as inventory
+from caldec.service.migrate import schema_problem
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -68,6 +69,10 @@ async def _lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
         sqlite_synchronous=settings.sqlite_synchronous,
         timeout=settings.db_timeout_seconds,
     )
+    problem = schema_problem(engine)
+    if problem is not None:
+        engine.dispose()
+        raise RuntimeError(problem)
     shared = Shared(
         settings, engine, make_session_factory(engine), Coordination(engine, settings.coordination)
     )

@@ -8,7 +8,6 @@ its event id (made here when none is given), a reward or a sale by event id and 
 
 from __future__ import annotations
 
-import functools
 import inspect
 import json
 from collections.abc import Callable, Coroutine, Generator
@@ -70,17 +69,13 @@ class Awaiting:
 
 
 class endpoint(Generic[P, T]):  # noqa: N801  (used as a decorator)
-    """Makes a steps generator a method: blocking on a ``Blocking`` client, a coroutine on an
-    ``Awaiting`` one."""
+    """Marks a steps generator as an endpoint. Each client class gets a real method made from
+    it (``Endpoints.__init_subclass__``): a blocking one on a ``Blocking`` client, a coroutine
+    function on an ``Awaiting`` one. The overloads tell type checkers the same."""
 
     def __init__(self, steps: Callable[Concatenate[Any, P], Steps[T]]) -> None:
-        self._steps = steps
-        self.__doc__, self.__wrapped__ = steps.__doc__, steps
-        signature = inspect.signature(steps)  # what a caller passes: self and the steps left out
-        self._signature = signature.replace(
-            parameters=list(signature.parameters.values())[1:],
-            return_annotation=inspect.Signature.empty,
-        )
+        self.steps = steps
+        self.__doc__ = steps.__doc__
 
     @overload
     def __get__(self, client: None, owner: type) -> endpoint[P, T]: ...
@@ -91,13 +86,27 @@ class endpoint(Generic[P, T]):  # noqa: N801  (used as a decorator)
     def __get__(self, client: Any, owner: type) -> Any:
         if client is None:
             return self
-        steps = self._steps
+        raise TypeError(f"{owner.__name__} is neither Blocking nor Awaiting")
 
-        @functools.wraps(steps)
-        def method(*args: Any, **kwargs: Any) -> Any:
+    def method(self, owner: type, name: str) -> Callable[..., Any]:
+        """The method ``owner`` serves this endpoint with: it drives the steps, blocking or
+        awaiting, and reads as the endpoint (name, docstring, signature, annotations)."""
+        steps = self.steps
+
+        async def awaiting(client: Any, *args: Any, **kwargs: Any) -> Any:
+            return await client._drive(steps(client, *args, **kwargs))
+
+        def blocking(client: Any, *args: Any, **kwargs: Any) -> Any:
             return client._drive(steps(client, *args, **kwargs))
 
-        method.__signature__ = self._signature  # type: ignore[attr-defined]
+        method: Callable[..., Any] = awaiting if issubclass(owner, Awaiting) else blocking
+
+        signature = inspect.signature(steps)
+        answer = str(signature.return_annotation).removeprefix("Steps[").removesuffix("]")
+        method.__name__, method.__qualname__ = name, f"{owner.__name__}.{name}"
+        method.__doc__, method.__module__ = steps.__doc__, owner.__module__
+        method.__annotations__ = {**steps.__annotations__, "return": answer}
+        method.__signature__ = signature.replace(return_annotation=answer)  # type: ignore[attr-defined]
         return method
 
 
@@ -111,6 +120,12 @@ def connection_failed(base_url: object, exc: httpx.TransportError) -> Connection
 
 class Endpoints:
     """What both clients share: the options, the retry rule and every endpoint."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for name, value in vars(Endpoints).items():
+            if isinstance(value, endpoint):
+                setattr(cls, name, value.method(cls, name))
 
     def _options(
         self, base_url: object, webhook_secret: str | None, retries: int, backoff: float

@@ -102,7 +102,7 @@ class BanditJob:
     sync_interval: float
     publish_keep: int = 20
     max_blob_bytes: int = versions.DEFAULT_MAX_BLOB_BYTES
-    _last_sync: float = field(init=False, default_factory=time.monotonic)
+    _last_sync: float = field(init=False, default_factory=lambda: time.monotonic())
 
     def __post_init__(self) -> None:
         if self.coordination.elected:

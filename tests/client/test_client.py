@@ -154,3 +154,22 @@ def test_a_server_that_never_answers_is_connection_failed_after_the_retries() ->
     with caldec, pytest.raises(ConnectionFailed):
         caldec.choose_arm("p", context=[0.0])
     assert waits == [0.5, 1.0, 2.0]
+
+
+def test_every_endpoint_is_a_method_of_each_client_blocking_or_awaited() -> None:
+    """Written once (caldec/client/_endpoints.py), an endpoint is a real method of both
+    clients: the same signature, a coroutine function on AsyncClient, and mockable."""
+    import inspect
+    from unittest import mock
+
+    for name in ("get_policy", "choose_arm", "reward", "versions", "order", "metrics"):
+        sync, awaited = getattr(Client, name), getattr(AsyncClient, name)
+        assert inspect.signature(sync) == inspect.signature(awaited)
+        assert not inspect.iscoroutinefunction(sync) and inspect.iscoroutinefunction(awaited)
+        assert sync.__qualname__ == f"Client.{name}" and sync.__doc__ == awaited.__doc__
+    assert str(inspect.signature(Client.get_policy)) == "(self, name: 'str') -> 'JSON'"
+    fake = mock.create_autospec(Client, instance=True)
+    fake.get_policy("p")
+    fake.get_policy.assert_called_once_with("p")
+    with pytest.raises(TypeError):
+        fake.get_policy("p", "extra")

@@ -14,7 +14,7 @@ from sqlalchemy import create_engine, select
 
 from caldec.models.datasets.favorita import SalesPanel
 from caldec.service.inventory.tables import OrderRow
-from tests.service.inventory.test_api import _count
+from tests.service.conftest import count_rows
 
 
 def _day(panel: SalesPanel) -> int:
@@ -90,12 +90,12 @@ def test_a_batch_with_a_taken_event_id_writes_nothing(
 ) -> None:
     panel = artifact[1]
     assert shop.post("/orders", json=_batch(panel, event_id="t1")).status_code == 200
-    before = _count(migrated_url, OrderRow)
+    before = count_rows(migrated_url, OrderRow)
     again = _batch(panel, event_id="t2")
     again["items"][2]["event_id"] = f"t1-{panel.items[2]}"  # taken by the first batch
     out = shop.post("/orders", json=again)
     assert out.status_code == 409 and f"t1-{panel.items[2]}" in out.json()["detail"]
-    assert _count(migrated_url, OrderRow) == before  # not the three free ones either
+    assert count_rows(migrated_url, OrderRow) == before  # not the three free ones either
 
 
 def _bad_batches(panel: SalesPanel) -> list[tuple[str, dict[str, Any]]]:
@@ -136,7 +136,7 @@ def test_bad_batches_are_4xx_and_write_nothing(
     shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:
     panel = artifact[1]
-    before = _count(migrated_url, OrderRow)
+    before = count_rows(migrated_url, OrderRow)
     for what, body in _bad_batches(panel):
         for path in ("/orders", "/orders/evaluate"):
             if what == "a quantity on /orders" and path == "/orders/evaluate":
@@ -152,7 +152,7 @@ def test_bad_batches_are_4xx_and_write_nothing(
                 {**one, "pipeline": [1.0] * 31}, {**one, "inventory": [1e308] * 5}):  # fmt: skip
         out = shop.post("/order", json=bad)
         assert out.status_code == 422 and set(out.json()) == {"type", "detail"}, out.text
-    assert _count(migrated_url, OrderRow) == before
+    assert count_rows(migrated_url, OrderRow) == before
 
 
 def test_extreme_but_valid_requests_are_answered_not_5xx(
@@ -227,7 +227,7 @@ def test_evaluate_logs_nothing_and_orders_more_to_stock_out_less(
     shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:
     panel = artifact[1]
-    before = _count(migrated_url, OrderRow)
+    before = count_rows(migrated_url, OrderRow)
     body = _batch(panel, event_id="w1")
     body["items"] = [{**body["items"][0], "quantity": 0}, body["items"][1]]
     lo = shop.post("/orders/evaluate", json=body)
@@ -244,7 +244,7 @@ def test_evaluate_logs_nothing_and_orders_more_to_stock_out_less(
         assert 0 <= c["p5"] <= c["p50"] <= c["p95"] and c["std"] >= 0
         assert len(e["sequence"]) == len(e["expected_waste"]) == 5
     assert lo.json()["evaluations"][1]["planner"] == "calibrated"  # no quantity: the planner's
-    assert _count(migrated_url, OrderRow) == before
+    assert count_rows(migrated_url, OrderRow) == before
 
 
 @pytest.mark.parametrize("planner", ["uncalibrated", "heuristic"])
@@ -316,4 +316,4 @@ def test_a_vanished_database_is_a_503_for_batches_and_they_go_through_after(
             _set_connections(postgres_server, name, allowed=True)
         again = client.post("/orders", json=body)  # the retried batch goes through, once
         assert again.status_code == 200, again.text
-    assert _count(postgres_url, OrderRow) == len(body["items"])
+    assert count_rows(postgres_url, OrderRow) == len(body["items"])

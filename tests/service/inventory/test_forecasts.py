@@ -18,7 +18,8 @@ from caldec.models.inventory.planner import demand_moments
 from caldec.service.inventory.history import with_logged_history
 from caldec.service.inventory.schemas import OrderRequest
 from caldec.service.inventory.tables import OrderRow
-from tests.service.inventory.test_api import _body, _count
+from tests.service.conftest import count_rows
+from tests.service.inventory.test_api import _body
 
 
 def test_a_slow_item_gets_a_non_negative_forecast_and_every_planner_answers(
@@ -57,14 +58,14 @@ def test_a_broken_model_is_a_logged_500_and_writes_nothing(
     with torch.no_grad():  # a model whose weights went NaN (a corrupt artifact, say)
         for weight in served.model.net_.parameters():
             weight.fill_(float("nan"))
-    before = _count(migrated_url, OrderRow)
+    before = count_rows(migrated_url, OrderRow)
     with caplog.at_level(logging.ERROR, logger="caldec.inventory"):
         out = shop.post("/order", json=_body(panel, 0, day, planner="heuristic"))
     assert out.status_code == 500, out.text
     assert out.json()["type"] == "planning_failed"
     assert "the request itself is valid" in out.json()["detail"]
     assert any("failed" in r.getMessage() and "finite" in r.getMessage() for r in caplog.records)
-    assert _count(migrated_url, OrderRow) == before
+    assert count_rows(migrated_url, OrderRow) == before
 
 
 def test_an_order_for_a_day_the_model_trained_on_is_refused(

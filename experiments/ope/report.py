@@ -7,6 +7,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from caldec.models.ope.estimators import SUPPORT_TOLERANCE
+
 NAMES = {"dm": "DM", "ips": "IPS", "snips": "SNIPS", "dr": "DR"}
 
 
@@ -24,18 +26,25 @@ def markdown(result: dict[str, Any], title: str = "Off-policy evaluation") -> st
         lines.append(f"- note: {note}")
     rows = []
     for cand in result["candidates"]:
+        support = 1.0 - cand["diagnostics"].get("unsupported_mass", 0.0)
         for name, est in cand["estimates"].items():
             level = est["level"]
+            interval = f"[{est['low']:.4f}, {est['high']:.4f}]"
+            if not est.get("trusted", True):  # a number, but no confidence in it (warnings)
+                interval = "not trusted"
             rows.append(
                 f"| {cand['name']} | {NAMES.get(name, name)} | {est['value']:.4f} | "
-                f"[{est['low']:.4f}, {est['high']:.4f}] | {est['ess']:.0f} |"
+                f"{interval} | {est['ess']:.0f} | {support:.1%} |"
             )
     pct = "" if level is None else f" ({level:.0%})"
     lines += [
         "",
-        f"| candidate | estimator | value | interval{pct} | effective n |",
-        "|---|---|---:|---|---:|",
+        f"| candidate | estimator | value | interval{pct} | effective n | support |",
+        "|---|---|---:|---|---:|---:|",
         *rows,
+        "",
+        "Support: the share of the candidate's probability on actions the logger could have "
+        f"chosen in the same round; below {1 - SUPPORT_TOLERANCE:.0%} no estimate is trusted.",
         "",
     ]
     for cand in result["candidates"]:
@@ -55,12 +64,17 @@ def plot(result: dict[str, Any], path: Path) -> None:
     labels, y = [], 0
     for cand in cands:
         for name, est in cand["estimates"].items():
-            ax.errorbar(
-                est["value"], y,
-                xerr=[[est["value"] - est["low"]], [est["high"] - est["value"]]],
-                fmt="o", capsize=3,
-            )  # fmt: skip
-            labels.append(f"{cand['name']} {NAMES.get(name, name)}")
+            label = f"{cand['name']} {NAMES.get(name, name)}"
+            if est.get("trusted", True):
+                ax.errorbar(
+                    est["value"], y,
+                    xerr=[[est["value"] - est["low"]], [est["high"] - est["value"]]],
+                    fmt="o", capsize=3,
+                )  # fmt: skip
+            else:  # no interval: the candidate acts where the logger could not
+                ax.plot(est["value"], y, "x", color="grey")
+                label += " (not trusted)"
+            labels.append(label)
             y += 1
     ax.axvline(result["logged_value"], color="grey", ls="--", label="logging policy (on-policy)")
     ax.set_yticks(range(len(labels)), labels)

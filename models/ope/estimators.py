@@ -37,6 +37,10 @@ from caldec.models.types import FloatArray
 
 ESTIMATORS: tuple[str, ...] = ("dm", "ips", "snips", "dr")
 NEAR_ZERO_PROPENSITY = 1e-3  # below this a propensity makes its weight explode: warn
+# [ours] the most of a candidate's probability that may sit where the logger could not act
+# (probability 0 in that round) before no estimate of it is trusted
+SUPPORT_TOLERANCE = 0.01
+DETERMINISTIC = 1.0 - 1e-9  # a logged propensity this high: the logger could act no other way
 
 
 @dataclass(frozen=True)
@@ -48,10 +52,18 @@ class LoggedFeedback:
     rewards: FloatArray
     pscores: FloatArray
     n_actions: int
+    # the logging policy's whole distribution per round, where the log kept it (a row of NaN:
+    # not kept); without it, a round logged with probability 1 still shows its support
+    logged_dist: FloatArray | None = None
 
     @classmethod
     def of(
-        cls, actions: ArrayLike, rewards: ArrayLike, pscores: ArrayLike, n_actions: int
+        cls,
+        actions: ArrayLike,
+        rewards: ArrayLike,
+        pscores: ArrayLike,
+        n_actions: int,
+        logged_dist: ArrayLike | None = None,
     ) -> LoggedFeedback:
         a = np.asarray(actions)
         if a.ndim != 1 or a.size == 0:
@@ -64,7 +76,29 @@ class LoggedFeedback:
         p = _finite(pscores, "pscores", a.size)
         if np.any((p <= 0.0) | (p > 1.0)):
             raise ModelInputError("pscores (logged propensities) must lie in (0, 1]")
-        return cls(a.astype(np.int64), r, p, int(n_actions))
+        dist = None
+        if logged_dist is not None:
+            dist = np.asarray(logged_dist, dtype=np.float64)
+            if dist.shape != (a.size, n_actions):
+                raise ModelInputError(f"logged_dist must have shape ({a.size}, {n_actions})")
+            known = dist[np.isfinite(dist)]
+            if np.any((known < 0.0) | (known > 1.0)):
+                raise ModelInputError("logged_dist must hold probabilities (or NaN: not kept)")
+        return cls(a.astype(np.int64), r, p, int(n_actions), dist)
+
+    def support(self) -> NDArray[np.bool_]:
+        """``(n, K)``: whether the logger could have chosen each action in each round, from its
+        kept distribution (probability above 0), else from the logged propensity (a round
+        logged with probability 1 could have gone no other way; otherwise every action is
+        taken as possible). The logged action always could."""
+        mask = np.ones((self.n, self.n_actions), dtype=bool)
+        certain = self.pscores >= DETERMINISTIC
+        mask[certain] = False
+        if self.logged_dist is not None:
+            kept = np.isfinite(self.logged_dist).all(axis=1)
+            mask[kept] = self.logged_dist[kept] > 0.0
+        mask[np.arange(self.n), self.actions] = True
+        return mask
 
     @property
     def n(self) -> int:
@@ -235,6 +269,11 @@ class Diagnostics:
     near_zero_pscores: int = 0
     untried_mass: float = 0.0  # the candidate's mean probability on actions the log never took
     max_weight: float = 0.0
+    # the candidate's mean probability, per round, on actions the logger could not choose in
+    # that round; and the share of rounds the logger could act only one way
+    unsupported_mass: float = 0.0
+    deterministic_share: float = 0.0
+    trusted: bool = True  # False: no estimate of this candidate can be relied on
 
 
 def diagnose(log: LoggedFeedback, action_dist: FloatArray) -> Diagnostics:
@@ -255,6 +294,18 @@ def diagnose(log: LoggedFeedback, action_dist: FloatArray) -> Diagnostics:
         )
     w = action_dist[np.arange(log.n), log.actions] / log.pscores
     out.max_weight = float(w.max())
+    out.deterministic_share = float(np.mean(log.pscores >= DETERMINISTIC))
+    out.unsupported_mass = float(np.where(log.support(), 0.0, action_dist).sum(axis=1).mean())
+    if out.unsupported_mass > SUPPORT_TOLERANCE:
+        out.trusted = False
+        out.warnings.append(
+            f"not trusted: the candidate puts {out.unsupported_mass:.1%} of its probability on "
+            "actions the logger could not choose in those rounds (probability 0 there; "
+            f"{out.deterministic_share:.0%} of the rounds were logged with probability 1). No "
+            "estimator sees those rewards: IPS counts them as 0, SNIPS reweights the rest, DM "
+            "and DR extrapolate the reward model. Log with exploration (epsilon, softmax or "
+            "thompson) to evaluate other policies"
+        )
     return out
 
 
@@ -270,5 +321,12 @@ def evaluate_candidate(
     if unknown:
         raise ModelInputError(f"unknown estimator(s) {unknown} (one of {', '.join(ESTIMATORS)})")
     pi = check_distribution(action_dist, log)
-    out = {name: estimate(name, log, pi, reward_model, bootstrap).as_dict() for name in estimators}
-    return {"estimates": out, "diagnostics": asdict(diagnose(log, pi))}
+    diagnostics = diagnose(log, pi)
+    out = {
+        name: {
+            **estimate(name, log, pi, reward_model, bootstrap).as_dict(),
+            "trusted": diagnostics.trusted,
+        }
+        for name in estimators
+    }
+    return {"estimates": out, "diagnostics": asdict(diagnostics)}

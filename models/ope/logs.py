@@ -81,7 +81,9 @@ class BanditLog:
                 f"{missing} of {self.n} rounds have no logged propensity: inverse-propensity "
                 "estimates need the probability of every logged action (use usable() to drop them)"
             )
-        return LoggedFeedback.of(self.actions, self.rewards, self.pscores, self.n_actions)
+        return LoggedFeedback.of(
+            self.actions, self.rewards, self.pscores, self.n_actions, self.action_dist
+        )
 
     def usable(self) -> BanditLog:
         """The rounds with a logged propensity (a note says how many were dropped)."""

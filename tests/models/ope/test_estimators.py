@@ -119,6 +119,45 @@ def test_a_candidate_on_actions_the_log_never_took_is_warned_about() -> None:
     assert any("below" in w for w in diagnose(tiny, np.tile([0.5, 0.5], (2, 1))).warnings)
 
 
+def test_a_deterministic_log_warns_and_trusts_no_estimate_of_another_policy() -> None:
+    """A UCB-like logger (every propensity 1) cannot evaluate a uniform candidate: 5/6 of its
+    probability sits on arms the logger could not choose in that round."""
+    rng = np.random.default_rng(0)
+    n, k = 2000, 6
+    actions = rng.integers(0, k, size=n)
+    log = LoggedFeedback.of(actions, rng.uniform(size=n), np.ones(n), k)
+    uniform = np.full((n, k), 1.0 / k)
+    result = evaluate_candidate(log, uniform, None, ("ips", "snips"))
+    diag = result["diagnostics"]
+    assert diag["unsupported_mass"] == pytest.approx(5 / 6) and diag["deterministic_share"] == 1
+    assert not diag["trusted"] and any(w.startswith("not trusted") for w in diag["warnings"])
+    assert all(not est["trusted"] for est in result["estimates"].values())
+    # the logger itself is supported everywhere, even on a deterministic log
+    own = np.eye(k)[actions]
+    assert evaluate_candidate(log, own, None, ("ips",))["diagnostics"]["trusted"]
+
+
+def test_support_comes_from_the_loggers_kept_distribution_round_by_round() -> None:
+    """Round 0's logger gave arm 2 probability 0 (kept); round 1's distribution was not kept
+    and its propensity is 0.5, so every arm is taken as possible there."""
+    dist = np.array([[0.5, 0.5, 0.0], [np.nan, np.nan, np.nan]])
+    log = LoggedFeedback.of([0, 1], [1.0, 0.0], [0.5, 0.5], 3, logged_dist=dist)
+    assert log.support().tolist() == [[True, True, False], [True, True, True]]
+    candidate = np.array([[0.0, 0.5, 0.5], [0.0, 0.0, 1.0]])
+    diag = diagnose(log, candidate)
+    assert diag.unsupported_mass == pytest.approx(0.25) and not diag.trusted
+    with pytest.raises(ModelInputError, match="logged_dist"):
+        LoggedFeedback.of([0], [1.0], [0.5], 3, logged_dist=[[0.5, 0.5]])
+
+
+def test_an_exploring_log_is_trusted_and_its_interval_covers_the_truth() -> None:
+    log, candidate, q, truth = _known_log(20_000, seed=3)
+    result = evaluate_candidate(log, candidate, q, ("snips", "dr"), BootstrapConfig(300))
+    assert result["diagnostics"]["trusted"] and result["diagnostics"]["unsupported_mass"] == 0
+    for est in result["estimates"].values():
+        assert est["trusted"] and est["low"] <= truth <= est["high"]
+
+
 @pytest.mark.parametrize(
     ("actions", "rewards", "pscores"),
     [

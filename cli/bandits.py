@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from caldec.cli.common import csv_list, search_dirs
+from caldec.cli.common import csv_list, fail, search_dirs
+
+if TYPE_CHECKING:
+    from caldec.experiments.bandits.policies import PolicySpec
 
 
 def bench_bandit(
@@ -45,6 +49,30 @@ def bench_bandit(
     run_bench(config)
 
 
+def exploring(
+    spec: PolicySpec, exploration: str | None, epsilon: float | None, temperature: float | None
+) -> PolicySpec:
+    """The bench policy ``spec`` with another exploration rule (its name says which); checked
+    as any policy is, so a bad value is one line before anything is replayed."""
+    from dataclasses import replace
+
+    from caldec.models.bandits.policy import PolicyConfig
+    from caldec.models.errors import ModelInputError
+
+    given = {"epsilon": epsilon, "temperature": temperature}
+    if exploration is None:
+        if any(v is not None for v in given.values()):
+            raise fail("--epsilon and --temperature go with --exploration")
+        return spec
+    params = {**spec.params, "exploration": exploration}
+    params.update({k: v for k, v in given.items() if v is not None})
+    try:
+        PolicyConfig(**params)
+    except ModelInputError as exc:
+        raise fail(str(exc)) from exc
+    return replace(spec, name=f"{spec.name}-{exploration}", params=params)
+
+
 def replay_bandit(
     dataset: str = typer.Option(..., help="dataset name or CSV/parquet path"),
     policy: str = typer.Option("callinucb-a1", help="a caldec policy of the bench"),
@@ -59,6 +87,13 @@ def replay_bandit(
     ),
     data_dir: list[Path] | None = typer.Option(None, help="extra folders to look in (repeatable)"),
     label: str | None = typer.Option(None),
+    exploration: str | None = typer.Option(
+        None,
+        help="ucb, epsilon, softmax or thompson instead of the policy's own; an exploring "
+        "replay logs propensities that off-policy evaluation can use",
+    ),
+    epsilon: float | None = typer.Option(None, help="with --exploration epsilon"),
+    temperature: float | None = typer.Option(None, help="with --exploration softmax"),
 ) -> None:
     """Replay a bandit stream through the live API and compare with the in-process run."""
     from caldec.experiments.bandits.bench import make_task, run_name
@@ -67,7 +102,7 @@ def replay_bandit(
     from caldec.models.datasets.bandit_tables import load_table
     from caldec.models.datasets.bandit_tasks import SYNTHETIC
 
-    spec = resolve([policy])[0]
+    spec = exploring(resolve([policy])[0], exploration, epsilon, temperature)
     table = None if dataset == SYNTHETIC else load_table(dataset, search_dirs(data_dir), label)
     task = make_task(dataset, table, seed, horizon)
     try:

@@ -57,3 +57,28 @@ def test_sequential_replay_matches_the_in_process_run(
             assert replay["metrics"]["n_refits"] == replay["in_process"]["n_refits"]  # the server's
         again = CliRunner().invoke(cli, args)  # the policy name is taken now
         assert again.exit_code == 1 and "already exists" in again.output
+
+
+def test_an_exploring_replay_logs_propensities_another_policy_can_be_evaluated_on(
+    migrated_url: str, tmp_path: Path
+) -> None:
+    """--exploration epsilon replays a bench policy exploring (its name says so), still the
+    in-process run's decisions, and its log supports any candidate; a bad value is one line."""
+    import httpx
+
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    args = ["replay", "bandit", "--dataset", "synthetic", "--policy", "linucb-a1", "--url", base]
+    args += ["--horizon", "300", "--out", str(tmp_path / "r.json")]
+    with server(migrated_url, port, tmp_path / "server.log"):
+        refused = CliRunner().invoke(cli, [*args, "--exploration", "epsilon", "--epsilon", "2"])
+        assert refused.exit_code == 2 and "epsilon must be <= 1" in refused.output
+        result = CliRunner().invoke(cli, [*args, "--exploration", "epsilon", "--epsilon", "0.3"])
+        assert result.exit_code == 0, result.output
+        replay = json.loads((tmp_path / "r.json").read_text())
+        assert replay["matches_in_process"] is True
+        name = "synthetic-linucb-a1-epsilon-s0"
+        lines = httpx.get(f"{base}/policies/{name}/log", params={"format": "obp"}).text
+        rows = [json.loads(line) for line in lines.splitlines() if line.strip()]
+        assert len(rows) == 300 and all(0 < r["pscore"] < 1 for r in rows)
+        assert all(min(r["action_dist"]) >= 0.3 / len(r["action_dist"]) - 1e-9 for r in rows)

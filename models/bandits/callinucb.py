@@ -22,10 +22,13 @@ the mean (``sigma_a sqrt(x^T A^-1 x)``, or ``sqrt(x^T A^-1 x)`` without ``estima
   with ``m_R = E[Phi^-1(R^-1(U))]``, ``U ~ U(0, 1)``. Binary: ``g(p_a)`` (continued with slope 1
   outside [0, 1] so that the identity map gives back ``mu_a``).
 * ``score="quantile"`` (shipped): ``expected_a + alpha c_a s_a``. Continuous:
-  ``c_a = (z_q - z_0.5) / a`` with ``z_l = Phi^-1(R^-1(l))``, ``q = Phi(a)`` and
-  ``a = max(alpha, 1)``: how far the recalibrated ``q``-quantile of a reward lies above its
-  median, in the forecast's units [ours: ``a >= 1`` because close to the median an isotonic
-  map's steps, not the spread, decide the difference; docs/table1 measured the collapse].
+  ``c_a = z_q - z_0.5`` with ``z_l = Phi^-1(R^-1(l))`` and ``q = Phi(1)``: how far the
+  recalibrated one-sd quantile of a reward lies above its median, in the forecast's units
+  [ours: at one sd whatever alpha. Closer to the median an isotonic map's steps, not the
+  spread, decide the difference (docs/table1 measured the collapse); further out the
+  ``quantile_clip`` cuts it: read at ``Phi(alpha)``, a forecast ``c`` times too narrow put that
+  quantile at PIT ``Phi(c alpha)``, so the width was capped at ``3.72 / alpha``. Now ``c`` is
+  capped at 3.72 (``quantile_clip`` 1e-4) at every alpha].
   Observed rewards that spread ``c`` times as wide as the forecast says mean that the noise, and
   with it the uncertainty of the mean, is ``c`` times what the model thinks. Binary:
   ``g(mu_a + alpha s_a)``, the recalibrated probability at the mean's upper bound.

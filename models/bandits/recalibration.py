@@ -34,7 +34,7 @@ GLOBAL = "global"
 FORECAST = "predictive"  # stored with every recalibrator state; older states are not loaded
 _GRID = (np.arange(4000) + 0.5) / 4000  # quadrature points of U(0, 1) for m_R and s_R
 _GRID_SD = float(np.std(ndtri(_GRID)))  # what the identity map gives (0.9998, not 1)
-_MAX_QUANTILE_Z = 8.0
+_WIDTH_LEVEL = float(ndtr(1.0))  # where the quantile score's width is read: Phi(1)
 # where a recalibrated forecast's quantiles are tabulated for Thompson draws (standard units)
 Z_GRID = np.linspace(-6.0, 6.0, 1201)
 # [ours] Thompson draws clip R^-1(u) here, not at quantile_clip: the draws need the tails (a
@@ -109,14 +109,14 @@ class WithRecalibrators(LinUCB):
                 z = ndtri(np.clip(recal.inverse(_GRID), clip, 1.0 - clip))
                 shift[arm] = float(np.mean(z))
                 if self.config.score == "quantile" and alpha > 0:
-                    # measured at the Phi(max(alpha, 1)) quantile: nearer the median an
-                    # isotonic map's steps decide the difference; Phi(a) must stay below 1
-                    a = min(max(alpha, 1.0), _MAX_QUANTILE_Z)
-                    q = float(ndtr(a))
-                    level_clip = min(clip, 0.5 * (1.0 - q))  # the identity is never clipped
-                    levels = np.array([0.5, q])
+                    # measured one forecast sd above the median, whatever alpha: nearer the
+                    # median an isotonic map's steps decide the difference, and further out
+                    # the quantile_clip would (a forecast c times too narrow puts the
+                    # Phi(alpha) quantile at PIT Phi(c alpha), past 1 - clip for c alpha > 3.7)
+                    level_clip = min(clip, 0.5 * (1.0 - _WIDTH_LEVEL))  # never the identity
+                    levels = np.array([0.5, _WIDTH_LEVEL])
                     zq = ndtri(np.clip(recal.inverse(levels), level_clip, 1.0 - level_clip))
-                    width[arm] = float(zq[1] - zq[0]) / a
+                    width[arm] = float(zq[1] - zq[0])
                 elif self.config.score != "mean":
                     width[arm] = float(np.std(z)) / _GRID_SD
             self._width = _Width(shift, width, alpha * width)

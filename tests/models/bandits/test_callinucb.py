@@ -150,6 +150,19 @@ def test_overconfident_pits_widen_the_bound_and_underconfident_ones_narrow_it() 
     np.testing.assert_allclose(policy.effective_z([1.0]), 0.5, rtol=0.1)
 
 
+@pytest.mark.parametrize("alpha", [0.3, 1.0, 3.0])
+@pytest.mark.parametrize("overconfidence", [1.0, 3.0])
+def test_rewards_c_times_wider_than_forecast_give_a_c_times_wider_bound_at_every_alpha(
+    alpha: float, overconfidence: float
+) -> None:
+    """The recalibrated width ``c`` is the forecast's overconfidence whatever alpha is (the
+    bound is ``alpha c s``): measured where the quantile_clip does not cut it."""
+    policy = CalLinUCB(CalLinUCBConfig(n_arms=1, n_features=1, alpha=alpha))
+    pit = norm.cdf(overconfidence * np.random.default_rng(7).normal(size=4000))
+    policy.fit_recalibration(np.zeros(4000, dtype=int), pit)
+    np.testing.assert_allclose(policy.effective_z([1.0]) / alpha, overconfidence, rtol=0.1)
+
+
 def test_per_arm_recalibrators_give_each_arm_its_own_bound() -> None:
     rng = np.random.default_rng(3)
     policy = CalLinUCB(CalLinUCBConfig(n_arms=3, n_features=2, per_arm=True))

@@ -300,11 +300,11 @@ def diagnose(log: LoggedFeedback, action_dist: FloatArray) -> Diagnostics:
         out.trusted = False
         out.warnings.append(
             f"not trusted: the candidate puts {out.unsupported_mass:.1%} of its probability on "
-            "actions the logger could not choose in those rounds (probability 0 there; "
-            f"{out.deterministic_share:.0%} of the rounds were logged with probability 1). No "
-            "estimator sees those rewards: IPS counts them as 0, SNIPS reweights the rest, DM "
-            "and DR extrapolate the reward model. Log with exploration (epsilon, softmax or "
-            "thompson) to evaluate other policies"
+            "unsupported actions, ones the logger could not choose in those rounds (probability "
+            f"0 there; {out.deterministic_share:.0%} of the rounds were logged deterministically, "
+            "with probability 1). No estimator sees those rewards: IPS counts them as 0, SNIPS "
+            "reweights the rest, DM and DR extrapolate the reward model. Log with exploration "
+            "(epsilon, softmax or thompson) to evaluate other policies"
         )
     return out
 

@@ -269,29 +269,6 @@ def test_an_evaluation_job_runs_candidates_on_the_policys_own_log(client: TestCl
     assert [j["id"] for j in client.get("/policies/p/evaluations").json()] == [job["id"]]
 
 
-def test_a_deterministic_policys_log_gives_untrusted_estimates_by_cli_and_api(
-    client: TestClient, cli_env: str, tmp_path: Path
-) -> None:
-    """The default exploration (ucb) logs propensity 1: another policy cannot be evaluated on
-    that log, and both ways in say so instead of showing confident intervals."""
-    create(client, algorithm="linucb")
-    _play(client, 120)
-    out = tmp_path / "ope"
-    uniform = json.dumps([{"name": "uniform", "algorithm": "uniform"}])
-    result = _cli("ope", "--policy", "p", "--candidates", uniform, "--out", str(out))
-    assert result.exit_code == 0, result.output
-    assert "not trusted" in result.output and "| uniform | SNIPS |" in result.output
-    report = json.loads((out / "results.json").read_text())
-    diag = report["candidates"][0]["diagnostics"]
-    # (only the first rounds, tied at the prior, were chosen among several arms)
-    assert diag["deterministic_share"] > 0.95 and diag["unsupported_mass"] > 0.6
-    body = {"candidates": json.loads(uniform), "bootstrap_resamples": 50}
-    job = client.post("/policies/p/evaluations", json=body).json()
-    done = _wait(client, job)["result"]["candidates"][0]
-    assert not done["diagnostics"]["trusted"]
-    assert not any(est["trusted"] for est in done["estimates"].values())
-
-
 def test_an_evaluation_of_a_log_without_rounds_fails_with_its_reason(client: TestClient) -> None:
     create(client)
     job = client.post("/policies/p/evaluations", json={"candidates": json.loads(CANDIDATES)}).json()

@@ -62,6 +62,9 @@ def inventory_train(
     items: int = typer.Option(100, min=1, help="top-selling items"),
     epochs: int = typer.Option(20, min=1),
     seed: int = typer.Option(0),
+    level_window: int = typer.Option(
+        28, min=0, help="count-gbm: days its level correction reads before an order day (0: none)"
+    ),
     by: str = typer.Option(
         "item", help="item: one series per item, summed over stores; store: one per store and item"
     ),
@@ -102,7 +105,8 @@ def inventory_train(
         )
 
         known = load_known_ahead(data, panel)
-        count = train_count_forecaster(panel, known, CountModelConfig(seed=seed), calendar)
+        config = CountModelConfig(seed=seed, level_window=level_window)
+        count = train_count_forecaster(panel, known, config, calendar)
         path = count_artifact.save(count, out)
         typer.echo(json.dumps({"artifact": str(path), **count.metrics}, indent=2))
         return

@@ -85,6 +85,9 @@ def inventory_compare(
     ),
     trees: int = typer.Option(400, min=1),
     seed: int = typer.Option(0, help="the forecaster's seed"),
+    level_window: int = typer.Option(
+        28, min=0, help="days the level correction reads before each order day (0: none)"
+    ),
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
     optimizer: str = typer.Option(
@@ -149,7 +152,7 @@ def inventory_compare(
         model = count_artifact.load(artifacts[-1])
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
-        config = cf.CountModelConfig(n_trees=trees, seed=seed)
+        config = cf.CountModelConfig(n_trees=trees, seed=seed, level_window=level_window)
         model = cf.train_count_forecaster(panel, known, config, calendar)
         typer.echo(f"wrote {count_artifact.save(model, out)}")
     truth = true_demand(synth) if synth is not None else None

@@ -33,11 +33,8 @@ from caldec.models.datasets.favorita_synth import TrueDemand
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import HISTORY
-from caldec.models.inventory.count_forecaster import (
-    CountForecaster,
-    guarded_recalibrators,
-    panel_rows,
-)
+from caldec.models.inventory.count_forecaster import CountForecaster, panel_rows
+from caldec.models.inventory.count_guard import guarded_recalibrators
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
 from caldec.models.inventory.replenishment import Replenishment
 
@@ -105,7 +102,8 @@ def run_count_arm(
     task = progress.add_task(f"{arm} seed {seed}", total=days.size) if progress else None
     started = time.perf_counter()
     x, y, _, k, _ = panel_rows(panel, known, model.info, days, horizon)
-    mu_all, size_all = model.forecast(x, k)  # (days * series, H): features need no shelf state
+    level = model.level_factors(panel, known, days).ravel()
+    mu_all, size_all = model.forecast(x, k, level)  # (days * series, H): no shelf state needed
     mu_all = mu_all.reshape(days.size, n_series, horizon)
     size_all = size_all.reshape(days.size, n_series, horizon)
     target = (y * model.info.scale[k]).reshape(days.size, n_series, horizon)

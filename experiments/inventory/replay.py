@@ -28,7 +28,7 @@ from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
 
-HISTORY_DAYS = 40
+HISTORY_DAYS = 56  # 28 for the features, 28 more for the count model's level correction
 
 
 def _post(client: httpx.Client, path: str, body: dict[str, Any]) -> dict[str, Any]:

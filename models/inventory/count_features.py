@@ -64,8 +64,6 @@ def rows(
     if np.any(order_days < HISTORY) or np.any(order_days >= n_days):
         raise ModelInputError(f"an order day needs {HISTORY} days of sales before it")
     scaled = demand / info.scale[None, :]
-    cum = np.vstack([np.zeros((1, n_series)), np.cumsum(scaled, axis=0)])
-    pcum = np.vstack([np.zeros((1, n_series)), np.cumsum(promo, axis=0)])
     t = np.repeat(order_days, n_series * horizon)
     k = np.tile(np.repeat(np.arange(n_series), horizon), order_days.size)
     h = np.tile(np.arange(horizon), order_days.size * n_series)
@@ -73,7 +71,8 @@ def rows(
     inside = tau < n_days
     tau_c = np.minimum(tau, n_days - 1)
     cols: list[FloatArray] = [scaled[t - lag, k] for lag in (1, 2, 3, 4)]
-    cols += [(cum[t, k] - cum[t - w, k]) / w for w in (7, 14, 28)]
+    at = np.repeat(np.arange(order_days.size), n_series * horizon)
+    cols += [_trailing_mean(scaled, order_days, w)[at, k] for w in (7, 14, 28)]
     cols.append(np.mean([scaled[tau - 7 * j, k] for j in (1, 2, 3, 4)], axis=0))
     day = dates[tau_c] if inside.all() else _extended(dates, tau)
     cols += [
@@ -84,7 +83,7 @@ def rows(
         np.cos(2 * np.pi * day.day_of_year.to_numpy() / 365.25),
         holiday[tau_c],
         promo[tau_c, k],
-        (pcum[t, k] - pcum[t - HISTORY, k]) / HISTORY,
+        _trailing_mean(promo, order_days, HISTORY)[at, k],
     ]
     if price is None:
         cols.append(np.full(t.size, np.nan))
@@ -100,6 +99,14 @@ def rows(
     x = np.column_stack(cols)
     y = np.where(inside, scaled[tau_c, k], np.nan)
     return x, y, t, k, h
+
+
+def _trailing_mean(values: FloatArray, days: NDArray[np.int64], window: int) -> FloatArray:
+    """``(len(days), series)``: the mean of the ``window`` rows before each day, each window
+    summed on its own (a running sum's rounding would depend on where the panel starts, and a
+    server's panel starts 28 days back)."""
+    index = days[:, None] - window + np.arange(window)[None, :]
+    return np.asarray(values[index].sum(axis=1) / window, dtype=np.float64)
 
 
 def _extended(dates: pd.DatetimeIndex, tau: NDArray[np.int64]) -> pd.DatetimeIndex:

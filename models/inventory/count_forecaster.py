@@ -7,8 +7,8 @@ ahead (``models.inventory.count_features``), trained on the first 80% of the tra
 the Poisson deviance of the demand relative to each row's 28-day level (``model_inputs``:
 trees cannot extrapolate, so a series that grows past its training range is forecast as a
 multiple of where it is now), with the day of year as a feature only when the training days
-span two years. On the last 20% (the calibration days, never trained
-on), in order:
+span two years. On the last 20% (the calibration days, never trained on), in order, after each
+series' level correction (``count_level``: its recent demand over its recent forecasts):
 1. the negative binomial's variance: a second LightGBM model predicts each forecast's squared
    error (learnt out of sample on the fit days, ``_spread_model``), and a factor per day ahead
    scales it to the likelihood's maximum on the calibration days (``_fit_factor``); a forecast
@@ -39,6 +39,8 @@ from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
+from caldec.models.inventory.count_guard import guarded_recalibrators
+from caldec.models.inventory.count_level import level_factors
 from caldec.models.inventory.features import item_scale
 from caldec.models.inventory.forecaster import calendar_of, series_index_of
 from caldec.models.types import FloatArray
@@ -54,9 +56,7 @@ class CountModelConfig:
     num_leaves: int = 31
     min_data_in_leaf: int = 50
     calibration_fraction: float = 0.2
-    check_fraction: float = (
-        0.25  # newest share of the calibration days the recalibrator is judged on
-    )
+    check_fraction: float = 0.25  # newest share of the calibration days the guard judges on
     seed: int = 0
     threads: int = 2
     relative: bool = True  # [ours] sales and targets relative to the row's 28-day level
@@ -64,11 +64,15 @@ class CountModelConfig:
     # span two years (730 days, first and last included), else False: trees cannot extrapolate
     # a yearly cycle into months they have never seen
     yearly: bool | None = None
+    # [ours] the level correction (models.inventory.count_level): days of day-0 forecasts and
+    # demand before an order day it reads (0: none), and its prior's weight in days
+    level_window: int = 28
+    level_prior_days: float = 7.0
 
 
 def config_from(stored: dict[str, Any]) -> CountModelConfig:
     """The configuration an artifact stored; artifacts from before ``relative`` lack it."""
-    return CountModelConfig(**{"relative": False, "yearly": True, **stored})
+    return CountModelConfig(**{"relative": False, "yearly": True, "level_window": 0, **stored})
 
 
 LEVEL_FLOOR = 0.25  # [ours] the smallest level (in series scales) a row is divided by
@@ -138,14 +142,36 @@ class CountForecaster:
         return np.asarray(np.maximum(v * (self.info.scale[series] * level) ** 2 - mu, 0.0))
 
     def forecast(
-        self, x: FloatArray, series: np.ndarray[Any, Any]
+        self, x: FloatArray, series: np.ndarray[Any, Any], level: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray]:
         """``(mean, size)`` per forecast and day ahead, each ``(n, H)``, of rows ``x`` laid out
-        forecast by forecast (``count_features.rows``' order)."""
+        forecast by forecast (``count_features.rows``' order); ``level`` ``(n,)``: each
+        forecast's level correction (``level_factors``), none without it."""
         h = self.config.horizon
         mu = self.mean(x, series)
+        if level is not None:
+            mu = mu * np.repeat(np.asarray(level, dtype=np.float64), h)
         extra = self.excess(x, series, mu).reshape(-1, h) * self.variance_factor[None, :]
         return mu.reshape(-1, h), _size(mu.reshape(-1, h), extra)
+
+    def level_factors(
+        self, panel: SalesPanel, known: KnownAhead, order_days: np.ndarray[Any, Any]
+    ) -> FloatArray:
+        """``(len(order_days), series)``: each series' level correction on each order day,
+        from the panel's demand and this model's day-0 forecasts of the days before it."""
+        days = np.asarray(order_days, dtype=np.int64)
+        n, window = len(panel.items), self.config.level_window
+        if window == 0 or days.size == 0:
+            return np.ones((days.size, n))
+        first = max(int(days.min()) - window, HISTORY)
+        past = np.arange(first, max(int(days.max()), first))
+        if past.size == 0:
+            return np.ones((days.size, n))
+        h = self.config.horizon
+        x, _, _, k, _ = panel_rows(panel, known, self.info, past, h)
+        day0 = self.mean(x[::h], k[::h]).reshape(past.size, n)
+        ends = np.clip(days - first, 0, past.size)
+        return level_factors(day0, panel.demand[past], ends, window, self.config.level_prior_days)
 
     def paths(
         self,
@@ -329,7 +355,8 @@ def _calibrate(
     place); their means, sizes and the guard's checks."""
     config, info, horizon = model.config, model.info, model.config.horizon
     cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
-    mu = _by_forecast(model.mean(cx, ck), horizon)
+    level = np.repeat(model.level_factors(panel, known, cal_days).ravel(), horizon)
+    mu = _by_forecast(model.mean(cx, ck) * level, horizon)
     extra = _by_forecast(model.excess(cx, ck, mu.ravel()), horizon)
     target = _by_forecast(cy * info.scale[ck], horizon)
     model.variance_factor = np.array(
@@ -344,34 +371,6 @@ def _calibrate(
     return mu, size, per_day
 
 
-def guarded_recalibrators(
-    pit: FloatArray, days: np.ndarray[Any, Any], check_fraction: float
-) -> tuple[list[IsotonicRecalibrator | None], list[dict[str, Any]]]:
-    """Per day ahead, an isotonic recalibrator fit on the PITs ``(n, H)`` of the older forecasts
-    (by order day ``days``), served only if its eq. 2 on the newest ``check_fraction`` of the
-    days beats the identity's (``None``: the forecast is served as it is)."""
-    order = np.unique(days)
-    if order.size < 2:
-        raise ModelInputError("a guarded recalibrator needs forecasts of at least 2 days")
-    newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
-    out: list[IsotonicRecalibrator | None] = []
-    report = []
-    for h in range(pit.shape[1]):
-        older, check = pit[~newest, h], pit[newest, h]
-        if older.size < 20 or check.size < 10:
-            out.append(None)
-            report.append({"day_ahead": h, "served": False, "reason": "too few points"})
-            continue
-        candidate = IsotonicRecalibrator().fit(older)
-        identity = calibration_error(check)
-        error = calibration_error(candidate.transform(check))
-        out.append(candidate if error < identity else None)
-        report.append(
-            {"day_ahead": h, "identity": identity, "candidate": error, "served": error < identity}
-        )
-    return out, report
-
-
 def _by_forecast(values: FloatArray, horizon: int) -> FloatArray:
     return values.reshape(-1, horizon)
 
@@ -383,7 +382,7 @@ def evaluate(
     recalibrated forecasts, the share of demand above the 95% quantile, the mean log score."""
     horizon = model.config.horizon
     x, y, _, k, _ = panel_rows(panel, known, model.info, order_days, horizon)
-    mu, size = model.forecast(x, k)
+    mu, size = model.forecast(x, k, model.level_factors(panel, known, order_days).ravel())
     target = _by_forecast(y * model.info.scale[k], horizon)
     rng = np.random.default_rng([model.config.seed, 2])
     out: dict[str, Any] = {"n": int(mu.shape[0])}

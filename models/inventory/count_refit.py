@@ -24,7 +24,7 @@ from caldec.models.calibration.metrics import calibration_error
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator
 from caldec.models.events import event_seed
 from caldec.models.inventory import count_distribution as nb
-from caldec.models.inventory.count_forecaster import guarded_recalibrators
+from caldec.models.inventory.count_guard import guarded_recalibrators
 from caldec.models.inventory.recalibration import RefitNotPossible, RefitOutcome
 
 

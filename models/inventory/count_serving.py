@@ -10,15 +10,17 @@ import numpy as np
 import pandas as pd
 
 from caldec.models.errors import ModelInputError
-from caldec.models.inventory.count_features import HISTORY, SeriesInfo, serving_rows
+from caldec.models.inventory.count_features import HISTORY, SeriesInfo, rows, serving_rows
 from caldec.models.inventory.count_forecaster import CountForecaster
+from caldec.models.inventory.count_level import level_factors
 from caldec.models.types import FloatArray
 
 
 @dataclass(frozen=True)
 class KnownAheadInputs:
-    """Per series: the promotion share of each day ahead ``(S, H)``, of the 28 days before
-    ``(S, 28)`` (0: none), and the prices ahead ``(S, H)`` (``NaN``: unknown) or ``None``."""
+    """Per series: the promotion share of each day ahead ``(S, H)``, of the days before
+    ``(S, >= 28)``, the newest last (0: none), and the prices ahead ``(S, H)`` (``NaN``:
+    unknown) or ``None``."""
 
     promo_ahead: FloatArray
     promo_recent: FloatArray
@@ -34,20 +36,69 @@ def count_forecast(
 ) -> tuple[FloatArray, FloatArray]:
     """``(mean, size)`` ``(S, H)`` of the negative binomial per day ahead for ``series``
     (positions in the model's series) ordered on ``day``, ``histories`` ``(S, >= 28)`` their
-    daily sales ending the day before."""
+    daily sales ending the day before (``NaN`` on the left: a shorter history). With a level
+    window, each series' level correction is read from its days before the newest 28, as far
+    as its history reaches (``served_level``)."""
     h = model.config.horizon
     n = int(series.size)
     if histories.shape[0] != n or histories.shape[1] < HISTORY:
         raise ModelInputError(f"one history of at least {HISTORY} days per series")
-    if known.promo_ahead.shape != (n, h) or known.promo_recent.shape != (n, HISTORY):
-        raise ModelInputError(f"promotions must be ({n}, {h}) ahead and ({n}, {HISTORY}) before")
+    if not np.all(np.isfinite(histories[:, -HISTORY:])):
+        raise ModelInputError(f"the newest {HISTORY} days of every history must be known")
+    if known.promo_ahead.shape != (n, h) or known.promo_recent.ndim != 2:
+        raise ModelInputError(f"promotions must be ({n}, {h}) ahead and ({n}, days) before")
+    if known.promo_recent.shape[0] != n or known.promo_recent.shape[1] < HISTORY:
+        raise ModelInputError(f"promotions before must cover at least {HISTORY} days")
+    subset = _subset(model, series)
+    x = serving_rows(
+        histories, day, known.promo_recent[:, -HISTORY:], known.promo_ahead, known.price_ahead,
+        model.holidays, subset, h,
+    )  # fmt: skip
+    return model.forecast(
+        x, np.repeat(series, h), served_level(model, series, histories, day, known)
+    )
+
+
+def _subset(model: CountForecaster, series: np.ndarray[Any, Any]) -> SeriesInfo:
     info = model.info
-    subset = SeriesInfo(
+    return SeriesInfo(
         info.scale[series], info.store_code[series], info.item_code[series],
         info.price_ref[series],
     )  # fmt: skip
-    x = serving_rows(
-        histories, day, known.promo_recent, known.promo_ahead, known.price_ahead,
-        model.holidays, subset, h,
+
+
+def served_level(
+    model: CountForecaster,
+    series: np.ndarray[Any, Any],
+    histories: FloatArray,
+    day: pd.Timestamp,
+    known: KnownAheadInputs,
+) -> FloatArray:
+    """``(S,)``: each series' level correction (``count_level``) on ``day``, from its day-0
+    forecasts of the up to ``level_window`` days before it whose own 28 days are in its
+    history. The promotions of those days come from ``known.promo_recent`` (none where it is
+    shorter); their prices are not sent, so those forecasts are made without a price."""
+    window, h, n = model.config.level_window, model.config.horizon, int(series.size)
+    days = min(window, histories.shape[1] - HISTORY)
+    if window == 0 or days <= 0:
+        return np.ones(n)
+    span = HISTORY + days
+    sales = histories[:, -span:]
+    real = np.isfinite(sales)
+    promo = np.zeros((n, span))
+    tail = known.promo_recent[:, -span:]
+    promo[:, span - tail.shape[1] :] = tail
+    dates = pd.date_range(pd.Timestamp(day) - pd.Timedelta(days=span), periods=span + h)
+    holiday = np.asarray(dates.strftime("%Y-%m-%d").isin(list(model.holidays)), dtype=np.float64)
+    x, _, _, k, _ = rows(
+        np.vstack([np.nan_to_num(sales).T, np.zeros((h, n))]), dates,
+        np.vstack([promo.T, np.zeros((h, n))]), None, holiday, _subset(model, series),
+        np.arange(HISTORY, span), h,
     )  # fmt: skip
-    return model.forecast(x, np.repeat(series, h))
+    day0 = model.mean(x[::h], series[k[::h]]).reshape(days, n)
+    whole = np.stack([real[:, j : j + HISTORY + 1].all(axis=1) for j in range(days)])
+    day0 = np.where(whole, day0, np.nan)
+    factors = level_factors(
+        day0, sales[:, HISTORY:].T, np.array([days]), window, model.config.level_prior_days
+    )
+    return np.asarray(factors[0], dtype=np.float64)

@@ -23,11 +23,11 @@ if TYPE_CHECKING:
     from caldec.service.inventory.ordering import Entry, Prepared
 
 
-def _known(entries: Sequence[Entry], horizon: int) -> KnownAheadInputs:
+def _known(entries: Sequence[Entry], horizon: int, days: int) -> KnownAheadInputs:
     """The request's known-ahead values per entry (no promotion when not sent; a promotion
-    history shorter than 28 days counts the days before it as none)."""
+    history shorter than ``days`` counts the days before it as none)."""
     ahead = np.zeros((len(entries), horizon))
-    recent = np.zeros((len(entries), HISTORY))
+    recent = np.zeros((len(entries), days))
     price = np.full((len(entries), horizon), np.nan)
     for k, e in enumerate(entries):
         state = e.known
@@ -44,8 +44,8 @@ def _known(entries: Sequence[Entry], horizon: int) -> KnownAheadInputs:
         if state.price is not None:
             price[k] = state.price
         if state.promotion_history:
-            tail = np.asarray(state.promotion_history[-HISTORY:], dtype=np.float64)
-            recent[k, HISTORY - tail.size :] = tail
+            tail = np.asarray(state.promotion_history[-days:], dtype=np.float64)
+            recent[k, days - tail.size :] = tail
     return KnownAheadInputs(ahead, recent, price if np.isfinite(price).any() else None)
 
 
@@ -70,12 +70,16 @@ def count_prepared(
     from caldec.service.inventory.ordering import Prepared, fill_fallbacks
 
     horizon = model.config.horizon
-    given = _known(entries, horizon)  # every item's values are checked, known to it or not
+    days = HISTORY + model.config.level_window  # what the forecast and its level correction read
+    given = _known(entries, horizon, days)  # every item's values are checked, known or not
     known = [k for k, e in enumerate(entries) if e.item in index]
     out: list[Prepared | None] = [None] * len(entries)
     if known:
         series = np.array([index[entries[k].item] for k in known])
-        past = np.stack([np.asarray(histories[k][-HISTORY:], dtype=np.float64) for k in known])
+        past = np.full((len(known), days), np.nan)  # a shorter history: NaN on the left
+        for j, k in enumerate(known):
+            tail = np.asarray(histories[k][-days:], dtype=np.float64)
+            past[j, days - tail.size :] = tail
         rows = np.array(known)
         prices = given.price_ahead[rows] if given.price_ahead is not None else None
         ahead = KnownAheadInputs(given.promo_ahead[rows], given.promo_recent[rows], prices)

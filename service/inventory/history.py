@@ -14,7 +14,8 @@ from caldec.service.inventory import repository
 from caldec.service.inventory.schemas import OrderRequest
 
 MIN_HISTORY = 28  # days the demand features look back
-KEPT_HISTORY = 40  # days of logged outcomes an order without history is given
+KEPT_HISTORY = 56  # days of logged outcomes an order without history is given (28 + the
+# count model's level window)
 FALLBACK_DAYS = 7  # days the heuristic of an item the model does not know averages
 
 

@@ -5,6 +5,7 @@ narrow one."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from caldec.models.datasets.known_ahead import load_known_ahead
 from caldec.models.inventory import count_artifact
 from caldec.models.inventory import count_forecaster as cf
 from caldec.models.inventory.count_features import NAMES
+from caldec.models.inventory.count_serving import KnownAheadInputs, count_forecast
 from caldec.models.inventory.planner import PlannerConfig
 from caldec.models.inventory.replenishment import PAPER_RULES
 
@@ -129,3 +131,54 @@ def test_fourteen_months_of_training_leave_the_day_of_year_out(trained: dict[str
     moved[:, cf.YEARLY] = [0.3, -0.9]
     np.testing.assert_array_equal(model.mean(moved, k), model.mean(x, k))
     assert cf.config_from({"horizon": 5}).yearly is True  # artifacts from before the rule
+
+
+def test_well_specified_demand_keeps_its_level_factors_near_one(trained: dict[str, Any]) -> None:
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    days = np.flatnonzero(CALENDAR.test_days(panel.dates))
+    factors = model.level_factors(panel, known, days)
+    assert factors.shape == (days.size, len(panel.items))
+    assert 0.93 < float(np.median(factors)) < 1.07
+    assert model.config.level_window == 28 and cf.config_from({}).level_window == 0
+
+
+def test_demand_that_halves_after_training_is_forecast_lower_once_the_window_sees_it(
+    trained: dict[str, Any],
+) -> None:
+    """The trees' lags see the drop too; the correction must bring the forecast closer still."""
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    start = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[0])
+    halved = dataclasses.replace(panel, demand=panel.demand.copy())
+    halved.demand[start:] *= 0.5
+    days = np.arange(start + 7, start + 21)
+    factors = model.level_factors(halved, known, days)
+    assert float(np.median(factors)) < 0.85
+    x, y, _, k, _ = cf.panel_rows(halved, known, model.info, days, 5)
+    target = (y * model.info.scale[k]).reshape(-1, 5)
+    plain, _ = model.forecast(x, k)
+    corrected, _ = model.forecast(x, k, factors.ravel())
+    assert np.abs(corrected - target).mean() < np.abs(plain - target).mean()
+    assert abs(corrected.sum() / target.sum() - 1) < abs(plain.sum() / target.sum() - 1)
+
+
+def test_the_server_reads_the_same_level_correction_as_the_replay(trained: dict[str, Any]) -> None:
+    """``count_forecast`` (what ``POST /orders`` runs) from 56 days of history and promotions
+    gives the forecast the in-process arms use on that day (these files have no prices)."""
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    assert known.price is None
+    day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
+    series = np.arange(len(panel.items))
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, np.array([day]), 5)
+    expected = model.forecast(x, k, model.level_factors(panel, known, np.array([day])).ravel())
+    inputs = KnownAheadInputs(known.promo[day : day + 5].T, known.promo[day - 56 : day].T)
+    served = count_forecast(model, series, panel.demand[day - 56 : day].T, panel.dates[day], inputs)
+    np.testing.assert_allclose(served[0], expected[0], rtol=1e-9)
+    np.testing.assert_allclose(served[1], expected[1], rtol=1e-9)
+    short = count_forecast(
+        model,
+        series,
+        panel.demand[day - 28 : day].T,
+        panel.dates[day],
+        KnownAheadInputs(inputs.promo_ahead, inputs.promo_recent[:, -28:]),
+    )
+    np.testing.assert_allclose(short[0], model.forecast(x, k)[0], rtol=1e-9)  # no days: factor 1

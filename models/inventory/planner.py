@@ -52,7 +52,7 @@ class PlannerConfig:
     cem_population: int = 500
     cem_elites: int = 50
     cem_iterations: int = 5
-    reforecast: bool = True
+    reforecast: bool = False  # [ours] measured: no gain on tuna (docs/table2/count)
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,7 @@ class PlannerConfig:
     """The paper's random shooting by default; ``optimizer="cem"`` refines a Gaussian over
     order sequences instead (``models.planning.cem``), scoring ``cem_population`` per round;
     ``optimizer="policy"`` searches closed-loop order-up-to rules (``models.inventory.
-    policy_search``), which ignores ``n_candidates``; with ``reforecast`` its rules re-forecast
-    inside each scenario from the demand the scenario has shown (``scenario_means``)."""
+    policy_search``), which ignores ``n_candidates``."""
 
     n_candidates: int = 5000
     horizon: int = 5
@@ -52,7 +51,6 @@ class PlannerConfig:
     cem_population: int = 500
     cem_elites: int = 50
     cem_iterations: int = 5
-    reforecast: bool = False  # [ours] measured: no gain on tuna (docs/table2/count)
 
 
 @dataclass(frozen=True)
@@ -238,17 +236,14 @@ def _policy_inputs(items: Sequence[ItemToPlan], demands: FloatArray) -> tuple[Fo
     return common, costs
 
 
-def rule_factors(
-    items: Sequence[ItemToPlan], demands: FloatArray, reforecast: bool = False
-) -> FloatArray:
+def rule_factors(items: Sequence[ItemToPlan], demands: FloatArray) -> FloatArray:
     """Stage 1 of the policy search: each item's best order-up-to factor on ``FACTORS`` for
     items that share their shelf life, lead time and issuing (``demands`` ``(B, S, H)``)."""
     common, per_item = _policy_inputs(items, demands)
     grid = np.broadcast_to(FACTORS, (len(items), FACTORS.size))
     values = policy_values(
-        *common, grid, np.full(grid.shape, -1.0), *per_item, items[0].rules.rollout_issuing,
-        reforecast,
-    )  # fmt: skip
+        *common, grid, np.full(grid.shape, -1.0), *per_item, items[0].rules.rollout_issuing
+    )
     return np.asarray(FACTORS[np.argmax(values, axis=1)], dtype=np.float64)
 
 
@@ -269,7 +264,7 @@ def _plan_policy(
         ds = np.stack([demands[k] for k in members])
         common, per_item = _policy_inputs(its, ds)
         means = common[2]
-        factor = rule_factors(its, ds, config.reforecast)
+        factor = rule_factors(its, ds)
         firsts = []
         for i, d, m, f in zip(its, ds, means, factor, strict=True):
             n = i.rules.n_levels(order_range(i, d, config))
@@ -279,9 +274,8 @@ def _plan_policy(
         width = max(f.size for f in firsts)
         first = np.stack([np.pad(f, (0, width - f.size), mode="edge") for f in firsts])
         stage2 = policy_values(
-            *common, np.repeat(factor[:, None], width, axis=1), first, *per_item, issuing,
-            config.reforecast,
-        )  # fmt: skip
+            *common, np.repeat(factor[:, None], width, axis=1), first, *per_item, issuing
+        )
         for row, k in enumerate(members):
             best = int(np.argmax(stage2[row]))
             a0 = float(first[row, best])

@@ -45,7 +45,7 @@ def _feasible(raw: Any, case_pack: Any, smallest: Any) -> Any:
 def _policy_kernel(
     on_hand: Any,  # (B, L)
     pipeline: Any,  # (B, P)
-    ahead: Any,  # (B, H, P + 2, S): the mean of day h + j the rule uses on day h, per scenario
+    means: Any,  # (B, H + P + 1): the forecast mean the rule projects and targets with
     demands: Any,  # (B, H, S)
     factors: Any,  # (B, C)
     first: Any,  # (B, C): day 0's order, or -1 to follow the rule
@@ -83,12 +83,12 @@ def _policy_kernel(
                 guess[:, :] = ages
                 for j in range(lag + 1):
                     for s in range(n_samples):
-                        flat[s] = ahead[b, h, j, s]
+                        flat[s] = means[b, h + j]
                     _day(guess, sink, flat, 0.0, 0.0, fifo)
                     for s in range(n_samples):
                         guess[n_ages - 1, s] = pipe[j, s] if j < lag else 0.0
+                target = factors[b, c] * means[b, h + lag + 1]
                 for s in range(n_samples):
-                    target = factors[b, c] * ahead[b, h, lag + 1, s]
                     left = np.float32(0.0)
                     for age in range(n_ages - 1):
                         left += guess[age, s]
@@ -117,24 +117,22 @@ def policy_values(
     case_pack: FloatArray,
     smallest: FloatArray,
     issuing: str,
-    reforecast: bool = False,
 ) -> FloatArray:
     """Minus the mean cost of every ``(factors[b, c], first[b, c])`` rule: ``(B, C)``.
 
     ``on_hand`` ``(B, L)``, ``pipeline`` ``(B, lead - 1)``, ``means`` ``(B, H)`` (held at the
-    last day beyond it), ``demands`` ``(B, S, H)``; the rest are ``(B,)`` per item. With
-    ``reforecast``, the rule re-forecasts inside each scenario (``scenario_means``).
+    last day beyond it), ``demands`` ``(B, S, H)``; the rest are ``(B,)`` per item.
     """
     n_items, horizon = means.shape
     lag = pipeline.shape[1]
-    ahead = scenario_means(means, demands, lag, reforecast)
+    ahead = np.concatenate([means, np.repeat(means[:, -1:], lag + 1, axis=1)], axis=1)
     out = np.empty(factors.shape, dtype=np.float32)
     f32 = np.float32
     with _KERNEL_LOCK:
         _policy_kernel(
             np.ascontiguousarray(on_hand, dtype=f32),
             np.ascontiguousarray(pipeline, dtype=f32).reshape(n_items, lag),
-            ahead,
+            np.ascontiguousarray(ahead, dtype=f32),
             np.ascontiguousarray(np.transpose(demands, (0, 2, 1)), dtype=f32),
             np.ascontiguousarray(factors, dtype=f32),
             np.ascontiguousarray(first, dtype=f32),
@@ -146,42 +144,6 @@ def policy_values(
             out,
         )
     return out.astype(np.float64)
-
-
-RIDGE = 1e-6  # [ours] relative ridge on the scenarios' covariance (a constant day stays solvable)
-
-
-def scenario_means(
-    means: FloatArray, demands: FloatArray, lag: int, reforecast: bool
-) -> FloatArray:
-    """``(B, H, lag + 2, S)`` float32: the mean of day ``h + j`` (the last day beyond the
-    horizon) the rule uses on day ``h`` in each scenario. Without ``reforecast``, ``means`` in
-    every scenario. With it, [ours] the store's next forecasts as the scenarios themselves
-    imply them: on day ``h``, the best linear predictor of each later day from the scenario's
-    demand on days ``0..h-1``, fit over the ``S`` scenarios (the conditional mean when the
-    scenarios are jointly Gaussian; for independent days it is ``means`` again, up to the
-    scenarios' noise), never below 0.
-
-    >>> d = np.array([[[1.0, 1.0], [3.0, 3.0]]])  # two scenarios, each its own level
-    >>> np.round(scenario_means(np.array([[2.0, 2.0]]), d, 0, True)[0, 1, 0], 3).tolist()
-    [1.0, 3.0]
-    """
-    n_items, n_samples, horizon = demands.shape
-    days = np.minimum(np.arange(horizon)[:, None] + np.arange(lag + 2)[None, :], horizon - 1)
-    out = np.broadcast_to(means[:, days, None], (n_items, horizon, lag + 2, n_samples)).copy()
-    if not reforecast:
-        return np.ascontiguousarray(out, dtype=np.float32)
-    centred = demands - demands.mean(axis=1, keepdims=True)  # (B, S, H)
-    cov = np.einsum("bsi,bsj->bij", centred, centred) / max(n_samples - 1, 1)
-    for h in range(1, horizon):
-        seen = cov[:, :h, :h] + RIDGE * (
-            np.einsum("bii->b", cov)[:, None, None] / horizon + 1e-9
-        ) * np.eye(h)
-        for j, day in enumerate(days[h]):
-            beta = np.linalg.solve(seen, cov[:, :h, day][..., None])[..., 0]  # (B, h)
-            shift = np.einsum("bsh,bh->bs", centred[:, :, :h], beta)
-            out[:, h, j, :] = np.maximum(means[:, day, None] + shift, 0.0)
-    return np.ascontiguousarray(out, dtype=np.float32)
 
 
 def warm_up() -> None:

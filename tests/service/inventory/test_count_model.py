@@ -43,9 +43,17 @@ def shop(migrated_url: str, count_artifact_path: tuple[Path, SalesPanel]) -> Ite
 
 
 def _batch(
-    panel: SalesPanel, day: str, store: int, tag: str = "", **item_extra: Any
+    panel: SalesPanel,
+    day: str,
+    store: int,
+    tag: str = "",
+    days: int = 28,
+    newest: float = 1.0,
+    **item_extra: Any,
 ) -> dict[str, Any]:
+    """``days`` of history, the newest 28 of them scaled by ``newest``."""
     at = int(np.flatnonzero(panel.dates == pd.Timestamp(day))[0])
+    scale = np.r_[np.ones(days - 28), np.full(28, newest)]
     series = [k for k, s in enumerate(panel.stores or []) if s == store]
     return {
         "date": day,
@@ -55,7 +63,7 @@ def _batch(
             {
                 "item": str(panel.items[k]),
                 "inventory": [0, 0, 0],
-                "history": panel.demand[at - 28 : at, k].tolist(),
+                "history": np.round(panel.demand[at - days : at, k] * scale).tolist(),
                 **item_extra,
             }
             for k in series
@@ -77,6 +85,26 @@ def test_orders_from_a_count_model_follow_the_promotions_sent(
         assert np.mean(b["expected"]["demand_mean"]) > 1.1 * np.mean(a["expected"]["demand_mean"])
     quantities = [sum(o["order_quantity"] for o in r.json()["orders"]) for r in (plain, promoted)]
     assert quantities[1] > quantities[0]  # a promotion sent ahead is ordered for
+
+
+def test_a_history_of_56_days_lets_the_server_correct_a_level_that_fell(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
+    """The level correction reads the 28 days before the newest 28: where demand kept to the
+    model's forecasts it changes little; where the newest 28 days sold half, it lowers the
+    forecast beyond what the lags alone do (with 28 days sent it has nothing to read)."""
+    panel = count_artifact_path[1]
+
+    def mean(**kw: Any) -> float:
+        out = shop.post("/orders", json=_batch(panel, "2016-06-14", 2, **kw))
+        assert out.status_code == 200, out.text
+        return float(np.mean([o["expected"]["demand_mean"] for o in out.json()["orders"]]))
+
+    short, long = mean(tag="s"), mean(tag="l", days=56)
+    assert abs(long / short - 1) < 0.15
+    fell_short, fell_long = mean(tag="fs", newest=0.5), mean(tag="fl", days=56, newest=0.5)
+    assert fell_short < short  # the lags see the fall
+    assert fell_long < 0.9 * fell_short  # and the correction sees the forecasts run high
 
 
 def test_the_policy_search_is_opt_in_and_its_orders_log_the_rules_sequence(

@@ -167,9 +167,8 @@ class CountForecaster:
         past = np.arange(first, max(int(days.max()), first))
         if past.size == 0:
             return np.ones((days.size, n))
-        h = self.config.horizon
-        x, _, _, k, _ = panel_rows(panel, known, self.info, past, h)
-        day0 = self.mean(x[::h], k[::h]).reshape(past.size, n)
+        x, _, _, k, _ = panel_rows(panel, known, self.info, past, 1)  # day-0 rows only
+        day0 = self.mean(x, k).reshape(past.size, n)
         ends = np.clip(days - first, 0, past.size)
         return level_factors(day0, panel.demand[past], ends, window, self.config.level_prior_days)
 

@@ -78,7 +78,7 @@ def served_level(
     forecasts of the up to ``level_window`` days before it whose own 28 days are in its
     history. The promotions of those days come from ``known.promo_recent`` (none where it is
     shorter); their prices are not sent, so those forecasts are made without a price."""
-    window, h, n = model.config.level_window, model.config.horizon, int(series.size)
+    window, n = model.config.level_window, int(series.size)
     days = min(window, histories.shape[1] - HISTORY)
     if window == 0 or days <= 0:
         return np.ones(n)
@@ -88,14 +88,14 @@ def served_level(
     promo = np.zeros((n, span))
     tail = known.promo_recent[:, -span:]
     promo[:, span - tail.shape[1] :] = tail
-    dates = pd.date_range(pd.Timestamp(day) - pd.Timedelta(days=span), periods=span + h)
+    dates = pd.date_range(pd.Timestamp(day) - pd.Timedelta(days=span), periods=span + 1)
     holiday = np.asarray(dates.strftime("%Y-%m-%d").isin(list(model.holidays)), dtype=np.float64)
-    x, _, _, k, _ = rows(
-        np.vstack([np.nan_to_num(sales).T, np.zeros((h, n))]), dates,
-        np.vstack([promo.T, np.zeros((h, n))]), None, holiday, _subset(model, series),
-        np.arange(HISTORY, span), h,
+    x, _, _, k, _ = rows(  # day-0 rows only
+        np.vstack([np.nan_to_num(sales).T, np.zeros((1, n))]), dates,
+        np.vstack([promo.T, np.zeros((1, n))]), None, holiday, _subset(model, series),
+        np.arange(HISTORY, span), 1,
     )  # fmt: skip
-    day0 = model.mean(x[::h], series[k[::h]]).reshape(days, n)
+    day0 = model.mean(x, series[k]).reshape(days, n)
     whole = np.stack([real[:, j : j + HISTORY + 1].all(axis=1) for j in range(days)])
     day0 = np.where(whole, day0, np.nan)
     factors = level_factors(

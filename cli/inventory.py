@@ -63,7 +63,10 @@ def inventory_train(
     epochs: int = typer.Option(20, min=1),
     seed: int = typer.Option(0),
     level_window: int = typer.Option(
-        28, min=0, help="count-gbm: days its level correction reads before an order day (0: none)"
+        28,
+        min=0,
+        max=28,
+        help="count-gbm: days its level correction reads before an order day (0: none; the server keeps 56 days of history, so at most 28)",
     ),
     by: str = typer.Option(
         "item", help="item: one series per item, summed over stores; store: one per store and item"

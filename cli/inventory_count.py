@@ -86,7 +86,10 @@ def inventory_compare(
     trees: int = typer.Option(400, min=1),
     seed: int = typer.Option(0, help="the forecaster's seed"),
     level_window: int = typer.Option(
-        28, min=0, help="days the level correction reads before each order day (0: none)"
+        28,
+        min=0,
+        max=28,
+        help="days the level correction reads before each order day (0: none; the server keeps 56 days of history, so at most 28)",
     ),
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),

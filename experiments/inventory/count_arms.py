@@ -9,7 +9,7 @@ Arms:
 - ``calibrated-refit``: ``calibrated`` whose recalibrators are refit every ``REFIT_EVERY`` days
   on the outcomes of the last ``WINDOW`` days the store has seen (what a server receives through
   ``/webhooks/sales``), each served only if it beats the identity on the newest quarter of them
-  (``count_forecaster.guarded_recalibrators``), Algorithm 1 iterated;
+  (``count_guard.guarded_recalibrators``), Algorithm 1 iterated;
 - ``uncalibrated``: MPC on the model's own Poisson, days independent;
 - ``heuristic``: order up to 1.5 x the forecast mean (the paper's baseline, given this forecast);
 - ``heuristic-true-mean`` and ``oracle`` (synthetic files only): the heuristic given the true

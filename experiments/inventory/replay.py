@@ -110,7 +110,7 @@ def replay_planner(
                         "item": names[i],
                         "inventory": store.inventory[i].tolist(),
                         "pipeline": store.pipeline[i].tolist(),
-                        "history": panel.demand[day - HISTORY_DAYS : day, i].tolist(),
+                        "history": panel.demand[max(day - HISTORY_DAYS, 0) : day, i].tolist(),
                         "event_id": f"{prefix}-{names[i]}-{date}",
                         **_known_ahead(known, day, i),
                     }
@@ -193,8 +193,11 @@ def _known_ahead(known: KnownAhead | None, day: int, i: int) -> dict[str, Any]:
         "promotion": known.promo[ahead, i].tolist(),
         "promotion_history": known.promo[max(day - HISTORY_DAYS, 0) : day, i].tolist(),
     }
-    if known.price is not None and np.all(np.isfinite(known.price[ahead, i])):
-        out["price"] = known.price[ahead, i].tolist()
+    if known.price is not None:
+        if np.all(np.isfinite(known.price[ahead, i])):
+            out["price"] = known.price[ahead, i].tolist()
+        past = known.price[max(day - HISTORY_DAYS, 0) : day, i]
+        out["price_history"] = [float(v) if np.isfinite(v) else None for v in past]
     return out
 
 

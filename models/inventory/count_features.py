@@ -103,10 +103,13 @@ def rows(
 
 def _trailing_mean(values: FloatArray, days: NDArray[np.int64], window: int) -> FloatArray:
     """``(len(days), series)``: the mean of the ``window`` rows before each day, each window
-    summed on its own (a running sum's rounding would depend on where the panel starts, and a
-    server's panel starts 28 days back)."""
-    index = days[:, None] - window + np.arange(window)[None, :]
-    return np.asarray(values[index].sum(axis=1) / window, dtype=np.float64)
+    summed on its own, oldest row first (a running sum's rounding would depend on where the
+    panel starts, and a server's panel starts 28 days back; the same order for one series as
+    for many, so a one-item request gets the same bits)."""
+    acc = np.zeros((days.size, values.shape[1]))
+    for j in range(window):
+        acc += values[days - window + j]
+    return np.asarray(acc / window, dtype=np.float64)
 
 
 def _extended(dates: pd.DatetimeIndex, tau: NDArray[np.int64]) -> pd.DatetimeIndex:

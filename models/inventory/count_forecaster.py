@@ -71,7 +71,8 @@ class CountModelConfig:
 
 
 def config_from(stored: dict[str, Any]) -> CountModelConfig:
-    """The configuration an artifact stored; artifacts from before ``relative`` lack it."""
+    """The configuration an artifact stored, read as it was trained: artifacts from before
+    ``relative``, ``yearly`` or ``level_window`` lack them (off, on and 0)."""
     return CountModelConfig(**{"relative": False, "yearly": True, "level_window": 0, **stored})
 
 

@@ -44,15 +44,18 @@ def level_factors(
     if np.any(ends < 0) or np.any(ends > f.shape[0]):
         raise ModelInputError("each end must lie within the rows")
     seen = np.isfinite(d) & np.isfinite(f)
-    zero = np.zeros((1, f.shape[1]))
-    cum_f = np.vstack([zero, np.cumsum(np.where(seen, f, 0.0), axis=0)])
-    cum_d = np.vstack([zero, np.cumsum(np.where(seen, d, 0.0), axis=0)])
-    cum_n = np.vstack([zero, np.cumsum(seen, axis=0)])
-    start = np.maximum(ends - window, 0)
-    sum_f, sum_d = cum_f[ends] - cum_f[start], cum_d[ends] - cum_d[start]
-    count = cum_n[ends] - cum_n[start]
-    prior = prior_days * np.where(count > 0, sum_f / np.maximum(count, 1), 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    f, d = np.where(seen, f, 0.0), np.where(seen, d, 0.0)
+    n = f.shape[1]
+    sum_f, sum_d, count = (np.zeros((ends.size, n)) for _ in range(3))
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        for j in range(window):  # each window summed on its own, oldest day first
+            row = ends - window + j
+            inside = (row >= 0)[:, None]
+            at = np.maximum(row, 0)
+            sum_f += np.where(inside, f[at], 0.0)
+            sum_d += np.where(inside, d[at], 0.0)
+            count += np.where(inside, seen[at], 0.0)
+        prior = prior_days * np.where(count > 0, sum_f / np.maximum(count, 1), 0.0)
         factor = (sum_d + prior) / (sum_f + prior)
     factor = np.where(np.isfinite(factor) & (count > 0) & (sum_f + prior > 0), factor, 1.0)
     return np.asarray(np.clip(factor, *FACTOR_RANGE), dtype=np.float64)

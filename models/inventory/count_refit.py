@@ -7,7 +7,7 @@ negative binomial logged with the order (seeded by its event id, so a refit is r
 Only the newest ``window_days`` order days are kept, so the recalibrators follow the store. Per
 day ahead, an isotonic recalibrator is fit on the older points of the window and served only if
 it beats the identity on the newest ``check_fraction`` of the window's days
-(``count_forecaster.guarded_recalibrators``). The new set is accepted when its mean eq. 2 on
+(``count_guard.guarded_recalibrators``). The new set is accepted when its mean eq. 2 on
 those newest days is no worse than the serving set's.
 """
 

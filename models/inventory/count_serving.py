@@ -19,12 +19,14 @@ from caldec.models.types import FloatArray
 @dataclass(frozen=True)
 class KnownAheadInputs:
     """Per series: the promotion share of each day ahead ``(S, H)``, of the days before
-    ``(S, >= 28)``, the newest last (0: none), and the prices ahead ``(S, H)`` (``NaN``:
-    unknown) or ``None``."""
+    ``(S, >= 28)``, the newest last (0: none; ``NaN``: not sent, read only by the level
+    correction), the prices ahead ``(S, H)`` and of the days before ``(S, days)`` (``NaN``:
+    unknown), each or ``None``."""
 
     promo_ahead: FloatArray
     promo_recent: FloatArray
     price_ahead: FloatArray | None = None
+    price_recent: FloatArray | None = None
 
 
 def count_forecast(
@@ -45,6 +47,8 @@ def count_forecast(
         raise ModelInputError(f"one history of at least {HISTORY} days per series")
     if not np.all(np.isfinite(histories[:, -HISTORY:])):
         raise ModelInputError(f"the newest {HISTORY} days of every history must be known")
+    if not np.all(np.isfinite(known.promo_recent[:, -HISTORY:])):
+        raise ModelInputError(f"the newest {HISTORY} days of promotions must be known (0: none)")
     if known.promo_ahead.shape != (n, h) or known.promo_recent.ndim != 2:
         raise ModelInputError(f"promotions must be ({n}, {h}) ahead and ({n}, days) before")
     if known.promo_recent.shape[0] != n or known.promo_recent.shape[1] < HISTORY:
@@ -57,6 +61,14 @@ def count_forecast(
     return model.forecast(
         x, np.repeat(series, h), served_level(model, series, histories, day, known)
     )
+
+
+def _aligned(values: FloatArray, n: int, span: int, missing: float) -> FloatArray:
+    """The newest ``span`` columns of ``values`` ``(n, any)``, ``missing`` on the left."""
+    out = np.full((n, span), missing)
+    tail = values[:, -span:]
+    out[:, span - tail.shape[1] :] = tail
+    return out
 
 
 def _subset(model: CountForecaster, series: np.ndarray[Any, Any]) -> SeriesInfo:
@@ -74,10 +86,11 @@ def served_level(
     day: pd.Timestamp,
     known: KnownAheadInputs,
 ) -> FloatArray:
-    """``(S,)``: each series' level correction (``count_level``) on ``day``, from its day-0
-    forecasts of the up to ``level_window`` days before it whose own 28 days are in its
-    history. The promotions of those days come from ``known.promo_recent`` (none where it is
-    shorter); their prices are not sent, so those forecasts are made without a price."""
+    """``(S,)``: each series' level correction (``count_level``) on ``day``: its sales on the
+    up to ``level_window`` days before ``day`` against its day-0 forecasts of them, each made
+    from the 28 days before it, as far as ``histories`` reach. Those forecasts read the
+    promotions and prices of ``known.promo_recent`` and ``known.price_recent``; a day whose
+    promotions are not known (``NaN``) is left out, an unknown price is forecast without one."""
     window, n = model.config.level_window, int(series.size)
     days = min(window, histories.shape[1] - HISTORY)
     if window == 0 or days <= 0:
@@ -85,14 +98,19 @@ def served_level(
     span = HISTORY + days
     sales = histories[:, -span:]
     real = np.isfinite(sales)
-    promo = np.zeros((n, span))
-    tail = known.promo_recent[:, -span:]
-    promo[:, span - tail.shape[1] :] = tail
+    promo = _aligned(known.promo_recent, n, span, 0.0)
+    price = None
+    if known.price_recent is not None and np.isfinite(known.price_recent).any():
+        price = np.vstack(
+            [_aligned(known.price_recent, n, span, np.nan).T, np.full((1, n), np.nan)]
+        )
+    real = real & np.isfinite(promo)
+    promo = np.nan_to_num(promo)
     dates = pd.date_range(pd.Timestamp(day) - pd.Timedelta(days=span), periods=span + 1)
     holiday = np.asarray(dates.strftime("%Y-%m-%d").isin(list(model.holidays)), dtype=np.float64)
     x, _, _, k, _ = rows(  # day-0 rows only
         np.vstack([np.nan_to_num(sales).T, np.zeros((1, n))]), dates,
-        np.vstack([promo.T, np.zeros((1, n))]), None, holiday, _subset(model, series),
+        np.vstack([promo.T, np.zeros((1, n))]), price, holiday, _subset(model, series),
         np.arange(HISTORY, span), 1,
     )  # fmt: skip
     day0 = model.mean(x, series[k]).reshape(days, n)

@@ -24,11 +24,14 @@ if TYPE_CHECKING:
 
 
 def _known(entries: Sequence[Entry], horizon: int, days: int) -> KnownAheadInputs:
-    """The request's known-ahead values per entry (no promotion when not sent; a promotion
-    history shorter than ``days`` counts the days before it as none)."""
+    """The request's known-ahead values per entry, over the ``days`` before the order's day for
+    the histories. No ``promotion_history``: no promotion on any day; a shorter one: none on
+    the newest 28 days it leaves out (what the forecast reads), unknown before them (the level
+    correction leaves those days out). Prices not sent are unknown."""
     ahead = np.zeros((len(entries), horizon))
     recent = np.zeros((len(entries), days))
     price = np.full((len(entries), horizon), np.nan)
+    price_recent = np.full((len(entries), days), np.nan)
     for k, e in enumerate(entries):
         state = e.known
         if state is None:
@@ -43,10 +46,17 @@ def _known(entries: Sequence[Entry], horizon: int, days: int) -> KnownAheadInput
             ahead[k] = state.promotion
         if state.price is not None:
             price[k] = state.price
-        if state.promotion_history:
+        if state.promotion_history is not None:
             tail = np.asarray(state.promotion_history[-days:], dtype=np.float64)
+            recent[k, : days - max(tail.size, HISTORY)] = np.nan
             recent[k, days - tail.size :] = tail
-    return KnownAheadInputs(ahead, recent, price if np.isfinite(price).any() else None)
+        if state.price_history:
+            past = [np.nan if v is None else v for v in state.price_history[-days:]]
+            price_recent[k, days - len(past) :] = past
+    return KnownAheadInputs(
+        ahead, recent, price if np.isfinite(price).any() else None,
+        price_recent if np.isfinite(price_recent).any() else None,
+    )  # fmt: skip
 
 
 def _jsonable(size: np.ndarray[Any, Any]) -> list[float | None]:
@@ -82,7 +92,10 @@ def count_prepared(
             past[j, days - tail.size :] = tail
         rows = np.array(known)
         prices = given.price_ahead[rows] if given.price_ahead is not None else None
-        ahead = KnownAheadInputs(given.promo_ahead[rows], given.promo_recent[rows], prices)
+        past_prices = given.price_recent[rows] if given.price_recent is not None else None
+        ahead = KnownAheadInputs(
+            given.promo_ahead[rows], given.promo_recent[rows], prices, past_prices
+        )
         mu, size = count_forecast(model, series, past, pd.Timestamp(date), ahead)
         planned = size if calibrated else np.full(size.shape, nb.POISSON)
         correlation = model.correlation if calibrated else None

@@ -58,10 +58,12 @@ class ItemState(Strict):
     history: list[Units] | None = Field(default=None, max_length=400)
     parameters: Rules | None = None
     # known ahead, read by count-gbm demand models (the paper's recipe does not use them): the
-    # share of each day ahead on promotion, of the days before, and the prices ahead
+    # share of each day ahead on promotion, of the days before, the prices ahead and of the days
+    # before (null: not known that day)
     promotion: list[Share] | None = Field(default=None, max_length=30)
     promotion_history: list[Share] | None = Field(default=None, max_length=400)
     price: list[Price] | None = Field(default=None, max_length=30)
+    price_history: list[Price | None] | None = Field(default=None, max_length=400)
 
 
 class OrderRequest(ItemState):

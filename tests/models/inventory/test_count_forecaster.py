@@ -139,6 +139,7 @@ def test_well_specified_demand_keeps_its_level_factors_near_one(trained: dict[st
     factors = model.level_factors(panel, known, days)
     assert factors.shape == (days.size, len(panel.items))
     assert 0.93 < float(np.median(factors)) < 1.07
+    assert np.mean((factors > 0.8) & (factors < 1.25)) > 0.9
     assert model.config.level_window == 28 and cf.config_from({}).level_window == 0
 
 
@@ -151,6 +152,10 @@ def test_demand_that_halves_after_training_is_forecast_lower_once_the_window_see
     halved = dataclasses.replace(panel, demand=panel.demand.copy())
     halved.demand[start:] *= 0.5
     days = np.arange(start + 7, start + 21)
+    np.testing.assert_array_equal(  # the first test day's window holds no halved day yet
+        model.level_factors(halved, known, np.array([start])),
+        model.level_factors(panel, known, np.array([start])),
+    )
     factors = model.level_factors(halved, known, days)
     assert float(np.median(factors)) < 0.85
     x, y, _, k, _ = cf.panel_rows(halved, known, model.info, days, 5)
@@ -161,24 +166,55 @@ def test_demand_that_halves_after_training_is_forecast_lower_once_the_window_see
     assert abs(corrected.sum() / target.sum() - 1) < abs(plain.sum() / target.sum() - 1)
 
 
-def test_the_server_reads_the_same_level_correction_as_the_replay(trained: dict[str, Any]) -> None:
-    """``count_forecast`` (what ``POST /orders`` runs) from 56 days of history and promotions
-    gives the forecast the in-process arms use on that day (these files have no prices)."""
-    model, panel, known = trained["model"], trained["panel"], trained["known"]
-    assert known.price is None
-    day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
-    series = np.arange(len(panel.items))
+def _served(model: cf.CountForecaster, panel: Any, known: Any, day: int, series: np.ndarray,
+            days: int = 56, promo_days: int = 56) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """``count_forecast`` (what ``POST /orders`` runs) from ``days`` of history (``NaN`` on
+    the left up to 56, as the server pads it) and ``promo_days`` of promotions."""
+    history = np.full((series.size, 56), np.nan)
+    history[:, 56 - days :] = panel.demand[day - days : day, series].T
+    promos = np.full((series.size, 56), np.nan)
+    promos[:, 56 - promo_days :] = known.promo[day - promo_days : day, series].T
+    prices = None if known.price is None else known.price[day - 56 : day, series].T
+    ahead = None if known.price is None else known.price[day : day + 5, series].T
+    inputs = KnownAheadInputs(known.promo[day : day + 5, series].T, promos, ahead, prices)
+    return count_forecast(model, series, history, panel.dates[day], inputs)
+
+
+def _in_process(model: cf.CountForecaster, panel: Any, known: Any, day: int,
+                level: bool = True) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     x, _, _, k, _ = cf.panel_rows(panel, known, model.info, np.array([day]), 5)
-    expected = model.forecast(x, k, model.level_factors(panel, known, np.array([day])).ravel())
-    inputs = KnownAheadInputs(known.promo[day : day + 5].T, known.promo[day - 56 : day].T)
-    served = count_forecast(model, series, panel.demand[day - 56 : day].T, panel.dates[day], inputs)
-    np.testing.assert_allclose(served[0], expected[0], rtol=1e-9)
-    np.testing.assert_allclose(served[1], expected[1], rtol=1e-9)
-    short = count_forecast(
-        model,
-        series,
-        panel.demand[day - 28 : day].T,
-        panel.dates[day],
-        KnownAheadInputs(inputs.promo_ahead, inputs.promo_recent[:, -28:]),
+    factors = model.level_factors(panel, known, np.array([day])).ravel() if level else None
+    return model.forecast(x, k, factors)  # type: ignore[no-any-return]
+
+
+def test_the_server_computes_the_in_process_level_correction(trained: dict[str, Any]) -> None:
+    """For all series at once and one at a time; a 40-day history gives a partial correction,
+    28 days (or promotions of 28 days only) none."""
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
+    every = np.arange(len(panel.items))
+    expected = _in_process(model, panel, known, day)
+    served = _served(model, panel, known, day, every)
+    np.testing.assert_array_equal(served[0], expected[0])
+    np.testing.assert_array_equal(served[1], expected[1])
+    for s in (0, 5):
+        np.testing.assert_array_equal(_served(model, panel, known, day, np.array([s]))[0][0],
+                                      expected[0][s])  # fmt: skip
+    plain = _in_process(model, panel, known, day, level=False)[0]
+    for kw in ({"days": 28}, {"promo_days": 28}):
+        np.testing.assert_array_equal(_served(model, panel, known, day, every, **kw)[0], plain)
+    partial = _served(model, panel, known, day, every, days=40)[0]
+    assert not np.array_equal(partial, plain) and not np.array_equal(partial, expected[0])
+
+
+def test_with_prices_the_server_reads_the_past_prices_it_is_sent(trained: dict[str, Any]) -> None:
+    panel = trained["panel"]
+    rng = np.random.default_rng(0)
+    price = rng.uniform(2.0, 3.0, size=panel.demand.shape)
+    known = dataclasses.replace(trained["known"], price=price)
+    model = cf.train_count_forecaster(panel, known, cf.CountModelConfig(n_trees=40), CALENDAR)
+    day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
+    every = np.arange(len(panel.items))
+    np.testing.assert_array_equal(
+        _served(model, panel, known, day, every)[0], _in_process(model, panel, known, day)[0]
     )
-    np.testing.assert_allclose(short[0], model.forecast(x, k)[0], rtol=1e-9)  # no days: factor 1

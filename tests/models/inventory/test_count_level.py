@@ -60,6 +60,26 @@ def test_extreme_magnitudes_give_a_finite_factor_inside_its_range() -> None:
     assert zero[0, 0] == FACTOR_RANGE[0]  # no sales at all: the smallest factor, not 0
 
 
+def test_a_window_is_summed_on_its_own_whatever_came_before() -> None:
+    """A huge day earlier in the rows does not reach a later window (no running sum), and the
+    same window gives the same bits wherever the rows start."""
+    forecasts = np.vstack([np.full((1, 1), 1e308), np.full((10, 1), 10.0)])
+    demand = np.vstack([np.full((1, 1), 1e308), np.full((10, 1), 5.0)])
+    assert level_factors(forecasts, demand, np.array([11]), 5, 0.0)[0, 0] == 0.5
+    rng = np.random.default_rng(3)
+    f, d = rng.uniform(1, 9, size=(60, 2)), rng.uniform(1, 9, size=(60, 2))
+    whole = level_factors(f, d, np.array([60]), 28, 7.0)
+    np.testing.assert_array_equal(level_factors(f[-28:], d[-28:], np.array([28]), 28, 7.0), whole)
+    one = [level_factors(f[:, [j]], d[:, [j]], np.array([60]), 28, 7.0)[0, 0] for j in (0, 1)]
+    assert one == whole[0].tolist()
+
+
+def test_a_day_without_a_forecast_is_left_out() -> None:
+    forecasts = np.array([[np.nan], [10.0], [10.0]])
+    demand = np.array([[100.0], [5.0], [5.0]])
+    assert level_factors(forecasts, demand, np.array([3]), 3, 0.0)[0, 0] == 0.5
+
+
 @pytest.mark.parametrize(
     ("forecasts", "demand", "ends", "window", "prior"),
     [

@@ -90,9 +90,10 @@ def test_orders_from_a_count_model_follow_the_promotions_sent(
 def test_a_history_of_56_days_lets_the_server_correct_a_level_that_fell(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
 ) -> None:
-    """The level correction reads the 28 days before the newest 28: where demand kept to the
-    model's forecasts it changes little; where the newest 28 days sold half, it lowers the
-    forecast beyond what the lags alone do (with 28 days sent it has nothing to read)."""
+    """The level correction compares the newest 28 days' sales with the day-0 forecasts made
+    of them from the 28 days before each: where demand kept to the model's forecasts it changes
+    little; where the newest 28 days sold half, it lowers the forecast beyond what the lags
+    alone do (with 28 days sent it has nothing to read, with 40 it reads 12)."""
     panel = count_artifact_path[1]
 
     def mean(**kw: Any) -> float:
@@ -105,6 +106,8 @@ def test_a_history_of_56_days_lets_the_server_correct_a_level_that_fell(
     fell_short, fell_long = mean(tag="fs", newest=0.5), mean(tag="fl", days=56, newest=0.5)
     assert fell_short < short  # the lags see the fall
     assert fell_long < 0.9 * fell_short  # and the correction sees the forecasts run high
+    fell_partly = mean(tag="fp", days=40, newest=0.5)  # 12 days to read, padded by the server
+    assert fell_partly < 0.97 * fell_short
 
 
 def test_the_policy_search_is_opt_in_and_its_orders_log_the_rules_sequence(

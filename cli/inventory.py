@@ -66,7 +66,7 @@ def inventory_train(
         28,
         min=0,
         max=28,
-        help="count-gbm: days its level correction reads before an order day (0: none; the server keeps 56 days of history, so at most 28)",
+        help="count-gbm: days its level correction reads before an order day (0: none)",
     ),
     by: str = typer.Option(
         "item", help="item: one series per item, summed over stores; store: one per store and item"

@@ -89,7 +89,7 @@ def inventory_compare(
         28,
         min=0,
         max=28,
-        help="days the level correction reads before each order day (0: none; the server keeps 56 days of history, so at most 28)",
+        help="days the level correction reads before each order day (0: none)",
     ),
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),

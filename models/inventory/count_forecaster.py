@@ -7,18 +7,17 @@ ahead (``models.inventory.count_features``), trained on the first 80% of the tra
 the Poisson deviance of the demand relative to each row's 28-day level (``model_inputs``:
 trees cannot extrapolate, so a series that grows past its training range is forecast as a
 multiple of where it is now), with the day of year as a feature only when the training days
-span two years. On the last 20% (the calibration days, never trained on), in order, after each
-series' level correction (``count_level``: its recent demand over its recent forecasts):
+span two years. On the last 20% (the calibration days, never trained on), in order:
+0. each series' level correction (``count_level``: its recent demand over its recent day-0
+   forecasts), served only if it lowers the error on the newest quarter of those days;
 1. the negative binomial's variance: a second LightGBM model predicts each forecast's squared
    error (learnt out of sample on the fit days, ``_spread_model``), and a factor per day ahead
-   scales it to the likelihood's maximum on the calibration days (``_fit_factor``); a forecast
-   with no variance beyond the Poisson's is a Poisson;
+   scales it to the likelihood's maximum on the calibration days (``_fit_factor``);
 2. an isotonic recalibrator per day ahead (the paper's Algorithm 1), fit on the randomized PITs
    of the older 75% of those days and *served only if it beats the identity* (eq. 2 on the
-   newest 25%); otherwise the negative binomial is served as it is;
+   newest 25%);
 3. the correlation of the normal scores of the (recalibrated) PITs across the days ahead, which
    the planner's scenarios keep (``count_distribution.sample_paths``).
-
 ``uncalibrated`` forecasts are the model's own: Poisson, days independent.
 """
 
@@ -40,7 +39,7 @@ from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
 from caldec.models.inventory.count_guard import guarded_recalibrators
-from caldec.models.inventory.count_level import level_factors
+from caldec.models.inventory.count_level import level_check, level_factors
 from caldec.models.inventory.features import item_scale
 from caldec.models.inventory.forecaster import calendar_of, series_index_of
 from caldec.models.types import FloatArray
@@ -60,12 +59,10 @@ class CountModelConfig:
     seed: int = 0
     threads: int = 2
     relative: bool = True  # [ours] sales and targets relative to the row's 28-day level
-    # [ours] the day of year as a feature: None decides at training, True when the training days
-    # span two years (730 days, first and last included), else False: trees cannot extrapolate
-    # a yearly cycle into months they have never seen
+    # [ours] the day of year as a feature: None decides at training (True when the training days
+    # span 730 days): trees cannot extrapolate a yearly cycle into months they have never seen
     yearly: bool | None = None
-    # [ours] the level correction (models.inventory.count_level): days of day-0 forecasts and
-    # demand before an order day it reads (0: none), and its prior's weight in days
+    # [ours] days the level correction (count_level) reads (0: none; the guard may set 0)
     level_window: int = 28
     level_prior_days: float = 7.0
 
@@ -162,11 +159,9 @@ class CountForecaster:
         from the panel's demand and this model's day-0 forecasts of the days before it."""
         days = np.asarray(order_days, dtype=np.int64)
         n, window = len(panel.items), self.config.level_window
-        if window == 0 or days.size == 0:
-            return np.ones((days.size, n))
-        first = max(int(days.min()) - window, HISTORY)
-        past = np.arange(first, max(int(days.max()), first))
-        if past.size == 0:
+        first = max(int(days.min()) - window, HISTORY) if days.size else HISTORY
+        past = np.arange(first, max(int(days.max(initial=0)), first))
+        if window == 0 or past.size == 0:
             return np.ones((days.size, n))
         x, _, _, k, _ = panel_rows(panel, known, self.info, past, 1)  # day-0 rows only
         day0 = self.mean(x, k).reshape(past.size, n)
@@ -328,6 +323,7 @@ def train_count_forecaster(
     )  # fmt: skip
     mu, size, per_day = _calibrate(model, panel, known, cal_days)
     model.metrics = {
+        "level_check": model.metrics["level_check"],
         "recipe": RECIPE,
         "by": "store" if panel.stores is not None else "item",
         "calendar": asdict(calendar),
@@ -355,17 +351,21 @@ def _calibrate(
     place); their means, sizes and the guard's checks."""
     config, info, horizon = model.config, model.info, model.config.horizon
     cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
-    level = np.repeat(model.level_factors(panel, known, cal_days).ravel(), horizon)
-    mu = _by_forecast(model.mean(cx, ck) * level, horizon)
+    raw = _by_forecast(model.mean(cx, ck), horizon)
+    level = model.level_factors(panel, known, cal_days).reshape(-1, 1)
+    target, days_of = _by_forecast(cy * info.scale[ck], horizon), _by_forecast(ct, horizon)[:, 0]
+    check = level_check(raw, raw * level, target, days_of, config.check_fraction)
+    model.metrics["level_check"] = check
+    if not check["served"]:
+        model.config = config = replace(config, level_window=0)
+    mu = raw * level if check["served"] else raw
     extra = _by_forecast(model.excess(cx, ck, mu.ravel()), horizon)
-    target = _by_forecast(cy * info.scale[ck], horizon)
     model.variance_factor = np.array(
         [_fit_factor(target[:, h], mu[:, h], extra[:, h]) for h in range(horizon)]
     )
     size = _size(mu, extra * model.variance_factor[None, :])
     rng = np.random.default_rng([config.seed, 1])
     pit = model.pit(target, mu, size, rng, "negbin")
-    days_of = _by_forecast(ct, horizon)[:, 0]
     model.recalibrators, per_day = guarded_recalibrators(pit, days_of, config.check_fraction)
     model.correlation = nb.error_correlation(model.pit(target, mu, size, rng, "recalibrated"))
     return mu, size, per_day

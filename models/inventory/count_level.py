@@ -59,3 +59,24 @@ def level_factors(
         factor = (sum_d + prior) / (sum_f + prior)
     factor = np.where(np.isfinite(factor) & (count > 0) & (sum_f + prior > 0), factor, 1.0)
     return np.asarray(np.clip(factor, *FACTOR_RANGE), dtype=np.float64)
+
+
+def level_check(
+    raw: FloatArray,
+    corrected: FloatArray,
+    target: FloatArray,
+    days: np.ndarray,
+    check_fraction: float,
+) -> dict[str, float | bool]:
+    """[ours] The guard on the correction, like the recalibrators': served only if it lowers the
+    mean absolute error of the forecast means ``(n, H)`` on the newest ``check_fraction`` of the
+    calibration days (``days``: each forecast's order day). Where a forecast is not biased, as on
+    slow series whose 28-day sums are a few units, the factor is mostly noise."""
+    order = np.unique(days)
+    if order.size < 2:
+        raise ModelInputError("the level check needs forecasts of at least 2 days")
+    newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
+    seen = np.isfinite(target[newest])
+    without = float(np.mean(np.abs(raw[newest] - target[newest])[seen]))
+    with_it = float(np.mean(np.abs(corrected[newest] - target[newest])[seen]))
+    return {"mae_without": without, "mae_with": with_it, "served": with_it < without}

@@ -133,21 +133,37 @@ def test_fourteen_months_of_training_leave_the_day_of_year_out(trained: dict[str
     assert cf.config_from({"horizon": 5}).yearly is True  # artifacts from before the rule
 
 
+def _corrected(model: cf.CountForecaster) -> cf.CountForecaster:
+    """The model with its level correction on, whatever its guard chose."""
+    return dataclasses.replace(model, config=dataclasses.replace(model.config, level_window=28))
+
+
 def test_well_specified_demand_keeps_its_level_factors_near_one(trained: dict[str, Any]) -> None:
-    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    model, panel, known = _corrected(trained["model"]), trained["panel"], trained["known"]
     days = np.flatnonzero(CALENDAR.test_days(panel.dates))
     factors = model.level_factors(panel, known, days)
     assert factors.shape == (days.size, len(panel.items))
     assert 0.93 < float(np.median(factors)) < 1.07
     assert np.mean((factors > 0.8) & (factors < 1.25)) > 0.9
-    assert model.config.level_window == 28 and cf.config_from({}).level_window == 0
+    assert cf.config_from({}).level_window == 0  # artifacts from before the correction
+
+
+def test_the_guard_serves_the_correction_only_where_it_lowers_the_error(
+    trained: dict[str, Any],
+) -> None:
+    """On these unbiased files the factor is noise; the check is stored and its choice kept."""
+    model = trained["model"]
+    check = model.metrics["level_check"]
+    assert check["served"] == (check["mae_with"] < check["mae_without"])
+    assert model.config.level_window == (28 if check["served"] else 0)
+    assert check["mae_with"] > 0.97 * check["mae_without"]  # nothing much to correct here
 
 
 def test_demand_that_halves_after_training_is_forecast_lower_once_the_window_sees_it(
     trained: dict[str, Any],
 ) -> None:
     """The trees' lags see the drop too; the correction must bring the forecast closer still."""
-    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    model, panel, known = _corrected(trained["model"]), trained["panel"], trained["known"]
     start = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[0])
     halved = dataclasses.replace(panel, demand=panel.demand.copy())
     halved.demand[start:] *= 0.5
@@ -190,7 +206,7 @@ def _in_process(model: cf.CountForecaster, panel: Any, known: Any, day: int,
 def test_the_server_computes_the_in_process_level_correction(trained: dict[str, Any]) -> None:
     """For all series at once and one at a time; a 40-day history gives a partial correction,
     28 days (or promotions of 28 days only) none."""
-    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    model, panel, known = _corrected(trained["model"]), trained["panel"], trained["known"]
     day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
     every = np.arange(len(panel.items))
     expected = _in_process(model, panel, known, day)
@@ -212,7 +228,9 @@ def test_with_prices_the_server_reads_the_past_prices_it_is_sent(trained: dict[s
     rng = np.random.default_rng(0)
     price = rng.uniform(2.0, 3.0, size=panel.demand.shape)
     known = dataclasses.replace(trained["known"], price=price)
-    model = cf.train_count_forecaster(panel, known, cf.CountModelConfig(n_trees=40), CALENDAR)
+    model = _corrected(
+        cf.train_count_forecaster(panel, known, cf.CountModelConfig(n_trees=40), CALENDAR)
+    )
     day = int(np.flatnonzero(CALENDAR.test_days(panel.dates))[3])
     every = np.arange(len(panel.items))
     np.testing.assert_array_equal(

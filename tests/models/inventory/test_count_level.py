@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from caldec.models.errors import ModelInputError
-from caldec.models.inventory.count_level import FACTOR_RANGE, level_factors
+from caldec.models.inventory.count_level import FACTOR_RANGE, level_check, level_factors
 
 
 def _poisson(mean: float, days: int, series: int, seed: int = 0) -> np.ndarray:
@@ -95,3 +95,17 @@ def test_bad_shapes_windows_and_priors_are_refused(
 ) -> None:
     with pytest.raises(ModelInputError):
         level_factors(forecasts, demand, np.array(ends), window, prior)
+
+
+def test_the_check_serves_a_correction_of_biased_forecasts_and_not_of_noise() -> None:
+    rng = np.random.default_rng(4)
+    target = rng.poisson(10.0, size=(400, 5)).astype(float)
+    days = np.repeat(np.arange(100), 4)
+    high = np.full(target.shape, 13.0)
+    fixed = level_check(high, high / 1.3, target, days, 0.25)
+    assert fixed["served"] and fixed["mae_with"] < fixed["mae_without"]
+    right = np.full(target.shape, 10.0)
+    noisy = right * rng.uniform(0.8, 1.2, size=(400, 1))
+    assert not level_check(right, noisy, target, days, 0.25)["served"]
+    target[-1, 0] = np.nan  # an unknown demand (here a newest day) is left out, not an error
+    assert np.isfinite(level_check(high, high / 1.3, target, days, 0.25)["mae_with"])

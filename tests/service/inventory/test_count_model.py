@@ -4,6 +4,7 @@ and the refit follows the outcomes the server is sent."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,8 @@ def count_artifact_path(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path,
     panel = load_panel(data, n_items=3, by_store=True)
     known = load_known_ahead(data, panel)
     model = train_count_forecaster(panel, known, CountModelConfig(n_trees=60), PAPER)
+    # the level correction on whatever its guard chose on these unbiased files (its test reads it)
+    model = dataclasses.replace(model, config=dataclasses.replace(model.config, level_window=28))
     return count_artifact.save(model, tmp_path_factory.mktemp("artifacts")), panel
 
 

@@ -113,6 +113,18 @@ def test_a_history_of_56_days_lets_the_server_correct_a_level_that_fell(
     assert fell_partly < 0.97 * fell_short
 
 
+def test_a_price_history_with_unknown_days_is_accepted(
+    shop: TestClient, count_artifact_path: tuple[Path, SalesPanel]
+) -> None:
+    history = [None] * 30 + [2.5] * 26  # null: no price known that day
+    out = shop.post(
+        "/orders",
+        json=_batch(count_artifact_path[1], "2016-06-16", 1, days=56, price_history=history),
+    )
+    assert out.status_code == 200, out.text
+    assert all(o["order_quantity"] >= 0 for o in out.json()["orders"])
+
+
 def test_the_policy_search_is_opt_in_and_its_orders_log_the_rules_sequence(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:
@@ -151,7 +163,11 @@ def test_the_uncalibrated_planner_gets_the_models_own_poisson(
     ("extra", "message"),
     [({"promotion": [0.0] * 4}, "promotion must list the 5 days ahead"),
      ({"promotion": [1.5] * 5}, "less than or equal to 1"),
-     ({"price": [0.0] * 5}, "greater than 0")],
+     ({"price": [0.0] * 5}, "greater than 0"),
+     ({"price_history": [2.0, 0.0]}, "greater than 0"),
+     ({"price_history": [1e308]}, "less than or equal to 1000000000"),
+     ({"price_history": ["2.0\u0000"]}, "valid number"),
+     ({"price_history": [None] * 401}, "at most 400")],
 )  # fmt: skip
 def test_bad_known_ahead_values_are_a_422_that_logs_nothing(
     shop: TestClient,

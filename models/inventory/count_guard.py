@@ -13,16 +13,24 @@ from caldec.models.errors import ModelInputError
 from caldec.models.types import FloatArray
 
 
+def newest_days(
+    days: np.ndarray[Any, Any], check_fraction: float, who: str
+) -> np.ndarray[Any, Any]:
+    """The mask of the forecasts made on the newest ``check_fraction`` of their order days
+    ``days`` (the guards' check; at least the last day)."""
+    order = np.unique(days)
+    if order.size < 2:
+        raise ModelInputError(f"{who} needs forecasts of at least 2 days")
+    return np.asarray(days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)])
+
+
 def guarded_recalibrators(
     pit: FloatArray, days: np.ndarray[Any, Any], check_fraction: float
 ) -> tuple[list[IsotonicRecalibrator | None], list[dict[str, Any]]]:
     """Per day ahead, an isotonic recalibrator fit on the PITs ``(n, H)`` of the older forecasts
     (by order day ``days``), served only if its eq. 2 on the newest ``check_fraction`` of the
     days beats the identity's (``None``: the forecast is served as it is)."""
-    order = np.unique(days)
-    if order.size < 2:
-        raise ModelInputError("a guarded recalibrator needs forecasts of at least 2 days")
-    newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
+    newest = newest_days(days, check_fraction, "a guarded recalibrator")
     out: list[IsotonicRecalibrator | None] = []
     report = []
     for h in range(pit.shape[1]):

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from caldec.models.errors import ModelInputError
+from caldec.models.inventory.count_guard import newest_days
 from caldec.models.types import FloatArray
 
 FACTOR_RANGE = (0.2, 5.0)
@@ -72,10 +73,7 @@ def level_check(
     mean absolute error of the forecast means ``(n, H)`` on the newest ``check_fraction`` of the
     calibration days (``days``: each forecast's order day). Where a forecast is not biased, as on
     slow series whose 28-day sums are a few units, the factor is mostly noise."""
-    order = np.unique(days)
-    if order.size < 2:
-        raise ModelInputError("the level check needs forecasts of at least 2 days")
-    newest = days >= order[min(int(order.size * (1 - check_fraction)), order.size - 1)]
+    newest = newest_days(days, check_fraction, "the level check")
     seen = np.isfinite(target[newest])
     without = float(np.mean(np.abs(raw[newest] - target[newest])[seen]))
     with_it = float(np.mean(np.abs(corrected[newest] - target[newest])[seen]))

@@ -19,6 +19,23 @@ TRAIN_START = typer.Option("2014-01-01", help="first training day (YYYY-MM-DD)")
 TRAIN_END = typer.Option("2016-05-31", help="last training day; its last 20% calibrate")
 TEST_START = typer.Option("2016-06-01", help="first test day")
 TEST_END = typer.Option("2016-08-31", help="last test day")
+DISTRIBUTIONS = ("auto", "negbin", "negbin-constant", "poisson")
+DISTRIBUTION = typer.Option(
+    "auto",
+    help="count-gbm: the calibrated scenarios' distribution: negbin (a size per forecast), "
+    "negbin-constant (one per day ahead), poisson (the model's own), or auto (the one the "
+    "paper's planner earns most with on the newest calibration days)",
+)
+
+
+def _distribution(value: str) -> str:
+    """``value`` if it is one of ``DISTRIBUTIONS``, else a one-line error (exit 2)."""
+    if value not in DISTRIBUTIONS:
+        typer.echo(
+            f"--distribution must be one of {', '.join(DISTRIBUTIONS)}, not {value!r}", err=True
+        )
+        raise typer.Exit(2)
+    return value
 
 
 def _calendar(train_start: str, train_end: str, test_start: str, test_end: str) -> Calendar:
@@ -71,6 +88,7 @@ def inventory_train(
     by: str = typer.Option(
         "item", help="item: one series per item, summed over stores; store: one per store and item"
     ),
+    distribution: str = DISTRIBUTION,
     recipe: str = typer.Option(
         "paper",
         help="paper: the MC-dropout network on the paper's features; count-gbm: LightGBM on "
@@ -92,6 +110,7 @@ def inventory_train(
     from caldec.models.inventory.forecaster import save, train_forecaster
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
+    distribution = _distribution(distribution)
     if by not in ("item", "store"):
         typer.echo(f"--by must be item or store, not {by!r}", err=True)
         raise typer.Exit(2)
@@ -108,7 +127,7 @@ def inventory_train(
         )
 
         known = load_known_ahead(data, panel)
-        config = CountModelConfig(seed=seed, level_window=level_window)
+        config = CountModelConfig(seed=seed, level_window=level_window, distribution=distribution)
         count = train_count_forecaster(panel, known, config, calendar)
         path = count_artifact.save(count, out)
         typer.echo(json.dumps({"artifact": str(path), **count.metrics}, indent=2))

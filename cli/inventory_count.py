@@ -11,11 +11,13 @@ import typer
 
 from caldec.cli.common import csv_list
 from caldec.cli.inventory import (
+    DISTRIBUTION,
     TEST_END,
     TEST_START,
     TRAIN_END,
     TRAIN_START,
     _calendar,
+    _distribution,
     inventory_app,
 )
 
@@ -91,6 +93,7 @@ def inventory_compare(
         max=28,
         help="days the level correction reads before each order day (0: none)",
     ),
+    distribution: str = DISTRIBUTION,
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
     optimizer: str = typer.Option(
@@ -124,6 +127,7 @@ def inventory_compare(
     from caldec.models.inventory.replenishment import PAPER_RULES
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
+    distribution = _distribution(distribution)
     names = csv_list(arms)
     unknown = [a for a in names if a not in FORECAST_ARMS + TRUTH_ARMS]
     synth = written_config(data)
@@ -155,7 +159,10 @@ def inventory_compare(
         model = count_artifact.load(artifacts[-1])
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
-        config = cf.CountModelConfig(n_trees=trees, seed=seed, level_window=level_window)
+        config = cf.CountModelConfig(
+            n_trees=trees, seed=seed, level_window=level_window,
+            distribution=distribution,
+        )  # fmt: skip
         model = cf.train_count_forecaster(panel, known, config, calendar)
         typer.echo(f"wrote {count_artifact.save(model, out)}")
     truth = true_demand(synth) if synth is not None else None

@@ -32,10 +32,11 @@ from caldec.models.datasets.favorita import Calendar, SalesPanel
 from caldec.models.datasets.favorita_synth import TrueDemand
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.inventory import count_distribution as nb
+from caldec.models.inventory.count_choice import mpc_orders
 from caldec.models.inventory.count_features import HISTORY
 from caldec.models.inventory.count_forecaster import CountForecaster, panel_rows
 from caldec.models.inventory.count_guard import guarded_recalibrators
-from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
+from caldec.models.inventory.planner import PlannerConfig, heuristic_order
 from caldec.models.inventory.replenishment import Replenishment
 
 FORECAST_ARMS = (
@@ -125,32 +126,20 @@ def run_count_arm(
                     store.inventory[s], means, config.heuristic_factor, rules, store.pipeline[s]
                 )
         else:
-            problems = []
-            for s in range(n_series):
+
+            def paths(
+                s: int, mu: Any = mu, size: Any = size, day: int = day, r: Any = served
+            ) -> Any:
                 if arm == "oracle" and oracle is not None:
-                    paths = oracle.sample(s, day, config.n_samples, planner_rng)
-                elif arm == "uncalibrated":
-                    paths = nb.sample_paths(mu[s], nb.POISSON, config.n_samples, planner_rng)
-                else:
-                    corr = None if arm == "calibrated-independent" else model.correlation
-                    paths = nb.sample_paths(
-                        mu[s], size[s], config.n_samples, planner_rng, corr, served
-                    )
-                problems.append(
-                    ItemToPlan(
-                        store.inventory[s],
-                        paths.mean(axis=0),
-                        paths.std(axis=0),
-                        planner_rng,
-                        None,
-                        rules,
-                        store.pipeline[s],
-                        paths,
-                    )  # fmt: skip
-                )
-            orders = np.array([p.order for p in plan_orders(problems, config)], dtype=np.float64)
+                    return oracle.sample(s, day, config.n_samples, planner_rng)
+                if arm == "uncalibrated":
+                    return nb.sample_paths(mu[s], nb.POISSON, config.n_samples, planner_rng)
+                corr = None if arm == "calibrated-independent" else model.correlation
+                return nb.sample_paths(mu[s], size[s], config.n_samples, planner_rng, corr, r)
+
+            orders = mpc_orders(store, paths, config, planner_rng)
         if arm.startswith("calibrated") and np.all(np.isfinite(target[j])):
-            p = model.pit(target[j], mu, size, pit_rng, "negbin")
+            p = model.pit(target[j], mu, size, pit_rng, "served")
             recal_pits.append(_through(p, served))
         store.play(orders, np.round(panel.demand[day]))
         if progress is not None and task is not None:
@@ -211,7 +200,7 @@ def _refit(
     n_series = mu.shape[1]
     pit = model.pit(
         target[span].reshape(-1, horizon), mu[span].reshape(-1, horizon),
-        size[span].reshape(-1, horizon), rng, "negbin",
+        size[span].reshape(-1, horizon), rng, "served",
     )  # fmt: skip
     days = np.repeat(np.arange(first, last + 1), n_series)
     served, report = guarded_recalibrators(pit, days, model.config.check_fraction)

@@ -104,25 +104,47 @@ def _served_forecasts(rows: list[dict[str, Any]], arms: list[str]) -> list[str]:
     return lines
 
 
+def _stage(test: dict[str, Any], key: str, stage: str) -> Any:
+    """``test``'s ``key`` at ``stage``; artifacts from before the distribution's choice call
+    the served distribution ``negbin``."""
+    if stage == "served" and f"{key}_served" not in test:
+        return test[f"{key}_negbin"]
+    return test[f"{key}_{stage}"]
+
+
+def _choice(forecast: dict[str, Any]) -> list[str]:
+    check = forecast.get("distribution_check")
+    if not check:
+        return []
+    rewards = ", ".join(f"{k} {v:,.0f}" for k, v in check["rewards"].items())
+    return [
+        "",
+        f"Served distribution: **{check['chosen']}**, chosen by the paper's planner's reward on "
+        f"the newest {check['days']} calibration days x {check['series']} series: {rewards}.",
+    ]
+
+
 def _forecast_test(forecast: dict[str, Any]) -> list[str]:
     test = forecast["test"]
+    name = forecast.get("distribution", "negbin")
     lines = [
         "",
         "Forecast on the test range, per day ahead (0 = the order's day): eq. 2 (0 is "
         "perfect) of the randomized PIT and the share of demand above the 95% quantile "
-        "(5% if calibrated). Raw: the model's own Poisson; negbin: with its variance fit on "
-        "the calibration days; recalibrated: through the served isotonic recalibrators.",
+        f"(5% if calibrated). Raw: the model's own Poisson; served: the calibrated arm's "
+        f"distribution ({name}) fit on the calibration days; recalibrated: that through the "
+        "served isotonic recalibrators.",
         "",
-        "| day ahead | eq. 2 raw | eq. 2 negbin | eq. 2 recalibrated | > q95 raw | "
-        "> q95 negbin | > q95 recal. | recalibrator served |",
+        "| day ahead | eq. 2 raw | eq. 2 served | eq. 2 recalibrated | > q95 raw | "
+        "> q95 served | > q95 recal. | recalibrator served |",
         "|---:|---:|---:|---:|---:|---:|---:|:---|",
     ]
     served = {d["day_ahead"]: d["served"] for d in forecast.get("recalibrator_check", [])}
     for h in range(len(test["eq2_raw"])):
         lines.append(
-            f"| {h} | {test['eq2_raw'][h]:.3f} | {test['eq2_negbin'][h]:.3f} | "
+            f"| {h} | {test['eq2_raw'][h]:.3f} | {_stage(test, 'eq2', 'served')[h]:.3f} | "
             f"{test['eq2_recalibrated'][h]:.3f} | {100 * test['above_q95_raw'][h]:.1f}% | "
-            f"{100 * test['above_q95_negbin'][h]:.1f}% | "
+            f"{100 * _stage(test, 'above_q95', 'served')[h]:.1f}% | "
             f"{100 * test['above_q95_recalibrated'][h]:.1f}% | "
             f"{'yes' if served.get(h) else 'no (identity)'} |"
         )
@@ -130,8 +152,10 @@ def _forecast_test(forecast: dict[str, Any]) -> list[str]:
     off = corr[np.triu_indices_from(corr, 1)] if corr.size > 1 else np.array([0.0])
     return [
         *lines,
+        *_choice(forecast),
         "",
-        f"Mean log score on the test range: negative binomial {test['log_score_negbin']:.3f}, "
+        f"Mean log score on the test range: served ({name}) "
+        f"{_stage(test, 'log_score', 'served'):.3f}, "
         f"Poisson {test['log_score_poisson']:.3f}. Mean absolute error "
         f"{test['mae']:,.2f} units, against {test['mae_rolling7']:,.2f} for the 7-day mean. "
         f"Correlation of forecast errors across days ahead (normal scores, calibration "
@@ -154,8 +178,9 @@ def plot(rows: list[dict[str, Any]], forecast: dict[str, Any], out: Path) -> Pat
     left.set_ylabel("reward (−waste − stockouts)")
     test = forecast.get("test")
     if test:
-        for stage in ("raw", "negbin", "recalibrated"):
-            right.plot(test[f"eq2_{stage}"], marker="o", label=stage)
+        for stage in ("raw", "served", "recalibrated"):
+            label = forecast.get("distribution", "negbin") if stage == "served" else stage
+            right.plot(_stage(test, "eq2", stage), marker="o", label=label)
         right.set_yscale("log")
         right.set_xlabel("day ahead")
         right.set_ylabel("eq. 2 on the test range")

@@ -1,6 +1,6 @@
 """The count forecaster's artifact: ``demand-vN.npz`` (both LightGBM models as text, the series,
-the variance factors, recalibrators and copula) beside ``demand-vN.json`` (``"recipe":
-"count-gbm"``, the configuration and the metrics). No pickles."""
+the variance factors, constant sizes, recalibrators and copula) beside ``demand-vN.json``
+(``"recipe": "count-gbm"``, the configuration and the metrics). No pickles."""
 
 from __future__ import annotations
 
@@ -49,6 +49,8 @@ def to_bytes(model: CountForecaster) -> bytes:
             str(h): r.to_state() for h, r in enumerate(model.recalibrators) if r is not None
         },
     }
+    if model.constant_size is not None:
+        state["constant_size"] = model.constant_size
     return encode_series(state, model.items, model.stores)
 
 
@@ -74,6 +76,10 @@ def from_bytes(
         frozenset(str(d) for d in np.asarray(state["holidays"])),
         np.asarray(state["variance_factor"], dtype=np.float64), recal,
         np.asarray(state["correlation"], dtype=np.float64), metrics or {},
+        constant_size=(
+            np.asarray(state["constant_size"], dtype=np.float64)
+            if "constant_size" in state else None
+        ),
     )  # fmt: skip
 
 

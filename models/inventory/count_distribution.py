@@ -102,6 +102,13 @@ def log_score(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
     return np.asarray(np.where(np.isfinite(r), nb, pois), dtype=np.float64)
 
 
+def size_for(mu: FloatArray, extra: FloatArray) -> FloatArray:
+    """The negative binomial size with variance ``mu + extra`` (``inf``: no extra variance)."""
+    with np.errstate(divide="ignore"):
+        size = np.where(extra > 1e-9 * np.maximum(mu, 1e-9), mu * mu / extra, POISSON)
+    return np.asarray(np.maximum(size, 1e-3), dtype=np.float64)
+
+
 def normal_scores(pit: ArrayLike) -> FloatArray:
     """``Phi^-1(p)``, clipped to ``[1e-6, 1 - 1e-6]`` first."""
     return np.asarray(ndtri(np.clip(np.asarray(pit, dtype=np.float64), 1e-6, 1 - 1e-6)))

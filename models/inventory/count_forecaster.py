@@ -7,17 +7,21 @@ ahead (``models.inventory.count_features``), trained on the first 80% of the tra
 the Poisson deviance of the demand relative to each row's 28-day level (``model_inputs``:
 trees cannot extrapolate, so a series that grows past its training range is forecast as a
 multiple of where it is now), with the day of year as a feature only when the training days
-span two years. On the last 20% (the calibration days, never trained on), in order:
+span two years. On the last 20% (the calibration days, never trained on; ``count_calibration``),
+in order:
 0. each series' level correction (``count_level``: its recent demand over its recent day-0
    forecasts), served only if it lowers the error on the newest quarter of those days;
 1. the negative binomial's variance: a second LightGBM model predicts each forecast's squared
    error (learnt out of sample on the fit days, ``_spread_model``), and a factor per day ahead
-   scales it to the likelihood's maximum on the calibration days (``_fit_factor``);
-2. an isotonic recalibrator per day ahead (the paper's Algorithm 1), fit on the randomized PITs
-   of the older 75% of those days and *served only if it beats the identity* (eq. 2 on the
-   newest 25%);
-3. the correlation of the normal scores of the (recalibrated) PITs across the days ahead, which
-   the planner's scenarios keep (``count_distribution.sample_paths``).
+   scales it to the likelihood's maximum on the calibration days; beside it, one size per day
+   ahead (``negbin-constant``) and the model's own Poisson;
+2. for each of those distributions, an isotonic recalibrator per day ahead (the paper's
+   Algorithm 1), fit on the randomized PITs of the older 75% of those days and *served only if
+   it beats the identity* (eq. 2 on the newest 25%), and the correlation of the normal scores
+   of the recalibrated PITs across the days ahead, which the planner's scenarios keep
+   (``count_distribution.sample_paths``);
+3. with ``distribution="auto"``, the one of the three the paper's planner earns most with on
+   the newest 25% (``count_choice``) is served.
 ``uncalibrated`` forecasts are the model's own: Poisson, days independent.
 """
 
@@ -29,7 +33,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy.optimize import minimize_scalar
 
 from caldec.models.calibration.metrics import calibration_error
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator
@@ -37,9 +40,11 @@ from caldec.models.datasets.favorita import PAPER, Calendar, SalesPanel
 from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
+from caldec.models.inventory.count_calibration import calibrate
+from caldec.models.inventory.count_choice import DISTRIBUTIONS
+from caldec.models.inventory.count_distribution import size_for
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
-from caldec.models.inventory.count_guard import guarded_recalibrators
-from caldec.models.inventory.count_level import level_check, level_factors
+from caldec.models.inventory.count_level import level_factors
 from caldec.models.inventory.features import item_scale
 from caldec.models.inventory.forecaster import calendar_of, series_index_of
 from caldec.models.types import FloatArray
@@ -65,12 +70,17 @@ class CountModelConfig:
     # [ours] days the level correction (count_level) reads (0: none; the guard may set 0)
     level_window: int = 28
     level_prior_days: float = 7.0
+    # [ours] the calibrated scenarios' distribution (``count_choice``): negbin, negbin-constant,
+    # poisson, or auto (chosen at training by the planner's reward on held-out days)
+    distribution: str = "auto"
 
 
 def config_from(stored: dict[str, Any]) -> CountModelConfig:
     """The configuration an artifact stored, read as it was trained: artifacts from before
-    ``relative``, ``yearly`` or ``level_window`` lack them (off, on and 0)."""
-    return CountModelConfig(**{"relative": False, "yearly": True, "level_window": 0, **stored})
+    ``relative``, ``yearly``, ``level_window`` or ``distribution`` lack them (off, on, 0 and
+    the negative binomial)."""
+    old = {"relative": False, "yearly": True, "level_window": 0, "distribution": "negbin"}
+    return CountModelConfig(**{**old, **stored})
 
 
 LEVEL_FLOOR = 0.25  # [ours] the smallest level (in series scales) a row is divided by
@@ -112,6 +122,7 @@ class CountForecaster:
     correlation: FloatArray
     metrics: dict[str, Any] = field(default_factory=dict)
     recipe: str = RECIPE
+    constant_size: FloatArray | None = None  # (H,): the negbin-constant distribution's sizes
 
     @property
     def calendar(self) -> Calendar:
@@ -149,8 +160,13 @@ class CountForecaster:
         mu = self.mean(x, series)
         if level is not None:
             mu = mu * np.repeat(np.asarray(level, dtype=np.float64), h)
+        means = mu.reshape(-1, h)
+        if self.config.distribution == "poisson":
+            return means, np.full(means.shape, nb.POISSON)
+        if self.config.distribution == "negbin-constant" and self.constant_size is not None:
+            return means, np.broadcast_to(self.constant_size, means.shape).copy()
         extra = self.excess(x, series, mu).reshape(-1, h) * self.variance_factor[None, :]
-        return mu.reshape(-1, h), _size(mu.reshape(-1, h), extra)
+        return means, size_for(means, extra)
 
     def level_factors(
         self, panel: SalesPanel, known: KnownAhead, order_days: np.ndarray[Any, Any]
@@ -184,8 +200,9 @@ class CountForecaster:
     def pit(
         self, y: FloatArray, mu: FloatArray, size: FloatArray, rng: np.random.Generator, stage: str
     ) -> FloatArray:
-        """Randomized PITs ``(n, H)`` at ``stage``: ``raw`` (Poisson), ``negbin`` or
-        ``recalibrated`` (the negative binomial through the served recalibrators)."""
+        """Randomized PITs ``(n, H)`` at ``stage``: ``raw`` (Poisson), ``served`` (the served
+        distribution, ``config.distribution``: ``size`` as ``forecast`` gives it) or
+        ``recalibrated`` (that through the served recalibrators)."""
         p = nb.randomized_pit(y, mu, nb.POISSON if stage == "raw" else size, rng)
         if stage == "recalibrated":
             for h, recal in enumerate(self.recalibrators):
@@ -198,11 +215,8 @@ def _finite(value: float) -> float | None:
     return value if np.isfinite(value) else None
 
 
-def _size(mu: FloatArray, extra: FloatArray) -> FloatArray:
-    """The negative binomial size with variance ``mu + extra`` (``inf``: no extra variance)."""
-    with np.errstate(divide="ignore"):
-        size = np.where(extra > 1e-9 * np.maximum(mu, 1e-9), mu * mu / extra, nb.POISSON)
-    return np.asarray(np.maximum(size, 1e-3), dtype=np.float64)
+def _sizes(values: FloatArray | None) -> list[float | None] | None:
+    return None if values is None else [_finite(float(v)) for v in values]
 
 
 def panel_rows(
@@ -281,22 +295,17 @@ def _spread_model(
     return _train(x[newer], error, config, "tweedie")
 
 
-def _fit_factor(y: FloatArray, mu: FloatArray, extra: FloatArray) -> float:
-    """The factor on ``extra`` that maximises the negative binomial likelihood of ``y``."""
-
-    def loss(log_c: float) -> float:
-        return float(np.mean(nb.log_score(y, mu, _size(mu, np.exp(log_c) * extra))))
-
-    best = minimize_scalar(loss, bounds=(np.log(1e-4), np.log(1e4)), method="bounded")
-    return float(np.exp(best.x))
-
-
 def train_count_forecaster(
     panel: SalesPanel,
     known: KnownAhead,
     config: CountModelConfig = CountModelConfig(),
     calendar: Calendar = PAPER,
 ) -> CountForecaster:
+    if config.distribution not in ("auto", *DISTRIBUTIONS):
+        raise ModelInputError(
+            f"distribution must be auto or one of {', '.join(DISTRIBUTIONS)}, "
+            f"not {config.distribution!r}"
+        )
     dates, horizon = panel.dates, config.horizon
     train_days = np.asarray(
         (dates >= pd.Timestamp(calendar.train_start)) & (dates <= pd.Timestamp(calendar.train_end))
@@ -321,16 +330,20 @@ def train_count_forecaster(
         list(panel.items), list(panel.stores) if panel.stores is not None else None,
         known.holidays, np.ones(horizon), [None] * horizon, np.eye(horizon),
     )  # fmt: skip
-    mu, size, per_day = _calibrate(model, panel, known, cal_days)
+    cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
+    level = model.level_factors(panel, known, cal_days).reshape(-1, 1)
+    mu, size, per_day = calibrate(model, cx, cy * info.scale[ck], ct, ck, level)
     model.metrics = {
-        "level_check": model.metrics["level_check"],
+        **model.metrics,  # the level's and the distribution's checks
         "recipe": RECIPE,
         "by": "store" if panel.stores is not None else "item",
         "calendar": asdict(calendar),
         "n_train_rows": int(x.shape[0]),
         "n_calibration_forecasts": int(mu.shape[0]),
         "calibration_start": str(dates[cut].date()),
+        "distribution": model.config.distribution,
         "variance_factor": model.variance_factor.tolist(),
+        "constant_size": _sizes(model.constant_size),
         "median_negbin_size": [_finite(float(np.median(s))) for s in size.T],  # None: Poisson
         "recalibrator_check": per_day,
         "error_correlation": model.correlation.tolist(),
@@ -342,33 +355,6 @@ def train_count_forecaster(
     if test_days.size:
         model.metrics["test"] = evaluate(model, panel, known, test_days)
     return model
-
-
-def _calibrate(
-    model: CountForecaster, panel: SalesPanel, known: KnownAhead, cal_days: np.ndarray[Any, Any]
-) -> tuple[FloatArray, FloatArray, list[dict[str, Any]]]:
-    """Fit the variance factors, guarded recalibrators and copula on the calibration days (in
-    place); their means, sizes and the guard's checks."""
-    config, info, horizon = model.config, model.info, model.config.horizon
-    cx, cy, ct, ck, _ = panel_rows(panel, known, info, cal_days, horizon)
-    raw = _by_forecast(model.mean(cx, ck), horizon)
-    level = model.level_factors(panel, known, cal_days).reshape(-1, 1)
-    target, days_of = _by_forecast(cy * info.scale[ck], horizon), _by_forecast(ct, horizon)[:, 0]
-    check = level_check(raw, raw * level, target, days_of, config.check_fraction)
-    model.metrics["level_check"] = check
-    if not check["served"]:
-        model.config = config = replace(config, level_window=0)
-    mu = raw * level if check["served"] else raw
-    extra = _by_forecast(model.excess(cx, ck, mu.ravel()), horizon)
-    model.variance_factor = np.array(
-        [_fit_factor(target[:, h], mu[:, h], extra[:, h]) for h in range(horizon)]
-    )
-    size = _size(mu, extra * model.variance_factor[None, :])
-    rng = np.random.default_rng([config.seed, 1])
-    pit = model.pit(target, mu, size, rng, "negbin")
-    model.recalibrators, per_day = guarded_recalibrators(pit, days_of, config.check_fraction)
-    model.correlation = nb.error_correlation(model.pit(target, mu, size, rng, "recalibrated"))
-    return mu, size, per_day
 
 
 def _by_forecast(values: FloatArray, horizon: int) -> FloatArray:
@@ -386,12 +372,12 @@ def evaluate(
     target = _by_forecast(y * model.info.scale[k], horizon)
     rng = np.random.default_rng([model.config.seed, 2])
     out: dict[str, Any] = {"n": int(mu.shape[0])}
-    for stage in ("raw", "negbin", "recalibrated"):
+    for stage in ("raw", "served", "recalibrated"):
         pit = model.pit(target, mu, size, rng, stage)
         out[f"eq2_{stage}"] = [calibration_error(pit[:, h]) for h in range(horizon)]
         out[f"above_q95_{stage}"] = [float(np.mean(pit[:, h] > 0.95)) for h in range(horizon)]
         out[f"below_q05_{stage}"] = [float(np.mean(pit[:, h] < 0.05)) for h in range(horizon)]
-    out["log_score_negbin"] = float(np.mean(nb.log_score(target, mu, size)))
+    out["log_score_served"] = float(np.mean(nb.log_score(target, mu, size)))
     out["log_score_poisson"] = float(np.mean(nb.log_score(target, mu, nb.POISSON)))
     out["mae"] = float(np.mean(np.abs(target - mu)))
     rolling = _by_forecast(x[:, NAMES.index("mean7")] * model.info.scale[k], horizon)

@@ -80,5 +80,16 @@ def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: P
     meta = json.loads((tmp_path / "art" / "demand-v1.json").read_text())
     assert meta["recipe"] == "count-gbm" and meta["metrics"]["by"] == "store"
     assert len(meta["metrics"]["test"]["eq2_recalibrated"]) == 5
+    check = meta["metrics"]["distribution_check"]  # auto: the planner's held-out choice
+    assert meta["config"]["distribution"] == check["chosen"] in check["rewards"]
     bad = CliRunner().invoke(app, [*args[:2], "--recipe", "magic", *args[4:]])
     assert bad.exit_code == 2 and "--recipe must be paper or count-gbm" in bad.output
+    fixed = CliRunner().invoke(app, [*args, "--distribution", "poisson"])
+    assert fixed.exit_code == 0, fixed.output
+    meta = json.loads((tmp_path / "art" / "demand-v2.json").read_text())
+    assert (
+        meta["config"]["distribution"] == "poisson" and "distribution_check" not in meta["metrics"]
+    )
+    unknown = CliRunner().invoke(app, [*args, "--distribution", "gauss"])
+    assert unknown.exit_code == 2 and "--distribution must be one of" in unknown.output
+    assert not (tmp_path / "art" / "demand-v3.json").exists()

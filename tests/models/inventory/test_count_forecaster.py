@@ -16,6 +16,7 @@ from caldec.experiments.inventory.count_arms import run_count_arm
 from caldec.models.datasets.favorita import Calendar, load_panel
 from caldec.models.datasets.favorita_synth import SynthConfig, true_demand, write
 from caldec.models.datasets.known_ahead import load_known_ahead
+from caldec.models.errors import ModelInputError
 from caldec.models.inventory import count_artifact
 from caldec.models.inventory import count_forecaster as cf
 from caldec.models.inventory.count_features import NAMES
@@ -40,10 +41,10 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 def test_well_specified_demand_looks_calibrated_on_the_test_months(trained: dict[str, Any]) -> None:
     test = trained["model"].metrics["test"]
-    assert max(test["eq2_negbin"]) <= 0.02
+    assert max(test["eq2_served"]) <= 0.02
     assert max(test["eq2_recalibrated"]) <= 0.02
     assert min(test["eq2_raw"]) > 0.05  # the Poisson of NB(3) demand is not calibrated
-    assert test["log_score_negbin"] < test["log_score_poisson"]
+    assert test["log_score_served"] < test["log_score_poisson"]
     size = trained["model"].metrics["median_negbin_size"]
     assert len(size) == 5 and all(1.0 < s < 8.0 for s in size)  # the files' shape is 3
 
@@ -236,3 +237,52 @@ def test_with_prices_the_server_reads_the_past_prices_it_is_sent(trained: dict[s
     np.testing.assert_array_equal(
         _served(model, panel, known, day, every)[0], _in_process(model, panel, known, day)[0]
     )
+
+
+def test_on_well_specified_demand_the_planner_chooses_a_negative_binomial(
+    trained: dict[str, Any],
+) -> None:
+    """The files' demand is NB(3) by store: the held-out choice (``count_choice``) must not
+    serve the model's Poisson, and it serves the candidate that earned most."""
+    model = trained["model"]
+    check = model.metrics["distribution_check"]
+    assert set(check["rewards"]) == {"negbin", "negbin-constant", "poisson"}
+    assert check["chosen"] == max(check["rewards"], key=check["rewards"].get)
+    assert check["chosen"] != "poisson"
+    assert model.config.distribution == check["chosen"] == model.metrics["distribution"]
+    assert check["days"] >= 10 and check["series"] == len(trained["panel"].items)
+
+
+@pytest.mark.parametrize("distribution", ["negbin", "negbin-constant", "poisson"])
+def test_each_distribution_is_served_as_named_and_survives_its_artifact(
+    trained: dict[str, Any], distribution: str, tmp_path: Path
+) -> None:
+    model = dataclasses.replace(
+        trained["model"],
+        config=dataclasses.replace(trained["model"].config, distribution=distribution),
+    )
+    panel, known = trained["panel"], trained["known"]
+    x, _, _, k, _ = cf.panel_rows(panel, known, model.info, np.array([500, 501]), 5)
+    _, size = model.forecast(x, k)
+    if distribution == "poisson":
+        assert np.all(np.isinf(size))
+    elif distribution == "negbin-constant":
+        np.testing.assert_array_equal(size, np.broadcast_to(model.constant_size, size.shape))
+    else:
+        finite = size[np.isfinite(size)]  # a size per forecast (inf: no variance beyond Poisson)
+        assert finite.size > size.size / 2 and np.unique(finite).size > 5
+    loaded = count_artifact.load(count_artifact.save(model, tmp_path))
+    assert loaded.config.distribution == distribution
+    np.testing.assert_array_equal(loaded.forecast(x, k)[1], size)
+
+
+def test_an_artifact_from_before_the_choice_serves_the_negative_binomial() -> None:
+    assert cf.config_from({"horizon": 5}).distribution == "negbin"
+    assert cf.config_from({"distribution": "poisson"}).distribution == "poisson"
+
+
+def test_an_unknown_distribution_is_refused_before_training(trained: dict[str, Any]) -> None:
+    with pytest.raises(ModelInputError, match="distribution must be auto or one of"):
+        cf.train_count_forecaster(
+            trained["panel"], trained["known"], cf.CountModelConfig(distribution="gauss"), CALENDAR
+        )

@@ -157,6 +157,13 @@ def inventory_compare(
     artifacts = sorted(out.glob("demand-v*.npz"))
     if resume and artifacts:
         model = count_artifact.load(artifacts[-1])
+        if distribution not in ("auto", model.config.distribution):
+            typer.echo(
+                f"{artifacts[-1]} serves {model.config.distribution}, not {distribution}: "
+                "choose another --out",
+                err=True,
+            )
+            raise typer.Exit(2)
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
         config = cf.CountModelConfig(

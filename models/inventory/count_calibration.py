@@ -2,7 +2,8 @@
 training days, never trained on), in order: the level correction's guard (``count_level``),
 the negative binomial's variance factors and constant sizes (maximum likelihood), then, for each
 candidate distribution (``count_choice``), Algorithm 1's guarded recalibrators and the copula's
-correlation; with ``distribution="auto"`` the planner's reward on the newest days picks one."""
+correlation; with ``distribution="auto"`` the planner's reward on the newest days picks one,
+every candidate fit for that on the older days only, and the one picked is then fit on all."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_choice import DISTRIBUTIONS, Candidate, choose, played_series
 from caldec.models.inventory.count_guard import guarded_recalibrators, newest_days
 from caldec.models.inventory.count_level import level_check
+from caldec.models.inventory.planner import PlannerConfig
 from caldec.models.types import FloatArray
 
 if TYPE_CHECKING:
@@ -89,49 +91,78 @@ def calibrate(
         model.config = config = replace(config, level_window=0)
     mu = raw * level if check["served"] else raw
     extra = model.excess(x, series, mu.ravel()).reshape(-1, horizon)
-    model.variance_factor = np.array(
-        [fit_factor(target[:, h], mu[:, h], extra[:, h]) for h in range(horizon)]
-    )
-    model.constant_size = np.array([fit_size(target[:, h], mu[:, h]) for h in range(horizon)])
-    sizes = {
-        "negbin": nb.size_for(mu, extra * model.variance_factor[None, :]),
-        "negbin-constant": np.broadcast_to(model.constant_size, mu.shape).copy(),
-        "poisson": np.full(mu.shape, nb.POISSON),
-    }
     names = DISTRIBUTIONS if config.distribution == "auto" else (config.distribution,)
-    fitted = {
-        name: _fit(target, mu, sizes[name], days_of, config.check_fraction, _seed(config, name))
-        for name in names
-    }
     chosen = names[0]
     if len(names) > 1:
-        chosen, report = _choose(mu, target, days_of, fitted, model.info.scale, config)
-        model.metrics["distribution_check"] = report
+        chosen, model.metrics["distribution_check"] = _choose(
+            names, mu, extra, target, days_of, model.info.scale, config
+        )
+    model.variance_factor, model.constant_size = _parameters(target, mu, extra)
+    size = _sizes(mu, extra, model.variance_factor, model.constant_size)[chosen]
+    fitted = _fit(target, mu, size, days_of, config.check_fraction, _seed(config, chosen))
     model.config = replace(config, distribution=chosen)
-    size, model.recalibrators, per_day, model.correlation = fitted[chosen]
+    _, model.recalibrators, per_day, model.correlation = fitted
     return mu, size, per_day
 
 
+def _parameters(
+    target: FloatArray, mu: FloatArray, extra: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The variance factor and the constant size per day ahead (maximum likelihood)."""
+    horizon = mu.shape[1]
+    factor = [fit_factor(target[:, h], mu[:, h], extra[:, h]) for h in range(horizon)]
+    constant = [fit_size(target[:, h], mu[:, h]) for h in range(horizon)]
+    return np.array(factor), np.array(constant)
+
+
+def _sizes(
+    mu: FloatArray, extra: FloatArray, factor: FloatArray, constant: FloatArray
+) -> dict[str, FloatArray]:
+    """Every distribution's sizes ``(n, H)`` for means ``mu`` and excess variances ``extra``."""
+    return {
+        "negbin": nb.size_for(mu, extra * factor[None, :]),
+        "negbin-constant": np.broadcast_to(constant, mu.shape).copy(),
+        "poisson": np.full(mu.shape, nb.POISSON),
+    }
+
+
+def by_day_and_series(
+    values: FloatArray, rows: np.ndarray[Any, Any], n_series: int, keep: np.ndarray[Any, Any]
+) -> FloatArray:
+    """Forecast rows ``values`` ``(n, H)`` (``count_features.rows``' layout: order day by
+    order day, every series in each) on the order days of mask ``rows``, as ``(days, series
+    kept, H)``."""
+    chosen = values[rows]
+    return np.asarray(chosen.reshape(chosen.shape[0] // n_series, n_series, -1)[:, keep])
+
+
 def _choose(
+    names: tuple[str, ...],
     mu: FloatArray,
+    extra: FloatArray,
     target: FloatArray,
     days_of: np.ndarray[Any, Any],
-    fitted: dict[str, Fitted],
     scale: FloatArray,
     config: Any,
 ) -> tuple[str, dict[str, Any]]:
     """``count_choice.choose`` on the newest ``check_fraction`` of the calibration days, for
-    at most ``count_choice.MAX_SERIES`` series."""
+    at most ``count_choice.MAX_SERIES`` series, with every candidate fit on the older days
+    only: its variance factor or size, its recalibrators (guarded within those days) and its
+    copula."""
     newest = newest_days(days_of, config.check_fraction, "the distribution's choice")
-    n_series = scale.size
-    n_days = int(newest.sum()) // n_series
+    older = ~newest
+    sizes = _sizes(mu, extra, *_parameters(target[older], mu[older], extra[older]))
     keep = played_series(scale)
 
-    def days_by_series(values: FloatArray) -> FloatArray:
-        return np.asarray(values[newest].reshape(n_days, n_series, -1)[:, keep])
+    def held_out(values: FloatArray) -> FloatArray:
+        return by_day_and_series(values, newest, scale.size, keep)
 
-    candidates = {
-        name: Candidate(days_by_series(size), recal, corr)
-        for name, (size, recal, _, corr) in fitted.items()
-    }
-    return choose(days_by_series(mu), candidates, days_by_series(target)[..., 0], config.seed)
+    candidates = {}
+    for name in names:
+        _, recal, _, corr = _fit(
+            target[older], mu[older], sizes[name][older], days_of[older],
+            config.check_fraction, _seed(config, name),
+        )  # fmt: skip
+        candidates[name] = Candidate(held_out(sizes[name]), recal, corr)
+    planner = PlannerConfig(horizon=config.horizon)
+    return choose(held_out(mu), candidates, held_out(target)[..., 0], config.seed, planner)

@@ -163,7 +163,9 @@ class CountForecaster:
         means = mu.reshape(-1, h)
         if self.config.distribution == "poisson":
             return means, np.full(means.shape, nb.POISSON)
-        if self.config.distribution == "negbin-constant" and self.constant_size is not None:
+        if self.config.distribution == "negbin-constant":
+            if self.constant_size is None:
+                raise ModelInputError("a negbin-constant forecaster needs its constant sizes")
             return means, np.broadcast_to(self.constant_size, means.shape).copy()
         extra = self.excess(x, series, mu).reshape(-1, h) * self.variance_factor[None, :]
         return means, size_for(means, extra)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from caldec.models.calibration.recalibrators import IsotonicRecalibrator
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_choice import Candidate, choose, planner_reward, played_series
 from caldec.models.inventory.planner import PlannerConfig
@@ -54,10 +55,20 @@ def test_a_seed_reproduces_the_reward_exactly() -> None:
     assert a == b and a < 0
 
 
-def test_equal_rewards_keep_the_first_candidate() -> None:
+def test_recalibrating_a_too_narrow_forecast_pays_in_the_planner() -> None:
+    """Algorithm 1 on a Poisson forecast of NB(3) demand: isotonic recalibrators fit on the
+    randomized PITs of other days of that demand (and a copula), played through the planner,
+    must earn more than the raw Poisson."""
     mu, demand = _demand(size=3.0)
-    same = _candidate(3.0)
-    assert choose(mu, {"first": same, "second": same}, demand, seed=0, config=FAST)[0] == "first"
+    history = _demand(size=3.0, seed=9)[1]
+    rng = np.random.default_rng(2)
+    pit = nb.randomized_pit(history, mu[..., 0], nb.POISSON, rng).ravel()
+    recal = IsotonicRecalibrator().fit(pit)
+    correlation = np.full((H, H), 0.3) + 0.7 * np.eye(H)
+    raw = _candidate(nb.POISSON)
+    recalibrated = Candidate(raw.size, [recal] * H, correlation)
+    rewards = choose(mu, {"raw": raw, "recalibrated": recalibrated}, demand, 0, FAST)[1]["rewards"]
+    assert rewards["recalibrated"] > rewards["raw"]
 
 
 @pytest.mark.parametrize(("n", "limit"), [(5, 40), (40, 40), (88, 40), (500, 40), (7, 3)])

@@ -19,6 +19,7 @@ from caldec.models.datasets.known_ahead import load_known_ahead
 from caldec.models.errors import ModelInputError
 from caldec.models.inventory import count_artifact
 from caldec.models.inventory import count_forecaster as cf
+from caldec.models.inventory.count_calibration import by_day_and_series
 from caldec.models.inventory.count_features import NAMES
 from caldec.models.inventory.count_serving import KnownAheadInputs, count_forecast
 from caldec.models.inventory.planner import PlannerConfig
@@ -254,7 +255,7 @@ def test_on_well_specified_demand_the_planner_chooses_a_negative_binomial(
 
 
 @pytest.mark.parametrize("distribution", ["negbin", "negbin-constant", "poisson"])
-def test_each_distribution_is_served_as_named_and_survives_its_artifact(
+def test_each_distribution_s_sizes_are_served_as_named_and_survive_the_artifact(
     trained: dict[str, Any], distribution: str, tmp_path: Path
 ) -> None:
     model = dataclasses.replace(
@@ -286,3 +287,38 @@ def test_an_unknown_distribution_is_refused_before_training(trained: dict[str, A
         cf.train_count_forecaster(
             trained["panel"], trained["known"], cf.CountModelConfig(distribution="gauss"), CALENDAR
         )
+
+
+def test_the_choice_plays_each_held_out_day_s_own_demand(trained: dict[str, Any]) -> None:
+    """``by_day_and_series`` on the rows' layout: day-ahead 0 of held-out day d and kept
+    series s is the panel's demand of that series on that day."""
+    model, panel, known = trained["model"], trained["panel"], trained["known"]
+    days = np.arange(400, 420)
+    _, y, t, k, _ = cf.panel_rows(panel, known, model.info, days, 5)
+    target = (y * model.info.scale[k]).reshape(-1, 5)
+    day_of = t.reshape(-1, 5)[:, 0]
+    rows = day_of >= 410
+    keep = np.array([1, 4, 7])
+    held = by_day_and_series(target, rows, len(panel.items), keep)
+    assert held.shape == (10, 3, 5)
+    np.testing.assert_allclose(held[..., 0], panel.demand[410:420][:, keep], rtol=1e-12)
+    np.testing.assert_allclose(held[:, :, 1], panel.demand[411:421][:, keep], rtol=1e-12)
+
+
+def test_an_artifact_without_constant_sizes_loads_and_forecasts_as_before(
+    trained: dict[str, Any], tmp_path: Path
+) -> None:
+    old = dataclasses.replace(
+        trained["model"],
+        config=dataclasses.replace(trained["model"].config, distribution="negbin"),
+        constant_size=None,
+    )
+    loaded = count_artifact.load(count_artifact.save(old, tmp_path))
+    assert loaded.constant_size is None and loaded.config.distribution == "negbin"
+    x, _, _, k, _ = cf.panel_rows(trained["panel"], trained["known"], old.info, np.array([500]), 5)
+    np.testing.assert_array_equal(loaded.forecast(x, k)[1], old.forecast(x, k)[1])
+    broken = dataclasses.replace(
+        old, config=dataclasses.replace(old.config, distribution="negbin-constant")
+    )
+    with pytest.raises(ModelInputError, match="constant sizes"):
+        broken.forecast(x, k)

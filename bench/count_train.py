@@ -1,11 +1,13 @@
 """Benchmark training the count-gbm demand model (``caldec inventory train --recipe count-gbm``).
 
 Times loading the panel, what is known ahead, and training (both LightGBM models, the size
-factors, the guarded recalibrators, the copula) on Favorita-shaped files, and prints JSON.
+factors, the guarded recalibrators, the copula and, with ``--distribution auto``, the
+planner's held-out choice of the distribution) on Favorita-shaped files, and prints JSON.
 Target (issue 27): 100 items x 4 years of daily data in at most 5 minutes on a 2-core machine.
 
 Usage: ``python bench/count_train.py --data data/favorita [--items 100] [--by store]
-[--train-start 2013-02-01 --train-end 2017-01-31 --test-start 2017-02-01 --test-end 2017-04-30]``
+[--train-start 2013-02-01 --train-end 2017-01-31 --test-start 2017-02-01 --test-end 2017-04-30]
+[--distribution auto]``
 (``caldec inventory synth --out data/favorita`` writes 100 items x 5 stores, 2013-01..2017-08).
 """
 
@@ -38,6 +40,12 @@ def main() -> None:
     parser.add_argument("--train-end", default="2017-01-31")
     parser.add_argument("--test-start", default="2017-02-01")
     parser.add_argument("--test-end", default="2017-04-30")
+    parser.add_argument(
+        "--distribution",
+        choices=("auto", "negbin", "negbin-constant", "poisson"),
+        default="auto",
+        help="auto (the default) includes the planner's held-out choice of the distribution",
+    )
     args = parser.parse_args()
     calendar = Calendar(args.train_start, args.train_end, args.test_start, args.test_end)
     started = time.perf_counter()
@@ -46,7 +54,8 @@ def main() -> None:
     )
     known = load_known_ahead(args.data, panel)
     loaded = time.perf_counter()
-    model = train_count_forecaster(panel, known, CountModelConfig(), calendar)
+    config = CountModelConfig(distribution=args.distribution)
+    model = train_count_forecaster(panel, known, config, calendar)
     done = time.perf_counter()
     print(
         json.dumps(
@@ -63,6 +72,8 @@ def main() -> None:
                 "total_seconds": round(done - started, 1),
                 "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
                 "test_eq2_recalibrated": model.metrics.get("test", {}).get("eq2_recalibrated"),
+                "distribution": model.config.distribution,
+                "distribution_check": model.metrics.get("distribution_check"),
             },
             indent=1,
         )

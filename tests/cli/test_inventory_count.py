@@ -93,3 +93,10 @@ def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: P
     unknown = CliRunner().invoke(app, [*args, "--distribution", "gauss"])
     assert unknown.exit_code == 2 and "--distribution must be one of" in unknown.output
     assert not (tmp_path / "art" / "demand-v3.json").exists()
+
+
+def test_the_cli_offers_exactly_the_model_s_distributions() -> None:
+    from caldec.cli.inventory import DISTRIBUTIONS as offered
+    from caldec.models.inventory.count_choice import DISTRIBUTIONS as MODEL
+
+    assert offered == ("auto", *MODEL)

@@ -10,6 +10,7 @@ from caldec.models.calibration.recalibrators import IsotonicRecalibrator
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_choice import Candidate, choose, planner_reward, played_series
 from caldec.models.inventory.planner import PlannerConfig
+from caldec.models.inventory.replenishment import Replenishment
 
 FAST = PlannerConfig(n_candidates=800, n_samples=150)
 DAYS, SERIES, H = 40, 6, 5
@@ -40,6 +41,16 @@ def test_the_true_distribution_earns_more_than_a_too_narrow_or_too_wide_one() ->
     rewards = report["rewards"]
     assert rewards["true"] > rewards["poisson"] and rewards["true"] > rewards["too wide"]
     assert report["days"] == DAYS and report["series"] == SERIES
+
+
+def test_under_fifo_heavy_tailed_demand_is_planned_best_on_its_true_distribution() -> None:
+    """NB(1.5) demand, FIFO issuing: the truth earns more than the Poisson. (Under random
+    issuing, the paper's, it does not on this demand: docs/table2/count, fourth step.)"""
+    mu, demand = _demand(size=1.5)
+    fifo = Replenishment(issuing="fifo")
+    true = planner_reward(mu, _candidate(1.5), demand, 0, rules=fifo, config=FAST)
+    poisson = planner_reward(mu, _candidate(nb.POISSON), demand, 0, rules=fifo, config=FAST)
+    assert true > poisson
 
 
 def test_poisson_demand_is_planned_best_on_the_poisson() -> None:

@@ -19,7 +19,7 @@ TRAIN_START = typer.Option("2014-01-01", help="first training day (YYYY-MM-DD)")
 TRAIN_END = typer.Option("2016-05-31", help="last training day; its last 20% calibrate")
 TEST_START = typer.Option("2016-06-01", help="first test day")
 TEST_END = typer.Option("2016-08-31", help="last test day")
-DISTRIBUTIONS = ("auto", "negbin", "negbin-constant", "poisson")
+DISTRIBUTIONS = ("auto", "negbin", "negbin-constant", "poisson")  # models: count_choice
 DISTRIBUTION = typer.Option(
     "auto",
     help="count-gbm: the calibrated scenarios' distribution: negbin (a size per forecast), "

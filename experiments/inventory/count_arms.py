@@ -140,7 +140,7 @@ def run_count_arm(
             orders = mpc_orders(store, paths, config, planner_rng)
         if arm.startswith("calibrated") and np.all(np.isfinite(target[j])):
             p = model.pit(target[j], mu, size, pit_rng, "served")
-            recal_pits.append(_through(p, served))
+            recal_pits.append(nb.recalibrated_pits(p, served))
         store.play(orders, np.round(panel.demand[day]))
         if progress is not None and task is not None:
             progress.advance(task)
@@ -170,14 +170,6 @@ def run_count_arm(
         "version": __version__,
         **extra,
     }
-
-
-def _through(pit: np.ndarray[Any, Any], recalibrators: list[Any]) -> np.ndarray[Any, Any]:
-    out = pit.copy()
-    for h, recal in enumerate(recalibrators):
-        if recal is not None:
-            out[:, h] = recal.transform(out[:, h])
-    return out
 
 
 def _refit(

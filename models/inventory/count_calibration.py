@@ -46,21 +46,13 @@ def fit_size(y: FloatArray, mu: FloatArray) -> float:
     return _best_log(lambda r: float(np.mean(nb.log_score(y, mu, np.exp(r)))), 1e-2, 1e6)
 
 
-def _through(pit: FloatArray, recalibrators: list[IsotonicRecalibrator | None]) -> FloatArray:
-    out = pit.copy()
-    for h, recal in enumerate(recalibrators):
-        if recal is not None:
-            out[:, h] = recal.transform(out[:, h])
-    return out
-
-
 def _fit(
     target: FloatArray, mu: FloatArray, size: FloatArray, days: Any, check: float, seed: Any
 ) -> Fitted:
     """One distribution's guarded recalibrators (on randomized PITs) and copula."""
     rng = np.random.default_rng(seed)
     recal, per_day = guarded_recalibrators(nb.randomized_pit(target, mu, size, rng), days, check)
-    pit = _through(nb.randomized_pit(target, mu, size, rng), recal)
+    pit = nb.recalibrated_pits(nb.randomized_pit(target, mu, size, rng), recal)
     return size, recal, per_day, nb.error_correlation(pit)
 
 

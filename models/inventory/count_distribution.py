@@ -85,6 +85,15 @@ def randomized_pit(
     return np.asarray(np.clip(lower + v * (upper - lower), 0.0, 1.0), dtype=np.float64)
 
 
+def recalibrated_pits(pit: FloatArray, recalibrators: Sequence[Recalibrator | None]) -> FloatArray:
+    """PITs ``(n, H)`` through each day ahead's recalibrator (``None``: that day as it is)."""
+    out = np.array(pit, dtype=np.float64)
+    for h, recal in enumerate(recalibrators):
+        if recal is not None:
+            out[:, h] = recal.transform(out[:, h])
+    return out
+
+
 def log_score(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
     """``-log P(D = y)`` elementwise (lower is better), ``y`` rounded."""
     k = np.round(as_finite_array(y, "demand"))

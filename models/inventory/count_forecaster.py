@@ -206,11 +206,7 @@ class CountForecaster:
         distribution, ``config.distribution``: ``size`` as ``forecast`` gives it) or
         ``recalibrated`` (that through the served recalibrators)."""
         p = nb.randomized_pit(y, mu, nb.POISSON if stage == "raw" else size, rng)
-        if stage == "recalibrated":
-            for h, recal in enumerate(self.recalibrators):
-                if recal is not None:
-                    p[:, h] = recal.transform(p[:, h])
-        return p
+        return nb.recalibrated_pits(p, self.recalibrators) if stage == "recalibrated" else p
 
 
 def _finite(value: float) -> float | None:

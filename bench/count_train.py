@@ -2,12 +2,13 @@
 
 Times loading the panel, what is known ahead, and training (both LightGBM models, the size
 factors, the guarded recalibrators, the copula and, with ``--distribution auto``, the
-planner's held-out choice of the distribution) on Favorita-shaped files, and prints JSON.
+planner's held-out choice of the distribution and, with ``--scenarios auto``, of the days
+ahead) on Favorita-shaped files, and prints JSON.
 Target (issue 27): 100 items x 4 years of daily data in at most 5 minutes on a 2-core machine.
 
 Usage: ``python bench/count_train.py --data data/favorita [--items 100] [--by store]
 [--train-start 2013-02-01 --train-end 2017-01-31 --test-start 2017-02-01 --test-end 2017-04-30]
-[--distribution auto]``
+[--distribution auto] [--scenarios auto]``
 (``caldec inventory synth --out data/favorita`` writes 100 items x 5 stores, 2013-01..2017-08).
 """
 
@@ -46,6 +47,12 @@ def main() -> None:
         default="auto",
         help="auto (the default) includes the planner's held-out choice of the distribution",
     )
+    parser.add_argument(
+        "--scenarios",
+        choices=("auto", "copula", "independent"),
+        default="auto",
+        help="auto (the default) includes the planner's held-out choice of the days ahead",
+    )
     args = parser.parse_args()
     calendar = Calendar(args.train_start, args.train_end, args.test_start, args.test_end)
     started = time.perf_counter()
@@ -54,7 +61,7 @@ def main() -> None:
     )
     known = load_known_ahead(args.data, panel)
     loaded = time.perf_counter()
-    config = CountModelConfig(distribution=args.distribution)
+    config = CountModelConfig(distribution=args.distribution, scenarios=args.scenarios)
     model = train_count_forecaster(panel, known, config, calendar)
     done = time.perf_counter()
     print(
@@ -73,6 +80,7 @@ def main() -> None:
                 "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024),
                 "test_eq2_recalibrated": model.metrics.get("test", {}).get("eq2_recalibrated"),
                 "distribution": model.config.distribution,
+                "scenarios": model.config.scenarios,
                 "distribution_check": model.metrics.get("distribution_check"),
             },
             indent=1,

@@ -28,6 +28,23 @@ DISTRIBUTION = typer.Option(
 )
 
 
+SCENARIOS = ("auto", "copula", "independent")  # models: count_choice.SCENARIOS
+SCENARIOS_OPTION = typer.Option(
+    "auto",
+    help="count-gbm: the calibrated scenarios' days ahead: copula (drawn jointly with the "
+    "measured correlation of the forecast errors), independent, or auto (the one the paper's "
+    "planner earns more with on the newest calibration days)",
+)
+
+
+def _scenarios(value: str) -> str:
+    """``value`` if it is one of ``SCENARIOS``, else a one-line error (exit 2)."""
+    if value not in SCENARIOS:
+        typer.echo(f"--scenarios must be one of {', '.join(SCENARIOS)}, not {value!r}", err=True)
+        raise typer.Exit(2)
+    return value
+
+
 def _distribution(value: str) -> str:
     """``value`` if it is one of ``DISTRIBUTIONS``, else a one-line error (exit 2)."""
     if value not in DISTRIBUTIONS:
@@ -89,6 +106,7 @@ def inventory_train(
         "item", help="item: one series per item, summed over stores; store: one per store and item"
     ),
     distribution: str = DISTRIBUTION,
+    scenarios: str = SCENARIOS_OPTION,
     recipe: str = typer.Option(
         "paper",
         help="paper: the MC-dropout network on the paper's features; count-gbm: LightGBM on "
@@ -110,7 +128,7 @@ def inventory_train(
     from caldec.models.inventory.forecaster import save, train_forecaster
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
-    distribution = _distribution(distribution)
+    distribution, scenarios = _distribution(distribution), _scenarios(scenarios)
     if by not in ("item", "store"):
         typer.echo(f"--by must be item or store, not {by!r}", err=True)
         raise typer.Exit(2)
@@ -127,7 +145,9 @@ def inventory_train(
         )
 
         known = load_known_ahead(data, panel)
-        config = CountModelConfig(seed=seed, level_window=level_window, distribution=distribution)
+        config = CountModelConfig(
+            seed=seed, level_window=level_window, distribution=distribution, scenarios=scenarios
+        )
         count = train_count_forecaster(panel, known, config, calendar)
         path = count_artifact.save(count, out)
         typer.echo(json.dumps({"artifact": str(path), **count.metrics}, indent=2))

@@ -12,12 +12,14 @@ import typer
 from caldec.cli.common import csv_list
 from caldec.cli.inventory import (
     DISTRIBUTION,
+    SCENARIOS_OPTION,
     TEST_END,
     TEST_START,
     TRAIN_END,
     TRAIN_START,
     _calendar,
     _distribution,
+    _scenarios,
     inventory_app,
 )
 
@@ -94,6 +96,7 @@ def inventory_compare(
         help="days the level correction reads before each order day (0: none)",
     ),
     distribution: str = DISTRIBUTION,
+    scenarios: str = SCENARIOS_OPTION,
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
     optimizer: str = typer.Option(
@@ -127,7 +130,7 @@ def inventory_compare(
     from caldec.models.inventory.replenishment import PAPER_RULES
 
     calendar = _calendar(train_start, train_end, test_start, test_end)
-    distribution = _distribution(distribution)
+    distribution, scenarios = _distribution(distribution), _scenarios(scenarios)
     names = csv_list(arms)
     unknown = [a for a in names if a not in FORECAST_ARMS + TRUTH_ARMS]
     synth = written_config(data)
@@ -157,18 +160,19 @@ def inventory_compare(
     artifacts = sorted(out.glob("demand-v*.npz"))
     if resume and artifacts:
         model = count_artifact.load(artifacts[-1])
-        if distribution not in ("auto", model.config.distribution):
-            typer.echo(
-                f"{artifacts[-1]} serves {model.config.distribution}, not {distribution}: "
-                "choose another --out",
-                err=True,
-            )
-            raise typer.Exit(2)
+        for asked, served in ((distribution, model.config.distribution),
+                              (scenarios, model.config.scenarios)):  # fmt: skip
+            if asked not in ("auto", served):
+                typer.echo(
+                    f"{artifacts[-1]} serves {served}, not {asked}: choose another --out",
+                    err=True,
+                )
+                raise typer.Exit(2)
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
         config = cf.CountModelConfig(
             n_trees=trees, seed=seed, level_window=level_window,
-            distribution=distribution,
+            distribution=distribution, scenarios=scenarios,
         )  # fmt: skip
         model = cf.train_count_forecaster(panel, known, config, calendar)
         typer.echo(f"wrote {count_artifact.save(model, out)}")

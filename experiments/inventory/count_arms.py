@@ -3,8 +3,9 @@ process: every arm plays the same store (``experiments.inventory.store``) on the
 the same issuing draws for a seed, and every forecast arm is given the same forecast mean.
 
 Arms:
-- ``calibrated``: MPC on scenarios from the negative binomial, through the served recalibrators,
-  joint over the days ahead (the Gaussian copula of the measured error correlation);
+- ``calibrated``: MPC on scenarios from the served distribution, through the served
+  recalibrators, over the days ahead as the artifact's ``scenarios`` says (the Gaussian copula of
+  the measured error correlation, or independent days);
 - ``calibrated-independent``: the same marginals with the days ahead drawn independently;
 - ``calibrated-refit``: ``calibrated`` whose recalibrators are refit every ``REFIT_EVERY`` days
   on the outcomes of the last ``WINDOW`` days the store has seen (what a server receives through

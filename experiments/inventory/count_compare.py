@@ -117,11 +117,16 @@ def _choice(forecast: dict[str, Any]) -> list[str]:
     if not check:
         return []
     rewards = ", ".join(f"{k} {v:,.0f}" for k, v in check["rewards"].items())
-    return [
+    lines = [
         "",
         f"Served distribution: **{check['chosen']}**, chosen by the paper's planner's reward on "
         f"the newest {check['days']} calibration days x {check['series']} series: {rewards}.",
     ]
+    days = check.get("scenarios")
+    if days:
+        played = ", ".join(f"{k} {v:,.0f}" for k, v in days["rewards"].items())
+        lines[-1] += f" Its days ahead: **{days['chosen']}** ({played})."
+    return lines
 
 
 def _forecast_test(forecast: dict[str, Any]) -> list[str]:

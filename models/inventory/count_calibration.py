@@ -3,7 +3,9 @@ training days, never trained on), in order: the level correction's guard (``coun
 the negative binomial's variance factors and constant sizes (maximum likelihood), then, for each
 candidate distribution (``count_choice``), Algorithm 1's guarded recalibrators and the copula's
 correlation; with ``distribution="auto"`` the planner's reward on the newest days picks one,
-every candidate fit for that on the older days only, and the one picked is then fit on all."""
+and with ``scenarios="auto"`` whether its days ahead are drawn through the copula or
+independently, every candidate fit for that on the older days only; the one picked is then
+fit on all."""
 
 from __future__ import annotations
 
@@ -15,7 +17,14 @@ from scipy.optimize import minimize_scalar
 
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator
 from caldec.models.inventory import count_distribution as nb
-from caldec.models.inventory.count_choice import DISTRIBUTIONS, Candidate, choose, played_series
+from caldec.models.inventory.count_choice import (
+    DISTRIBUTIONS,
+    SCENARIOS,
+    Candidate,
+    choose,
+    planner_reward,
+    played_series,
+)
 from caldec.models.inventory.count_guard import guarded_recalibrators, newest_days
 from caldec.models.inventory.count_level import level_check
 from caldec.models.inventory.planner import PlannerConfig
@@ -84,16 +93,19 @@ def calibrate(
     mu = raw * level if check["served"] else raw
     extra = model.excess(x, series, mu.ravel()).reshape(-1, horizon)
     names = DISTRIBUTIONS if config.distribution == "auto" else (config.distribution,)
-    chosen = names[0]
-    if len(names) > 1:
-        chosen, model.metrics["distribution_check"] = _choose(
-            names, mu, extra, target, days_of, model.info.scale, config
+    scenarios = SCENARIOS if config.scenarios == "auto" else (config.scenarios,)
+    chosen, scenario = names[0], scenarios[0]
+    if len(names) > 1 or len(scenarios) > 1:
+        chosen, scenario, model.metrics["distribution_check"] = _choose(
+            names, scenarios, mu, extra, target, days_of, model.info.scale, config
         )
     model.variance_factor, model.constant_size = _parameters(target, mu, extra)
     size = _sizes(mu, extra, model.variance_factor, model.constant_size)[chosen]
     fitted = _fit(target, mu, size, days_of, config.check_fraction, _seed(config, chosen))
-    model.config = replace(config, distribution=chosen)
-    _, model.recalibrators, per_day, model.correlation = fitted
+    model.config = replace(config, distribution=chosen, scenarios=scenario)
+    _, model.recalibrators, per_day, measured = fitted
+    model.metrics["error_correlation"] = measured.tolist()  # reported whichever is served
+    model.correlation = Candidate(size, model.recalibrators, measured).drawn(scenario).correlation
     return mu, size, per_day
 
 
@@ -130,17 +142,20 @@ def by_day_and_series(
 
 def _choose(
     names: tuple[str, ...],
+    scenarios: tuple[str, ...],
     mu: FloatArray,
     extra: FloatArray,
     target: FloatArray,
     days_of: np.ndarray[Any, Any],
     scale: FloatArray,
     config: Any,
-) -> tuple[str, dict[str, Any]]:
+) -> tuple[str, str, dict[str, Any]]:
     """``count_choice.choose`` on the newest ``check_fraction`` of the calibration days, for
     at most ``count_choice.MAX_SERIES`` series, with every candidate fit on the older days
     only: its variance factor or size, its recalibrators (guarded within those days) and its
-    copula."""
+    copula. First the distribution (its days ahead drawn as ``scenarios`` says, through the
+    copula when that is chosen too), then, for it, the days ahead; the report keeps every
+    reward."""
     newest = newest_days(days_of, config.check_fraction, "the distribution's choice")
     older = ~newest
     sizes = _sizes(mu, extra, *_parameters(target[older], mu[older], extra[older]))
@@ -149,12 +164,28 @@ def _choose(
     def held_out(values: FloatArray) -> FloatArray:
         return by_day_and_series(values, newest, scale.size, keep)
 
-    candidates = {}
-    for name in names:
+    def candidate(name: str) -> Candidate:
         _, recal, _, corr = _fit(
             target[older], mu[older], sizes[name][older], days_of[older],
             config.check_fraction, _seed(config, name),
         )  # fmt: skip
-        candidates[name] = Candidate(held_out(sizes[name]), recal, corr)
+        return Candidate(held_out(sizes[name]), recal, corr)
+
     planner = PlannerConfig(horizon=config.horizon)
-    return choose(held_out(mu), candidates, held_out(target)[..., 0], config.seed, planner)
+    mu_out, demand = held_out(mu), held_out(target)[..., 0]
+    first = scenarios[0] if len(scenarios) == 1 else "copula"
+    fitted = {name: candidate(name) for name in names}
+    chosen, report = choose(
+        mu_out, {n: c.drawn(first) for n, c in fitted.items()}, demand, config.seed, planner
+    )
+    if len(scenarios) == 1:
+        return chosen, first, report
+    played = {first: report["rewards"][chosen]}
+    for other in scenarios:
+        if other not in played:
+            played[other] = planner_reward(
+                mu_out, fitted[chosen].drawn(other), demand, config.seed, config=planner
+            )
+    scenario = max(played, key=lambda k: played[k])  # the first of equals: the copula
+    report["scenarios"] = {"chosen": scenario, "rewards": played}
+    return chosen, scenario, report

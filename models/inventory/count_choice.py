@@ -12,12 +12,19 @@ paper's planner (random shooting, ``PAPER_RULES``) with each candidate on the ne
 (``count_calibration``), over the same demand and the same store draws, and keeps the one that
 earns most (ties: the first). The choice is made for that planner: a server run with another
 optimizer (``CALDEC_INVENTORY_OPTIMIZER``) plans on the distribution chosen for this one.
+
+The days ahead of a scenario are drawn jointly through the copula of the measured correlation
+of the forecast errors (``copula``) or independently (``independent``, an identity
+correlation); ``scenarios="auto"`` plays the chosen distribution both ways on the same days and
+keeps the better (ties: the copula). On tuna the two disagree in sign with the planner (the
+independent days earned 0.6% more with the recalibrated Poisson, docs/table2/count), so this is
+measured too, not assumed.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -30,6 +37,7 @@ from caldec.models.inventory.store_simulator import Store
 from caldec.models.types import FloatArray
 
 DISTRIBUTIONS = ("negbin", "negbin-constant", "poisson")
+SCENARIOS = ("copula", "independent")  # the days ahead drawn jointly, or independently
 MAX_SERIES = 40  # [ours] series the choice plays (evenly spread over the series' scales)
 
 
@@ -41,6 +49,12 @@ class Candidate:
     size: FloatArray
     recalibrators: Sequence[Recalibrator | None]
     correlation: FloatArray
+
+    def drawn(self, scenarios: str) -> Candidate:
+        """This candidate with its days ahead drawn as ``scenarios`` says."""
+        if scenarios == "copula":
+            return self
+        return replace(self, correlation=np.eye(self.correlation.shape[0]))
 
 
 def mpc_orders(

@@ -21,7 +21,8 @@ in order:
    of the recalibrated PITs across the days ahead, which the planner's scenarios keep
    (``count_distribution.sample_paths``);
 3. with ``distribution="auto"``, the one of the three the paper's planner earns most with on
-   the newest 25% (``count_choice``) is served.
+   the newest 25% (``count_choice``) is served, and with ``scenarios="auto"`` its days ahead
+   are drawn through the copula or independently, whichever of the two earns more there.
 ``uncalibrated`` forecasts are the model's own: Poisson, days independent.
 """
 
@@ -41,7 +42,7 @@ from caldec.models.datasets.known_ahead import KnownAhead
 from caldec.models.errors import ModelInputError, NotFittedError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.count_calibration import calibrate
-from caldec.models.inventory.count_choice import DISTRIBUTIONS
+from caldec.models.inventory.count_choice import DISTRIBUTIONS, SCENARIOS
 from caldec.models.inventory.count_distribution import size_for
 from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, SeriesInfo, rows
 from caldec.models.inventory.count_level import level_factors
@@ -73,13 +74,19 @@ class CountModelConfig:
     # [ours] the calibrated scenarios' distribution (``count_choice``): negbin, negbin-constant,
     # poisson, or auto (chosen at training by the planner's reward on held-out days)
     distribution: str = "auto"
+    # [ours] the scenarios' days ahead: copula (the measured correlation of the errors),
+    # independent, or auto (chosen with the distribution, ``count_choice``)
+    scenarios: str = "auto"
 
 
 def config_from(stored: dict[str, Any]) -> CountModelConfig:
     """The configuration an artifact stored, read as it was trained: artifacts from before
-    ``relative``, ``yearly``, ``level_window`` or ``distribution`` lack them (off, on, 0 and
-    the negative binomial)."""
-    old = {"relative": False, "yearly": True, "level_window": 0, "distribution": "negbin"}
+    ``relative``, ``yearly``, ``level_window``, ``distribution`` or ``scenarios`` lack them
+    (off, on, 0, the negative binomial and the copula)."""
+    old = {
+        "relative": False, "yearly": True, "level_window": 0, "distribution": "negbin",
+        "scenarios": "copula",
+    }  # fmt: skip
     return CountModelConfig(**{**old, **stored})
 
 
@@ -304,6 +311,10 @@ def train_count_forecaster(
             f"distribution must be auto or one of {', '.join(DISTRIBUTIONS)}, "
             f"not {config.distribution!r}"
         )
+    if config.scenarios not in ("auto", *SCENARIOS):
+        raise ModelInputError(
+            f"scenarios must be auto or one of {', '.join(SCENARIOS)}, not {config.scenarios!r}"
+        )
     dates, horizon = panel.dates, config.horizon
     train_days = np.asarray(
         (dates >= pd.Timestamp(calendar.train_start)) & (dates <= pd.Timestamp(calendar.train_end))
@@ -344,7 +355,7 @@ def train_count_forecaster(
         "constant_size": _sizes(model.constant_size),
         "median_negbin_size": [_finite(float(np.median(s))) for s in size.T],  # None: Poisson
         "recalibrator_check": per_day,
-        "error_correlation": model.correlation.tolist(),
+        "scenarios": model.config.scenarios,
         "features": [n for k, n in enumerate(NAMES) if config.yearly or k not in YEARLY]
         + ["log_level"] * config.relative,
     }

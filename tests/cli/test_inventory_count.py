@@ -66,6 +66,15 @@ def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
     assert resumed.exit_code == 0, resumed.output
     assert len(json.loads((out / "results.json").read_text())) == 6
     assert len(list(out.glob("demand-v*.npz"))) == 1  # the resumed run kept its forecaster
+    served = json.loads((out / "demand-v1.json").read_text())["config"]
+    assert "Its days ahead:" in (out / "results.md").read_text()
+    other = {"copula": "independent", "independent": "copula"}[served["scenarios"]]
+    for flag, value in (("--scenarios", other), ("--distribution", "negbin-constant")):
+        if value != served["distribution"]:
+            refused = CliRunner().invoke(app, [*args, "--resume", flag, value])
+            assert refused.exit_code == 2 and f"serves {served[flag[2:]]}, not {value}" in (
+                refused.output
+            )
 
 
 def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: Path) -> None:
@@ -82,21 +91,32 @@ def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: P
     assert len(meta["metrics"]["test"]["eq2_recalibrated"]) == 5
     check = meta["metrics"]["distribution_check"]  # auto: the planner's held-out choice
     assert meta["config"]["distribution"] == check["chosen"] in check["rewards"]
+    assert meta["config"]["scenarios"] == check["scenarios"]["chosen"]
+    assert sorted(check["scenarios"]["rewards"]) == ["copula", "independent"]
+    assert check["scenarios"]["rewards"]["copula"] == check["rewards"][check["chosen"]]
     bad = CliRunner().invoke(app, [*args[:2], "--recipe", "magic", *args[4:]])
     assert bad.exit_code == 2 and "--recipe must be paper or count-gbm" in bad.output
-    fixed = CliRunner().invoke(app, [*args, "--distribution", "poisson"])
+    fixed = CliRunner().invoke(app, [*args, "--distribution", "poisson", "--scenarios", "copula"])
     assert fixed.exit_code == 0, fixed.output
     meta = json.loads((tmp_path / "art" / "demand-v2.json").read_text())
-    assert (
-        meta["config"]["distribution"] == "poisson" and "distribution_check" not in meta["metrics"]
-    )
-    unknown = CliRunner().invoke(app, [*args, "--distribution", "gauss"])
-    assert unknown.exit_code == 2 and "--distribution must be one of" in unknown.output
-    assert not (tmp_path / "art" / "demand-v3.json").exists()
+    assert meta["config"]["distribution"] == "poisson" and meta["config"]["scenarios"] == "copula"
+    assert "distribution_check" not in meta["metrics"]
+    days = CliRunner().invoke(app, [*args, "--distribution", "poisson"])  # the days still chosen
+    assert days.exit_code == 0, days.output
+    meta = json.loads((tmp_path / "art" / "demand-v3.json").read_text())
+    check = meta["metrics"]["distribution_check"]
+    assert list(check["rewards"]) == ["poisson"] and meta["config"]["distribution"] == "poisson"
+    assert meta["config"]["scenarios"] == check["scenarios"]["chosen"]
+    for flag, value in (("--distribution", "gauss"), ("--scenarios", "linked")):
+        unknown = CliRunner().invoke(app, [*args, flag, value])
+        assert unknown.exit_code == 2 and f"{flag} must be one of" in unknown.output
+    assert not (tmp_path / "art" / "demand-v4.json").exists()
 
 
-def test_the_cli_offers_exactly_the_model_s_distributions() -> None:
+def test_the_cli_offers_exactly_the_model_s_distributions_and_scenarios() -> None:
     from caldec.cli.inventory import DISTRIBUTIONS as offered
+    from caldec.cli.inventory import SCENARIOS as offered_days
     from caldec.models.inventory.count_choice import DISTRIBUTIONS as MODEL
+    from caldec.models.inventory.count_choice import SCENARIOS as MODEL_DAYS
 
-    assert offered == ("auto", *MODEL)
+    assert offered == ("auto", *MODEL) and offered_days == ("auto", *MODEL_DAYS)

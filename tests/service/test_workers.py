@@ -113,6 +113,19 @@ def wait_published(url: str, name: str, timeout: float = 20.0) -> int:
         time.sleep(0.1)
 
 
+def wait_settled(url: str, name: str) -> int:
+    """The newest version once it has stayed the newest for ``BOUND`` seconds: publishing the
+    learned rewards can be followed by a recalibrator refit at the same log position (a newer
+    version of the same data), which the workers then serve instead."""
+    version = wait_published(url, name)
+    while True:
+        time.sleep(BOUND)
+        again = wait_published(url, name)
+        if again == version:
+            return version
+        version = again
+
+
 def assert_served_equals_replay(url: str, port: int, name: str, version: int) -> None:
     """Fresh-connection probes reach every worker (30 tries: a worker is missed with
     probability (2/3)^30); each must serve ``version`` and the replay's scores."""
@@ -184,8 +197,7 @@ def test_many_workers_one_learner_exactly_once_and_bounded_propagation(
         rewards = stream(port, 6.0, seed=1)
         assert len(rewards) >= 100, log.read_text()[-3000:]
         for name in ("cal", "lin"):
-            version = wait_published(migrated_url, name)
-            time.sleep(BOUND)
+            version = wait_settled(migrated_url, name)
             assert_published_equals_replay(migrated_url, name)
             assert_served_equals_replay(migrated_url, port, name, version)
 
@@ -222,8 +234,7 @@ def test_many_workers_one_learner_exactly_once_and_bounded_propagation(
         more = stream(port, 3.0, seed=50)
         assert len(more) >= 20
         for name in ("cal", "lin"):
-            version = wait_published(migrated_url, name)
-            time.sleep(BOUND)
+            version = wait_settled(migrated_url, name)
             assert_published_equals_replay(migrated_url, name)
             assert_served_equals_replay(migrated_url, port, name, version)
         metrics = fresh(port, "GET", "/metrics").text

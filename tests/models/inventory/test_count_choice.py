@@ -89,3 +89,20 @@ def test_played_series_spread_over_the_scales_within_the_limit(n: int, limit: in
     assert keep.size == min(n, limit) and np.unique(keep).size == keep.size
     assert np.all(np.diff(keep) > 0)
     assert np.argmin(scale) in keep and np.argmax(scale) in keep
+
+
+def test_independent_days_are_drawn_exactly_as_without_a_copula() -> None:
+    """``Candidate.drawn``: the copula keeps the candidate; independent days draw the same
+    scenarios, bit for bit, as sampling with no correlation at all (the compare's
+    ``calibrated-independent`` arm)."""
+    correlation = np.full((H, H), 0.5) + 0.5 * np.eye(H)
+    joint = Candidate(np.full((DAYS, SERIES, H), 3.0), [None] * H, correlation)
+    assert joint.drawn("copula") is joint
+    apart = joint.drawn("independent")
+    np.testing.assert_array_equal(apart.correlation, np.eye(H))
+    mu = np.array([4.0, 5.0, 6.0, 7.0, 8.0])
+    a = nb.sample_paths(mu, 3.0, 200, np.random.default_rng(1), apart.correlation)
+    b = nb.sample_paths(mu, 3.0, 200, np.random.default_rng(1), None)
+    np.testing.assert_array_equal(a, b)
+    c = nb.sample_paths(mu, 3.0, 4000, np.random.default_rng(1), joint.correlation)
+    assert np.corrcoef(c[:, 0], c[:, 1])[0, 1] > 0.3  # the copula's days move together

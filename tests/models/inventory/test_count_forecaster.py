@@ -277,8 +277,26 @@ def test_each_distribution_s_sizes_are_served_as_named_and_survive_the_artifact(
     np.testing.assert_array_equal(loaded.forecast(x, k)[1], size)
 
 
+def test_the_days_ahead_are_served_as_the_planner_chose_and_the_correlation_reported(
+    trained: dict[str, Any],
+) -> None:
+    """``scenarios="auto"``: the chosen distribution played with the copula and with independent
+    days; the better is served (an identity correlation for independent days) and the measured
+    correlation of the errors is reported either way."""
+    model = trained["model"]
+    days = model.metrics["distribution_check"]["scenarios"]
+    assert set(days["rewards"]) == {"copula", "independent"}
+    assert days["chosen"] == max(days["rewards"], key=days["rewards"].get)
+    assert model.config.scenarios == days["chosen"] == model.metrics["scenarios"]
+    measured = np.array(model.metrics["error_correlation"])
+    assert measured.shape == (5, 5) and np.allclose(np.diag(measured), 1.0)
+    expected = measured if days["chosen"] == "copula" else np.eye(5)
+    np.testing.assert_allclose(model.correlation, expected, rtol=0, atol=1e-12)
+
+
 def test_an_artifact_from_before_the_choice_serves_the_negative_binomial() -> None:
     assert cf.config_from({"horizon": 5}).distribution == "negbin"
+    assert cf.config_from({"horizon": 5}).scenarios == "copula"  # before the days' choice
     assert cf.config_from({"distribution": "poisson"}).distribution == "poisson"
 
 
@@ -286,6 +304,10 @@ def test_an_unknown_distribution_is_refused_before_training(trained: dict[str, A
     with pytest.raises(ModelInputError, match="distribution must be auto or one of"):
         cf.train_count_forecaster(
             trained["panel"], trained["known"], cf.CountModelConfig(distribution="gauss"), CALENDAR
+        )
+    with pytest.raises(ModelInputError, match="scenarios must be auto or one of"):
+        cf.train_count_forecaster(
+            trained["panel"], trained["known"], cf.CountModelConfig(scenarios="linked"), CALENDAR
         )
 
 

@@ -153,9 +153,9 @@ def _choose(
     """``count_choice.choose`` on the newest ``check_fraction`` of the calibration days, for
     at most ``count_choice.MAX_SERIES`` series, with every candidate fit on the older days
     only: its variance factor or size, its recalibrators (guarded within those days) and its
-    copula. First the distribution (its days ahead drawn as ``scenarios`` says, through the
-    copula when that is chosen too), then, for it, the days ahead; the report keeps every
-    reward."""
+    copula. First the distribution (every candidate's days ahead drawn as ``scenarios`` fixes
+    them, or through the copula when both are to be chosen), then, for the one chosen, the
+    days ahead; the report keeps every reward."""
     newest = newest_days(days_of, config.check_fraction, "the distribution's choice")
     older = ~newest
     sizes = _sizes(mu, extra, *_parameters(target[older], mu[older], extra[older]))

@@ -16,9 +16,9 @@ optimizer (``CALDEC_INVENTORY_OPTIMIZER``) plans on the distribution chosen for 
 The days ahead of a scenario are drawn jointly through the copula of the measured correlation
 of the forecast errors (``copula``) or independently (``independent``, an identity
 correlation); ``scenarios="auto"`` plays the chosen distribution both ways on the same days and
-keeps the better (ties: the copula). On tuna the two disagree in sign with the planner (the
-independent days earned 0.6% more with the recalibrated Poisson, docs/table2/count), so this is
-measured too, not assumed.
+keeps the better (ties: the copula). [ours] On tuna, whose errors are correlated (0.55-0.83),
+the recalibrated Poisson earned 1.7% more with independent days than with the copula
+(docs/table2/count), so this is measured too, not assumed.
 """
 
 from __future__ import annotations

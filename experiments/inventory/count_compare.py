@@ -117,10 +117,13 @@ def _choice(forecast: dict[str, Any]) -> list[str]:
     if not check:
         return []
     rewards = ", ".join(f"{k} {v:,.0f}" for k, v in check["rewards"].items())
+    how = ", chosen by" if len(check["rewards"]) > 1 else " (fixed); for it,"
+    played_with = check.get("played_with", "copula")  # artifacts from before: the copula
     lines = [
         "",
-        f"Served distribution: **{check['chosen']}**, chosen by the paper's planner's reward on "
-        f"the newest {check['days']} calibration days x {check['series']} series: {rewards}.",
+        f"Served distribution: **{check['chosen']}**{how} the paper's planner's reward on the "
+        f"newest {check['days']} calibration days x {check['series']} series (days ahead "
+        f"drawn as {played_with}): {rewards}.",
     ]
     days = check.get("scenarios")
     if days:

@@ -12,6 +12,8 @@ from typing import Any
 import numpy as np
 
 from caldec.models.calibration.recalibrators import IsotonicRecalibrator, recalibrator_from_state
+from caldec.models.errors import ModelInputError
+from caldec.models.inventory.count_choice import DISTRIBUTIONS, SCENARIOS
 from caldec.models.inventory.count_features import SeriesInfo
 from caldec.models.inventory.count_forecaster import (
     RECIPE,
@@ -54,10 +56,36 @@ def to_bytes(model: CountForecaster) -> bytes:
     return encode_series(state, model.items, model.stores)
 
 
+def checked_correlation(value: Any, config: CountModelConfig) -> np.ndarray[Any, Any]:
+    """The artifact's served correlation if it can be served as ``config`` says: a finite,
+    symmetric ``(H, H)`` correlation with a Cholesky factor, the identity for independent
+    days; and ``config`` names a served distribution and days ahead (a tampered or broken
+    artifact is refused on load, not at the first order)."""
+    if config.distribution not in DISTRIBUTIONS or config.scenarios not in SCENARIOS:
+        raise ModelInputError(
+            f"the artifact serves distribution {config.distribution!r} with scenarios "
+            f"{config.scenarios!r}; known: {', '.join(DISTRIBUTIONS)} and {', '.join(SCENARIOS)}"
+        )
+    c = np.asarray(value, dtype=np.float64)
+    h = config.horizon
+    if c.shape != (h, h) or not np.all(np.isfinite(c)):
+        raise ModelInputError(f"the artifact's correlation must be a finite ({h}, {h}) matrix")
+    if not (np.allclose(c, c.T, atol=1e-9) and np.allclose(np.diag(c), 1.0, atol=1e-9)):
+        raise ModelInputError("the artifact's correlation must be symmetric with a unit diagonal")
+    try:
+        np.linalg.cholesky(c)
+    except np.linalg.LinAlgError:
+        raise ModelInputError("the artifact's correlation is not positive definite") from None
+    if config.scenarios == "independent" and not np.array_equal(c, np.eye(h)):
+        raise ModelInputError("an artifact with independent days must serve the identity")
+    return c
+
+
 def from_bytes(
     blob: bytes, config: CountModelConfig, metrics: dict[str, Any] | None = None
 ) -> CountForecaster:
     state = decode_state(blob)
+    correlation = checked_correlation(state["correlation"], config)
     recal: list[IsotonicRecalibrator | None] = [None] * config.horizon
     for key, value in dict(state.get("recalibrators", {})).items():
         r = recalibrator_from_state(value)
@@ -75,7 +103,7 @@ def from_bytes(
         items, stores,
         frozenset(str(d) for d in np.asarray(state["holidays"])),
         np.asarray(state["variance_factor"], dtype=np.float64), recal,
-        np.asarray(state["correlation"], dtype=np.float64), metrics or {},
+        correlation, metrics or {},
         constant_size=(
             np.asarray(state["constant_size"], dtype=np.float64)
             if "constant_size" in state else None

@@ -105,7 +105,7 @@ def calibrate(
     model.config = replace(config, distribution=chosen, scenarios=scenario)
     _, model.recalibrators, per_day, measured = fitted
     model.metrics["error_correlation"] = measured.tolist()  # reported whichever is served
-    model.correlation = Candidate(size, model.recalibrators, measured).drawn(scenario).correlation
+    model.correlation = measured if scenario == "copula" else np.eye(horizon)
     return mu, size, per_day
 
 
@@ -178,6 +178,7 @@ def _choose(
     chosen, report = choose(
         mu_out, {n: c.drawn(first) for n, c in fitted.items()}, demand, config.seed, planner
     )
+    report["played_with"] = first  # the days ahead the distributions were played with
     if len(scenarios) == 1:
         return chosen, first, report
     played = {first: report["rewards"][chosen]}

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from caldec.models.calibration.recalibrators import Recalibrator
+from caldec.models.errors import ModelInputError
 from caldec.models.inventory import count_distribution as nb
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, plan_orders
 from caldec.models.inventory.replenishment import PAPER_RULES, Replenishment
@@ -52,6 +53,8 @@ class Candidate:
 
     def drawn(self, scenarios: str) -> Candidate:
         """This candidate with its days ahead drawn as ``scenarios`` says."""
+        if scenarios not in SCENARIOS:
+            raise ModelInputError(f"scenarios must be one of {', '.join(SCENARIOS)}")
         if scenarios == "copula":
             return self
         return replace(self, correlation=np.eye(self.correlation.shape[0]))

@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from caldec.cli.main import app
 from caldec.models.datasets.favorita_synth import SynthConfig, write
+from caldec.models.inventory.count_choice import DISTRIBUTIONS
 
 RETAIL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "retail"
 
@@ -68,13 +69,13 @@ def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
     assert len(list(out.glob("demand-v*.npz"))) == 1  # the resumed run kept its forecaster
     served = json.loads((out / "demand-v1.json").read_text())["config"]
     assert "Its days ahead:" in (out / "results.md").read_text()
-    other = {"copula": "independent", "independent": "copula"}[served["scenarios"]]
-    for flag, value in (("--scenarios", other), ("--distribution", "negbin-constant")):
-        if value != served["distribution"]:
-            refused = CliRunner().invoke(app, [*args, "--resume", flag, value])
-            assert refused.exit_code == 2 and f"serves {served[flag[2:]]}, not {value}" in (
-                refused.output
-            )
+    other_days = {"copula": "independent", "independent": "copula"}[served["scenarios"]]
+    other = next(d for d in DISTRIBUTIONS if d != served["distribution"])
+    for flag, value in (("--scenarios", other_days), ("--distribution", other)):
+        refused = CliRunner().invoke(app, [*args, "--resume", flag, value])
+        assert refused.exit_code == 2 and f"serves {served[flag[2:]]}, not {value}" in (
+            refused.output
+        )
 
 
 def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: Path) -> None:

@@ -116,13 +116,16 @@ def wait_published(url: str, name: str, timeout: float = 20.0) -> int:
 def wait_settled(url: str, name: str) -> int:
     """The newest version once it has stayed the newest for ``BOUND`` seconds: publishing the
     learned rewards can be followed by a recalibrator refit at the same log position (a newer
-    version of the same data), which the workers then serve instead."""
+    version of the same data), which the workers then serve instead. More than two newer
+    versions at one log position (a refit loop) fail, so this always ends."""
     version = wait_published(url, name)
+    first = version
     while True:
         time.sleep(BOUND)
         again = wait_published(url, name)
         if again == version:
             return version
+        assert again - first <= 2, f"{name}: versions {first}..{again} at one log position"
         version = again
 
 

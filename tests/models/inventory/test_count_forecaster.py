@@ -294,6 +294,50 @@ def test_the_days_ahead_are_served_as_the_planner_chose_and_the_correlation_repo
     np.testing.assert_allclose(model.correlation, expected, rtol=0, atol=1e-12)
 
 
+@pytest.mark.parametrize("scenarios", ["copula", "independent"])
+def test_each_days_ahead_choice_survives_the_artifact_with_its_measured_correlation(
+    trained: dict[str, Any], scenarios: str, tmp_path: Path
+) -> None:
+    """Both branches, forced: the artifact serves the measured correlation (copula) or the
+    identity (independent days), says which, and keeps the measured one in its metrics."""
+    model = trained["model"]
+    measured = np.array(model.metrics["error_correlation"])
+    served = dataclasses.replace(
+        model,
+        config=dataclasses.replace(model.config, scenarios=scenarios),
+        correlation=measured if scenarios == "copula" else np.eye(5),
+    )
+    loaded = count_artifact.load(count_artifact.save(served, tmp_path))
+    assert loaded.config.scenarios == scenarios
+    np.testing.assert_array_equal(loaded.correlation, served.correlation)
+    np.testing.assert_array_equal(np.array(loaded.metrics["error_correlation"]), measured)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"scenarios": "bogus"}, "scenarios 'bogus'"),
+        ({"distribution": "gauss"}, "distribution 'gauss'"),
+        ({"correlation": np.full((5, 5), 2.0)}, "unit diagonal"),
+        ({"correlation": np.ones((5, 5))}, "not positive definite"),
+        ({"correlation": np.eye(4)}, r"finite \(5, 5\)"),
+        ({"scenarios": "independent", "correlation": np.eye(5) * 0.5 + 0.5}, "identity"),
+    ],
+)
+def test_a_tampered_or_broken_artifact_is_refused_on_load(
+    trained: dict[str, Any], change: dict[str, Any], message: str
+) -> None:
+    model = trained["model"]
+    config = dataclasses.replace(
+        model.config, **{k: v for k, v in change.items() if k != "correlation"}
+    )
+    broken = dataclasses.replace(model, correlation=change.get("correlation", model.correlation))
+    if "correlation" not in change and config.scenarios == "independent":
+        broken = dataclasses.replace(broken, correlation=np.eye(5))
+    with pytest.raises(ModelInputError, match=message):
+        count_artifact.from_bytes(count_artifact.to_bytes(broken), config)
+
+
 def test_an_artifact_from_before_the_choice_serves_the_negative_binomial() -> None:
     assert cf.config_from({"horizon": 5}).distribution == "negbin"
     assert cf.config_from({"horizon": 5}).scenarios == "copula"  # before the days' choice

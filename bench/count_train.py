@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from caldec.models.datasets.favorita import Calendar, load_panel  # noqa: E402
 from caldec.models.datasets.known_ahead import load_known_ahead  # noqa: E402
+from caldec.models.inventory.count_choice import DISTRIBUTIONS, SCENARIOS  # noqa: E402
 from caldec.models.inventory.count_forecaster import (  # noqa: E402
     CountModelConfig,
     train_count_forecaster,
@@ -43,13 +44,13 @@ def main() -> None:
     parser.add_argument("--test-end", default="2017-04-30")
     parser.add_argument(
         "--distribution",
-        choices=("auto", "negbin", "negbin-constant", "poisson"),
+        choices=("auto", *DISTRIBUTIONS),
         default="auto",
         help="auto (the default) includes the planner's held-out choice of the distribution",
     )
     parser.add_argument(
         "--scenarios",
-        choices=("auto", "copula", "independent"),
+        choices=("auto", *SCENARIOS),
         default="auto",
         help="auto (the default) includes the planner's held-out choice of the days ahead",
     )

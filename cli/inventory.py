@@ -37,22 +37,20 @@ SCENARIOS_OPTION = typer.Option(
 )
 
 
-def _scenarios(value: str) -> str:
-    """``value`` if it is one of ``SCENARIOS``, else a one-line error (exit 2)."""
-    if value not in SCENARIOS:
-        typer.echo(f"--scenarios must be one of {', '.join(SCENARIOS)}, not {value!r}", err=True)
+def _one_of(flag: str, value: str, allowed: tuple[str, ...]) -> str:
+    """``value`` if it is one of ``allowed``, else a one-line error naming ``flag`` (exit 2)."""
+    if value not in allowed:
+        typer.echo(f"{flag} must be one of {', '.join(allowed)}, not {value!r}", err=True)
         raise typer.Exit(2)
     return value
+
+
+def _scenarios(value: str) -> str:
+    return _one_of("--scenarios", value, SCENARIOS)
 
 
 def _distribution(value: str) -> str:
-    """``value`` if it is one of ``DISTRIBUTIONS``, else a one-line error (exit 2)."""
-    if value not in DISTRIBUTIONS:
-        typer.echo(
-            f"--distribution must be one of {', '.join(DISTRIBUTIONS)}, not {value!r}", err=True
-        )
-        raise typer.Exit(2)
-    return value
+    return _one_of("--distribution", value, DISTRIBUTIONS)
 
 
 def _calendar(train_start: str, train_end: str, test_start: str, test_end: str) -> Calendar:

@@ -173,7 +173,7 @@ def _choose(
 
     planner = PlannerConfig(horizon=config.horizon)
     mu_out, demand = held_out(mu), held_out(target)[..., 0]
-    first = scenarios[0] if len(scenarios) == 1 else "copula"
+    first = scenarios[0]  # a fixed value, or the copula (SCENARIOS[0]) when both are played
     fitted = {name: candidate(name) for name in names}
     chosen, report = choose(
         mu_out, {n: c.drawn(first) for n, c in fitted.items()}, demand, config.seed, planner

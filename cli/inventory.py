@@ -45,6 +45,12 @@ def _one_of(flag: str, value: str, allowed: tuple[str, ...]) -> str:
     return value
 
 
+def _optimizer(value: str) -> str:
+    from caldec.models.inventory.planner import OPTIMIZERS
+
+    return _one_of("--optimizer", value, OPTIMIZERS)
+
+
 def _scenarios(value: str) -> str:
     return _one_of("--scenarios", value, SCENARIOS)
 

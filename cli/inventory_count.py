@@ -19,6 +19,7 @@ from caldec.cli.inventory import (
     TRAIN_START,
     _calendar,
     _distribution,
+    _optimizer,
     _scenarios,
     inventory_app,
 )
@@ -100,9 +101,10 @@ def inventory_compare(
     title: str = typer.Option("Count forecaster, like-for-like planners"),
     resume: bool = typer.Option(False, help="skip the (arm, seed) runs in OUT/runs.jsonl"),
     optimizer: str = typer.Option(
-        "random_shooting",
-        help="the MPC arms' search: random_shooting (the paper's), cem, or policy "
-        "(closed-loop order-up-to rules)",
+        "combined",
+        help="the MPC arms' search: combined (random shooting and the closed-loop rules on the "
+        "same scenarios, the better plan; the server's for a count-gbm model), random_shooting "
+        "(the paper's), cem or policy (the rules alone)",
     ),
     train_start: str = TRAIN_START,
     train_end: str = TRAIN_END,
@@ -144,12 +146,7 @@ def inventory_compare(
     if by not in ("store", "item"):
         typer.echo(f"--by must be store or item, not {by!r}", err=True)
         raise typer.Exit(2)
-    if optimizer not in ("random_shooting", "cem", "policy"):
-        typer.echo(
-            f"--optimizer must be random_shooting, cem or policy, not {optimizer!r}", err=True
-        )
-        raise typer.Exit(2)
-    planner = PlannerConfig(optimizer=optimizer)  # type: ignore[arg-type]
+    planner = PlannerConfig(optimizer=_optimizer(optimizer))  # type: ignore[arg-type]
     out.mkdir(parents=True, exist_ok=True)
     log = out / "runs.jsonl"
     if log.exists() and not resume:

@@ -34,20 +34,24 @@ from caldec.models.planning import cem
 from caldec.models.types import FloatArray
 from caldec.models.validation import as_finite_array
 
+OPTIMIZERS = ("random_shooting", "cem", "policy", "combined")
+
 
 @dataclass(frozen=True)
 class PlannerConfig:
     """The paper's random shooting by default; ``optimizer="cem"`` refines a Gaussian over
     order sequences instead (``models.planning.cem``), scoring ``cem_population`` per round;
     ``optimizer="policy"`` searches closed-loop order-up-to rules (``models.inventory.
-    policy_search``), which ignores ``n_candidates``."""
+    policy_search``), which ignores ``n_candidates``; ``optimizer="combined"`` plays both
+    random shooting's sequences and the policy search's rules on the same scenarios and takes
+    the first order of whichever scores better (``plan_orders``)."""
 
     n_candidates: int = 5000
     horizon: int = 5
     n_samples: int = 300
     max_order_factor: float = 3.0
     heuristic_factor: float = 1.5
-    optimizer: Literal["random_shooting", "cem", "policy"] = "random_shooting"
+    optimizer: Literal["random_shooting", "cem", "policy", "combined"] = "random_shooting"
     cem_population: int = 500
     cem_elites: int = 50
     cem_iterations: int = 5
@@ -177,10 +181,15 @@ def draw_candidates(item: ItemToPlan, demands: FloatArray, config: PlannerConfig
 def plan_orders(
     items: Sequence[ItemToPlan], config: PlannerConfig = PlannerConfig()
 ) -> list[OrderPlan]:
-    """The first order of the best sequence for every item, vectorised across items: each item
+    """The first order of the best plan for every item, vectorised across items: each item
     draws its demand samples and then its candidates from its own generator (so an item's plan
     does not depend on the others in the batch), and items that share a shelf life, lead time
-    and issuing are rolled out in one compiled call."""
+    and issuing are rolled out in one compiled call.
+
+    [ours] ``combined``: an open-loop sequence must suit every scenario at once, a rule reacts to
+    each scenario's shelf but orders by one formula; both are policies scored on the same
+    scenarios (the same day model and costs), so the better score is the better plan there. On
+    ties the sequence (the paper's) is kept."""
     for item in items:
         check_item(item, config)
     demands = [
@@ -193,11 +202,22 @@ def plan_orders(
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
     if config.optimizer == "policy":
         return _plan_policy(items, demands, config)
+    shooting = _plan_shooting(items, demands, config)
+    if config.optimizer != "combined":
+        return shooting
+    rules = _plan_policy(items, demands, config)
+    pairs = zip(shooting, rules, strict=True)
+    return [max(s, r, key=lambda p: p.expected_reward) for s, r in pairs]
+
+
+def _plan_shooting(
+    items: Sequence[ItemToPlan], demands: list[FloatArray], config: PlannerConfig
+) -> list[OrderPlan]:
+    """The paper's random shooting: each item draws its candidates from its own generator (after
+    its demand samples), and items that share a shelf life, lead time and issuing are rolled out
+    in one compiled call."""
     candidates = [draw_candidates(i, d, config) for i, d in zip(items, demands, strict=True)]
-    groups: dict[tuple[int, int, str], list[int]] = {}
-    for k, item in enumerate(items):
-        key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
-        groups.setdefault(key, []).append(k)
+    groups = _groups(items)
     plans: list[OrderPlan | None] = [None] * len(items)
     for (_, _, issuing), members in groups.items():
         values = rollout_values(
@@ -214,6 +234,15 @@ def plan_orders(
             sequence = candidates[k][best]
             plans[k] = OrderPlan(int(sequence[0]), sequence, float(values[row, best]))
     return [p for p in plans if p is not None]
+
+
+def _groups(items: Sequence[ItemToPlan]) -> dict[tuple[int, int, str], list[int]]:
+    """Indices of the items that share a shelf life, lead time and issuing (one compiled call)."""
+    groups: dict[tuple[int, int, str], list[int]] = {}
+    for k, item in enumerate(items):
+        key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
+        groups.setdefault(key, []).append(k)
+    return groups
 
 
 Four = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
@@ -255,11 +284,7 @@ def _plan_policy(
     ``MAX_FIRST_ORDERS`` feasible orders spread over the range (``models.inventory.
     policy_search``)."""
     plans: list[OrderPlan | None] = [None] * len(items)
-    groups: dict[tuple[int, int, str], list[int]] = {}
-    for k, item in enumerate(items):
-        key = (item.rules.shelf_life, item.rules.lead_time, item.rules.rollout_issuing)
-        groups.setdefault(key, []).append(k)
-    for (_, _, issuing), members in groups.items():
+    for (_, _, issuing), members in _groups(items).items():
         its = [items[k] for k in members]
         ds = np.stack([demands[k] for k in members])
         common, per_item = _policy_inputs(its, ds)

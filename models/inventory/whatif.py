@@ -7,7 +7,8 @@ candidates come from the item's own generator in the planner's order, so the wha
 planner's own order (same event id) replays its plan. With ``optimizer="policy"`` the later
 days follow the order-up-to rule the policy search picks on the same samples
 (``planner.rule_factors``), played closed-loop on each sample; the sequence shown is the rule's
-orders on the mean path.
+orders on the mean path. With ``optimizer="combined"`` the continuation is whichever of the two
+costs less on the samples, as the planner chooses.
 """
 
 from __future__ import annotations
@@ -50,26 +51,41 @@ def evaluate_order(
     check_item(item, config)
     if not np.isfinite(quantity) or quantity < 0:
         raise ModelInputError("the quantity must be finite and non-negative")
-    rules = item.rules
     demands = (
         item.samples
         if item.samples is not None
         else demand_samples(item.loc, item.scale, config.n_samples, item.rng, item.recalibrators)
     )
     if config.optimizer == "policy":
-        factor = float(rule_factors([item], demands[None])[0])
-        waste, stockouts, _ = policy_outcomes(
-            item.inventory, item.pipeline, demands, factor, quantity, rules.feasible,
-            rules.rollout_issuing,
-        )  # fmt: skip
-        sequence = policy_path(
-            item.inventory, item.pipeline, demands.mean(axis=0), factor, quantity,
-            rules.feasible, rules.rollout_issuing,
-        )  # fmt: skip
-        cost = rules.cost(waste, stockouts).sum(axis=1)
-        return Evaluation(
-            float(quantity), sequence, waste.mean(axis=0), stockouts.mean(axis=0), cost
-        )
+        return _with_rule(item, demands, quantity)
+    shooting = _with_sequence(item, demands, quantity, config)
+    if config.optimizer != "combined":
+        return shooting
+    rule = _with_rule(item, demands, quantity)
+    return rule if rule.cost.mean() < shooting.cost.mean() else shooting
+
+
+def _with_rule(item: ItemToPlan, demands: FloatArray, quantity: float) -> Evaluation:
+    """``quantity`` today, then the order-up-to rule the policy search picks."""
+    rules = item.rules
+    factor = float(rule_factors([item], demands[None])[0])
+    waste, stockouts, _ = policy_outcomes(
+        item.inventory, item.pipeline, demands, factor, quantity, rules.feasible,
+        rules.rollout_issuing,
+    )  # fmt: skip
+    sequence = policy_path(
+        item.inventory, item.pipeline, demands.mean(axis=0), factor, quantity,
+        rules.feasible, rules.rollout_issuing,
+    )  # fmt: skip
+    cost = rules.cost(waste, stockouts).sum(axis=1)
+    return Evaluation(float(quantity), sequence, waste.mean(axis=0), stockouts.mean(axis=0), cost)
+
+
+def _with_sequence(
+    item: ItemToPlan, demands: FloatArray, quantity: float, config: PlannerConfig
+) -> Evaluation:
+    """``quantity`` today, then the best of the planner's random sequences after it."""
+    rules = item.rules
     candidates = draw_candidates(item, demands, config)
     candidates[:, 0] = quantity
     values = rollout_values(

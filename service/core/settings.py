@@ -245,11 +245,12 @@ class Settings(BaseSettings):
         description="Share of orders (by hash of the event id) held out to refit the demand "
         "recalibrators.",
     )
-    inventory_optimizer: Literal["random_shooting", "cem", "policy"] = Field(
-        default="random_shooting",
-        description="The planner's optimiser: `random_shooting` (the paper's), `cem`, or "
-        "`policy` (closed-loop order-up-to rules searched on the scenarios; "
-        "docs/table2/count).",
+    inventory_optimizer: Literal["auto", "random_shooting", "cem", "policy", "combined"] = Field(
+        default="auto",
+        description="The planner's optimiser: `auto` (`random_shooting` for the paper's "
+        "MC-dropout model, `combined` for a count-gbm model), `random_shooting` (the paper's), "
+        "`cem`, `policy` (closed-loop order-up-to rules searched on the scenarios) or "
+        "`combined` (both on the same scenarios, the better plan; docs/table2/count).",
     )
     # the server's worker refits the demand recalibrators after this many new outcomes (0: never)
     inventory_refit_every_n: int = Field(

@@ -47,12 +47,19 @@ class InventoryRuntime:
 
     @property
     def planner_config(self) -> PlannerConfig:
+        """The planner's settings; ``auto`` is the count recipe's ``combined`` search when a
+        count-gbm model serves, else the paper's random shooting (docs/table2/count)."""
         from caldec.models.inventory.planner import PlannerConfig
 
+        optimizer = self.settings.inventory_optimizer
+        if optimizer == "auto":
+            with self.lock:
+                recipe = getattr(self.forecaster, "recipe", None)
+            optimizer = "combined" if recipe == COUNT_RECIPE else "random_shooting"
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,
-            optimizer=self.settings.inventory_optimizer,
+            optimizer=optimizer,
         )
 
     def serving(self, missing: str) -> tuple[Forecaster, int]:

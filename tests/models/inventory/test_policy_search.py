@@ -105,3 +105,37 @@ def test_the_what_if_of_the_policy_plan_replays_it() -> None:
     what_if = evaluate_order(item(), float(plan.order), config)
     np.testing.assert_array_equal(what_if.sequence, plan.sequence)
     assert -what_if.cost.mean() == pytest.approx(plan.expected_reward, rel=1e-4)
+
+
+def _combined_items() -> list[ItemToPlan]:
+    # a fast item (rules do well) and a slow one in case packs (sequences can batch orders)
+    return [
+        ItemToPlan(np.array([3.0, 0.0, 6.0]), np.full(5, 14.0), np.full(5, 6.0),
+                   np.random.default_rng(9), rules=Replenishment(case_pack=2)),
+        ItemToPlan(np.array([0.0, 1.0, 0.0]), np.full(5, 1.2), np.full(5, 1.1),
+                   np.random.default_rng(4), rules=Replenishment(case_pack=6)),
+    ]  # fmt: skip
+
+
+def test_the_combined_plan_is_the_better_of_random_shooting_and_the_policy_search() -> None:
+    plans = {
+        name: plan_orders(_combined_items(), PlannerConfig(optimizer=name, n_samples=300))
+        for name in ("random_shooting", "policy", "combined")
+    }
+    for k in range(2):
+        best = max((plans["random_shooting"][k], plans["policy"][k]),
+                   key=lambda p: p.expected_reward)  # fmt: skip
+        combined = plans["combined"][k]
+        assert (combined.order, combined.expected_reward) == (best.order, best.expected_reward)
+        np.testing.assert_array_equal(combined.sequence, best.sequence)
+    # the two items are planned by different searches, so both halves are exercised
+    assert plans["policy"][0].expected_reward > plans["random_shooting"][0].expected_reward
+    assert plans["random_shooting"][1].expected_reward > plans["policy"][1].expected_reward
+
+
+def test_the_what_if_of_the_combined_plan_replays_it() -> None:
+    config = PlannerConfig(optimizer="combined", n_samples=300)
+    for k, plan in enumerate(plan_orders(_combined_items(), config)):
+        what_if = evaluate_order(_combined_items()[k], float(plan.order), config)
+        np.testing.assert_array_equal(what_if.sequence, plan.sequence)
+        assert -what_if.cost.mean() == pytest.approx(plan.expected_reward, rel=1e-4)

@@ -55,6 +55,13 @@ def test_order_without_a_demand_model_is_a_clear_409(migrated_url: str) -> None:
     assert bare.status_code == 409 and bare.json()["type"] == "no_demand_model"
 
 
+def test_the_papers_model_plans_with_the_papers_random_shooting_by_default(
+    shop: TestClient,
+) -> None:
+    assert shop.app.state.inventory.settings.inventory_optimizer == "auto"  # type: ignore[attr-defined]
+    assert shop.app.state.inventory.planner_config.optimizer == "random_shooting"  # type: ignore[attr-defined]
+
+
 def test_orders_are_planned_logged_and_their_outcomes_recorded_once(
     shop: TestClient, artifact: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:

@@ -125,10 +125,10 @@ def test_a_price_history_with_unknown_days_is_accepted(
     assert all(o["order_quantity"] >= 0 for o in out.json()["orders"])
 
 
-def test_the_policy_search_is_opt_in_and_its_orders_log_the_rules_sequence(
+def test_a_count_model_plans_with_the_combined_search_and_the_policy_search_logs_its_rules(
     shop: TestClient, count_artifact_path: tuple[Path, SalesPanel], migrated_url: str
 ) -> None:
-    assert shop.app.state.inventory.planner_config.optimizer == "random_shooting"  # type: ignore[attr-defined]
+    assert shop.app.state.inventory.planner_config.optimizer == "combined"  # type: ignore[attr-defined]
     panel = count_artifact_path[1]
     settings = make_settings(
         migrated_url, inventory_model=count_artifact_path[0], inventory_optimizer="policy"

@@ -56,6 +56,12 @@ class PlannerConfig:
     cem_elites: int = 50
     cem_iterations: int = 5
 
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ModelInputError(
+                f"optimizer must be one of {', '.join(OPTIMIZERS)}, not {self.optimizer!r}"
+            )
+
 
 @dataclass(frozen=True)
 class OrderPlan:
@@ -201,11 +207,11 @@ def plan_orders(
     if config.optimizer == "cem":
         return [_plan_cem(item, d, config) for item, d in zip(items, demands, strict=True)]
     if config.optimizer == "policy":
-        return _plan_policy(items, demands, config)
+        return plan_policies(items, demands, config)
     shooting = _plan_shooting(items, demands, config)
     if config.optimizer != "combined":
         return shooting
-    rules = _plan_policy(items, demands, config)
+    rules = plan_policies(items, demands, config)
     pairs = zip(shooting, rules, strict=True)
     return [max(s, r, key=lambda p: p.expected_reward) for s, r in pairs]
 
@@ -276,7 +282,7 @@ def rule_factors(items: Sequence[ItemToPlan], demands: FloatArray) -> FloatArray
     return np.asarray(FACTORS[np.argmax(values, axis=1)], dtype=np.float64)
 
 
-def _plan_policy(
+def plan_policies(
     items: Sequence[ItemToPlan], demands: list[FloatArray], config: PlannerConfig
 ) -> list[OrderPlan]:
     """[ours] Stage 1: the best order-up-to factor (``rule_factors``); stage 2: the best first

@@ -3,12 +3,14 @@
 [ours] Ordering ``quantity`` today is scored as MPC scores a candidate: over the demand samples
 of the item's forecast, with the later days of the horizon ordered by the best continuation the
 planner finds (its candidates with their first order set to ``quantity``). The samples and the
-candidates come from the item's own generator in the planner's order, so the what-if of the
-planner's own order (same event id) replays its plan. With ``optimizer="policy"`` the later
-days follow the order-up-to rule the policy search picks on the same samples
-(``planner.rule_factors``), played closed-loop on each sample; the sequence shown is the rule's
-orders on the mean path. With ``optimizer="combined"`` the continuation is whichever of the two
-costs less on the samples, as the planner chooses.
+candidates come from the item's own generator in the planner's order (same event id), so the
+what-if of the planner's own order scores it on the plan's samples with the plan's sequence
+among its continuations: at least the plan's expected reward, more when another candidate's
+continuation suits that order better. With ``optimizer="policy"`` the later days follow the
+order-up-to rule the policy search picks on the same samples (``planner.rule_factors``),
+played closed-loop on each sample (the plan's own reward for its own order); the sequence shown
+is the rule's orders on the mean path. With ``optimizer="combined"`` the continuation comes from
+the family the planner chose for the item on these samples (``_rules_win``).
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from caldec.models.inventory.planner import (
     check_item,
     demand_samples,
     draw_candidates,
+    plan_policies,
     rule_factors,
 )
 from caldec.models.inventory.policy_search import policy_outcomes, policy_path
@@ -58,11 +61,23 @@ def evaluate_order(
     )
     if config.optimizer == "policy":
         return _with_rule(item, demands, quantity)
-    shooting = _with_sequence(item, demands, quantity, config)
-    if config.optimizer != "combined":
-        return shooting
-    rule = _with_rule(item, demands, quantity)
-    return rule if rule.cost.mean() < shooting.cost.mean() else shooting
+    candidates = draw_candidates(item, demands, config)
+    if config.optimizer == "combined" and _rules_win(item, demands, candidates, config):
+        return _with_rule(item, demands, quantity)
+    return _with_sequence(item, demands, quantity, candidates)
+
+
+def _rules_win(
+    item: ItemToPlan, demands: FloatArray, candidates: FloatArray, config: PlannerConfig
+) -> bool:
+    """Whether the combined planner planned this item with the rules: its best rule scores
+    above the best of its own (unchanged) sequences, as ``plan_orders`` decides."""
+    rules = item.rules
+    values = rollout_values(
+        item.inventory[None], item.pipeline[None], candidates[None], demands[None],
+        rules.waste_cost, rules.stockout_cost, rules.rollout_issuing,
+    )[0]  # fmt: skip
+    return plan_policies([item], [demands], config)[0].expected_reward > float(values.max())
 
 
 def _with_rule(item: ItemToPlan, demands: FloatArray, quantity: float) -> Evaluation:
@@ -82,11 +97,11 @@ def _with_rule(item: ItemToPlan, demands: FloatArray, quantity: float) -> Evalua
 
 
 def _with_sequence(
-    item: ItemToPlan, demands: FloatArray, quantity: float, config: PlannerConfig
+    item: ItemToPlan, demands: FloatArray, quantity: float, candidates: FloatArray
 ) -> Evaluation:
     """``quantity`` today, then the best of the planner's random sequences after it."""
     rules = item.rules
-    candidates = draw_candidates(item, demands, config)
+    candidates = candidates.copy()
     candidates[:, 0] = quantity
     values = rollout_values(
         item.inventory[None], item.pipeline[None], candidates[None], demands[None],

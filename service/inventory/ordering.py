@@ -12,7 +12,7 @@ import datetime as dt
 import logging
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -22,7 +22,13 @@ from caldec.models.errors import ModelInputError
 from caldec.models.events import event_seed
 from caldec.models.inventory.features import features_before
 from caldec.models.inventory.forecaster import DemandForecaster
-from caldec.models.inventory.planner import ItemToPlan, demand_moments, heuristic_order, plan_orders
+from caldec.models.inventory.planner import (
+    ItemToPlan,
+    PlannerConfig,
+    demand_moments,
+    heuristic_order,
+    plan_orders,
+)
 from caldec.models.inventory.recalibration import is_calibration_order
 from caldec.models.inventory.replenishment import Replenishment
 from caldec.models.types import FloatArray
@@ -294,6 +300,16 @@ def item_to_plan(p: Prepared) -> ItemToPlan:
     return ItemToPlan(e.inventory, p.loc, p.scale, rng, p.recal, e.rules, e.pipeline, p.samples)
 
 
+def planner_config(runtime: InventoryRuntime, prepared: Sequence[Prepared]) -> PlannerConfig:
+    """The planner's settings for ``prepared``: ``auto`` resolved by the model that forecast
+    them (a count-gbm model's entries carry their scenarios), not by whichever serves now."""
+    config = runtime.planner_config
+    if runtime.settings.inventory_optimizer == "auto":
+        count = any(p.samples is not None for p in prepared)
+        config = replace(config, optimizer="combined" if count else "random_shooting")
+    return config
+
+
 def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str) -> list[Decision]:
     """The orders: the heuristic's for the heuristic and for items the model does not know,
     the MPC planner's for the rest, all of those in one vectorised call."""
@@ -309,7 +325,9 @@ def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str
             mpc.append(k)
     if mpc:
         with _internal([prepared[k].entry.item for k in mpc], f"the {planner} planner"):
-            plans = plan_orders([item_to_plan(prepared[k]) for k in mpc], runtime.planner_config)
+            plans = plan_orders(
+                [item_to_plan(prepared[k]) for k in mpc], planner_config(runtime, prepared)
+            )
         for k, plan in zip(mpc, plans, strict=True):
             expected = expected_of(prepared[k])
             expected.update({"reward": plan.expected_reward, "sequence": plan.sequence.tolist()})

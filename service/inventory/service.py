@@ -32,6 +32,7 @@ from caldec.service.inventory.ordering import (
     entry_of,
     item_to_plan,
     order_row,
+    planner_config,
     prepare,
     within_bound,
 )
@@ -157,7 +158,7 @@ def evaluate(
     )  # fmt: skip
     unplanned = [p for p in prepared if p.entry.quantity is None]
     planned = {d.prepared.entry.item: d for d in decide(runtime, unplanned, request.planner)}
-    config = runtime.planner_config
+    config = planner_config(runtime, prepared)
     out = []
     for p in prepared:
         e = p.entry

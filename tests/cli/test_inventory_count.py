@@ -67,6 +67,11 @@ def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
     assert resumed.exit_code == 0, resumed.output
     assert len(json.loads((out / "results.json").read_text())) == 6
     assert len(list(out.glob("demand-v*.npz"))) == 1  # the resumed run kept its forecaster
+    assert {r["parameters"]["planner"]["optimizer"] for r in rows} == {"combined"}  # the default
+    unknown = CliRunner().invoke(app, [*args, "--resume", "--optimizer", "annealing"])
+    assert unknown.exit_code == 2 and "--optimizer must be one of" in unknown.output
+    mixed = CliRunner().invoke(app, [*args, "--resume", "--optimizer", "random_shooting"])
+    assert mixed.exit_code == 2 and "holds runs of another --optimizer" in mixed.output
     served = json.loads((out / "demand-v1.json").read_text())["config"]
     assert "Its days ahead:" in (out / "results.md").read_text()
     other_days = {"copula": "independent", "independent": "copula"}[served["scenarios"]]

@@ -124,3 +124,12 @@ def test_caldec_serve_refuses_an_empty_secret_in_one_line(tmp_path: Path) -> Non
         "caldec: error: invalid settings: CALDEC_WEBHOOK_SECRET: "
     ), done.stderr
     assert not (tmp_path / "x.db").exists()  # refused before anything was made
+
+
+def test_the_optimizer_setting_takes_auto_and_every_planner_optimizer() -> None:
+    from typing import get_args
+
+    from caldec.models.inventory.planner import OPTIMIZERS
+
+    allowed = get_args(Settings.model_fields["inventory_optimizer"].annotation)
+    assert allowed == ("auto", *OPTIMIZERS)

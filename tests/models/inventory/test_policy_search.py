@@ -1,9 +1,12 @@
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.stats import poisson
 
+from caldec.models.errors import ModelInputError
 from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
 from caldec.models.inventory.policy_search import policy_path, policy_values
 from caldec.models.inventory.replenishment import Replenishment
@@ -133,9 +136,34 @@ def test_the_combined_plan_is_the_better_of_random_shooting_and_the_policy_searc
     assert plans["random_shooting"][1].expected_reward > plans["policy"][1].expected_reward
 
 
-def test_the_what_if_of_the_combined_plan_replays_it() -> None:
-    config = PlannerConfig(optimizer="combined", n_samples=300)
-    for k, plan in enumerate(plan_orders(_combined_items(), config)):
-        what_if = evaluate_order(_combined_items()[k], float(plan.order), config)
-        np.testing.assert_array_equal(what_if.sequence, plan.sequence)
-        assert -what_if.cost.mean() == pytest.approx(plan.expected_reward, rel=1e-4)
+@pytest.mark.parametrize("seed", range(6))
+def test_the_what_if_of_a_combined_plan_keeps_its_family_and_scores_at_least_the_plan(
+    seed: int,
+) -> None:
+    config = PlannerConfig(optimizer="combined", n_samples=200)
+
+    def items() -> list[ItemToPlan]:
+        rng = np.random.default_rng(seed)
+        means = rng.uniform(1.0, 30.0, size=4)
+        return [
+            ItemToPlan(rng.integers(0, 12, size=3).astype(float), np.full(5, m),
+                       np.full(5, 0.6 * m), np.random.default_rng([seed, k]),
+                       rules=Replenishment(case_pack=int(rng.integers(1, 4))))
+            for k, m in enumerate(means)
+        ]  # fmt: skip
+
+    combined = plan_orders(items(), config)
+    rules = plan_orders(items(), replace(config, optimizer="policy"))
+    shooting = plan_orders(items(), replace(config, optimizer="random_shooting"))
+    for k, plan in enumerate(combined):
+        what_if = evaluate_order(items()[k], float(plan.order), config)
+        if rules[k].expected_reward > shooting[k].expected_reward:  # by the rules: replayed
+            np.testing.assert_array_equal(what_if.sequence, plan.sequence)
+            assert -what_if.cost.mean() == pytest.approx(plan.expected_reward, rel=1e-4)
+        else:  # by a sequence: the plan's own is among the what-if's continuations
+            assert -what_if.cost.mean() >= plan.expected_reward - 1e-3 * abs(plan.expected_reward)
+
+
+def test_an_unknown_optimizer_is_refused() -> None:
+    with pytest.raises(ModelInputError, match="optimizer must be one of"):
+        PlannerConfig(optimizer="auto")  # type: ignore[arg-type]

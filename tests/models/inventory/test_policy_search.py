@@ -1,13 +1,20 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import get_args, get_type_hints
 
 import numpy as np
 import pytest
 from scipy.stats import poisson
 
 from caldec.models.errors import ModelInputError
-from caldec.models.inventory.planner import ItemToPlan, PlannerConfig, heuristic_order, plan_orders
+from caldec.models.inventory.planner import (
+    OPTIMIZERS,
+    ItemToPlan,
+    PlannerConfig,
+    heuristic_order,
+    plan_orders,
+)
 from caldec.models.inventory.policy_search import policy_path, policy_values
 from caldec.models.inventory.replenishment import Replenishment
 from caldec.models.inventory.rollout import rollout_values
@@ -164,6 +171,7 @@ def test_the_what_if_of_a_combined_plan_keeps_its_family_and_scores_at_least_the
             assert -what_if.cost.mean() >= plan.expected_reward - 1e-3 * abs(plan.expected_reward)
 
 
-def test_an_unknown_optimizer_is_refused() -> None:
+def test_an_unknown_optimizer_is_refused_and_the_type_lists_every_known_one() -> None:
     with pytest.raises(ModelInputError, match="optimizer must be one of"):
         PlannerConfig(optimizer="auto")  # type: ignore[arg-type]
+    assert get_args(get_type_hints(PlannerConfig)["optimizer"]) == OPTIMIZERS

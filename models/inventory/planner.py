@@ -187,10 +187,8 @@ def draw_candidates(item: ItemToPlan, demands: FloatArray, config: PlannerConfig
 def plan_orders(
     items: Sequence[ItemToPlan], config: PlannerConfig = PlannerConfig()
 ) -> list[OrderPlan]:
-    """The first order of the best plan for every item, vectorised across items: each item
-    draws its demand samples and then its candidates from its own generator (so an item's plan
-    does not depend on the others in the batch), and items that share a shelf life, lead time
-    and issuing are rolled out in one compiled call.
+    """The first order of the best plan for every item, vectorised across items; each item's
+    draws come from its own generator, so its plan does not depend on the others in the batch.
 
     [ours] ``combined``: an open-loop sequence must suit every scenario at once, a rule reacts to
     each scenario's shelf but orders by one formula; both are policies scored on the same

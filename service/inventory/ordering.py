@@ -12,7 +12,7 @@ import datetime as dt
 import logging
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -301,13 +301,9 @@ def item_to_plan(p: Prepared) -> ItemToPlan:
 
 
 def planner_config(runtime: InventoryRuntime, prepared: Sequence[Prepared]) -> PlannerConfig:
-    """The planner's settings for ``prepared``: ``auto`` resolved by the model that forecast
-    them (a count-gbm model's entries carry their scenarios), not by whichever serves now."""
-    config = runtime.planner_config
-    if runtime.settings.inventory_optimizer == "auto":
-        count = any(p.samples is not None for p in prepared)
-        config = replace(config, optimizer="combined" if count else "random_shooting")
-    return config
+    """The planner's settings for ``prepared``, by the model that forecast them (a count-gbm
+    model's entries carry their scenarios), not by whichever serves now."""
+    return runtime.planner_config_for(any(p.samples is not None for p in prepared))
 
 
 def decide(runtime: InventoryRuntime, prepared: Sequence[Prepared], planner: str) -> list[Decision]:

@@ -47,15 +47,19 @@ class InventoryRuntime:
 
     @property
     def planner_config(self) -> PlannerConfig:
-        """The planner's settings; ``auto`` is the count recipe's ``combined`` search when a
-        count-gbm model serves, else the paper's random shooting (docs/table2/count)."""
+        """The planner's settings for the model serving now (``planner_config_for``)."""
+        with self.lock:
+            recipe = getattr(self.forecaster, "recipe", None)
+        return self.planner_config_for(recipe == COUNT_RECIPE)
+
+    def planner_config_for(self, count_model: bool) -> PlannerConfig:
+        """The planner's settings; ``auto`` is the count recipe's ``combined`` search for a
+        count-gbm model, else the paper's random shooting (docs/table2/count)."""
         from caldec.models.inventory.planner import PlannerConfig
 
         optimizer = self.settings.inventory_optimizer
         if optimizer == "auto":
-            with self.lock:
-                recipe = getattr(self.forecaster, "recipe", None)
-            optimizer = "combined" if recipe == COUNT_RECIPE else "random_shooting"
+            optimizer = "combined" if count_model else "random_shooting"
         return PlannerConfig(
             n_candidates=self.settings.inventory_candidates,
             n_samples=self.settings.inventory_samples,

@@ -19,6 +19,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike
 from scipy.special import gammaln, ndtr, ndtri
 from scipy.stats import nbinom, poisson
@@ -72,6 +73,64 @@ def quantile(u: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
         rf = r[finite]
         out[finite] = nbinom.ppf(q[finite], rf, rf / (rf + m[finite]))
     return np.asarray(np.maximum(out, 0.0), dtype=np.float64)
+
+
+TABLE_CELLS_PER_DRAW = 2  # [ours] a row's CDF is tabulated only where it takes at most this many
+
+
+def _cdf_cells(k: FloatArray, m: FloatArray, r: FloatArray) -> FloatArray:
+    """``P(D <= k)`` elementwise, the Poisson where ``r`` is infinite (``cdf``'s, unclipped)."""
+    finite = np.isfinite(r)
+    out = np.empty(k.shape)
+    out[~finite] = poisson.cdf(k[~finite], m[~finite])
+    rf = r[finite]
+    out[finite] = nbinom.cdf(k[finite], rf, rf / (rf + m[finite]))
+    return out
+
+
+@njit(cache=True)
+def _first_at_least(table: FloatArray, starts: FloatArray, q: FloatArray, out: FloatArray) -> None:
+    """``out[d, s]``: the first cell of row ``d``'s cells ``table[starts[d]:starts[d + 1]]``
+    (non-decreasing) that is at least ``q[d, s]``, or the row's length when none is."""
+    for d in range(q.shape[0]):
+        first, stop = int(starts[d]), int(starts[d + 1])
+        for s in range(q.shape[1]):
+            lo, hi = first, stop
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if table[mid] < q[d, s]:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            out[d, s] = lo - first
+
+
+def quantiles_per_distribution(q: FloatArray, mu: FloatArray, size: FloatArray) -> FloatArray:
+    """``quantile(q[d], mu[d], size[d])`` for each row ``d`` of ``q`` ``(D, S)``, ``mu`` and
+    ``size`` ``(D,)``: the same answers, faster where a row holds many draws.
+
+    [ours] A row's answers lie between the quantiles of its smallest and its largest draw, so
+    its CDF is tabulated on that range once and each draw found in it by bisection (the smallest
+    ``k`` with ``F(k) >= q``, as ``quantile``); a row whose range is wider than
+    ``TABLE_CELLS_PER_DRAW`` cells per draw keeps ``quantile``."""
+    q = np.clip(np.asarray(q, dtype=np.float64), 1e-9, 1 - 1e-9)
+    m, r = _mean(mu).ravel(), np.asarray(size, dtype=np.float64).ravel()
+    ends = quantile(np.stack([q.min(axis=1), q.max(axis=1)], axis=1), m[:, None], r[:, None])
+    width = ends[:, 1] - ends[:, 0] + 1
+    table = width <= TABLE_CELLS_PER_DRAW * q.shape[1]
+    out = np.empty(q.shape)
+    if np.any(~table):
+        out[~table] = quantile(q[~table], m[~table, None], r[~table, None])
+    if np.any(table):
+        lo, n = ends[table, 0], width[table].astype(np.int64)
+        starts = np.concatenate([[0], np.cumsum(n)])
+        row = np.repeat(np.arange(n.size), n)
+        k = lo[row] + (np.arange(starts[-1]) - starts[row])
+        cells = _cdf_cells(k, m[table][row], r[table][row])
+        found = np.empty(q[table].shape)
+        _first_at_least(cells, starts.astype(np.float64), q[table], found)
+        out[table] = np.minimum(lo[:, None] + found, ends[table, 1:])
+    return out
 
 
 def randomized_pit(
@@ -162,15 +221,20 @@ def recalibrated_quantiles(
     and sizes ``(..., H)`` (many forecasts at once: one call per day ahead)."""
     u = np.array(u, dtype=np.float64)
     m = _mean(as_finite_array(mu, "mean"))
+    horizon, n_samples = u.shape[-1], u.shape[-2]
+    lead = np.broadcast_shapes(u.shape[:-2], m.shape[:-1])
+    m = np.broadcast_to(m, lead + (horizon,))
     r = np.broadcast_to(np.asarray(size, dtype=np.float64), m.shape)
-    horizon = u.shape[-1]
+    u = np.array(np.broadcast_to(u, lead + (n_samples, horizon)))
     if recalibrators is not None:
         if len(recalibrators) != horizon:
             raise ModelInputError("one recalibrator (or None) per day ahead")
         for h, recal in enumerate(recalibrators):
             if recal is not None:
                 u[..., h] = recal.inverse(u[..., h].ravel()).reshape(u[..., h].shape)
-    return quantile(u, m[..., None, :], r[..., None, :])
+    rows = np.moveaxis(u, -2, -1).reshape(-1, n_samples)  # one row per forecast and day
+    flat = quantiles_per_distribution(rows, m.ravel(), r.ravel())
+    return np.moveaxis(flat.reshape(lead + (horizon, n_samples)), -1, -2)
 
 
 def sample_paths(

@@ -207,11 +207,8 @@ def plan_orders(
     if config.optimizer == "policy":
         return plan_policies(items, demands, config)
     shooting = _plan_shooting(items, demands, config)
-    if config.optimizer != "combined":
-        return shooting
-    rules = plan_policies(items, demands, config)
-    pairs = zip(shooting, rules, strict=True)
-    return [max(s, r, key=lambda p: p.expected_reward) for s, r in pairs]
+    combined = config.optimizer == "combined"
+    return plan_policies(items, demands, config, shooting) if combined else shooting
 
 
 def _plan_shooting(
@@ -281,13 +278,16 @@ def rule_factors(items: Sequence[ItemToPlan], demands: FloatArray) -> FloatArray
 
 
 def plan_policies(
-    items: Sequence[ItemToPlan], demands: list[FloatArray], config: PlannerConfig
+    items: Sequence[ItemToPlan],
+    demands: list[FloatArray],
+    config: PlannerConfig,
+    keep: Sequence[OrderPlan] | None = None,
 ) -> list[OrderPlan]:
     """[ours] Stage 1: the best order-up-to factor (``rule_factors``); stage 2: the best first
     order with that rule as the continuation, among the rule's own first order and up to
     ``MAX_FIRST_ORDERS`` feasible orders spread over the range (``models.inventory.
-    policy_search``)."""
-    plans: list[OrderPlan | None] = [None] * len(items)
+    policy_search``). Where ``keep[k]`` scores at least the best rule, it is item k's plan."""
+    plans: list[OrderPlan | None] = [None] * len(items) if keep is None else list(keep)
     for (_, _, issuing), members in _groups(items).items():
         its = [items[k] for k in members]
         ds = np.stack([demands[k] for k in members])
@@ -307,6 +307,8 @@ def plan_policies(
         )
         for row, k in enumerate(members):
             best = int(np.argmax(stage2[row]))
+            if keep is not None and stage2[row, best] <= keep[k].expected_reward:
+                continue  # the path below is the slow part: not worked out for a loser
             a0 = float(first[row, best])
             sequence = policy_path(
                 its[row].inventory, its[row].pipeline, means[row], float(factor[row]), a0,
@@ -327,7 +329,6 @@ def _plan_cem(item: ItemToPlan, demands: FloatArray, config: PlannerConfig) -> O
         )[0]  # fmt: skip
         return values
 
-    rules = item.rules
     high = float(rules.level(rules.n_levels(order_range(item, demands, config)) - 1))
     result = cem(
         objective,

@@ -70,3 +70,28 @@ def test_same_seed_same_paths() -> None:
     a = nb.sample_paths([5.0, 6.0], 2.0, 50, np.random.default_rng(9), np.eye(2))
     b = nb.sample_paths([5.0, 6.0], 2.0, 50, np.random.default_rng(9), np.eye(2))
     np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_tabulated_quantiles_equal_scipys_to_the_unit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n, s, h = 60, int(rng.choice([1, 3, 300])), 5
+    mu = np.exp(rng.uniform(np.log(1e-7), np.log(5e4), (n, h)))  # point mass to huge
+    size = np.exp(rng.uniform(np.log(1e-3), np.log(1e4), (n, h)))  # very wide to near-Poisson
+    size[rng.uniform(size=(n, h)) < 0.3] = nb.POISSON
+    u = rng.uniform(size=(n, s, h))
+    u[: n // 4, :, 0] = rng.choice([0.0, 1.0, 1e-12, 1 - 1e-12], size=(n // 4, s))
+    rows = np.moveaxis(u, -2, -1).reshape(-1, s)
+    width = np.ptp(nb.quantile(np.stack([rows.min(1), rows.max(1)], 1), mu.reshape(-1, 1),
+                               size.reshape(-1, 1)), axis=1)  # fmt: skip
+    tabulated = width < nb.TABLE_CELLS_PER_DRAW * s
+    assert tabulated.any() and (~tabulated).any()  # both ways are exercised
+    expected = nb.quantile(u, mu[:, None, :], size[:, None, :])
+    np.testing.assert_array_equal(nb.recalibrated_quantiles(u, mu, size), expected)
+
+
+def test_recalibrated_quantiles_broadcast_one_forecast_over_many_draws() -> None:
+    u = np.random.default_rng(0).uniform(size=(2, 300, 3))
+    mu, size = np.array([4.0, 40.0, 400.0]), np.array([2.0, np.inf, 20.0])
+    expected = nb.quantile(u, mu, size)
+    np.testing.assert_array_equal(nb.recalibrated_quantiles(u, mu, size), expected)

@@ -7,6 +7,7 @@ import sys
 
 import typer
 
+from caldec import __version__
 from caldec.cli import inventory_count  # noqa: F401  (registers import and compare)
 from caldec.cli.bandits import bench_bandit, replay_bandit
 from caldec.cli.data import data_app
@@ -20,6 +21,22 @@ from caldec.service.core.settings import Settings
 app = typer.Typer(help=service_app.info.help, no_args_is_help=True)
 app.registered_commands += service_app.registered_commands
 app.registered_groups += service_app.registered_groups
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"caldec {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _options(
+    version: bool = typer.Option(
+        False, "--version", callback=_print_version, is_eager=True, help="print the version, exit"
+    ),
+) -> None:
+    pass
+
 
 bench_app = typer.Typer(help="Benchmarks run in process.", no_args_is_help=True)
 bench_app.command("bandit")(bench_bandit)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from caldec.cli.common import csv_list, search_dirs
+from caldec.cli.common import csv_list, fail, search_dirs
 
 
 def ope_uci(
@@ -27,8 +27,7 @@ def ope_uci(
     try:
         run_checks(csv_list(datasets), config, search_dirs(data_dir), horizon, resume)
     except CheckFailed as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from exc
+        raise fail(str(exc), 1) from exc
     typer.echo((out / "results.md").read_text())
 
 
@@ -44,9 +43,8 @@ def ope_obd(
 
     folder = find_obd(search_dirs(data_dir))
     if folder is None:
-        typer.echo("error: no obd/ folder with random_all.csv.gz and bts_all.csv.gz found "
-                   "(pass --data-dir)", err=True)  # fmt: skip
-        raise typer.Exit(1)
+        needed = "random_all.csv.gz and bts_all.csv.gz"
+        raise fail(f"no obd/ folder with {needed} found (pass --data-dir)", 1)
     result = run_obd_check(folder, resamples=resamples, seed=seed)
     write(result, out)
     typer.echo((out / "results.md").read_text())

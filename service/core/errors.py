@@ -101,9 +101,28 @@ def error_body(type_: str, detail: str) -> dict[str, str]:
 def _validation_detail(exc: RequestValidationError) -> str:
     parts = []
     for err in exc.errors():
+        if err.get("type") == "json_invalid":  # pydantic's loc is ("body", character)
+            why = (err.get("ctx") or {}).get("error")
+            at = f"at character {err.get('loc', ('body', '?'))[-1]}"
+            parts.append(f"the body is not valid JSON ({at}{f': {why}' if why else ''})")
+            continue
         loc = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
         parts.append(f"{loc or 'body'}: {err.get('msg', 'invalid')}")
     return "; ".join(parts) or "invalid request"
+
+
+def _http_detail(request: Request, exc: StarletteHTTPException) -> str:
+    """The router's bare "Not Found" and "Method Not Allowed", said with the request's method
+    and path (at most 200 characters of it, escaped)."""
+    detail, path = str(exc.detail), repr(request.url.path[:200])
+    if exc.status_code == 404 and detail == "Not Found":
+        return f"no route {request.method} {path}: the routes are listed at /docs"
+    if exc.status_code == 405 and detail == "Method Not Allowed":
+        allowed = (exc.headers or {}).get("Allow")
+        return f"{request.method} is not allowed on {path}" + (
+            f"; allowed: {allowed}" if allowed else ""
+        )
+    return detail
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -125,9 +144,13 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse(error_body("validation_error", _validation_detail(exc)), 422)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http(_: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = "not_found" if exc.status_code == 404 else "http_error"
-        return JSONResponse(error_body(kind, str(exc.detail)), status_code=exc.status_code)
+        return JSONResponse(
+            error_body(kind, _http_detail(request, exc)),
+            status_code=exc.status_code,
+            headers=exc.headers,
+        )
 
     async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:
         # the database went away (or is locked, or the pool is exhausted): nothing was

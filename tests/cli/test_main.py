@@ -22,6 +22,13 @@ def test_caldec_extends_the_service_commands_with_the_experiments() -> None:
     assert _names(app) == SERVICE_COMMANDS | EXPERIMENT_COMMANDS | LOG_COMMANDS
 
 
+def test_caldec_version_prints_the_packages_version() -> None:
+    from caldec import __version__
+
+    result = CliRunner().invoke(app, ["--version"])
+    assert (result.exit_code, result.output) == (0, f"caldec {__version__}\n")
+
+
 def test_every_command_group_answers_help() -> None:
     runner = CliRunner()
     for name in sorted(_names(app)):
@@ -47,3 +54,11 @@ def test_caldec_refit_of_an_unknown_policy_is_a_one_line_error(monkeypatch, tmp_
     assert result.exit_code == 2
     assert "unknown policy 'no-such-policy'" in result.output
     assert "Traceback" not in result.output
+
+
+def test_a_missing_obd_folder_is_the_usual_one_line_error(monkeypatch, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setenv("CALDEC_DATA_DIR", str(tmp_path))
+    result = CliRunner().invoke(app, ["bench", "ope-obd", "--data-dir", str(tmp_path)])
+    assert result.exit_code == 1
+    assert result.output.startswith("caldec: error: no obd/ folder with random_all.csv.gz")
+    assert result.output.count("\n") == 1

@@ -115,9 +115,11 @@ def quantiles_per_distribution(q: FloatArray, mu: FloatArray, size: FloatArray) 
     ``TABLE_CELLS_PER_DRAW`` cells per draw keeps ``quantile``."""
     q = np.clip(np.asarray(q, dtype=np.float64), 1e-9, 1 - 1e-9)
     m, r = _mean(mu).ravel(), np.asarray(size, dtype=np.float64).ravel()
+    if q.size == 0:
+        return np.zeros(q.shape)
     ends = quantile(np.stack([q.min(axis=1), q.max(axis=1)], axis=1), m[:, None], r[:, None])
     width = ends[:, 1] - ends[:, 0] + 1
-    table = width <= TABLE_CELLS_PER_DRAW * q.shape[1]
+    table = (width >= 1) & (width <= TABLE_CELLS_PER_DRAW * q.shape[1])
     out = np.empty(q.shape)
     if np.any(~table):
         out[~table] = quantile(q[~table], m[~table, None], r[~table, None])
@@ -219,9 +221,9 @@ def recalibrated_quantiles(
 ) -> FloatArray:
     """Whole-unit demands ``F_h^-1(R_h^-1(u))`` of uniforms ``u`` ``(..., S, H)`` under means
     and sizes ``(..., H)`` (many forecasts at once: one call per day ahead)."""
-    u = np.array(u, dtype=np.float64)
+    u = np.array(u, dtype=np.float64, ndmin=2)  # a 1-D u is one draw
     m = _mean(as_finite_array(mu, "mean"))
-    horizon, n_samples = u.shape[-1], u.shape[-2]
+    n_samples, horizon = u.shape[-2], np.broadcast_shapes(u.shape[-1:], m.shape[-1:])[0]
     lead = np.broadcast_shapes(u.shape[:-2], m.shape[:-1])
     m = np.broadcast_to(m, lead + (horizon,))
     r = np.broadcast_to(np.asarray(size, dtype=np.float64), m.shape)
@@ -232,7 +234,7 @@ def recalibrated_quantiles(
         for h, recal in enumerate(recalibrators):
             if recal is not None:
                 u[..., h] = recal.inverse(u[..., h].ravel()).reshape(u[..., h].shape)
-    rows = np.moveaxis(u, -2, -1).reshape(-1, n_samples)  # one row per forecast and day
+    rows = np.moveaxis(u, -2, -1).reshape(m.size, n_samples)  # a row per forecast and day
     flat = quantiles_per_distribution(rows, m.ravel(), r.ravel())
     return np.moveaxis(flat.reshape(lead + (horizon, n_samples)), -1, -2)
 

@@ -307,7 +307,7 @@ def plan_policies(
         )
         for row, k in enumerate(members):
             best = int(np.argmax(stage2[row]))
-            if keep is not None and stage2[row, best] <= keep[k].expected_reward:
+            if keep is not None and not stage2[row, best] > keep[k].expected_reward:
                 continue  # the path below is the slow part: not worked out for a loser
             a0 = float(first[row, best])
             sequence = policy_path(

@@ -147,10 +147,13 @@ def policy_values(
 
 
 def warm_up() -> None:
-    """Compile (or load the cached compilation of) both planner kernels now."""
+    """Compile (or load the cached compilation of) both planner kernels and the count
+    scenarios' quantile kernel now."""
+    from caldec.models.inventory.count_distribution import quantiles_per_distribution
     from caldec.models.inventory.rollout import warm_up as rollout_warm_up
 
     rollout_warm_up()
+    quantiles_per_distribution(np.full((1, 2), 0.5), np.ones(1), np.ones(1))
     one = np.ones(1)
     policy_values(
         np.zeros((1, 2)), np.zeros((1, 0)), np.ones((1, 2)), np.ones((1, 2, 2)), one[:, None],

@@ -10,6 +10,7 @@ from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, InterfaceError, OperationalError
 from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from caldec.models.errors import ModelInputError
 from caldec.service.core.metrics import DB_TIMEOUTS
@@ -111,14 +112,27 @@ def _validation_detail(exc: RequestValidationError) -> str:
     return "; ".join(parts) or "invalid request"
 
 
-def _http_detail(request: Request, exc: StarletteHTTPException) -> str:
+METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def _allowed(request: Request) -> str:
+    """Every method some route serves at the request's path (Starlette's 405 names only the
+    first such route's), probed on a fresh scope (routing has written into the request's)."""
+
+    def served(method: str) -> bool:
+        scope = {"type": "http", "path": request.scope["path"], "method": method, "root_path": ""}
+        return any(route.matches(scope)[0] is Match.FULL for route in request.app.router.routes)
+
+    return ", ".join(m for m in METHODS if served(m))
+
+
+def _http_detail(request: Request, exc: StarletteHTTPException, allowed: str | None) -> str:
     """The router's bare "Not Found" and "Method Not Allowed", said with the request's method
     and path (at most 200 characters of it, escaped)."""
     detail, path = str(exc.detail), repr(request.url.path[:200])
     if exc.status_code == 404 and detail == "Not Found":
         return f"no route {request.method} {path}: the routes are listed at /docs"
     if exc.status_code == 405 and detail == "Method Not Allowed":
-        allowed = (exc.headers or {}).get("Allow")
         return f"{request.method} is not allowed on {path}" + (
             f"; allowed: {allowed}" if allowed else ""
         )
@@ -146,10 +160,13 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         kind = "not_found" if exc.status_code == 404 else "http_error"
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed(request) or headers.get("Allow", "")
         return JSONResponse(
-            error_body(kind, _http_detail(request, exc)),
+            error_body(kind, _http_detail(request, exc, headers.get("Allow"))),
             status_code=exc.status_code,
-            headers=exc.headers,
+            headers=headers or None,
         )
 
     async def _database_unavailable(_: Request, exc: Exception) -> JSONResponse:

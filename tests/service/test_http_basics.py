@@ -41,6 +41,14 @@ def test_a_wrong_method_names_the_allowed_ones(client: TestClient) -> None:
     }
 
 
+def test_a_wrong_method_names_the_methods_of_every_route_at_that_path(client: TestClient) -> None:
+    # two routes serve /policies/{name}/evaluations (GET lists, POST starts): both are named
+    r = client.delete("/policies/anything/evaluations")
+    assert r.status_code == 405
+    assert r.headers["allow"] == "GET, POST"
+    assert r.json()["detail"].endswith("; allowed: GET, POST")
+
+
 def test_a_body_that_is_not_json_says_so_and_where(client: TestClient) -> None:
     r = client.post("/choose-arm", content=b'{"policy": "x",')
     assert r.status_code == 422
@@ -50,14 +58,15 @@ def test_a_body_that_is_not_json_says_so_and_where(client: TestClient) -> None:
     assert "property name" in detail
 
 
-def test_head_answers_the_dashboards_pages_without_a_body(client: TestClient) -> None:
+def test_head_answers_the_dashboards_pages_as_get_does(client: TestClient) -> None:
+    # the body itself is dropped by the server (uvicorn), and by this test client, for HEAD
     root = client.head("/", follow_redirects=False)
     assert (root.status_code, root.headers["location"]) == (307, "/ui")
     for path in ("/ui", "/ui/assets/app.js", "/favicon.ico"):
-        r = client.head(path)
+        r, got = client.head(path), client.get(path)
         assert r.status_code == 200, path
-        assert r.content == b""
-        assert int(r.headers["content-length"]) == len(client.get(path).content) > 0
+        assert r.headers["content-type"] == got.headers["content-type"]
+        assert int(r.headers["content-length"]) == len(got.content) > 0
 
 
 def test_the_icon_is_served_without_a_key_and_the_page_links_it(sqlite_url: str) -> None:

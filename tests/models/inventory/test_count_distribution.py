@@ -72,10 +72,11 @@ def test_same_seed_same_paths() -> None:
     np.testing.assert_array_equal(a, b)
 
 
-@pytest.mark.parametrize("seed", range(4))
-def test_tabulated_quantiles_equal_scipys_to_the_unit(seed: int) -> None:
+@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("s", [1, 3, 300])
+def test_tabulated_quantiles_equal_scipys_to_the_unit(seed: int, s: int) -> None:
     rng = np.random.default_rng(seed)
-    n, s, h = 60, int(rng.choice([1, 3, 300])), 5
+    n, h = 60, 5
     mu = np.exp(rng.uniform(np.log(1e-7), np.log(5e4), (n, h)))  # point mass to huge
     size = np.exp(rng.uniform(np.log(1e-3), np.log(1e4), (n, h)))  # very wide to near-Poisson
     size[rng.uniform(size=(n, h)) < 0.3] = nb.POISSON
@@ -85,9 +86,20 @@ def test_tabulated_quantiles_equal_scipys_to_the_unit(seed: int) -> None:
     width = np.ptp(nb.quantile(np.stack([rows.min(1), rows.max(1)], 1), mu.reshape(-1, 1),
                                size.reshape(-1, 1)), axis=1)  # fmt: skip
     tabulated = width < nb.TABLE_CELLS_PER_DRAW * s
-    assert tabulated.any() and (~tabulated).any()  # both ways are exercised
+    assert tabulated.any() and ((~tabulated).any() or s == 1)  # both ways (one draw: a table)
     expected = nb.quantile(u, mu[:, None, :], size[:, None, :])
     np.testing.assert_array_equal(nb.recalibrated_quantiles(u, mu, size), expected)
+
+
+def test_recalibrated_quantiles_keep_the_shapes_scipys_took() -> None:
+    mu, size = np.array([1.0, 5.0, 50.0]), np.array([2.0, np.inf, 3.0])
+    assert nb.recalibrated_quantiles(np.zeros((0, 3)), mu, size).shape == (0, 3)  # no draws
+    one_day = np.random.default_rng(1).uniform(size=(4, 1))  # one column for every day
+    expected = nb.quantile(np.broadcast_to(one_day, (4, 3)), mu, size)
+    np.testing.assert_array_equal(nb.recalibrated_quantiles(one_day, mu, size), expected)
+    np.testing.assert_array_equal(
+        nb.recalibrated_quantiles(np.full(3, 0.5), mu, size), nb.quantile([[0.5] * 3], mu, size)
+    )
 
 
 def test_recalibrated_quantiles_broadcast_one_forecast_over_many_draws() -> None:

@@ -31,22 +31,24 @@ def test_an_unknown_route_is_named_with_its_method_and_escaped_path(client: Test
     }
 
 
-def test_a_wrong_method_names_the_allowed_ones(client: TestClient) -> None:
-    r = client.delete("/choose-arm")
+@pytest.mark.parametrize(
+    ("method", "path", "allowed"),
+    [
+        ("DELETE", "/choose-arm", "POST"),
+        # two routes serve /policies/{name}/evaluations (GET lists, POST starts): both named
+        ("DELETE", "/policies/anything/evaluations", "GET, POST"),
+    ],
+)
+def test_a_wrong_method_names_every_method_served_at_that_path(
+    client: TestClient, method: str, path: str, allowed: str
+) -> None:
+    r = client.request(method, path)
     assert r.status_code == 405
-    assert r.headers["allow"] == "POST"
+    assert r.headers["allow"] == allowed
     assert r.json() == {
         "type": "http_error",
-        "detail": "DELETE is not allowed on '/choose-arm'; allowed: POST",
+        "detail": f"{method} is not allowed on {path!r}; allowed: {allowed}",
     }
-
-
-def test_a_wrong_method_names_the_methods_of_every_route_at_that_path(client: TestClient) -> None:
-    # two routes serve /policies/{name}/evaluations (GET lists, POST starts): both are named
-    r = client.delete("/policies/anything/evaluations")
-    assert r.status_code == 405
-    assert r.headers["allow"] == "GET, POST"
-    assert r.json()["detail"].endswith("; allowed: GET, POST")
 
 
 def test_a_body_that_is_not_json_says_so_and_where(client: TestClient) -> None:

@@ -9,6 +9,9 @@ from typing import TYPE_CHECKING
 import typer
 
 from caldec.cli.common import csv_list, fail, search_dirs
+from caldec.experiments.bandits.policies import POLICIES
+
+REPLAYABLE = sorted(name for name, spec in POLICIES.items() if spec.is_caldec)
 
 if TYPE_CHECKING:
     from caldec.experiments.bandits.policies import PolicySpec
@@ -75,7 +78,9 @@ def exploring(
 
 def replay_bandit(
     dataset: str = typer.Option(..., help="dataset name or CSV/parquet path"),
-    policy: str = typer.Option("callinucb-a1", help="a caldec policy of the bench"),
+    policy: str = typer.Option(
+        "callinucb-a1", help=f"a caldec policy of the bench: {', '.join(REPLAYABLE)}"
+    ),
     url: str = typer.Option("http://127.0.0.1:8000"),
     out: Path = typer.Option(Path("results/replay.json")),
     seed: int = typer.Option(0),
@@ -102,6 +107,8 @@ def replay_bandit(
     from caldec.models.datasets.bandit_tables import load_table
     from caldec.models.datasets.bandit_tasks import SYNTHETIC
 
+    if policy not in REPLAYABLE:
+        raise fail(f"--policy {policy!r} cannot be replayed; choose from {', '.join(REPLAYABLE)}")
     spec = exploring(resolve([policy])[0], exploration, epsilon, temperature)
     table = None if dataset == SYNTHETIC else load_table(dataset, search_dirs(data_dir), label)
     task = make_task(dataset, table, seed, horizon)
@@ -116,8 +123,7 @@ def replay_bandit(
             event_prefix=event_prefix,
         )
     except ReplayError as exc:
-        typer.echo(f"replay failed: {exc}", err=True)
-        raise typer.Exit(1) from exc
+        raise fail(f"replay failed: {exc}", 1) from exc
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     m, local = result["metrics"], result["in_process"]

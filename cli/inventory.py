@@ -248,7 +248,7 @@ def replay_inventory(
             known=known,
         )  # fmt: skip
     except (ReplayError, ArmError) as exc:
-        typer.echo(f"replay failed: {exc}", err=True)
+        typer.echo(f"caldec: error: replay failed: {exc}", err=True)
         if running and runs is not None and runs.done:
             typer.echo(
                 f"{len(runs.done)} finished run(s) are kept in {runs.path}: rerun with --resume",

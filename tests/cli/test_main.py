@@ -62,3 +62,17 @@ def test_a_missing_obd_folder_is_the_usual_one_line_error(monkeypatch, tmp_path)
     assert result.exit_code == 1
     assert result.output.startswith("caldec: error: no obd/ folder with random_all.csv.gz")
     assert result.output.count("\n") == 1
+
+
+def test_replay_bandit_lists_its_policies_and_refuses_another_in_one_line() -> None:
+    from caldec.cli.bandits import REPLAYABLE
+
+    assert {"callinucb-a1", "linucb-a1", "callinucb-holdout"} <= set(REPLAYABLE)
+    assert "mabwiser-linucb" not in REPLAYABLE  # not a caldec policy: nothing to replay
+    runner = CliRunner()
+    shown = " ".join(runner.invoke(app, ["replay", "bandit", "--help"]).output.split())
+    assert "callinucb-holdout" in shown.replace("│ ", "").replace(" │", "")
+    result = runner.invoke(app, ["replay", "bandit", "--dataset", "synthetic", "--policy", "vw"])
+    assert result.exit_code == 2
+    assert result.output.startswith("caldec: error: --policy 'vw' cannot be replayed; choose from")
+    assert result.output.count("\n") == 1

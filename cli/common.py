@@ -25,9 +25,14 @@ def search_dirs(extra: list[Path] | None) -> list[Path]:
     return [*(extra or []), Settings().data_dir]
 
 
+def error_line(message: str) -> str:
+    """``message`` as one ``caldec: error: ...`` line, as ``cli/failures.py`` writes them."""
+    return f"caldec: error: {' '.join(message.split())}"
+
+
 def fail(message: str, code: int = 2) -> typer.Exit:
-    """Exit ``code`` after one line on stderr, as ``cli/failures.py`` writes them."""
-    typer.echo(f"caldec: error: {' '.join(message.split())}", err=True)
+    """Exit ``code`` after ``error_line(message)`` on stderr."""
+    typer.echo(error_line(message), err=True)
     return typer.Exit(code)
 
 

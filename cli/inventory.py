@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from caldec.cli.common import csv_list
+from caldec.cli.common import csv_list, error_line
 
 if TYPE_CHECKING:
     from caldec.models.datasets.favorita import Calendar
@@ -248,7 +248,7 @@ def replay_inventory(
             known=known,
         )  # fmt: skip
     except (ReplayError, ArmError) as exc:
-        typer.echo(f"caldec: error: replay failed: {exc}", err=True)
+        typer.echo(error_line(f"replay failed: {exc}"), err=True)
         if running and runs is not None and runs.done:
             typer.echo(
                 f"{len(runs.done)} finished run(s) are kept in {runs.path}: rerun with --resume",

@@ -26,7 +26,7 @@ from scipy.stats import nbinom, poisson
 
 from caldec.models.calibration.recalibrators import Recalibrator
 from caldec.models.errors import ModelInputError
-from caldec.models.types import FloatArray
+from caldec.models.types import FloatArray, IntArray
 from caldec.models.validation import as_finite_array
 
 POISSON = np.inf  # the size of a Poisson forecast
@@ -50,10 +50,10 @@ def cdf(y: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
     k = np.floor(np.asarray(y, dtype=np.float64))
     k, m, r = np.broadcast_arrays(k, m, r)
     finite = np.isfinite(r)
-    out = np.where(finite, 0.0, poisson.cdf(k, m))
-    if np.any(finite):
-        rf = np.where(finite, r, 1.0)
-        out = np.where(finite, nbinom.cdf(k, rf, rf / (rf + m)), out)
+    out = np.empty(k.shape)  # each element through its own distribution only
+    out[~finite] = poisson.cdf(k[~finite], m[~finite])
+    rf = r[finite]
+    out[finite] = nbinom.cdf(k[finite], rf, rf / (rf + m[finite]))
     return np.asarray(np.where(k < 0, 0.0, out), dtype=np.float64)
 
 
@@ -78,22 +78,12 @@ def quantile(u: ArrayLike, mu: ArrayLike, size: ArrayLike) -> FloatArray:
 TABLE_CELLS_PER_DRAW = 2  # [ours] a row's CDF is tabulated only where it takes at most this many
 
 
-def _cdf_cells(k: FloatArray, m: FloatArray, r: FloatArray) -> FloatArray:
-    """``P(D <= k)`` elementwise, the Poisson where ``r`` is infinite (``cdf``'s, unclipped)."""
-    finite = np.isfinite(r)
-    out = np.empty(k.shape)
-    out[~finite] = poisson.cdf(k[~finite], m[~finite])
-    rf = r[finite]
-    out[finite] = nbinom.cdf(k[finite], rf, rf / (rf + m[finite]))
-    return out
-
-
 @njit(cache=True)
-def _first_at_least(table: FloatArray, starts: FloatArray, q: FloatArray, out: FloatArray) -> None:
+def _first_at_least(table: FloatArray, starts: IntArray, q: FloatArray, out: FloatArray) -> None:
     """``out[d, s]``: the first cell of row ``d``'s cells ``table[starts[d]:starts[d + 1]]``
     (non-decreasing) that is at least ``q[d, s]``, or the row's length when none is."""
     for d in range(q.shape[0]):
-        first, stop = int(starts[d]), int(starts[d + 1])
+        first, stop = starts[d], starts[d + 1]
         for s in range(q.shape[1]):
             lo, hi = first, stop
             while lo < hi:
@@ -128,9 +118,9 @@ def quantiles_per_distribution(q: FloatArray, mu: FloatArray, size: FloatArray) 
         starts = np.concatenate([[0], np.cumsum(n)])
         row = np.repeat(np.arange(n.size), n)
         k = lo[row] + (np.arange(starts[-1]) - starts[row])
-        cells = _cdf_cells(k, m[table][row], r[table][row])
+        cells = cdf(k, m[table][row], r[table][row])
         found = np.empty(q[table].shape)
-        _first_at_least(cells, starts.astype(np.float64), q[table], found)
+        _first_at_least(cells, starts, q[table], found)
         out[table] = np.minimum(lo[:, None] + found, ends[table, 1:])
     return out
 

@@ -45,10 +45,10 @@ def _one_of(flag: str, value: str, allowed: tuple[str, ...]) -> str:
     return value
 
 
-def _optimizer(value: str) -> str:
+def _optimizer(value: str, flag: str = "--optimizer") -> str:
     from caldec.models.inventory.planner import OPTIMIZERS
 
-    return _one_of("--optimizer", value, OPTIMIZERS)
+    return _one_of(flag, value, OPTIMIZERS)
 
 
 def _scenarios(value: str) -> str:

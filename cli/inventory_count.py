@@ -106,6 +106,11 @@ def inventory_compare(
         "same scenarios, the better plan; the server's for a count-gbm model), random_shooting "
         "(the paper's), cem or policy (the rules alone)",
     ),
+    choice_optimizer: str = typer.Option(
+        "random_shooting",
+        help="the search the held-out choice of the distribution and the days ahead plays "
+        "(random_shooting, the paper's; combined, the server's; cem; policy)",
+    ),
     train_start: str = TRAIN_START,
     train_end: str = TRAIN_END,
     test_start: str = TEST_START,
@@ -147,6 +152,7 @@ def inventory_compare(
         typer.echo(f"--by must be store or item, not {by!r}", err=True)
         raise typer.Exit(2)
     planner = PlannerConfig(optimizer=_optimizer(optimizer))  # type: ignore[arg-type]
+    choice_optimizer = _optimizer(choice_optimizer, "--choice-optimizer")
     out.mkdir(parents=True, exist_ok=True)
     log = out / "runs.jsonl"
     if log.exists() and not resume:
@@ -165,11 +171,19 @@ def inventory_compare(
                     err=True,
                 )
                 raise typer.Exit(2)
+        if model.config.choice_optimizer != choice_optimizer:
+            typer.echo(
+                f"{artifacts[-1]} chose with {model.config.choice_optimizer}, not "
+                f"{choice_optimizer}: choose another --out",
+                err=True,
+            )
+            raise typer.Exit(2)
         typer.echo(f"resuming with {artifacts[-1]}")
     else:
         config = cf.CountModelConfig(
             n_trees=trees, seed=seed, level_window=level_window,
             distribution=distribution, scenarios=scenarios,
+            choice_optimizer=choice_optimizer,
         )  # fmt: skip
         model = cf.train_count_forecaster(panel, known, config, calendar)
         typer.echo(f"wrote {count_artifact.save(model, out)}")

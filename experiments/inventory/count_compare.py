@@ -119,9 +119,11 @@ def _choice(forecast: dict[str, Any]) -> list[str]:
     rewards = ", ".join(f"{k} {v:,.0f}" for k, v in check["rewards"].items())
     how = ", chosen by" if len(check["rewards"]) > 1 else " (fixed); for it,"
     played_with = check.get("played_with", "copula")  # artifacts from before: the copula
+    search = check.get("optimizer", "random_shooting")  # artifacts from before: the paper's
+    planner = "the paper's planner's" if search == "random_shooting" else f"the {search} search's"
     lines = [
         "",
-        f"Served distribution: **{check['chosen']}**{how} the paper's planner's reward on the "
+        f"Served distribution: **{check['chosen']}**{how} {planner} reward on the "
         f"newest {check['days']} calibration days x {check['series']} series (days ahead "
         f"drawn as {played_with}): {rewards}.",
     ]

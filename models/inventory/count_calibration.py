@@ -171,7 +171,7 @@ def _choose(
         )  # fmt: skip
         return Candidate(held_out(sizes[name]), recal, corr)
 
-    planner = PlannerConfig(horizon=config.horizon)
+    planner = PlannerConfig(horizon=config.horizon, optimizer=config.choice_optimizer)
     mu_out, demand = held_out(mu), held_out(target)[..., 0]
     first = scenarios[0]  # a fixed value, or the copula (SCENARIOS[0]) when both are played
     fitted = {name: candidate(name) for name in names}
@@ -179,6 +179,7 @@ def _choose(
         mu_out, {n: c.drawn(first) for n, c in fitted.items()}, demand, config.seed, planner
     )
     report["played_with"] = first  # the days ahead the distributions were played with
+    report["optimizer"] = planner.optimizer  # the search they were played with
     if len(scenarios) == 1:
         return chosen, first, report
     played = {first: report["rewards"][chosen]}

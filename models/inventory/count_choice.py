@@ -7,7 +7,8 @@ predicts per forecast (``negbin``), a negative binomial with one size per day ah
 (``negbin-constant``), or the mean model's own Poisson (``poisson``). Held-out scores and the
 planner disagree about them (docs/table2/count: on tuna the log score prefers ``negbin`` and the
 planner ``poisson``), and the planner's reward is what a store is paid, so ``auto`` plays the
-paper's planner (random shooting, ``PAPER_RULES``) with each candidate on the newest
+paper's planner (random shooting, or the search ``choice_optimizer`` names; ``PAPER_RULES``)
+with each candidate on the newest
 ``check_fraction`` of the calibration days, every candidate fit on the older days only
 (``count_calibration``), over the same demand and the same store draws, and keeps the one that
 earns most (ties: the first). The choice is made for that planner: a server run with another

@@ -48,6 +48,7 @@ from caldec.models.inventory.count_features import CATEGORICAL, HISTORY, NAMES, 
 from caldec.models.inventory.count_level import level_factors
 from caldec.models.inventory.features import item_scale
 from caldec.models.inventory.forecaster import calendar_of, series_index_of
+from caldec.models.inventory.planner import PlannerConfig
 from caldec.models.types import FloatArray
 
 RECIPE = "count-gbm"
@@ -77,15 +78,19 @@ class CountModelConfig:
     # [ours] the scenarios' days ahead: copula (the measured correlation of the errors),
     # independent, or auto (chosen with the distribution, ``count_choice``)
     scenarios: str = "auto"
+    # [ours] the MPC search the held-out choices play (``count_choice``): the paper's random
+    # shooting; ``combined`` (the server's) measured +0.3% on synthetic, within noise (docs)
+    choice_optimizer: str = "random_shooting"
 
 
 def config_from(stored: dict[str, Any]) -> CountModelConfig:
     """The configuration an artifact stored, read as it was trained: artifacts from before
-    ``relative``, ``yearly``, ``level_window``, ``distribution`` or ``scenarios`` lack them
-    (off, on, 0, the negative binomial and the copula)."""
+    ``relative``, ``yearly``, ``level_window``, ``distribution``, ``scenarios`` or
+    ``choice_optimizer`` lack them (off, on, 0, the negative binomial, the copula and random
+    shooting)."""
     old = {
         "relative": False, "yearly": True, "level_window": 0, "distribution": "negbin",
-        "scenarios": "copula",
+        "scenarios": "copula", "choice_optimizer": "random_shooting",
     }  # fmt: skip
     return CountModelConfig(**{**old, **stored})
 
@@ -315,6 +320,7 @@ def train_count_forecaster(
         raise ModelInputError(
             f"scenarios must be auto or one of {', '.join(SCENARIOS)}, not {config.scenarios!r}"
         )
+    PlannerConfig(optimizer=config.choice_optimizer)  # type: ignore[arg-type]  # before training
     dates, horizon = panel.dates, config.horizon
     train_days = np.asarray(
         (dates >= pd.Timestamp(calendar.train_start)) & (dates <= pd.Timestamp(calendar.train_end))

@@ -81,6 +81,28 @@ def test_compare_writes_results_and_resumes(tmp_path: Path) -> None:
         assert refused.exit_code == 2 and f"serves {served[flag[2:]]}, not {value}" in (
             refused.output
         )
+    assert served["choice_optimizer"] == "random_shooting"  # the default
+    refused = CliRunner().invoke(app, [*args, "--resume", "--choice-optimizer", "combined"])
+    assert refused.exit_code == 2 and "chose with random_shooting, not combined" in refused.output
+
+
+def test_compare_can_make_the_held_out_choice_with_the_server_s_search(tmp_path: Path) -> None:
+    data = tmp_path / "data"
+    write(SynthConfig(n_items=2, n_stores=1, start="2014-01-01", end="2015-03-31", seed=5), data)
+    out = tmp_path / "out"
+    args = ["inventory", "compare", "--data", str(data), "--out", str(out), "--items", "2",
+            "--seeds", "1", "--arms", "heuristic", "--trees", "20",
+            "--choice-optimizer", "combined", "--train-start", "2014-01-01",
+            "--train-end", "2014-12-31", "--test-start", "2015-01-01",
+            "--test-end", "2015-02-28"]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    meta = json.loads((out / "demand-v1.json").read_text())
+    assert meta["config"]["choice_optimizer"] == "combined"
+    check = meta["metrics"]["distribution_check"]
+    assert check["optimizer"] == "combined" and check["chosen"] in check["rewards"]
+    bad = CliRunner().invoke(app, [*args, "--choice-optimizer", "annealing"])
+    assert bad.exit_code == 2 and "--choice-optimizer must be one of" in bad.output
 
 
 def test_train_with_the_count_recipe_writes_an_artifact_that_says_so(tmp_path: Path) -> None:

@@ -249,7 +249,7 @@ def test_on_well_specified_demand_the_planner_chooses_a_negative_binomial(
     check = model.metrics["distribution_check"]
     assert set(check["rewards"]) == {"negbin", "negbin-constant", "poisson"}
     assert check["chosen"] == max(check["rewards"], key=check["rewards"].get)
-    assert check["chosen"] != "poisson"
+    assert check["chosen"] != "poisson" and check["optimizer"] == "random_shooting"
     assert model.config.distribution == check["chosen"] == model.metrics["distribution"]
     assert check["days"] >= 10 and check["series"] == len(trained["panel"].items)
 
@@ -342,6 +342,7 @@ def test_an_artifact_from_before_the_choice_serves_the_negative_binomial() -> No
     assert cf.config_from({"horizon": 5}).distribution == "negbin"
     assert cf.config_from({"horizon": 5}).scenarios == "copula"  # before the days' choice
     assert cf.config_from({"distribution": "poisson"}).distribution == "poisson"
+    assert cf.config_from({}).choice_optimizer == "random_shooting"
 
 
 def test_an_unknown_distribution_is_refused_before_training(trained: dict[str, Any]) -> None:
@@ -353,6 +354,9 @@ def test_an_unknown_distribution_is_refused_before_training(trained: dict[str, A
         cf.train_count_forecaster(
             trained["panel"], trained["known"], cf.CountModelConfig(scenarios="linked"), CALENDAR
         )
+    with pytest.raises(ModelInputError, match="optimizer must be one of"):
+        config = cf.CountModelConfig(choice_optimizer="annealing")
+        cf.train_count_forecaster(trained["panel"], trained["known"], config, CALENDAR)
 
 
 def test_the_choice_plays_each_held_out_day_s_own_demand(trained: dict[str, Any]) -> None:

@@ -61,9 +61,12 @@ def serve(
 
     settings = Settings()
     _require_schema(settings)
+    settings = settings.model_copy(
+        update={"host": host or settings.host, "port": port or settings.port}
+    )
     options = {
-        "host": host or settings.host,
-        "port": port or settings.port,
+        "host": settings.host,
+        "port": settings.port,
         "log_level": settings.log_level,
         "log_config": None,  # uvicorn logs through caldec's handler (service/core/logs.py)
         **uvicorn_options(settings),  # connection cap and header deadline (connections.py)
@@ -74,6 +77,7 @@ def serve(
     if settings.database_url.startswith("sqlite") and sqlite_file(settings.database_url) is None:
         typer.echo("--workers needs a database file or PostgreSQL, not in-memory SQLite", err=True)
         raise typer.Exit(2)
+    os.environ.update(CALDEC_HOST=settings.host, CALDEC_PORT=str(settings.port))  # the workers'
     made = None
     if not os.environ.get("PROMETHEUS_MULTIPROC_DIR"):  # /metrics adds up every worker's counts
         made = tempfile.mkdtemp(prefix="caldec-metrics-")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -29,6 +30,8 @@ from caldec.service.core.worker import Worker
 from caldec.service.events import router as events_router
 from caldec.service.inventory import startup as inventory
 from caldec.service.migrate import schema_problem
+
+_log = logging.getLogger("caldec")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -93,6 +96,8 @@ async def _lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
     gc.freeze()
     worker.start()
     _each(parts, "after_start")
+    url = f"http://{settings.host}:{settings.port}"
+    _log.info("caldec is serving: the dashboard at %s/ui, the API docs at %s/docs", url, url)
     try:
         yield
     finally:

@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 import tomllib
+import zipfile
 from pathlib import Path
 
 import pytest
@@ -143,10 +144,31 @@ def test_the_package_list_names_every_package_folder() -> None:
     for folder in ("models", "service", "experiments", "migrations", "cli"):
         assert mapped[f"caldec.{folder}"] == folder
         assert (ROOT / "caldec" / folder).resolve() == (ROOT / folder).resolve()
-        for init in (ROOT / folder).rglob("__init__.py"):
-            parts = init.parent.relative_to(ROOT).parts
-            on_disk.add(".".join(("caldec", *parts)))
+        for path in (ROOT / folder).rglob("*"):  # code and data folders alike (setuptools
+            if path.is_file() and "__pycache__" not in path.parts:  # warns of an unlisted one)
+                on_disk.add(".".join(("caldec", *path.parent.relative_to(ROOT).parts)))
     assert set(config["packages"]) == on_disk
+
+
+def test_the_wheel_builds_without_warnings_and_carries_the_data_files(tmp_path: Path) -> None:
+    built = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w",
+         str(tmp_path), str(ROOT)],
+        capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    output = built.stdout + built.stderr
+    for warning in ("BuildBackendWarning", "SetuptoolsDeprecationWarning", "would be ignored"):
+        assert warning not in output, output
+    (wheel,) = tmp_path.glob("caldec-*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        names = set(archive.namelist())
+    data = [
+        "caldec/service/dashboard/index.html", "caldec/service/dashboard/app.js",
+        "caldec/service/dashboard/favicon.svg", "caldec/migrations/script.py.mako",
+        "caldec/migrations/versions/0001_initial.py",
+        "caldec/experiments/mbrl/assets/cartpole_swingup.xml",
+    ]  # fmt: skip
+    assert [name for name in data if name not in names] == []
 
 
 def test_no_code_imports_the_folders_by_their_old_top_level_names() -> None:

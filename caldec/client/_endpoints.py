@@ -219,6 +219,11 @@ class Endpoints:
         return (yield from self._json(Call("POST", f"/policies/{_name(name)}/refit")))
 
     @endpoint
+    def refits(self, name: str) -> Steps[list[JSON]]:
+        """Every stored refit attempt of the policy, accepted or rejected, the newest first."""
+        return (yield from self._pages(f"/policies/{_name(name)}/refits", {}))
+
+    @endpoint
     def rollback(self, name: str, version: int) -> Steps[JSON]:
         path = f"/policies/{_name(name)}/rollback"
         return (yield from self._json(Call("POST", path, json={"version": version})))
@@ -337,18 +342,63 @@ class Endpoints:
 
     # --------------------------------------------------------------- inventory
     @endpoint
-    def order(self, /, **body: Any) -> Steps[JSON]:
-        # a repeated order event id is a 409 (not the stored answer): retried only when it
-        # cannot have reached the server
-        body = {**body, "event_id": body.get("event_id") or new_event_id()}
+    def order(
+        self,
+        /,
+        item: str,
+        inventory: list[float],
+        date: str,
+        *,
+        store: str | None = None,
+        planner: str | None = None,
+        event_id: str | None = None,
+        **state: Any,
+    ) -> Steps[JSON]:
+        """One item's order for ``date`` (ISO) from its shelf ``inventory`` (units by days
+        left); ``state`` takes the rest of ``POST /order``'s body (``pipeline``, ``history``,
+        ``parameters``, ``promotion``, ``price``, ...). Retried only when it cannot have
+        reached the server (a repeated order event id is a 409, not the stored answer)."""
+        body = without_none(
+            item=item, inventory=inventory, date=date, store=store, planner=planner,
+            event_id=event_id or new_event_id(), **state,
+        )  # fmt: skip
         return (yield from self._json(Call("POST", "/order", json=body)))
 
     @endpoint
-    def orders(self, /, **body: Any) -> Steps[JSON]:
+    def orders(
+        self,
+        /,
+        date: str,
+        items: list[dict[str, Any]],
+        *,
+        store: str | None = None,
+        planner: str | None = None,
+        event_id: str | None = None,
+        parameters: dict[str, Any] | None = None,
+    ) -> Steps[JSON]:
+        """Every item of one store-day (``items``: each ``POST /order``'s item fields), one
+        answer per item."""
+        body = without_none(
+            date=date, items=items, store=store, planner=planner, event_id=event_id,
+            parameters=parameters,
+        )  # fmt: skip
         return (yield from self._json(Call("POST", "/orders", json=body)))
 
     @endpoint
-    def evaluate_orders(self, /, **body: Any) -> Steps[JSON]:
+    def evaluate_orders(
+        self,
+        /,
+        date: str,
+        items: list[dict[str, Any]],
+        *,
+        store: str | None = None,
+        planner: str | None = None,
+        parameters: dict[str, Any] | None = None,
+    ) -> Steps[JSON]:
+        """What each item's order (or its ``quantity``) is expected to do; logs nothing."""
+        body = without_none(
+            date=date, items=items, store=store, planner=planner, parameters=parameters
+        )
         call = Call("POST", "/orders/evaluate", json=body, idempotent=True)  # logs nothing
         return (yield from self._json(call))
 

@@ -116,6 +116,9 @@ class ConnectionFailed(CaldecError):
     def __init__(self, url: str, reason: str) -> None:
         super().__init__(0, "connection_failed", f"no answer from {url}: {reason}")
 
+    def __str__(self) -> str:  # no status to show: the server never answered
+        return f"connection_failed: {self.detail}"
+
 
 _BY_STATUS: dict[int, type[CaldecError]] = {
     401: Unauthorized,

@@ -16,7 +16,8 @@ from caldec.models.bandits.serving import ServedPolicy
 class CalibrationWindow:
     """The calibration points logged so far (what the server keeps in its decision log)."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep: int | None = None) -> None:
+        self.keep = keep  # [ours] at least the newest ``keep`` points are kept (None: all)
         self.event: list[str] = []
         self.arm: list[int] = []
         self.x: list[Any] = []
@@ -31,6 +32,9 @@ class CalibrationWindow:
         self.reward.append(reward)
         self.mean.append(mean)
         self.fstd.append(fstd)
+        if self.keep is not None and len(self.event) > 2 * self.keep:  # amortized trimming
+            for points in (self.event, self.arm, self.x, self.reward, self.mean, self.fstd):
+                del points[: len(points) - self.keep]
 
     def log(self, policy: ServedPolicy) -> CalibrationLog:
         """The newest ``calibration_window`` points, as the server's refit reads them."""

@@ -8,7 +8,9 @@
    measures it on held-out events.
 4. An accepted candidate is stored as a new model version (the copied regression state at that
    log position plus the recalibrator) and swapped into the serving model atomically.
-Any failure leaves the serving model as it was.
+Every refit that fits a candidate, accepted or rejected, is stored as a refit attempt (``GET
+/policies/{name}/refits``) with its before/after calibration. Any failure leaves the serving
+model as it was.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from caldec.models.bandits.refit import CalibrationLog, RefitNotPossible, RefitO
 from caldec.service.bandits import blobs, repository, versions
 from caldec.service.bandits.metrics import REFIT_SECONDS, REFITS
 from caldec.service.bandits.runtime import PolicyRuntime, load_runtime
+from caldec.service.bandits.tables import RefitAttemptRow
 from caldec.service.core.db import session_scope
 from caldec.service.core.errors import NotFound, RefitUnavailable
 
@@ -35,8 +38,25 @@ log = logging.getLogger("caldec.refit")
 @dataclass(frozen=True)
 class RefitResult:
     accepted: bool
-    model_version: int
+    model_version: int  # the version serving after the refit: the one it stored, or the kept one
     metrics: dict[str, Any]
+
+    @property
+    def detail(self) -> str:
+        """What the refit did, in words."""
+        before = self.metrics.get("calibration_error_serving")
+        after = self.metrics.get("calibration_error_candidate")
+        errors = f"held-out calibration error {_number(before)} -> {_number(after)}"
+        if self.accepted:
+            return f"accepted ({errors}): stored and serving as version {self.model_version}"
+        return (
+            f"rejected ({errors}, not better than the serving recalibrator): "
+            f"version {self.model_version} keeps serving"
+        )
+
+
+def _number(value: Any) -> str:
+    return f"{value:.4f}" if isinstance(value, int | float) else "n/a"
 
 
 def calibration_log(
@@ -151,9 +171,30 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
     metrics["seconds"] = round(time.perf_counter() - started, 4)
     if not outcome.accepted:
         log.warning("refit of %s rejected: %s", runtime.name, metrics)
+        with session_scope(factory) as session:
+            _record(session, runtime, False, runtime.version, position, n_calibration, metrics)
+            session.commit()
         _tried(runtime, n_calibration)
         return RefitResult(False, runtime.version, metrics)
     return _store_and_swap(factory, runtime, snapshot, outcome, metrics, position, n_calibration)
+
+
+def _record(
+    session: Session,
+    runtime: PolicyRuntime,
+    accepted: bool,
+    version: int,
+    position: int,
+    n_calibration: int,
+    metrics: dict[str, Any],
+) -> None:
+    """Add one refit attempt to ``session`` (the caller commits)."""
+    session.add(
+        RefitAttemptRow(
+            policy_id=runtime.policy_id, accepted=accepted, model_version=version,
+            log_position=position, n_calibration=n_calibration, metrics=metrics,
+        )
+    )  # fmt: skip
 
 
 def _tried(runtime: PolicyRuntime, n_calibration: int) -> None:
@@ -178,6 +219,9 @@ def _store_and_swap(
             raise versions.StaleVersion(
                 f"an arm of {runtime.name!r} was added during the refit; the next refit has it"
             )
+        # the attempt commits with its version (add_version numbers it the served one's next,
+        # or refuses and rolls both back)
+        _record(session, runtime, True, runtime.version + 1, position, n_calibration, metrics)
         number = versions.add_version(
             session,
             runtime,

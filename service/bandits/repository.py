@@ -166,10 +166,13 @@ def mark_settled(session: Session, decision_ids: Sequence[int]) -> None:
     )
 
 
-def counts(session: Session, policy_id: int) -> dict[str, int]:
-    decisions = session.scalar(
-        select(func.count()).select_from(DecisionRow).where(DecisionRow.policy_id == policy_id)
-    )
+def counts(session: Session, policy_id: int) -> dict[str, Any]:
+    """The policy's logged decisions (and when the newest was made) and its rewards by split."""
+    decisions, newest = session.execute(
+        select(func.count(), func.max(DecisionRow.created_at))
+        .select_from(DecisionRow)
+        .where(DecisionRow.policy_id == policy_id)
+    ).one()
     quarantined = RewardRow.quarantined.is_not(None)
     by_split = session.execute(
         select(DecisionRow.is_calibration, quarantined, func.count())
@@ -187,6 +190,7 @@ def counts(session: Session, policy_id: int) -> dict[str, int]:
             split[bool(held_out)] = int(n)
     return {
         "decisions": int(decisions or 0),
+        "last_decision_at": newest,
         "held_out": split.get(True, 0),
         "in_sample": split.get(False, 0),
         "quarantined": bad,

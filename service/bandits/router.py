@@ -19,6 +19,7 @@ from caldec.service.bandits.schemas import (
     ModelVersionOut,
     PolicyCreate,
     PolicyOut,
+    RefitAttemptOut,
     RefitOut,
     RewardRequest,
     RewardResponse,
@@ -188,8 +189,24 @@ def refit_policy(
         policy=name,
         accepted=result.accepted,
         model_version=result.model_version,
+        detail=result.detail,
         metrics=result.metrics,
     )
+
+
+@router.get("/policies/{name}/refits", response_model=list[RefitAttemptOut], tags=["policies"])
+def get_refits(
+    name: PolicyName, page: PageDep, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+) -> list[RefitAttemptOut]:
+    """A page of the policy's refit attempts, accepted or rejected, the newest first, each with
+    the version serving after it and the held-out calibration error before and of the
+    candidate (cursor paging as for ``GET /policies``)."""
+    check_policy(key, _known_name(name))
+    attempts, cursor = service.list_refits(
+        factory, registry, name, after=page.after, limit=page.size
+    )
+    page.follow(cursor)
+    return attempts
 
 
 @router.post(

@@ -309,6 +309,7 @@ class PolicyOut(BaseModel):
     counts: PolicyCounts
     calibration: dict[str, Any] | None
     created_at: UtcDatetime
+    last_decision_at: UtcDatetime | None = None  # the newest logged decision (None: none yet)
 
 
 class ModelVersionOut(BaseModel):
@@ -323,5 +324,21 @@ class ModelVersionOut(BaseModel):
 class RefitOut(BaseModel):
     policy: str
     accepted: bool
-    model_version: int
+    model_version: int  # serving after the refit: the version it stored, or the one kept
+    detail: str  # what the refit did, in words
     metrics: dict[str, Any]
+
+
+class RefitAttemptOut(BaseModel):
+    """A stored refit attempt; ``calibration_error_before`` is the serving recalibrator's
+    held-out error, ``calibration_error_candidate`` the candidate's (lower is better)."""
+
+    id: int
+    accepted: bool
+    model_version: int
+    log_position: int
+    n_calibration: int
+    calibration_error_before: float | None
+    calibration_error_candidate: float | None
+    metrics: dict[str, Any]
+    created_at: UtcDatetime

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import orjson
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -29,8 +30,9 @@ from caldec.service.bandits.schemas import (
     PolicyCounts,
     PolicyCreate,
     PolicyOut,
+    RefitAttemptOut,
 )
-from caldec.service.bandits.tables import PolicyRow
+from caldec.service.bandits.tables import PolicyRow, RefitAttemptRow
 from caldec.service.core.db import new_event_id, session_scope, utcnow
 from caldec.service.core.errors import (
     Conflict,
@@ -163,6 +165,7 @@ def describe_policy(session: Session, registry: Registry, policy: PolicyRow) -> 
         ),
         calibration=None if latest is None else {"model_version": latest.version, **latest.metrics},
         created_at=policy.created_at,
+        last_decision_at=counts["last_decision_at"],
     )
 
 
@@ -221,6 +224,38 @@ def list_versions(
         )
         out = [ModelVersionOut.model_validate(v, from_attributes=True) for v in rows]
         return out, cursor
+
+
+def list_refits(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    *,
+    after: int = 0,
+    limit: int = 100,
+) -> tuple[list[RefitAttemptOut], int | None]:
+    """A page of a policy's refit attempts, the newest first (``after``: below that id)."""
+    runtime = get_runtime(registry, name)
+    where = [RefitAttemptRow.policy_id == runtime.policy_id]
+    if after > 0:
+        where.append(RefitAttemptRow.id < after)
+    query = select(RefitAttemptRow).where(*where).order_by(RefitAttemptRow.id.desc())
+    with session_scope(factory) as session:
+        rows, cursor = _page(session.scalars(query.limit(limit + 1)).all(), limit, "id")
+        return [
+            RefitAttemptOut(
+                id=r.id,
+                accepted=r.accepted,
+                model_version=r.model_version,
+                log_position=r.log_position,
+                n_calibration=r.n_calibration,
+                calibration_error_before=r.metrics.get("calibration_error_serving"),
+                calibration_error_candidate=r.metrics.get("calibration_error_candidate"),
+                metrics=r.metrics,
+                created_at=r.created_at,
+            )  # fmt: skip
+            for r in rows
+        ], cursor
 
 
 def request_sha(request: ChooseArmRequest) -> str:

@@ -147,6 +147,23 @@ class ModelVersionRow(Base):
     blob_version: Mapped[int | None] = mapped_column(Integer, nullable=True, default=None)
 
 
+class RefitAttemptRow(Base):
+    """One refit that fit a candidate recalibrator, accepted or not: the version serving after
+    it (the one it stored, or the one kept), where in the log it read, and its metrics (the
+    held-out calibration error before and after, the reliability curves)."""
+
+    __tablename__ = "refit_attempts"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    policy_id: Mapped[int] = mapped_column(ForeignKey("policies.id"), index=True)
+    accepted: Mapped[bool] = mapped_column(Boolean)
+    model_version: Mapped[int] = mapped_column(Integer)
+    log_position: Mapped[int] = mapped_column(BigIntKey, default=0)
+    n_calibration: Mapped[int] = mapped_column(Integer, default=0)
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
 class EvaluationRow(Base):
     """An offline evaluation of candidate settings on a policy's log (``POST
     /policies/{name}/evaluations``): queued, running, done or failed, with its result."""

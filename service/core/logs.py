@@ -1,4 +1,5 @@
-"""Logging set-up: one JSON object per line (``CALDEC_LOG_FORMAT=json``, the default) or text.
+"""Logging set-up: one JSON object per line (``CALDEC_LOG_FORMAT=json``) or text (``text``;
+``auto``, the default, is text on a terminal and JSON otherwise).
 
 A JSON line holds ``ts`` (UTC, ISO 8601), ``level``, ``logger``, ``message`` and any
 ``extra={...}`` fields the caller passed, plus ``exc`` with the traceback when there is one.
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 from datetime import UTC, datetime
 from typing import Any
 
@@ -33,8 +35,11 @@ class JsonFormatter(logging.Formatter):
 
 
 def configure_logging(level: str, fmt: str = "json") -> None:
-    """Route the root logger (and uvicorn's) to one stderr handler in ``fmt``."""
+    """Route the root logger (and uvicorn's) to one stderr handler in ``fmt`` (``auto``: text
+    when stderr is a terminal, a person reading it; JSON otherwise)."""
     handler = logging.StreamHandler()
+    if fmt == "auto":
+        fmt = "text" if sys.stderr.isatty() else "json"
     if fmt == "json":
         handler.setFormatter(JsonFormatter())
     else:

@@ -60,8 +60,10 @@ class Settings(BaseSettings):
         default="info",
         description="Least severe level logged: `debug`, `info`, `warning` or `error`.",
     )
-    log_format: Literal["json", "text"] = Field(
-        default="json", description="`json`: one JSON object per line; `text`: for humans."
+    log_format: Literal["auto", "json", "text"] = Field(
+        default="auto",
+        description="`json`: one JSON object per line; `text`: for humans; `auto`: text on a "
+        "terminal, JSON otherwise (a container, a pipe, a file).",
     )
 
     auth: Literal["open", "keys"] = Field(

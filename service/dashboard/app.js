@@ -16,7 +16,10 @@ async function request(path, options = {}) {
   const response = await fetch(path, { ...options, headers });
   let body = null;
   try { body = await response.json(); } catch (e) { body = null; }
-  if (response.status === 401) status("this server needs an API key (keys mode): enter one above");
+  if (response.status === 401) {
+    document.getElementById("key-form").hidden = false;
+    status("this server needs an API key (keys mode): enter one above");
+  }
   if (!response.ok || body === null) {
     const error = new Error((body && body.detail) || response.statusText || "not JSON");
     error.status = response.status;
@@ -57,11 +60,23 @@ function empty(svg, text) {
   svg.replaceChildren(el("text", { x: 240, y: 110, "text-anchor": "middle", class: "empty" }, text));
 }
 
-// series: [{name, points: [[x, y], ...]}]; x numeric; labels(x) for the axis
-function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, dots = false } = {}) {
+// the x values to label: every distinct one when there are few (so that no tick names a
+// version or a bucket that is not there), else three spread over the range; no label twice
+function xTicks(xs, labels) {
+  const distinct = [...new Set(xs)].sort((a, b) => a - b);
+  const x0 = distinct[0], x1 = distinct[distinct.length - 1];
+  const ticks = distinct.length <= 6 ? distinct : [x0, (x0 + x1) / 2, x1];
+  const seen = new Set();
+  return ticks.filter((x) => !seen.has(labels(x)) && seen.add(labels(x)));
+}
+
+// series: [{name, points: [[x, y], ...]}]; x numeric; labels(x) for the axis; xTitle and
+// yTitle name the axes; note (if any) is written under the plot
+function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, dots = false,
+                                  xTitle = "", yTitle = "" } = {}) {
   const points = series.flatMap((s) => s.points).filter((p) => p[1] !== null);
   if (!points.length) return empty(svg, "nothing in this range yet");
-  const W = 480, H = 220, L = 48, R = 24, T = 10, B = 40;
+  const W = 480, H = 220, L = 56, R = 24, T = 10, B = 52;
   const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
   let x0 = Math.min(...xs), x1 = Math.max(...xs);
   let y0 = yMin ?? Math.min(0, ...ys), y1 = yMax ?? Math.max(...ys);
@@ -75,22 +90,30 @@ function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, do
   for (const y of [y0, (y0 + y1) / 2, y1]) {
     svg.append(el("text", { x: L - 4, y: sy(y) + 4, "text-anchor": "end" }, fmt(y)));
   }
-  for (const x of [x0, (x0 + x1) / 2, x1]) {
-    svg.append(el("text", { x: sx(x), y: H - B + 14, "text-anchor": "middle" }, labels(x)));
+  for (const x of xTicks(xs, labels)) {
+    svg.append(el("text", { x: sx(x), y: H - B + 14, "text-anchor": "middle", class: "tick" },
+                  labels(x)));
   }
+  if (xTitle) svg.append(el("text", { x: (L + W - R) / 2, y: H - B + 28, "text-anchor": "middle",
+                                      class: "axis-title" }, xTitle));
+  if (yTitle) svg.append(el("text", { x: 12, y: (T + H - B) / 2, "text-anchor": "middle",
+                                      class: "axis-title",
+                                      transform: `rotate(-90 12 ${(T + H - B) / 2})` }, yTitle));
   if (diagonal) {
     svg.append(el("line", { x1: sx(x0), y1: sy(x0), x2: sx(x1), y2: sy(x1), class: "axis",
                             "stroke-dasharray": "4 3" }));
   }
   series.forEach((s, i) => {
     const color = s.color || COLORS[i % COLORS.length];
-    const d = s.points.filter((p) => p[1] !== null)
+    const shown = s.points.filter((p) => p[1] !== null);
+    const d = shown
       .map((p, j) => (j ? "L" : "M") + sx(p[0]).toFixed(1) + " " + sy(p[1]).toFixed(1)).join(" ");
     // every other series dashed, so that two equal series both show
     if (d) svg.append(el("path", { d, fill: "none", stroke: color, "stroke-width": 2,
                                    "stroke-dasharray": i % 2 ? "6 4" : "none",
                                    class: "series", "data-name": s.name }));
-    if (dots) for (const p of s.points) if (p[1] !== null) {
+    // a lone point draws no line: mark it, whatever the chart's dots
+    if (dots || shown.length === 1) for (const p of shown) {
       svg.append(el("circle", { cx: sx(p[0]), cy: sy(p[1]), r: 3, fill: color }));
     }
     svg.append(el("rect", { x: L + 8 + i * 110, y: H - 14, width: 10, height: 10, fill: color }));
@@ -138,8 +161,14 @@ async function loadPolicies() {
     row.addEventListener("click", () => selectPolicy(p.name));
     body.append(row);
   }
-  if (!state.policy && policies.length) await selectPolicy(policies[0].name);
+  if (!state.policy && policies.length) await selectPolicy(busiest(policies).name);
   document.body.dataset.policies = String(policies.length);
+}
+
+// the policy with the most recent decision (the first listed when none has any)
+function busiest(policies) {
+  const newest = (p) => (p.last_decision_at ? Date.parse(p.last_decision_at) : -Infinity);
+  return policies.reduce((best, p) => (newest(p) > newest(best) ? p : best), policies[0]);
 }
 
 async function selectPolicy(name) {
@@ -165,29 +194,37 @@ async function loadPolicy() {
   const name = encodeURIComponent(state.policy);
   const [span, bucket] = document.getElementById("range").value.split(":");
   const from = new Date(Date.now() - Number(span) * 1000).toISOString();
-  const [policy, stats, newest, pending] = await Promise.all([
+  const [policy, stats, newest, pending, refits] = await Promise.all([
     api(`/policies/${name}`),
     api(`/policies/${name}/stats?bucket=${bucket}&from=${encodeURIComponent(from)}`),
     request(`/policies/${name}/versions?order=desc&limit=100`),
     api(`/policies/${name}/pending`),
+    api(`/policies/${name}/refits?limit=20`),
   ]);
   state.current = policy.model_version;
   drawStats(stats);
   drawVersions([...newest.body].reverse(), newest.next !== null);
   drawPending(pending);
+  drawRefits(refits);
   document.body.dataset.loaded = state.policy;
 }
 
 function drawStats(stats) {
   const t = (b) => Date.parse(b.start);
   const labels = timeLabel(stats.bucket_seconds);
+  const used = stats.buckets.filter((b) => b.decisions > 0).length;
+  document.getElementById("stats-note").textContent = used === 1
+    ? "Every decision in range falls in one time bucket: a shorter range (per minute) shows more."
+    : "";
+  const time = stats.bucket_seconds >= 86400 ? "day (UTC)" : "time (UTC)";
   lineChart(document.getElementById("chart-decisions"), [
     { name: "decisions", points: stats.buckets.map((b) => [t(b), b.decisions]) },
     { name: "rewarded", points: stats.buckets.map((b) => [t(b), b.rewarded]) },
-  ], { labels, yMin: 0 });
+  ], { labels, yMin: 0, xTitle: time, yTitle: "per bucket" });
   lineChart(document.getElementById("chart-reward"), [
-    { name: "mean reward", points: stats.buckets.map((b) => [t(b), b.reward_mean]) },
-  ], { labels, dots: true });
+    { name: "this policy", points: stats.buckets.map((b) => [t(b), b.reward_mean]) },
+    { name: "uniform", points: stats.buckets.map((b) => [t(b), uniformReward(b)]) },
+  ], { labels, dots: true, xTitle: time, yTitle: "mean reward" });
   const totals = {};
   for (const b of stats.buckets) for (const [arm, c] of Object.entries(b.by_arm)) {
     totals[arm] = (totals[arm] || 0) + c.decisions;
@@ -197,6 +234,15 @@ function drawStats(stats) {
     name: arm, value: totals[arm] || 0,
     label: all ? `${(100 * (totals[arm] || 0) / all).toFixed(1)}% (${totals[arm] || 0})` : "",
   })));
+}
+
+// the uniform baseline of a bucket: the arms' mean rewards averaged (what picking arms at random
+// would earn were each arm's reward the same whatever the context); null unless every arm of
+// the bucket was rewarded
+function uniformReward(bucket) {
+  const arms = Object.values(bucket.by_arm);
+  if (!arms.length || arms.some((c) => !c.rewarded)) return null;
+  return arms.reduce((sum, c) => sum + c.reward_sum / c.rewarded, 0) / arms.length;
 }
 
 function drawReliability(version) {
@@ -216,7 +262,9 @@ function drawReliability(version) {
                     points: r[kind].forecast.map((p, i) => [p, r[kind].observed[i]]) });
     }
   }
-  lineChart(svg, series, { yMin: 0, yMax: 1, diagonal: true, dots: true });
+  lineChart(svg, series, { yMin: 0, yMax: 1, diagonal: true, dots: true,
+                           xTitle: r.expected ? "forecast quantile level" : "forecast probability",
+                           yTitle: r.expected ? "observed share below" : "observed frequency" });
 }
 
 function drawVersions(versions, more) {
@@ -227,7 +275,8 @@ function drawVersions(versions, more) {
   lineChart(document.getElementById("chart-calibration"), [
     { name: "before", points: refits.map((v) => [v.version, v.metrics.calibration_error_before]) },
     { name: "after", points: refits.map((v) => [v.version, v.metrics.calibration_error_after]) },
-  ], { labels: (x) => "v" + Math.round(x), yMin: 0, dots: true });
+  ], { labels: (x) => "v" + x, yMin: 0, dots: true, xTitle: "version (refits)",
+       yTitle: "calibration error" });
   drawReliability(refits.length ? refits[refits.length - 1] : null);
   const body = document.querySelector("#versions tbody");
   body.replaceChildren();
@@ -256,6 +305,32 @@ function drawVersions(versions, more) {
       action.append(button);
     }
     row.append(action);
+    body.append(row);
+  }
+}
+
+function drawRefits(attempts) {
+  const body = document.querySelector("#refits tbody");
+  body.replaceChildren();
+  if (!attempts.length) {
+    const row = document.createElement("tr");
+    const cell = document.createElement("td");
+    cell.colSpan = 6;
+    cell.textContent = "none yet: a refit needs logged rewards (POST /policies/{name}/refit)";
+    row.append(cell);
+    body.append(row);
+  }
+  for (const a of attempts) {
+    const row = document.createElement("tr");
+    row.className = a.accepted ? "accepted" : "rejected";
+    const cells = [a.created_at.slice(0, 19).replace("T", " "), a.accepted ? "accepted" : "rejected",
+                   "v" + a.model_version, fmt(a.calibration_error_before),
+                   fmt(a.calibration_error_candidate), a.log_position];
+    for (const value of cells) {
+      const cell = document.createElement("td");
+      cell.textContent = value;
+      row.append(cell);
+    }
     body.append(row);
   }
 }
@@ -309,9 +384,13 @@ async function loadInventory() {
     points: rows.filter((r) => r.planner === planner).map((r) => [t(r), r[field]]),
   }));
   const labels = timeLabel(86400);
-  lineChart(document.getElementById("chart-waste"), series("waste_percent"), { labels, yMin: 0 });
-  lineChart(document.getElementById("chart-stockout"), series("stockout_percent"), { labels, yMin: 0 });
-  lineChart(document.getElementById("chart-inventory-reward"), series("reward"), { labels });
+  const day = "day (UTC)";
+  lineChart(document.getElementById("chart-waste"), series("waste_percent"),
+            { labels, yMin: 0, xTitle: day, yTitle: "waste %" });
+  lineChart(document.getElementById("chart-stockout"), series("stockout_percent"),
+            { labels, yMin: 0, xTitle: day, yTitle: "stock-out %" });
+  lineChart(document.getElementById("chart-inventory-reward"), series("reward"),
+            { labels, xTitle: day, yTitle: "reward (units)" });
   document.body.dataset.inventory = String(rows.length);
 }
 
@@ -339,4 +418,5 @@ document.getElementById("show-archived").addEventListener("change", () => loadAl
 document.getElementById("range").addEventListener("change", showPolicy);
 document.getElementById("refresh").addEventListener("click", () => loadAll());
 document.getElementById("key").value = key();
+document.getElementById("key-form").hidden = !key();  // open mode needs none; a 401 shows it
 loadAll();

@@ -30,6 +30,14 @@ def start(app: FastAPI, shared: Shared) -> DomainStart:
         if missing_extra(exc) is None:
             raise
         log.warning("the stored demand model is not served: %s", needs_extra_message(exc))
+    if inventory.forecaster is None:
+        log.info("no demand model yet: /order answers 409 until one is registered (README)")
+    else:
+        recipe = getattr(inventory.forecaster, "recipe", "paper")
+        search = inventory.planner_config.optimizer
+        log.info(
+            "serving demand model v%s (recipe %s, search %s)", inventory.version, recipe, search
+        )
     if inventory.forecaster is not None:  # compile the planner now, not on the first order
         from caldec.models.inventory.policy_search import warm_up
 

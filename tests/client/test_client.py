@@ -48,6 +48,10 @@ def test_the_client_drives_a_policy_from_creation_to_rollback(live: Live) -> Non
             d = caldec.choose_arm("c1", context=[0.1 * i, 1.0])
             caldec.reward(d.event_id, float(i % 3))
         assert caldec.get_policy("c1")["counts"]["rewards"] == 21
+        refit = caldec.refit("c1")  # 21 rewards: enough to fit a candidate, whatever its fate
+        (attempt,) = caldec.refits("c1")
+        assert attempt["accepted"] == refit["accepted"] and refit["detail"]
+        assert attempt["model_version"] == refit["model_version"]
         stats = caldec.stats("c1", bucket="minute")
         assert sum(b["decisions"] for b in stats["buckets"]) == 21  # the replay logs none
         rows = list(caldec.log("c1", format="obp"))
@@ -76,6 +80,24 @@ def test_the_client_raises_typed_errors(live: Live) -> None:
             caldec.event("no-such-event")
     with Client(live.base) as unsigned, pytest.raises(Unauthorized):
         unsigned.reward("whatever", 1.0)
+
+
+def test_the_client_sends_typed_order_bodies_the_server_accepts(live: Live) -> None:
+    """The order methods' bodies pass the server's validation (this server has no demand
+    model, so a valid order is 409 no_demand_model, an invalid one 422)."""
+    shelf = {"item": "milk", "inventory": [3.0, 0.0, 0.0], "history": [5.0] * 14}
+    with Client(live.base) as caldec:
+        with pytest.raises(Conflict) as single:
+            caldec.order("milk", [3.0, 0.0, 0.0], "2026-12-21", pipeline=[], history=[5.0] * 14)
+        with pytest.raises(Conflict) as batch:
+            caldec.orders("2026-12-21", [shelf], store="s1", parameters={"lead_time": 1})
+        with pytest.raises(Conflict) as whatif:
+            caldec.evaluate_orders("2026-12-21", [{**shelf, "quantity": 4}])
+        for answer in (single, batch, whatif):
+            assert answer.value.type == "no_demand_model", answer.value.detail
+        with pytest.raises(InvalidInput) as bad:
+            caldec.order("milk", [3.0], "2026-13-40")
+        assert "date" in bad.value.detail
 
 
 def test_the_client_lists_every_policy_across_pages(live: Live) -> None:
@@ -151,9 +173,11 @@ def test_a_server_that_never_answers_is_connection_failed_after_the_retries() ->
     waits: list[float] = []
     url = f"http://127.0.0.1:{_free_port()}"
     caldec = Client(url, retries=3, backoff=0.5, sleep=waits.append)
-    with caldec, pytest.raises(ConnectionFailed):
+    with caldec, pytest.raises(ConnectionFailed) as failed:
         caldec.choose_arm("p", context=[0.0])
     assert waits == [0.5, 1.0, 2.0]
+    assert str(failed.value).startswith(f"connection_failed: no answer from {url}")
+    assert failed.value.status == 0 and failed.value.type == "connection_failed"
 
 
 def test_every_endpoint_is_a_method_of_each_client_blocking_or_awaited() -> None:
@@ -173,3 +197,14 @@ def test_every_endpoint_is_a_method_of_each_client_blocking_or_awaited() -> None
     fake.get_policy.assert_called_once_with("p")
     with pytest.raises(TypeError):
         fake.get_policy("p", "extra")
+
+
+def test_the_readme_lists_every_client_method_and_no_other() -> None:
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    table = readme.split("Its methods, one per endpoint", 1)[1].split("\n\n", 2)[1]
+    listed = set(re.findall(r"`([a-z_]+)[(`]", table))
+    public = {n for n in dir(Client) if not n.startswith("_") and callable(getattr(Client, n))}
+    assert listed == public - {"close"}

@@ -22,6 +22,7 @@ TABLES = {
     "sales_outcomes",
     "api_keys",
     "reward_messages",
+    "refit_attempts",
     "alembic_version",
 }
 

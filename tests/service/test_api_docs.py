@@ -25,3 +25,11 @@ def test_the_docs_pages_load_only_assets_the_server_serves(client: TestClient) -
     assert js.headers["content-type"].startswith("text/javascript") and b"SwaggerUI" in js.content
     assert client.get("/openapi.json").json()["info"]["title"] == "caldec"
     assert client.get("/docs/assets/nope.js").status_code == 404
+
+
+def test_redoc_s_attribution_logo_is_served_here_not_by_its_cdn(client: TestClient) -> None:
+    bundle = client.get("/docs/assets/redoc.standalone.js").content
+    assert b"cdn.redoc.ly" not in bundle and b"/docs/assets/redocly-logo.svg" in bundle
+    assert b"https://" not in bundle.split(b"redocly logo", 1)[1][:200]  # the img's own src
+    logo = client.get("/docs/assets/redocly-logo.svg")
+    assert logo.status_code == 200 and logo.headers["content-type"].startswith("image/svg+xml")

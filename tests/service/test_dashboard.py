@@ -167,6 +167,10 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
     artifact, panel = _demand_model(tmp_path)
     base, proc, _ = _serve(tmp_path, CALDEC_INVENTORY_MODEL=str(artifact), **INVENTORY_ENV)
     try:
+        quiet = {"name": "quiet", "algorithm": "linucb", "arms": ["x", "y"], "n_features": 1}
+        assert httpx.post(f"{base}/policies", json=quiet).status_code == 201  # listed first
+        one = {"policy": "quiet", "context": [0.5]}
+        assert httpx.post(f"{base}/choose-arm", json=one).status_code == 200  # before banner's
         _seed(base)
         _orders(base, panel, range(len(panel.dates) - 12, len(panel.dates) - 2))
         assert httpx.get(f"{base}/", follow_redirects=False).headers["location"] == "/ui"
@@ -176,7 +180,9 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
         names = [
             e.text for e in browser.find_elements("css selector", "#policies tbody td:first-child")
         ]
-        assert names == ["banner"]
+        assert names == ["quiet", "banner"]
+        # it opens on the policy with the most recent decision, not the first listed
+        assert browser.execute_script("return document.body.dataset.loaded") == "banner"
         for chart in ("chart-decisions", "chart-reward", "chart-reliability", "chart-calibration"):
             assert _paths(browser, chart) >= 1, chart
         # decisions and rewarded: both drawn, 600 of each in the last 24 hours
@@ -189,12 +195,30 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
         shares = [e.text for e in browser.find_elements("css selector", "#chart-arms text")][1::2]
         assert sum(float(s.split("%")[0]) for s in shares) == pytest.approx(100, abs=0.2)
         assert browser.find_element("id", "reliability-version").text == "2"
+        # every chart names its axes; the version chart labels only versions that exist
+        for chart in ("chart-decisions", "chart-reward", "chart-reliability", "chart-calibration"):
+            titles = browser.find_elements("css selector", f"#{chart} text.axis-title")
+            assert len(titles) == 2 and all(t.text for t in titles), chart
+        ticks = [e.text for e in browser.find_elements("css selector", "#chart-calibration .tick")]
+        assert ticks == ["v2"]
+        drawn = browser.execute_script(
+            "return [...document.querySelectorAll('#chart-reward path.series')]"
+            ".map(p => p.dataset.name)")  # fmt: skip
+        assert drawn == ["this policy", "uniform"]  # one bucket each, a dot each
+        assert len(browser.find_elements("css selector", "#chart-reward circle")) == 2
+        refits = browser.find_elements("css selector", "#refits tbody tr")
+        assert [r.get_attribute("class") for r in refits] == ["accepted"]
+        assert "v2" in refits[0].text
+        assert "one time bucket" in browser.find_element("id", "stats-note").text
+        assert not browser.find_element("id", "key-form").is_displayed()  # open mode: no key box
         assert "none" in browser.find_element("id", "pending").text  # no reward window
         # the inventory KPIs: one daily series per planner in each chart
         _wait(browser, lambda: browser.execute_script("return document.body.dataset.inventory"),
               "the inventory KPIs")  # fmt: skip
         for chart in ("chart-waste", "chart-stockout", "chart-inventory-reward"):
             assert _paths(browser, chart) == 2, chart
+            titles = browser.find_elements("css selector", f"#{chart} text.axis-title")
+            assert len(titles) == 2 and all(t.text for t in titles), chart
         kpis = httpx.get(f"{base}/inventory/kpis?by_day=true").json()
         assert len(kpis) == 2 * 10  # ten days, two planners
         _screenshot(browser, "policy.png")
@@ -217,6 +241,20 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
         )
         assert set(origins) <= {base}
         _screenshot(browser, "rolled-back.png")
+        # the API docs too, rendered: ReDoc and Swagger UI load nothing from elsewhere
+        for page, rendered in (("/redoc", ".api-content"), ("/docs", ".opblock")):
+            browser.get(f"{base}{page}")
+            _wait(
+                browser,
+                lambda r=rendered: browser.execute_script(  # type: ignore[misc]
+                    f"return document.querySelectorAll('{r}').length"
+                ),
+                f"{page} to render",
+            )
+            origins = browser.execute_script(
+                "return performance.getEntriesByType('resource').map(e => new URL(e.name).origin)"
+            )
+            assert origins and set(origins) <= {base}, (page, origins)
     finally:
         _stop(proc)
 
@@ -236,6 +274,7 @@ def test_in_keys_mode_the_dashboard_shows_nothing_until_a_key_is_entered(
         browser.get(f"{base}/ui")
         _wait(browser, lambda: "needs an API key" in browser.find_element("id", "status").text,
               "the key prompt")  # fmt: skip
+        assert browser.find_element("id", "key-form").is_displayed()
         assert browser.find_elements("css selector", "#policies tbody tr") == []
         assert browser.find_element("id", "policy-section").get_attribute("hidden") is not None
         _screenshot(browser, "keys-mode.png")

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import sys
 
 import numpy as np
 import pytest
@@ -11,7 +13,7 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 from sqlalchemy import create_engine, text
 
-from caldec.service.core.logs import JsonFormatter
+from caldec.service.core.logs import JsonFormatter, configure_logging
 from tests.service.bandits.test_api import create
 from tests.service.bandits.test_refit_api import _miscalibrated_stream
 
@@ -107,3 +109,31 @@ def test_json_log_lines_carry_level_logger_message_and_extras() -> None:
     line = json.loads(JsonFormatter().format(record))
     assert line["level"] == "warning" and line["logger"] == "caldec.refit"
     assert line["message"] == "refit m" and line["policy"] == "m" and line["ts"].endswith("+00:00")
+
+
+class _Stream(io.StringIO):
+    def __init__(self, tty: bool) -> None:
+        super().__init__()
+        self.tty = tty
+
+    def isatty(self) -> bool:
+        return self.tty
+
+
+@pytest.mark.parametrize("tty", [True, False])
+def test_auto_logs_are_text_on_a_terminal_and_json_otherwise(
+    tty: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    stream = _Stream(tty)
+    monkeypatch.setattr(sys, "stderr", stream)
+    try:
+        configure_logging("info", "auto")
+        logging.getLogger("caldec").info("caldec is serving: %s", "here")
+    finally:
+        monkeypatch.undo()
+        configure_logging("info", "json")  # a handler on the real stderr again
+    line = stream.getvalue().strip().splitlines()[-1]
+    if tty:
+        assert line.endswith("INFO caldec: caldec is serving: here") and not line.startswith("{")
+    else:
+        assert json.loads(line)["message"] == "caldec is serving: here"

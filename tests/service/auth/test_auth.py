@@ -74,6 +74,12 @@ def test_keys_and_scopes(locked) -> None:
     listed = client.get("/policies", headers=_auth(keys["only_a"])).json()
     assert [p["name"] for p in listed] == ["a"]
     assert client.get("/policies/b", headers=_auth(keys["only_a"])).status_code == 403
+    other, unused = (client.get(f"/policies/{n}/refits", headers=_auth(keys["only_a"]))
+                     for n in ("b", "nobody"))  # fmt: skip
+    assert other.status_code == unused.status_code == 403
+    assert other.json() == unused.json() | {"detail": other.json()["detail"]}
+    assert other.json()["detail"].replace("'b'", "'nobody'") == unused.json()["detail"]
+    assert client.get("/policies/a/refits", headers=_auth(keys["only_a"])).json() == []
     # feedback needs the feedback scope and a signature; restricted keys only for their policy
     reward = {"event_id": ok.json()["event_id"], "reward": 1.0}
     assert _signed_post(client, "/webhooks/reward", reward, keys["decide"]).status_code == 403

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from fastapi.testclient import TestClient
 
+from caldec.models.calibration.split import in_evaluation_part
 from tests.service.bandits.test_api import ARMS, D, assert_error, choose, create
 
 
@@ -16,7 +17,8 @@ def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0
     events = []
     for i in range(n):
         x = rng.normal(size=D)
-        out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{i}")
+        event_id = f"{policy}-{i}" if seed == 0 else f"{policy}-{seed}-{i}"
+        out = choose(client, policy, [float(v) for v in x], event_id=event_id)
         arm = ARMS.index(out["arm"])
         events.append(
             {"event_id": out["event_id"], "reward": float(x @ theta[arm] + 0.5 * rng.normal())}
@@ -65,3 +67,60 @@ def test_prequential_policies_train_on_every_reward_and_refit_from_logged_scores
     assert counts["training_rewards"] == 300 and counts["calibration_rewards"] == 300
     refit = client.post("/policies/pre/refit").json()
     assert refit["metrics"]["n_fit"] + refit["metrics"]["n_eval"] == 300
+
+
+def _stream_a_candidate_loses_on(client: TestClient, policy: str, n: int) -> None:
+    """Rewards that make a refit's candidate worse than the identity it would replace, by
+    construction: the events of the recalibrator's fit part (the policy's split, seed 0 and
+    the default evaluation fraction 0.25) are nearly noiseless, so the candidate narrows
+    every forecast; those it is measured on have unit noise, which the unrecalibrated
+    forecast (unit noise, ``estimate_noise`` off) describes."""
+    rng = np.random.default_rng(1)
+    theta = rng.normal(size=(len(ARMS), D))
+    events = []
+    for i in range(n):
+        x = rng.normal(size=D)
+        out = choose(client, policy, [float(v) for v in x], event_id=f"{policy}-{i}")
+        noise = 1.0 if in_evaluation_part("0", out["event_id"], 0.25) else 0.01
+        reward = float(x @ theta[ARMS.index(out["arm"])] + noise * rng.normal())
+        events.append({"event_id": out["event_id"], "reward": reward})
+    for start in range(0, n, 200):
+        response = client.post("/webhooks/reward", json={"events": events[start : start + 200]})
+        assert response.status_code == 200, response.text
+
+
+def test_every_refit_attempt_accepted_or_rejected_is_stored_and_listed_newest_first(
+    client: TestClient,
+) -> None:
+    create(client, "tried", estimate_noise=False, refit_every_n=10**6)
+    assert client.get("/policies/tried/refits").json() == []
+    _miscalibrated_stream(client, "tried", 400)
+    first = client.post("/policies/tried/refit").json()
+    assert first["accepted"] and first["model_version"] == 2
+    assert first["detail"].startswith("accepted (held-out calibration error ")
+    assert first["detail"].endswith("stored and serving as version 2")
+    create(client, "kept", estimate_noise=False, refit_every_n=10**6)
+    _stream_a_candidate_loses_on(client, "kept", 400)
+    second = client.post("/policies/kept/refit").json()
+    assert not second["accepted"] and second["model_version"] == 1, second
+    assert second["detail"].startswith("rejected (held-out calibration error ")
+    assert second["detail"].endswith("version 1 keeps serving")
+    (kept,) = client.get("/policies/kept/refits").json()
+    assert not kept["accepted"] and kept["model_version"] == 1
+    assert kept["calibration_error_before"] == second["metrics"]["calibration_error_serving"]
+    assert kept["calibration_error_candidate"] == second["metrics"]["calibration_error_candidate"]
+    assert [v["reason"] for v in client.get("/policies/kept/versions").json()] == ["initial"]
+    _miscalibrated_stream(client, "tried", 200, seed=3)
+    again = client.post("/policies/tried/refit").json()
+    listed = client.get("/policies/tried/refits").json()
+    assert [a["accepted"] for a in listed] == [again["accepted"], True]
+    assert listed[0]["id"] > listed[1]["id"] and listed[1]["model_version"] == 2
+    assert listed[1]["metrics"] == first["metrics"]
+    assert listed[0]["log_position"] > listed[1]["log_position"]
+    page = client.get("/policies/tried/refits?limit=1")
+    assert [a["id"] for a in page.json()] == [listed[0]["id"]]
+    after = page.headers["x-next-cursor"]
+    assert [a["id"] for a in client.get(f"/policies/tried/refits?after={after}").json()] == [
+        listed[1]["id"]
+    ]
+    assert_error(client.get("/policies/nobody/refits"), 404, "not_found")

@@ -1,0 +1,152 @@
+"""LinUCB with hybrid linear models (models/bandits/hybrid.py): known answers first."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from caldec.models.bandits.hybrid import HybridConfig, HybridLinUCB
+from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
+from caldec.models.errors import ModelInputError
+
+D, M = 3, 2
+
+
+def _joint_ridge(policy: HybridLinUCB, rows: list[tuple[int, np.ndarray, float]], ridge: float):
+    """The joint ridge regression over [z_a; one-hot(a) (x) x], solved directly."""
+    k, n_arms = D * M, policy.n_arms
+
+    def design(arm: int, x: np.ndarray) -> np.ndarray:
+        own = np.zeros(n_arms * D)
+        own[arm * D : (arm + 1) * D] = x
+        return np.concatenate([policy.shared_rows(x)[arm], own])
+
+    X = np.array([design(a, x) for a, x, _ in rows])
+    r = np.array([reward for _, _, reward in rows])
+    precision = X.T @ X + ridge * np.eye(k + n_arms * D)
+    solution = np.linalg.solve(precision, X.T @ r)
+    return solution[:k], solution[k:].reshape(n_arms, D), np.linalg.inv(precision), design
+
+
+def _stream(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    features = rng.normal(size=(4, M))
+    shared = rng.normal(size=(D, M))
+    own = 0.3 * rng.normal(size=(4, D))
+    rows = []
+    for _ in range(n):
+        x = rng.normal(size=D)
+        arm = int(rng.integers(4))
+        mean = x @ shared @ features[arm] + x @ own[arm]
+        rows.append((arm, x, float(mean + 0.1 * rng.normal())))
+    return features, rows
+
+
+@pytest.mark.parametrize("ridge", [1.0, 0.3])
+def test_the_updates_give_the_joint_ridge_regression_and_its_posterior(ridge: float) -> None:
+    """Algorithm 2's block elimination is the joint ridge fit: the same beta and thetas, and
+    each forecast's leverage is [z; x]'s quadratic form in the joint posterior's inverse."""
+    features, rows = _stream(200)
+    policy = HybridLinUCB(HybridConfig(D, M, alpha=1.0, ridge=ridge), features)
+    for arm, x, reward in rows:
+        policy.update(arm, x, reward)
+    beta, theta, covariance, design = _joint_ridge(policy, rows, ridge)
+    np.testing.assert_allclose(policy.beta, beta, atol=1e-9)
+    np.testing.assert_allclose(policy.theta, theta, atol=1e-9)
+    x = np.array([0.5, -1.0, 2.0])
+    mean, std = policy.predict(x)
+    for arm in range(4):
+        row = design(arm, x)
+        assert mean[arm] == pytest.approx(row @ np.concatenate([beta, theta.ravel()]), abs=1e-9)
+        assert std[arm] == pytest.approx(np.sqrt(row @ covariance @ row), rel=1e-9)
+
+
+def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() -> None:
+    """A known bilinear truth, r = x^T W w_a: after rewards of twenty arms, a new arm's
+    forecast from its features alone is near x^T W w_new; a disjoint arm knows nothing. (With
+    few arms the ridge splits the truth between the shared part and the arms' own parts, which
+    can each fit it: the shared part pays once for every arm, so it carries more the more arms
+    share it.)"""
+    rng = np.random.default_rng(1)
+    shared = rng.normal(size=(D, M))
+    features = rng.normal(size=(20, M))
+    policy = HybridLinUCB(HybridConfig(D, M, alpha=1.0), features)
+    for _ in range(3000):
+        x, arm = rng.normal(size=D), int(rng.integers(20))
+        policy.update(arm, x, float(x @ shared @ features[arm] + 0.1 * rng.normal()))
+    new_features = np.array([0.7, -0.4])
+    new = policy.add_arm(new_features)
+    contexts = rng.normal(size=(50, D))
+    truth = contexts @ shared @ new_features
+    forecast = np.array([policy.predict(x)[0][new] for x in contexts])
+    assert np.sqrt(np.mean((forecast - truth) ** 2)) < 0.2 * np.sqrt(np.mean(truth**2))
+    disjoint = LinUCB(LinUCBConfig(n_arms=1, n_features=D, alpha=1.0))
+    assert np.all(disjoint.predict(contexts[0])[0] == 0.0)  # what a disjoint new arm knows
+    # its bound is narrower than a fresh arm's with no shared knowledge, wider than the known arms'
+    _, std = policy.predict(contexts[0])
+    assert std[new] > std[:20].max()
+    assert std[new] < np.sqrt(contexts[0] @ contexts[0] * (1 + np.sum(new_features**2)))
+
+
+def test_new_arm_features_change_later_scores_and_keep_what_was_learned() -> None:
+    features, rows = _stream(100)
+    policy = HybridLinUCB(HybridConfig(D, M), features)
+    for arm, x, reward in rows:
+        policy.update(arm, x, reward)
+    beta, theta = policy.beta.copy(), policy.theta.copy()
+    x = np.array([1.0, 0.0, 0.0])
+    before = policy.predict(x)[0][2]
+    policy.set_arm_features(2, [0.0, 0.0])
+    assert policy.predict(x)[0][2] == pytest.approx(x @ theta[2])  # its own part only
+    assert policy.predict(x)[0][2] != pytest.approx(before)
+    np.testing.assert_array_equal(policy.beta, beta)
+
+
+def test_the_state_round_trips_and_estimated_noise_follows_the_residuals() -> None:
+    features, rows = _stream(300)
+    policy = HybridLinUCB(HybridConfig(D, M, estimate_noise=True), features)
+    assert policy.noise_std() == pytest.approx(1.0)
+    for arm, x, reward in rows:
+        policy.update(arm, x, reward)
+    assert 0.05 < policy.noise_std() < 0.2  # the stream's noise is 0.1
+    again = HybridLinUCB.from_state(policy.config, policy.to_state())
+    x = np.array([0.2, 0.4, -0.1])
+    for a, b in zip(policy.predict(x), again.predict(x), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+    assert again.select(x) == policy.select(x)
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda p: p.update(9, [0.0] * D, 1.0), "out of range"),
+        (lambda p: p.update(0, [0.0] * (D + 1), 1.0), "context must be"),
+        (lambda p: p.update(0, [np.nan] * D, 1.0), "finite"),
+        (lambda p: p.update(0, [1e308] * D, 1.0), "magnitude"),
+        (lambda p: p.update(0, [0.0] * D, float("inf")), "reward must be finite"),
+        (lambda p: p.update(0, [0.0] * D, 1e308), "reward must be finite"),
+        (lambda p: p.add_arm([1.0]), "arm features must be"),
+        (lambda p: p.add_arm([1e308, 0.0]), "arm features must be"),
+        (lambda p: p.set_arm_features(7, [0.0, 0.0]), "out of range"),
+    ],
+)
+def test_bad_input_is_refused_and_changes_nothing(call, message: str) -> None:  # type: ignore[no-untyped-def]
+    features, rows = _stream(20)
+    policy = HybridLinUCB(HybridConfig(D, M), features)
+    for arm, x, reward in rows:
+        policy.update(arm, x, reward)
+    before = policy.to_state()
+    with pytest.raises(ModelInputError, match=message):
+        call(policy)
+    after = policy.to_state()
+    for key, value in before.items():
+        np.testing.assert_array_equal(np.asarray(after[key]), np.asarray(value), err_msg=key)
+
+
+def test_bad_settings_are_refused() -> None:
+    for kwargs in ({"n_features": 0, "n_arm_features": 2},
+                   {"n_features": 100, "n_arm_features": 50},
+                   {"n_features": 2, "n_arm_features": 2, "ridge": 0.0},
+                   {"n_features": 2, "n_arm_features": 2, "alpha": -1.0}):  # fmt: skip
+        with pytest.raises(ModelInputError):
+            HybridConfig(**kwargs)  # type: ignore[arg-type]

@@ -122,7 +122,7 @@ def refit_command(policy: str = typer.Option(..., "--policy", help="policy name"
 
     with database() as factory:
         try:
-            result = refit_named(factory, policy)
+            result = refit_named(factory, policy, Settings().max_blob_bytes)
         except NotFound as exc:
             typer.echo(exc.message, err=True)
             raise typer.Exit(2) from exc

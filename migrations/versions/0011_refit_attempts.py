@@ -1,7 +1,11 @@
 """refit attempts: every refit that fit a candidate recalibrator, accepted or rejected, with
-the version serving after it and its before/after calibration metrics"""
+the version serving after it and its before/after calibration metrics. The refits stored
+before as model versions (reason ``refit``) become accepted attempts (rejected ones were not
+kept anywhere before)."""
 
 from __future__ import annotations
+
+import json
 
 from alembic import op
 import sqlalchemy as sa
@@ -33,6 +37,37 @@ def upgrade() -> None:
         batch_op.create_index(
             batch_op.f("ix_refit_attempts_policy_id"), ["policy_id"], unique=False
         )
+    columns = ("policy_id", "version", "log_position", "n_calibration")
+    versions = sa.table(
+        "model_versions",
+        *(sa.column(c) for c in columns),
+        sa.column("created_at", sa.DateTime(timezone=True)),
+        sa.column("reason", sa.String()),
+        sa.column("metrics", sa.JSON()),
+        sa.column("id", sa.Integer()),
+    )
+    attempts = sa.table(
+        "refit_attempts",
+        *(sa.column(c) for c in ("policy_id", "model_version", "log_position", "n_calibration")),
+        sa.column("accepted", sa.Boolean()),
+        sa.column("metrics", sa.JSON()),
+        sa.column("created_at", sa.DateTime(timezone=True)),
+    )
+    bind = op.get_bind()
+    refits = bind.execute(
+        sa.select(versions).where(versions.c.reason == "refit").order_by(versions.c.id)
+    ).all()
+    rows = [
+        {
+            "policy_id": r.policy_id, "model_version": r.version, "accepted": True,
+            "log_position": r.log_position, "n_calibration": r.n_calibration,
+            "metrics": json.loads(r.metrics) if isinstance(r.metrics, str) else r.metrics,
+            "created_at": r.created_at,
+        }  # fmt: skip
+        for r in refits
+    ]
+    if rows:
+        bind.execute(attempts.insert(), rows)
 
 
 def downgrade() -> None:

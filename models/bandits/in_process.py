@@ -47,7 +47,6 @@ class Bandit:
         self.config.check_shape(len(self.arms), n_features)
         self.config.check_draws(len(self.arms))
         self.n_features = int(n_features)
-        self.refits = 0  # accepted refits so far
         self._start()
 
     def _start(self) -> None:
@@ -55,6 +54,7 @@ class Bandit:
         self.policy = ServedPolicy(model=model, serving=self.config.serving_rules())
         keep = self.policy.serving.calibration_window
         self.window = CalibrationWindow(keep) if isinstance(model, CalLinUCB) else None
+        self.refits = 0  # accepted refits so far
         self.rounds = 0  # rewards learned: the event ids of the calibration split
         self.predictions = 0  # contexts decided: the event ids that seed the decisions
 
@@ -102,7 +102,7 @@ class Bandit:
         return out
 
     def _contexts(self, contexts: ArrayLike) -> FloatArray:
-        x = np.asarray(contexts, dtype=np.float64)
+        x = np.array(contexts, dtype=np.float64)  # a copy: the window keeps rows of it
         if x.ndim == 1:
             x = x[None, :]
         if x.ndim != 2 or x.shape[1] != self.n_features:
@@ -115,6 +115,8 @@ class Bandit:
     def _checked(
         self, decisions: Sequence[str], rewards: ArrayLike, contexts: ArrayLike
     ) -> tuple[list[int], FloatArray, FloatArray]:
+        if isinstance(decisions, str):
+            raise ModelInputError("decisions must be a list of arm names, not one string")
         unknown = sorted({str(d) for d in decisions} - set(self.arms))
         if unknown:
             raise ModelInputError(f"unknown arm(s): {', '.join(map(repr, unknown[:5]))}")

@@ -52,7 +52,7 @@ def run_due_work(
         now = time.monotonic()
         if refit_due(runtime, now, inline_allowed=coordination.learns_inline):
             try:
-                refit.run_refit(factory, runtime)
+                refit.run_refit(factory, runtime, budget)
             except Exception as exc:
                 if isinstance(exc, RefitUnavailable):
                     log.info("refit of %s skipped: %s", runtime.name, exc.message)

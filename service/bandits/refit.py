@@ -30,7 +30,7 @@ from caldec.service.bandits.metrics import REFIT_SECONDS, REFITS
 from caldec.service.bandits.runtime import PolicyRuntime, load_runtime
 from caldec.service.bandits.tables import RefitAttemptRow
 from caldec.service.core.db import session_scope
-from caldec.service.core.errors import NotFound, RefitUnavailable
+from caldec.service.core.errors import Conflict, NotFound, QuotaExceeded, RefitUnavailable
 
 log = logging.getLogger("caldec.refit")
 
@@ -95,18 +95,25 @@ def _chosen_score(row: Any, arms: list[str]) -> dict[str, Any]:
     return next((dict(s) for s in scores if s.get("arm") == name), {})
 
 
-def refit_named(factory: sessionmaker[Session], name: str) -> RefitResult:
+def refit_named(
+    factory: sessionmaker[Session], name: str, budget: int = versions.DEFAULT_MAX_BLOB_BYTES
+) -> RefitResult:
     """Refit the stored policy ``name`` in this process (``caldec refit``): load it from the
-    database, refit, and store the accepted version for the servers to pick up."""
+    database, refit, and store the accepted version (within the blob ``budget``) for the
+    servers to pick up."""
     with factory() as session:
         row = repository.policy_by_name(session, name)
         if row is None:
             raise NotFound(f"unknown policy {name!r}")
         runtime = load_runtime(session, row)
-    return run_refit(factory, runtime)
+    return run_refit(factory, runtime, budget)
 
 
-def run_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
+def run_refit(
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
+) -> RefitResult:
     """Refit ``runtime``'s recalibrator; raises ``RefitUnavailable`` when it cannot.
 
     Refits of one policy are coalesced: a request that arrives while one runs waits for it and
@@ -122,7 +129,7 @@ def run_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitRe
                 same_data = runtime.last_refit_data == (runtime.log_position, runtime.version)
             if joined or same_data:  # the same data again: the same answer, no new version
                 return runtime.last_refit  # type: ignore[no-any-return]
-        outcome = _counted_refit(factory, runtime)
+        outcome = _counted_refit(factory, runtime, budget)
         with runtime.lock:
             runtime.last_refit_data = (runtime.log_position, runtime.version)
         runtime.last_refit = outcome
@@ -130,11 +137,13 @@ def run_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitRe
         return outcome
 
 
-def _counted_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
+def _counted_refit(
+    factory: sessionmaker[Session], runtime: PolicyRuntime, budget: int
+) -> RefitResult:
     started = time.perf_counter()
     result = "failed"
     try:
-        outcome = _refit(factory, runtime)
+        outcome = _refit(factory, runtime, budget)
         result = "accepted" if outcome.accepted else "rejected"
         return outcome
     except RefitUnavailable:
@@ -145,7 +154,7 @@ def _counted_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> Re
         REFIT_SECONDS.labels(runtime.name).observe(time.perf_counter() - started)
 
 
-def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResult:
+def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime, budget: int) -> RefitResult:
     if not runtime.recalibrates:
         raise RefitUnavailable(f"policy {runtime.name!r} ({runtime.algorithm}) has no recalibrator")
     started = time.perf_counter()
@@ -171,12 +180,17 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> RefitResul
     metrics["seconds"] = round(time.perf_counter() - started, 4)
     if not outcome.accepted:
         log.warning("refit of %s rejected: %s", runtime.name, metrics)
-        with session_scope(factory) as session:
-            _record(session, runtime, False, runtime.version, position, n_calibration, metrics)
-            session.commit()
-        _tried(runtime, n_calibration)
+        _tried(runtime, n_calibration)  # first: a failed write below must not refit at once
+        _record_alone(factory, runtime, runtime.version, position, n_calibration, metrics)
         return RefitResult(False, runtime.version, metrics)
-    return _store_and_swap(factory, runtime, snapshot, outcome, metrics, position, n_calibration)
+    try:
+        return _store_and_swap(
+            factory, runtime, snapshot, outcome, metrics, position, n_calibration, budget
+        )
+    except (Conflict, QuotaExceeded) as exc:  # accepted, but not stored: kept as not adopted
+        refused = {**metrics, "not_stored": exc.message}
+        _record_alone(factory, runtime, runtime.version, position, n_calibration, refused)
+        raise
 
 
 def _record(
@@ -197,6 +211,20 @@ def _record(
     )  # fmt: skip
 
 
+def _record_alone(
+    factory: sessionmaker[Session],
+    runtime: PolicyRuntime,
+    version: int,
+    position: int,
+    n_calibration: int,
+    metrics: dict[str, Any],
+) -> None:
+    """Commit an attempt that stored no version (rejected, or refused when storing)."""
+    with session_scope(factory) as session:
+        _record(session, runtime, False, version, position, n_calibration, metrics)
+        session.commit()
+
+
 def _tried(runtime: PolicyRuntime, n_calibration: int) -> None:
     with runtime.lock:
         runtime.refit_mark = n_calibration
@@ -211,6 +239,7 @@ def _store_and_swap(
     metrics: dict[str, Any],
     position: int,
     n_calibration: int,
+    budget: int,
 ) -> RefitResult:
     snapshot.set_recalibrators(outcome.recalibrators, outcome.calibrators)
     state, recal_blob = blobs.model_blobs(snapshot)
@@ -232,6 +261,7 @@ def _store_and_swap(
             n_calibration,
             n_calibration,
             metrics,
+            budget=budget,
         )
         runtime.adopt(outcome)  # the refit's recalibrators, into the serving model
         runtime.adopt_version(number, refit_mark=n_calibration, refitted=True)

@@ -28,7 +28,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from caldec.models.errors import ModelInputError
-from caldec.service.bandits import refit, repository
+from caldec.service.bandits import refit, repository, versions
 from caldec.service.bandits.metrics import REWARDS, count_learned
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
 from caldec.service.bandits.schemas import (
@@ -79,6 +79,7 @@ def record_rewards(
     max_events: int,
     allowed_policies: frozenset[str] | None = None,
     max_parts: int | None = None,
+    max_blob_bytes: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> RewardResponse:
     """Log rewards (all or none of a batch); in single mode the model learns them at once.
 
@@ -120,7 +121,7 @@ def record_rewards(
                     runtime.restore(checkpoint)
         if coordination.learns_inline:  # after the locks: a refit takes its own lock first
             for runtime in sorted(runtimes.values(), key=lambda r: r.policy_id):
-                _inline_refit(factory, runtime)
+                _inline_refit(factory, runtime, max_blob_bytes)
         for result in response.results:
             REWARDS.labels(result.policy or "", result.status).inc()
         for reward_row, decision in learned:
@@ -333,11 +334,11 @@ def _add_message(
     messages[(decision.id, key)] = row
 
 
-def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime) -> None:
+def _inline_refit(factory: sessionmaker[Session], runtime: PolicyRuntime, budget: int) -> None:
     """Refit now for ``refit_mode="inline"`` policies that reached ``refit_every_n``."""
     if runtime.inline_refit_due():
         try:
-            refit.run_refit(factory, runtime)
+            refit.run_refit(factory, runtime, budget)
         except RefitUnavailable as exc:
             log.info("inline refit of %s skipped: %s", runtime.name, exc.message)
         except Exception:  # the rewards are recorded; a failed refit must not fail the request

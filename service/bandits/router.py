@@ -178,13 +178,17 @@ def get_versions(
 
 @router.post("/policies/{name}/refit", response_model=RefitOut, tags=["policies"])
 def refit_policy(
-    name: PolicyName, factory: SessionFactoryDep, registry: RegistryDep, key: AdminKey
+    name: PolicyName,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+    settings: SettingsDep,
 ) -> RefitOut:
     """Refit the recalibrator now on the logged rewards (409 if it cannot be refit yet); a
     request while a refit of the policy runs joins it."""
     check_policy(key, _known_name(name))
     runtime = service.get_runtime(registry, name)
-    result = refit.run_refit(factory, runtime)
+    result = refit.run_refit(factory, runtime, settings.max_blob_bytes)
     return RefitOut(
         policy=name,
         accepted=result.accepted,
@@ -196,15 +200,13 @@ def refit_policy(
 
 @router.get("/policies/{name}/refits", response_model=list[RefitAttemptOut], tags=["policies"])
 def get_refits(
-    name: PolicyName, page: PageDep, factory: SessionFactoryDep, registry: RegistryDep, key: ReadKey
+    name: PolicyName, page: PageDep, factory: SessionFactoryDep, key: ReadKey
 ) -> list[RefitAttemptOut]:
     """A page of the policy's refit attempts, accepted or rejected, the newest first, each with
     the version serving after it and the held-out calibration error before and of the
     candidate (cursor paging as for ``GET /policies``)."""
     check_policy(key, _known_name(name))
-    attempts, cursor = service.list_refits(
-        factory, registry, name, after=page.after, limit=page.size
-    )
+    attempts, cursor = service.list_refits(factory, name, after=page.after, limit=page.size)
     page.follow(cursor)
     return attempts
 
@@ -289,6 +291,7 @@ def reward_webhook(
         settings.max_batch_events,
         allowed,
         max_parts=settings.max_reward_parts,
+        max_blob_bytes=settings.max_blob_bytes,
     )
 
 

@@ -228,19 +228,21 @@ def list_versions(
 
 def list_refits(
     factory: sessionmaker[Session],
-    registry: Registry,
     name: str,
     *,
     after: int = 0,
     limit: int = 100,
 ) -> tuple[list[RefitAttemptOut], int | None]:
-    """A page of a policy's refit attempts, the newest first (``after``: below that id)."""
-    runtime = get_runtime(registry, name)
-    where = [RefitAttemptRow.policy_id == runtime.policy_id]
-    if after > 0:
-        where.append(RefitAttemptRow.id < after)
-    query = select(RefitAttemptRow).where(*where).order_by(RefitAttemptRow.id.desc())
+    """A page of a policy's refit attempts, the newest first (``after``: below that id); read
+    from the database alone (a policy whose model cannot be loaded still lists them)."""
     with session_scope(factory) as session:
+        policy = repository.policy_by_name(session, name)
+        if policy is None:
+            raise NotFound(f"unknown policy {name!r}")
+        where = [RefitAttemptRow.policy_id == policy.id]
+        if after > 0:
+            where.append(RefitAttemptRow.id < after)
+        query = select(RefitAttemptRow).where(*where).order_by(RefitAttemptRow.id.desc())
         rows, cursor = _page(session.scalars(query.limit(limit + 1)).all(), limit, "id")
         return [
             RefitAttemptOut(

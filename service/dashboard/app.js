@@ -60,12 +60,13 @@ function empty(svg, text) {
   svg.replaceChildren(el("text", { x: 240, y: 110, "text-anchor": "middle", class: "empty" }, text));
 }
 
-// the x values to label: every distinct one when there are few (so that no tick names a
-// version or a bucket that is not there), else three spread over the range; no label twice
+// the x values to label, each one of the data's (so that no tick names a version or a bucket
+// that is not there): every distinct one when there are few, else the first, middle and last;
+// no label twice
 function xTicks(xs, labels) {
   const distinct = [...new Set(xs)].sort((a, b) => a - b);
   const x0 = distinct[0], x1 = distinct[distinct.length - 1];
-  const ticks = distinct.length <= 6 ? distinct : [x0, (x0 + x1) / 2, x1];
+  const ticks = distinct.length <= 6 ? distinct : [x0, distinct[distinct.length >> 1], x1];
   const seen = new Set();
   return ticks.filter((x) => !seen.has(labels(x)) && seen.add(labels(x)));
 }
@@ -199,7 +200,7 @@ async function loadPolicy() {
     api(`/policies/${name}/stats?bucket=${bucket}&from=${encodeURIComponent(from)}`),
     request(`/policies/${name}/versions?order=desc&limit=100`),
     api(`/policies/${name}/pending`),
-    api(`/policies/${name}/refits?limit=20`),
+    api(`/policies/${name}/refits?limit=20`).catch((error) => error),  // the rest still draws
   ]);
   state.current = policy.model_version;
   drawStats(stats);
@@ -223,7 +224,7 @@ function drawStats(stats) {
   ], { labels, yMin: 0, xTitle: time, yTitle: "per bucket" });
   lineChart(document.getElementById("chart-reward"), [
     { name: "this policy", points: stats.buckets.map((b) => [t(b), b.reward_mean]) },
-    { name: "uniform", points: stats.buckets.map((b) => [t(b), uniformReward(b)]) },
+    { name: "uniform", points: stats.buckets.map((b) => [t(b), uniformReward(b, stats.arms)]) },
   ], { labels, dots: true, xTitle: time, yTitle: "mean reward" });
   const totals = {};
   for (const b of stats.buckets) for (const [arm, c] of Object.entries(b.by_arm)) {
@@ -237,12 +238,12 @@ function drawStats(stats) {
 }
 
 // the uniform baseline of a bucket: the arms' mean rewards averaged (what picking arms at random
-// would earn were each arm's reward the same whatever the context); null unless every arm of
-// the bucket was rewarded
-function uniformReward(bucket) {
-  const arms = Object.values(bucket.by_arm);
-  if (!arms.length || arms.some((c) => !c.rewarded)) return null;
-  return arms.reduce((sum, c) => sum + c.reward_sum / c.rewarded, 0) / arms.length;
+// would earn were each arm's reward the same whatever the context); null unless every one of
+// the policy's arms was rewarded in the bucket (an arm it stopped playing has no mean there)
+function uniformReward(bucket, arms) {
+  const cells = arms.map((arm) => bucket.by_arm[arm]);
+  if (!cells.length || cells.some((c) => !c || !c.rewarded)) return null;
+  return cells.reduce((sum, c) => sum + c.reward_sum / c.rewarded, 0) / cells.length;
 }
 
 function drawReliability(version) {
@@ -312,13 +313,16 @@ function drawVersions(versions, more) {
 function drawRefits(attempts) {
   const body = document.querySelector("#refits tbody");
   body.replaceChildren();
-  if (!attempts.length) {
+  if (attempts instanceof Error || !attempts.length) {
     const row = document.createElement("tr");
     const cell = document.createElement("td");
     cell.colSpan = 6;
-    cell.textContent = "none yet: a refit needs logged rewards (POST /policies/{name}/refit)";
+    cell.textContent = attempts instanceof Error
+      ? `the refit attempts cannot be read now: ${attempts.message}`
+      : "none yet: a refit needs logged rewards (POST /policies/{name}/refit)";
     row.append(cell);
     body.append(row);
+    return;
   }
   for (const a of attempts) {
     const row = document.createElement("tr");

@@ -152,6 +152,37 @@ def test_0010_writes_in_the_parameters_an_older_policy_was_read_with(database_ur
     engine.dispose()
 
 
+def test_0011_lists_the_refits_stored_before_as_accepted_attempts(database_url: str) -> None:
+    from sqlalchemy.orm import Session
+
+    from caldec.service.bandits.tables import ModelVersionRow, PolicyRow, RefitAttemptRow
+
+    config = alembic_config(database_url)
+    command.upgrade(config, "0010")
+    engine = create_engine(database_url)
+    with Session(engine) as session:
+        policy = PolicyRow(name="p", algorithm="callinucb", arms=["a"], n_features=1, params={})
+        session.add(policy)
+        session.flush()
+        for version, reason in ((1, "initial"), (2, "refit"), (3, "snapshot"), (4, "refit")):
+            session.add(ModelVersionRow(
+                policy_id=policy.id, version=version, reason=reason, state=b"",
+                log_position=10 * version, n_calibration=version, refit_mark=0,
+                metrics={"calibration_error_after": version / 10},
+            ))  # fmt: skip
+        session.commit()
+    command.upgrade(config, "head")
+    with Session(engine) as session:
+        attempts = session.query(RefitAttemptRow).order_by(RefitAttemptRow.id).all()
+        assert [(a.model_version, a.accepted, a.log_position) for a in attempts] == [
+            (2, True, 20), (4, True, 40),
+        ]  # fmt: skip
+        assert attempts[1].metrics == {"calibration_error_after": 0.4}
+    engine.dispose()
+    command.downgrade(config, "0010")
+    assert "refit_attempts" not in inspect(create_engine(database_url)).get_table_names()
+
+
 def test_0009_keeps_rows_makes_event_ids_per_policy_and_keeps_old_keys_inventory(
     database_url: str,
 ) -> None:

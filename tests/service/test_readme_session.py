@@ -63,7 +63,9 @@ def test_the_readme_curl_session_runs_as_pasted_with_the_answers_it_shows(tmp_pa
     upgrade(url)
     port = _free_port()
     log = tmp_path / "server.log"
-    proc = start_server({"CALDEC_DATABASE_URL": url, "CALDEC_PORT": str(port)}, port, log)
+    env = {"CALDEC_DATABASE_URL": url, "CALDEC_PORT": str(port), "CALDEC_HOST": "127.0.0.1",
+           "CALDEC_AUTH": "open", "CALDEC_LOG_LEVEL": "info"}  # fmt: skip
+    proc = start_server(env, port, log)  # open mode, as make run serves
     try:
         script = "set -euo pipefail\n" + "".join(
             f"{command.replace('localhost:8000', f'127.0.0.1:{port}')}\necho\necho '{MARK}{i}'\n"

@@ -100,6 +100,7 @@ def test_the_same_seed_and_calls_give_the_same_arms() -> None:
         (["a", "b"], [1.0, 1.0], [[0.0] * 4] * 2, "rows of 3 features"),
         (["a", "b"], [1.0], [[0.0] * 3] * 2, "one row each"),
         (["a\x00"], [1.0], [[0.0] * 3], "unknown arm"),
+        ("ab", [1.0, 1.0], [[0.0] * 3] * 2, "not one string"),
     ],
 )
 def test_a_bad_batch_is_refused_whole_and_changes_nothing(
@@ -139,3 +140,13 @@ def test_the_readme_example_runs_and_prints_what_it_says() -> None:
     (row,) = expectations
     assert row["a"] == pytest.approx(1.0, abs=0.2) and row["b"] == pytest.approx(0.0, abs=0.2)
     assert proba[0]["a"] > 0.5 and refits >= 1
+
+
+def test_what_it_learned_does_not_change_when_the_caller_reuses_its_arrays() -> None:
+    bandit = Bandit(ARMS, 3, "callinucb", calibration="holdout", seed=0)
+    x = np.random.default_rng(1).normal(size=(50, 3))
+    bandit.partial_fit(["a"] * 50, x[:, 0], x)
+    kept = np.array(bandit.window.x)  # type: ignore[union-attr]
+    x[:] = 7.0
+    np.testing.assert_array_equal(np.array(bandit.window.x), kept)  # type: ignore[union-attr]
+    assert bandit.fit(["b"], [0.5], [[0.0, 0.0, 0.0]]).refits == 0 and bandit.rounds == 1

@@ -10,6 +10,13 @@ from caldec.models.calibration.split import in_evaluation_part
 from tests.service.bandits.test_api import ARMS, D, assert_error, choose, create
 
 
+def _send(client: TestClient, events: list[dict[str, object]]) -> None:
+    """The rewards in batches of 200."""
+    for start in range(0, len(events), 200):
+        response = client.post("/webhooks/reward", json={"events": events[start : start + 200]})
+        assert response.status_code == 200, response.text
+
+
 def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0) -> None:
     """Rewards with noise 0.5: a policy without ``estimate_noise`` forecasts unit noise."""
     rng = np.random.default_rng(seed)
@@ -23,9 +30,7 @@ def _miscalibrated_stream(client: TestClient, policy: str, n: int, seed: int = 0
         events.append(
             {"event_id": out["event_id"], "reward": float(x @ theta[arm] + 0.5 * rng.normal())}
         )
-    for start in range(0, n, 200):
-        response = client.post("/webhooks/reward", json={"events": events[start : start + 200]})
-        assert response.status_code == 200, response.text
+    _send(client, events)
 
 
 def test_refit_on_held_out_log_lowers_calibration_error_and_swaps_a_new_version(
@@ -84,9 +89,7 @@ def _stream_a_candidate_loses_on(client: TestClient, policy: str, n: int) -> Non
         noise = 1.0 if in_evaluation_part("0", out["event_id"], 0.25) else 0.01
         reward = float(x @ theta[ARMS.index(out["arm"])] + noise * rng.normal())
         events.append({"event_id": out["event_id"], "reward": reward})
-    for start in range(0, n, 200):
-        response = client.post("/webhooks/reward", json={"events": events[start : start + 200]})
-        assert response.status_code == 200, response.text
+    _send(client, events)
 
 
 def test_every_refit_attempt_accepted_or_rejected_is_stored_and_listed_newest_first(

@@ -212,3 +212,33 @@ def test_another_process_loads_a_version_that_shares_blobs(migrated_url: str) ->
         # and an arm change on the second builds on the newest version
         _ok(second.delete("/policies/p/arms/c"))
         assert [v[4] for v in _versions(migrated_url)] == [None, 1, 1, 1, 1]
+
+
+def test_a_refit_over_the_blob_budget_is_refused_and_kept_as_an_attempt(migrated_url: str) -> None:
+    """An accepted candidate whose version would pass CALDEC_MAX_BLOB_BYTES is a 409 and
+    stores no version, and the attempt is stored, not adopted, saying why."""
+    import numpy as np
+
+    d = 120  # 3 arms: a state of about 690 KB; a second one would pass 1 MiB
+    settings = make_settings(migrated_url, max_blob_bytes=1024**2)
+    rng = np.random.default_rng(0)
+    theta = rng.normal(size=(3, d)) / np.sqrt(d)
+    with TestClient(create_app(settings)) as client:
+        body = {"name": "big", "algorithm": "callinucb", "arms": ARMS, "n_features": d,
+                "estimate_noise": False, "refit_every_n": 10**6}  # fmt: skip
+        _ok(client.post("/policies", json=body), 201)
+        events = []
+        for i in range(300):
+            x = rng.normal(size=d)
+            out = choose(client, "big", x.tolist(), event_id=f"big-{i}")
+            reward = float(x @ theta[ARMS.index(out["arm"])] + 0.1 * rng.normal())
+            events.append({"event_id": out["event_id"], "reward": reward})
+        _ok(client.post("/webhooks/reward", json={"events": events}))
+        refused = client.post("/policies/big/refit")
+        assert_error(refused, 409, "quota_exceeded")
+        (attempt,) = _ok(client.get("/policies/big/refits"))
+        assert not attempt["accepted"] and attempt["model_version"] == 1
+        assert attempt["metrics"]["accepted"]  # the candidate passed the held-out check
+        assert "CALDEC_MAX_BLOB_BYTES" in attempt["metrics"]["not_stored"]
+        assert [v["version"] for v in _ok(client.get("/policies/big/versions"))] == [1]
+        assert _ok(client.get("/policies/big"))["model_version"] == 1

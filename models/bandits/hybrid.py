@@ -20,10 +20,11 @@ is ``(z - v)^T A0^-1 (z - v) + x^T u`` with ``u = A_a^-1 x`` and ``v = B_a^T u``
 LinUCB's (``models.bandits.linucb``); ``sigma`` is 1, or the residual noise of all rewards with
 ``estimate_noise`` (one noise for the shared model, [ours]).
 
-[ours] ``A0^-1`` and each ``A_a^-1`` are recomputed by Cholesky after each update of them (``A0``
-is ``d m`` square: 200 for d = 20, m = 10), so no rounding accumulates; a decision costs one
-``(K, d m) @ (d m, d m)`` product. Arm features may change (``set_arm_features``): later
-decisions and rewards use the new ones, the evidence already learned stays as it was learned.
+[ours] ``A0``'s Cholesky factor and the updated arm's ``A_a^-1`` are recomputed after each
+update (``A0`` is ``d m`` square: 200 for d = 20, m = 10), so no rounding accumulates; a
+decision costs one triangular solve of the ``(K, d m)`` rows against that factor. Arm features
+may change (``set_arm_features``): later decisions and rewards use the new ones, the evidence
+already learned stays as it was learned.
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy import linalg
+from scipy.linalg import lapack
 
 from caldec.models.bandits.linucb import ArmScores
 from caldec.models.errors import ModelInputError
@@ -59,12 +62,25 @@ class HybridConfig:
             raise ModelInputError("ridge must be within [1e-6, 1e6]")
 
 
+def _factor(a: FloatArray) -> FloatArray:
+    """The lower Cholesky factor of a symmetric positive definite matrix (LAPACK's potrf)."""
+    factor, info = lapack.dpotrf(a, lower=True, clean=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("the matrix is not positive definite")
+    return np.asarray(factor)
+
+
 def _inverse(a: FloatArray) -> FloatArray:
-    """The inverse of a symmetric positive definite matrix (or a stack), by Cholesky."""
-    lower = np.linalg.cholesky(a)
-    eye = np.broadcast_to(np.eye(a.shape[-1]), a.shape)
-    inv_lower = np.linalg.solve(lower, eye)
-    return np.asarray(np.swapaxes(inv_lower, -1, -2) @ inv_lower)
+    """The inverse of a symmetric positive definite matrix (or of each of a stack), from its
+    Cholesky factor (LAPACK's potrf and potri)."""
+    if a.ndim == 3:
+        return np.stack([_inverse(m) for m in a]) if len(a) else a.copy()
+    factor, info = lapack.dpotrf(a, lower=True)
+    if info == 0:
+        inverse, info = lapack.dpotri(factor, lower=True)
+    if info != 0:
+        raise np.linalg.LinAlgError("the matrix is not positive definite")
+    return np.asarray(np.tril(inverse) + np.tril(inverse, -1).T)
 
 
 class HybridLinUCB:
@@ -77,7 +93,7 @@ class HybridLinUCB:
     True
     """
 
-    A0_inv: FloatArray
+    A0_factor: FloatArray  # the lower Cholesky factor of A0
     beta: FloatArray
     theta: FloatArray
 
@@ -131,7 +147,8 @@ class HybridLinUCB:
         u = self.A_inv @ x  # (K, d)
         v = np.einsum("kdj,kd->kj", self.B, u)  # B_a^T u_a, (K, d m)
         gap = z - v
-        leverage = np.sum((gap @ self.A0_inv) * gap, axis=1) + u @ x
+        shared = linalg.solve_triangular(self.A0_factor, gap.T, lower=True, check_finite=False)
+        leverage = np.sum(shared * shared, axis=0) + u @ x  # gap^T A0^-1 gap + x^T A_a^-1 x
         mean = z @ self.beta + self.theta @ x
         return mean, self.noise_std() * np.sqrt(np.maximum(leverage, 0.0))
 
@@ -179,8 +196,8 @@ class HybridLinUCB:
 
     def _solve(self) -> None:
         """``beta`` and every ``theta_a`` from the statistics (``A_inv`` kept by the caller)."""
-        self.A0_inv = _inverse(self.A0)
-        self.beta = self.A0_inv @ self.b0
+        self.A0_factor = _factor(self.A0)
+        self.beta = linalg.cho_solve((self.A0_factor, True), self.b0, check_finite=False)
         self.theta = np.einsum(
             "kde,ke->kd", self.A_inv, self.b - np.einsum("kdj,j->kd", self.B, self.beta)
         )

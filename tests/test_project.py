@@ -151,9 +151,15 @@ def test_the_package_list_names_every_package_folder() -> None:
 
 
 def test_the_wheel_builds_without_warnings_and_carries_the_data_files(tmp_path: Path) -> None:
+    source = tmp_path / "source"  # a copy: the build leaves build/ and *.egg-info beside it
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build")
+    for name in ("caldec", "models", "service", "experiments", "migrations", "cli"):
+        shutil.copytree(ROOT / name, source / name, symlinks=True, ignore=ignore)
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
     built = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w",
-         str(tmp_path), str(ROOT)],
+         str(tmp_path), str(source)],
         capture_output=True, text=True, check=True,
     )  # fmt: skip
     output = built.stdout + built.stderr

@@ -1,7 +1,7 @@
 """``caldec.client``: a typed Python client for the caldec service, blocking (``Client``) or
 asyncio (``AsyncClient``), on httpx, with safe retries, webhook signing and typed errors.
 
-It needs only httpx (``pip install caldec`` without extras brings it): it imports nothing of
+It needs only httpx (``pip install .`` without extras brings it): it imports nothing of
 the server.
 
 >>> from caldec.client import Client  # doctest: +SKIP

@@ -194,6 +194,18 @@ class Endpoints:
         return (yield from self._json(Call("GET", path, idempotent=True)))
 
     @endpoint
+    def cancel_evaluation(self, name: str, job_id: int) -> Steps[JSON]:
+        """Cancel a queued or running evaluation (409 once it finished)."""
+        path = f"/policies/{_name(name)}/evaluations/{int(job_id)}"
+        return (yield from self._json(Call("DELETE", path)))
+
+    @endpoint
+    def pending(self, name: str) -> Steps[JSON]:
+        """The policy's open reward windows."""
+        path = f"/policies/{_name(name)}/pending"
+        return (yield from self._json(Call("GET", path, idempotent=True)))
+
+    @endpoint
     def evaluations(self, name: str) -> Steps[list[JSON]]:
         path = f"/policies/{_name(name)}/evaluations"
         return (yield from self._json_list(Call("GET", path, idempotent=True)))
@@ -353,6 +365,10 @@ class Endpoints:
     @endpoint
     def healthz(self) -> Steps[JSON]:
         return (yield from self._json(Call("GET", "/healthz", idempotent=True)))
+
+    @endpoint
+    def livez(self) -> Steps[JSON]:
+        return (yield from self._json(Call("GET", "/livez", idempotent=True)))
 
     @endpoint
     def metrics(self) -> Steps[str]:

@@ -126,7 +126,8 @@ def refit_recalibrator(
     n = len(log.event_ids)
     if n < config.min_points:
         raise RefitNotPossible(
-            f"only {n} calibration rewards logged; a refit needs at least {config.min_points}, "
+            f"only {n} calibration reward{'' if n == 1 else 's'} logged; a refit needs at least "
+            f"{config.min_points}, "
             f"and a recalibrator serves an arm once it was fit on "
             f"{model.config.min_calibration_points} (min_calibration_points)"
         )

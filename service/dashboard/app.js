@@ -77,10 +77,11 @@ function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, do
                                   xTitle = "", yTitle = "" } = {}) {
   const points = series.flatMap((s) => s.points).filter((p) => p[1] !== null);
   if (!points.length) return empty(svg, "nothing in this range yet");
-  const W = 480, H = 220, L = 56, R = 24, T = 10, B = 52;
+  const W = 480, H = 220, L = 66, R = 24, T = 10, B = 52;
   const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
   let x0 = Math.min(...xs), x1 = Math.max(...xs);
-  let y0 = yMin ?? Math.min(0, ...ys), y1 = yMax ?? Math.max(...ys);
+  // zero is always in range (a tiny spread far from it is not magnified into a cliff)
+  let y0 = yMin ?? Math.min(0, ...ys), y1 = yMax ?? Math.max(0, ...ys);
   if (x0 === x1) { x0 -= 1; x1 += 1; }
   if (y0 === y1) { y0 -= 1; y1 += 1; }
   const sx = (x) => L + ((x - x0) / (x1 - x0)) * (W - L - R);
@@ -97,9 +98,9 @@ function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, do
   }
   if (xTitle) svg.append(el("text", { x: (L + W - R) / 2, y: H - B + 28, "text-anchor": "middle",
                                       class: "axis-title" }, xTitle));
-  if (yTitle) svg.append(el("text", { x: 12, y: (T + H - B) / 2, "text-anchor": "middle",
+  if (yTitle) svg.append(el("text", { x: 10, y: (T + H - B) / 2, "text-anchor": "middle",
                                       class: "axis-title",
-                                      transform: `rotate(-90 12 ${(T + H - B) / 2})` }, yTitle));
+                                      transform: `rotate(-90 10 ${(T + H - B) / 2})` }, yTitle));
   if (diagonal) {
     svg.append(el("line", { x1: sx(x0), y1: sy(x0), x2: sx(x1), y2: sy(x1), class: "axis",
                             "stroke-dasharray": "4 3" }));
@@ -122,11 +123,15 @@ function lineChart(svg, series, { labels = fmt, yMin, yMax, diagonal = false, do
   });
 }
 
-function barChart(svg, bars) {  // bars: [{name, value, label}]
+function barChart(svg, bars, { xTitle = "", yTitle = "" } = {}) {  // bars: [{name, value, label}]
   if (!bars.length || bars.every((b) => !b.value)) return empty(svg, "no decisions in this range");
   const W = 480, L = 90, top = Math.max(...bars.map((b) => b.value));
-  const h = Math.min(28, 200 / bars.length);
+  const h = Math.min(28, 180 / bars.length);
   svg.replaceChildren();
+  if (xTitle) svg.append(el("text", { x: (L + W - 120) / 2, y: 212, "text-anchor": "middle",
+                                      class: "axis-title" }, xTitle));
+  if (yTitle) svg.append(el("text", { x: 10, y: 100, "text-anchor": "middle", class: "axis-title",
+                                      transform: "rotate(-90 10 100)" }, yTitle));
   bars.forEach((b, i) => {
     const y = 10 + i * h;
     svg.append(el("text", { x: L - 6, y: y + h * 0.65, "text-anchor": "end" }, b.name));
@@ -234,7 +239,7 @@ function drawStats(stats) {
   barChart(document.getElementById("chart-arms"), stats.arms.map((arm) => ({
     name: arm, value: totals[arm] || 0,
     label: all ? `${(100 * (totals[arm] || 0) / all).toFixed(1)}% (${totals[arm] || 0})` : "",
-  })));
+  })), { xTitle: "share of the decisions in range (count)", yTitle: "arm" });
 }
 
 // the uniform baseline of a bucket: the arms' mean rewards averaged (what picking arms at random

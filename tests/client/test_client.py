@@ -61,7 +61,16 @@ def test_the_client_drives_a_policy_from_creation_to_rollback(live: Live) -> Non
         caldec.retire_arm("c1", "d")
         assert caldec.rollback("c1", 1)["model_version"] == len(caldec.versions("c1"))
         assert caldec.versions("c1")[-1]["reason"] == "rollback"
-        assert caldec.healthz()["status"] == "ok"
+        assert caldec.healthz()["status"] == "ok" and caldec.livez()
+        assert caldec.pending("c1")["window_seconds"] is None  # no reward window
+        uniform = {"name": "u", "algorithm": "uniform"}
+        job = caldec.create_evaluation("c1", candidates=[uniform])
+        try:
+            cancelled = caldec.cancel_evaluation("c1", job["id"])
+            assert cancelled["status"] == "cancelled"
+        except Conflict:  # it finished first: a finished one cannot be cancelled
+            assert caldec.evaluation("c1", job["id"])["status"] in {"done", "failed"}
+        assert caldec.evaluation("c1", job["id"])["id"] == job["id"]
         assert "caldec_decisions_total" in caldec.metrics()
 
 

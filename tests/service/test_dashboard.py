@@ -192,11 +192,20 @@ def test_the_dashboard_draws_a_policy_and_rolls_it_back(browser: Any, tmp_path: 
         assert drawn == ["decisions", "rewarded"]
         bars = browser.find_elements("css selector", "#chart-arms rect.bar")
         assert len(bars) == 3
-        shares = [e.text for e in browser.find_elements("css selector", "#chart-arms text")][1::2]
+        shares = [
+            e.text
+            for e in browser.find_elements("css selector", "#chart-arms text:not(.axis-title)")
+        ][1::2]
         assert sum(float(s.split("%")[0]) for s in shares) == pytest.approx(100, abs=0.2)
         assert browser.find_element("id", "reliability-version").text == "2"
         # every chart names its axes; the version chart labels only versions that exist
-        for chart in ("chart-decisions", "chart-reward", "chart-reliability", "chart-calibration"):
+        for chart in (
+            "chart-decisions",
+            "chart-reward",
+            "chart-arms",
+            "chart-reliability",
+            "chart-calibration",
+        ):
             titles = browser.find_elements("css selector", f"#{chart} text.axis-title")
             assert len(titles) == 2 and all(t.text for t in titles), chart
         ticks = [e.text for e in browser.find_elements("css selector", "#chart-calibration .tick")]

@@ -25,9 +25,9 @@ from caldec.experiments.bandits.policies import PolicySpec
 from caldec.experiments.bandits.trace import Trace, event_id
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.policy import PolicyConfig
-from caldec.models.bandits.refit import RefitNotPossible, RefitOutcome
+from caldec.models.bandits.refit import RefitOutcome
 from caldec.models.bandits.serving import ServedPolicy
-from caldec.models.bandits.window import CalibrationWindow
+from caldec.models.bandits.window import CalibrationWindow, refit_when_due
 from caldec.models.calibration.metrics import bernoulli_pit, gaussian_pit
 from caldec.models.datasets.bandit_tasks import BanditTask
 
@@ -74,7 +74,7 @@ def run_caldec(
         if not policy.recalibrates:
             continue
         window.add(event, arm, x, reward, s.mean[arm], chosen_fstd[t])
-        outcome = _refit_if_due(policy, window)
+        outcome = refit_when_due(policy, window)
         if outcome is not None:
             swaps.append((t + 1, outcome))
     trace = Trace(chosen=chosen, seconds=time.perf_counter() - start, n_refits=len(swaps))
@@ -93,24 +93,6 @@ def run_caldec(
         trace.scores_std = recorded["std"]
         trace.scores_z = recorded["z"]
     return trace
-
-
-def _refit_if_due(policy: ServedPolicy, window: CalibrationWindow) -> RefitOutcome | None:
-    """At every ``refit_every_n``-th calibration reward, as the server's inline mode: fit a
-    candidate on the window's log and swap it in when accepted (the accepted outcome)."""
-    if not policy.refit_count_reached():
-        return None
-    policy.refit_mark = policy.n_calibration
-    model = policy.model
-    assert isinstance(model, CalLinUCB)
-    try:
-        outcome = policy.fit_candidate(model, window.log(policy))
-    except RefitNotPossible:
-        return None
-    if not outcome.accepted:
-        return None
-    policy.adopt(outcome)
-    return outcome
 
 
 def _record(recorded: dict[str, Any], t: int, s: Any, alpha: float) -> None:

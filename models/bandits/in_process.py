@@ -26,9 +26,8 @@ from numpy.typing import ArrayLike
 
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.policy import PolicyConfig
-from caldec.models.bandits.refit import RefitNotPossible
 from caldec.models.bandits.serving import ServedPolicy
-from caldec.models.bandits.window import CalibrationWindow
+from caldec.models.bandits.window import CalibrationWindow, refit_when_due
 from caldec.models.errors import ModelInputError
 from caldec.models.types import FloatArray
 
@@ -143,18 +142,6 @@ class Bandit:
                 continue
             fstd = 1.0 if scores.forecast_std is None else float(scores.forecast_std[arm])
             window.add(event, arm, x, float(reward), float(scores.mean[arm]), fstd)
-            if policy.refit_count_reached():
-                self._refit(window)
+            if refit_when_due(policy, window) is not None:
+                self.refits += 1
         return self
-
-    def _refit(self, window: CalibrationWindow) -> None:
-        policy = self.policy
-        policy.refit_mark = policy.n_calibration
-        assert isinstance(policy.model, CalLinUCB)
-        try:
-            outcome = policy.fit_candidate(policy.model, window.log(policy))
-        except RefitNotPossible:
-            return
-        if outcome.accepted:
-            policy.adopt(outcome)
-            self.refits += 1

@@ -28,9 +28,8 @@ from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.exploration import distribution, eligible_mask
 from caldec.models.bandits.linucb import LinUCB
 from caldec.models.bandits.policy import PolicyConfig
-from caldec.models.bandits.refit import RefitNotPossible
 from caldec.models.bandits.serving import ServedPolicy, ServingRules
-from caldec.models.bandits.window import CalibrationWindow
+from caldec.models.bandits.window import CalibrationWindow, refit_when_due
 from caldec.models.errors import ModelInputError
 from caldec.models.ope.logs import BanditLog
 from caldec.models.types import FloatArray
@@ -88,22 +87,8 @@ def play_candidate(
             continue
         fstd = scores.forecast_std[arm] if scores.forecast_std is not None else 1.0
         window.add(stream.event_ids[i], arm, row, reward, float(scores.mean[arm]), float(fstd))
-        if policy.refit_count_reached():
-            _refit(policy, window)
+        refit_when_due(policy, window)
     return out
-
-
-def _refit(policy: ServedPolicy, window: CalibrationWindow) -> None:
-    policy.refit_mark = policy.n_calibration
-    model = policy.model
-    if not isinstance(model, CalLinUCB):
-        return
-    try:
-        outcome = policy.fit_candidate(model, window.log(policy))
-    except RefitNotPossible:
-        return
-    if outcome.accepted:
-        policy.adopt(outcome)
 
 
 def frozen_distribution(

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from caldec.models.bandits.callinucb import CalLinUCB
-from caldec.models.bandits.refit import CalibrationLog
+from caldec.models.bandits.refit import CalibrationLog, RefitNotPossible, RefitOutcome
 from caldec.models.bandits.serving import ServedPolicy
 
 
@@ -61,3 +61,21 @@ class CalibrationWindow:
             contexts=contexts,
             n_calibration=policy.n_calibration,
         )
+
+
+def refit_when_due(policy: ServedPolicy, window: CalibrationWindow) -> RefitOutcome | None:
+    """At every ``refit_every_n``-th calibration reward, as the server's inline mode: fit a
+    candidate on the window's log and swap it in when accepted; the accepted outcome, or
+    ``None`` (not due, not possible yet, or rejected)."""
+    model = policy.model
+    if not isinstance(model, CalLinUCB) or not policy.refit_count_reached():
+        return None
+    policy.refit_mark = policy.n_calibration
+    try:
+        outcome = policy.fit_candidate(model, window.log(policy))
+    except RefitNotPossible:
+        return None
+    if not outcome.accepted:
+        return None
+    policy.adopt(outcome)
+    return outcome

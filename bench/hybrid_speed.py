@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from caldec.models.bandits.hybrid import HybridConfig, HybridLinUCB  # noqa: E402
+from caldec.models.bandits.hybrid import HybridLinUCB  # noqa: E402
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig  # noqa: E402
 
 
@@ -52,7 +52,9 @@ def main() -> None:
     arms = rng.integers(k, size=args.events)
     results: dict[str, list[float]] = {}
     for _ in range(args.repeats):
-        hybrid = HybridLinUCB(HybridConfig(d, m), features)
+        hybrid = HybridLinUCB(
+            LinUCBConfig(n_arms=k, n_features=d, n_arm_features=m, alpha=1.0), features
+        )
         disjoint = LinUCB(LinUCBConfig(n_arms=k, n_features=d, alpha=1.0))
         for name, model in (("hybrid", hybrid), ("disjoint", disjoint)):
             learn = _time(lambda i, x, m=model: m.update(int(arms[i]), x, rewards[i]), contexts)

@@ -17,6 +17,7 @@ from caldec.models.errors import ModelInputError
 
 RewardType = Literal["auto", "continuous", "binary"]
 ScoreForm = Literal["scaled", "quantile", "mean"]
+MAX_SHARED_FEATURES = 2048  # d * m of a hybrid model: its A0 is 32 MB of float64 at most
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,10 @@ class LinUCBConfig:
         ``nu_0``: pseudo-observations of the prior noise variance 1 in ``sigma_hat^2``.
     refactor_every
         Recompute ``A^-1`` from ``A`` by Cholesky after this many rank-1 updates of an arm.
+    n_arm_features
+        ``m``: 0 for disjoint arms (``LinUCB``); at least 1 for arms described by ``m``
+        features, with a shared part over the context crossed with them
+        (``models.bandits.hybrid``).
     """
 
     n_arms: int
@@ -46,6 +51,7 @@ class LinUCBConfig:
     estimate_noise: bool = False
     refactor_every: int = 256
     noise_prior_weight: float = 2.0
+    n_arm_features: int = 0
 
     def __post_init__(self) -> None:
         if self.n_arms < 1:
@@ -60,6 +66,13 @@ class LinUCBConfig:
             raise ModelInputError("refactor_every must be at least 1")
         if not math.isfinite(self.noise_prior_weight) or self.noise_prior_weight <= 0:
             raise ModelInputError("noise_prior_weight must be finite and positive")
+        if self.n_arm_features < 0:
+            raise ModelInputError("n_arm_features must be at least 0")
+        if self.n_features * self.n_arm_features > MAX_SHARED_FEATURES:
+            raise ModelInputError(
+                f"n_features * n_arm_features must be at most {MAX_SHARED_FEATURES} (the shared "
+                "part's matrix is that many numbers square)"
+            )
 
 
 @dataclass(frozen=True)

@@ -5,21 +5,26 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from caldec.models.bandits.hybrid import HybridConfig, HybridLinUCB
+from caldec.models.bandits.arms import with_new_arm
+from caldec.models.bandits.hybrid import HybridLinUCB
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
 from caldec.models.errors import ModelInputError
 
 D, M = 3, 2
 
 
+def _config(n_arms: int = 4, **kwargs: object) -> LinUCBConfig:
+    return LinUCBConfig(n_arms=n_arms, n_features=D, n_arm_features=M, **kwargs)  # type: ignore[arg-type]
+
+
 def _joint_ridge(policy: HybridLinUCB, rows: list[tuple[int, np.ndarray, float]], ridge: float):
     """The joint ridge regression over [z_a; one-hot(a) (x) x], solved directly."""
-    k, n_arms = D * M, policy.n_arms
+    k, n_arms = D * M, policy.config.n_arms
 
     def design(arm: int, x: np.ndarray) -> np.ndarray:
         own = np.zeros(n_arms * D)
         own[arm * D : (arm + 1) * D] = x
-        return np.concatenate([policy.shared_rows(x)[arm], own])
+        return np.concatenate([policy.shared_rows([arm], x[None])[0], own])
 
     X = np.array([design(a, x) for a, x, _ in rows])
     r = np.array([reward for _, _, reward in rows])
@@ -42,23 +47,31 @@ def _stream(n: int, seed: int = 0):
     return features, rows
 
 
-@pytest.mark.parametrize("ridge", [1.0, 0.3])
-def test_the_updates_give_the_joint_ridge_regression_and_its_posterior(ridge: float) -> None:
+@pytest.mark.parametrize(("ridge", "refactor_every"), [(1.0, 256), (0.3, 256), (1.0, 1)])
+def test_the_updates_give_the_joint_ridge_regression_and_its_posterior(
+    ridge: float, refactor_every: int
+) -> None:
     """Algorithm 2's block elimination is the joint ridge fit: the same beta and thetas, and
-    each forecast's leverage is [z; x]'s quadratic form in the joint posterior's inverse."""
+    each forecast's leverage is [z; x]'s quadratic form in the joint posterior's inverse (with
+    Sherman-Morrison updates of each arm's inverse, and with a refactor after every update)."""
     features, rows = _stream(200)
-    policy = HybridLinUCB(HybridConfig(D, M, alpha=1.0, ridge=ridge), features)
+    policy = HybridLinUCB(_config(ridge=ridge, refactor_every=refactor_every), features)
     for arm, x, reward in rows:
         policy.update(arm, x, reward)
     beta, theta, covariance, design = _joint_ridge(policy, rows, ridge)
-    np.testing.assert_allclose(policy.beta, beta, atol=1e-9)
-    np.testing.assert_allclose(policy.theta, theta, atol=1e-9)
+    np.testing.assert_allclose(policy.beta_, beta, atol=1e-9)
+    np.testing.assert_allclose(policy.theta_, theta, atol=1e-9)
     x = np.array([0.5, -1.0, 2.0])
     mean, std = policy.predict(x)
+    row_mean, row_std = policy.predict_rows(np.arange(4), np.repeat(x[None], 4, axis=0))
+    per_arm_mean, _ = policy.predict(np.repeat(x[None], 4, axis=0))  # (K, d) contexts
     for arm in range(4):
         row = design(arm, x)
         assert mean[arm] == pytest.approx(row @ np.concatenate([beta, theta.ravel()]), abs=1e-9)
         assert std[arm] == pytest.approx(np.sqrt(row @ covariance @ row), rel=1e-9)
+    np.testing.assert_allclose(row_mean, mean, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(row_std, std, rtol=1e-12)
+    np.testing.assert_allclose(per_arm_mean, mean, rtol=1e-12, atol=1e-12)
 
 
 def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() -> None:
@@ -70,12 +83,16 @@ def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() ->
     rng = np.random.default_rng(1)
     shared = rng.normal(size=(D, M))
     features = rng.normal(size=(20, M))
-    policy = HybridLinUCB(HybridConfig(D, M, alpha=1.0), features)
+    policy = HybridLinUCB(_config(20), features)
     for _ in range(3000):
         x, arm = rng.normal(size=D), int(rng.integers(20))
         policy.update(arm, x, float(x @ shared @ features[arm] + 0.1 * rng.normal()))
     new_features = np.array([0.7, -0.4])
-    new = policy.add_arm(new_features)
+    grown = with_new_arm(policy, new_features)
+    new = 20
+    for x in rng.normal(size=(5, D)):  # the known arms score as before
+        np.testing.assert_allclose(grown.predict(x)[0][:20], policy.predict(x)[0], rtol=1e-12)
+    policy = grown  # type: ignore[assignment]
     contexts = rng.normal(size=(50, D))
     truth = contexts @ shared @ new_features
     forecast = np.array([policy.predict(x)[0][new] for x in contexts])
@@ -90,63 +107,81 @@ def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() ->
 
 def test_new_arm_features_change_later_scores_and_keep_what_was_learned() -> None:
     features, rows = _stream(100)
-    policy = HybridLinUCB(HybridConfig(D, M), features)
+    policy = HybridLinUCB(_config(), features)
     for arm, x, reward in rows:
         policy.update(arm, x, reward)
-    beta, theta = policy.beta.copy(), policy.theta.copy()
+    beta, theta = policy.beta_.copy(), policy.theta_.copy()
     x = np.array([1.0, 0.0, 0.0])
     before = policy.predict(x)[0][2]
     policy.set_arm_features(2, [0.0, 0.0])
     assert policy.predict(x)[0][2] == pytest.approx(x @ theta[2])  # its own part only
     assert policy.predict(x)[0][2] != pytest.approx(before)
-    np.testing.assert_array_equal(policy.beta, beta)
+    np.testing.assert_array_equal(policy.beta_, beta)
 
 
 def test_the_state_round_trips_and_estimated_noise_follows_the_residuals() -> None:
     features, rows = _stream(300)
-    policy = HybridLinUCB(HybridConfig(D, M, estimate_noise=True), features)
-    assert policy.noise_std() == pytest.approx(1.0)
+    policy = HybridLinUCB(_config(estimate_noise=True), features)
+    np.testing.assert_allclose(policy.noise_std(), 1.0)
     for arm, x, reward in rows:
         policy.update(arm, x, reward)
-    assert 0.05 < policy.noise_std() < 0.2  # the stream's noise is 0.1
+    noise = policy.noise_std()
+    assert np.all(noise == noise[0])  # one noise for the shared model
+    assert 0.09 < noise[0] < 0.15  # the stream's 0.1, pulled up by the prior 1 of weight 2
     again = HybridLinUCB.from_state(policy.config, policy.to_state())
     x = np.array([0.2, 0.4, -0.1])
     for a, b in zip(policy.predict(x), again.predict(x), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-12)
-    assert again.select(x) == policy.select(x)
+        np.testing.assert_array_equal(a, b)  # bit for bit: the state holds what was computed
+    assert again.select(x)[0] == policy.select(x)[0]
+    for arm, x, reward in rows[:5]:  # and both learn on alike
+        policy.update(arm, x, reward)
+        again.update(arm, x, reward)
+    np.testing.assert_array_equal(policy.predict(x)[0], again.predict(x)[0])
 
 
 @pytest.mark.parametrize(
     ("call", "message"),
     [
-        (lambda p: p.update(9, [0.0] * D, 1.0), "out of range"),
-        (lambda p: p.update(0, [0.0] * (D + 1), 1.0), "context must be"),
+        (lambda p: p.update(9, [0.0] * D, 1.0), "arm must be in"),
+        (lambda p: p.update(0, [0.0] * (D + 1), 1.0), "context must have shape"),
         (lambda p: p.update(0, [np.nan] * D, 1.0), "finite"),
-        (lambda p: p.update(0, [1e308] * D, 1.0), "magnitude"),
+        (lambda p: p.update(0, [1e200] * D, 1.0), "magnitude"),
+        (lambda p: p.update(0, [1e90] * D, 1e90), "overflow"),
         (lambda p: p.update(0, [0.0] * D, float("inf")), "reward must be finite"),
         (lambda p: p.update(0, [0.0] * D, 1e308), "reward must be finite"),
-        (lambda p: p.add_arm([1.0]), "arm features must be"),
-        (lambda p: p.add_arm([1e308, 0.0]), "arm features must be"),
-        (lambda p: p.set_arm_features(7, [0.0, 0.0]), "out of range"),
+        (lambda p: p.score([1e200] * D), "magnitude"),
+        (lambda p: p.predict_rows([0], [[np.nan] * D]), "finite"),
+        (lambda p: with_new_arm(p, [1.0]), "arm features must be"),
+        (lambda p: with_new_arm(p, [1e308, 0.0]), "arm features must be"),
+        (lambda p: with_new_arm(p), "needs its features"),
+        (lambda p: p.set_arm_features(7, [0.0, 0.0]), "arm must be in"),
+        (lambda p: p.set_arm_features(0, [np.inf, 0.0]), "finite"),
     ],
 )
 def test_bad_input_is_refused_and_changes_nothing(call, message: str) -> None:  # type: ignore[no-untyped-def]
     features, rows = _stream(20)
-    policy = HybridLinUCB(HybridConfig(D, M), features)
+    policy = HybridLinUCB(_config(), features)
     for arm, x, reward in rows:
         policy.update(arm, x, reward)
     before = policy.to_state()
     with pytest.raises(ModelInputError, match=message):
         call(policy)
-    after = policy.to_state()
+    _assert_same_state(policy.to_state(), before)
+
+
+def _assert_same_state(after: dict, before: dict) -> None:  # type: ignore[type-arg]
     for key, value in before.items():
-        np.testing.assert_array_equal(np.asarray(after[key]), np.asarray(value), err_msg=key)
+        if isinstance(value, dict):
+            _assert_same_state(after[key], value)
+        else:
+            np.testing.assert_array_equal(np.asarray(after[key]), np.asarray(value), err_msg=key)
 
 
 def test_bad_settings_are_refused() -> None:
-    for kwargs in ({"n_features": 0, "n_arm_features": 2},
-                   {"n_features": 100, "n_arm_features": 50},
-                   {"n_features": 2, "n_arm_features": 2, "ridge": 0.0},
-                   {"n_features": 2, "n_arm_features": 2, "alpha": -1.0}):  # fmt: skip
-        with pytest.raises(ModelInputError):
-            HybridConfig(**kwargs)  # type: ignore[arg-type]
+    for kwargs in ({"n_arm_features": -1}, {"n_features": 100, "n_arm_features": 50}):
+        with pytest.raises(ModelInputError, match="n_arm_features"):
+            LinUCBConfig(**{"n_arms": 2, "n_features": 2, **kwargs})  # type: ignore[arg-type]
+    with pytest.raises(ModelInputError, match="n_arm_features >= 1"):
+        HybridLinUCB(LinUCBConfig(n_arms=2, n_features=2))
+    with pytest.raises(ModelInputError, match="4 rows"):
+        HybridLinUCB(_config(), np.zeros((3, M)))

@@ -1,0 +1,90 @@
+"""CalLinUCB over a hybrid linear model: arms described by features, scored from the
+recalibrated forecast of one reward.
+
+The forecast is the hybrid model's (``models.bandits.hybrid``) in CalLinUCB's predictive form
+(``models.bandits.callinucb``): ``N(mu_a, f_a^2)`` with ``mu_a = z_a . beta + x . theta_a`` and
+``f_a = sigma sqrt(1 + leverage)``, the leverage of the joint posterior, and ``sigma`` the one
+residual noise of the joint fit (every arm shares it). Its recalibrators are fit, and its scores
+made, exactly as CalLinUCB's on disjoint arms: a forecast whose rewards spread ``c`` times as
+wide as it says gets a ``c`` times wider bound, and a calibrated one is hybrid LinUCB.
+
+Algorithm 1's holdout refit (``without``) takes the held-out rows out of the joint statistics
+(each arm's ``A_a``, ``b_a`` and ``B_a``, the shared totals) with the arm's *current* features
+[ours: exact unless an arm's features changed after those rows were learned].
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.config import CalLinUCBConfig
+from caldec.models.bandits.hybrid import HybridLinUCB
+from caldec.models.errors import ModelInputError
+from caldec.models.validation import as_finite_array
+
+__all__ = ["HybridCalLinUCB"]
+
+
+class HybridCalLinUCB(CalLinUCB, HybridLinUCB):
+    """CalLinUCB's recalibrated scores over hybrid LinUCB's forecast.
+
+    >>> config = CalLinUCBConfig(n_arms=2, n_features=1, n_arm_features=1)
+    >>> policy = HybridCalLinUCB(config, arm_features=[[1.0], [-1.0]])
+    >>> _ = policy.update(0, [1.0], 1.0)
+    >>> bool(policy.score([1.0]).mean[1] < 0)  # arm 1's opposite features: the opposite guess
+    True
+    """
+
+    config: CalLinUCBConfig
+
+    def __init__(self, config: CalLinUCBConfig, arm_features: ArrayLike | None = None) -> None:
+        super().__init__(config)  # CalLinUCB's, whose base is the hybrid regression
+        if arm_features is not None:
+            self.arm_features_ = self._all_features(arm_features)
+
+    def _set_noise(self, arm: int) -> None:
+        """Every arm's ``sigma``: one update moves the joint fit, and so the shared noise."""
+        var = self.shared_noise_var() if self.config.estimate_noise else 1.0
+        self.noise_var_ = np.full(self.config.n_arms, var)
+        self._sigma = np.full(self.config.n_arms, math.sqrt(var))
+
+    def restore(self, saved: dict[str, Any]) -> None:
+        super().restore(saved)
+        self._set_noise(0)
+
+    def without(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> HybridCalLinUCB:
+        """A copy of the regression with these (already learned) rows taken out again, and no
+        recalibrator: the model Algorithm 1 trains on ``D_train`` when ``D_cal`` is these rows."""
+        arm_idx = np.asarray(arms, dtype=np.int64)
+        x = as_finite_array(contexts, "contexts", ndim=2)
+        r = as_finite_array(rewards, "rewards", ndim=1)
+        if not arm_idx.shape[0] == x.shape[0] == r.shape[0]:
+            raise ModelInputError("arms, contexts and rewards must have the same length")
+        out = HybridCalLinUCB(self.config)
+        out.load_state(self.regression_state())
+        for arm in np.unique(arm_idx):
+            rows = arm_idx == arm
+            if int(rows.sum()) > int(self.n_[arm]):
+                raise ModelInputError(f"arm {arm} has not learned {int(rows.sum())} rows")
+            xa, ra = x[rows], r[rows]
+            z = out.shared_rows(arm_idx[rows], xa)
+            out.A_[arm] -= xa.T @ xa
+            out.b_[arm] -= ra @ xa
+            out.B_[arm] -= xa.T @ z
+            out.zz_ -= z.T @ z
+            out.rz_ -= ra @ z
+            out.n_[arm] -= int(rows.sum())
+            out.sum_r2_[arm] = max(float(out.sum_r2_[arm] - ra @ ra), 0.0)
+            out._learning = True  # A0 is rebuilt below, from every arm
+            try:
+                out.refactor(int(arm))
+            finally:
+                out._learning = False
+        out.rebuild_shared()
+        out._set_noise(0)
+        return out

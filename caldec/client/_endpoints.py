@@ -115,7 +115,8 @@ class Endpoints:
     def create_policy(
         self, /, name: str, algorithm: str, arms: list[str], n_features: int, **params: Any
     ) -> Steps[JSON]:
-        """Create a policy (``linucb`` or ``callinucb``) with any policy parameter."""
+        """Create a policy (``linucb`` or ``callinucb``) with any policy parameter (a hybrid
+        one: ``model="hybrid", arm_features={arm: [numbers]}``)."""
         body = {"name": name, "algorithm": algorithm, "arms": arms, "n_features": n_features}
         return (yield from self._json(Call("POST", "/policies", json={**body, **params})))
 
@@ -166,9 +167,18 @@ class Endpoints:
         return (yield from self._json(Call("POST", f"/policies/{_name(name)}/reset")))
 
     @endpoint
-    def add_arm(self, name: str, arm: str) -> Steps[JSON]:
+    def add_arm(self, name: str, arm: str, features: list[float] | None = None) -> Steps[JSON]:
+        """Add an arm (a hybrid policy's with its ``features``), or bring back a retired one."""
         path = f"/policies/{_name(name)}/arms"
-        return (yield from self._json(Call("POST", path, json={"arm": arm})))
+        return (
+            yield from self._json(Call("POST", path, json=without_none(arm=arm, features=features)))
+        )
+
+    @endpoint
+    def describe_arm(self, name: str, arm: str, features: list[float]) -> Steps[JSON]:
+        """Describe a hybrid policy's arm by new features (what it learned stays)."""
+        path = f"/policies/{_name(name)}/arms/{_name(arm)}/features"
+        return (yield from self._json(Call("PUT", path, json={"features": features})))
 
     @endpoint
     def retire_arm(self, name: str, arm: str) -> Steps[JSON]:

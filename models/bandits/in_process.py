@@ -18,7 +18,7 @@ arms.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -34,7 +34,8 @@ from caldec.models.types import FloatArray
 
 class Bandit:
     """A LinUCB or CalLinUCB policy over named ``arms`` with ``n_features`` shared context
-    features; ``params`` are ``POST /policies``' (``alpha``, ``exploration``, ``seed``, ...)."""
+    features; ``params`` are ``POST /policies``' (``alpha``, ``exploration``, ``seed``, ...;
+    ``model="hybrid", arm_features={arm: [numbers]}`` for arms described by features)."""
 
     def __init__(
         self, arms: Sequence[str], n_features: int, algorithm: str = "callinucb", **params: Any
@@ -42,6 +43,11 @@ class Bandit:
         self.arms = [str(a) for a in arms]
         if not self.arms or len(set(self.arms)) != len(self.arms):
             raise ModelInputError("arms must be a non-empty list of distinct names")
+        described = params.get("arm_features")
+        if isinstance(described, Mapping):  # {arm: [numbers]}, as POST /policies takes it
+            if set(described) != set(self.arms):
+                raise ModelInputError("arm_features must describe every arm and no other")
+            params = {**params, "arm_features": [described[a] for a in self.arms]}
         self.config = PolicyConfig(algorithm=algorithm, **params)  # type: ignore[arg-type]
         self.config.check_shape(len(self.arms), n_features)
         self.config.check_draws(len(self.arms))

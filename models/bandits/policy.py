@@ -20,6 +20,8 @@ from typing import Any, Literal, get_args
 from caldec.models.bandits.callinucb import CalLinUCB, CalLinUCBConfig
 from caldec.models.bandits.config import RewardType, ScoreForm
 from caldec.models.bandits.exploration import Exploration, ExplorationKind
+from caldec.models.bandits.hybrid import MAX_MAGNITUDE, HybridLinUCB
+from caldec.models.bandits.hybrid_callinucb import HybridCalLinUCB
 from caldec.models.bandits.linucb import LinUCB, LinUCBConfig
 from caldec.models.bandits.serving import Calibration, RefitMode, ServingRules
 from caldec.models.calibration.probability import BinaryCalibratorKind
@@ -27,6 +29,7 @@ from caldec.models.calibration.recalibrators import RecalibratorKind
 from caldec.models.errors import ModelInputError
 
 Algorithm = Literal["linucb", "callinucb"]
+Model = Literal["disjoint", "hybrid"]
 MultipleRewards = Literal["earliest", "sum"]
 ALGORITHMS: tuple[str, ...] = get_args(Algorithm)
 
@@ -40,6 +43,9 @@ DEFAULT_FEATURE_BOUND = 1e9
 MAX_MATRIX_ENTRIES = 4_000_000  # K * d * d: 32 MB of float64 per matrix stack
 # thompson: draws * K floats per decision (40 MB of float64 at most)
 MAX_THOMPSON_CELLS = 5_000_000
+# a hybrid policy's arm features are stored with its parameters: at most this many numbers
+MAX_ARM_FEATURE_NUMBERS = 200_000
+MAX_ARM_FEATURES = 256  # m, per arm
 
 # Each default is written once, where the piece it configures lives: the model's in
 # models/bandits/config.py, the serving and exploration rules' in serving.py and
@@ -119,6 +125,10 @@ class PolicyConfig:
     thompson_draws: int = _SERVING.exploration.draws
     # named features, as stored: [{"name", "type", "vocabulary", "buckets"}, ...]
     features: tuple[Mapping[str, Any], ...] | None = None
+    # disjoint: a regression per arm. hybrid (models.bandits.hybrid): arms described by
+    # arm_features, one row of m numbers per arm in the policy's arm order, and a shared part
+    model: Model = "disjoint"
+    arm_features: tuple[tuple[float, ...], ...] | None = None
     # the lifecycle's state (``None``: never set, and not written)
     archived: bool | None = None
     retired_arms: tuple[str, ...] | None = None
@@ -129,6 +139,7 @@ class PolicyConfig:
             raise ModelInputError(f"algorithm must be one of {', '.join(ALGORITHMS)}")
         self._check_bounds()
         self._check_reward_rules()
+        self._check_arm_features()
         self.model_config(1, 1)  # the model's and the exploration rule's own checks
         self.exploration_rule()
 
@@ -144,6 +155,9 @@ class PolicyConfig:
             object.__setattr__(self, "retired_arms", tuple(self.retired_arms))
         if self.features is not None:
             object.__setattr__(self, "features", tuple(dict(f) for f in self.features))
+        if self.arm_features is not None:
+            rows = tuple(tuple(float(v) for v in row) for row in self.arm_features)
+            object.__setattr__(self, "arm_features", rows)
 
     def _check_bounds(self) -> None:
         choices = {
@@ -192,6 +206,32 @@ class PolicyConfig:
                 "multiple_rewards='sum' needs reward_window_seconds (when to add up)"
             )
 
+    def _check_arm_features(self) -> None:
+        if self.model not in get_args(Model):
+            raise ModelInputError(f"model must be one of {', '.join(get_args(Model))}")
+        rows = self.arm_features
+        if self.model == "disjoint":
+            if rows is not None:
+                raise ModelInputError("arm_features are for model 'hybrid'")
+            return
+        if not rows or not rows[0]:
+            raise ModelInputError("a hybrid policy needs arm_features: at least one number per arm")
+        m = len(rows[0])
+        if any(len(row) != m for row in rows):
+            raise ModelInputError("every arm needs the same number of arm features")
+        if m > MAX_ARM_FEATURES or m * len(rows) > MAX_ARM_FEATURE_NUMBERS:
+            raise ModelInputError(
+                f"at most {MAX_ARM_FEATURES} arm features per arm and "
+                f"{MAX_ARM_FEATURE_NUMBERS} in all"
+            )
+        if not all(math.isfinite(v) and abs(v) <= MAX_MAGNITUDE for row in rows for v in row):
+            raise ModelInputError(f"arm features must be finite, of magnitude <= {MAX_MAGNITUDE:g}")
+
+    @property
+    def n_arm_features(self) -> int:
+        """``m``: each arm's number of features (0 for disjoint arms)."""
+        return len(self.arm_features[0]) if self.model == "hybrid" and self.arm_features else 0
+
     def check_shape(self, n_arms: int, n_features: int) -> None:
         """The memory bounds of a policy with ``n_arms`` arms of ``n_features`` features."""
         self.check_draws(n_arms)
@@ -199,6 +239,14 @@ class PolicyConfig:
             raise ModelInputError(
                 f"arms x n_features^2 must be at most {MAX_MATRIX_ENTRIES} (memory bound)"
             )
+        m = self.n_arm_features
+        if m and n_arms * n_features**2 * m > MAX_MATRIX_ENTRIES:
+            raise ModelInputError(
+                f"arms x n_features^2 x arm features must be at most {MAX_MATRIX_ENTRIES} "
+                "(a hybrid model's memory bound)"
+            )
+        if m and len(self.arm_features or ()) != n_arms:
+            raise ModelInputError(f"arm_features must have one row per arm ({n_arms})")
 
     def check_draws(self, n_arms: int) -> None:
         """Thompson's memory bound: the draws of one decision over ``n_arms`` arms."""
@@ -231,10 +279,12 @@ class PolicyConfig:
         stored = {
             f.name: getattr(self, f.name)
             for f in dataclasses.fields(self)
-            if f.name != "algorithm" and f.name not in _STATE
+            if f.name not in ("algorithm", "arm_features") and f.name not in _STATE
         }
         stored["reward_range"] = list(self.reward_range)
         stored["features"] = None if self.features is None else [dict(f) for f in self.features]
+        if self.arm_features is not None:
+            stored["arm_features"] = [list(row) for row in self.arm_features]
         if self.archived is not None:
             stored["archived"] = self.archived
         if self.retired_arms is not None:
@@ -252,6 +302,7 @@ class PolicyConfig:
             "ridge": float(self.ridge),
             "estimate_noise": bool(self.estimate_noise),
             "refactor_every": int(self.refactor_every),
+            "n_arm_features": self.n_arm_features,
         }
         if self.algorithm == "linucb":
             return LinUCBConfig(**shared)
@@ -268,9 +319,16 @@ class PolicyConfig:
         )
 
     def new_model(self, n_arms: int, n_features: int) -> LinUCB:
-        """A fresh model: ``CalLinUCB`` or ``LinUCB``."""
+        """A fresh model: ``CalLinUCB`` or ``LinUCB``, over disjoint arms or (``hybrid``) arms
+        described by the first ``n_arms`` rows of ``arm_features``."""
         config = self.model_config(n_arms, n_features)
-        return CalLinUCB(config) if isinstance(config, CalLinUCBConfig) else LinUCB(config)
+        calibrated = isinstance(config, CalLinUCBConfig)
+        if self.model == "disjoint":
+            return CalLinUCB(config) if calibrated else LinUCB(config)  # type: ignore[arg-type]
+        features = (self.arm_features or ())[:n_arms]
+        if calibrated:
+            return HybridCalLinUCB(config, features)  # type: ignore[arg-type]
+        return HybridLinUCB(config, features)
 
     def exploration_rule(self) -> Exploration:
         return Exploration(

@@ -16,6 +16,7 @@ the database's blob budget (``CALDEC_MAX_BLOB_BYTES``, else 409 ``quota_exceeded
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -24,7 +25,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.orm.attributes import flag_modified
 
 from caldec.models.bandits.arms import with_new_arm
+from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.hybrid import HybridLinUCB
 from caldec.models.bandits.linucb import LinUCB
+from caldec.models.bandits.policy import PolicyConfig
 from caldec.models.errors import ModelInputError
 from caldec.service.bandits import blobs, versions
 from caldec.service.bandits.runtime import PolicyRuntime, Registry, reload_into
@@ -44,28 +48,92 @@ def add_arm(
     name: str,
     arm: str,
     *,
+    features: list[float] | None = None,
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
-    """Append ``arm`` (a fresh prior), or bring back a retired one."""
+    """Append ``arm`` (a fresh prior; a hybrid policy's scored from ``features`` through the
+    shared part), or bring back a retired one (with ``features``: described anew)."""
     with changing(factory, registry, name) as (session, runtime, policy):
         config = policy.config
         retired = list(config.retired_arms or ())
         model = runtime.model
         arms = list(policy.arms)
+        rows = _feature_rows(config, features)
         if arm in arms:
             if arm not in retired:
                 raise Conflict(f"policy {name!r} already has arm {arm!r}")
             retired.remove(arm)
+            if features is not None:
+                model = _described(model, arms.index(arm), features)
+                rows[arms.index(arm)] = list(features)
         else:
             if len(arms) + 1 > MAX_ARMS:
                 raise InvalidInput(f"a policy has at most {MAX_ARMS} arms")
+            if config.model == "hybrid" and features is None:
+                raise InvalidInput("a hybrid policy's new arm needs its features")
             try:
-                config.check_shape(len(arms) + 1, policy.n_features)
+                described = tuple(tuple(row) for row in [*rows, features or []])
+                grown = dataclasses.replace(config, arm_features=described) if rows else config
+                grown.check_shape(len(arms) + 1, policy.n_features)
+                model = with_new_arm(model, features)
             except ModelInputError as exc:
                 raise InvalidInput(str(exc)) from None
-            model = with_new_arm(model)
             arms.append(arm)
-        return _store(session, registry, runtime, policy, model, arms, retired, budget)
+            if features is not None:
+                rows.append(list(features))
+        return _store(session, registry, runtime, policy, model, arms, retired, budget, rows)
+
+
+def describe_arm(
+    factory: sessionmaker[Session],
+    registry: Registry,
+    name: str,
+    arm: str,
+    features: list[float],
+    *,
+    budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
+) -> PolicyOut:
+    """A hybrid policy's ``arm`` described by new ``features``: what it learned stays, its
+    later scores (and the shared part's later lessons from it) use them."""
+    with changing(factory, registry, name) as (session, runtime, policy):
+        if arm not in policy.arms:
+            raise NotFound(f"policy {name!r} has no arm {arm!r}")
+        rows = _feature_rows(policy.config, features)
+        index = policy.arms.index(arm)
+        model = _described(runtime.model, index, features)
+        rows[index] = list(features)
+        retired = list(policy.config.retired_arms or ())
+        return _store(
+            session, registry, runtime, policy, model, list(policy.arms), retired, budget, rows
+        )
+
+
+def _feature_rows(config: PolicyConfig, features: list[float] | None) -> list[list[float]]:
+    """The stored arm features, as lists to change (empty for a disjoint policy, which takes
+    no features; a hybrid one's new arm needs them)."""
+    if config.model != "hybrid":
+        if features is not None:
+            raise InvalidInput("arm features are for hybrid policies (model 'hybrid')")
+        return []
+    if features is not None and len(features) != config.n_arm_features:
+        raise InvalidInput(
+            f"this policy's arms have {config.n_arm_features} features each, got {len(features)}"
+        )
+    return [list(row) for row in config.arm_features or ()]
+
+
+def _described(model: LinUCB, index: int, features: list[float]) -> LinUCB:
+    """A copy of the hybrid ``model`` with arm ``index`` described by ``features``."""
+    if not isinstance(model, HybridLinUCB):  # pragma: no cover - _feature_rows checked it
+        raise InvalidInput("arm features are for hybrid policies (model 'hybrid')")
+    copy = type(model).from_state(model.config, model.to_state())
+    if isinstance(model, CalLinUCB) and isinstance(copy, CalLinUCB):
+        copy.load_recalibrator_state(model.recalibrator_state())
+    try:
+        copy.set_arm_features(index, features)
+    except ModelInputError as exc:
+        raise InvalidInput(str(exc)) from None
+    return copy
 
 
 def retire_arm(
@@ -119,11 +187,15 @@ def _store(
     arms: list[str],
     retired: list[str],
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
+    arm_features: list[list[float]] | None = None,
 ) -> PolicyOut:
     """Commit the arm change with its version: ``model`` stored within ``budget`` when it is
     not the serving one, else a version pointing at the newest one's blobs."""
     policy.arms = arms
-    policy.params = {**policy.params, "retired_arms": retired}  # nothing else rewritten
+    changed_params: dict[str, Any] = {"retired_arms": retired}
+    if arm_features:
+        changed_params["arm_features"] = arm_features
+    policy.params = {**policy.params, **changed_params}  # nothing else rewritten
     config = policy.config
     flag_modified(policy, "arms")
     flag_modified(policy, "params")

@@ -13,6 +13,7 @@ from sqlalchemy import ColumnElement, func, select, update
 from sqlalchemy.orm import Session, object_session
 
 from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.hybrid import HybridLinUCB
 from caldec.models.bandits.linucb import LinUCB
 from caldec.models.persistence import decode_state, encode_state
 from caldec.service.bandits.tables import ModelVersionRow, PolicyRow
@@ -68,6 +69,9 @@ def model_from_version(
     state, recal = blobs_of(version, session)
     model = policy.config.new_model(len(policy.arms), policy.n_features)
     model.load_state(decode_state(state))
+    if isinstance(model, HybridLinUCB):  # the arms as described today (the stored parameters)
+        for arm, row in enumerate((policy.config.arm_features or ())[: model.config.n_arms]):
+            model.set_arm_features(arm, row)
     if isinstance(model, CalLinUCB) and recal is not None:
         model.load_recalibrator_state(decode_state(recal))
     return model

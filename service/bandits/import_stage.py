@@ -42,6 +42,7 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session
 
 from caldec.models.bandits.callinucb import CalLinUCB
+from caldec.models.bandits.hybrid import HybridLinUCB
 from caldec.models.bandits.linucb import LinUCB
 from caldec.models.errors import ModelInputError
 from caldec.models.ope.logs import LogChunk, LogStream
@@ -272,7 +273,14 @@ def forecast_row(model: LinUCB, arm: int, x: FloatArray) -> dict[str, float]:
     """``predict_rows`` (``mean``, ``std``) and, for CalLinUCB, ``forecast_rows``
     (``forecast_std``) of one checked row, by their formulas in O(d^2) without their per-call
     checks and copies (a tenth of the cost: the import scores every round before learning it;
-    tests/service/bandits/test_import_rules.py holds them to the methods)."""
+    tests/service/bandits/test_import_rules.py holds them to the methods). A hybrid model's
+    forecast is its own method's (its leverage needs the shared part)."""
+    if isinstance(model, HybridLinUCB):
+        mean_row, std_row = model.predict_rows([arm], x[None])
+        forecast = {"mean": float(mean_row[0]), "std": float(std_row[0])}
+        if isinstance(model, CalLinUCB):
+            forecast["forecast_std"] = math.hypot(float(model._sigma[arm]), forecast["std"])
+        return forecast
     mean = float(x @ model.theta_[arm])
     leverage = max(float(x @ model.A_inv_[arm] @ x), 0.0)
     if isinstance(model, CalLinUCB):

@@ -134,9 +134,11 @@ def _as_of(policy: PolicyRow, n_arms: int) -> PolicyRow:
 
 
 def _with_todays_arms(model: LinUCB, policy: PolicyRow) -> LinUCB:
-    """Arms appended since the target version get their prior (arms are only ever appended)."""
+    """Arms appended since the target version get their prior (arms are only ever appended),
+    and a hybrid model's arms today's features."""
+    rows = policy.config.arm_features
     while model.config.n_arms < len(policy.arms):
-        model = with_new_arm(model)
+        model = with_new_arm(model, None if rows is None else rows[model.config.n_arms])
     return model
 
 

@@ -9,7 +9,7 @@ from pydantic import Field
 
 from caldec.service.bandits import arms, lifecycle
 from caldec.service.bandits.router import _NAME, PolicyName, RegistryDep, _known_name
-from caldec.service.bandits.schemas import ArmCreate, PolicyOut
+from caldec.service.bandits.schemas import ArmCreate, ArmDescribe, PolicyOut
 from caldec.service.core.deps import AdminKey, SessionFactoryDep, SettingsDep, check_policy
 from caldec.service.core.errors import NotFound
 from caldec.service.core.schemas import Strict
@@ -80,9 +80,32 @@ def add_arm(
     settings: SettingsDep,
 ) -> PolicyOut:
     """Add an arm to a live policy (it starts from the prior; the others keep what they
-    learned), or bring back a retired one. Stored as a new model version."""
+    learned; a hybrid policy's is scored from its ``features`` through the shared part), or
+    bring back a retired one. Stored as a new model version."""
     check_policy(key, _known_name(name))
-    return arms.add_arm(factory, registry, name, body.arm, budget=settings.max_blob_bytes)
+    return arms.add_arm(
+        factory, registry, name, body.arm, features=body.features, budget=settings.max_blob_bytes
+    )
+
+
+@router.put("/policies/{name}/arms/{arm}/features", response_model=PolicyOut, tags=["policies"])
+def describe_arm(
+    name: PolicyName,
+    arm: Annotated[str, Path(min_length=1, max_length=200)],
+    body: ArmDescribe,
+    factory: SessionFactoryDep,
+    registry: RegistryDep,
+    key: AdminKey,
+    settings: SettingsDep,
+) -> PolicyOut:
+    """Describe a hybrid policy's arm by new features: what it learned stays; its later
+    scores use them. Stored as a new model version."""
+    check_policy(key, _known_name(name))
+    if len(arm) > 100 or not _NAME.fullmatch(arm):
+        raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
+    return arms.describe_arm(
+        factory, registry, name, arm, body.features, budget=settings.max_blob_bytes
+    )
 
 
 @router.delete("/policies/{name}/arms/{arm}", response_model=PolicyOut, tags=["policies"])

@@ -162,7 +162,7 @@ def _refit(factory: sessionmaker[Session], runtime: PolicyRuntime, budget: int) 
         serving = runtime.model
         if not isinstance(serving, CalLinUCB):  # pragma: no cover - recalibrates checked above
             raise RefitUnavailable("not a CalLinUCB policy")
-        snapshot = CalLinUCB.from_state(serving.config, serving.to_state())
+        snapshot = type(serving).from_state(serving.config, serving.to_state())
         position, n_calibration = runtime.log_position, runtime.n_calibration
     with session_scope(factory) as session:
         rows = repository.calibration_rows(

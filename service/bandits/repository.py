@@ -40,8 +40,8 @@ def policy_page(
 
 
 def all_sizes(session: Session) -> Sequence[Any]:
-    """Every policy's arms and feature count (for the memory quota)."""
-    return session.execute(select(PolicyRow.arms, PolicyRow.n_features)).all()
+    """Every policy's arms, feature count and parameters (for the memory quota)."""
+    return session.execute(select(PolicyRow.arms, PolicyRow.n_features, PolicyRow.params)).all()
 
 
 def policy_count(session: Session) -> int:

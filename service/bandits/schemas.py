@@ -8,6 +8,7 @@ from pydantic import BaseModel, Field, model_validator
 
 from caldec.models.bandits.policy import (
     BOUNDS,
+    MAX_ARM_FEATURES,
     MAX_REWARD,
     MultipleRewards,
     PolicyConfig,
@@ -147,7 +148,8 @@ class PolicyParams(Strict):
         return self
 
 
-_NOT_PARAMETERS = {"name", "algorithm", "arms", "n_features"}
+_NOT_PARAMETERS = {"name", "algorithm", "arms", "n_features", "model", "arm_features"}
+ArmFeatures = Annotated[list[FiniteFloat], Field(min_length=1, max_length=MAX_ARM_FEATURES)]
 
 
 class PolicyCreate(PolicyParams):
@@ -155,11 +157,36 @@ class PolicyCreate(PolicyParams):
     algorithm: Literal["linucb", "callinucb"]
     arms: list[ArmName] = Field(min_length=1, max_length=1000)
     n_features: StrictInt = Field(ge=1, le=2000)
+    # disjoint: one regression per arm. hybrid: arms described by arm_features (every arm's,
+    # the same count each), with a shared part over the context crossed with them (Li et al.
+    # 2010), so a new arm is scored from its features before its first reward
+    model: Literal["disjoint", "hybrid"] = "disjoint"
+    arm_features: dict[ArmName, ArmFeatures] | None = Field(default=None, max_length=1000)
+
+    def config(self, algorithm: str) -> PolicyConfig:
+        rows = None
+        if self.arm_features is not None:
+            rows = [self.arm_features[arm] for arm in self.arms if arm in self.arm_features]
+        given = self.model_dump(exclude=_NOT_PARAMETERS)
+        return PolicyConfig(
+            algorithm=algorithm,  # type: ignore[arg-type]
+            model=self.model,
+            arm_features=rows,  # type: ignore[arg-type]
+            **given,
+        )
 
     @model_validator(mode="after")
     def _check(self) -> PolicyCreate:
         if len(set(self.arms)) != len(self.arms):
             raise ValueError("arms must be unique")
+        if self.arm_features is not None and set(self.arm_features) != set(self.arms):
+            missing = sorted(set(self.arms) - set(self.arm_features))[:3]
+            extra = sorted(set(self.arm_features) - set(self.arms))[:3]
+            raise ValueError(
+                "arm_features must describe every arm and no other"
+                + (f" (missing: {', '.join(missing)})" if missing else "")
+                + (f" (not an arm: {', '.join(extra)})" if extra else "")
+            )
         if self.features is not None:
             names = [f.name for f in self.features]
             if len(set(names)) != len(names):
@@ -223,6 +250,13 @@ class ChooseArmResponse(BaseModel):
 
 class ArmCreate(Strict):
     arm: ArmName
+    # a hybrid policy's new arm: its features (the count every arm has); a retired arm
+    # brought back with features is described anew. A disjoint policy takes none.
+    features: ArmFeatures | None = None
+
+
+class ArmDescribe(Strict):
+    features: ArmFeatures
 
 
 class RewardEvent(Strict):

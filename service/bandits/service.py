@@ -43,9 +43,16 @@ from caldec.service.core.errors import (
 )
 
 
-def model_bytes(n_arms: int, n_features: int) -> int:
-    """Estimated memory of a policy's model: the ``A`` and ``A^-1`` stacks of float64."""
-    return 16 * n_arms * n_features * n_features
+def model_bytes(n_arms: int, n_features: int, n_arm_features: int = 0) -> int:
+    """Estimated memory of a policy's model: the ``A`` and ``A^-1`` stacks of float64, and a
+    hybrid model's ``B`` stack and its three shared matrices (``d m`` square)."""
+    shared = n_features * n_arm_features
+    return 16 * n_arms * n_features**2 + 8 * n_arms * n_features * shared + 24 * shared**2
+
+
+def _arm_feature_count(params: dict[str, Any] | None) -> int:
+    rows = (params or {}).get("arm_features") or [[]]
+    return len(rows[0])
 
 
 def create_policy(
@@ -69,9 +76,11 @@ def create_policy(
             )
         if max_model_bytes is not None:
             used = sum(
-                model_bytes(len(p.arms), p.n_features) for p in repository.all_sizes(session)
+                model_bytes(len(p.arms), p.n_features, _arm_feature_count(p.params))
+                for p in repository.all_sizes(session)
             )
-            new = model_bytes(len(request.arms), request.n_features)
+            m = request.config(request.algorithm).n_arm_features
+            new = model_bytes(len(request.arms), request.n_features, m)
             if used + new > max_model_bytes:
                 raise QuotaExceeded(
                     f"this policy's model needs about {new / 2**20:.1f} MiB, more than is left "

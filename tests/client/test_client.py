@@ -74,6 +74,20 @@ def test_the_client_drives_a_policy_from_creation_to_rollback(live: Live) -> Non
         assert "caldec_decisions_total" in caldec.metrics()
 
 
+def test_the_client_adds_and_describes_a_hybrid_policys_arms(live: Live) -> None:
+    with Client(live.base, webhook_secret=SECRET) as caldec:
+        features = {"a": [1.0, 0.0], "b": [0.0, 1.0]}
+        policy = caldec.create_policy(
+            "hy", "linucb", ["a", "b"], 2, model="hybrid", arm_features=features
+        )
+        assert policy["params"]["model"] == "hybrid"
+        assert caldec.add_arm("hy", "c", features=[0.5, 0.5])["arms"] == ["a", "b", "c"]
+        described = caldec.describe_arm("hy", "c", [0.2, 0.8])
+        assert described["params"]["arm_features"][-1] == [0.2, 0.8]
+        with pytest.raises(InvalidInput, match="needs its features"):
+            caldec.add_arm("hy", "d")
+
+
 def test_the_client_raises_typed_errors(live: Live) -> None:
     with Client(live.base, webhook_secret=SECRET) as caldec:
         caldec.create_policy("c2", "linucb", ["a", "b"], 2)

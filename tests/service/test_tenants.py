@@ -55,6 +55,9 @@ class Caller:
     def delete(self, path: str) -> httpx.Response:
         return httpx.delete(f"{self.live.base}{path}", headers=self.headers, timeout=30)
 
+    def put(self, path: str, body: Any) -> httpx.Response:
+        return httpx.put(f"{self.live.base}{path}", json=body, headers=self.headers, timeout=30)
+
     def choose(self, policy: str, event_id: str | None = None, **kw: Any) -> httpx.Response:
         body: dict[str, Any] = {"policy": policy, "context": [0.5, 0.25], **kw}
         if event_id is not None:
@@ -137,6 +140,17 @@ def test_a_key_cannot_tell_another_policys_event_ids_from_unused_ones(tenants: T
     # deciding: the id is free in alpha, as an unused one is (no 409 that says it exists)
     assert tenants.alpha.choose("alpha", "beta-secret-1").status_code == 200
     assert tenants.alpha.choose("alpha", "no-1").status_code == 200
+
+
+def test_a_key_cannot_describe_or_add_another_policys_arms(tenants: Tenants) -> None:
+    """The arm routes answer another policy as an unused name: the same 403, nothing written."""
+    before = row_counts(tenants.live.url)
+    for path, body in (("/arms/a/features", {"features": [1.0]}), ("/arms", {"arm": "z"})):
+        call = tenants.alpha.put if path.endswith("features") else tenants.alpha.post
+        used, unused = call(f"/policies/beta{path}", body), call(f"/policies/nobody{path}", body)
+        assert_4xx(used, 403)
+        _same_refusal(used, unused, "beta", "nobody")
+    assert row_counts(tenants.live.url) == before
 
 
 def test_an_id_taken_first_by_another_policy_still_serves_its_owner(tenants: Tenants) -> None:

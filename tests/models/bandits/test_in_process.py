@@ -123,11 +123,31 @@ def test_a_bad_batch_is_refused_whole_and_changes_nothing(
     assert bandit.predict_expectations(probe) == expected
 
 
+@pytest.mark.parametrize("algorithm", ["linucb", "callinucb"])
+def test_a_hybrid_bandit_learns_the_arms_through_their_features(algorithm: str) -> None:
+    """THETA's rows are the arms' features under a shared identity map (r = x . w_a): a hybrid
+    bandit with arm_features THETA learns them as the disjoint one does, and its forecasts
+    for an arm come from what the others taught the shared part."""
+    features = {a: THETA[i].tolist() for i, a in enumerate(ARMS)}
+    bandit = Bandit(ARMS, 3, algorithm, model="hybrid", arm_features=features, seed=0)
+    late = _play(bandit, 1500)
+    uniform = float(np.mean(np.abs(np.random.default_rng(9).normal(size=(4000, 3)) @ THETA.T)))
+    assert late < 0.1 * uniform
+    expected = bandit.predict_expectations([[1.0, 0.0, 0.0]])[0]
+    np.testing.assert_allclose([expected[a] for a in ARMS], THETA[:, 0], atol=0.15)
+
+
 def test_bad_settings_are_refused_as_the_server_refuses_them() -> None:
     with pytest.raises(ModelInputError, match="distinct"):
         Bandit(["a", "a"], 3)
     with pytest.raises(ModelInputError):
         Bandit(ARMS, 3, "callinucb", alpha=-1.0)
+    with pytest.raises(ModelInputError, match="every arm"):
+        Bandit(ARMS, 3, model="hybrid", arm_features={"a": [1.0], "b": [1.0]})
+    with pytest.raises(ModelInputError, match="needs arm_features"):
+        Bandit(ARMS, 3, model="hybrid")
+    with pytest.raises(ModelInputError, match="for model 'hybrid'"):
+        Bandit(ARMS, 3, arm_features={a: [1.0] for a in ARMS})
 
 
 def test_the_readme_example_runs_and_prints_what_it_says() -> None:

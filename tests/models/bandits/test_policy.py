@@ -112,3 +112,32 @@ def test_every_bound_refuses_the_value_just_past_it(name: str) -> None:
             past = {"ge": bound - 1, "le": bound + 1}.get(op, past)
         with pytest.raises(ModelInputError, match=name):
             PolicyConfig(**{name: past})
+
+
+def test_a_hybrid_configuration_builds_a_hybrid_model_and_checks_its_arm_features() -> None:
+    from caldec.models.bandits.hybrid import HybridLinUCB
+    from caldec.models.bandits.hybrid_callinucb import HybridCalLinUCB
+
+    rows = ((1.0, 0.0), (0.0, 1.0))
+    calibrated = PolicyConfig(algorithm="callinucb", model="hybrid", arm_features=rows)
+    model = calibrated.new_model(2, 3)
+    assert isinstance(model, HybridCalLinUCB) and model.config.n_arm_features == 2
+    assert model.arm_features_.tolist() == [[1.0, 0.0], [0.0, 1.0]]
+    assert type(PolicyConfig(model="hybrid", arm_features=rows).new_model(1, 3)) is HybridLinUCB
+    bad: list[dict[str, Any]] = [
+        {"model": "hybrid"},
+        {"model": "hybrid", "arm_features": ((1.0,), (1.0, 2.0))},
+        {"model": "hybrid", "arm_features": ((1e308,),)},
+        {"model": "hybrid", "arm_features": ((float("nan"),),)},
+        {"model": "hybrid", "arm_features": ((0.0,) * 257,)},
+        {"model": "disjoint", "arm_features": rows},
+        {"model": "bilinear"},
+    ]
+    for given in bad:
+        with pytest.raises(ModelInputError):
+            PolicyConfig(**given)
+    with pytest.raises(ModelInputError, match="one row per arm"):
+        calibrated.check_shape(3, 3)
+    with pytest.raises(ModelInputError, match="hybrid model's memory bound"):
+        wide = PolicyConfig(model="hybrid", arm_features=((1.0,) * 200,) * 1000)
+        wide.check_shape(1000, 10)

@@ -26,9 +26,15 @@ def test_the_stored_form_of_post_policies_holds_every_parameter_resolved() -> No
     body = {"name": "p", "algorithm": "callinucb", "arms": ["a", "b"], "n_features": 3}
     request = PolicyCreate(**body)
     stored = request.config(request.algorithm).to_stored()
-    assert set(stored) == set(PolicyParams.model_fields)
+    # model (and a hybrid policy's arm_features) describe the policy's arms: PolicyCreate's
+    assert set(stored) == set(PolicyParams.model_fields) | {"model"}
     assert stored["estimate_noise"] is True and stored["calibration_fraction"] == 0.2
     assert PolicyConfig.from_stored("callinucb", stored) == request.config("callinucb")
+    hybrid = PolicyCreate(**body, model="hybrid", arm_features={"b": [2.0, 0.5], "a": [1.0, -1.0]})
+    stored = hybrid.config(hybrid.algorithm).to_stored()
+    assert stored["model"] == "hybrid"
+    assert stored["arm_features"] == [[1.0, -1.0], [2.0, 0.5]]  # in the policy's arm order
+    assert PolicyConfig.from_stored("callinucb", stored) == hybrid.config("callinucb")
 
 
 @pytest.mark.parametrize(

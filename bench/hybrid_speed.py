@@ -9,12 +9,13 @@ crossed with the arm's features: 200 numbers), as issue 29 sizes it.
    ``models.bandits.linucb.LinUCB`` on the same contexts.
 2. Through a real ``caldec serve`` (uvicorn, SQLite with fsync per commit): p50 and p99 of
    ``POST /choose-arm`` and of ``POST /webhooks/reward`` for a hybrid and a disjoint LinUCB
-   policy on the same server, ``--requests`` each, one client at a time (latency, not
-   throughput), after ``--warm`` rewarded decisions each. Issue 29's target: a hybrid decision
+   policy on the same server, ``--requests`` each, ``--concurrency`` clients at once (1: the
+   latency of one decision), after ``--warm`` rewarded decisions each. The server's BLAS
+   threads are ``CALDEC_BLAS_THREADS`` (1 unless set). Issue 29's target: a hybrid decision
    at most 3x a disjoint one.
 
 Usage: ``python bench/hybrid_speed.py [--events 500] [--repeats 5] [--arms 100]
-[--requests 400] [--warm 300] [--no-http]``; the numbers go to stdout and
+[--requests 400] [--warm 300] [--concurrency 1] [--no-http]``; the numbers go to stdout and
 ``bench/out/hybrid_speed.json``.
 """
 
@@ -79,8 +80,8 @@ def _policy_latency(
     _load(base, args.warm, 1, reward)
     sent.clear()
     offset[0] = args.warm
-    return {"choose": _load(base, args.requests, 1, choose),
-            "reward": _load(base, args.requests, 1, reward)}  # fmt: skip
+    return {"choose": _load(base, args.requests, args.concurrency, choose),
+            "reward": _load(base, args.requests, args.concurrency, reward)}  # fmt: skip
 
 
 def _http(args: argparse.Namespace, features: np.ndarray) -> dict[str, Any]:
@@ -122,6 +123,7 @@ def main() -> None:
     parser.add_argument("--arms", type=int, default=100)
     parser.add_argument("--requests", type=int, default=400)
     parser.add_argument("--warm", type=int, default=300)
+    parser.add_argument("--concurrency", type=int, default=1, help="clients at once")
     parser.add_argument("--no-http", action="store_true", help="the in-process part only")
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "out")
     args = parser.parse_args()

@@ -36,15 +36,19 @@ def ope_obd(
     resamples: int = typer.Option(1000, min=10, help="bootstrap resamples"),
     seed: int = typer.Option(0, min=0),
     out: Path = typer.Option(Path("results/ope/obd"), help="output folder"),
+    hybrid: bool = typer.Option(
+        True, help="also value hybrid and disjoint candidates on the random log (a few minutes)"
+    ),
 ) -> None:
     """The Open Bandit Dataset check: the uniform-random policy's value estimated from the
-    Bernoulli-TS log, against the random log's own mean (and Bernoulli TS from the random log)."""
+    Bernoulli-TS log, against the random log's own mean (and Bernoulli TS from the random log);
+    then hybrid candidates (items described by their features) against disjoint ones."""
     from caldec.experiments.ope.obd_check import find_obd, run_obd_check, write
 
     folder = find_obd(search_dirs(data_dir))
     if folder is None:
         needed = "random_all.csv.gz and bts_all.csv.gz"
         raise fail(f"no obd/ folder with {needed} found (pass --data-dir)", 1)
-    result = run_obd_check(folder, resamples=resamples, seed=seed)
+    result = run_obd_check(folder, resamples=resamples, seed=seed, hybrid=hybrid)
     write(result, out)
     typer.echo((out / "results.md").read_text())

@@ -67,6 +67,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 async def _lifespan(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
     """Open the database, start each domain (bandits, auth, inventory) and the worker that
     runs their jobs; stop them in reverse when the server stops."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(settings.blas_threads, user_api="blas")  # for the whole process
     engine = make_engine(
         settings.database_url,
         sqlite_synchronous=settings.sqlite_synchronous,

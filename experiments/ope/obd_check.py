@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from caldec import __version__
+from caldec.experiments.ope import obd_hybrid
 from caldec.models.ope.estimators import BootstrapConfig, bootstrap_interval, evaluate_candidate
 from caldec.models.ope.logs import BanditLog
 from caldec.models.ope.obd import read_obd
@@ -76,7 +77,11 @@ def _estimates(log: BanditLog, dist: np.ndarray, config: BootstrapConfig) -> dic
     return evaluate_candidate(log.feedback(), dist, q, ESTIMATORS, config)
 
 
-def run_obd_check(folder: Path, resamples: int = 1000, seed: int = 0) -> dict[str, Any]:
+def run_obd_check(
+    folder: Path, resamples: int = 1000, seed: int = 0, hybrid: bool = True
+) -> dict[str, Any]:
+    """Both checks of the module docstring, and (``hybrid``, when the item table is there)
+    hybrid against disjoint candidates on the random log (``experiments.ope.obd_hybrid``)."""
     config = BootstrapConfig(n_resamples=resamples, seed=seed)
     random_csv, bts_csv = folder / FILES[0], folder / FILES[1]
     random_log, bts_log = read_obd(random_csv), read_obd(bts_csv)
@@ -85,6 +90,9 @@ def run_obd_check(folder: Path, resamples: int = 1000, seed: int = 0) -> dict[st
     first = _estimates(bts_log, uniform, config)
     bts_dist = bts_distribution(bts_csv, random_csv, k)
     second = _estimates(random_log, bts_dist, config)
+    extra: dict[str, Any] = {}
+    if hybrid and (folder / obd_hybrid.ITEMS_FILE).is_file():
+        extra["hybrid"] = obd_hybrid.run_hybrid_check(folder, random_log, bts_log, config)
     return {
         "data": str(folder),
         "rounds": {"random": random_log.n, "bts": bts_log.n},
@@ -98,6 +106,7 @@ def run_obd_check(folder: Path, resamples: int = 1000, seed: int = 0) -> dict[st
             "truth": _mean_with_interval(bts_log.rewards, config),
             **second,
         },
+        **extra,
         "resamples": resamples,
         "seed": seed,
         "version": __version__,
@@ -137,6 +146,8 @@ def markdown(result: dict[str, Any]) -> str:
                 f"| {rel:+.1%} | {covers} | {est['ess']:.0f} |"
             )
         lines += ["", *(f"- warning: {w}" for w in part["diagnostics"]["warnings"]), ""]
+    if "hybrid" in result:
+        lines += obd_hybrid.markdown(result["hybrid"])
     return "\n".join(lines)
 
 
@@ -175,3 +186,5 @@ def write(result: dict[str, Any], out: Path) -> None:
     (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
     (out / "results.md").write_text(markdown(result))
     plot(result, out / "obd.png")
+    if "hybrid" in result:
+        obd_hybrid.plot(result["hybrid"], out / "obd_hybrid.png")

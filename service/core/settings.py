@@ -66,6 +66,16 @@ class Settings(BaseSettings):
         "terminal, JSON otherwise (a container, a pipe, a file).",
     )
 
+    blas_threads: int = Field(
+        default=1,
+        ge=1,
+        le=256,
+        description="Threads each numpy (OpenBLAS) call of the server may use. 1: the server "
+        "answers many small requests at once, and more threads per call fight for the cores "
+        "(`bench/hybrid_speed.py` on 2 cores, 4 clients: 143 disjoint decisions/s with 1, 108 "
+        "with 2; one client alone, a hybrid decision is faster with 2).",
+    )
+
     auth: Literal["open", "keys"] = Field(
         default="open",
         description="`open`: no API keys needed (local development, the default of `make run`); "

@@ -37,7 +37,7 @@ def test_bts_distribution_takes_the_propensity_logged_nearest_in_time(tmp_path: 
 def test_on_the_open_bandit_dataset_unbiased_estimates_cover_the_other_logs_truth(
     tmp_path: Path,
 ) -> None:
-    result = obd_check.run_obd_check(DATA / "obd", resamples=200, seed=0)
+    result = obd_check.run_obd_check(DATA / "obd", resamples=200, seed=0, hybrid=False)
     assert result["rounds"] == {"random": 10_000, "bts": 10_000} and result["n_actions"] == 80
     for key in ("uniform_from_bts", "bts_from_random"):
         part = result[key]
@@ -53,6 +53,36 @@ def test_on_the_open_bandit_dataset_unbiased_estimates_cover_the_other_logs_trut
     text = (tmp_path / "results.md").read_text()
     assert text.count("| IPS |") == 2 and "covers the truth" in text
     assert (tmp_path / "obd.png").stat().st_size > 10_000
+
+
+@pytest.mark.skipif(not (DATA / "obd").is_dir(), reason="../shared/data/obd is not here")
+def test_hybrid_and_disjoint_candidates_are_valued_on_the_random_log(tmp_path: Path) -> None:
+    """The first 600 rounds (a smoke run of experiments/ope/obd_hybrid.py): items described by
+    9 numbers each, every candidate valued by every estimator, the report and its picture."""
+    import dataclasses
+
+    from caldec.experiments.ope import obd_hybrid
+    from caldec.models.ope.obd import read_obd
+
+    features = obd_hybrid.item_features(DATA / "obd" / obd_hybrid.ITEMS_FILE, 80)
+    assert features.shape == (80, 9) and np.all(features[:, -1] == 1.0)
+    assert abs(features[:, 0].mean()) < 1e-12 and np.all(features[:, 1:8].sum(axis=1) == 1.0)
+    logs = []
+    for name in obd_check.FILES:
+        log = read_obd(DATA / "obd" / name)
+        fields = ("contexts", "actions", "rewards", "pscores", "event_ids", "positions")
+        logs.append(dataclasses.replace(log, **{f: getattr(log, f)[:600] for f in fields}))
+    config = obd_check.BootstrapConfig(n_resamples=50, seed=0)
+    part = obd_hybrid.run_hybrid_check(DATA / "obd", logs[0], logs[1], config)
+    assert part["context_features"] == 27 and set(part["candidates"]) == set(obd_hybrid.CANDIDATES)
+    for result in part["candidates"].values():
+        assert set(result["estimates"]) == set(obd_hybrid.ESTIMATORS)
+        ips = result["estimates"]["ips"]
+        assert ips["low"] <= ips["value"] <= ips["high"] and ips["ess"] > 0
+    text = "\n".join(obd_hybrid.markdown(part))
+    assert text.count("| LinUCB, hybrid |") == 1 and "logged policies' own values" in text
+    obd_hybrid.plot(part, tmp_path / "hybrid.png")
+    assert (tmp_path / "hybrid.png").stat().st_size > 10_000
 
 
 def test_the_report_has_a_row_per_candidate_and_estimator_and_its_warnings(

@@ -24,8 +24,12 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check caldec/client caldec/__init__.py caldec/_version.py models service tests bench migrations experiments cli
 	$(BIN)/mypy
 
+# two pytest processes, each taking whole files (module fixtures such as live servers are made
+# once): about 25 minutes on this 2-core machine, against 33-37 in one process
+TEST_WORKERS ?= 2
+
 test: $(STAMP) lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python bench/choose_arm.py

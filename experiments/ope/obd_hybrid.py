@@ -122,7 +122,7 @@ def plot(part: dict[str, Any], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.2))
+    fig, ax = plt.subplots(figsize=(9, 3.2))
     names = list(part["candidates"])
     for offset, (estimator, colour) in enumerate((("snips", "C0"), ("dr", "C1"))):
         for i, name in enumerate(names):
@@ -137,7 +137,7 @@ def plot(part: dict[str, Any], path: Path) -> None:
     ax.invert_yaxis()
     ax.set_xlabel("click rate (estimated on the random log)")
     ax.set_title("Hybrid against disjoint candidates, OBD random log")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -176,7 +176,7 @@ class Endpoints:
 
     @endpoint
     def describe_arm(self, name: str, arm: str, features: list[float]) -> Steps[JSON]:
-        """Describe a hybrid policy's arm by new features (what it learned stays)."""
+        """Describe a hybrid policy's arm by new features (its rewards are re-read through them)."""
         path = f"/policies/{_name(name)}/arms/{_name(arm)}/features"
         return (yield from self._json(Call("PUT", path, json={"features": features})))
 

@@ -4,31 +4,42 @@ Arm ``a`` has features ``w_a`` (``m`` numbers, ``config.n_arm_features``). Its e
 context ``x`` (``d`` numbers) is a shared part over the context crossed with the arm's features
 plus the arm's own part,
 
-    E[r | x, a] = z_a . beta + x . theta_a,    z_a = vec(x w_a^T)  (d * m numbers),
+    E[r | x, a] = z_a . beta + x . theta_a,    z_a = vec(x w_a^T) = W_a x  (d * m numbers),
 
 so what one arm teaches ``beta`` scores every arm with similar features, and a new arm is scored
 from its features before its first reward. ``beta`` and every ``theta_a`` are the joint ridge
-regression (``ridge`` on each block), kept by Algorithm 2's block elimination:
+regression (``lambda = ridge`` on each block). Algorithm 2 keeps it by block elimination,
 
-    A0 = ridge I + sum z z^T - sum_a B_a^T A_a^-1 B_a,   b0 = sum r z - sum_a B_a^T A_a^-1 b_a,
-    A_a = ridge I + sum x x^T,   B_a = sum x z^T,   b_a = sum r x   (over arm a's rewards),
-    beta = A0^-1 b0,   theta_a = A_a^-1 (b_a - B_a beta),
+    A0 = lambda I + sum z z^T - sum_a B_a^T A_a^-1 B_a,   b0 = sum r z - sum_a B_a^T A_a^-1 b_a,
+    A_a = lambda I + sum x x^T,   B_a = sum x z^T,   b_a = sum r x   (over arm a's rewards),
 
-and the leverage of a forecast, ``[z; x]``'s quadratic form in the joint posterior's inverse,
-is ``(z - v)^T A0^-1 (z - v) + x^T u`` with ``u = A_a^-1 x`` and ``v = B_a^T u`` (Li et al.'s
-``s_{t,a}``, regrouped). Scores, selection, Thompson draws and every rule built on them are
-disjoint LinUCB's (``models.bandits.linucb``), read from this mean and leverage; the per-arm
-``A_a``, ``A_a^-1`` and ``b_a`` are ``RidgeArms``' own arrays, kept as there (Sherman-Morrison,
-a Cholesky refactor every ``refactor_every`` updates of an arm). ``CalLinUCB`` over this model
-is ``models.bandits.hybrid_callinucb``.
+which subtracts quantities of the size of ``sum z z^T`` from each other and so loses every digit
+where contexts are large (a review found 220 of 300 rewards refused at ``|x|`` about 1e4). Since
+``z = W_a x``, ``B_a = (A_a - lambda I) W_a^T``, and the same quantities are, exactly and without
+cancellation [ours: the algebra of Algorithm 2 with that substitution],
 
-[ours] With ``estimate_noise`` one residual noise serves every arm (the rewards share one
-model): ``sigma^2 = (nu_0 + RSS) / (nu_0 + max(n - d m - sum_a min(n_a, d), 0))`` with the
-joint fit's residual sum of squares. ``A0``'s Cholesky factor, ``beta`` and every ``theta_a``
-are recomputed after each update (``A0`` is ``d m`` square: 200 for d = 20, m = 10), so no
-rounding accumulates in them; a decision costs one triangular solve of the ``(K, d m)`` rows
-against that factor. Arm features may change (``set_arm_features``): later decisions and
-rewards use the new ones, the evidence already learned stays as it was learned.
+    A0 = lambda I + lambda sum_a (I - lambda A_a^-1) (x) w_a w_a^T     (a Kronecker product),
+    b0 = lambda sum_a vec(A_a^-1 b_a w_a^T),    beta = A0^-1 b0,
+    theta_a = A_a^-1 b_a - (I - lambda A_a^-1) v_a,    v_a = W_a^T beta = B w_a  (B: beta as d x m),
+
+and a forecast's mean is ``x . (v_a + theta_a)`` and its leverage (``[z; x]``'s quadratic form
+in the joint posterior's inverse, Li et al.'s ``s_{t,a}``) is
+``lambda^2 vec(u w_a^T)^T A0^-1 vec(u w_a^T) + x^T u`` with ``u = A_a^-1 x``. So the model is
+each arm's ``A_a`` and ``b_a``, which are ``RidgeArms``' own arrays, kept as for disjoint LinUCB
+(Sherman-Morrison, a Cholesky refactor every ``refactor_every`` updates of an arm), plus the
+arms' features and ``A0``. Scores, selection, Thompson draws and every rule built on them are
+disjoint LinUCB's (``models.bandits.linucb``), read from this mean and leverage. ``CalLinUCB``
+over this model is ``models.bandits.hybrid_callinucb``.
+
+[ours] An update changes only its arm's term of ``A0`` (``lambda^2 (A_a^-1 before - after) (x)
+w_a w_a^T``, no large numbers); ``A0`` is rebuilt from every arm every ``refactor_every``
+updates, and its Cholesky factor, ``beta`` and every ``theta_a`` after each update (``A0`` is
+``d m`` square: 200 for d = 20, m = 10). A decision costs one triangular solve of the
+``(K, d m)`` rows against that factor. Describing an arm anew (``set_arm_features``) re-reads its
+evidence through the new features (the model is the joint fit of every reward with today's
+features). With ``estimate_noise`` one residual noise serves every arm:
+``sigma^2 = (nu_0 + RSS) / (nu_0 + max(n - d m - sum_a min(n_a, d), 0))`` with the joint fit's
+residual sum of squares.
 """
 
 from __future__ import annotations
@@ -51,7 +62,7 @@ from caldec.models.validation import as_finite_array
 __all__ = ["MAX_MAGNITUDE", "HybridLinUCB"]
 
 # [ours] contexts, arm features and rewards of larger magnitude are refused: their products
-# (z = x w^T, z z^T, r z) must stay far inside the float range
+# (x w^T, r x w^T) must stay far inside the float range
 MAX_MAGNITUDE = 1e100
 
 
@@ -77,29 +88,36 @@ class HybridLinUCB(LinUCB):
 
     A0_factor_: FloatArray  # the lower Cholesky factor of A0
     beta_: FloatArray
+    coef_: FloatArray  # v_a + theta_a per arm: the mean is x . coef_a
     _learning = False
 
     def __init__(self, config: LinUCBConfig, arm_features: ArrayLike | None = None) -> None:
         if config.n_arm_features < 1:
             raise ModelInputError("a hybrid model needs n_arm_features >= 1")
         super().__init__(config)
-        k_arms, d, m = config.n_arms, config.n_features, config.n_arm_features
-        shared = d * m
+        k_arms, m = config.n_arms, config.n_arm_features
+        shared = config.n_features * m
         self.arm_features_: FloatArray = np.zeros((k_arms, m))
         if arm_features is not None:
             self.arm_features_ = self._all_features(arm_features)
-        self.B_: FloatArray = np.zeros((k_arms, d, shared))
-        self.zz_: FloatArray = config.ridge * np.eye(shared)  # ridge I + sum z z^T
-        self.rz_: FloatArray = np.zeros(shared)  # sum r z
-        self.A0_: FloatArray = self.zz_.copy()
+        self.A0_: FloatArray = config.ridge * np.eye(shared)
         self.b0_: FloatArray = np.zeros(shared)
+        self.updates_since_rebuild_ = 0
         self._solve()
 
     # ------------------------------------------------------------------ arms
     def set_arm_features(self, arm: int, features: ArrayLike) -> None:
-        """Describe ``arm`` anew: what it learned stays, later scores use ``features``."""
+        """Describe ``arm`` anew; its evidence is re-read through ``features``."""
         a = self._arm(arm)
-        self.arm_features_[a] = self._features(features, ndim=1)
+        w = self._features(features, ndim=1)
+        lam = self.config.ridge
+        old = self.arm_features_[a].copy()
+        keep = np.eye(self.config.n_features) - lam * self.A_inv_[a]
+        self.A0_ += lam * np.kron(keep, np.outer(w, w) - np.outer(old, old))
+        own = self.A_inv_[a] @ self.b_[a]
+        self.b0_ += lam * np.outer(own, w - old).ravel()
+        self.arm_features_[a] = w
+        self._solve()
 
     def shared_rows(self, arms: ArrayLike, contexts: FloatArray) -> FloatArray:
         """``z = vec(x w_a^T)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``, ``(n, d m)``."""
@@ -108,23 +126,21 @@ class HybridLinUCB(LinUCB):
 
     # ---------------------------------------------------------------- scoring
     def mean_and_leverage(self, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Per arm the hybrid mean ``z_a . beta + x . theta_a`` and the leverage of the joint
-        posterior (module docstring); ``contexts`` one ``(d,)`` context or ``(K, d)``."""
+        """Per arm the hybrid mean and the leverage of the joint posterior (module docstring);
+        ``contexts`` one ``(d,)`` context or ``(K, d)``."""
         x = self._checked(self._contexts(contexts))
         k_arms, d = self.config.n_arms, self.config.n_features
-        arms = np.arange(k_arms)
         if x.ndim == 1:
             u = (self.A_inv_.reshape(k_arms * d, d) @ x).reshape(k_arms, d)
-            own = self.theta_ @ x
-            x = np.broadcast_to(x, (k_arms, d))
+            mean = self.coef_ @ x
+            own = u @ x
         else:
             u = (self.A_inv_ @ x[:, :, None])[:, :, 0]
-            own = np.sum(self.theta_ * x, axis=1)
-        z = self.shared_rows(arms, x)
-        gap = z - (u[:, None, :] @ self.B_)[:, 0, :]  # z - B_a^T u_a
+            mean = np.sum(self.coef_ * x, axis=1)
+            own = np.sum(u * x, axis=1)
+        gap = self.config.ridge * self.shared_rows(np.arange(k_arms), u)  # lambda vec(u w^T)
         solved = linalg.solve_triangular(self.A0_factor_, gap.T, lower=True, check_finite=False)
-        leverage = np.sum(solved * solved, axis=0) + np.sum(u * x, axis=1)
-        return z @ self.beta_ + own, np.maximum(leverage, 0.0)
+        return mean, np.maximum(np.sum(solved * solved, axis=0) + own, 0.0)
 
     def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Gaussian ``(mean, std)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
@@ -142,20 +158,20 @@ class HybridLinUCB(LinUCB):
             rows = arm_idx == arm
             xa = x[rows]
             u = xa @ self.A_inv_[arm]  # A_inv is symmetric
-            z = self.shared_rows(np.full(xa.shape[0], arm), xa)
-            solved = linalg.solve_triangular(
-                self.A0_factor_, (z - u @ self.B_[arm]).T, lower=True, check_finite=False
-            )
+            gap = self.config.ridge * self.shared_rows(np.full(xa.shape[0], arm), u)
+            solved = linalg.solve_triangular(self.A0_factor_, gap.T, lower=True, check_finite=False)
             leverage = np.sum(solved * solved, axis=0) + np.sum(u * xa, axis=1)
-            mean[rows] = z @ self.beta_ + xa @ self.theta_[arm]
+            mean[rows] = xa @ self.coef_[arm]
             std[rows] = sigma[arm] * np.sqrt(np.maximum(leverage, 0.0))
         return mean, std
 
     # ------------------------------------------------------------------ noise
     def shared_noise_var(self) -> float:
-        """The residual variance of the joint fit (module docstring), shrunk to 1."""
+        """The residual variance of the joint fit (module docstring), shrunk to 1:
+        ``RSS = sum r^2 - w . b - lambda |w|^2`` for the joint solution ``w`` (``A w = b``),
+        with ``w . b = sum_a b_a . (v_a + theta_a)``."""
         config = self.config
-        explained = float(self.rz_ @ self.beta_) + float(np.sum(self.b_ * self.theta_))
+        explained = float(np.sum(self.b_ * self.coef_))
         penalty = config.ridge * (
             float(self.beta_ @ self.beta_) + float(np.sum(self.theta_ * self.theta_))
         )
@@ -174,7 +190,7 @@ class HybridLinUCB(LinUCB):
 
     # --------------------------------------------------------------- learning
     def update(self, arm: int, context: ArrayLike, reward: float) -> Self:
-        """Learn one reward of ``arm`` at ``context`` (Algorithm 2's update); all or nothing."""
+        """Learn one reward of ``arm`` at ``context``; all or nothing."""
         a = self._arm(arm)
         k_arms, d = self.config.n_arms, self.config.n_features
         x = np.asarray(context, dtype=np.float64)
@@ -191,59 +207,78 @@ class HybridLinUCB(LinUCB):
                 f"reward must be finite and at most {MAX_MAGNITUDE:g} in magnitude"
             )
         saved = self.checkpoint([a])
+        problem = None
         try:
             self._learn_hybrid(a, x, r)
-            finite = all(
-                np.isfinite(v).all() for v in (self.A0_, self.b0_, self.beta_, self.theta_)
-            ) and self._arm_finite(a)
-        except (np.linalg.LinAlgError, FloatingPointError, ValueError):
-            finite = False
-        if not finite:
+            if not (
+                all(np.isfinite(v).all() for v in (self.A0_, self.b0_, self.beta_, self.theta_))
+                and self._arm_finite(a)
+            ):
+                problem = "would overflow the model"
+        except np.linalg.LinAlgError:
+            problem = "would make the model numerically singular"
+        except (FloatingPointError, ValueError):
+            problem = "would overflow the model"
+        if problem is not None:
             self.restore(saved)
             raise ModelInputError(
-                "learning this reward would overflow the model (context or reward too large "
-                "for the policy's accumulated state); nothing was learned"
+                f"learning this reward {problem} (context or reward too large for the "
+                "policy's accumulated state); nothing was learned"
             )
         return self
 
     def _learn_hybrid(self, a: int, x: FloatArray, r: float) -> None:
-        z = self.shared_rows([a], x[None])[0]
-        self._shared_term(a, -1.0)  # arm a's old B^T A^-1 B out of A0 (and b0) ...
-        a_inv_x = self.A_inv_[a] @ x
-        self._learning = True  # a refactor within leaves A0 to this update
+        before = self.A_inv_[a].copy()
+        own_before = before @ self.b_[a]
+        a_inv_x = before @ x
+        self._learning = True  # a refactor within is counted in this update's difference
         try:
             RidgeArms._learn(self, a, x, r, a_inv_x, 1.0 + float(x @ a_inv_x), float(x @ x))
         finally:
             self._learning = False
-        self.B_[a] += np.outer(x, z)
-        self.zz_ += np.outer(z, z)
-        self.rz_ += r * z
-        self.A0_ += np.outer(z, z)
-        self.b0_ += r * z
-        self._shared_term(a, 1.0)  # ... and its new one in
+        self.updates_since_rebuild_ += 1
+        if self.updates_since_rebuild_ >= self.config.refactor_every:
+            self._rebuild()  # A0 anew from every arm: what rounding its updates added goes
+        else:
+            self._move_term(a, before, own_before)
         self._solve()
 
-    def _shared_term(self, a: int, sign: float) -> None:
-        """Take arm ``a``'s ``B^T A^-1 B`` and ``B^T A^-1 b`` out of ``A0`` and ``b0`` (``sign``
-        -1: add them back to the totals before elimination) or put them in (+1)."""
-        left = self.B_[a].T @ self.A_inv_[a]
-        self.A0_ -= sign * (left @ self.B_[a])
-        self.b0_ -= sign * (left @ self.b_[a])
+    def _move_term(self, a: int, before: FloatArray, own_before: FloatArray) -> None:
+        """Arm ``a``'s terms of ``A0`` and ``b0`` from its inverse ``before`` (and
+        ``A_a^-1 b_a`` ``own_before``) to its present ones."""
+        lam, w = self.config.ridge, self.arm_features_[a]
+        self.A0_ += lam * lam * np.kron(before - self.A_inv_[a], np.outer(w, w))
+        own = self.A_inv_[a] @ self.b_[a]
+        self.b0_ += lam * np.outer(own - own_before, w).ravel()
 
     def rebuild_shared(self) -> None:
-        """``A0`` and ``b0`` anew from the totals and every arm (after rows were taken out)."""
-        left = np.swapaxes(self.B_, 1, 2) @ self.A_inv_  # (K, d m, d)
-        self.A0_ = self.zz_ - np.sum(left @ self.B_, axis=0)
-        self.b0_ = self.rz_ - np.sum((left @ self.b_[:, :, None])[:, :, 0], axis=0)
+        """``A0`` and ``b0`` anew from every arm (after rows were taken out)."""
+        self._rebuild()
         self._solve()
 
+    def _rebuild(self) -> None:
+        config = self.config
+        lam, d, m = config.ridge, config.n_features, config.n_arm_features
+        keep = np.eye(d)[None] - lam * self.A_inv_  # (K, d, d)
+        w = self.arm_features_
+        blocks = np.einsum("kij,ka,kb->iajb", keep, w, w).reshape(d * m, d * m)
+        self.A0_ = lam * (np.eye(d * m) + blocks)
+        own = (self.A_inv_ @ self.b_[:, :, None])[:, :, 0]
+        self.b0_ = lam * np.einsum("ki,ka->ia", own, w).reshape(-1)
+        self.updates_since_rebuild_ = 0
+
     def _solve(self) -> None:
-        """``beta`` and every ``theta_a`` from the statistics (``A_inv`` kept as updated)."""
+        """``beta``, every ``theta_a`` and the means' coefficients from ``A0``, ``b0`` and the
+        arms (``A_inv`` as kept)."""
+        config = self.config
         self.A0_ = (self.A0_ + self.A0_.T) / 2  # symmetric to the last bit, for Cholesky
         self.A0_factor_ = _factor(self.A0_)
         self.beta_ = linalg.cho_solve((self.A0_factor_, True), self.b0_, check_finite=False)
-        residual = self.b_ - self.B_ @ self.beta_  # b_a - B_a beta, (K, d)
-        self.theta_ = (self.A_inv_ @ residual[:, :, None])[:, :, 0]
+        shared = self.arm_features_ @ self.beta_.reshape(config.n_features, -1).T  # v_a, (K, d)
+        own = (self.A_inv_ @ self.b_[:, :, None])[:, :, 0]
+        pulled = (self.A_inv_ @ shared[:, :, None])[:, :, 0]
+        self.theta_ = own - shared + config.ridge * pulled
+        self.coef_ = own + config.ridge * pulled  # v_a + theta_a
 
     def refactor(self, arm: int) -> None:
         """``A_a^-1`` anew from ``A_a``; ``A0`` follows the new inverse."""
@@ -251,56 +286,54 @@ class HybridLinUCB(LinUCB):
         if self._learning:
             super().refactor(a)
             return
-        self._shared_term(a, -1.0)
+        before = self.A_inv_[a].copy()
+        own_before = before @ self.b_[a]
         super().refactor(a)
-        self._shared_term(a, 1.0)
+        self._move_term(a, before, own_before)
         self._solve()
 
     # ------------------------------------------------------------ checkpoints
-    _SHARED = ("zz_", "rz_", "A0_", "b0_", "beta_", "theta_", "A0_factor_")
+    _SHARED = ("A0_", "b0_", "beta_", "theta_", "coef_", "A0_factor_")
 
     def checkpoint(self, arms: ArrayLike) -> dict[str, Any]:
         saved = super().checkpoint(arms)
-        saved["hybrid_B"] = self.B_[saved["arms"]].copy()
         saved["hybrid_features"] = self.arm_features_[saved["arms"]].copy()
         for name in self._SHARED:
             saved[f"hybrid_{name}"] = getattr(self, name).copy()
+        saved["hybrid_since_rebuild"] = self.updates_since_rebuild_
         return saved
 
     def restore(self, saved: dict[str, Any]) -> None:
         super().restore(saved)
-        self.B_[saved["arms"]] = saved["hybrid_B"]
         self.arm_features_[saved["arms"]] = saved["hybrid_features"]
         for name in self._SHARED:
             setattr(self, name, saved[f"hybrid_{name}"].copy())
+        self.updates_since_rebuild_ = int(saved["hybrid_since_rebuild"])
 
     # ------------------------------------------------------------ persistence
     def regression_state(self) -> dict[str, Any]:
-        """``RidgeArms``' per-arm arrays plus each arm's features and ``B_a`` (per arm, so a
-        new arm is one more row of each) and the shared totals (``hybrid``)."""
+        """``RidgeArms``' per-arm arrays plus each arm's features (per arm, so a new arm is one
+        more row) and ``A0``, ``b0`` as kept (``hybrid``: a reload continues bit for bit)."""
         state = super().regression_state()
         state["arm_features"] = self.arm_features_.copy()
-        state["B"] = self.B_.copy()
         state["hybrid"] = {
-            "zz": self.zz_.copy(), "rz": self.rz_.copy(), "A0": self.A0_.copy(),
-            "b0": self.b0_.copy(),
+            "A0": self.A0_.copy(), "b0": self.b0_.copy(),
+            "since_rebuild": self.updates_since_rebuild_,
         }  # fmt: skip
         return state
 
     def load_state(self, state: dict[str, Any]) -> Self:
         super().load_state(state)
-        k_arms, d = self.config.n_arms, self.config.n_features
-        shared = d * self.config.n_arm_features
         features = np.asarray(state["arm_features"], dtype=np.float64)
-        big_b = np.asarray(state["B"], dtype=np.float64)
-        if features.shape != (k_arms, self.config.n_arm_features) or big_b.shape != (
-            k_arms, d, shared
-        ):  # fmt: skip
+        if features.shape != self.arm_features_.shape:
             raise ModelInputError("the hybrid state does not match the policy's shape")
-        self.arm_features_, self.B_ = features.copy(), big_b.copy()
+        self.arm_features_ = features.copy()
         totals = state["hybrid"]
-        for name in ("zz", "rz", "A0", "b0"):
-            setattr(self, f"{name}_", np.array(totals[name], dtype=np.float64))
+        self.A0_ = np.array(totals["A0"], dtype=np.float64)
+        self.b0_ = np.array(totals["b0"], dtype=np.float64)
+        if self.A0_.shape != (features.shape[1] * self.config.n_features,) * 2:
+            raise ModelInputError("the hybrid state does not match the policy's shape")
+        self.updates_since_rebuild_ = int(totals.get("since_rebuild", 0))
         self._solve()
         return self
 

@@ -8,9 +8,8 @@ residual noise of the joint fit (every arm shares it). Its recalibrators are fit
 made, exactly as CalLinUCB's on disjoint arms: a forecast whose rewards spread ``c`` times as
 wide as it says gets a ``c`` times wider bound, and a calibrated one is hybrid LinUCB.
 
-Algorithm 1's holdout refit (``without``) takes the held-out rows out of the joint statistics
-(each arm's ``A_a``, ``b_a`` and ``B_a``, the shared totals) with the arm's *current* features
-[ours: exact unless an arm's features changed after those rows were learned].
+Algorithm 1's holdout refit (``without``) takes the held-out rows out of each arm's ``A_a`` and
+``b_a`` and rebuilds the shared part from them: exactly the model that never learned them.
 """
 
 from __future__ import annotations
@@ -72,12 +71,8 @@ class HybridCalLinUCB(CalLinUCB, HybridLinUCB):
             if int(rows.sum()) > int(self.n_[arm]):
                 raise ModelInputError(f"arm {arm} has not learned {int(rows.sum())} rows")
             xa, ra = x[rows], r[rows]
-            z = out.shared_rows(arm_idx[rows], xa)
             out.A_[arm] -= xa.T @ xa
             out.b_[arm] -= ra @ xa
-            out.B_[arm] -= xa.T @ z
-            out.zz_ -= z.T @ z
-            out.rz_ -= ra @ z
             out.n_[arm] -= int(rows.sum())
             out.sum_r2_[arm] = max(float(out.sum_r2_[arm] - ra @ ra), 0.0)
             out._learning = True  # A0 is rebuilt below, from every arm

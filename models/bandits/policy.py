@@ -156,7 +156,10 @@ class PolicyConfig:
         if self.features is not None:
             object.__setattr__(self, "features", tuple(dict(f) for f in self.features))
         if self.arm_features is not None:
-            rows = tuple(tuple(float(v) for v in row) for row in self.arm_features)
+            try:
+                rows = tuple(tuple(float(v) for v in row) for row in self.arm_features)
+            except (TypeError, ValueError):
+                raise ModelInputError("arm_features must be rows of numbers, one per arm") from None
             object.__setattr__(self, "arm_features", rows)
 
     def _check_bounds(self) -> None:
@@ -245,6 +248,8 @@ class PolicyConfig:
                 f"arms x n_features^2 x arm features must be at most {MAX_MATRIX_ENTRIES} "
                 "(a hybrid model's memory bound)"
             )
+        if m:
+            self.model_config(n_arms, n_features)  # d m within the hybrid's bound
         if m and len(self.arm_features or ()) != n_arms:
             raise ModelInputError(f"arm_features must have one row per arm ({n_arms})")
 

@@ -93,8 +93,8 @@ def describe_arm(
     *,
     budget: int = versions.DEFAULT_MAX_BLOB_BYTES,
 ) -> PolicyOut:
-    """A hybrid policy's ``arm`` described by new ``features``: what it learned stays, its
-    later scores (and the shared part's later lessons from it) use them."""
+    """A hybrid policy's ``arm`` described by new ``features``: its rewards so far are re-read
+    through them (``HybridLinUCB.set_arm_features``), and later scores use them."""
     with changing(factory, registry, name) as (session, runtime, policy):
         if arm not in policy.arms:
             raise NotFound(f"policy {name!r} has no arm {arm!r}")

@@ -98,8 +98,8 @@ def describe_arm(
     key: AdminKey,
     settings: SettingsDep,
 ) -> PolicyOut:
-    """Describe a hybrid policy's arm by new features: what it learned stays; its later
-    scores use them. Stored as a new model version."""
+    """Describe a hybrid policy's arm by new features: its rewards so far are re-read through
+    them, and later scores use them. Stored as a new model version."""
     check_policy(key, _known_name(name))
     if len(arm) > 100 or not _NAME.fullmatch(arm):
         raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")

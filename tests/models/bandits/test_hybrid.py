@@ -74,6 +74,35 @@ def test_the_updates_give_the_joint_ridge_regression_and_its_posterior(
     np.testing.assert_allclose(per_arm_mean, mean, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("scale", [1e3, 1e4])
+def test_large_contexts_are_learned_as_the_joint_ridge_regression_says(scale: float) -> None:
+    """Contexts of 1e3-1e4 (well inside the default feature_bound 1e9): every reward is
+    learned and the fit is still the joint ridge regression (a running inverse made A0
+    indefinite here: a review found 220 of 300 rewards refused at 1e4)."""
+    features, rows = _stream(300, seed=4)
+    rows = [(arm, x * scale, reward) for arm, x, reward in rows]
+    policy = HybridLinUCB(_config(), features)
+    for arm, x, reward in rows:
+        policy.update(arm, x, reward)
+    beta, theta, _, design = _joint_ridge(policy, rows, 1.0)
+    x = rows[0][1]
+    expected = np.array([design(a, x) @ np.concatenate([beta, theta.ravel()]) for a in range(4)])
+    np.testing.assert_allclose(policy.predict(x)[0], expected, rtol=1e-6, atol=1e-6)
+
+
+def test_a_long_stream_keeps_a0_equal_to_its_rebuild() -> None:
+    """A0 is rebuilt from the totals every refactor_every updates: after 3,000 updates it is
+    what a fresh rebuild gives, to rounding."""
+    rng = np.random.default_rng(2)
+    policy = HybridLinUCB(_config(refactor_every=64), rng.normal(size=(4, M)))
+    for _ in range(3000):
+        x = 10.0 * rng.normal(size=D)
+        policy.update(int(rng.integers(4)), x, float(rng.normal()))
+    a0 = policy.A0_.copy()
+    policy.rebuild_shared()
+    np.testing.assert_allclose(a0, policy.A0_, rtol=1e-10, atol=1e-10 * np.abs(a0).max())
+
+
 def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() -> None:
     """A known bilinear truth, r = x^T W w_a: after rewards of twenty arms, a new arm's
     forecast from its features alone is near x^T W w_new; a disjoint arm knows nothing. (With
@@ -105,18 +134,27 @@ def test_a_new_arm_is_scored_from_its_features_before_any_reward_of_its_own() ->
     assert std[new] < np.sqrt(contexts[0] @ contexts[0] * (1 + np.sum(new_features**2)))
 
 
-def test_new_arm_features_change_later_scores_and_keep_what_was_learned() -> None:
+def test_an_arm_described_anew_is_the_joint_fit_with_its_new_features() -> None:
+    """set_arm_features re-reads the arm's evidence through the new features: the model is
+    the joint ridge regression of every reward with today's features, and keeps learning."""
     features, rows = _stream(100)
     policy = HybridLinUCB(_config(), features)
     for arm, x, reward in rows:
         policy.update(arm, x, reward)
-    beta, theta = policy.beta_.copy(), policy.theta_.copy()
-    x = np.array([1.0, 0.0, 0.0])
-    before = policy.predict(x)[0][2]
-    policy.set_arm_features(2, [0.0, 0.0])
-    assert policy.predict(x)[0][2] == pytest.approx(x @ theta[2])  # its own part only
-    assert policy.predict(x)[0][2] != pytest.approx(before)
-    np.testing.assert_array_equal(policy.beta_, beta)
+    policy.set_arm_features(2, [0.0, 3.0])
+    beta, theta, covariance, design = _joint_ridge(policy, rows, 1.0)  # with the new features
+    np.testing.assert_allclose(policy.beta_, beta, atol=1e-9)
+    np.testing.assert_allclose(policy.theta_, theta, atol=1e-9)
+    x = np.array([1.0, -0.5, 0.2])
+    mean, std = policy.predict(x)
+    row = design(2, x)
+    assert mean[2] == pytest.approx(row @ np.concatenate([beta, theta.ravel()]), abs=1e-9)
+    assert std[2] == pytest.approx(np.sqrt(row @ covariance @ row), rel=1e-9)
+    more = _stream(20, seed=8)[1]
+    for arm, x, reward in more:
+        policy.update(arm, x, reward)
+    beta, _, _, _ = _joint_ridge(policy, rows + more, 1.0)
+    np.testing.assert_allclose(policy.beta_, beta, atol=1e-9)
 
 
 def test_the_state_round_trips_and_estimated_noise_follows_the_residuals() -> None:

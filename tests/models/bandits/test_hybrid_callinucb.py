@@ -10,6 +10,7 @@ from caldec.models.bandits.arms import with_new_arm
 from caldec.models.bandits.config import CalLinUCBConfig, LinUCBConfig
 from caldec.models.bandits.hybrid import HybridLinUCB
 from caldec.models.bandits.hybrid_callinucb import HybridCalLinUCB
+from caldec.models.errors import ModelInputError
 
 D, M, ARMS = 3, 2, 6
 
@@ -95,9 +96,10 @@ def test_without_the_held_out_rows_is_the_model_that_never_learned_them() -> Non
     np.testing.assert_allclose(out.noise_std(), trained.noise_std(), rtol=1e-8)
 
 
-def test_a_new_arm_keeps_the_recalibrator_and_the_state_round_trips() -> None:
-    policy = _policy(estimate_noise=False)
-    arms, _, _, pits = _play(policy, 400, noise=3.0)
+@pytest.mark.parametrize("estimate_noise", [False, True])
+def test_a_new_arm_keeps_the_recalibrator_and_the_state_round_trips(estimate_noise: bool) -> None:
+    policy = _policy(estimate_noise=estimate_noise, refactor_every=7)
+    arms, contexts, rewards, pits = _play(policy, 400, noise=3.0)
     policy.fit_recalibration(arms, pits)
     grown = with_new_arm(policy, [0.5, 0.5])
     assert isinstance(grown, HybridCalLinUCB)
@@ -105,17 +107,30 @@ def test_a_new_arm_keeps_the_recalibrator_and_the_state_round_trips() -> None:
     np.testing.assert_allclose(grown.effective_z(x)[:ARMS], policy.effective_z(x), rtol=1e-12)
     again = HybridCalLinUCB(grown.config).load_state(grown.to_state())
     np.testing.assert_array_equal(again.score(x).ucb, grown.score(x).ucb)
+    np.testing.assert_array_equal(again.noise_std(), grown.noise_std())
+    for arm, row, r in zip(arms[:20], contexts[:20], rewards[:20], strict=True):
+        again.update(int(arm), row, float(r))  # both learn on alike, bit for bit
+        grown.update(int(arm), row, float(r))
+    np.testing.assert_array_equal(again.score(x).ucb, grown.score(x).ucb)
+    np.testing.assert_array_equal(again.noise_std(), grown.noise_std())
 
 
 def test_a_batch_that_fails_is_taken_back_whole() -> None:
-    """checkpoint/restore (the server learns a batch all or nothing) covers the shared part."""
+    """The server learns a batch all or nothing: its checkpoint before the batch, two rewards
+    learned, a third refused (it would overflow), then restore: the shared part, every arm's
+    noise and the scores are what they were, bit for bit."""
     policy = _policy(estimate_noise=True)
     _play(policy, 50, noise=1.0)
     x = np.array([0.2, 0.1, -0.4])
-    before = policy.score(x).ucb.copy(), policy.noise_std()
-    saved = policy.checkpoint([0, 1])
+    before = policy.score(x).ucb.copy(), policy.noise_std(), policy.to_state()
+    saved = policy.checkpoint([0, 1, 2])
     policy.update(0, x, 5.0).update(1, x, -5.0)
     assert not np.array_equal(policy.score(x).ucb, before[0])
+    learned = policy.score(x).ucb.copy()
+    with pytest.raises(ModelInputError, match="nothing was learned"):
+        policy.update(2, np.full(D, 1e90), 1e90)
+    np.testing.assert_array_equal(policy.score(x).ucb, learned)  # the refused one left nothing
     policy.restore(saved)
     np.testing.assert_array_equal(policy.score(x).ucb, before[0])
     np.testing.assert_array_equal(policy.noise_std(), before[1])
+    np.testing.assert_array_equal(policy.to_state()["hybrid"]["A0"], before[2]["hybrid"]["A0"])

@@ -146,6 +146,9 @@ def test_bad_settings_are_refused_as_the_server_refuses_them() -> None:
         Bandit(ARMS, 3, model="hybrid", arm_features={"a": [1.0], "b": [1.0]})
     with pytest.raises(ModelInputError, match="needs arm_features"):
         Bandit(ARMS, 3, model="hybrid")
+    for bad in (["x"], None, 1.0):
+        with pytest.raises(ModelInputError, match="rows of numbers"):
+            Bandit(ARMS, 3, model="hybrid", arm_features={a: bad for a in ARMS})
     with pytest.raises(ModelInputError, match="for model 'hybrid'"):
         Bandit(ARMS, 3, arm_features={a: [1.0] for a in ARMS})
 

@@ -100,7 +100,8 @@ def test_a_calibrated_hybrid_policy_refits_its_recalibrator(client: TestClient) 
         ({"arm_features": {**{a: [1.0, 2.0] for a in NAMES}, "a\x00b": [0.0, 0.0]}}, 422),
         ({"model": "disjoint"}, 422),  # features for a disjoint policy
         ({"model": "bilinear"}, 422),
-        ({"n_features": 40, "arm_features": {a: [1.0] * 256 for a in NAMES}}, 422),  # d m > 2048
+        ({"n_features": 10, "arms": ["x"], "arm_features": {"x": [1.0] * 256}}, 422),  # d m > 2048
+        ({"n_features": 40, "arm_features": {a: [1.0] * 256 for a in NAMES}}, 422),  # memory
     ],
 )
 def test_bad_hybrid_policies_are_refused_and_change_nothing(
@@ -167,16 +168,26 @@ def test_rollback_reset_and_another_process_keep_todays_arm_features(migrated_ur
         _means(two, x)  # two serves the policy now
         added = one.post("/policies/h/arms", json={"arm": "fresh", "features": [0.3, 0.3]})
         assert added.status_code == 201, added.text
+        before_described = _means(one, x)
         described = one.put(f"/policies/h/arms/{NAMES[0]}/features", json={"features": [2, 2]})
         assert described.status_code == 200, described.text
         state = two.app.state  # type: ignore[attr-defined]
         sync_from_database(state.session_factory, state.registry)
         assert _means(two, x) == _means(one, x)
+        versions = one.get("/policies/h/versions").json()
+        added_version = next(v["version"] for v in versions if v["reason"] == "arms")
+        described_means = _means(one, x)
+        # the version from before item0 was described, with its 100 rewards: rolled back to,
+        # it is served with today's features, so it is the described model exactly
+        rolled = one.post("/policies/h/rollback", json={"version": added_version})
+        assert rolled.status_code == 200, rolled.text
+        after = _means(one, x)
+        assert after == pytest.approx(described_means, rel=1e-9, abs=1e-12)
+        assert after[NAMES[0]] != pytest.approx(before_described[NAMES[0]], rel=1e-3)
         rolled = one.post("/policies/h/rollback", json={"version": 1})
         assert rolled.status_code == 200, rolled.text
-        prior = _means(one, x)  # version 1: nothing learned, today's arms and features
-        assert set(prior) == {*NAMES, "fresh"}
-        assert all(v == 0.0 for v in prior.values())
+        prior = _means(one, x)  # version 1: nothing learned, today's arms
+        assert set(prior) == {*NAMES, "fresh"} and all(v == 0.0 for v in prior.values())
         _learn(one, 50, seed=1)
         assert one.post("/policies/h/reset").status_code == 200
         params = one.get("/policies/h").json()["params"]

@@ -37,7 +37,7 @@ def ope_obd(
     seed: int = typer.Option(0, min=0),
     out: Path = typer.Option(Path("results/ope/obd"), help="output folder"),
     hybrid: bool = typer.Option(
-        True, help="also value hybrid and disjoint candidates on the random log (a few minutes)"
+        True, help="also value hybrid and disjoint candidates on the random log (about 30 s)"
     ),
 ) -> None:
     """The Open Bandit Dataset check: the uniform-random policy's value estimated from the

@@ -163,7 +163,7 @@ class CalLinUCB(WithRecalibrators):
         r = as_finite_array(rewards, "rewards", ndim=1)
         if not arm_idx.shape[0] == x.shape[0] == r.shape[0]:
             raise ModelInputError("arms, contexts and rewards must have the same length")
-        out = CalLinUCB(self.config)
+        out = type(self)(self.config)
         out.load_state(self.regression_state())
         out.n_nonbinary_ = self.n_nonbinary_
         for arm in np.unique(arm_idx):
@@ -175,10 +175,18 @@ class CalLinUCB(WithRecalibrators):
             out.b_[arm] -= ra @ xa
             out.n_[arm] -= int(rows.sum())
             out.sum_r2_[arm] = max(float(out.sum_r2_[arm] - ra @ ra), 0.0)
-            out.refactor(int(arm))
-            out.theta_[arm] = out.A_inv_[arm] @ out.b_[arm]
-            out._set_noise(int(arm))
+            out._solve_arm(int(arm))
+        out._rows_taken_out()
         return out
+
+    def _solve_arm(self, arm: int) -> None:
+        """Arm ``arm``'s regression anew from its ``A`` and ``b`` (rows were taken out)."""
+        self.refactor(arm)
+        self.theta_[arm] = self.A_inv_[arm] @ self.b_[arm]
+        self._set_noise(arm)
+
+    def _rows_taken_out(self) -> None:
+        """What depends on every arm, once ``without`` has taken rows out (nothing here)."""
 
     # ----------------------------------------------------------------- scoring
     def score(self, contexts: ArrayLike) -> ArmScores:

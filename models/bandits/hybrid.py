@@ -144,14 +144,8 @@ class HybridLinUCB(LinUCB):
 
     def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """Gaussian ``(mean, std)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        x = self._checked(as_finite_array(contexts, "contexts", ndim=2))
-        if arm_idx.ndim != 1 or arm_idx.shape[0] != x.shape[0]:
-            raise ModelInputError("arms and contexts must have the same length")
-        if x.shape[1] != self.config.n_features:
-            raise ModelInputError(f"contexts must have {self.config.n_features} columns")
-        if np.any((arm_idx < 0) | (arm_idx >= self.config.n_arms)):
-            raise ModelInputError("arm index out of range")
+        arm_idx, x = self._rows(arms, contexts)
+        self._checked(x)
         mean, std = np.empty(x.shape[0]), np.empty(x.shape[0])
         sigma = self.noise_std()
         for arm in np.unique(arm_idx):

@@ -23,8 +23,6 @@ from numpy.typing import ArrayLike
 from caldec.models.bandits.callinucb import CalLinUCB
 from caldec.models.bandits.config import CalLinUCBConfig
 from caldec.models.bandits.hybrid import HybridLinUCB
-from caldec.models.errors import ModelInputError
-from caldec.models.validation import as_finite_array
 
 __all__ = ["HybridCalLinUCB"]
 
@@ -56,30 +54,13 @@ class HybridCalLinUCB(CalLinUCB, HybridLinUCB):
         super().restore(saved)
         self._set_noise(0)
 
-    def without(self, arms: ArrayLike, contexts: ArrayLike, rewards: ArrayLike) -> HybridCalLinUCB:
-        """A copy of the regression with these (already learned) rows taken out again, and no
-        recalibrator: the model Algorithm 1 trains on ``D_train`` when ``D_cal`` is these rows."""
-        arm_idx = np.asarray(arms, dtype=np.int64)
-        x = as_finite_array(contexts, "contexts", ndim=2)
-        r = as_finite_array(rewards, "rewards", ndim=1)
-        if not arm_idx.shape[0] == x.shape[0] == r.shape[0]:
-            raise ModelInputError("arms, contexts and rewards must have the same length")
-        out = HybridCalLinUCB(self.config)
-        out.load_state(self.regression_state())
-        for arm in np.unique(arm_idx):
-            rows = arm_idx == arm
-            if int(rows.sum()) > int(self.n_[arm]):
-                raise ModelInputError(f"arm {arm} has not learned {int(rows.sum())} rows")
-            xa, ra = x[rows], r[rows]
-            out.A_[arm] -= xa.T @ xa
-            out.b_[arm] -= ra @ xa
-            out.n_[arm] -= int(rows.sum())
-            out.sum_r2_[arm] = max(float(out.sum_r2_[arm] - ra @ ra), 0.0)
-            out._learning = True  # A0 is rebuilt below, from every arm
-            try:
-                out.refactor(int(arm))
-            finally:
-                out._learning = False
-        out.rebuild_shared()
-        out._set_noise(0)
-        return out
+    def _solve_arm(self, arm: int) -> None:
+        self._learning = True  # A0 is rebuilt from every arm once all rows are out
+        try:
+            self.refactor(arm)
+        finally:
+            self._learning = False
+
+    def _rows_taken_out(self) -> None:
+        self.rebuild_shared()
+        self._set_noise(0)

@@ -116,8 +116,8 @@ class LinUCB(RidgeArms):
             std *= self.noise_std()
         return mean, std
 
-    def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Gaussian ``(mean, std)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
+    def _rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[np.ndarray, FloatArray]:
+        """Checked ``(arm indices, contexts (n, d))`` of ``predict_rows``."""
         arm_idx = np.asarray(arms, dtype=np.int64)
         x = as_finite_array(contexts, "contexts", ndim=2)
         if arm_idx.ndim != 1 or arm_idx.shape[0] != x.shape[0]:
@@ -126,6 +126,11 @@ class LinUCB(RidgeArms):
             raise ModelInputError(f"contexts must have {self.config.n_features} columns")
         if np.any((arm_idx < 0) | (arm_idx >= self.config.n_arms)):
             raise ModelInputError("arm index out of range")
+        return arm_idx, x
+
+    def predict_rows(self, arms: ArrayLike, contexts: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """Gaussian ``(mean, std)`` of row ``i``'s arm ``arms[i]`` at ``contexts[i]``."""
+        arm_idx, x = self._rows(arms, contexts)
         mean = np.empty(x.shape[0])
         std = np.empty(x.shape[0])
         sigma = self.noise_std()

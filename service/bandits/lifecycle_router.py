@@ -101,10 +101,8 @@ def describe_arm(
     """Describe a hybrid policy's arm by new features: its rewards so far are re-read through
     them, and later scores use them. Stored as a new model version."""
     check_policy(key, _known_name(name))
-    if len(arm) > 100 or not _NAME.fullmatch(arm):
-        raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
     return arms.describe_arm(
-        factory, registry, name, arm, body.features, budget=settings.max_blob_bytes
+        factory, registry, name, _known_arm(arm), body.features, budget=settings.max_blob_bytes
     )
 
 
@@ -118,6 +116,11 @@ def retire_arm(
 ) -> PolicyOut:
     """Retire an arm: never chosen again; its history and pending rewards are kept."""
     check_policy(key, _known_name(name))
+    return arms.retire_arm(factory, registry, name, _known_arm(arm))
+
+
+def _known_arm(arm: str) -> str:
+    """``arm`` if it can be an arm's name, else the 404 an unknown arm gets."""
     if len(arm) > 100 or not _NAME.fullmatch(arm):
         raise NotFound("unknown arm (names are 1-100 of A-Z a-z 0-9 _ . : -)")
-    return arms.retire_arm(factory, registry, name, arm)
+    return arm

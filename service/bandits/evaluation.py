@@ -10,6 +10,7 @@ sample sizes and warnings. ``caldec ope`` runs it on a file or a policy's log;
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -24,7 +25,7 @@ from caldec.models.errors import ModelInputError
 from caldec.models.ope.estimators import BootstrapConfig, evaluate_candidate
 from caldec.models.ope.logs import BanditLog
 from caldec.models.ope.reward_model import cross_fitted_rewards
-from caldec.service.bandits.schemas import PolicyParams
+from caldec.service.bandits.schemas import ArmFeatures, PolicyParams
 from caldec.service.core.schemas import FiniteFloat, Name, Strict, StrictInt
 
 MAX_CANDIDATES = 20
@@ -32,15 +33,46 @@ MAX_CANDIDATES = 20
 
 class CandidateSpec(PolicyParams):
     """A candidate: a policy configuration (every ``POST /policies`` parameter), or
-    ``uniform`` (every eligible arm equally likely)."""
+    ``uniform`` (every eligible arm equally likely). A ``hybrid`` candidate describes the
+    log's arms by ``arm_features`` (on a hybrid policy's own log: the policy's, when left out)."""
 
     name: Name
     algorithm: Literal["linucb", "callinucb", "uniform"]
+    model: Literal["disjoint", "hybrid"] = "disjoint"
+    arm_features: dict[Name, ArmFeatures] | None = Field(default=None, max_length=1000)
 
-    def policy_config(self) -> PolicyConfig | None:
+    def config(self, algorithm: str, actions: list[str] | None = None) -> PolicyConfig:
+        """The configuration; a hybrid one's arm features in the order of ``actions`` (the
+        log's arms; ``None``: only the rules are checked, the log is not known yet)."""
+        base = super().config(algorithm)
+        if self.model == "disjoint":
+            if self.arm_features is not None:
+                raise ModelInputError("arm_features are for model 'hybrid'")
+            return base
+        if self.arm_features is None:
+            if actions is None:
+                return base
+            raise ModelInputError(
+                "a hybrid candidate needs arm_features (on a hybrid policy's log it takes the "
+                "policy's own)"
+            )
+        if actions is None:
+            rows = list(self.arm_features.values())
+        else:
+            missing = [a for a in actions if a not in self.arm_features]
+            if missing:
+                raise ModelInputError(
+                    f"arm_features must describe every arm of the log (missing: "
+                    f"{', '.join(missing[:3])})"
+                )
+            rows = [self.arm_features[a] for a in actions]
+        described = tuple(tuple(row) for row in rows)
+        return dataclasses.replace(base, model="hybrid", arm_features=described)
+
+    def policy_config(self, actions: list[str] | None = None) -> PolicyConfig | None:
         """The candidate's configuration, with ``POST /policies``'s defaults (``None``:
-        uniform)."""
-        return None if self.algorithm == "uniform" else self.config(self.algorithm)
+        uniform), over the log's arms ``actions``."""
+        return None if self.algorithm == "uniform" else self.config(self.algorithm, actions)
 
     def stored_params(self) -> dict[str, Any]:
         """Every parameter, defaults filled in, as a policy would store them (``uniform`` uses
@@ -136,8 +168,9 @@ def _played(
             check()
 
     watched = None if progress is None and check is None else step
+    actions = usable.action_names or [str(i) for i in range(usable.n_actions)]
     try:
-        return candidate_distribution(spec.policy_config(), usable, watched)
+        return candidate_distribution(spec.policy_config(list(actions)), usable, watched)
     except ModelInputError as exc:
         raise ModelInputError(f"candidate {spec.name!r}: {exc}") from exc
 

@@ -34,7 +34,7 @@ from caldec.service.bandits.evaluation import EvaluationRequest
 from caldec.service.bandits.tables import EvaluationRow, PolicyRow
 from caldec.service.core.coordination import lock_policy
 from caldec.service.core.db import utcnow
-from caldec.service.core.errors import Conflict, NotFound, QuotaExceeded
+from caldec.service.core.errors import Conflict, InvalidInput, NotFound, QuotaExceeded
 from caldec.service.core.schemas import iso_utc
 
 log = logging.getLogger("caldec.bandits.evaluations")
@@ -87,7 +87,7 @@ def create(
                 f"policy {name!r} has {limit} evaluations queued or running, the most "
                 "CALDEC_MAX_EVALUATIONS_PER_POLICY allows; wait for one to finish or cancel one"
             )
-        stored = request.model_dump(mode="json")
+        stored = _with_policy_features(request, policy).model_dump(mode="json")
         stored["to"] = (end or utcnow()).isoformat()
         if start is not None:
             stored["from"] = start.isoformat()
@@ -95,6 +95,24 @@ def create(
         session.add(row)
         session.commit()
         return describe(row, name)
+
+
+def _with_policy_features(request: EvaluationRequest, policy: PolicyRow) -> EvaluationRequest:
+    """Hybrid candidates without ``arm_features`` take the policy's own (422 when the policy
+    has none: it is not hybrid)."""
+    rows = policy.config.arm_features
+    candidates = []
+    for spec in request.candidates:
+        if spec.model == "hybrid" and spec.arm_features is None:
+            if rows is None:
+                raise InvalidInput(
+                    f"candidate {spec.name!r} is hybrid: give its arm_features (policy "
+                    f"{policy.name!r} is not hybrid, so it has none to lend)"
+                )
+            described = {arm: list(row) for arm, row in zip(policy.arms, rows, strict=True)}
+            spec = spec.model_copy(update={"arm_features": described})
+        candidates.append(spec)
+    return request.model_copy(update={"candidates": candidates})
 
 
 def _job(session: Session, name: str, job_id: int) -> EvaluationRow:

@@ -195,3 +195,41 @@ def test_rollback_reset_and_another_process_keep_todays_arm_features(migrated_ur
         _learn(one, 100, seed=2)  # a reset model learns through today's features
         means = _means(one, x)
         assert means["fresh"] != 0.0  # scored through the shared part
+
+
+def test_a_hybrid_candidate_is_evaluated_on_a_policys_log(client: TestClient) -> None:
+    """POST /policies/{name}/evaluations takes hybrid candidates: on a hybrid policy's log
+    they borrow its arm features; on a disjoint policy's log they must bring their own."""
+    import time
+
+    _create(client, exploration="epsilon", epsilon=0.5)
+    _learn(client, 150)
+    candidates = [
+        {"name": "hybrid", "algorithm": "linucb", "model": "hybrid"},
+        {"name": "disjoint", "algorithm": "linucb"},
+    ]
+    response = client.post(
+        "/policies/h/evaluations", json={"candidates": candidates, "bootstrap_resamples": 50}
+    )
+    assert response.status_code == 202, response.text
+    job = response.json()
+    deadline = time.monotonic() + 60
+    while (job := client.get(f"/policies/h/evaluations/{job['id']}").json())["status"] not in (
+        "done", "failed"
+    ) and time.monotonic() < deadline:  # fmt: skip
+        time.sleep(0.1)
+    assert job["status"] == "done", job
+    results = {c["name"]: c for c in job["result"]["candidates"]}
+    assert results["hybrid"]["params"]["model"] == "hybrid"
+    assert len(results["hybrid"]["params"]["arm_features"]) == ARMS
+    for result in results.values():
+        ips = result["estimates"]["ips"]
+        assert ips["low"] <= ips["value"] <= ips["high"]
+    # a disjoint policy has no features to lend; a candidate's own must cover every arm
+    client.post("/policies", json={"name": "d", "algorithm": "linucb", "arms": ["a", "b"],
+                                   "n_features": D})  # fmt: skip
+    lone = {"name": "x", "algorithm": "linucb", "model": "hybrid"}
+    assert_error(client.post("/policies/d/evaluations", json={"candidates": [lone]}), 422)
+    wrong = {**lone, "model": "disjoint", "arm_features": {"a": [1.0], "b": [2.0]}}
+    assert_error(client.post("/policies/d/evaluations", json={"candidates": [wrong]}), 422)
+    assert client.get("/policies/d/evaluations").json() == []

@@ -94,21 +94,26 @@ def test_run_writes_both_variants_with_returns_and_calibration(reference: Path) 
 def test_a_killed_run_resumes_from_its_checkpoint_and_matches(
     reference: Path, tmp_path: Path
 ) -> None:
-    out = tmp_path / "killed"
-    args = [*TINY, "--calibrate", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "caldec.cli.main", "mbrl", "run", *args],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
-    trials = out / "runs" / f"InvertedPendulum-v5-{CALIBRATED}-s0" / "trials.json"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if trials.exists() and len(json.loads(trials.read_text() or "[]")) >= 2:
+    # the kill must land between trial 2 and 3; on a fast machine trial 3 can end first, so
+    # that attempt is thrown away and the run started again in a fresh folder (at most 3 times)
+    for attempt in range(3):
+        out = tmp_path / f"killed-{attempt}"
+        args = [*TINY, "--calibrate", "--out", str(out), "--no-progress"]
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "caldec.cli.main", "mbrl", "run", *args],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+        trials = out / "runs" / f"InvertedPendulum-v5-{CALIBRATED}-s0" / "trials.json"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if trials.exists() and len(json.loads(trials.read_text() or "[]")) >= 2:
+                break
+            time.sleep(0.005)
+        if proc.poll() is None:
+            os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        if trials.exists() and len(json.loads(trials.read_text())) == 2:
             break
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run ended before it could be killed"
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
     assert len(json.loads(trials.read_text())) == 2  # killed between trial 2 and 3
     _invoke("run", *args)
     resumed = _stable(_load(out))

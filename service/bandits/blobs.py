@@ -71,7 +71,8 @@ def model_from_version(
     model.load_state(decode_state(state))
     if isinstance(model, HybridLinUCB):  # the arms as described today (the stored parameters)
         for arm, row in enumerate((policy.config.arm_features or ())[: model.config.n_arms]):
-            model.set_arm_features(arm, row)
+            if not np.array_equal(model.arm_features_[arm], row):  # a start-up solve per change
+                model.set_arm_features(arm, row)
     if isinstance(model, CalLinUCB) and recal is not None:
         model.load_recalibrator_state(decode_state(recal))
     return model
